@@ -1,0 +1,1 @@
+"""btfbench experiments package."""

@@ -1,0 +1,1 @@
+"""btfbench fitting package."""

@@ -1,0 +1,1 @@
+"""btfbench gpu package."""
