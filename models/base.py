@@ -96,9 +96,26 @@ class Model(abc.ABC):
         y = self.evaluate(params, light, view)
         return y[..., None] * colour
 
-    @abc.abstractmethod
-    def fit(self, btf, options=None, progress: bool = False) -> "Fit":
-        """Fit this model to a :class:`btf.container.BTF`; never raises for a bad texel (see ``Fit.stats``)."""
+    def fit_chunk(self, lum, views, lights, options) -> tuple[dict, dict]:
+        """Fit ``N`` texels at once (the unit the streaming driver calls).
+
+        ``lum``: ``[V, L, N]`` float32 luminance (lights already restricted to the fitted ones);
+        ``views`` ``[V, 3]``, ``lights`` ``[L, 3]``; ``options``: :class:`fitting.options.FitOptions`.
+        Returns ``(params, stats)``: params name -> ``[V, N, *shape]`` (per-view) or ``[N, *shape]``;
+        stats ``converged``, ``iterations``, ``loss``, ``fallback`` -> ``[V, N]`` or ``[N]``.
+        Never raises for a bad texel.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not fit by texel chunks")
+
+    def fit(self, btf, options=None) -> "Fit":
+        """Fit this model to a :class:`btf.container.BTF`; never raises for a bad texel (see ``Fit.stats``).
+
+        The default streams chunks of texels through :meth:`fit_chunk` (see :func:`fitting.driver.fit_btf`);
+        models whose fit couples texels (the PCA basis) override this.
+        """
+        from fitting.driver import fit_btf
+
+        return fit_btf(self, btf, options)
 
 
 MODELS: dict[str, type[Model]] = {}

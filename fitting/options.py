@@ -1,0 +1,55 @@
+"""Fitting options, set explicitly (never rely on a solver's defaults: jaxopt's LM default is CG).
+
+``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`fitting.lm`); ``FitOptions`` configure the
+streaming driver (:mod:`fitting.driver`) that feeds chunks of texels to a model's ``fit_chunk``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+__all__ = ["LMOptions", "FitOptions"]
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Levenberg-Marquardt settings.
+
+    solver: ``"jaxopt"`` (jaxopt.LevenbergMarquardt) or another backend registered in :mod:`fitting.lm`
+        (e.g. ``"optimistix"`` for comparison).
+    jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
+    linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
+    max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense).
+    """
+
+    solver: str = "jaxopt"
+    jacobian: str = "analytic"
+    linear_solver: str = "cholesky"
+    max_iter: int = 50
+    tol: float = 1e-6
+    damping: float = 1e-3
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Driver settings.
+
+    chunk_texels: texels fitted per chunk (bounds peak memory when streaming a large BTF).
+    light_mask: optional tuple of bools ``[L]``: fit only on lights marked True (held-out evaluation).
+    seed: seed for anything random in initialisation.
+    """
+
+    lm: LMOptions = field(default_factory=LMOptions)
+    chunk_texels: int = 4096
+    light_mask: tuple[bool, ...] | None = None
+    seed: int = 0
+    progress: bool = False
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("progress")
+        return d
