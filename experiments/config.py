@@ -1,0 +1,133 @@
+"""Experiment configs: TOML files in ``experiments/`` (``table1.toml``, ``quick.toml``).
+
+A config names materials (synthetic by name or any loadable path), models with their options, fit options,
+renders, figures and the beyond-the-paper studies.  Example (see ``quick.toml`` for every key)::
+
+    name = "quick"
+    [materials.corduroy]
+    synthetic = "corduroy"      # or: path = "/data/corduroy"  (anything btf.io.open_btf reads)
+    texels = 16
+    seed = 0
+
+    [[models]]
+    id = "klobe"
+    lobes = 2
+
+Unknown keys are errors (a typo must not silently change an experiment).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
+
+CONFIG_DIR = Path(__file__).resolve().parent
+
+_TOP_KEYS = {"name", "description", "materials", "models", "fit", "figures", "renders", "stability", "budget",
+             "real_data", "synthesis", "table1_models", "paper"}
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    name: str
+    synthetic: str | None = None
+    path: str | None = None
+    texels: int = 64
+    seed: int = 0
+    sampling: str = "ubo2003"
+
+    def key(self) -> dict:
+        return {"synthetic": self.synthetic, "path": self.path, "texels": self.texels, "seed": self.seed,
+                "sampling": self.sampling}
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    id: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        if not self.options:
+            return self.id
+        return self.id + "(" + ",".join(f"{k}={v}" for k, v in sorted(self.options.items())) + ")"
+
+
+@dataclass
+class Config:
+    name: str
+    description: str
+    materials: list[MaterialSpec]
+    models: list[ModelSpec]
+    fit: dict[str, Any]
+    figures: dict[str, Any]
+    renders: dict[str, Any]
+    stability: dict[str, Any]
+    budget: dict[str, Any]
+    real_data: dict[str, Any]
+    synthesis: dict[str, Any]
+    table1_models: list[str]
+    paper: dict[str, Any]
+    source: Path | None = None
+
+
+def _err(path, msg):
+    from btf.errors import BTFFormatError
+
+    return BTFFormatError(path, msg)
+
+
+def load_config(name_or_path) -> Config:
+    """Load ``name_or_path``: a TOML path, or the name of a config in ``experiments/`` (``quick``)."""
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = CONFIG_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        known = sorted(f.stem for f in CONFIG_DIR.glob("*.toml"))
+        raise FileNotFoundError(f"{name_or_path}: no such config (known in experiments/: {known})")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise _err(p, f"invalid TOML: {exc}") from None
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
+        raise _err(p, f"unknown top-level keys {sorted(unknown)}")
+    materials = []
+    for mname, m in raw.get("materials", {}).items():
+        bad = set(m) - {"synthetic", "path", "texels", "seed", "sampling"}
+        if bad:
+            raise _err(p, f"material {mname!r}: unknown keys {sorted(bad)}")
+        if ("synthetic" in m) == ("path" in m):
+            raise _err(p, f"material {mname!r}: give exactly one of 'synthetic' or 'path'")
+        materials.append(MaterialSpec(name=mname, **m))
+    if not materials:
+        raise _err(p, "no [materials]")
+    models = []
+    for m in raw.get("models", []):
+        m = dict(m)
+        if "id" not in m:
+            raise _err(p, f"model entry without id: {m}")
+        mid = m.pop("id")
+        models.append(ModelSpec(id=mid, options=m))
+    if not models:
+        raise _err(p, "no [[models]]")
+    return Config(
+        name=raw.get("name", p.stem),
+        description=raw.get("description", ""),
+        materials=materials,
+        models=models,
+        fit=raw.get("fit", {}),
+        figures=raw.get("figures", {}),
+        renders=raw.get("renders", {}),
+        stability=raw.get("stability", {}),
+        budget=raw.get("budget", {}),
+        real_data=raw.get("real_data", {}),
+        synthesis=raw.get("synthesis", {}),
+        table1_models=raw.get("table1_models", ["lafortune(lobes=2)", "ptm", "klobe(lobes=2)"]),
+        paper=raw.get("paper", {}),
+        source=p,
+    )

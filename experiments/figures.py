@@ -1,0 +1,257 @@
+"""Figures of the run (matplotlib, Agg): the paper's Figures 3-5, renders and speed/memory-vs-accuracy charts.
+
+Images of BTF slices are shown sRGB-encoded (exact transfer); difference images show absolute luminance
+differences in linear units on a fixed colour scale stated in the colour bar.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import io  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from btf.colour import luminance, srgb_encode  # noqa: E402
+from btf.directions import sph_to_vec  # noqa: E402
+
+from .analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity  # noqa: E402
+from .store import atomic_write_bytes  # noqa: E402
+
+__all__ = ["figure3", "figure4", "figure5", "renders", "pareto", "field_luminance", "save_figure"]
+
+# Fixed metadata so reruns write byte-identical PNGs.
+_PNG_META = {"Software": None}
+
+
+def save_figure(fig, path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, metadata=_PNG_META)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
+    """Model luminance of field ``view`` (per-view models) at ``light_dirs`` ``[L, 3]``: ``[L, H, W]``.
+
+    Per-texel models (Lafortune) are evaluated at ``view_dir`` (default: the measured view ``view``).
+    """
+    model = fit.model
+    params = fit.field_params(view)
+    shared = set(model.shared_shapes(len(fit.light_sampling)))
+    per_texel = {k: v for k, v in params.items() if k not in shared}
+    shared_p = {k: jnp.asarray(v) for k, v in params.items() if k in shared}
+    h, w = next(iter(per_texel.values())).shape[:2]
+    flat = {k: jnp.asarray(v.reshape(h * w, *v.shape[2:])) for k, v in per_texel.items()}
+    if view_dir is None:
+        view_dir = fit.view_sampling.vectors[view]
+    light_dirs = jnp.asarray(light_dirs, dtype=jnp.float32)
+    vdir = jnp.asarray(view_dir, dtype=jnp.float32)
+
+    def one(texel_params):
+        return model.evaluate({**texel_params, **shared_p}, light_dirs, jnp.broadcast_to(vdir, light_dirs.shape))
+
+    out = jax.jit(jax.vmap(one))(flat)  # [N, L]
+    return np.asarray(out).T.reshape(len(light_dirs), h, w)
+
+
+# --- Figure 3: asymmetry ------------------------------------------------------------------------------------
+def figure3(ctx) -> None:
+    """Energy series E_l / E_v of one texel, their discontinuity, and RF-vs-LF biquadratic fits per material."""
+    rows = []
+    for mname, btf in ctx.materials.items():
+        y, x = btf.height // 2, btf.width // 3
+        e_l, e_v = energy_series(btf, y, x)
+        d_l = ring_discontinuity(e_l, btf.light_sampling) if btf.light_sampling.is_ring else np.nan
+        d_v = ring_discontinuity(e_v, btf.view_sampling) if btf.view_sampling.is_ring else np.nan
+        rf = biquadratic_slice_error(btf, "reflectance_field")
+        lf = biquadratic_slice_error(btf, "light_field")
+        rows.append({"material": mname, "texel": (y, x), "discontinuity_E_l": d_l, "discontinuity_E_v": d_v,
+                     "ptm_per_reflectance_field": rf, "ptm_per_light_field": lf})
+        fig, ax = plt.subplots(figsize=(9, 3.2))
+        ax.plot(e_l, label=f"$E_l$ (sum over views), discontinuity {d_l:.3f}", lw=1.4)
+        ax.plot(e_v, label=f"$E_v$ (sum over lights), discontinuity {d_v:.3f}", lw=1.4)
+        if btf.light_sampling.is_ring:
+            for s in btf.light_sampling.ring_starts[1:]:
+                ax.axvline(s - 0.5, color="0.85", lw=0.8, zorder=0)
+        ax.set_xlabel("direction index (rings of increasing theta, separated by grey lines)")
+        ax.set_ylabel("energy (sum of luminance)")
+        ax.set_title(f"Figure 3 ({mname}): energy series of texel (y={y}, x={x})")
+        ax.legend(fontsize=8, loc="upper right")
+        fig.tight_layout()
+        path = ctx.out / f"figure3_{mname}.png"
+        save_figure(fig, path)
+        ctx.add_figure("figure3", path)
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    xs = np.arange(len(df))
+    ax.bar(xs - 0.2, df["ptm_per_reflectance_field"], 0.4, label="per reflectance field (view fixed)")
+    ax.bar(xs + 0.2, df["ptm_per_light_field"], 0.4, label="per light field (light fixed)")
+    ax.set_xticks(xs, df["material"])
+    ax.set_ylabel("mean |luminance error|")
+    ax.set_title("Biquadratic fit per 4D slice")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = ctx.out / "figure3_rf_vs_lf.png"
+    save_figure(fig, path)
+    ctx.add_figure("figure3", path)
+    from .tables import write_table
+
+    write_table(df.drop(columns=["texel"]), ctx.out, "asymmetry", floatfmt=".5f", latex=False)
+    ctx.sections["figure3"] = df
+
+
+# --- Figure 4: images per view ----------------------------------------------------------------------------
+def _img(rgb):
+    return srgb_encode(np.clip(rgb, 0, 1))
+
+
+def figure4(ctx) -> None:
+    """Original / klobe k=2 / PTM images (with |dY| images) for several views including theta_v = 75."""
+    cfg = ctx.config.figures
+    view_angles = cfg.get("figure4_views", [[0, 0], [45, 0], [75, 0]])
+    light_angle = cfg.get("figure4_light", [45, 90])
+    labels = [cfg.get("figure4_models", ["klobe(lobes=2)", "ptm"])][0]
+    summary = []
+    for mname, btf in ctx.materials.items():
+        fits = [(lab, ctx.entry(mname, lab)) for lab in labels]
+        fits = [(lab, e.fit) for lab, e in fits if e is not None]
+        li = btf.light_sampling.find(*light_angle)
+        ncol = 1 + 2 * len(fits)
+        fig, axes = plt.subplots(len(view_angles), ncol, figsize=(2.1 * ncol, 2.2 * len(view_angles)),
+                                 squeeze=False)
+        for r, (tv, pv) in enumerate(view_angles):
+            vi = btf.view_sampling.find(tv, pv)
+            orig = np.asarray(btf.data[vi, li], dtype=np.float32)
+            y_orig = luminance(orig)
+            axes[r, 0].imshow(_img(orig), interpolation="nearest")
+            axes[r, 0].set_ylabel(f"view theta={tv}")
+            if r == 0:
+                axes[r, 0].set_title("original", fontsize=9)
+            for c, (lab, fit) in enumerate(fits):
+                y_fit = field_luminance(fit, vi, btf.lights[li:li + 1], btf.views[vi])[0]
+                colour = fit.colour[vi] if fit.model.per_view else fit.colour
+                rgb = y_fit[..., None] * colour
+                diff = np.abs(y_fit - y_orig)
+                summary.append({"material": mname, "model": lab, "view_theta": tv,
+                                "mean_abs_luminance_error": float(diff.mean())})
+                axes[r, 1 + 2 * c].imshow(_img(rgb), interpolation="nearest")
+                im = axes[r, 2 + 2 * c].imshow(diff, vmin=0, vmax=0.2, cmap="magma", interpolation="nearest")
+                if r == 0:
+                    axes[r, 1 + 2 * c].set_title(lab, fontsize=9)
+                    axes[r, 2 + 2 * c].set_title(f"|dY| {lab}", fontsize=9)
+        for a in axes.flat:
+            a.set_xticks([])
+            a.set_yticks([])
+        fig.colorbar(im, ax=axes[:, -1].tolist(), shrink=0.6, label="|dY| (linear)")
+        fig.suptitle(f"Figure 4 ({mname}): light theta={light_angle[0]}, phi={light_angle[1]}", fontsize=10)
+        path = ctx.out / f"figure4_{mname}.png"
+        save_figure(fig, path)
+        ctx.add_figure("figure4", path)
+    import pandas as pd
+
+    ctx.sections["figure4"] = pd.DataFrame(summary)
+
+
+# --- Figure 5: one texel's reflectance field on the hemisphere --------------------------------------------
+def figure5(ctx) -> None:
+    """A texel's reflectance field over the light hemisphere: data vs PTM vs klobe k=2 (maps + a slice)."""
+    cfg = ctx.config.figures
+    view_angle = cfg.get("figure5_view", [45, 0])
+    labels = cfg.get("figure5_models", ["ptm", "klobe(lobes=2)"])
+    n = 61
+    gx, gy = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    inside = gx ** 2 + gy ** 2 < 0.999
+    grid = np.stack([gx, gy, np.sqrt(np.clip(1 - gx ** 2 - gy ** 2, 0, 1))], -1).reshape(-1, 3)
+    theta_s = np.linspace(-89, 89, 179)
+    slice_dirs = sph_to_vec(np.abs(theta_s), np.where(theta_s < 0, 180.0, 0.0))
+    for mname, btf in ctx.materials.items():
+        vi = btf.view_sampling.find(*view_angle)
+        y, x = btf.height // 2, btf.width // 3
+        data = luminance(np.asarray(btf.data[vi, :, y, x], dtype=np.float32))
+        fits = [(lab, ctx.entry(mname, lab)) for lab in labels]
+        fits = [(lab, e.fit) for lab, e in fits if e is not None]
+        fig, axes = plt.subplots(1, 2 + len(fits), figsize=(3.1 * (2 + len(fits)), 3.2))
+        vmax = max(float(data.max()), 1e-3)
+        lv = btf.lights
+        sc = axes[0].scatter(lv[:, 0], lv[:, 1], c=data, vmin=0, vmax=vmax, cmap="viridis", s=30)
+        axes[0].set_title("measured RF (81 lights)", fontsize=9)
+        for c, (lab, fit) in enumerate(fits):
+            full = field_luminance(fit, vi, grid, btf.views[vi])[:, y, x].reshape(n, n)
+            full = np.where(inside, full, np.nan)
+            axes[1 + c].imshow(full, origin="lower", extent=(-1, 1, -1, 1), vmin=0, vmax=vmax, cmap="viridis")
+            axes[1 + c].scatter(lv[:, 0], lv[:, 1], c=data, vmin=0, vmax=vmax, cmap="viridis", s=12,
+                                edgecolors="w", linewidths=0.4)
+            axes[1 + c].set_title(f"{lab} fit", fontsize=9)
+            curve = field_luminance(fit, vi, slice_dirs, btf.views[vi])[:, y, x]
+            axes[-1].plot(theta_s, curve, label=lab)
+        on_plane = np.abs(lv[:, 1]) < 1e-6
+        signed = np.where(lv[:, 0] < 0, -1, 1) * btf.light_sampling.theta
+        axes[-1].plot(signed[on_plane], data[on_plane], "ko", ms=3, label="measured")
+        axes[-1].set_xlabel("light theta in the x-z plane (deg)")
+        axes[-1].set_title("slice phi = 0 / 180", fontsize=9)
+        axes[-1].legend(fontsize=7)
+        for a in axes[:-1]:
+            a.set_aspect("equal")
+            a.set_xlim(-1.05, 1.05)
+            a.set_ylim(-1.05, 1.05)
+            a.set_xticks([])
+            a.set_yticks([])
+        fig.colorbar(sc, ax=axes[:-1].tolist(), shrink=0.7, label="luminance")
+        fig.suptitle(f"Figure 5 ({mname}): texel (y={y}, x={x}), view theta={view_angle[0]}", fontsize=10)
+        path = ctx.out / f"figure5_{mname}.png"
+        save_figure(fig, path)
+        ctx.add_figure("figure5", path)
+
+
+# --- Renders ------------------------------------------------------------------------------------------------
+def renders(ctx) -> None:
+    """Sphere and torus per model side by side through the shared GPU shader (CPU reference without GL)."""
+    from . import rendering
+
+    rendering.render_models(ctx)
+
+
+# --- Speed / memory vs accuracy -------------------------------------------------------------------------
+def pareto(ctx) -> None:
+    df = ctx.sections["entries"].copy()
+    render_ms = ctx.sections.get("render_ms", {})
+    df["render_ms"] = [render_ms.get(m, np.nan) for m in df["model"]]
+    rows = []
+    for mname, sub in df.groupby("material", sort=False):
+        sub = sub[sub["model_id"] != "raw"] if (sub["model_id"] != "raw").sum() >= 2 else sub
+        panels = [("fit_seconds", "fit time (s)")]
+        if np.isfinite(sub["render_ms"]).any():
+            panels.append(("render_ms", "render time (ms/frame)"))
+        fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4), squeeze=False)
+        for ax, (col, xlabel) in zip(axes[0], panels):
+            ok = np.isfinite(sub[col]) & np.isfinite(sub["mean_abs_luminance_error"])
+            s = sub[ok]
+            front = pareto_front(s[col].to_numpy(), s["mean_abs_luminance_error"].to_numpy())
+            sizes = 20 + 200 * s["bytes_per_texel"] / max(float(df["bytes_per_texel"].max()), 1)
+            ax.scatter(s[col], s["mean_abs_luminance_error"], s=sizes, alpha=0.6)
+            for (_, r), f in zip(s.iterrows(), front):
+                ax.annotate(r["model"], (r[col], r["mean_abs_luminance_error"]), fontsize=7,
+                            fontweight="bold" if f else "normal")
+                rows.append({"material": mname, "axis": col, "model": r["model"], "pareto": bool(f)})
+            fr = s[front].sort_values(col)
+            ax.plot(fr[col], fr["mean_abs_luminance_error"], "r--", lw=1, label="Pareto front")
+            ax.set_xscale("log")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("mean |luminance error|")
+            ax.legend(fontsize=8)
+        fig.suptitle(f"{mname}: accuracy vs cost (marker size = bytes per texel)", fontsize=10)
+        fig.tight_layout()
+        path = ctx.out / f"pareto_{mname}.png"
+        save_figure(fig, path)
+        ctx.add_figure("pareto", path)
+    import pandas as pd
+
+    ctx.sections["pareto"] = pd.DataFrame(rows)

@@ -1,0 +1,133 @@
+"""Cache and records of an experiment run.
+
+Everything a run computes is a *step* keyed by what determines it (data content hash, model id, options,
+fit options, code version).  A step's result is a JSON file written atomically under ``<out>/cache/``; fitted
+models are saved with :meth:`models.base.Fit.save` (also atomic).  A rerun finds them and is fast; an
+interrupted run resumes from the steps already written; ``force=True`` recomputes fits and scores.
+
+Each step also yields a record (kind, material, model, options, data hash, times, memory, errors, and
+``cached``); :meth:`Store.write_records` writes ``records.jsonl`` once at the end, atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["Store", "code_version", "atomic_write_text", "atomic_write_bytes", "stable_hash"]
+
+_CODE_DIRS = ("btf", "models", "fitting", "gpu")
+
+
+def code_version() -> str:
+    """Package version plus a hash of the library sources (so a code change invalidates cached fits)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for d in _CODE_DIRS:
+        for f in sorted((root / d).rglob("*")):
+            if f.suffix in (".py", ".glsl") and "__pycache__" not in f.parts:
+                h.update(f.relative_to(root).as_posix().encode())
+                h.update(f.read_bytes())
+    try:
+        from importlib.metadata import version
+
+        v = version("btfbench")
+    except Exception:  # noqa: BLE001 - not installed: source tree only
+        v = "0+src"
+    return f"{v}+{h.hexdigest()[:12]}"
+
+
+def stable_hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=_default).encode()).hexdigest()[:20]
+
+
+def _default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "to_json"):
+        return obj.to_json()
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def to_json(obj: Any, **kw) -> str:
+    return json.dumps(obj, default=_default, **kw)
+
+
+class Store:
+    """Step cache and record list for one output folder."""
+
+    def __init__(self, out: Path, force: bool = False):
+        self.out = Path(out)
+        self.cache = self.out / "cache"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self.force = force
+        self.records: list[dict] = []
+        self.version = code_version()
+
+    # --- JSON steps --------------------------------------------------------------------------------
+    def step(self, kind: str, key: dict, compute: Callable[[], dict], labels: dict | None = None,
+             recompute: bool | None = None) -> dict:
+        """Return the cached result of step ``(kind, key)`` or compute, cache and record it.
+
+        ``compute()`` returns a JSON-serialisable dict.  The record gets ``kind``, the labels, ``seconds``
+        (compute wall time; of the original computation when cached) and ``cached``.
+        """
+        full_key = dict(key, kind=kind, code_version=self.version)
+        digest = stable_hash(full_key)
+        path = self.cache / "steps" / kind / f"{digest}.json"
+        redo = self.force if recompute is None else recompute
+        if path.is_file() and not redo:
+            result = json.loads(path.read_text())
+            cached = True
+        else:
+            t0 = time.perf_counter()
+            try:
+                value = compute()
+                error = None
+            except Exception as exc:  # noqa: BLE001 - a failed step is recorded, the run goes on
+                value, error = {}, f"{type(exc).__name__}: {exc}"
+            result = {"key": full_key, "value": value, "seconds": time.perf_counter() - t0, "error": error}
+            if error is None:
+                atomic_write_text(path, to_json(result, indent=1))
+            cached = False
+        rec = {"kind": kind, **(labels or {}), "seconds": result["seconds"], "cached": cached,
+               "error": result.get("error"), "step": digest}
+        rec.update({k: v for k, v in result["value"].items() if k in ("data_hash", "memory_bytes")})
+        self.records.append(rec)
+        return result
+
+    # --- fits --------------------------------------------------------------------------------------
+    def fit_path(self, key: dict) -> Path:
+        return self.cache / "fits" / stable_hash(dict(key, code_version=self.version))
+
+    def write_records(self, path: Path | None = None) -> Path:
+        path = path or (self.out / "records.jsonl")
+        lines = "".join(to_json(r, sort_keys=True) + "\n" for r in self.records)
+        return atomic_write_text(path, lines)

@@ -1,0 +1,227 @@
+"""Beyond the paper: stability, the cheapest model a scene needs, real RTI data, texture-synthesis memory.
+
+Every number here is measured in the run; the report quotes these tables.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from btf.colour import luminance
+
+from .config import ModelSpec
+from .tables import write_table
+
+__all__ = ["stability", "budget", "real_data", "synthesis", "crop"]
+
+
+def crop(btf, texels: int):
+    """A centred ``texels x texels`` in-memory crop (all views and lights) for the costlier studies."""
+    t = min(texels, btf.height, btf.width)
+    y0, x0 = (btf.height - t) // 2, (btf.width - t) // 2
+    sub = btf.subset(y=slice(y0, y0 + t), x=slice(x0, x0 + t))
+    sub.name = btf.name
+    return sub
+
+
+def _noisy(btf, sigma: float, seed: int):
+    from btf.container import BTF
+
+    rng = np.random.default_rng(seed)
+    data = np.asarray(btf.data, dtype=np.float32)
+    noise = rng.normal(0.0, sigma, data.shape).astype(np.float32)
+    return BTF(data=np.maximum(data + noise, 0.0), view_sampling=btf.view_sampling,
+               light_sampling=btf.light_sampling, name=btf.name, meta=dict(btf.meta, noise_sigma=sigma))
+
+
+def _sparse_mask(n_lights: int, keep: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    mask = np.zeros(n_lights, dtype=bool)
+    mask[rng.choice(n_lights, size=min(keep, n_lights), replace=False)] = True
+    return mask
+
+
+def _ring_error(score: dict, which: str, theta: float) -> float:
+    table = score.get(f"per_{which}_theta", {})
+    for k, v in table.items():
+        if abs(float(k) - theta) < 1e-6:
+            return float(v["mean_abs_luminance_error"] if isinstance(v, dict) else v)
+    return float("nan")
+
+
+def stability(ctx) -> None:
+    """Where each method fails: non-convergence, non-finite values, float16 renders, noise, grazing, sparsity."""
+    from .runner import fit_model, score_fit
+
+    cfg = ctx.config.stability
+    texels = int(cfg.get("texels", 16))
+    noise_levels = [float(s) for s in cfg.get("noise", [0.0, 0.01, 0.03])]
+    sparse = int(cfg.get("sparse_lights", 27))
+    models = [m for m in ctx.config.models if m.id != "raw"]
+    only = cfg.get("models")
+    if only:
+        models = [m for m in models if m.label in only]
+    rows = []
+    f16 = ctx.sections.get("f16_bad_pixels", {})
+    for mname, full in ctx.materials.items():
+        btf = crop(full, texels)
+        for spec in models:
+            entry = ctx.entry(mname, spec.label)
+            stats = entry.fit.stats if entry is not None else {}
+            conv = stats.get("converged")
+            nonconv = float(1.0 - np.mean(conv)) if conv is not None else float("nan")
+            nonfinite = int(sum((~np.isfinite(v)).sum() for v in entry.fit.params.values())) if entry else -1
+            row = {"material": mname, "model": spec.label, "lm_nonconvergence_rate": nonconv,
+                   "nonfinite_params": nonfinite,
+                   "fallback_texels": int(np.sum(stats["fallback"])) if "fallback" in stats else 0,
+                   "f16_bad_render_pixels": f16.get((mname, spec.label), np.nan)}
+            for sigma in noise_levels:
+                noisy = _noisy(btf, sigma, seed=1) if sigma > 0 else btf
+                fit, key, _, _ = fit_model(ctx, mname, noisy, spec, tag=f"stability-noise-{sigma}")
+                sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-noise-{sigma}")
+                row[f"error_noise_{sigma:g}"] = sc["mean_abs_luminance_error"]
+                if sigma == 0:
+                    row["error_view_theta0"] = _ring_error(sc, "view", 0.0)
+                    row["error_view_theta75"] = _ring_error(sc, "view", 75.0)
+                    row["error_light_theta0"] = _ring_error(sc, "light", 0.0)
+                    row["error_light_theta75"] = _ring_error(sc, "light", 75.0)
+            mask = _sparse_mask(btf.n_lights, sparse, seed=2)
+            fit, key, _, _ = fit_model(ctx, mname, btf, spec, light_mask=mask, tag=f"stability-sparse-{sparse}")
+            sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-sparse-{sparse}")
+            row[f"error_sparse_{sparse}_lights"] = sc["mean_abs_luminance_error"]
+            row["nan_in_reconstruction"] = sc.get("nan_count", 0)
+            rows.append(row)
+    df = pd.DataFrame(rows)
+    write_table(df, ctx.out, "stability", floatfmt=".4g", latex=False)
+    ctx.sections["stability"] = {"table": df, "texels": texels, "noise": noise_levels, "sparse": sparse}
+
+
+def _per_texel_error(fit, btf) -> np.ndarray:
+    """Mean absolute luminance error per texel ``[H, W]`` over all measured views and lights."""
+    from .figures import field_luminance
+
+    total = np.zeros((btf.height, btf.width))
+    for v in range(btf.n_views):
+        pred = field_luminance(fit, v, btf.lights, btf.views[v])
+        total += np.abs(pred - luminance(btf.reflectance_field(v))).mean(axis=0)
+    return total / btf.n_views
+
+
+def budget(ctx) -> None:
+    """The cheapest model that meets an error budget, per material, per texel (adaptive k) and per scene."""
+    cfg = ctx.config.budget
+    y_budget = float(cfg.get("mean_abs_luminance_error", 0.01))
+    de_budget = float(cfg.get("delta_e2000", 1.0))
+    df = ctx.sections["entries"]
+    choices = []
+    for mname, sub in df.groupby("material", sort=False):
+        sub = sub.sort_values("bytes_per_texel")
+        for crit, col, lim in (("luminance", "mean_abs_luminance_error", y_budget),
+                               ("delta_e2000", "delta_e2000", de_budget)):
+            ok = sub[sub[col] <= lim]
+            best = ok.iloc[0] if len(ok) else None
+            raw = sub[sub["model_id"] == "raw"]
+            raw_bytes = float(raw["bytes_per_texel"].iloc[0]) if len(raw) else np.nan
+            choices.append({"material": mname, "criterion": f"{col} <= {lim:g}",
+                            "cheapest_model": None if best is None else best["model"],
+                            "bytes_per_texel": np.nan if best is None else best["bytes_per_texel"],
+                            "error": np.nan if best is None else best[col],
+                            "saving_vs_raw": np.nan if best is None else raw_bytes / best["bytes_per_texel"]})
+    choice_df = pd.DataFrame(choices)
+    write_table(choice_df, ctx.out, "budget_choice", floatfmt=".4g", latex=False)
+
+    # Per-texel adaptive klobe: the smallest k per texel whose error meets the budget (else the largest k).
+    adaptive = []
+    texels = int(cfg.get("adaptive_texels", 16))
+    for mname, full in ctx.materials.items():
+        ks = sorted(int(e.spec.options.get("lobes", 2)) for e in ctx.entries
+                    if e.material == mname and e.spec.id == "klobe")
+        if not ks:
+            continue
+        btf = crop(full, texels)
+        from .runner import fit_model
+
+        errs = []
+        for k in ks:
+            fit, _, _, _ = fit_model(ctx, mname, btf, ModelSpec("klobe", {"lobes": k}), tag="adaptive")
+            errs.append(_per_texel_error(fit, btf))
+        errs = np.stack(errs)  # [K, H, W]
+        meets = errs <= y_budget
+        chosen_idx = np.where(meets.any(0), meets.argmax(0), len(ks) - 1)
+        chosen_k = np.asarray(ks)[chosen_idx]
+        per_field = 4 * chosen_k + 3  # floats per texel and field (lobes + average colour)
+        fixed_k = max(ks)
+        adaptive.append({
+            "material": mname, "budget": y_budget, "texels": int(chosen_k.size),
+            **{f"texels_k{k}": int((chosen_k == k).sum()) for k in ks},
+            "mean_error_adaptive": float(np.take_along_axis(errs, chosen_idx[None], 0).mean()),
+            "bytes_per_texel_adaptive": float(per_field.mean() * full.n_views * 4),
+            f"bytes_per_texel_k{fixed_k}": float((4 * fixed_k + 3) * full.n_views * 4),
+            "saving_vs_fixed": float((4 * fixed_k + 3) / per_field.mean()),
+        })
+    adaptive_df = pd.DataFrame(adaptive)
+    if len(adaptive_df):
+        write_table(adaptive_df, ctx.out, "budget_adaptive_klobe", floatfmt=".4g", latex=False)
+
+    scene_df = ctx.sections.get("scene_choice")
+    if scene_df is None:
+        from . import rendering
+
+        scene_df = rendering.scene_choice(ctx, y_budget)
+    if scene_df is not None and len(scene_df):
+        write_table(scene_df, ctx.out, "budget_scene", floatfmt=".4g", latex=False)
+    ctx.sections["budget"] = {"choice": choice_df, "adaptive": adaptive_df, "scene": scene_df,
+                              "luminance_budget": y_budget, "delta_e_budget": de_budget}
+
+
+def real_data(ctx) -> None:
+    """Per-view models on every RTI capture in ../shared/data with held-out lights (fit 80 %, score 20 %)."""
+    from pathlib import Path
+
+    cfg = ctx.config.real_data
+    if not cfg.get("enabled", True):
+        ctx.sections["real_data"] = {"note": "disabled in the config", "table": None}
+        return
+    root = Path(cfg.get("root", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    folders = sorted({p.parent for p in root.glob("**/dirs.lp")}) if root.is_dir() else []
+    if not folders:
+        ctx.sections["real_data"] = {"note": f"skipped: no RTI captures found under {root}", "table": None}
+        return
+    from btf.io.rti import read_rti
+
+    from .runner import fit_model, score_fit
+
+    holdout = float(cfg.get("holdout", 0.2))
+    max_size = int(cfg.get("max_size", 48 if not ctx.quick else 16))
+    specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
+             for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
+                                         {"id": "klobe", "lobes": 3}, {"id": "pca", "components": 8}])]
+    rows = []
+    import warnings
+
+    for folder in folders:
+        name = folder.relative_to(root).as_posix()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            btf = read_rti(folder, max_size=max_size)
+        rng = np.random.default_rng(0)
+        mask = np.ones(btf.n_lights, dtype=bool)
+        mask[rng.choice(btf.n_lights, size=max(1, int(round(holdout * btf.n_lights))), replace=False)] = False
+        for spec in specs:
+            fit, key, seconds, _ = fit_model(ctx, name, btf, spec, light_mask=mask, tag="real")
+            sc = score_fit(ctx, name, btf, fit, key, spec.label, lights=~mask, tag="real-heldout")
+            rows.append({"capture": name, "lights": btf.n_lights, "held_out": int((~mask).sum()),
+                         "size": f"{btf.height}x{btf.width}", "model": spec.label,
+                         "heldout_mean_abs_luminance_error": sc["mean_abs_luminance_error"],
+                         "heldout_psnr_db": sc.get("psnr"), "fit_seconds": seconds})
+    df = pd.DataFrame(rows)
+    write_table(df, ctx.out, "real_data", floatfmt=".4g", latex=False)
+    ctx.sections["real_data"] = {"table": df, "holdout": holdout, "max_size": max_size, "note": None}
+
+
+def synthesis(ctx) -> None:
+    """BTF texture synthesis (Tong et al. 2002): memory with and without an index texture, quality, Fig. 6."""
+    from . import synthesis_study
+
+    synthesis_study.run(ctx)
