@@ -1,0 +1,36 @@
+import pytest
+
+from btf.errors import BTFFormatError
+from experiments.config import load_config
+
+
+@pytest.mark.parametrize("name", ["quick", "table1"])
+def test_shipped_configs_load(name):
+    cfg = load_config(name)
+    assert {m.name for m in cfg.materials} == {"corduroy", "knitted_wool", "proposte"}
+    labels = [m.label for m in cfg.models]
+    for required in ("lafortune(lobes=2)", "ptm", "klobe(lobes=2)", "raw"):
+        assert required in labels
+    assert len(set(labels)) == len(labels)
+
+
+def test_unknown_keys_are_errors(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "x"\ntypo = 1\n[materials.a]\nsynthetic = "flat"\n[[models]]\nid = "ptm"\n')
+    with pytest.raises(BTFFormatError, match="typo"):
+        load_config(p)
+    p.write_text('[materials.a]\nsynthetic = "flat"\ntexel = 8\n[[models]]\nid = "ptm"\n')
+    with pytest.raises(BTFFormatError, match="texel"):
+        load_config(p)
+
+
+def test_material_needs_exactly_one_source(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[materials.a]\nsynthetic = "flat"\npath = "/x"\n[[models]]\nid = "ptm"\n')
+    with pytest.raises(BTFFormatError, match="exactly one"):
+        load_config(p)
+
+
+def test_missing_config_names_known_ones():
+    with pytest.raises(FileNotFoundError, match="quick"):
+        load_config("no_such_config")
