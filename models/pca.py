@@ -1,0 +1,114 @@
+"""``pca``: a per-view linear basis of the reflectance field (Sattler, Sarlette, Klein 2003 style).
+
+Per measured view v, the luminance of the field is a ``[N_texels, L]`` matrix (one row per texel, one column
+per fitted light).  Its mean row ``mean[v] [L]`` and the first ``c`` principal directions ``basis[v] [c, L]``
+(orthonormal rows, eigenvectors of the ``L x L`` covariance, largest eigenvalue first) are shared by all
+texels of the field; each texel stores ``weights [c]``:
+
+    Y(v, x, l_j) = mean[v, j] + sum_i weights[v, x, i] * basis[v, i, j]
+
+Layout (pinned): ``params["weights"]`` ``[V, H, W, c]``; shared ``params["basis"]`` ``[V, c, L]``,
+``params["mean"]`` ``[V, L]`` and ``params["light_dirs"]`` ``[V, L, 3]`` (the measured light set the columns
+belong to, see :mod:`models.raw`).  At an arbitrary light, ``mean`` and ``basis`` columns are interpolated
+with :func:`btf.directions.nearest4` on that light set.
+
+The fit couples texels, so :meth:`PCA.fit` overrides the chunked driver with two streaming passes: accumulate
+the per-view sums and ``L x L`` cross products (float64), eigendecompose, then project each chunk.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+
+from .base import Model, register
+from .raw import interpolate_lights, light_weights
+
+__all__ = ["PCA"]
+
+
+@register
+@dataclass(frozen=True)
+class PCA(Model):
+    """Per-view principal component basis of the luminance reflectance field, ``components`` terms."""
+
+    components: int = 8
+
+    id: ClassVar[str] = "pca"
+    per_view: ClassVar[bool] = True
+    citation: ClassVar[str] = ("M. Sattler, R. Sarlette, R. Klein, 'Efficient and Realistic Visualization of "
+                               "Cloth', Eurographics Symposium on Rendering 2003 (per-view PCA of the BTF)")
+
+    def __post_init__(self):
+        if int(self.components) < 1:
+            raise ValueError(f"pca needs components >= 1, got {self.components}")
+
+    def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        return {"weights": (int(self.components),)}
+
+    def shared_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        c = int(self.components)
+        return {"basis": (c, n_lights), "mean": (n_lights,), "light_dirs": (n_lights, 3)}
+
+    def evaluate(self, params: dict, light, view):
+        """Luminance ``[...]`` at ``light [..., 3]`` (``view`` unused): interpolated mean + weights . basis."""
+        ids, w = light_weights(light, params["light_dirs"])
+        mean = interpolate_lights(jnp.asarray(params["mean"], jnp.float32), ids, w)
+        basis_t = jnp.asarray(params["basis"], jnp.float32).T  # [L, c]
+        basis = interpolate_lights(basis_t, ids, w)  # [..., c]
+        return mean + jnp.sum(basis * jnp.asarray(params["weights"], jnp.float32), axis=-1)
+
+    def fit_chunk(self, lum, views, lights, options):
+        raise NotImplementedError("pca couples texels through its basis: use PCA.fit (two streaming passes)")
+
+    def fit(self, btf, options=None):
+        """Two passes over texel-row chunks: per-view covariance -> eigenbasis -> projected weights."""
+        from fitting.driver import field_colour, iter_chunks, light_indices, make_record
+        from fitting.options import FitOptions
+
+        from .base import Fit
+
+        options = options or FitOptions()
+        t0 = time.perf_counter()
+        lights = light_indices(btf.n_lights, options)
+        n_l = len(lights)
+        c = int(self.components)
+        if c > n_l:
+            raise ValueError(f"pca components={c} exceeds the {n_l} fitted lights")
+        v, h, w = btf.n_views, btf.height, btf.width
+        n_total = h * w
+        sums = np.zeros((v, n_l))
+        cross = np.zeros((v, n_l, n_l))
+        for chunk in iter_chunks(btf, options, desc="pca pass 1/2"):
+            x = chunk.lum.astype(np.float64)  # [V, L, N]
+            sums += x.sum(axis=2)
+            cross += np.einsum("vln,vmn->vlm", x, x)
+        mean = sums / n_total
+        cov = cross / n_total - np.einsum("vl,vm->vlm", mean, mean)
+        _, eigvec = np.linalg.eigh(cov)  # ascending eigenvalues, orthonormal columns
+        basis = np.ascontiguousarray(eigvec[:, :, ::-1][:, :, :c].transpose(0, 2, 1))  # [V, c, L]
+        weights = np.zeros((v, h, w, c), np.float32)
+        colour = np.zeros((v, h, w, 3), np.float32)
+        loss = np.zeros((v, h, w), np.float32)
+        nonfinite = 0
+        for chunk in iter_chunks(btf, options, desc="pca pass 2/2"):
+            rows = chunk.y1 - chunk.y0
+            x = chunk.lum.astype(np.float64) - mean[:, :, None]  # [V, L, N]
+            wts = np.einsum("vcl,vln->vnc", basis, x)
+            resid = np.einsum("vcl,vnc->vln", basis, wts) - x
+            weights[:, chunk.y0:chunk.y1] = wts.reshape(v, rows, w, c)
+            loss[:, chunk.y0:chunk.y1] = np.mean(resid * resid, axis=1).reshape(v, rows, w)
+            colour[:, chunk.y0:chunk.y1] = field_colour(chunk.rgb, chunk.lum, (1,)).reshape(v, rows, w, 3)
+            nonfinite += chunk.nonfinite
+        dirs = np.broadcast_to(btf.lights[lights].astype(np.float32), (v, n_l, 3)).copy()
+        stats = {"converged": np.ones((v, h, w), bool), "iterations": np.ones((v, h, w), np.int32),
+                 "loss": loss, "fallback": np.zeros((v, h, w), bool)}
+        params = {"weights": weights, "basis": basis.astype(np.float32), "mean": mean.astype(np.float32),
+                  "light_dirs": dirs}
+        return Fit(model_id=self.id, options=self.options(), params=params, colour=colour,
+                   view_sampling=btf.view_sampling, light_sampling=btf.light_sampling, stats=stats,
+                   record=make_record(self, btf, options, stats, time.perf_counter() - t0, nonfinite))

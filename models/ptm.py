@@ -1,0 +1,71 @@
+"""``ptm``: Polynomial Texture Maps (Malzbender, Gelb, Wolters 2001), one biquadratic per view and texel.
+
+Per reflectance field RF_v and texel, with ``(u, v) = (lx, ly)`` the light direction projected onto the
+tangent plane (tangent frame, z = normal, light pointing away from the surface):
+
+    L(u, v) = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5
+
+``params["coeffs"]`` ``[V, H, W, 6]`` = (a0..a5), the pinned layout also produced by the ``.ptm`` loader
+(:mod:`btf.io.ptm`).  The fit is linear least squares: the design matrix depends only on the field's light
+set, so one pseudo-inverse (SVD, minimum-norm for rank-deficient light sets, e.g. all lights on one line) is
+shared by every texel of the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+
+from .base import Model, register
+
+__all__ = ["PTM", "ptm_basis", "RCOND"]
+
+#: Relative singular-value cut-off of the pseudo-inverse (numpy's default for float64 would keep noise).
+RCOND = 1e-10
+
+
+def ptm_basis(lights):
+    """Biquadratic basis ``[..., 6]`` = (u^2, v^2, uv, u, v, 1) of light vectors ``[..., 3]`` (numpy or jax)."""
+    xp = jnp if isinstance(lights, jnp.ndarray) else np
+    u, v = lights[..., 0], lights[..., 1]
+    return xp.stack([u * u, v * v, u * v, u, v, xp.ones_like(u)], axis=-1)
+
+
+@register
+@dataclass(frozen=True)
+class PTM(Model):
+    """Polynomial texture map per view (biquadratic in the projected light direction)."""
+
+    id: ClassVar[str] = "ptm"
+    per_view: ClassVar[bool] = True
+    citation: ClassVar[str] = ("T. Malzbender, D. Gelb, H. Wolters, 'Polynomial Texture Maps', "
+                               "SIGGRAPH 2001, pp. 519-528")
+
+    def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        return {"coeffs": (6,)}
+
+    def evaluate(self, params: dict, light, view):
+        """Luminance ``[...]`` at ``light [..., 3]``: ``coeffs . (u^2, v^2, uv, u, v, 1)`` (``view`` unused)."""
+        light = jnp.asarray(light, dtype=jnp.float32)
+        return ptm_basis(light) @ jnp.asarray(params["coeffs"], dtype=jnp.float32)
+
+    def fit_chunk(self, lum, views, lights, options):
+        """Least squares per texel, one pseudo-inverse for the light set: ``coeffs = pinv(A) @ lum[v]``.
+
+        ``lum`` ``[V, L, N]``; returns ``coeffs`` ``[V, N, 6]`` and stats ``[V, N]`` (loss = mean squared residual).
+        The light set is the same in every view here, so the pseudo-inverse is computed once.
+        """
+        lum = np.asarray(lum, dtype=np.float64)
+        n_views, _, n = lum.shape
+        design = ptm_basis(np.asarray(lights, dtype=np.float64))  # [L, 6]
+        pinv = np.linalg.pinv(design, rcond=RCOND)  # [6, L]; SVD: minimum-norm when rank-deficient
+        coeffs = np.einsum("pl,vln->vnp", pinv, lum)
+        resid = np.einsum("lp,vnp->vln", design, coeffs) - lum
+        loss = np.mean(resid * resid, axis=1)
+        finite = np.isfinite(coeffs).all(axis=-1)
+        stats = {"converged": finite, "iterations": np.ones((n_views, n), np.int32), "loss": loss,
+                 "fallback": ~finite}
+        return {"coeffs": coeffs.astype(np.float32)}, stats

@@ -1,0 +1,160 @@
+"""``raw``: the measured data itself, the quality reference and the memory upper bound.
+
+Per view, texel and measured light the RGB sample is stored: ``params["rgb"]`` ``[V, H, W, L, 3]`` (RGB-native,
+``Fit.colour`` is None).  At an arbitrary light the stored samples are interpolated with the paper's
+4-nearest rule (:func:`btf.directions.nearest4`, Meseth et al. 2003, section 5.4) on the light set.
+
+Measured light set: shared array ``params["light_dirs"]`` ``[V, L, 3]`` (float32 unit vectors, tangent frame,
+z = normal; the same set in every field).  It equals ``Fit.light_sampling`` unless the fit used a light mask,
+then it holds only the fitted lights.  :func:`light_sampling_of` turns it back into a
+:class:`btf.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
+the ring-bilinear one; other sets use nearest4's inverse-angle rule).  The GPU renderer may ignore it and
+build its light look-up from ``Fit.light_sampling`` when no light was held out.
+
+This module also holds the light interpolation used by :mod:`models.pca` (same shared array, same rule).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from btf.colour import LUMINANCE_WEIGHTS
+from btf.directions import SAMPLINGS, Sampling, from_vectors, nearest4
+
+from .base import Model, register
+
+__all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "SNAP_DEGREES"]
+
+#: A query light within this angle (degrees) of a measured light takes that sample alone, so evaluating at
+#: the measured directions reproduces the stored values exactly despite float32 round-off in the angles.
+SNAP_DEGREES = 1e-3
+
+
+@functools.lru_cache(maxsize=32)
+def _sampling_from_bytes(raw: bytes, count: int) -> Sampling:
+    dirs = np.frombuffer(raw, dtype=np.float32).reshape(count, 3).astype(np.float64)
+    for factory in SAMPLINGS.values():
+        s = factory()
+        if len(s) == count and np.allclose(s.vectors, dirs, atol=1e-5):
+            return s
+    return from_vectors(dirs, name="measured")
+
+
+def light_sampling_of(light_dirs) -> Sampling:
+    """The :class:`Sampling` of a measured light set ``[L, 3]`` (a named ring sampling when it is one)."""
+    d = np.ascontiguousarray(np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3))
+    return _sampling_from_bytes(d.tobytes(), d.shape[0])
+
+
+def light_weights_host(sampling: Sampling, lights) -> tuple[np.ndarray, np.ndarray]:
+    """numpy: ``nearest4`` ids ``[..., 4]`` (int32) and weights ``[..., 4]`` (float32), snapped at measured lights."""
+    lights = np.asarray(lights, dtype=np.float64)
+    ids, w = nearest4(sampling, lights)
+    flat = lights.reshape(-1, 3)
+    norm = np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-12)
+    cos = (flat / norm) @ sampling.vectors.T
+    best = np.argmax(cos, axis=1)
+    snap = cos[np.arange(len(best)), best] >= np.cos(np.deg2rad(SNAP_DEGREES))
+    ids = ids.reshape(-1, 4)
+    w = w.reshape(-1, 4)
+    ids = np.where(snap[:, None], best[:, None], ids)
+    w = np.where(snap[:, None], np.array([1.0, 0.0, 0.0, 0.0]), w)
+    shape = lights.shape[:-1] + (4,)
+    return ids.reshape(shape).astype(np.int32), w.reshape(shape).astype(np.float32)
+
+
+def _host_callback(own_ndim: int, light, dirs):
+    light = np.asarray(light)
+    dirs = np.asarray(dirs)
+    nb = light.ndim - 1 - own_ndim  # vmapped batch dims (size 1 where unbatched, see vmap_method)
+    sampling = light_sampling_of(dirs.reshape((-1,) + dirs.shape[-2:])[0])
+    ids, w = light_weights_host(sampling, light)
+    batch = np.broadcast_shapes(light.shape[:nb], dirs.shape[:nb])
+    shape = batch + light.shape[nb:-1] + (4,)
+    return np.broadcast_to(ids, shape).copy(), np.broadcast_to(w, shape).copy()
+
+
+def light_weights(light, light_dirs):
+    """jax: 4-nearest light ids ``[..., 4]`` and weights ``[..., 4]`` of ``light [..., 3]`` in ``light_dirs [L, 3]``.
+
+    Calls :func:`btf.directions.nearest4` on the host (``jax.pure_callback``), so it is jittable and vmappable
+    and identical to the numpy rule the renderer packs into textures.
+    """
+    light = jnp.asarray(light, dtype=jnp.float32)
+    shape = light.shape[:-1] + (4,)
+    out = (jax.ShapeDtypeStruct(shape, jnp.int32), jax.ShapeDtypeStruct(shape, jnp.float32))
+    return jax.pure_callback(functools.partial(_host_callback, light.ndim - 1), out, light,
+                             jnp.asarray(light_dirs, dtype=jnp.float32), vmap_method="expand_dims")
+
+
+def interpolate_lights(table, ids, weights):
+    """jax: ``sum_k weights[..., k] * table[..., ids[..., k], :]`` for ``table [L, *tail]`` -> ``[..., *tail]``."""
+    picked = table[ids]  # [..., 4, *tail]
+    w = weights.reshape(weights.shape + (1,) * (picked.ndim - weights.ndim))
+    return jnp.sum(picked * w, axis=ids.ndim - 1)
+
+
+@register
+@dataclass(frozen=True)
+class Raw(Model):
+    """The measured RGB samples, interpolated over lights with the 4-nearest rule (no fitting)."""
+
+    id: ClassVar[str] = "raw"
+    per_view: ClassVar[bool] = True
+    citation: ClassVar[str] = ("Measured data as the reference; light interpolation of Meseth, Mueller, Klein, "
+                               "'Preserving Realism in Real-Time Rendering of Bidirectional Texture Functions', "
+                               "OpenSG Symposium 2003, section 5.4")
+
+    @property
+    def rgb_native(self) -> bool:
+        return True
+
+    def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        return {"rgb": (n_lights, 3)}
+
+    def shared_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        return {"light_dirs": (n_lights, 3)}
+
+    def evaluate_rgb(self, params: dict, colour, light, view):
+        """RGB ``[..., 3]`` at ``light [..., 3]``: nearest4-weighted stored samples (``colour`` ignored)."""
+        ids, w = light_weights(light, params["light_dirs"])
+        return interpolate_lights(params["rgb"], ids, w)
+
+    def evaluate(self, params: dict, light, view):
+        """Luminance ``[...]`` of :meth:`evaluate_rgb` (Rec.709 weights of :data:`btf.colour.LUMINANCE_WEIGHTS`)."""
+        rgb = self.evaluate_rgb(params, None, light, view)
+        return rgb @ jnp.asarray(LUMINANCE_WEIGHTS, dtype=jnp.float32)
+
+    def fit_chunk(self, lum, views, lights, options):
+        raise NotImplementedError("raw stores RGB: use Raw.fit (it streams the data itself)")
+
+    def fit(self, btf, options=None):
+        """Copy the (fitted lights of the) data into ``params["rgb"] [V, H, W, L, 3]``, streamed by texel rows."""
+        from fitting.driver import iter_chunks, light_indices, make_record
+        from fitting.options import FitOptions
+
+        from .base import Fit
+
+        options = options or FitOptions()
+        t0 = time.perf_counter()
+        lights = light_indices(btf.n_lights, options)
+        v, h, w = btf.n_views, btf.height, btf.width
+        rgb = np.zeros((v, h, w, len(lights), 3), dtype=np.float32)
+        nonfinite = 0
+        for chunk in iter_chunks(btf, options, desc="raw"):
+            rows = chunk.y1 - chunk.y0
+            rgb[:, chunk.y0:chunk.y1] = chunk.rgb.reshape(v, len(lights), rows, w, 3).transpose(0, 2, 3, 1, 4)
+            nonfinite += chunk.nonfinite
+        dirs = np.broadcast_to(btf.lights[lights].astype(np.float32), (v, len(lights), 3)).copy()
+        stats = {"converged": np.ones((v, h, w), bool), "iterations": np.zeros((v, h, w), np.int32),
+                 "loss": np.zeros((v, h, w), np.float32), "fallback": np.zeros((v, h, w), bool)}
+        return Fit(model_id=self.id, options=self.options(), params={"rgb": rgb, "light_dirs": dirs},
+                   colour=None, view_sampling=btf.view_sampling, light_sampling=btf.light_sampling, stats=stats,
+                   record=make_record(self, btf, options, stats, time.perf_counter() - t0, nonfinite))
