@@ -1,0 +1,242 @@
+"""CPU reference renderer: the same equation as ``gpu/shaders/btf.frag.glsl``, written again in numpy.
+
+It shares no interpolation or shading code with the shader: view (and, for pca/raw, light) neighbours come
+from :func:`btf.directions.nearest4` evaluated exactly for each pixel's direction (the shader reads them from
+cube maps of finite resolution, so the two agree up to that resolution), and each model's luminance is
+evaluated directly from its pinned parameter layout (/tmp/common.md), not from the packed textures.
+
+Equation (Meseth et al. 2003, eq. 3), per pixel with tangent-frame view v and lights l:
+
+    L_o = sum_{v' in N(v)} w_v'(v) colour_v'(x) sum_l Y_v'(x, l) L_i(l) [l_z > 0]
+
+(RGB models: RGB_v' instead of colour * Y.)  The BTF values already contain the cosine foreshortening of the
+light, so (n . l) only cuts lights below the horizon -- the same choice as the shader, see its header.
+Lobe powers use :func:`safe_pow`, the same bounded log-domain power as ``gpu/shaders/lobe.glsl``.
+
+The surface attributes per pixel come from a G-buffer: :meth:`gpu.renderer.GLRenderer.gbuffer` (exactly the
+GL coverage, used by the parity tests) or :func:`raycast_gbuffer` (analytic plane / sphere / torus in numpy,
+no GL at all; used by ``btfbench render --device cpu``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from btf.directions import nearest4
+
+from .cubemap import cube_lookup, interpolation_cubemaps
+from .packing import is_per_view, numpy_dtype, texel_shape
+from .scene import TORUS_RADII, Camera, Light, sphere_position, torus_position
+
+__all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
+
+LOBE_MAX_LOG = 11.0  # must equal LOBE_MAX_LOG in gpu/shaders/lobe.glsl
+
+
+def safe_pow(d, n):
+    """``max(d, 0) ** n`` as ``exp(min(n log d, 11))`` for d > 0, else 0: finite for any stored d, n."""
+    d = np.asarray(d, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        e = np.minimum(n * np.log(np.where(d > 0, d, 1.0)), LOBE_MAX_LOG)
+        return np.where(d > 0, np.exp(e), 0.0)
+
+
+# --- G-buffers without GL ------------------------------------------------------------------------------
+
+def _uv_plane(size):
+    c = (np.arange(size) + 0.5) / size
+    u, v = np.meshgrid(c, c)
+    return u, v
+
+
+def raycast_gbuffer(scene: str, camera: Camera, size: int) -> dict:
+    """Analytic G-buffer ``{mask, position, normal, tangent, uv, orthographic}`` (as GLRenderer.gbuffer).
+
+    ``plane``: rectified sample, pixel centres map to uv.  ``sphere``: ray-sphere intersection.  ``torus``:
+    sphere tracing of the torus distance function (radii :data:`gpu.scene.TORUS_RADII`).
+    """
+    s = int(size)
+    if scene == "plane":
+        u, v = _uv_plane(s)
+        pos = np.stack([u - 0.5, 0.5 - v, np.zeros_like(u)], -1)
+        return {"mask": np.ones((s, s), bool), "position": pos, "normal": np.broadcast_to([0.0, 0, 1], pos.shape),
+                "tangent": np.broadcast_to([1.0, 0, 0], pos.shape), "uv": np.stack([u, v], -1), "orthographic": True}
+    origin, d = camera.rays(s)
+    if scene == "sphere":
+        b = d @ origin
+        disc = b * b - (origin @ origin - 1.0)
+        mask = disc >= 0
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        p = origin + t[..., None] * d
+        uu = (np.arctan2(p[..., 1], p[..., 0]) / (2 * np.pi)) % 1.0
+        vv = np.arccos(np.clip(p[..., 2], -1, 1)) / np.pi
+        _, normal, tangent = sphere_position(uu, vv)
+    elif scene == "torus":
+        big, small = TORUS_RADII
+        t = np.zeros(d.shape[:-1])
+        for _ in range(256):
+            p = origin + t[..., None] * d
+            dist = np.hypot(np.hypot(p[..., 0], p[..., 1]) - big, p[..., 2]) - small
+            t = np.minimum(t + dist, 1e3)
+        p = origin + t[..., None] * d
+        dist = np.hypot(np.hypot(p[..., 0], p[..., 1]) - big, p[..., 2]) - small
+        mask = np.abs(dist) < 1e-5
+        a = np.arctan2(p[..., 1], p[..., 0])
+        radial = np.hypot(p[..., 0], p[..., 1]) - big
+        b = np.arctan2(p[..., 2], radial)
+        uu, vv = (a / (2 * np.pi)) % 1.0, (-b / (2 * np.pi)) % 1.0
+        p2, normal, tangent = torus_position(uu, vv)
+    else:
+        raise ValueError(f"unknown scene {scene!r} for the CPU renderer; known: plane, sphere, torus")
+    return {"mask": mask, "position": p, "normal": normal, "tangent": tangent,
+            "uv": np.stack([uu, vv], -1), "orthographic": False}
+
+
+# --- shading ---------------------------------------------------------------------------------------------
+
+def texel_coordinates(uv, tiling: float, texels: tuple[int, int], index=None):
+    """``(row, column)`` ``[P]`` of the sample texel at surface ``uv`` ``[P, 2]`` (texel-centred, wrapping).
+
+    Computed in float32 like the shader, so boundary pixels pick the same texel.  With an index texture
+    ``[H', W', 2]`` the uv first selects an index texel whose (row, column) is returned.
+    """
+    f = np.asarray(uv, np.float32) * np.float32(tiling)
+    f = f - np.floor(f)
+    size = texels if index is None else np.asarray(index).shape[:2]
+    col = np.minimum(np.floor(f[:, 0] * np.float32(size[1])).astype(np.int64), size[1] - 1)
+    row = np.minimum(np.floor(f[:, 1] * np.float32(size[0])).astype(np.int64), size[0] - 1)
+    if index is None:
+        return row, col
+    idx = np.asarray(index)[row, col]
+    return idx[:, 0].astype(np.int64), idx[:, 1].astype(np.int64)
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _luminance_klobe(p, ids, row, col, l, v, fit, cube):
+    lobes = p["lobes"][ids, row[:, None], col[:, None]]                  # [P, 4, k, 4]
+    d = np.einsum("pvkc,plc->pvlk", lobes[..., :3], l)
+    return safe_pow(d, lobes[:, :, None, :, 3]).sum(-1)                  # [P, 4, nl]
+
+
+def _luminance_ptm(p, ids, row, col, l, v, fit, cube):
+    a = p["coeffs"][ids, row[:, None], col[:, None]]                     # [P, 4, 6]
+    u, w = l[..., 0], l[..., 1]
+    terms = np.stack([u * u, w * w, u * w, u, w, np.ones_like(u)], -1)   # [P, nl, 6]
+    return np.einsum("pvc,plc->pvl", a, terms)
+
+
+def _luminance_lafortune(p, ids, row, col, l, v, fit, cube):
+    lobes = p["lobes"][row, col]                                         # [P, k, 5]
+    rho_d = p["rho_d"][row, col, 0]                                      # [P]
+    d = np.einsum("pkc,plc,pc->plk", lobes[..., 1:4], l, v)
+    y = rho_d[:, None] + (lobes[:, None, :, 0] * safe_pow(d, lobes[:, None, :, 4])).sum(-1)
+    return y[:, None, :]                                                 # [P, 1, nl]
+
+
+def _neighbours(sampling, vectors, cube_resolution):
+    """Exact 4-nearest ids/weights, or (``cube_resolution`` given) those a cube map of that size stores."""
+    if cube_resolution is None:
+        return nearest4(sampling, vectors)
+    return cube_lookup(interpolation_cubemaps(sampling, cube_resolution), vectors)
+
+
+def _light_neighbours(fit, l, cube_resolution):
+    lid, lw = _neighbours(fit.light_sampling, l.reshape(-1, 3), cube_resolution)
+    return lid.reshape(l.shape[:-1] + (4,)), lw.reshape(l.shape[:-1] + (4,))   # [P, nl, 4]
+
+
+def _luminance_pca(p, ids, row, col, l, v, fit, cube):
+    weights = p["weights"][ids, row[:, None], col[:, None]]              # [P, 4, c]
+    lid, lw = _light_neighbours(fit, l, cube)
+    basis_t = p["basis"].transpose(0, 2, 1)                              # [V, L, c]
+    f, j = ids[:, :, None, None], lid[:, None]                           # [P,4,1,1], [P,1,nl,4]
+    value = p["mean"][f, j] + np.einsum("pvc,pvlqc->pvlq", weights, basis_t[f, j])
+    return (value * lw[:, None]).sum(-1)                                 # [P, 4, nl]
+
+
+def _rgb_raw(p, ids, row, col, l, v, fit, cube):
+    lid, lw = _light_neighbours(fit, l, cube)
+    f, j = ids[:, :, None, None], lid[:, None]
+    r, c = row[:, None, None, None], col[:, None, None, None]
+    sel = p["rgb"][f, r, c, j]                                           # [P, 4, nl, 4, 3]
+    return (sel * lw[:, None, :, :, None]).sum(-2)                       # [P, 4, nl, 3]
+
+
+_EVALUATE = {"klobe": _luminance_klobe, "ptm": _luminance_ptm, "lafortune": _luminance_lafortune,
+             "pca": _luminance_pca, "raw": _rgb_raw}
+
+
+def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float = 1.0, dtype: str = "f32",
+          index=None, cube_resolution: int | None = None) -> np.ndarray:
+    """Linear RGB ``[S, S, 3]`` float32 of ``fit`` on a G-buffer (0 outside ``gbuffer["mask"]``).
+
+    ``cube_resolution``: None evaluates the exact 4-nearest weights (:func:`btf.directions.nearest4`) per
+    pixel; an int instead reads them from the cube-map tables of that size the shader samples
+    (:func:`gpu.cubemap.cube_lookup`, a CPU model of the NEAREST sampler), which isolates the shader's
+    arithmetic from the cube-map discretisation in parity tests.
+
+    ``dtype``: parameters are rounded to the texture storage precision first (f16 renders compare with the
+    GL f16 textures); arithmetic is float64.
+    """
+    is_per_view(fit.model_id)
+    mask = gbuffer["mask"]
+    out = np.zeros(mask.shape + (3,), np.float32)
+    if not mask.any():
+        return out
+    store = numpy_dtype(dtype)
+    p = {k: np.asarray(a, np.float32).astype(store).astype(np.float64) for k, a in fit.params.items()}
+    pos = np.asarray(gbuffer["position"], np.float64)[mask]
+    n = _unit(np.asarray(gbuffer["normal"], np.float64)[mask])
+    t = np.asarray(gbuffer["tangent"], np.float64)[mask]
+    t = _unit(t - n * np.sum(n * t, -1, keepdims=True))
+    tbn = np.stack([t, np.cross(n, t), n], axis=1)                       # rows T, B, N: world -> tangent
+    if gbuffer.get("orthographic"):
+        v_world = np.broadcast_to(camera.direction, pos.shape)
+    else:
+        v_world = _unit(camera.eye - pos)
+    v = np.einsum("pij,pj->pi", tbn, v_world)
+    v[:, 2] = np.maximum(v[:, 2], 0.0)                                   # fold beyond the horizon
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    v = np.where(norm > 1e-8, v / np.maximum(norm, 1e-300), [0.0, 0.0, 1.0])
+
+    l_list, e_list = [], []
+    for light in lights:
+        xyzw, rgb = light.packed()
+        if xyzw[3] > 0.5:
+            to_light = xyzw[:3] - pos
+            falloff = 1.0 / np.maximum(np.sum(to_light ** 2, -1), 1e-12)
+        else:
+            to_light = np.broadcast_to(xyzw[:3], pos.shape)
+            falloff = np.ones(len(pos))
+        l = np.einsum("pij,pj->pi", tbn, _unit(to_light))
+        active = l[:, 2] > 0                                             # n . l <= 0: no contribution
+        l_list.append(l)
+        e_list.append(rgb[None, :] * (falloff * active)[:, None])
+    l = np.stack(l_list, axis=1)                                         # [P, nl, 3]
+    e = np.stack(e_list, axis=1)                                         # [P, nl, 3]
+
+    h, w = texel_shape(fit)
+    row, col = texel_coordinates(np.asarray(gbuffer["uv"])[mask], tiling, (h, w), index)
+    if is_per_view(fit.model_id):
+        ids, wv = _neighbours(fit.view_sampling, v, cube_resolution)                       # [P, 4]
+    else:
+        ids, wv = np.zeros((len(pos), 1), np.int64), np.ones((len(pos), 1))
+    value = _EVALUATE[fit.model_id](p, ids, row, col, l, v, fit, cube_resolution)
+    if fit.model_id == "raw":
+        field = np.einsum("pvlc,plc->pvc", value, e)
+    else:
+        colour = np.asarray(fit.colour, np.float32).astype(store).astype(np.float64)
+        colour = colour[ids, row[:, None], col[:, None]] if colour.ndim == 4 else colour[row, col][:, None]
+        field = np.einsum("pvl,plc->pvc", value, e) * colour
+    out[mask] = np.einsum("pv,pvc->pc", wv, field)
+    return out
+
+
+def render_cpu(fit, scene: str, camera: Camera, lights: list[Light], size: int = 512, tiling: float = 1.0,
+               dtype: str = "f32", index=None, gbuffer: dict | None = None, cube_resolution: int | None = None):
+    """``(rgb [S, S, 3] float32, mask [S, S] bool)`` without GL (analytic G-buffer unless one is given)."""
+    gb = gbuffer if gbuffer is not None else raycast_gbuffer(scene, camera, size)
+    return shade(fit, gb, camera, lights, tiling, dtype, index, cube_resolution), gb["mask"]

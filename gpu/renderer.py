@@ -1,0 +1,223 @@
+"""The OpenGL BTF renderer: one program per (model, options, dtype), every scene and light set.
+
+Usage::
+
+    r = GLRenderer(fit, dtype="f16", cube_resolution=128)
+    rgb, mask = r.render("sphere", Camera(60, 30), [Light.directional(45, 90)], size=512)
+
+``rgb`` ``[size, size, 3]`` float32 linear radiance, row 0 = top of the image; ``mask`` ``[size, size]`` bool
+(pixels covered by the surface).  See ``gpu/shaders/btf.frag.glsl`` for the equation (paper eq. 3, the
+cosine already inside the BTF) and :mod:`gpu.packing` for the texture layouts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .context import get_context
+from .cubemap import interpolation_cubemaps
+from .packing import PackedFit, pack_fit
+from .program import build_program
+from .scene import Camera, Light, make_mesh
+
+__all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
+
+MAX_LIGHTS = 8
+
+# Texture units of the shading program.
+_UNITS = {"u_params": 0, "u_colour": 1, "u_view_a": 2, "u_view_b": 3, "u_light_a": 4, "u_light_b": 5,
+          "u_shared": 6, "u_index": 7}
+
+
+def plane_view_projection() -> np.ndarray:
+    """Orthographic, rectified: the unit square z = 0 fills clip space (x right, y up)."""
+    m = np.eye(4)
+    m[0, 0] = m[1, 1] = 2.0
+    m[2, 2] = -1.0
+    return m
+
+
+def check_index(index, texels: tuple[int, int]) -> np.ndarray:
+    """Validate an index texture ``[H', W', 2]`` of (row, column) sample texels; returns it as int32."""
+    idx = np.asarray(index)
+    if idx.ndim != 3 or idx.shape[-1] != 2 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"index texture must be an integer array [H, W, 2], got {idx.dtype} {idx.shape}")
+    h, w = texels
+    if idx.size and (idx.min() < 0 or idx[..., 0].max() >= h or idx[..., 1].max() >= w):
+        raise ValueError(f"index texture points outside the {h}x{w} sample")
+    return np.ascontiguousarray(idx.astype(np.int32))
+
+
+class GLRenderer:
+    """Textures and programs of one fit on the shared GL context.
+
+    ``fit``: a :class:`models.base.Fit` in a pinned layout; ``dtype``: texture storage ``f32`` | ``f16``;
+    ``cube_resolution``: texels per face of the view/light interpolation cube maps; ``index``: optional
+    index texture ``[H', W', 2]`` (int, (row, column) into the sample) for synthesised textures.
+    """
+
+    def __init__(self, fit, dtype: str = "f32", cube_resolution: int = 128, index=None):
+        self.ctx = ctx = get_context()
+        self.fit = fit
+        self.dtype = dtype
+        self.cube_resolution = int(cube_resolution)
+        self.packed: PackedFit = pack_fit(fit, dtype)
+        self._objects = []
+        dt = "f2" if dtype == "f16" else "f4"
+        p = self.packed
+        self.textures = {"u_params": self._array(p.params, dt)}
+        if p.colour is not None:
+            self.textures["u_colour"] = self._array(p.colour, dt)
+        if p.shared is not None:
+            rows, cols, comps = p.shared.shape
+            self.textures["u_shared"] = self._texture((cols, rows), comps, p.shared, dt)
+        view_maps = interpolation_cubemaps(fit.view_sampling, self.cube_resolution)
+        self.textures["u_view_a"], self.textures["u_view_b"] = (self._cube(m) for m in view_maps)
+        if p.defines.get("LIGHT_INTERP"):
+            light_maps = interpolation_cubemaps(fit.light_sampling, self.cube_resolution)
+            self.textures["u_light_a"], self.textures["u_light_b"] = (self._cube(m) for m in light_maps)
+        defines = dict(p.defines, MAX_LIGHTS=MAX_LIGHTS, USE_INDEX=int(index is not None))
+        if index is not None:
+            idx = check_index(index, p.texels)
+            self.textures["u_index"] = self._texture((idx.shape[1], idx.shape[0]), 2, idx, "i4")
+        self.texture_bytes = int(p.nbytes + sum(m.nbytes for m in view_maps)
+                                 + (sum(m.nbytes for m in light_maps) if p.defines.get("LIGHT_INTERP") else 0)
+                                 + (idx.nbytes if index is not None else 0))
+        """Bytes of all textures: parameters, colour, shared arrays, cube maps (float32), index."""
+        self.program = self._keep(build_program(ctx, "btf.vert.glsl", "btf.frag.glsl", defines))
+        self.gbuffer_program = self._keep(build_program(ctx, "btf.vert.glsl", "gbuffer.frag.glsl"))
+        for name, unit in _UNITS.items():
+            if name in self.program:
+                self.program[name].value = unit
+        self._set("u_texels", (p.texels[1], p.texels[0]))
+        self._meshes = {}
+        self._fbos = {}
+
+    # --- GL objects -----------------------------------------------------------------------------------
+    def _keep(self, obj):
+        self._objects.append(obj)
+        return obj
+
+    def _nearest(self, tex):
+        import moderngl
+
+        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        return self._keep(tex)
+
+    def _array(self, data: np.ndarray, dt: str):
+        layers, h, w, comps = data.shape
+        return self._nearest(self.ctx.texture_array((w, h, layers), comps, np.ascontiguousarray(data), dtype=dt))
+
+    def _texture(self, size, comps, data, dt):
+        tex = self.ctx.texture(size, comps, np.ascontiguousarray(data), dtype=dt)
+        if dt == "i4":  # integer textures cannot be filtered at all; NEAREST is the only valid filter
+            import moderngl
+
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            return self._keep(tex)
+        return self._nearest(tex)
+
+    def _cube(self, faces: np.ndarray):
+        r = faces.shape[1]
+        return self._nearest(self.ctx.texture_cube((r, r), 4, np.ascontiguousarray(faces, np.float32), dtype="f4"))
+
+    def _set(self, name, value):
+        if name in self.program:
+            self.program[name].value = value
+
+    def _vao(self, scene: str, program):
+        key = (scene, id(program))
+        if key not in self._meshes:
+            mesh = make_mesh(scene)
+            vbo = self._keep(self.ctx.buffer(mesh.interleaved().tobytes()))
+            ibo = self._keep(self.ctx.buffer(mesh.indices.astype(np.int32).tobytes()))
+            attrs = [a for a in ("in_position", "in_normal", "in_tangent", "in_uv") if a in program]
+            fmt = " ".join(
+                ("3f" if a != "in_uv" else "2f") if a in attrs else ("3x4" if a != "in_uv" else "2x4")
+                for a in ("in_position", "in_normal", "in_tangent", "in_uv"))
+            self._meshes[key] = self._keep(self.ctx.vertex_array(program, [(vbo, fmt, *attrs)], ibo))
+        return self._meshes[key]
+
+    def _fbo(self, size: int, kind: str):
+        key = (size, kind)
+        if key not in self._fbos:
+            n = 3 if kind == "gbuffer" else 1
+            colour = [self._keep(self.ctx.renderbuffer((size, size), 4, dtype="f4")) for _ in range(n)]
+            depth = self._keep(self.ctx.depth_renderbuffer((size, size)))
+            self._fbos[key] = self._keep(self.ctx.framebuffer(colour, depth))
+        return self._fbos[key]
+
+    # --- drawing --------------------------------------------------------------------------------------
+    def _camera_uniforms(self, program, scene: str, camera: Camera):
+        ortho = scene == "plane"
+        vp = plane_view_projection() if ortho else camera.view_projection()
+        program["u_view_projection"].write(vp.T.astype(np.float32).tobytes())  # GLSL matrices are column-major
+        return ortho
+
+    def draw(self, scene: str, camera: Camera, lights: list[Light], size: int, tiling: float = 1.0):
+        """Render into this renderer's float framebuffer (no read-back; for timing).  Returns the framebuffer."""
+        import moderngl
+
+        if not 0 < len(lights) <= MAX_LIGHTS:
+            raise ValueError(f"need 1..{MAX_LIGHTS} lights, got {len(lights)}")
+        ortho = self._camera_uniforms(self.program, scene, camera)
+        self._set("u_orthographic", int(ortho))
+        self._set("u_view_dir", tuple(camera.direction.astype(np.float32)))
+        self._set("u_eye", tuple(camera.eye.astype(np.float32)))
+        self._set("u_tiling", float(tiling))
+        pos = np.zeros((MAX_LIGHTS, 4), np.float32)
+        rgb = np.zeros((MAX_LIGHTS, 3), np.float32)
+        for i, light in enumerate(lights):
+            pos[i], rgb[i] = light.packed()
+        self.program["u_n_lights"].value = len(lights)
+        self.program["u_light_pos"].write(pos.tobytes())
+        self.program["u_light_rgb"].write(rgb.tobytes())
+        for name, tex in self.textures.items():
+            tex.use(_UNITS[name])
+        fbo = self._fbo(size, "shade")
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.ctx.enable(moderngl.DEPTH_TEST)
+        self._vao(scene, self.program).render(moderngl.TRIANGLES)
+        return fbo
+
+    def render(self, scene: str, camera: Camera, lights: list[Light], size: int = 512, tiling: float = 1.0):
+        """``(rgb [size, size, 3] float32, mask [size, size] bool)``, row 0 = top of the image."""
+        fbo = self.draw(scene, camera, lights, size, tiling)
+        img = _read(fbo, 0, size)
+        return img[..., :3].copy(), img[..., 3] > 0.5
+
+    def gbuffer(self, scene: str, camera: Camera, size: int) -> dict:
+        """Rasterised surface attributes for the CPU reference (same coverage as :meth:`render`).
+
+        Returns ``mask`` ``[S, S]`` bool and, over all pixels, ``position``, ``normal``, ``tangent``
+        ``[S, S, 3]`` (interpolated, not renormalised) and ``uv`` ``[S, S, 2]`` (untiled), float32.
+        """
+        import moderngl
+
+        prog = self.gbuffer_program
+        self._camera_uniforms(prog, scene, camera)
+        fbo = self._fbo(size, "gbuffer")
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.ctx.enable(moderngl.DEPTH_TEST)
+        self._vao(scene, prog).render(moderngl.TRIANGLES)
+        a, b, c = (_read(fbo, i, size) for i in range(3))
+        return {"mask": c[..., 3] > 0.5, "position": a[..., :3], "normal": b[..., :3], "tangent": c[..., :3],
+                "uv": np.stack([a[..., 3], b[..., 3]], axis=-1), "orthographic": scene == "plane"}
+
+    def finish(self):
+        self.ctx.finish()
+
+    def release(self):
+        for obj in reversed(self._objects):
+            obj.release()
+        self._objects.clear()
+        self._meshes.clear()
+        self._fbos.clear()
+        self.textures.clear()
+
+
+def _read(fbo, attachment: int, size: int) -> np.ndarray:
+    raw = fbo.read(components=4, attachment=attachment, dtype="f4")
+    return np.frombuffer(raw, np.float32).reshape(size, size, 4)[::-1]

@@ -1,0 +1,121 @@
+#version 450 core
+// The one BTF shading program for every model (Meseth, Mueller, Klein 2003, eq. 3):
+//
+//     L_o(x, v) = sum_{v' in N(v)} w_v'(v) sum_{l in L} RF_v'(x, l) L_i(l) [n . l > 0]
+//
+// N(v): the 4 measured views nearest to v with bilinear weights w (view cube maps, view_interp.glsl).
+// The cosine factor: measured BTF values -- and so every model's luminance fitted to them -- already
+// contain the foreshortening of the incident light (a BTF is exitant radiance over the irradiance of the
+// light at normal incidence).  Multiplying by (n . l) again would darken grazing lights twice, and a plane
+// rendered at a measured view and light would no longer reproduce the data.  So (n . l) enters only as the
+// paper's test "lights with n . l <= 0 contribute nothing" (5.3).  gpu/reference.py does the same.
+//
+// Colour: luminance models return Y, multiplied by the texel's average colour of that field (paper, 4);
+// RGB_NATIVE models (raw) return RGB.  L_i: RGB irradiance at normal incidence (directional), or point
+// light intensity / distance^2.
+//
+// Build-time defines (gpu/packing.py): MODEL (hook file models/{MODEL}.glsl), PER_VIEW, PARAM_GROUPS,
+// N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, MAX_LIGHTS and the hook's own (LOBES, COMPONENTS...).
+#ifndef LIGHT_INTERP
+#define LIGHT_INTERP 0
+#endif
+#ifndef RGB_NATIVE
+#define RGB_NATIVE 0
+#endif
+#ifndef USE_INDEX
+#define USE_INDEX 0
+#endif
+
+in vec3 f_position;
+in vec3 f_normal;
+in vec3 f_tangent;
+in vec2 f_uv;
+out vec4 out_colour;
+
+uniform sampler2DArray u_params;      // per-field parameter groups, layer = field * PARAM_GROUPS + g
+#if !RGB_NATIVE
+uniform sampler2DArray u_colour;      // average colour per texel and field, layer = field
+#endif
+uniform samplerCube u_view_a;         // view interpolation (id0, w0, id1, w1)
+uniform samplerCube u_view_b;         // view interpolation (id2, w2, id3, w3)
+#if LIGHT_INTERP
+uniform samplerCube u_light_a;        // the same over the measured light directions
+uniform samplerCube u_light_b;
+#endif
+
+uniform int u_orthographic;           // plane scene: constant view direction u_view_dir
+uniform vec3 u_view_dir;
+uniform vec3 u_eye;
+uniform int u_n_lights;
+uniform vec4 u_light_pos[MAX_LIGHTS]; // w = 0: direction towards the light; w = 1: position
+uniform vec3 u_light_rgb[MAX_LIGHTS];
+
+#include "frame.glsl"
+#include "view_interp.glsl"
+#include "models/{MODEL}.glsl"
+
+void main() {
+    mat3 tbn = tangent_frame(f_normal, f_tangent);
+    ivec2 texel = texel_of(f_uv * u_tiling);
+
+    vec3 v_world = u_orthographic != 0 ? u_view_dir : normalize(u_eye - f_position);
+    vec3 v = to_tangent(tbn, v_world);
+    // Beyond the horizon (interpolated normals at silhouettes) the view is folded onto it.
+    v.z = max(v.z, 0.0);
+    v = length(v) > 1e-8 ? normalize(v) : vec3(0.0, 0.0, 1.0);
+
+    // Lights in the tangent frame, their irradiance, and (pca, raw) their measured-light neighbours.
+    vec3 l_dir[MAX_LIGHTS];
+    vec3 l_rgb[MAX_LIGHTS];
+    ivec4 l_ids[MAX_LIGHTS];
+    vec4 l_w[MAX_LIGHTS];
+    int n_active = 0;
+    for (int i = 0; i < u_n_lights; ++i) {
+        vec4 lp = u_light_pos[i];
+        vec3 to_light = lp.w > 0.5 ? lp.xyz - f_position : lp.xyz;
+        float falloff = lp.w > 0.5 ? 1.0 / max(dot(to_light, to_light), 1e-12) : 1.0;
+        vec3 l = to_tangent(tbn, normalize(to_light));
+        if (l.z <= 0.0) continue;     // n . l <= 0: no contribution (paper 5.3)
+        l_dir[n_active] = l;
+        l_rgb[n_active] = u_light_rgb[i] * falloff;
+#if LIGHT_INTERP
+        interp4(u_light_a, u_light_b, l, l_ids[n_active], l_w[n_active]);
+#else
+        l_ids[n_active] = ivec4(0);
+        l_w[n_active] = vec4(0.0);
+#endif
+        ++n_active;
+    }
+
+#if PER_VIEW
+    ivec4 view_ids;
+    vec4 view_w;
+    interp4(u_view_a, u_view_b, v, view_ids, view_w);
+    const int n_views = 4;
+#else
+    // Per-texel models (lafortune) evaluate the continuous view direction in one field.
+    ivec4 view_ids = ivec4(0);
+    vec4 view_w = vec4(1.0, 0.0, 0.0, 0.0);
+    const int n_views = 1;
+#endif
+
+    vec3 radiance = vec3(0.0);
+    for (int k = 0; k < n_views; ++k) {
+        if (view_w[k] <= 0.0) continue;
+        int field = view_ids[k];
+        model_load(field, texel);
+        vec3 field_sum = vec3(0.0);
+        for (int i = 0; i < n_active; ++i) {
+#if RGB_NATIVE
+            field_sum += model_rgb(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+#else
+            field_sum += model_luminance(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+#endif
+        }
+#if !RGB_NATIVE
+        field_sum *= texelFetch(u_colour, ivec3(texel, field), 0).rgb;
+#endif
+        radiance += view_w[k] * field_sum;
+    }
+    out_colour = vec4(radiance, 1.0);
+}
