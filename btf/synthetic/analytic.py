@@ -67,7 +67,7 @@ def klobe_truth(rng, n: int, views: np.ndarray, k: int = 2) -> dict[str, np.ndar
         put(1, 0.2 + 0.3 * f[6], 10.0 + 30.0 * f[7], sph_to_vec(theta, phi))
     for i in range(2, k):
         g = [_smooth01(rng, u, v) for _ in range(2)]
-        axis = np.broadcast_to(sph_to_vec(35.0, 90.0 * i + 30 * g[0])[None], (len(views), n, n, 3))
+        axis = np.broadcast_to(sph_to_vec(np.full_like(g[0], 35.0), 90.0 * i + 30 * g[0])[None], (len(views), n, n, 3))
         put(i, 0.05 + 0.1 * g[1], 4.0 + 16.0 * g[0], axis)
     return {"lobes": lobes.astype(np.float32), "colour": unit_colour(rng, n).astype(np.float32)}
 

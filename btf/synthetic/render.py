@@ -27,15 +27,17 @@ class RenderSettings:
     bounce: strength of the one-bounce interreflection, ``albedo * bounce * (1 - openness) * blur(direct)``
         with a blur of ``bounce_sigma`` texels.
     march_step: ray-march step along the tangent plane in texels.
+    exposure: overall scale of the radiance (the camera exposure of a measurement).
     """
 
-    light_radius_deg: float = 6.0
+    light_radius_deg: float = 9.0
     light_samples: int = 7
     subsurface: float = 0.3
     subsurface_sigma: float = 0.8
     bounce: float = 0.6
     bounce_sigma: float = 2.5
     march_step: float = 0.35
+    exposure: float = 1.4
 
 
 def _bilinear(maps: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -224,5 +226,5 @@ class HeightfieldRenderer:
         ndh = np.einsum("ljc,cp->ljp", half, normal).clip(1e-6, None)
         ndl = np.einsum("ljc,cp->ljp", self.jitter, normal).clip(0, None)
         spec = (vis * ndl * np.exp(shin * np.log(ndh))).mean(axis=1) * ks            # [L,P]
-        rgb = diffuse + spec[:, None, :].astype(np.float32)
+        rgb = (diffuse + spec[:, None, :].astype(np.float32)) * np.float32(self.settings.exposure)
         return np.ascontiguousarray(rgb.reshape(len(rgb), 3, n, n).transpose(0, 2, 3, 1), dtype=np.float32)

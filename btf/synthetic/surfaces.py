@@ -77,14 +77,15 @@ def _wrap(d):
 
 
 def _corduroy(n: int, rng: np.random.Generator) -> Surface:
-    """6 parallel wales along y: rounded tops, narrow grooves 0.55 wale widths deep, fine pile lines."""
+    """4 parallel wales along y: rounded tops, steep walls, flat groove floors 0.2 wale widths wide and 0.9
+    wale widths deep, fine pile lines."""
     u, v = _grid(n)
-    wales = 6
+    wales = 4
     wobble = 0.015 * periodic_noise(rng, u, v, fmax=3)
     s = (u * wales + wobble) % 1.0
-    wale = np.clip(1.0 - (2.0 * s - 1.0) ** 2, 0.0, 1.0) ** 0.35
+    wale = np.clip(1.0 - ((2.0 * s - 1.0) / 0.8) ** 2, 0.0, 1.0) ** 0.4
     pile = periodic_noise(rng, u, v, fmax=6, falloff=0.5, fx_scale=1, fy_scale=4)
-    height = (0.55 * wale + 0.03 * pile * wale) / wales
+    height = (0.9 * wale + 0.03 * pile * wale) / wales
     fibre = periodic_noise(rng, u, v, fmax=8, falloff=0.7)
     base = np.array([0.58, 0.22, 0.11])
     albedo = base * (0.45 + 0.55 * wale)[..., None] * (1.0 + 0.12 * fibre)[..., None]
@@ -94,10 +95,10 @@ def _corduroy(n: int, rng: np.random.Generator) -> Surface:
 
 
 def _knitted_wool(n: int, rng: np.random.Generator) -> Surface:
-    """Stockinette-like interlocking loops: 6 rows of yarn tubes, each a sinusoid (4 loops per row) in
+    """Stockinette-like interlocking loops: 4 rows of yarn tubes, each a sinusoid (4 loops per row) in
     antiphase with its neighbours so adjacent rows overlap; the upper tube at a crossing alternates."""
     u, v = _grid(n)
-    rows, loops = 6, 4
+    rows, loops = 4, 3
     amp, radius = 0.45 / rows, 0.62 / rows
     fuzz = periodic_noise(rng, u, v, fmax=10, falloff=0.4)
     height = np.zeros_like(u)
@@ -150,14 +151,14 @@ def _proposte(n: int, rng: np.random.Generator) -> Surface:
         f = t - j0
         f = f * f * (3 - 2 * f)
         o = over_table(k, j0 % threads) * (1 - f) + over_table(k, (j0 + 1) % threads) * f
-        profile = np.sqrt(np.clip(1.0 - (2.0 * s - 1.0) ** 2, 0.0, None))
-        return (0.25 + 0.75 * o) * profile * 0.6 / threads, profile
+        profile = np.sqrt(np.clip(1.0 - ((2.0 * s - 1.0) / 0.75) ** 2, 0.0, None))
+        return (0.25 + 0.75 * o) * profile * 1.0 / threads, profile
 
     warp_h, warp_p = thread_height(u, v, lambda k, j: warp_over[j, k])
     weft_h, weft_p = thread_height(v, u, lambda k, j: 1.0 - warp_over[k, j])
     warp_top = warp_h >= weft_h
     emboss_field = np.abs(_wrap(u) ) + np.abs(_wrap(v))  # diamond distance, periodic
-    emboss = 0.35 / threads * np.exp(-((emboss_field - 0.3) / 0.06) ** 2)
+    emboss = 0.6 / threads * np.exp(-((emboss_field - 0.3) / 0.06) ** 2)
     slub = periodic_noise(rng, u, v, fmax=8, falloff=0.6)
     height = np.maximum(warp_h, weft_h) + emboss + 0.01 / threads * slub
     gold, teal = np.array([0.62, 0.40, 0.10]), np.array([0.05, 0.20, 0.22])
