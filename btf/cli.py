@@ -64,6 +64,15 @@ def cmd_generate(args) -> int:
     out = Path(args.output)
     if out.exists() and not args.force:
         raise FileExistsError(f"{out}: already exists (use --force to replace it)")
+    if args.layout == "native" and args.texels > 128:
+        # Too large to hold in memory (5 GB at 256^2): stream view by view into the native writer.
+        from .synthetic import generate_to
+
+        generate_to(out, args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
+                    progress=not args.quiet, dtype=args.dtype, overwrite=args.force)
+        print(f"wrote {out} (native, streamed): {args.material} {args.texels}x{args.texels} texels, "
+              f"sampling {args.sampling}")
+        return 0
     btf = generate(args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
                    progress=not args.quiet)
     if args.layout == "native":

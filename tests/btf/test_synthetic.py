@@ -85,11 +85,13 @@ def _normals(height):
 
 def shadow_fraction_by_ring(btf) -> dict[float, float]:
     """Fraction of lit-facing texels (top view) darker than half their unshadowed cosine falloff,
-    ``Y < 0.5 * Y(albedo) max(n . l, 0)``, per light ring theta (the normal comes from the stored height)."""
+    ``Y < 0.5 * exposure * Y(albedo) max(n . l, 0)``, per light ring theta (normal from the stored height)."""
     top = btf.view_sampling.find(0, 0)
     y = luminance(btf.data[top])                                              # [L, H, W]
     height = btf.truth.get("height", np.zeros(y.shape[1:]))
-    ref = luminance(btf.truth["albedo"])[None] * np.einsum("lc,yxc->lyx", btf.lights, _normals(height)).clip(0)
+    exposure = btf.meta.get("render_settings", {}).get("exposure", 1.0)
+    cosine = np.einsum("lc,yxc->lyx", btf.lights, _normals(height)).clip(0)
+    ref = exposure * luminance(btf.truth["albedo"])[None] * cosine
     facing = ref > 0.03
     dark = facing & (y < 0.5 * ref)
     out = {}

@@ -1,0 +1,51 @@
+"""Time the synthetic BTF generator per material (prints seconds; no assertions).
+
+    python benchmarks/bench_generate.py                 # 64^2 texels, ubo2003 81 x 81, all materials
+    python benchmarks/bench_generate.py --texels 32 --materials corduroy,flat
+    python benchmarks/bench_generate.py --stream /tmp/cord256 --texels 256 --materials corduroy
+
+The split "prepare" (light-only work: shadow maps, diffuse/bounce maps) vs "views" (visible points and
+shading, once per view) shows where the time goes.  ``--stream`` writes through NativeWriter instead of
+holding the BTF in memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from btf.colour import luminance
+from btf.synthetic import MATERIALS, generate_to, prepare
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--texels", type=int, default=64)
+    ap.add_argument("--sampling", default="ubo2003")
+    ap.add_argument("--materials", default=",".join(MATERIALS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stream", default=None, help="write to this native folder (one material only)")
+    args = ap.parse_args()
+    for material in args.materials.split(","):
+        if args.stream:
+            t0 = time.perf_counter()
+            generate_to(args.stream, material, args.texels, args.sampling, args.seed, overwrite=True)
+            print(f"{material:13s} {args.texels}^2 {args.sampling}: streamed in {time.perf_counter() - t0:7.1f} s")
+            continue
+        t0 = time.perf_counter()
+        scene = prepare(material, args.texels, args.sampling, args.seed)
+        t1 = time.perf_counter()
+        y_sum, y_max, n = 0.0, 0.0, 0
+        for i in range(scene.shape[0]):
+            y = luminance(scene.render_view(i))
+            y_sum, y_max, n = y_sum + float(y.sum()), max(y_max, float(y.max())), n + y.size
+        t2 = time.perf_counter()
+        print(f"{material:13s} {args.texels}^2 {args.sampling} {scene.shape[0]}x{scene.shape[1]}: "
+              f"prepare {t1 - t0:6.1f} s  views {t2 - t1:6.1f} s  total {t2 - t0:6.1f} s  "
+              f"mean Y {y_sum / n:.3f}  max Y {y_max:.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
