@@ -26,7 +26,7 @@ import numpy as np
 from ..colour import srgb_decode, srgb_encode
 from ..errors import BTFFormatError
 
-__all__ = ["read_linear_rgb", "write_srgb", "decode_lut", "quantise_srgb", "box_downsample",
+__all__ = ["read_linear_rgb", "write_srgb", "decode_lut", "quantise_srgb", "quantisation_error_bound", "box_downsample",
            "atomic_folder", "ArraySink", "exr_available"]
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -37,6 +37,19 @@ def decode_lut(bits: int) -> np.ndarray:
     """``[2**bits]`` float32: the exact sRGB EOTF of every code value ``k / (2**bits - 1)``."""
     top = (1 << bits) - 1
     return srgb_decode(np.arange(top + 1) / top).astype(np.float32)
+
+
+def quantisation_error_bound(bits: int = 8) -> float:
+    """Largest ``|decode(round(encode(x) * top) / top) - x|`` over linear ``x`` in [0, 1] (``top = 2**bits - 1``).
+
+    Rounding happens in *encoded* space, so a value is at most half a code step away there; in linear space
+    the error is largest on the upper half of a step, ``decode((k + 1) / top) - decode((k + 0.5) / top)``
+    (the EOTF is convex), and largest of all at the top step: 0.00445 for 8 bits.
+    """
+    top = (1 << bits) - 1
+    k = np.arange(top)
+    upper_half = srgb_decode((k + 1) / top) - srgb_decode((k + 0.5) / top)
+    return float(upper_half.max())
 
 
 def quantise_srgb(linear, bits: int = 8) -> np.ndarray:

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from btf.colour import luminance, srgb_decode
+from btf.colour import luminance
 from btf.container import BTF
 from btf.directions import Sampling, from_vectors
 from btf.errors import BTFFormatError
 from btf.io import detect_layout, open_btf
-from btf.io.images import decode_lut
+from btf.io.images import decode_lut, quantisation_error_bound
 from btf.io.rti import RTIWarning, read_lp, read_rti, write_rti
 
-QUANT_8BIT = 0.5 * float(np.diff(srgb_decode(np.arange(256) / 255.0)).max()) + 1e-6
+QUANT_8BIT = quantisation_error_bound(8) + 1e-6  # plus float32 rounding of the stored values
 
 LIGHTS = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, -0.6, 0.8], [-0.48, 0.36, 0.8]])
 

@@ -13,13 +13,11 @@ from btf.container import BTF
 from btf.directions import Sampling, ubo2003
 from btf.errors import BTFFormatError
 from btf.io import detect_layout, open_btf
-from btf.io.images import decode_lut, quantise_srgb
+from btf.io.images import decode_lut, quantisation_error_bound, quantise_srgb
 from btf.io.ubo2003 import looks_like, parse_name, read_ubo2003, write_ubo2003
 
-# Largest error of decode(round(255 * encode(x)) / 255) for x in [0, 1]: half the largest linear step between
-# neighbouring 8-bit codes (the top step, where the sRGB EOTF is steepest), plus float32 rounding.
-_STEPS = np.diff(srgb_decode(np.arange(256) / 255.0))
-QUANT_8BIT = 0.5 * float(_STEPS.max()) + 1e-6
+# Worst-case 8-bit sRGB quantisation error in linear units, plus float32 rounding of the stored values.
+QUANT_8BIT = quantisation_error_bound(8) + 1e-6
 
 
 def small_btf(rng, view_ids=(0, 3, 10), n_texels=8) -> BTF:
@@ -31,7 +29,13 @@ def small_btf(rng, view_ids=(0, 3, 10), n_texels=8) -> BTF:
 
 
 def test_quantisation_bound_is_the_analytic_half_step():
-    assert 0.0044 < QUANT_8BIT < 0.0045  # 0.5 * (1 - decode(254/255)), the top code step
+    # Rounding is in encoded space; the worst case is the upper half of the top code step (the EOTF is
+    # convex and steepest at 1): bound = 1 - decode(254.5 / 255).
+    assert quantisation_error_bound(8) == pytest.approx(1.0 - float(srgb_decode(254.5 / 255)), rel=1e-9)
+    x = np.linspace(0.0, 1.0, 200001)
+    err = np.abs(decode_lut(8)[quantise_srgb(x)] - x)
+    assert err.max() <= quantisation_error_bound(8) + 1e-7
+    assert err.max() > 0.99 * quantisation_error_bound(8)  # and it is attained
 
 
 def test_names_parse_angles():

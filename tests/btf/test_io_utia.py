@@ -8,16 +8,15 @@ import zlib
 import numpy as np
 import pytest
 
-from btf.colour import srgb_decode
 from btf.container import BTF
 from btf.directions import Sampling, ubo2003
 from btf.errors import BTFFormatError
 from btf.io import detect_layout, open_btf
-from btf.io.images import decode_lut, exr_available, read_linear_rgb
+from btf.io.images import decode_lut, exr_available, quantisation_error_bound, read_linear_rgb
 from btf.io.utia import looks_like, parse_name, read_utia, write_utia
 
-QUANT_8BIT = 0.5 * float(np.diff(srgb_decode(np.arange(256) / 255.0)).max()) + 1e-6
-QUANT_16BIT = 0.5 * float(np.diff(srgb_decode(np.arange(65536) / 65535.0)).max()) + 1e-6
+QUANT_8BIT = quantisation_error_bound(8) + 1e-6  # plus float32 rounding of the stored values
+QUANT_16BIT = quantisation_error_bound(16) + 1e-6
 
 
 def small_btf(rng) -> BTF:
