@@ -77,13 +77,29 @@ def _containing(coord: float, r: int, eps: float = 1e-6) -> list[int]:
     return sorted(cells)
 
 
+_CACHE: dict = {}
+
+
 def interpolation_cubemaps(sampling: Sampling, resolution: int = 128, snap: bool = True) -> np.ndarray:
     """The two RGBA cube maps of ``sampling``'s 4-nearest ids and weights, ``[2, 6, R, R, 4]`` float32.
 
     ``[0]`` holds ``(id0, w0, id1, w1)``, ``[1]`` holds ``(id2, w2, id3, w3)``; weights sum to 1 in every
     texel.  ``snap``: texels containing a measured direction store it with weight 1 (module docstring).
+    Results are cached per (directions, ring structure, resolution, snap) and returned read-only.
     """
-    r = int(resolution)
+    key = (sampling.vectors.tobytes(), None if sampling.ring_counts is None else
+           (np.asarray(sampling.ring_counts).tobytes(), np.asarray(sampling.ring_offsets).tobytes()),
+           int(resolution), bool(snap))
+    if key not in _CACHE:
+        if len(_CACHE) > 8:
+            _CACHE.clear()
+        maps = _build(sampling, int(resolution), snap)
+        maps.flags.writeable = False
+        _CACHE[key] = maps
+    return _CACHE[key]
+
+
+def _build(sampling: Sampling, r: int, snap: bool) -> np.ndarray:
     dirs = cube_directions(r)
     ids, w = nearest4(sampling, dirs.reshape(-1, 3))
     ids = ids.reshape(6, r, r, 4).astype(np.float64)

@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PackedFit", "pack_fit", "texel_shape", "numpy_dtype", "MODEL_IDS", "is_per_view"]
+from btf.directions import Sampling, from_vectors
+
+__all__ = ["PackedFit", "pack_fit", "texel_shape", "numpy_dtype", "MODEL_IDS", "is_per_view", "light_sampling_of"]
 
 MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 
@@ -52,6 +54,22 @@ def texel_shape(fit) -> tuple[int, int]:
     per_view = is_per_view(fit.model_id)
     arr = fit.params[_TEXEL_ARRAY[fit.model_id]]
     return tuple(int(s) for s in (arr.shape[1:3] if per_view else arr.shape[0:2]))
+
+
+def light_sampling_of(fit) -> Sampling:
+    """The measured lights the light dimension of pca/raw parameters belongs to.
+
+    ``params["light_dirs"]`` ``[V, L, 3]`` (models.raw/pca) when present and different from
+    ``fit.light_sampling`` (a fit with held-out lights keeps only the fitted ones); else the fit's sampling.
+    """
+    dirs = fit.params.get("light_dirs")
+    if dirs is None:
+        return fit.light_sampling
+    d = np.asarray(dirs, np.float64).reshape(-1, np.shape(dirs)[-2], 3)[0]
+    s = fit.light_sampling
+    if len(s) == len(d) and np.allclose(s.vectors, d, atol=1e-5):
+        return s
+    return from_vectors(d, name="measured")
 
 
 @dataclass
@@ -102,10 +120,10 @@ def pack_fit(fit, dtype: str = "f32") -> PackedFit:
     mid = fit.model_id
     per_view = is_per_view(mid)
     h, w = texel_shape(fit)
-    p = {k: np.asarray(v, np.float32) for k, v in fit.params.items()}
+    p = {k: np.asarray(v, np.float32) for k, v in fit.params.items() if k != "light_dirs"}
     shared = None
     defines = {"MODEL": mid, "PER_VIEW": int(per_view)}
-    n_lights = len(fit.light_sampling)
+    n_lights = len(light_sampling_of(fit))
     if mid == "klobe":
         lobes = p["lobes"]
         v, k = lobes.shape[0], lobes.shape[3]

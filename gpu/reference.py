@@ -25,7 +25,7 @@ import numpy as np
 from btf.directions import nearest4
 
 from .cubemap import cube_lookup, interpolation_cubemaps
-from .packing import is_per_view, numpy_dtype, texel_shape
+from .packing import is_per_view, light_sampling_of, numpy_dtype, texel_shape
 from .scene import TORUS_RADII, Camera, Light, sphere_position, torus_position
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
@@ -144,7 +144,7 @@ def _neighbours(sampling, vectors, cube_resolution):
 
 
 def _light_neighbours(fit, l, cube_resolution):
-    lid, lw = _neighbours(fit.light_sampling, l.reshape(-1, 3), cube_resolution)
+    lid, lw = _neighbours(light_sampling_of(fit), l.reshape(-1, 3), cube_resolution)
     return lid.reshape(l.shape[:-1] + (4,)), lw.reshape(l.shape[:-1] + (4,))   # [P, nl, 4]
 
 
@@ -187,7 +187,8 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     if not mask.any():
         return out
     store = numpy_dtype(dtype)
-    p = {k: np.asarray(a, np.float32).astype(store).astype(np.float64) for k, a in fit.params.items()}
+    p = {k: np.asarray(a, np.float32).astype(store).astype(np.float64) for k, a in fit.params.items()
+         if k != "light_dirs"}
     pos = np.asarray(gbuffer["position"], np.float64)[mask]
     n = _unit(np.asarray(gbuffer["normal"], np.float64)[mask])
     t = np.asarray(gbuffer["tangent"], np.float64)[mask]

@@ -16,7 +16,7 @@ import numpy as np
 
 from .context import get_context
 from .cubemap import interpolation_cubemaps
-from .packing import PackedFit, pack_fit
+from .packing import PackedFit, light_sampling_of, pack_fit
 from .program import build_program
 from .scene import Camera, Light, make_mesh
 
@@ -74,7 +74,7 @@ class GLRenderer:
         view_maps = interpolation_cubemaps(fit.view_sampling, self.cube_resolution)
         self.textures["u_view_a"], self.textures["u_view_b"] = (self._cube(m) for m in view_maps)
         if p.defines.get("LIGHT_INTERP"):
-            light_maps = interpolation_cubemaps(fit.light_sampling, self.cube_resolution)
+            light_maps = interpolation_cubemaps(light_sampling_of(fit), self.cube_resolution)
             self.textures["u_light_a"], self.textures["u_light_b"] = (self._cube(m) for m in light_maps)
         defines = dict(p.defines, MAX_LIGHTS=MAX_LIGHTS, USE_INDEX=int(index is not None))
         if index is not None:

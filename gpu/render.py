@@ -1,0 +1,58 @@
+"""One call to render a fit on a scene, on GL or on the CPU, and the raw fit of a data source.
+
+``render(fit, "sphere", Camera(60, 30), [Light.directional(45, 0)], size=512, dtype="f16", device="gl")``
+returns ``(rgb [S, S, 3] float32 linear, mask [S, S] bool)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .scene import Camera, Light
+
+__all__ = ["render", "raw_fit_from_btf"]
+
+
+def raw_fit_from_btf(btf):
+    """The ``raw`` model of a :class:`btf.container.BTF` in the pinned layout, without fitting anything.
+
+    ``params["rgb"]`` ``[V, H, W, L, 3]`` float32 (the data transposed); ``params["light_dirs"]``
+    ``[V, L, 3]`` (models.raw's shared light set); ``colour`` None.  Reads the data once (it may be a memmap).
+    """
+    from models.base import Fit
+
+    data = np.asarray(btf.data, dtype=np.float32)
+    rgb = np.ascontiguousarray(data.transpose(0, 2, 3, 1, 4))
+    dirs = np.broadcast_to(btf.light_sampling.vectors.astype(np.float32), (btf.n_views, btf.n_lights, 3))
+    return Fit(model_id="raw", options={}, params={"rgb": rgb, "light_dirs": np.ascontiguousarray(dirs)},
+               colour=None, view_sampling=btf.view_sampling, light_sampling=btf.light_sampling,
+               record={"model": "raw", "source": btf.name, "data_hash": btf.content_hash})
+
+
+def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list[Light] | None = None,
+           size: int = 512, tiling: float = 1.0, dtype: str = "f32", device: str = "gl", index=None,
+           cube_resolution: int = 128):
+    """Render ``fit`` (a :class:`models.base.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
+
+    ``device="gl"``: the GLSL renderer (:class:`gpu.renderer.GLRenderer`, needs EGL).  ``device="cpu"``: the
+    numpy reference (:mod:`gpu.reference`) on an analytic G-buffer, exact 4-nearest weights, no GL at all.
+    Defaults: camera and one light of intensity 1 at the pole.
+    """
+    camera = camera or Camera()
+    lights = lights or [Light.directional(0.0, 0.0)]
+    if device == "gl":
+        from .renderer import GLRenderer
+
+        r = GLRenderer(fit, dtype=dtype, cube_resolution=cube_resolution, index=index)
+        try:
+            return r.render(scene, camera, lights, size, tiling)
+        finally:
+            r.release()
+    if device == "cpu":
+        from .reference import render_cpu
+        from .renderer import check_index
+        from .packing import texel_shape
+
+        idx = None if index is None else check_index(index, texel_shape(fit))
+        return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx)
+    raise ValueError(f"unknown device {device!r}; use gl or cpu")
