@@ -38,6 +38,11 @@ an approximation, because the sRGB transfer does not commute with the polynomial
   ``g = srgb_decode(e0) / e0`` (``1 / 12.92`` when ``e0 <= 1e-4``), giving a luminance polynomial
   ``coeffs = sum_c w_c g_c a_c / 255`` (``w`` = :data:`btf.colour.LUMINANCE_WEIGHTS`) and ``colour`` the
   linear chroma at normal incidence.  (LRGB is the same rule with the reference at L = 1.)
+* ``mapping="refit"`` (optional): a per-texel least-squares PTM of the linear luminance of the *displayed*
+  values at the 81 UBO2003 light directions, colour = mean(RGB) / mean(Y) over them.  On tablet1.ptm the
+  RMS linear-luminance error against the display over those lights is 0.017 for ``refit`` vs 0.052 for
+  ``reference`` (mean luminance 0.066): the reference mapping keeps the file's polynomial but flattens
+  its contrast (L acts linearly instead of through the display gamma).
 
 The returned :class:`models.base.Fit` has ``params["coeffs"] [1, H, W, 6]``, ``colour [1, H, W, 3]``, one
 view at theta = 0 (``"ptm-view"``) and an **empty** light sampling (``"ptm-none"``): a PTM file keeps no
@@ -275,29 +280,64 @@ def _linear_gain(encoded: np.ndarray) -> np.ndarray:
     return np.where(e > 1e-4, srgb_decode(np.clip(safe, 0.0, 1.0)) / safe, 1.0 / 12.92)
 
 
-def load_ptm(path):
+def _display_linear(ptm: PTMFile, lights: np.ndarray, rows: slice) -> np.ndarray:
+    """Linear RGB ``[h, W, L, 3]`` of what an HP viewer displays for ``lights [L, 3]`` on rows ``rows``.
+
+    The display value is decoded via the 16-bit sRGB table (error below 2e-5, far under 8-bit steps).
+    """
+    from .images import decode_lut
+
+    u, v = lights[:, 0], lights[:, 1]
+    basis = np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)  # [L, 6]
+    poly = ptm.coefficients()[:, rows] @ basis.T / 255.0  # [C, h, W, L]
+    if ptm.rgb is not None:
+        display = poly[0][..., None] * (ptm.rgb[rows][:, :, None, :] / 255.0)
+    else:
+        display = np.moveaxis(poly, 0, -1)
+    codes = np.rint(np.clip(display, 0.0, 1.0) * 65535).astype(np.uint16)
+    return decode_lut(16)[codes]
+
+
+def _refit(ptm: PTMFile, lights: np.ndarray, chunk_rows: int = 32):
+    """Least-squares linear-luminance PTM of the displayed appearance at ``lights``; colour per the pinned
+    convention ``mean(RGB) / mean(Y)`` over those lights.  Returns coeffs, colour ``[H, W, .]`` and the RMS
+    luminance residual."""
+    u, v = lights[:, 0], lights[:, 1]
+    design = np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)
+    pinv = np.linalg.pinv(design)  # [6, L]
+    coeffs = np.empty((ptm.height, ptm.width, 6))
+    colour = np.empty((ptm.height, ptm.width, 3))
+    sq = 0.0
+    for y0 in range(0, ptm.height, chunk_rows):
+        rows = slice(y0, min(ptm.height, y0 + chunk_rows))
+        lin = _display_linear(ptm, lights, rows).astype(np.float64)  # [h, W, L, 3]
+        lum = lin @ LUMINANCE_WEIGHTS  # [h, W, L]
+        c = lum @ pinv.T
+        coeffs[rows] = c
+        sq += float(np.sum((c @ design.T - lum) ** 2))
+        mean_y = lum.mean(axis=-1)
+        ok = mean_y > 1e-8
+        colour[rows] = np.where(ok[..., None], lin.mean(axis=2) / np.where(ok, mean_y, 1.0)[..., None], 1.0)
+    rms = float(np.sqrt(sq / (ptm.height * ptm.width * len(lights))))
+    return coeffs, colour, rms
+
+
+def load_ptm(path, mapping: str = "reference", refit_lights=None):
     """A ``.ptm`` file as a ``ptm`` :class:`models.base.Fit` (see the module docstring for the colour mapping).
 
+    ``mapping``: ``"reference"`` (default) keeps the file's polynomial, scaled to linear luminance at its
+    reference (L = 1 for LRGB, normal incidence for RGB); ``"refit"`` instead fits, per texel by least
+    squares, the linear luminance of what an HP viewer *displays* (``srgb_decode(clip(L * RGB / 255))``)
+    at ``refit_lights`` ``[L, 3]`` (default: the 81 UBO2003 directions), with colour = mean(RGB)/mean(Y)
+    over them -- closer to the displayed contrast, but no longer the file's own polynomial.
+
     ``params["coeffs"] [1, H, W, 6]`` float32 linear-luminance coefficients a0..a5 for (u, v) = (lx, ly),
-    ``colour [1, H, W, 3]`` with ``Y(colour) = 1``; record holds ``ptm_format``, size, scale, bias and
-    the SHA-256 of the file.
+    ``colour [1, H, W, 3]`` with ``Y(colour) = 1``; record holds ``ptm_format``, the mapping, size, scale,
+    bias and the SHA-256 of the file.
     """
     from models.base import Fit
 
     ptm = read_ptm(path)
-    a = ptm.coefficients() / 255.0  # [C, H, W, 6], display units: 1 = full scale
-    w = LUMINANCE_WEIGHTS
-    if ptm.rgb is not None:
-        rho = srgb_decode(ptm.rgb / 255.0)  # [H, W, 3] linear albedo
-        y_ref = rho @ w
-        coeffs = a[0] * y_ref[..., None]
-    else:
-        gain = _linear_gain(np.clip(a[..., 5], 0.0, 1.0))  # [3, H, W]
-        coeffs = np.einsum("c,chw,chwk->hwk", w, gain, a)
-        rho = np.moveaxis(gain * np.clip(a[..., 5], 0.0, None), 0, -1)
-        y_ref = rho @ w
-    ok = y_ref > 1e-8
-    colour = np.where(ok[..., None], rho / np.where(ok, y_ref, 1.0)[..., None], 1.0)
     record = {
         "model": "ptm",
         "ptm_format": ptm.format,
@@ -307,13 +347,36 @@ def load_ptm(path):
         "height": ptm.height,
         "scale": ptm.scale.tolist(),
         "bias": ptm.bias.tolist(),
-        "colour_mapping": "LRGB: linear = P/255 * srgb_decode(RGB/255); RGB: channels linearised at normal "
-                          "incidence (btf.io.ptm docstring)",
+        "mapping": mapping,
         "stats": "none (a PTM file keeps no fit residuals)",
         "rows": "row 0 = top (file rows are bottom-up); (u, v) = (+column, up)",
     }
     if ptm.header:
         record["jpeg_header"] = ptm.header
+    if mapping == "refit":
+        from ..directions import ubo2003
+
+        lights = ubo2003().vectors if refit_lights is None else np.asarray(refit_lights, dtype=np.float64)
+        if lights.ndim != 2 or lights.shape[1] != 3 or len(lights) < 6:
+            raise ValueError(f"refit_lights must be [L >= 6, 3], got {lights.shape}")
+        coeffs, colour, rms = _refit(ptm, lights)
+        record["refit_lights"] = len(lights)
+        record["refit_rms_luminance"] = rms
+    elif mapping == "reference":
+        a = ptm.coefficients() / 255.0  # [C, H, W, 6], display units: 1 = full scale
+        w = LUMINANCE_WEIGHTS
+        if ptm.rgb is not None:
+            rho = srgb_decode(ptm.rgb / 255.0)  # [H, W, 3] linear albedo
+            coeffs = a[0] * (rho @ w)[..., None]
+        else:
+            gain = _linear_gain(np.clip(a[..., 5], 0.0, 1.0))  # [3, H, W]
+            coeffs = np.einsum("c,chw,chwk->hwk", w, gain, a)
+            rho = np.moveaxis(gain * np.clip(a[..., 5], 0.0, None), 0, -1)
+        y_ref = rho @ w
+        ok = y_ref > 1e-8
+        colour = np.where(ok[..., None], rho / np.where(ok, y_ref, 1.0)[..., None], 1.0)
+    else:
+        raise ValueError(f"mapping must be 'reference' or 'refit', got {mapping!r}")
     return Fit(model_id="ptm", options={}, params={"coeffs": coeffs[None].astype(np.float32)},
                colour=colour[None].astype(np.float32), view_sampling=PTM_VIEW(), light_sampling=PTM_LIGHTS(),
                stats={}, record=record)

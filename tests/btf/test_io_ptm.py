@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from btf.colour import luminance, srgb_decode
+from btf.colour import LUMINANCE_WEIGHTS, luminance, srgb_decode
 from btf.errors import BTFFormatError
 from btf.io import detect_layout
 from btf.io.ptm import load_ptm, read_ptm, write_ptm_jpeg_lrgb, write_ptm_lrgb, write_ptm_rgb
@@ -166,3 +166,33 @@ def test_real_tablet_as_fit(tablet):
     basis = np.array([0.09, 0.04, 0.06, 0.3, 0.2, 1.0])  # (u, v) = (0.3, 0.2)
     y = c[0] @ basis
     assert 0.0 <= np.percentile(y, 1) and np.percentile(y, 99) < 1.0 and y.std() > 0.05
+
+
+def test_refit_mapping_matches_reference_where_the_display_is_linear_and_beats_it_elsewhere(tmp_path, rng):
+    from btf.directions import ubo2003
+    from btf.io.ptm import _display_linear
+
+    rgb = random_bytes(rng, (H, W, 3))
+    flat = np.zeros((H, W, 6))
+    flat[..., 5] = 255.0  # L = 1 for every light: the display is the RGB plane itself
+    scale1, bias0 = np.ones(6), np.zeros(6)
+    path = write_ptm_lrgb(tmp_path / "flat.ptm", flat, rgb, scale1, bias0)
+    ref, refit = load_ptm(path), load_ptm(path, mapping="refit")
+    np.testing.assert_allclose(refit.params["coeffs"], ref.params["coeffs"], atol=2e-5)
+    np.testing.assert_allclose(refit.colour, ref.colour, atol=1e-3)
+
+    q, rgb = smooth_planes(8, 8)  # L varies with the light: the sRGB transfer matters
+    path = write_ptm_lrgb(tmp_path / "s.ptm", (q.astype(float) - BIAS) * SCALE, rgb, SCALE, BIAS)
+    lights = ubo2003().vectors
+    truth = _display_linear(read_ptm(path), lights, slice(0, 8)) @ LUMINANCE_WEIGHTS
+    u, v = lights[:, 0], lights[:, 1]
+    basis = np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], -1)
+
+    def rms(fit):
+        return float(np.sqrt(np.mean((fit.params["coeffs"][0] @ basis.T - truth) ** 2)))
+
+    refit = load_ptm(path, mapping="refit")
+    assert refit.record["refit_rms_luminance"] == pytest.approx(rms(refit), rel=1e-3, abs=1e-6)
+    assert rms(refit) < 0.8 * rms(load_ptm(path))
+    with pytest.raises(ValueError, match="mapping"):
+        load_ptm(path, mapping="gamma")
