@@ -17,7 +17,7 @@ periodic).
 
 Rendering model (depth-varying materials ``corduroy``, ``knitted_wool``, ``proposte``; and ``flat``)
 ---------------------------------------------------------------------------------------------------
-For a light ``l`` the source is a disk of angular radius 6 deg, integrated with J = 7 directions ``l_j``
+For a light ``l`` the source is a disk of angular radius 9 deg, integrated with J = 7 directions ``l_j``
 (centre + a ring).  With ``V_j(x)`` the binary cast-shadow map of direction ``l_j`` (a ray march from every
 heightfield point towards ``l_j``), ``n(x)`` the heightfield normal, ``rho(x)`` the RGB albedo:
 
@@ -25,11 +25,12 @@ heightfield point towards ``l_j``), ``n(x)`` the heightfield normal, ``rho(x)`` 
     D_l(x)   = rho(x) E_l(x)                                              direct diffuse
     S_l(x)   = (1 - s) D_l(x) + s (G_0.8 * D_l)(x)                        subsurface blur, s = 0.3
     I_l(x)   = b rho(x) (1 - Omega(x)) (G_2.5 * D_l)(x)                   one-bounce interreflection, b = 0.6
-    BTF(p, l, v) = S_l(q) + I_l(q) + k_s(q) / J sum_j V_j(q) max(n.l_j, 0) max(n.h_j, 0) ^ e(q)
+    BTF(p, l, v) = X [ S_l(q) + I_l(q) + k_s(q) / J sum_j V_j(q) max(n.l_j, 0) max(n.h_j, 0) ^ e(q) ]
 
 ``G_sigma *`` is a periodic Gaussian blur of sigma texels, ``Omega(x)`` the cosine-weighted sky openness
 (visibility of 25 fixed directions), ``h_j = normalize(l_j + v)`` (Blinn-Phong, white highlight, strength
-``k_s`` and exponent ``e`` vary per texel), ``q = q(p, v)``.  Everything left of the specular term depends on
+``k_s`` and exponent ``e`` vary per texel), ``q = q(p, v)``, ``X = 1.4`` the exposure.  Shadow rays and
+camera rays are marched in 0.35-texel steps over the bilinear, periodic heightfield.  Everything left of the specular term depends on
 the light only and is precomputed once per light on the heightfield grid; per view only ``q`` is found and
 the maps are looked up there (bilinear).  What produces each effect:
 
@@ -42,20 +43,26 @@ the maps are looked up there (bilinear).  What produces each effect:
   the light domain only, so reflectance fields (``v`` fixed) are smoother in ``l`` than light fields are in
   ``v``; the model is not reciprocal.
 
-Values are linear RGB like an 8-bit measurement: mean luminance about 0.1..0.25, highlights up to ~1.
+Values are linear RGB like an 8-bit measurement (not clipped): mean luminance about 0.15..0.26,
+highlights up to ~1.1 (measured at 64^2, ubo2003).
 
 Materials
 ---------
-* ``corduroy``: 6 parallel wales along y, rounded tops (profile ``(1 - (2s-1)^2)^0.35``) and narrow grooves
-  0.55 wale widths deep (about 6.7 texels at 64^2), fine pile lines, rust-red albedo darker in the grooves,
-  satin sheen on the wale tops (k_s up to 0.25, e = 14).
-* ``knitted_wool``: interlocking loops -- 6 rows of yarn tubes (radius 0.62 row heights) following
-  sinusoids with 4 loops per row in antiphase with the neighbouring rows so adjacent rows overlap; at each
-  crossing the upper tube alternates; deep holes between loops (about 9.5 texels at 64^2), ply stripes,
+* ``corduroy``: 4 parallel wales along y, rounded tops with steep walls (profile
+  ``clip(1 - ((2s-1)/0.8)^2, 0)^0.4``, s across the wale), flat groove floors 0.2 wale widths wide, 0.9 wale
+  widths deep (16 texels at 64^2), fine pile lines, rust-red albedo darker in the grooves, satin sheen on
+  the wale tops (k_s up to 0.25, e = 14).
+* ``knitted_wool``: interlocking loops -- 4 rows of yarn tubes (radius 0.62 row heights) following
+  sinusoids with 3 loops per row in antiphase with the neighbouring rows so adjacent rows overlap; at each
+  crossing the upper tube alternates; deep holes between loops (14 texels at 64^2), ply stripes,
   two-colour jacquard (blue / cream), matte (k_s 0.03..0.08, e = 6).
 * ``proposte``: embossed brocade weave -- 8 warp x 8 weft threads in a 3/1 twill whose face flips inside a
-  diamond motif, threads rising over and dipping under each other, plus an embossed ridge along a large
-  diamond; silky gold warp (k_s 0.35, e = 40) and teal weft (k_s 0.1, e = 15).
+  diamond motif, threads (with small gaps between them) rising over and dipping under each other, plus an
+  embossed ridge along a large diamond (13 texels deep at 64^2); silky gold warp (k_s 0.35, e = 40) and
+  teal weft (k_s 0.1, e = 15).
+
+Texel counts below 32 alias the depth materials (a corduroy wale is 4 texels wide at 16^2); the physics
+tests use 32^2.
 * ``flat``: zero depth, smooth coloured albedo, ``RGB = albedo * cos(theta_l)`` exactly, view independent.
 * ``klobe``, ``lafortune``: analytic, see :mod:`btf.synthetic.analytic` (known parameters in ``BTF.truth``
   in the pinned layouts; ``lobes=k`` chooses k, default 2).

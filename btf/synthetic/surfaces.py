@@ -133,7 +133,7 @@ def _knitted_wool(n: int, rng: np.random.Generator) -> Surface:
 
 
 def _proposte(n: int, rng: np.random.Generator) -> Surface:
-    """Embossed brocade weave: 8 warp x 8 weft threads in a 3/1 twill whose face (warp- or weft-faced)
+    """Embossed brocade weave: 8 warp x 8 weft threads (gaps of 1/8 thread width) in a 3/1 twill whose face (warp- or weft-faced)
     flips inside a diamond motif, plus a low embossed relief along the motif's outline."""
     u, v = _grid(n)
     threads = 8
