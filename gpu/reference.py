@@ -26,7 +26,7 @@ from btf.directions import nearest4
 
 from .cubemap import cube_lookup, interpolation_cubemaps
 from .packing import is_per_view, light_sampling_of, numpy_dtype, texel_shape
-from .scene import TORUS_RADII, Camera, Light, sphere_position, torus_position
+from .scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
 
@@ -43,25 +43,19 @@ def safe_pow(d, n):
 
 # --- G-buffers without GL ------------------------------------------------------------------------------
 
-def _uv_plane(size):
-    c = (np.arange(size) + 0.5) / size
-    u, v = np.meshgrid(c, c)
-    return u, v
-
-
-def raycast_gbuffer(scene: str, camera: Camera, size: int) -> dict:
+def raycast_gbuffer(scene: str, camera: Camera, size) -> dict:
     """Analytic G-buffer ``{mask, position, normal, tangent, uv, orthographic}`` (as GLRenderer.gbuffer).
 
     ``plane``: rectified sample, pixel centres map to uv.  ``sphere``: ray-sphere intersection.  ``torus``:
     sphere tracing of the torus distance function (radii :data:`gpu.scene.TORUS_RADII`).
     """
-    s = int(size)
+    w, h = image_size(size)
     if scene == "plane":
-        u, v = _uv_plane(s)
+        u, v = np.meshgrid((np.arange(w) + 0.5) / w, (np.arange(h) + 0.5) / h)
         pos = np.stack([u - 0.5, 0.5 - v, np.zeros_like(u)], -1)
-        return {"mask": np.ones((s, s), bool), "position": pos, "normal": np.broadcast_to([0.0, 0, 1], pos.shape),
+        return {"mask": np.ones((h, w), bool), "position": pos, "normal": np.broadcast_to([0.0, 0, 1], pos.shape),
                 "tangent": np.broadcast_to([1.0, 0, 0], pos.shape), "uv": np.stack([u, v], -1), "orthographic": True}
-    origin, d = camera.rays(s)
+    origin, d = camera.rays(w, h)
     if scene == "sphere":
         b = d @ origin
         disc = b * b - (origin @ origin - 1.0)
@@ -236,7 +230,7 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     return out
 
 
-def render_cpu(fit, scene: str, camera: Camera, lights: list[Light], size: int = 512, tiling: float = 1.0,
+def render_cpu(fit, scene: str, camera: Camera, lights: list[Light], size=512, tiling: float = 1.0,
                dtype: str = "f32", index=None, gbuffer: dict | None = None, cube_resolution: int | None = None):
     """``(rgb [S, S, 3] float32, mask [S, S] bool)`` without GL (analytic G-buffer unless one is given)."""
     gb = gbuffer if gbuffer is not None else raycast_gbuffer(scene, camera, size)

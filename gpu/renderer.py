@@ -18,7 +18,7 @@ from .context import get_context
 from .cubemap import interpolation_cubemaps
 from .packing import PackedFit, light_sampling_of, pack_fit
 from .program import build_program
-from .scene import Camera, Light, make_mesh
+from .scene import Camera, Light, image_size, make_mesh
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
 
@@ -138,29 +138,33 @@ class GLRenderer:
             self._meshes[key] = self._keep(self.ctx.vertex_array(program, [(vbo, fmt, *attrs)], ibo))
         return self._meshes[key]
 
-    def _fbo(self, size: int, kind: str):
-        key = (size, kind)
+    def _fbo(self, size, kind: str):
+        key = (image_size(size), kind)
         if key not in self._fbos:
             n = 3 if kind == "gbuffer" else 1
-            colour = [self._keep(self.ctx.renderbuffer((size, size), 4, dtype="f4")) for _ in range(n)]
-            depth = self._keep(self.ctx.depth_renderbuffer((size, size)))
+            colour = [self._keep(self.ctx.renderbuffer(key[0], 4, dtype="f4")) for _ in range(n)]
+            depth = self._keep(self.ctx.depth_renderbuffer(key[0]))
             self._fbos[key] = self._keep(self.ctx.framebuffer(colour, depth))
         return self._fbos[key]
 
     # --- drawing --------------------------------------------------------------------------------------
-    def _camera_uniforms(self, program, scene: str, camera: Camera):
+    def _camera_uniforms(self, program, scene: str, camera: Camera, size):
         ortho = scene == "plane"
-        vp = plane_view_projection() if ortho else camera.view_projection()
+        w, h = image_size(size)
+        vp = plane_view_projection() if ortho else camera.view_projection(aspect=w / h)
         program["u_view_projection"].write(vp.T.astype(np.float32).tobytes())  # GLSL matrices are column-major
         return ortho
 
-    def draw(self, scene: str, camera: Camera, lights: list[Light], size: int, tiling: float = 1.0):
-        """Render into this renderer's float framebuffer (no read-back; for timing).  Returns the framebuffer."""
+    def draw(self, scene: str, camera: Camera, lights: list[Light], size, tiling: float = 1.0):
+        """Render into this renderer's float framebuffer (no read-back; for timing).  Returns the framebuffer.
+
+        ``size``: int (square) or ``(width, height)``; the plane scene is stretched to fill any aspect.
+        """
         import moderngl
 
         if not 0 < len(lights) <= MAX_LIGHTS:
             raise ValueError(f"need 1..{MAX_LIGHTS} lights, got {len(lights)}")
-        ortho = self._camera_uniforms(self.program, scene, camera)
+        ortho = self._camera_uniforms(self.program, scene, camera, size)
         self._set("u_orthographic", int(ortho))
         self._set("u_view_dir", tuple(camera.direction.astype(np.float32)))
         self._set("u_eye", tuple(camera.eye.astype(np.float32)))
@@ -181,13 +185,13 @@ class GLRenderer:
         self._vao(scene, self.program).render(moderngl.TRIANGLES)
         return fbo
 
-    def render(self, scene: str, camera: Camera, lights: list[Light], size: int = 512, tiling: float = 1.0):
-        """``(rgb [size, size, 3] float32, mask [size, size] bool)``, row 0 = top of the image."""
+    def render(self, scene: str, camera: Camera, lights: list[Light], size=512, tiling: float = 1.0):
+        """``(rgb [H, W, 3] float32, mask [H, W] bool)``, row 0 = top of the image (``size`` as in draw)."""
         fbo = self.draw(scene, camera, lights, size, tiling)
         img = _read(fbo, 0, size)
         return img[..., :3].copy(), img[..., 3] > 0.5
 
-    def gbuffer(self, scene: str, camera: Camera, size: int) -> dict:
+    def gbuffer(self, scene: str, camera: Camera, size) -> dict:
         """Rasterised surface attributes for the CPU reference (same coverage as :meth:`render`).
 
         Returns ``mask`` ``[S, S]`` bool and, over all pixels, ``position``, ``normal``, ``tangent``
@@ -196,7 +200,7 @@ class GLRenderer:
         import moderngl
 
         prog = self.gbuffer_program
-        self._camera_uniforms(prog, scene, camera)
+        self._camera_uniforms(prog, scene, camera, size)
         fbo = self._fbo(size, "gbuffer")
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -218,6 +222,7 @@ class GLRenderer:
         self.textures.clear()
 
 
-def _read(fbo, attachment: int, size: int) -> np.ndarray:
+def _read(fbo, attachment: int, size) -> np.ndarray:
+    w, h = image_size(size)
     raw = fbo.read(components=4, attachment=attachment, dtype="f4")
-    return np.frombuffer(raw, np.float32).reshape(size, size, 4)[::-1]
+    return np.frombuffer(raw, np.float32).reshape(h, w, 4)[::-1]

@@ -22,10 +22,27 @@ import numpy as np
 
 from btf.directions import sph_to_vec
 
-__all__ = ["Mesh", "Camera", "Light", "SCENES", "make_mesh", "plane_mesh", "sphere_mesh", "torus_mesh",
+__all__ = ["image_size", "Mesh", "Camera", "Light", "SCENES", "make_mesh", "plane_mesh", "sphere_mesh", "torus_mesh",
            "TORUS_RADII", "parse_direction", "parse_lights"]
 
 TORUS_RADII = (1.0, 0.4)
+
+
+def image_size(size) -> tuple[int, int]:
+    """``(width, height)`` from an int (square), a ``(width, height)`` pair or a ``"WxH"`` string."""
+    if isinstance(size, str):
+        parts = size.lower().split("x")
+        try:
+            dims = [int(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"image size {size!r} is not N or WxH") from None
+        size = dims[0] if len(dims) == 1 else tuple(dims)
+    if isinstance(size, (int, np.integer)):
+        return int(size), int(size)
+    w, h = (int(x) for x in size)
+    if w < 1 or h < 1:
+        raise ValueError(f"image size must be positive, got {w}x{h}")
+    return w, h
 
 
 @dataclass(frozen=True)
@@ -131,24 +148,26 @@ class Camera:
         right /= np.linalg.norm(right)
         return right, np.cross(right, fwd), fwd
 
-    def view_projection(self, near: float = 0.05, far: float = 100.0) -> np.ndarray:
-        """``[4, 4]`` world -> clip matrix (perspective, aspect 1), row-major numpy convention."""
+    def view_projection(self, aspect: float = 1.0, near: float = 0.05, far: float = 100.0) -> np.ndarray:
+        """``[4, 4]`` world -> clip matrix (perspective, ``fov`` vertical, aspect = width / height), row-major."""
         right, up, fwd = self.basis()
         view = np.eye(4)
         view[0, :3], view[1, :3], view[2, :3] = right, up, -fwd
         view[:3, 3] = -view[:3, :3] @ self.eye
         f = 1.0 / np.tan(np.deg2rad(self.fov) / 2)
         proj = np.zeros((4, 4))
-        proj[0, 0], proj[1, 1] = f, f
+        proj[0, 0], proj[1, 1] = f / aspect, f
         proj[2, 2], proj[2, 3] = (far + near) / (near - far), 2 * far * near / (near - far)
         proj[3, 2] = -1.0
         return proj @ view
 
-    def rays(self, size: int):
-        """Per-pixel ray origins ``[3]`` and unit directions ``[size, size, 3]`` (row 0 = top of the image)."""
+    def rays(self, width: int, height: int | None = None):
+        """Ray origin ``[3]`` and unit directions ``[height, width, 3]`` per pixel centre (row 0 = top)."""
+        height = width if height is None else height
         right, up, fwd = self.basis()
-        c = (np.arange(size) + 0.5) / size * 2 - 1
-        x, y = np.meshgrid(c, -c)
+        cx = ((np.arange(width) + 0.5) / width * 2 - 1) * width / height
+        cy = (np.arange(height) + 0.5) / height * 2 - 1
+        x, y = np.meshgrid(cx, -cy)
         h = np.tan(np.deg2rad(self.fov) / 2)
         d = fwd + h * x[..., None] * right + h * y[..., None] * up
         return self.eye, d / np.linalg.norm(d, axis=-1, keepdims=True)

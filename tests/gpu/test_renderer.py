@@ -173,6 +173,7 @@ def test_float16_high_exponents_never_flip_pixels(gl, fit_factory):
         r.release()
     y32, y16 = imgs["f32"][mask].sum(-1), imgs["f16"][mask].sum(-1)
     assert np.all(np.isfinite(imgs["f16"]))
+    assert not np.array_equal(imgs["f16"], imgs["f32"])                      # the half rounding is in play
     lit = y32 > 1e-3
     assert lit.mean() > 0.2
     black = lit & (y16 <= 1e-6 * y32)
