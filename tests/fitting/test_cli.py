@@ -1,0 +1,84 @@
+"""``btfbench fit`` / ``btfbench score`` through :func:`btf.cli.main` on a small native BTF."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from btf.cli import main
+from btf.container import BTF
+from btf.directions import ubo2003
+from btf.io import save_native
+from models.base import Fit
+
+VIEWS = [0, 4, 20]
+
+
+@pytest.fixture
+def native(tmp_path, rng):
+    s = ubo2003()
+    views = s.__class__(name="ubo2003[3]", theta=s.theta[VIEWS], phi=s.phi[VIEWS])
+    shade = 0.1 + 0.8 * s.vectors[:, 2]
+    data = shade[None, :, None, None, None] * rng.uniform(0.3, 1.0, size=(3, 1, 2, 3, 3))
+    path = tmp_path / "tiny.btfn"
+    save_native(BTF(data.astype(np.float32), views, s, name="tiny"), path)
+    return path
+
+
+def test_fit_then_score_json(native, tmp_path, capsys):
+    out = tmp_path / "ptm.fit"
+    assert main(["fit", str(native), "--model", "ptm", "-o", str(out), "--quiet"]) == 0
+    fit = Fit.load(out)
+    assert fit.model_id == "ptm" and fit.params["coeffs"].shape == (3, 2, 3, 6)
+    capsys.readouterr()
+    assert main(["score", str(native), str(out), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("mean_abs_luminance_error", "rmse", "psnr", "nan_count", "model"):
+        assert key in result, key
+    assert result["model"] == "ptm" and result["nan_count"] == 0
+    assert 0 <= result["mean_abs_luminance_error"] < 0.1
+
+
+def test_refuses_overwrite_without_force(native, tmp_path, capsys):
+    out = tmp_path / "fit"
+    assert main(["fit", str(native), "--model", "ptm", "-o", str(out), "--quiet"]) == 0
+    before = (out / "fit.json").read_text()
+    assert main(["fit", str(native), "--model", "pca", "--components", "2", "-o", str(out), "--quiet"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (out / "fit.json").read_text() == before
+    assert main(["fit", str(native), "--model", "pca", "--components", "2", "-o", str(out), "--quiet",
+                 "--force"]) == 0
+    assert Fit.load(out).model_id == "pca"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--model", "nonesuch"], "unknown model"),
+    (["--model", "ptm", "--lobes", "2"], "takes no --lobes"),
+    (["--model", "ptm", "--holdout", "1.5"], "--holdout"),
+])
+def test_bad_arguments_give_one_error(native, tmp_path, capsys, argv, message):
+    assert main(["fit", str(native), *argv, "-o", str(tmp_path / "f")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("error:") == 1
+    assert not (tmp_path / "f").exists()
+
+
+def test_bad_data_path(tmp_path, capsys):
+    assert main(["fit", str(tmp_path / "missing"), "--model", "ptm", "-o", str(tmp_path / "f")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_holdout_then_score_heldout(native, tmp_path, capsys):
+    out = tmp_path / "held.fit"
+    assert main(["fit", str(native), "--model", "pca", "--components", "3", "--holdout", "0.25", "--seed", "7",
+                 "-o", str(out), "--quiet"]) == 0
+    record = Fit.load(out).record
+    assert len(record["heldout_lights"]) == 20 and record["holdout_seed"] == 7
+    capsys.readouterr()
+    assert main(["score", str(native), str(out), "--json", "--lights", "heldout"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["lights"] == "heldout" and result["n_lights_scored"] == 20
+    assert main(["score", str(native), str(out)]) == 0
+    assert "mean_abs_luminance_error" in capsys.readouterr().out
