@@ -205,3 +205,11 @@ def test_writer_refuses_to_overwrite_unless_asked(written, rng):
         write_ubo2003(btf, written)
     write_ubo2003(btf, written, overwrite=True)
     assert sorted(p.name for p in written.parent.iterdir()) == ["u"]
+
+
+def test_failed_streamed_read_leaves_no_native_folder(written, tmp_path):
+    victim = sorted((written / "tv015_pv000").iterdir())[-1]
+    victim.write_bytes(b"broken")
+    with pytest.raises(BTFFormatError, match="unreadable"):
+        read_ubo2003(written, out=tmp_path / "n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["u"]
