@@ -65,7 +65,7 @@ from ..directions import Sampling
 from ..errors import BTFFormatError
 
 __all__ = ["PTMFile", "read_ptm", "load_ptm", "write_ptm_lrgb", "write_ptm_rgb", "write_ptm_jpeg_lrgb",
-           "PTM_VIEW", "PTM_LIGHTS", "FORMATS"]
+           "write_ptm_jpeg_rgb", "PTM_VIEW", "PTM_LIGHTS", "FORMATS"]
 
 #: format name -> (polynomials per texel, has an RGB block, JPEG plane count or 0)
 FORMATS = {
@@ -445,31 +445,52 @@ def write_ptm_jpeg_lrgb(path, coeffs, rgb, scale, bias, quality: int = 95, predi
                         overwrite: bool = False) -> Path:
     """Write a ``PTM_FORMAT_JPEG_LRGB`` file (atomic), for tests of the JPEG reader.
 
-    ``predict``: optional ``{plane: (reference_plane, invert)}``; a predicted plane stores
-    ``target - ref + 128`` (``ref`` = ``255 - plane_ref`` when ``invert``), clipped, with the reference
-    taken from the *decoded* reference plane so errors do not accumulate.  Planes are 0..5 = a0..a5,
-    6..8 = R, G, B; the decode order puts every reference before the planes predicted from it.
+    ``coeffs [H, W, 6]`` (file units), ``rgb [H, W, 3]`` uint8, rows top to bottom.  Planes are 0..5 = a0..a5,
+    6..8 = R, G, B.  ``predict``: optional ``{plane: (reference_plane, invert)}`` (see :func:`_write_jpeg`).
+    """
+    q = _quantise(coeffs, scale, bias)
+    rgb = np.asarray(rgb, dtype=np.uint8)
+    if q.ndim != 3 or q.shape[-1] != 6 or rgb.shape != q.shape[:2] + (3,):
+        raise ValueError(f"need coeffs [H, W, 6] and rgb [H, W, 3], got {q.shape} and {rgb.shape}")
+    planes = [q[..., i] for i in range(6)] + [rgb[..., c] for c in range(3)]
+    return _write_jpeg(path, "PTM_FORMAT_JPEG_LRGB", planes, scale, bias, quality, predict, overwrite)
+
+
+def write_ptm_jpeg_rgb(path, coeffs, scale, bias, quality: int = 95, predict=None, overwrite: bool = False) -> Path:
+    """Write a ``PTM_FORMAT_JPEG_RGB`` file (atomic): ``coeffs [3, H, W, 6]``; plane ``6 * c + i`` = channel c, a_i."""
+    q = _quantise(coeffs, scale, bias)
+    if q.ndim != 4 or q.shape[0] != 3 or q.shape[-1] != 6:
+        raise ValueError(f"need coeffs [3, H, W, 6], got {q.shape}")
+    planes = [q[c, ..., i] for c in range(3) for i in range(6)]
+    return _write_jpeg(path, "PTM_FORMAT_JPEG_RGB", planes, scale, bias, quality, predict, overwrite)
+
+
+def _write_jpeg(path, fmt: str, planes: list, scale, bias, quality: int, predict, overwrite: bool) -> Path:
+    """Encode byte planes ``[H, W]`` (rows top to bottom) as greyscale JPEG streams of a PTM file.
+
+    ``predict``: ``{plane: (reference_plane, invert)}``; a predicted plane stores ``target - ref + 128``
+    (``ref`` = ``255 - plane_ref`` when ``invert``: PLANE_INVERSION), clipped, with the reference taken from
+    the *decoded* reference plane so errors do not accumulate; the decode order puts every reference first.
     """
     from PIL import Image
 
-    q = _quantise(coeffs, scale, bias)
-    rgb = np.asarray(rgb, dtype=np.uint8)
-    h, w = q.shape[:2]
-    targets = [q[::-1, :, i].astype(np.int32) for i in range(6)] + [rgb[::-1, :, c].astype(np.int32) for c in range(3)]
-    predict = dict(predict or {})
-    reference = [-1] * 9
-    transform = [0] * 9
-    for plane, (ref, invert) in predict.items():
+    n = len(planes)
+    h, w = planes[0].shape
+    targets = [np.asarray(p)[::-1].astype(np.int32) for p in planes]
+    reference, transform = [-1] * n, [0] * n
+    for plane, (ref, invert) in dict(predict or {}).items():
         reference[plane], transform[plane] = int(ref), _PLANE_INVERSION if invert else 0
-    # Decode rank: depth in the prediction chain (references first), ties by plane index.
+
     def depth(i, seen=()):
         if reference[i] < 0:
             return 0
         if i in seen:
             raise ValueError(f"prediction cycle through plane {i}")
         return 1 + depth(reference[i], seen + (i,))
-    ranked = sorted(range(9), key=lambda i: (depth(i), i))
-    order = [ranked.index(i) for i in range(9)]
+
+    # Decode rank: depth in the prediction chain (references first), ties by plane index.
+    ranked = sorted(range(n), key=lambda i: (depth(i), i))
+    order = [ranked.index(i) for i in range(n)]
 
     def encode(plane):
         buf = io.BytesIO()
@@ -478,20 +499,18 @@ def write_ptm_jpeg_lrgb(path, coeffs, rgb, scale, bias, quality: int = 95, predi
         with Image.open(io.BytesIO(blob)) as im:
             return blob, np.asarray(im, dtype=np.int32)
 
-    streams: list = [None] * 9
-    decoded: list = [None] * 9
+    streams: list = [None] * n
+    decoded: list = [None] * n
     for i in ranked:
-        target = targets[i]
         if reference[i] >= 0:
             base = decoded[reference[i]]
             base = 255 - base if transform[i] else base
-            blob, dec = encode(np.clip(target - base + 128, 0, 255))
+            streams[i], dec = encode(np.clip(targets[i] - base + 128, 0, 255))
             decoded[i] = np.clip(dec - 128 + base, 0, 255)
         else:
-            blob, decoded[i] = encode(target)
-        streams[i] = blob
-    lines = [str(quality), " ".join(map(str, transform)), " ".join(["0"] * 9), " ".join(["0"] * 9),
-             " ".join(map(str, order)), " ".join(map(str, reference)), " ".join(str(len(s)) for s in streams),
-             " ".join(["0"] * 9)]
-    blob = _header("PTM_FORMAT_JPEG_LRGB", w, h, scale, bias) + ("\n".join(lines) + "\n").encode() + b"".join(streams)
+            streams[i], decoded[i] = encode(targets[i])
+    zeros = " ".join(["0"] * n)
+    lines = [str(quality), " ".join(map(str, transform)), zeros, zeros, " ".join(map(str, order)),
+             " ".join(map(str, reference)), " ".join(str(len(s)) for s in streams), zeros]
+    blob = _header(fmt, w, h, scale, bias) + ("\n".join(lines) + "\n").encode() + b"".join(streams)
     return _atomic_write(path, blob, overwrite)

@@ -41,6 +41,9 @@ __all__ = ["looks_like", "parse_name", "read_ubo2003", "write_ubo2003", "read_an
 VIEW_FOLDER = re.compile(r"^tv(\d{3})_pv(\d{3})$")
 _FILE = re.compile(r"^(\d+) tl(\d{3}) pl(\d{3}) tv(\d{3}) pv(\d{3})\.(jpe?g|png)$", re.IGNORECASE)
 
+# Files that Windows/macOS file browsers leave in image folders; anything else unparsable is an error.
+_JUNK = {"thumbs.db", "desktop.ini"}
+
 # An angle parser maps a file name to (theta_l, phi_l, theta_v, phi_v) in degrees, or None.
 AngleParser = Callable[[str], "tuple[int, int, int, int] | None"]
 
@@ -119,7 +122,7 @@ def read_angle_folders(path, parse: AngleParser, layout: str, out=None, overwrit
     for vkey, d in views.items():
         lights: dict[tuple[float, float], Path] = {}
         for f in sorted(d.iterdir()):
-            if f.name.startswith(".") or f.is_dir():
+            if f.name.startswith(".") or f.name.lower() in _JUNK or f.is_dir():
                 continue
             angles = parse(f.name)
             if angles is None:

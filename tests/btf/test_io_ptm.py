@@ -10,7 +10,8 @@ import pytest
 from btf.colour import LUMINANCE_WEIGHTS, luminance, srgb_decode
 from btf.errors import BTFFormatError
 from btf.io import detect_layout
-from btf.io.ptm import load_ptm, read_ptm, write_ptm_jpeg_lrgb, write_ptm_lrgb, write_ptm_rgb
+from btf.io.ptm import (load_ptm, read_ptm, write_ptm_jpeg_lrgb, write_ptm_jpeg_rgb, write_ptm_lrgb,
+                        write_ptm_rgb)
 
 SCALE = np.array([2.0, 2.0, 2.0, 1.5, 1.5, 1.0])
 BIAS = np.array([160, 160, 160, 127, 127, 0])
@@ -66,6 +67,16 @@ def test_jpeg_lrgb_with_prediction_and_plane_inversion(tmp_path):
     err_coeff = np.abs(ptm.coeff_bytes[0].astype(int) - q).max()
     err_rgb = np.abs(ptm.rgb.astype(int) - rgb).max()
     assert err_coeff <= 4 and err_rgb <= 4  # JPEG q95 on smooth planes; a wrong prediction rule is off by ~100
+
+
+def test_jpeg_rgb_round_trip_with_prediction_across_channels(tmp_path):
+    q, _ = smooth_planes(24, 16)
+    q3 = np.stack([q, np.clip(q.astype(int) + 7, 0, 255), np.clip(q.astype(int) - 5, 0, 255)]).astype(np.uint8)
+    coeffs = (q3.astype(float) - BIAS) * SCALE
+    predict = {6 + i: (i, False) for i in range(6)} | {12 + i: (6 + i, False) for i in range(6)}  # G from R, B from G
+    ptm = read_ptm(write_ptm_jpeg_rgb(tmp_path / "j.ptm", coeffs, SCALE, BIAS, quality=95, predict=predict))
+    assert ptm.format == "PTM_FORMAT_JPEG_RGB" and ptm.rgb is None and ptm.coeff_bytes.shape == (3, 24, 16, 6)
+    assert np.abs(ptm.coeff_bytes.astype(int) - q3).max() <= 4
 
 
 def test_load_ptm_lrgb_maps_onto_luminance_times_colour(tmp_path, rng):

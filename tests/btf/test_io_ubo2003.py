@@ -148,6 +148,12 @@ def test_inconsistent_image_size_names_the_file(written):
     assert err.value.path == str(victim)
 
 
+def test_file_browser_junk_is_ignored(written):
+    (written / "tv000_pv000" / "Thumbs.db").write_bytes(b"\0" * 16)
+    (written / "tv000_pv000" / ".DS_Store").write_bytes(b"\0" * 16)
+    assert read_ubo2003(written).data.shape == (2, 3, 4, 4, 3)
+
+
 def test_unparsable_name_is_an_error(written):
     (written / "tv000_pv000" / "notes.txt").write_text("x")
     with pytest.raises(BTFFormatError, match="notes.txt.*not a ubo2003 image name"):
