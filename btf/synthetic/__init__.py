@@ -30,7 +30,8 @@ heightfield point towards ``l_j``), ``n(x)`` the heightfield normal, ``rho(x)`` 
 ``G_sigma *`` is a periodic Gaussian blur of sigma texels, ``Omega(x)`` the cosine-weighted sky openness
 (visibility of 25 fixed directions), ``h_j = normalize(l_j + v)`` (Blinn-Phong, white highlight, strength
 ``k_s`` and exponent ``e`` vary per texel), ``q = q(p, v)``, ``X = 1.4`` the exposure.  Shadow rays and
-camera rays are marched in 0.35-texel steps over the bilinear, periodic heightfield.  Everything left of the specular term depends on
+camera rays are marched in 0.35-texel steps (0.35 N / 64 above 64^2) over the bilinear, periodic
+heightfield.  Everything left of the specular term depends on
 the light only and is precomputed once per light on the heightfield grid; per view only ``q`` is found and
 the maps are looked up there (bilinear).  What produces each effect:
 
@@ -91,7 +92,7 @@ import numpy as np
 from ..container import BTF
 from ..directions import Sampling, get_sampling
 from .analytic import klobe_luminance, klobe_truth, lafortune_luminance, lafortune_truth
-from .render import HeightfieldRenderer, RenderSettings, visible_point_map
+from .render import HeightfieldRenderer, RenderSettings, march_step, visible_point_map
 from .surfaces import DEPTH_MATERIALS, Surface, surface
 
 __all__ = ["MATERIALS", "DEPTH_MATERIALS", "generate", "generate_to", "prepare", "SyntheticScene",
@@ -117,7 +118,7 @@ def visible_points(material: str, view, texels: int = 64, seed: int = 0) -> np.n
         from ..directions import sph_to_vec
 
         v = sph_to_vec(v[0], v[1])
-    return visible_point_map(surface(material, texels, seed).height, v, step=RenderSettings().march_step)
+    return visible_point_map(surface(material, texels, seed).height, v, step=march_step(RenderSettings(), texels))
 
 
 def _as_sampling(s: str | Sampling) -> Sampling:

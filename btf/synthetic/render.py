@@ -13,7 +13,7 @@ from scipy.ndimage import gaussian_filter
 
 from .surfaces import Surface
 
-__all__ = ["RenderSettings", "HeightfieldRenderer", "visible_point_map", "light_visibility"]
+__all__ = ["RenderSettings", "HeightfieldRenderer", "visible_point_map", "light_visibility", "march_step"]
 
 
 @dataclass(frozen=True)
@@ -26,7 +26,9 @@ class RenderSettings:
         of ``subsurface_sigma`` texels (light-domain low-pass, section 4.1 of the paper).
     bounce: strength of the one-bounce interreflection, ``albedo * bounce * (1 - openness) * blur(direct)``
         with a blur of ``bounce_sigma`` texels.
-    march_step: ray-march step along the tangent plane in texels.
+    march_step: ray-march step along the tangent plane, in texels of a 64^2 tile; scaled by N / 64 above
+        64^2 texels (the geometry is resolution independent, so the march keeps its accuracy in tile units
+        and the cost stays O(N^2) per direction instead of O(N^3)).
     exposure: overall scale of the radiance (the camera exposure of a measurement).
     """
 
@@ -38,6 +40,11 @@ class RenderSettings:
     bounce_sigma: float = 2.5
     march_step: float = 0.35
     exposure: float = 1.4
+
+
+def march_step(settings: "RenderSettings", texels: int) -> float:
+    """Ray-march step in texels for an ``texels x texels`` tile (see :class:`RenderSettings`)."""
+    return settings.march_step * max(1.0, texels / 64.0)
 
 
 def _bilinear(maps: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -169,6 +176,10 @@ def _openness_dirs() -> np.ndarray:
     return sph_to_vec(th, ph)
 
 
+#: Texels shaded at once in :meth:`HeightfieldRenderer.render_view`.
+_CHUNK = 8192
+
+
 class HeightfieldRenderer:
     """Renders one reflectance field ``RF_v`` at a time from a :class:`Surface`.
 
@@ -187,7 +198,8 @@ class HeightfieldRenderer:
         j = settings.light_samples
         self.jitter = np.stack([_disk_directions(l, settings.light_radius_deg, j) for l in lights])  # [L,J,3]
         self.normals = _normals(h)
-        vis = light_visibility(h, self.jitter.reshape(-1, 3), step=settings.march_step)
+        self.step = march_step(settings, n)
+        vis = light_visibility(h, self.jitter.reshape(-1, 3), step=self.step)
         self.visibility = vis.reshape(len(lights), j, n, n)                                      # [L,J,N,N]
         ndl = np.einsum("ljc,yxc->ljyx", self.jitter, self.normals).clip(0, None)
         irradiance = (self.visibility * ndl).mean(axis=1)                                         # [L,N,N]
@@ -195,7 +207,7 @@ class HeightfieldRenderer:
         blur = lambda a, s: gaussian_filter(a, sigma=(0, s, s, 0), mode="wrap")  # noqa: E731
         ss = settings.subsurface
         diffuse = (1 - ss) * direct + ss * blur(direct, settings.subsurface_sigma)
-        openness_vis = light_visibility(h, _openness_dirs(), step=settings.march_step)
+        openness_vis = light_visibility(h, _openness_dirs(), step=self.step)
         w = _openness_dirs()[:, 2]
         self.openness = np.einsum("d,dyx->yx", w, openness_vis) / w.sum()                         # [N,N]
         bounce = settings.bounce * (1 - self.openness)[None, ..., None] * surf.albedo[None]
@@ -207,7 +219,7 @@ class HeightfieldRenderer:
 
     def visible_points(self, view) -> np.ndarray:
         """``[N, N, 2]`` visible point ``(x, y)`` of every texel for unit ``view`` ``[3]``."""
-        return visible_point_map(self.surface.height, view, step=self.settings.march_step)
+        return visible_point_map(self.surface.height, view, step=self.step)
 
     def render_view(self, view) -> np.ndarray:
         """``RF_v``: ``[L, N, N, 3]`` float32 linear RGB for unit ``view`` ``[3]`` (tangent frame)."""
@@ -215,16 +227,19 @@ class HeightfieldRenderer:
         v = v / np.linalg.norm(v)
         n = self.n
         q = self.visible_points(v).reshape(-1, 2)
-        qx, qy = q[:, 0], q[:, 1]
-        diffuse = _bilinear(self.diffuse, qx, qy)                                    # [L,3,P]
-        pm = _bilinear(self.point_maps, qx, qy)                                      # [5,P]
-        normal = pm[:3] / np.linalg.norm(pm[:3], axis=0, keepdims=True)              # [3,P]
-        ks, shin = pm[3], pm[4]
-        vis = _bilinear(self.visibility, qx, qy)                                     # [L,J,P]
         half = self.jitter + v
         half /= np.linalg.norm(half, axis=-1, keepdims=True)
-        ndh = np.einsum("ljc,cp->ljp", half, normal).clip(1e-6, None)
-        ndl = np.einsum("ljc,cp->ljp", self.jitter, normal).clip(0, None)
-        spec = (vis * ndl * np.exp(shin * np.log(ndh))).mean(axis=1) * ks            # [L,P]
-        rgb = (diffuse + spec[:, None, :].astype(np.float32)) * np.float32(self.settings.exposure)
+        rgb = np.empty((len(self.jitter), 3, n * n), dtype=np.float32)
+        # Chunks of texels bound the [L, J, P] temporaries (~100 MB) at 256^2.
+        for p0 in range(0, n * n, _CHUNK):
+            qx, qy = q[p0:p0 + _CHUNK, 0], q[p0:p0 + _CHUNK, 1]
+            diffuse = _bilinear(self.diffuse, qx, qy)                                # [L,3,P]
+            pm = _bilinear(self.point_maps, qx, qy)                                  # [5,P]
+            normal = pm[:3] / np.linalg.norm(pm[:3], axis=0, keepdims=True)          # [3,P]
+            ks, shin = pm[3], pm[4]
+            vis = _bilinear(self.visibility, qx, qy)                                 # [L,J,P]
+            ndh = np.einsum("ljc,cp->ljp", half, normal).clip(1e-6, None)
+            ndl = np.einsum("ljc,cp->ljp", self.jitter, normal).clip(0, None)
+            spec = (vis * ndl * np.exp(shin * np.log(ndh))).mean(axis=1) * ks        # [L,P]
+            rgb[:, :, p0:p0 + _CHUNK] = (diffuse + spec[:, None, :]) * self.settings.exposure
         return np.ascontiguousarray(rgb.reshape(len(rgb), 3, n, n).transpose(0, 2, 3, 1), dtype=np.float32)
