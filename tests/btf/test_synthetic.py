@@ -215,3 +215,25 @@ def test_lafortune_reproduces_its_truth(k):
     dots = np.maximum(np.einsum("vlc,yxkc->vlyxk", lv, lobes[..., 1:4]), 0.0)
     y = rho_d[None, None, ..., 0] + (lobes[..., 0] * dots ** lobes[..., 4]).sum(-1)
     np.testing.assert_allclose(btf.data, y[..., None] * colour, atol=1e-5)
+
+
+def test_klobe_truth_is_well_conditioned():
+    lobes = generate("klobe", texels=16, sampling=SMALL, seed=7, lobes=4).truth["lobes"].astype(np.float64)
+    axis = lobes[..., :3] / np.linalg.norm(lobes[..., :3], axis=-1, keepdims=True)
+    assert axis[..., 2].min() >= np.cos(np.deg2rad(50.0)) - 1e-6
+    peak = np.linalg.norm(lobes[..., :3], axis=-1) ** lobes[..., 3]
+    assert peak.min() > 0.04 and peak.max() < 0.55
+    assert 2.0 <= lobes[..., 3].min() and lobes[..., 3].max() <= 40.0
+    # Spatially smooth: neighbouring texels differ far less than the parameter range.
+    assert np.abs(np.diff(lobes[..., 3], axis=2)).mean() < 0.1 * np.ptp(lobes[..., 3])
+
+
+def test_generate_to_float16_keeps_truth(tmp_path):
+    from btf.io.native import load_native
+
+    path = generate_to(tmp_path / "kl", "klobe", texels=8, sampling=SMALL, seed=1, dtype="float16")
+    btf = load_native(path)
+    assert btf.data.dtype == np.float16
+    mem = generate("klobe", texels=8, sampling=SMALL, seed=1)
+    np.testing.assert_array_equal(btf.truth["lobes"], mem.truth["lobes"])
+    np.testing.assert_allclose(np.asarray(btf.data, np.float32), mem.data, atol=2e-3)
