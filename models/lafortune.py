@@ -16,11 +16,13 @@ data-driven: for each combination of ``k`` standard lobe shapes (forward scatter
 retro-reflection ``Cx = Cy > 0``, normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients
 ``rho_d, rho_s`` are solved by least squares (one pseudo-inverse per combination, shared by all texels since
 the shapes only depend on the directions); each texel starts LM from its ``starts`` best combinations and
-keeps the lowest loss.
+keeps the lowest loss.  With ``nested`` (default) the ``k - 1`` lobe fit plus a null lobe is one more start,
+so ``k`` lobes never fit a texel worse than ``k - 1`` (LM does not increase the loss from its start).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from typing import ClassVar
@@ -44,6 +46,9 @@ LOG_CAP = 80.0
 RHO_FLOOR = 1e-2
 #: Floats of Jacobian (``M x P``) per LM batch; bounds memory of one solver call.
 JACOBIAN_BUDGET = 24_000_000
+
+#: A lobe contributing nothing (rho_s = 0) appended to a (k-1)-lobe solution as a start for k lobes.
+NULL_LOBE = (0.0, 0.0, 0.0, 1.0, 1.0)
 
 #: Standard start lobes ``(Cx, Cy, Cz, n)``: forward scattering (specular-like), retro-reflection, normal-centred.
 STANDARD_LOBES = (
@@ -115,6 +120,7 @@ class Lafortune(Model):
 
     lobes: int = 2
     starts: int = 2
+    nested: bool = True
 
     id: ClassVar[str] = "lafortune"
     per_view: ClassVar[bool] = False
@@ -199,6 +205,13 @@ class Lafortune(Model):
         q = direction_products(views, lights)  # [M, 3]
         lum_m = lum.reshape(v_count * l_count, n)  # [M, N] (view-major like q)
         x0_all, init_loss = self.initial_guesses(lum_m, q)
+        if k > 1 and self.nested:
+            # The (k-1)-lobe fit plus a null lobe (rho_s = 0) is one more start: LM never increases the loss
+            # from its start, so k lobes never fit worse than k - 1 on the same texel.
+            sub, _ = dataclasses.replace(self, lobes=k - 1).fit_chunk(lum, views, lights, options)
+            null = np.tile(np.array(NULL_LOBE, np.float32), (n, 1))
+            x_sub = np.concatenate([sub["rho_d"], sub["lobes"].reshape(n, -1), null], axis=1)
+            x0_all = np.concatenate([x0_all, x_sub[None]], axis=0)
         lower, upper = self.bounds()
         jac = lafortune_jacobian if options.lm.jacobian == "analytic" else None
         m = q.shape[0]

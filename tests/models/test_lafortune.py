@@ -67,8 +67,8 @@ def test_recovers_known_lobes(rng, solver):
 
 def test_more_lobes_fit_no_worse(rng):
     btf, _ = _known_btf(rng, n_texels=3)
-    losses = [get_model("lafortune", lobes=k).fit(btf).stats["loss"].mean() for k in (1, 2)]
-    assert losses[1] <= losses[0] + 1e-9
+    losses = [get_model("lafortune", lobes=k).fit(btf).stats["loss"] for k in (1, 2)]
+    assert np.all(losses[1] <= losses[0] * (1 + 1e-5) + 1e-9), (losses[0], losses[1])  # per texel (nested start)
 
 
 def test_synthetic_lafortune_material():
