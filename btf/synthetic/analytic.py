@@ -110,4 +110,5 @@ def lafortune_luminance(rho_d: np.ndarray, lobes: np.ndarray, lights: np.ndarray
     lobes = np.asarray(lobes, dtype=np.float64)
     lv = np.asarray(lights, dtype=np.float64) * np.asarray(view, dtype=np.float64)[None]   # [L, 3]
     dots = np.einsum("lc,yxkc->lyxk", lv, lobes[..., 1:4]).clip(0, None)
-    return np.asarray(rho_d, dtype=np.float64)[None, ..., 0] + (lobes[None, ..., 0] * dots ** lobes[None, ..., 4]).sum(-1)
+    specular = (lobes[None, ..., 0] * dots ** lobes[None, ..., 4]).sum(-1)
+    return np.asarray(rho_d, dtype=np.float64)[None, ..., 0] + specular

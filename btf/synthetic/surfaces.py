@@ -133,8 +133,8 @@ def _knitted_wool(n: int, rng: np.random.Generator) -> Surface:
 
 
 def _proposte(n: int, rng: np.random.Generator) -> Surface:
-    """Embossed brocade weave: 8 warp x 8 weft threads (gaps of 1/8 thread width) in a 3/1 twill whose face (warp- or weft-faced)
-    flips inside a diamond motif, plus a low embossed relief along the motif's outline."""
+    """Embossed brocade weave: 8 warp x 8 weft threads (gaps of 1/8 thread width) in a 3/1 twill whose
+    face (warp- or weft-faced) flips inside a diamond motif, plus an embossed ridge along a large diamond."""
     u, v = _grid(n)
     threads = 8
     i = np.arange(threads)
@@ -157,7 +157,7 @@ def _proposte(n: int, rng: np.random.Generator) -> Surface:
     warp_h, warp_p = thread_height(u, v, lambda k, j: warp_over[j, k])
     weft_h, weft_p = thread_height(v, u, lambda k, j: 1.0 - warp_over[k, j])
     warp_top = warp_h >= weft_h
-    emboss_field = np.abs(_wrap(u) ) + np.abs(_wrap(v))  # diamond distance, periodic
+    emboss_field = np.abs(_wrap(u)) + np.abs(_wrap(v))  # diamond distance, periodic
     emboss = 0.6 / threads * np.exp(-((emboss_field - 0.3) / 0.06) ** 2)
     slub = periodic_noise(rng, u, v, fmax=8, falloff=0.6)
     height = np.maximum(warp_h, weft_h) + emboss + 0.01 / threads * slub
