@@ -20,7 +20,7 @@ Backends (``LMOptions.solver``), all behind the same call and result:
   analytic Jacobian reaches it through a ``jax.custom_jvp`` wrapper of the residual (:func:`_with_jacobian`).
 * ``"batched"`` -- a hand-written LM over the whole batch at once (:func:`_solve_lm_batched`): one
   ``lax.while_loop`` whose state holds all ``B`` problems, the analytic Jacobian ``[B, M, P]``, the normal
-  matrices ``[B, P, P]`` solved by an unrolled, elementwise-vectorised Cholesky, per-problem damping
+  matrices ``[B, P, P]`` solved by one batched Cholesky, per-problem damping
   (Nielsen's update, as jaxopt) and per-problem convergence masks (a converged problem is frozen).  It is the
   fastest on CPU because vmapping jaxopt turns each small LAPACK solve into a batched custom call and keeps
   jaxopt's bookkeeping per problem.
@@ -107,7 +107,14 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     lower = jnp.broadcast_to(lower, x0.shape)
     upper = jnp.broadcast_to(upper, x0.shape)
     use_analytic = options.jacobian == "analytic" and jacobian_fn is not None
-    return _solve_jit(residual_fn, jacobian_fn if use_analytic else None, options, x0, data, shared, lower, upper)
+    jac = jacobian_fn if use_analytic else None
+    if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
+        return _solve_lm_compacted(residual_fn, jac, options, x0, data, shared, lower, upper)
+    return _solve_jit(residual_fn, jac, options, x0, data, shared, lower, upper)
+
+
+def _traced(*trees) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
@@ -283,86 +290,71 @@ def _solve_one_optimistix(residual_fn, jacobian_fn, options, x0, data_i, shared,
 # --- hand-written batched LM -----------------------------------------------------------------------------------
 
 
-def _cholesky_solve_unrolled(a, b):
-    """Solve ``a x = b`` for SPD ``a`` ``[B, P, P]``, ``b`` ``[B, P]`` by a Cholesky factorisation unrolled over
-    the ``P x P`` entries, each step an elementwise operation on ``[B]`` vectors (fast for small ``P``)."""
-    n = a.shape[-1]
-    tiny = jnp.asarray(np.finfo(np.float32).tiny, a.dtype)
-    chol = [[None] * n for _ in range(n)]
-    for j in range(n):
-        s = a[:, j, j]
-        for k in range(j):
-            s = s - chol[j][k] * chol[j][k]
-        d = jnp.sqrt(jnp.maximum(s, tiny))
-        chol[j][j] = d
-        for i in range(j + 1, n):
-            t = a[:, i, j]
-            for k in range(j):
-                t = t - chol[i][k] * chol[j][k]
-            chol[i][j] = t / d
-    y = [None] * n
-    for i in range(n):
-        t = b[:, i]
-        for k in range(i):
-            t = t - chol[i][k] * y[k]
-        y[i] = t / chol[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        t = y[i]
-        for k in range(i + 1, n):
-            t = t - chol[k][i] * x[k]
-        x[i] = t / chol[i][i]
-    return jnp.stack(x, axis=-1)
-
-
 def _linear_solve(a, b, method):
-    if method == "cholesky" and a.shape[-1] <= 16:
-        return _cholesky_solve_unrolled(a, b)
-    if method in ("cholesky", "cg"):
+    """Solve the damped normal equations ``a [B, P, P] x = b [B, P]``: batched LAPACK Cholesky for
+    ``"cholesky"`` (a hand-unrolled Cholesky was tried: equally fast at run time for P = 8 but 5x slower to
+    compile), LU otherwise.  A failed factorisation gives NaN, which the caller rejects as a step."""
+    if method == "cholesky":
         factor = jax.scipy.linalg.cho_factor(a)
         return jax.scipy.linalg.cho_solve(factor, b[..., None])[..., 0]
     return jnp.linalg.solve(a, b[..., None])[..., 0]
 
 
-def _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper):
-    """Levenberg-Marquardt on all ``B`` problems at once (see the module docstring).
+class _LMState(NamedTuple):
+    """State of the batched LM for ``B`` problems (all arrays have leading dimension ``B``)."""
 
-    Iteration (Madsen & Nielsen 2004, alg. 3.16, as jaxopt): solve ``(J^T J + mu I) h = -J^T r`` on the free
-    coordinates, ``x_new = clip(x + h)``, gain ratio ``rho = (F(x) - F(x_new)) / (L(0) - L(h))``; accept when
-    ``rho > 0`` and ``F(x_new)`` finite, then ``mu *= max(1/3, 1 - (2 rho - 1)^3)``, else ``mu *= nu, nu *= 2``.
-    Initial ``mu = damping * max(diag(J^T J))``.  A problem stops when the Madsen-Nielsen test passes on an
-    accepted step or when ``mu`` exceeds ``1e16 * (1 + max diag)`` (no descent left at this precision).
-    """
+    x: jax.Array          # [B, P]
+    cost: jax.Array       # [B]  0.5 * sum r^2
+    jtj: jax.Array        # [B, P, P]
+    grad: jax.Array       # [B, P]  J^T r
+    mu: jax.Array         # [B]  damping
+    nu: jax.Array         # [B]  damping increase factor
+    done: jax.Array       # [B]  bool: frozen (converged, stalled or non-finite)
+    converged: jax.Array  # [B]  bool
+    iters: jax.Array      # [B]  int32: iterations run
+
+
+def _normal_equations(residual_fn, jacobian_fn, x, data, shared):
+    """``(r [B, M], J^T J [B, P, P], J^T r [B, P])``; residual and Jacobian in one jitted computation, so XLA
+    shares their common subexpressions (the lobe values)."""
     jac = jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn)
-    res_v = jax.vmap(residual_fn, in_axes=(0, 0, None))
-    jac_v = jax.vmap(jac, in_axes=(0, 0, None))
-    n_batch, n_params = x0.shape
-    eye = jnp.eye(n_params, dtype=x0.dtype)
-    tol = options.tol
+    r = jax.vmap(residual_fn, in_axes=(0, 0, None))(x, data, shared)
+    j = jax.vmap(jac, in_axes=(0, 0, None))(x, data, shared)
+    return r, jnp.einsum("bmp,bmq->bpq", j, j), jnp.einsum("bmp,bm->bp", j, r)
 
-    def normal(x):
-        r = res_v(x, data, shared)
-        j = jac_v(x, data, shared)
-        jtj = jnp.sum(j[..., :, None] * j[..., None, :], axis=-3)
-        grad = jnp.sum(j * r[..., None], axis=-2)
-        return r, jtj, grad
 
-    r, jtj, grad = normal(x0)
+def _lm_init(residual_fn, jacobian_fn, options, x0, data, shared) -> _LMState:
+    n_batch = x0.shape[0]
+    r, jtj, grad = _normal_equations(residual_fn, jacobian_fn, x0, data, shared)
     cost = 0.5 * jnp.sum(jnp.square(r), axis=-1)
     diag_max = jnp.max(jnp.diagonal(jtj, axis1=-2, axis2=-1), axis=-1)
     mu = options.damping * jnp.maximum(diag_max, jnp.finfo(x0.dtype).tiny)
-    nu = jnp.full((n_batch,), 2.0, x0.dtype)
-    done = ~jnp.isfinite(cost)
-    iters = jnp.zeros((n_batch,), jnp.int32)
-    converged = jnp.zeros((n_batch,), bool)
-    state = (jnp.asarray(0), x0, cost, jtj, grad, mu, nu, done, converged, iters)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=-1)
+    # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
+    stationary = finite & (jnp.max(jnp.abs(grad), axis=-1) <= options.tol)
+    return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
+                    done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32))
 
-    def cond(state):
-        it, *_, done, _conv, _iters = state
-        return (it < options.max_iter) & ~jnp.all(done)
 
-    def body(state):
-        it, x, cost, jtj, grad, mu, nu, done, converged, iters = state
+def _lm_iterate(residual_fn, jacobian_fn, options, state: _LMState, n_iter, data, shared, lower, upper):
+    """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
+    jaxopt): solve ``(J^T J + mu I) h = -J^T r`` on the free coordinates, ``x_new = clip(x + h)``, gain ratio
+    ``rho = (F(x) - F(x_new)) / (L(0) - L(h))``; accept when ``rho > 0`` and ``F(x_new)`` finite, then
+    ``mu *= max(1/3, 1 - (2 rho - 1)^3), nu = 2``, else ``mu *= nu, nu *= 2``.  A problem is done when a
+    step passes the Madsen-Nielsen test, an accepted step passes MINPACK's ftol test (relative cost decrease
+    <= tol), or
+    when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision: converged)."""
+    n_params = state.x.shape[1]
+    eye = jnp.eye(n_params, dtype=state.x.dtype)
+    tol = options.tol
+
+    def cond(carry):
+        it, st = carry
+        return (it < n_iter) & ~jnp.all(st.done)
+
+    def body(carry):
+        it, st = carry
+        x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
         # Coordinates at a bound whose descent direction points outward are held fixed this step.
         active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = (~active).astype(x.dtype)
@@ -371,7 +363,7 @@ def _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared, lower
         step = _linear_solve(a, -grad * free, options.linear_solver)
         x_new = jnp.clip(x + step, lower, upper)
         h = x_new - x
-        r_new, jtj_new, grad_new = normal(x_new)
+        r_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, x_new, data, shared)
         cost_new = 0.5 * jnp.sum(jnp.square(r_new), axis=-1)
         predicted = -jnp.sum(h * grad, axis=-1) - 0.5 * jnp.einsum("bp,bpq,bq->b", h, jtj, h)
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
@@ -381,16 +373,67 @@ def _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared, lower
         mu = jnp.where(accept, mu_accept, jnp.where(done, mu, mu * nu))
         nu = jnp.where(accept, 2.0, jnp.where(done, nu, 2.0 * nu))
         x = jnp.where(accept[:, None], x_new, x)
+        small_cost = (cost - cost_new) <= tol * cost
         cost = jnp.where(accept, cost_new, cost)
         jtj = jnp.where(accept[:, None, None], jtj_new, jtj)
         grad = jnp.where(accept[:, None], grad_new, grad)
-        small = accept & _step_converged(h, x, grad * free, tol)
-        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + jnp.max(jnp.diagonal(jtj, axis1=-2, axis2=-1), axis=-1)))
-        iters = iters + (~done).astype(jnp.int32)
-        converged = converged | small | stalled
-        done = done | small | stalled
-        return it + 1, x, cost, jtj, grad, mu, nu, done, converged, iters
+        # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
+        # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
+        small = ~done & (_step_converged(h, x, grad * free, tol) | (accept & small_cost))
+        diag_max = jnp.max(jnp.diagonal(jtj, axis1=-2, axis2=-1), axis=-1)
+        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + diag_max))
+        iters = st.iters + (~done).astype(jnp.int32)
+        return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu, done=done | small | stalled,
+                                converged=st.converged | small | stalled, iters=iters)
 
-    state = jax.lax.while_loop(cond, body, state)
-    _, x, _, _, _, _, _, _, converged, iters = state
-    return x, iters, converged
+    return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
+
+
+def _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper):
+    """The batched LM inside one jit: a single while loop over all problems (no compaction)."""
+    state = _lm_init(residual_fn, jacobian_fn, options, x0, data, shared)
+    state = _lm_iterate(residual_fn, jacobian_fn, options, state, options.max_iter, data, shared, lower, upper)
+    return state.x, state.iters, state.converged
+
+
+_lm_init_jit = jax.jit(_lm_init, static_argnums=(0, 1, 2))
+_lm_iterate_jit = jax.jit(_lm_iterate, static_argnums=(0, 1, 2))
+_finalise_jit = jax.jit(_finalise, static_argnums=(0,))
+
+
+def _bucket(count, full):
+    """Padded size of a compacted batch: ``full / 2^j`` (>= 32), so that few shapes are ever compiled."""
+    size = full
+    while size // 2 >= max(count, 32):
+        size //= 2
+    return size
+
+
+def _solve_lm_compacted(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper) -> LMResult:
+    """The batched LM with active-set compaction (Python loop over jitted rounds; concrete inputs only).
+
+    Every ``options.compact_every`` iterations the problems not yet done are gathered into a smaller padded
+    batch, so the last iterations of the few slow problems do not cost a whole-batch iteration each.  The
+    full LM state is carried across rounds, so the result is the one of the uncompacted loop.
+    """
+    x0 = jnp.clip(x0, lower, upper)
+    state = _lm_init_jit(residual_fn, jacobian_fn, options, x0, data, shared)
+    n_batch = x0.shape[0]
+    used = 0
+    while used < options.max_iter:
+        active = np.flatnonzero(~np.asarray(state.done))
+        if active.size == 0:
+            break
+        n_iter = min(options.compact_every, options.max_iter - used)
+        size = _bucket(active.size, n_batch)
+        if size == n_batch:
+            state = _lm_iterate_jit(residual_fn, jacobian_fn, options, state, n_iter, data, shared, lower, upper)
+        else:
+            index = np.concatenate([active, np.full(size - active.size, active[-1])])
+            take = lambda a: a[index]  # noqa: E731
+            sub = _lm_iterate_jit(residual_fn, jacobian_fn, options, jax.tree.map(take, state), n_iter,
+                                  jax.tree.map(take, data), shared, take(lower), take(upper))
+            real = index[:active.size]
+            state = jax.tree.map(lambda full, part: full.at[real].set(part[:active.size]), state, sub)
+        used += n_iter
+    return _finalise_jit(residual_fn, x0, state.x, state.iters, state.converged, data, shared, lower, upper)

@@ -20,7 +20,11 @@ class LMOptions:
         (e.g. ``"optimistix"`` for comparison).
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
-    max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense).
+    max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched
+        backend also stops on a relative cost decrease <= tol, MINPACK's ftol).
+    damping: initial LM damping relative to ``max(diag(J^T J))``.
+    compact_every: ``"batched"`` only: gather the problems not yet converged into a smaller batch every this
+        many iterations (0: never; one while loop over the whole batch).
     """
 
     solver: str = "jaxopt"
@@ -29,6 +33,7 @@ class LMOptions:
     max_iter: int = 50
     tol: float = 1e-6
     damping: float = 1e-3
+    compact_every: int = 5
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

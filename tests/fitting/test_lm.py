@@ -1,0 +1,154 @@
+"""The Levenberg-Marquardt seam: backends agree, batching changes nothing, bounds hold, bad problems stay
+isolated, the analytic Jacobian is really used by jaxopt."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fitting import lm
+from fitting.lm import LOSS_NONFINITE, solve_batched
+from fitting.options import LMOptions
+
+T = jnp.linspace(0.0, 2.0, 24, dtype=jnp.float32)
+
+
+def decay_residual(x, y, t):
+    """``x0 exp(-x1 t) + x2 - y`` (a well-posed 3-parameter problem)."""
+    return x[0] * jnp.exp(-x[1] * t) + x[2] - y
+
+
+def decay_jacobian(x, y, t):
+    e = jnp.exp(-x[1] * t)
+    return jnp.stack([e, -x[0] * t * e, jnp.ones_like(t)], axis=-1)
+
+
+def _problems(rng, n):
+    truth = np.stack([rng.uniform(1, 2, n), rng.uniform(0.5, 2, n), rng.uniform(0, 1, n)], axis=1)
+    y = truth[:, :1] * np.exp(-truth[:, 1:2] * np.asarray(T)) + truth[:, 2:3]
+    x0 = np.tile([1.0, 1.0, 0.0], (n, 1))
+    return truth.astype(np.float32), y.astype(np.float32), x0.astype(np.float32)
+
+
+def _solve(x0, y, **kw):
+    options = LMOptions(**{"max_iter": 100, **kw})
+    return solve_batched(decay_residual, x0, y, options, jacobian_fn=decay_jacobian, shared=T)
+
+
+@pytest.mark.parametrize("solver", lm.SOLVERS)
+def test_recovers_known_parameters(rng, solver):
+    truth, y, x0 = _problems(rng, 16)
+    result = _solve(x0, y, solver=solver)
+    np.testing.assert_allclose(np.asarray(result.params), truth, atol=2e-4)
+    assert np.all(np.asarray(result.converged))
+    assert np.all(np.asarray(result.loss) < 1e-8)
+    assert not np.any(np.asarray(result.fallback))
+
+
+def test_backends_agree(rng):
+    _, y, x0 = _problems(rng, 8)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)  # a non-zero residual at the optimum
+    ref = _solve(x0, y, solver="jaxopt")
+    for solver in ("optimistix", "batched"):
+        other = _solve(x0, y, solver=solver)
+        np.testing.assert_allclose(np.asarray(other.params), np.asarray(ref.params), atol=1e-4, err_msg=solver)
+        np.testing.assert_allclose(np.asarray(other.loss), np.asarray(ref.loss), rtol=1e-4, err_msg=solver)
+
+
+@pytest.mark.parametrize("solver", ["jaxopt", "batched"])
+def test_loop_equals_vmap(rng, solver):
+    _, y, x0 = _problems(rng, 4)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    x0 = x0 + rng.normal(0, 0.2, x0.shape).astype(np.float32)
+    batch = _solve(x0, y, solver=solver)
+    for i in range(4):
+        one = _solve(x0[i:i + 1], y[i:i + 1], solver=solver)
+        np.testing.assert_allclose(np.asarray(one.params)[0], np.asarray(batch.params)[i], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(one.loss)[0], np.asarray(batch.loss)[i], atol=1e-6, rtol=0)
+
+
+def test_compaction_matches_single_loop(rng):
+    """The compacted batched LM carries the full state across rounds: same result as one while loop."""
+    _, y, x0 = _problems(rng, 64)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    x0 = x0 + rng.normal(0, 0.3, x0.shape).astype(np.float32)
+    plain = _solve(x0, y, solver="batched", compact_every=0)
+    compact = _solve(x0, y, solver="batched", compact_every=2)
+    np.testing.assert_allclose(np.asarray(compact.params), np.asarray(plain.params), atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(np.asarray(compact.iterations), np.asarray(plain.iterations))
+
+
+@pytest.mark.parametrize("solver", lm.SOLVERS)
+def test_bounds_are_respected(rng, solver):
+    truth, y, x0 = _problems(rng, 6)
+    lower = np.array([0.0, 0.0, -np.inf], np.float32)
+    upper = np.array([np.inf, 0.4, np.inf], np.float32)  # every true decay rate is above 0.5
+    result = solve_batched(decay_residual, x0, y, LMOptions(solver=solver, max_iter=100),
+                           jacobian_fn=decay_jacobian, lower=lower, upper=upper, shared=T)
+    params = np.asarray(result.params)
+    assert np.all(params[:, 1] <= 0.4 + 1e-6) and np.all(params[:, 1] >= 0.0)
+    assert np.all(params[:, 0] >= 0.0)
+    np.testing.assert_allclose(params[:, 1], 0.4, atol=1e-3)  # the bound is active at the solution
+
+
+@pytest.mark.parametrize("solver", lm.SOLVERS)
+def test_nan_problem_is_flagged_and_isolated(rng, solver):
+    _, y, x0 = _problems(rng, 5)
+    clean = _solve(x0, y, solver=solver)
+    y_bad = y.copy()
+    y_bad[2, 7] = np.nan
+    bad = _solve(x0, y_bad, solver=solver)
+    for name in ("params", "loss"):
+        assert np.all(np.isfinite(np.asarray(getattr(bad, name))))
+    fallback = np.asarray(bad.fallback)
+    assert fallback.tolist() == [False, False, True, False, False]
+    assert not bool(bad.converged[2])
+    assert float(bad.loss[2]) == LOSS_NONFINITE
+    np.testing.assert_array_equal(np.asarray(bad.params)[2], x0[2])
+    keep = [0, 1, 3, 4]
+    np.testing.assert_allclose(np.asarray(bad.params)[keep], np.asarray(clean.params)[keep], atol=1e-6, rtol=0)
+
+
+def test_analytic_jacobian_is_used_by_jaxopt_and_agrees_with_forward(rng):
+    calls = []
+
+    def counting_jacobian(x, y, t):
+        calls.append(1)  # runs at trace time only
+        return decay_jacobian(x, y, t)
+
+    _, y, x0 = _problems(rng, 3)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    analytic = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="analytic"),
+                             jacobian_fn=counting_jacobian, shared=T)
+    assert calls, "jaxopt never called the analytic Jacobian"
+    n_calls = len(calls)
+    forward = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="forward"),
+                            jacobian_fn=counting_jacobian, shared=T)
+    assert len(calls) == n_calls, "jacobian='forward' must not call the analytic Jacobian"
+    np.testing.assert_allclose(np.asarray(analytic.params), np.asarray(forward.params), atol=1e-5)
+
+
+def test_jaxopt_jac_fun_fix():
+    """jaxopt 0.8.5 drops ``jac_fun`` when ``materialize_jac=True``; the seam's subclass keeps it."""
+    solver = lm._JaxoptLM(residual_fun=decay_residual, jac_fun=decay_jacobian, materialize_jac=True,
+                          solver="cholesky")
+    assert solver._jac_fun is decay_jacobian
+
+
+def test_reparametrisation_round_trip_and_derivative():
+    lo = jnp.array([0.0, -jnp.inf, 1.0, -jnp.inf])
+    hi = jnp.array([2.0, 3.0, jnp.inf, jnp.inf])
+    x = jnp.array([0.5, -4.0, 7.0, 1.5])
+    z = lm._to_z(x, lo, hi)
+    back, dxdz = lm._to_x(z, lo, hi)
+    np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=1e-5)
+    numeric = jax.jacfwd(lambda z: lm._to_x(z, lo, hi)[0])(z)
+    np.testing.assert_allclose(np.asarray(jnp.diag(numeric)), np.asarray(dxdz), atol=1e-6)
+
+
+def test_rejects_unknown_solver():
+    with pytest.raises(ValueError, match="unknown LM solver"):
+        solve_batched(decay_residual, np.zeros((1, 3), np.float32), np.zeros((1, 24), np.float32),
+                      LMOptions(solver="nope"), shared=T)
