@@ -76,7 +76,7 @@ class GLRenderer:
         if p.defines.get("LIGHT_INTERP"):
             light_maps = interpolation_cubemaps(light_sampling_of(fit), self.cube_resolution)
             self.textures["u_light_a"], self.textures["u_light_b"] = (self._cube(m) for m in light_maps)
-        defines = dict(p.defines, MAX_LIGHTS=MAX_LIGHTS, USE_INDEX=int(index is not None))
+        self._defines = dict(p.defines, USE_INDEX=int(index is not None))
         if index is not None:
             idx = check_index(index, p.texels)
             self.textures["u_index"] = self._texture((idx.shape[1], idx.shape[0]), 2, idx, "i4")
@@ -84,16 +84,26 @@ class GLRenderer:
                                  + (sum(m.nbytes for m in light_maps) if p.defines.get("LIGHT_INTERP") else 0)
                                  + (idx.nbytes if index is not None else 0))
         """Bytes of all textures: parameters, colour, shared arrays, cube maps (float32), index."""
-        self.program = self._keep(build_program(ctx, "btf.vert.glsl", "btf.frag.glsl", defines))
+        self._programs = {}
+        self.program = self._shading_program(1)
         self.gbuffer_program = self._keep(build_program(ctx, "btf.vert.glsl", "gbuffer.frag.glsl"))
-        for name, unit in _UNITS.items():
-            if name in self.program:
-                self.program[name].value = unit
-        self._set("u_texels", (p.texels[1], p.texels[0]))
         self._meshes = {}
         self._fbos = {}
 
     # --- GL objects -----------------------------------------------------------------------------------
+    def _shading_program(self, n_lights: int):
+        """The shading program for ``n_lights`` lights (compiled once per count, see btf.frag.glsl)."""
+        if n_lights not in self._programs:
+            prog = self._keep(build_program(self.ctx, "btf.vert.glsl", "btf.frag.glsl",
+                                            dict(self._defines, N_LIGHTS=n_lights)))
+            for name, unit in _UNITS.items():
+                if name in prog:
+                    prog[name].value = unit
+            if "u_texels" in prog:
+                prog["u_texels"].value = (self.packed.texels[1], self.packed.texels[0])
+            self._programs[n_lights] = prog
+        return self._programs[n_lights]
+
     def _keep(self, obj):
         self._objects.append(obj)
         return obj
@@ -152,7 +162,8 @@ class GLRenderer:
         ortho = scene == "plane"
         w, h = image_size(size)
         vp = plane_view_projection() if ortho else camera.view_projection(aspect=w / h)
-        program["u_view_projection"].write(vp.T.astype(np.float32).tobytes())  # GLSL matrices are column-major
+        if "u_view_projection" in program:  # GLSL matrices are column-major
+            program["u_view_projection"].write(vp.T.astype(np.float32).tobytes())
         return ortho
 
     def draw(self, scene: str, camera: Camera, lights: list[Light], size, tiling: float = 1.0):
@@ -164,18 +175,20 @@ class GLRenderer:
 
         if not 0 < len(lights) <= MAX_LIGHTS:
             raise ValueError(f"need 1..{MAX_LIGHTS} lights, got {len(lights)}")
+        self.program = self._shading_program(len(lights))
         ortho = self._camera_uniforms(self.program, scene, camera, size)
         self._set("u_orthographic", int(ortho))
         self._set("u_view_dir", tuple(camera.direction.astype(np.float32)))
         self._set("u_eye", tuple(camera.eye.astype(np.float32)))
         self._set("u_tiling", float(tiling))
-        pos = np.zeros((MAX_LIGHTS, 4), np.float32)
-        rgb = np.zeros((MAX_LIGHTS, 3), np.float32)
+        pos = np.zeros((len(lights), 4), np.float32)
+        rgb = np.zeros((len(lights), 3), np.float32)
         for i, light in enumerate(lights):
             pos[i], rgb[i] = light.packed()
-        self.program["u_n_lights"].value = len(lights)
-        self.program["u_light_pos"].write(pos.tobytes())
-        self.program["u_light_rgb"].write(rgb.tobytes())
+        for name, arr in (("u_light_pos", pos), ("u_light_rgb", rgb)):
+            if name in self.program:
+                n = self.program[name].array_length  # the compiler may trim unused trailing elements
+                self.program[name].write(arr[:n].tobytes())
         for name, tex in self.textures.items():
             tex.use(_UNITS[name])
         fbo = self._fbo(size, "shade")

@@ -15,7 +15,9 @@
 // light intensity / distance^2.
 //
 // Build-time defines (gpu/packing.py): MODEL (hook file models/{MODEL}.glsl), PER_VIEW, PARAM_GROUPS,
-// N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, MAX_LIGHTS and the hook's own (LOBES, COMPONENTS...).
+// N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, N_LIGHTS and the hook's own (LOBES, COMPONENTS...).
+// N_LIGHTS is compiled in (one program per light count): a loop bounded by a uniform runs ~4x slower
+// on llvmpipe than the unrolled constant loop.
 #ifndef LIGHT_INTERP
 #define LIGHT_INTERP 0
 #endif
@@ -46,9 +48,8 @@ uniform samplerCube u_light_b;
 uniform int u_orthographic;           // plane scene: constant view direction u_view_dir
 uniform vec3 u_view_dir;
 uniform vec3 u_eye;
-uniform int u_n_lights;
-uniform vec4 u_light_pos[MAX_LIGHTS]; // w = 0: direction towards the light; w = 1: position
-uniform vec3 u_light_rgb[MAX_LIGHTS];
+uniform vec4 u_light_pos[N_LIGHTS];   // w = 0: direction towards the light; w = 1: position
+uniform vec3 u_light_rgb[N_LIGHTS];
 
 #include "frame.glsl"
 #include "view_interp.glsl"
@@ -64,29 +65,6 @@ void main() {
     v.z = max(v.z, 0.0);
     v = length(v) > 1e-8 ? normalize(v) : vec3(0.0, 0.0, 1.0);
 
-    // Lights in the tangent frame, their irradiance, and (pca, raw) their measured-light neighbours.
-    vec3 l_dir[MAX_LIGHTS];
-    vec3 l_rgb[MAX_LIGHTS];
-    ivec4 l_ids[MAX_LIGHTS];
-    vec4 l_w[MAX_LIGHTS];
-    int n_active = 0;
-    for (int i = 0; i < u_n_lights; ++i) {
-        vec4 lp = u_light_pos[i];
-        vec3 to_light = lp.w > 0.5 ? lp.xyz - f_position : lp.xyz;
-        float falloff = lp.w > 0.5 ? 1.0 / max(dot(to_light, to_light), 1e-12) : 1.0;
-        vec3 l = to_tangent(tbn, normalize(to_light));
-        if (l.z <= 0.0) continue;     // n . l <= 0: no contribution (paper 5.3)
-        l_dir[n_active] = l;
-        l_rgb[n_active] = u_light_rgb[i] * falloff;
-#if LIGHT_INTERP
-        interp4(u_light_a, u_light_b, l, l_ids[n_active], l_w[n_active]);
-#else
-        l_ids[n_active] = ivec4(0);
-        l_w[n_active] = vec4(0.0);
-#endif
-        ++n_active;
-    }
-
 #if PER_VIEW
     ivec4 view_ids;
     vec4 view_w;
@@ -99,17 +77,30 @@ void main() {
     const int n_views = 1;
 #endif
 
+    // Loops without local arrays: llvmpipe (and GPUs) keep everything in registers; the light set is small,
+    // so recomputing the tangent-frame light vectors per view is cheaper than indexing arrays.
     vec3 radiance = vec3(0.0);
     for (int k = 0; k < n_views; ++k) {
-        if (view_w[k] <= 0.0) continue;
+        // No skip of zero weights: a uniform branch-free loop is ~15 % faster on llvmpipe, and a zero weight
+        // times the (finite) value of a valid field id adds exactly 0.
         int field = view_ids[k];
         model_load(field, texel);
         vec3 field_sum = vec3(0.0);
-        for (int i = 0; i < n_active; ++i) {
+        for (int i = 0; i < N_LIGHTS; ++i) {
+            vec4 lp = u_light_pos[i];
+            vec3 to_light = lp.w > 0.5 ? lp.xyz - f_position : lp.xyz;
+            float falloff = lp.w > 0.5 ? 1.0 / max(dot(to_light, to_light), 1e-12) : 1.0;
+            vec3 l = to_tangent(tbn, normalize(to_light));
+            if (l.z <= 0.0) continue;     // n . l <= 0: no contribution (paper 5.3)
+            ivec4 l_ids = ivec4(0);
+            vec4 l_w = vec4(0.0);
+#if LIGHT_INTERP
+            interp4(u_light_a, u_light_b, l, l_ids, l_w);
+#endif
 #if RGB_NATIVE
-            field_sum += model_rgb(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+            field_sum += model_rgb(l, v, l_ids, l_w) * (u_light_rgb[i] * falloff);
 #else
-            field_sum += model_luminance(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+            field_sum += model_luminance(l, v, l_ids, l_w) * (u_light_rgb[i] * falloff);
 #endif
         }
 #if !RGB_NATIVE

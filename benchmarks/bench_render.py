@@ -1,0 +1,170 @@
+"""Frame time of the BTF shader per model and texture dtype (paper section 6: real-time rendering).
+
+    python benchmarks/bench_render.py                       # 512 x 512, every model, f32 and f16
+    python benchmarks/bench_render.py --size 1920x1080 --texels 256 --frames 200   # on a real GPU
+
+Renders the sphere (or ``--scene``) filling most of the frame with random parameters in the pinned layouts
+(the cost does not depend on the values), ``--lights`` directional lights, the view/light cube maps at
+``--cube`` texels per face.  Timing: ``--warmup`` frames first (shader compilation, texture upload), then
+``--frames`` draws followed by one glFinish; ms/frame = elapsed / frames.  Prints one line per
+(model, dtype) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
+(llvmpipe renders on the CPU) the numbers are noisy; run it twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from btf.directions import ubo2003  # noqa: E402
+from gpu.context import get_context  # noqa: E402
+from gpu.renderer import GLRenderer  # noqa: E402
+from gpu.scene import Camera, Light, image_size  # noqa: E402
+from models.base import Fit  # noqa: E402
+
+
+def random_fit(model_id: str, texels: int, lobes: int, components: int, seed: int = 0) -> Fit:
+    """A fit with random parameters in the pinned layout of ``model_id`` (ubo2003 views and lights)."""
+    rng = np.random.default_rng(seed)
+    s = ubo2003()
+    v, h, w, n_l = len(s), texels, texels, len(s)
+    colour = rng.uniform(0.5, 1.5, (v, h, w, 3)).astype(np.float32)
+    f32 = lambda *shape: rng.uniform(0.0, 1.0, shape).astype(np.float32)  # noqa: E731
+    if model_id == "klobe":
+        p = f32(v, h, w, lobes, 4)
+        p[..., 3] *= 30
+        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s)
+    if model_id == "ptm":
+        return Fit("ptm", {}, {"coeffs": f32(v, h, w, 6)}, colour, s, s)
+    if model_id == "lafortune":
+        return Fit("lafortune", {"lobes": lobes}, {"rho_d": f32(h, w, 1), "lobes": f32(h, w, lobes, 5) * 10},
+                   colour[0], s, s)
+    dirs = np.broadcast_to(s.vectors.astype(np.float32), (v, n_l, 3)).copy()
+    if model_id == "pca":
+        return Fit("pca", {"components": components}, {"weights": f32(v, h, w, components),
+                   "basis": f32(v, components, n_l), "mean": f32(v, n_l), "light_dirs": dirs}, colour, s, s)
+    if model_id == "raw":
+        return Fit("raw", {}, {"rgb": f32(v, h, w, n_l, 3), "light_dirs": dirs}, None, s, s)
+    raise ValueError(model_id)
+
+
+# Calibration only (not a renderer): the bare 4-view, 2-lobe klobe fragment shader -- fixed view ids, no cube
+# maps, no tangent frame -- to put the numbers of a busy, shared machine into proportion.
+BARE_FRAGMENT = """#version 450 core
+in vec2 f_uv;
+out vec4 out_colour;
+uniform sampler2DArray u_params;
+uniform sampler2DArray u_colour;
+void main() {
+    ivec2 size = textureSize(u_params, 0).xy;
+    ivec2 texel = min(ivec2(fract(f_uv) * vec2(size)), size - 1);
+    vec3 l = normalize(vec3(0.3, 0.2, 0.9));
+    vec3 acc = vec3(0.0);
+    for (int k = 0; k < 4; ++k) {
+        float y = 0.0;
+        for (int i = 0; i < 2; ++i) {
+            vec4 p = texelFetch(u_params, ivec3(texel, k * 2 + i), 0);
+            y += pow(max(dot(p.xyz, l), 0.0), p.w);
+        }
+        acc += 0.25 * y * texelFetch(u_colour, ivec3(texel, k), 0).rgb;
+    }
+    out_colour = vec4(acc, 1.0);
+}
+"""
+
+
+def bench_bare(renderer: GLRenderer, scene: str, camera: Camera, size, frames: int, warmup: int) -> float:
+    """Seconds per frame of :data:`BARE_FRAGMENT` on ``renderer``'s klobe textures and mesh."""
+    import moderngl
+
+    from gpu.program import load_source
+
+    ctx = renderer.ctx
+    prog = ctx.program(vertex_shader=load_source("btf.vert.glsl"), fragment_shader=BARE_FRAGMENT)
+    prog["u_params"].value, prog["u_colour"].value = 0, 1
+    renderer.textures["u_params"].use(0)
+    renderer.textures["u_colour"].use(1)
+    w, h = image_size(size)
+    vp = camera.view_projection(aspect=w / h)
+    prog["u_view_projection"].write(vp.T.astype(np.float32).tobytes())
+    vao = renderer._vao(scene, prog)
+    fbo = renderer._fbo(size, "shade")
+    fbo.use()
+    ctx.enable(moderngl.DEPTH_TEST)
+
+    def draw():
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        vao.render(moderngl.TRIANGLES)
+
+    for _ in range(warmup):
+        draw()
+    ctx.finish()
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        draw()
+    ctx.finish()
+    sec = (time.perf_counter() - t0) / frames
+    prog.release()
+    return sec
+
+
+def bench(renderer: GLRenderer, scene: str, camera: Camera, lights, size, frames: int, warmup: int) -> float:
+    """Seconds per frame, glFinish-synchronised, warm-up excluded."""
+    for _ in range(warmup):
+        renderer.draw(scene, camera, lights, size)
+    renderer.finish()
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        renderer.draw(scene, camera, lights, size)
+    renderer.finish()
+    return (time.perf_counter() - t0) / frames
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--size", default="512", help="N or WxH")
+    p.add_argument("--models", default="klobe,ptm,lafortune,pca,raw")
+    p.add_argument("--dtypes", default="f32,f16")
+    p.add_argument("--scene", default="sphere", choices=["plane", "sphere", "torus"])
+    p.add_argument("--texels", type=int, default=64, help="BTF texels per side (raw uses --raw-texels)")
+    p.add_argument("--raw-texels", type=int, default=16, help="raw stores 81 x 81 RGB per texel")
+    p.add_argument("--lobes", type=int, default=2)
+    p.add_argument("--components", type=int, default=8)
+    p.add_argument("--lights", type=int, default=1)
+    p.add_argument("--cube", type=int, default=128, help="cube-map texels per face")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--warmup", type=int, default=5)
+    a = p.parse_args(argv)
+    size = image_size(a.size)
+    ctx = get_context()
+    print(f"GL: {ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']}); {size[0]}x{size[1]} {a.scene}, "
+          f"{a.lights} light(s), cube {a.cube}, {a.frames} frames after {a.warmup} warm-up")
+    camera = Camera(50.0, 30.0, distance=2.9)   # the sphere covers ~ 70 % of a square frame
+    lights = [Light.directional(30.0 + 10 * i, 40.0 * i) for i in range(a.lights)]
+    print(f"{'model':<16}{'dtype':<7}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'texture bytes':>16}")
+    if a.lobes == 2 and "klobe" in a.models.split(","):
+        r = GLRenderer(random_fit("klobe", a.texels, 2, a.components), dtype="f16", cube_resolution=a.cube)
+        sec = bench_bare(r, a.scene, camera, size, a.frames, a.warmup)
+        print(f"{'bare-klobe(k=2)':<16}{'f16':<7}{a.texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{'(calibration)':>16}")
+        r.release()
+    for model_id in a.models.split(","):
+        texels = a.raw_texels if model_id == "raw" else a.texels
+        fit = random_fit(model_id, texels, a.lobes, a.components)
+        label = {"klobe": f"klobe(k={a.lobes})", "lafortune": f"lafortune(k={a.lobes})",
+                 "pca": f"pca(c={a.components})"}.get(model_id, model_id)
+        for dtype in a.dtypes.split(","):
+            r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
+            sec = bench(r, a.scene, camera, lights, size, a.frames, a.warmup)
+            print(f"{label:<16}{dtype:<7}{texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{r.texture_bytes:>16,}")
+            r.release()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
