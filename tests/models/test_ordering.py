@@ -1,0 +1,60 @@
+"""The paper's Table 1 ordering on the depth-varying synthetic materials (Meseth, Mueller, Klein 2003).
+
+Mean absolute luminance error: non-linear klobe (k = 2) < PTM < Lafortune (2 lobes); more lobes never fit
+worse (per field for klobe, per texel for lafortune: both fits start from the k - 1 solution).  The "fast"
+variant checks the ordering on one material, 8^2 texels and 6 views; it still takes ~30 s on 2 shared cores
+(jit compilation of the klobe and lafortune solvers dominates and does not shrink with the data), so it is
+marked slow as well: run ``pytest -m slow tests/models/test_ordering.py``.  The full one fits all three
+materials at 16^2 texels, all views, k = 1, 2, 3.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btf.metrics import score
+from fitting.options import FitOptions, LMOptions
+from models import MODELS, get_model
+
+FAST_VIEWS = [0, 3, 10, 25, 50, 70]  # pole and rings 15..75 deg
+
+
+def _materials():
+    synthetic = pytest.importorskip("btf.synthetic", reason="btf.synthetic (depth-varying materials) not available")
+    missing = {"corduroy", "knitted_wool", "proposte"} - set(getattr(synthetic, "MATERIALS", ()))
+    if missing:
+        pytest.skip(f"btf.synthetic lacks the materials {sorted(missing)}")
+    if "klobe" not in MODELS:
+        pytest.skip("klobe model not registered")
+    return synthetic
+
+
+def _check_ordering(btf, lobes=(1, 2)):
+    options = FitOptions(lm=LMOptions(max_iter=50))
+    errors = {}
+    losses = {}
+    for model_id, opts in [("ptm", {})] + [(m, {"lobes": k}) for m in ("klobe", "lafortune") for k in lobes]:
+        fit = get_model(model_id, **opts).fit(btf, options)
+        errors[(model_id, opts.get("lobes"))] = score(btf, fit)["mean_abs_luminance_error"]
+        losses[(model_id, opts.get("lobes"))] = fit.stats["loss"]
+    assert errors[("klobe", 2)] < errors[("ptm", None)] < errors[("lafortune", 2)], errors
+    for model_id in ("klobe", "lafortune"):
+        for k0, k1 in zip(lobes, lobes[1:]):
+            fewer, more = losses[(model_id, k0)], losses[(model_id, k1)]
+            assert np.all(more <= fewer * (1 + 1e-4) + 1e-9), (model_id, k0, k1)
+    return errors
+
+
+@pytest.mark.slow
+def test_ordering_fast():
+    synthetic = _materials()
+    btf = synthetic.generate("corduroy", texels=8, seed=0).subset(views=FAST_VIEWS)
+    _check_ordering(btf, lobes=(2,))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material", ["corduroy", "knitted_wool", "proposte"])
+def test_ordering_table1(material):
+    synthetic = _materials()
+    _check_ordering(synthetic.generate(material, texels=16, seed=0), lobes=(1, 2, 3))
