@@ -4,7 +4,8 @@ The paper's metric (Meseth et al. 2003, Table 1) is ``mean_abs_luminance_error``
 difference of luminance Y (:func:`btf.colour.luminance`) between data and model over all texels, views and
 (scored) lights.  :func:`score` also reports RMSE and PSNR of luminance (peak 1.0, i.e. linear luminance
 1 = white), errors per view theta ring and per light theta ring (grazing angles are the hard cases), the mean
-CIE Delta E 2000 of the RGB reconstruction, and the number of non-finite predictions (``nan_count``; such
+CIE Delta E 2000 of the RGB reconstruction (on a regular subsample of at most :data:`DELTA_E_SAMPLES` samples
+per view), and the number of non-finite predictions (``nan_count``; such
 predictions count as 0, a black texel, in every error, as the renderer would show them).
 
 Reconstruction at a view: per-view models use the stored field when the view is a measured one of the
@@ -24,12 +25,16 @@ import numpy as np
 from .colour import delta_e2000, luminance
 from .directions import Sampling
 
-__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS"]
+__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS", "DELTA_E_SAMPLES"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
 #: Texels per jitted evaluation call (bounds the memory of one call).
 EVAL_TEXELS = 4096
+#: At most this many (light, texel) samples per view enter the Delta E 2000 mean (a regular stride over the
+#: view's samples; all of them for small BTFs).  colour-science's CIEDE2000 runs ~1e5 samples/s here, so the
+#: full 81 x 81 x 256^2 would take about an hour.
+DELTA_E_SAMPLES = 1 << 16
 
 
 def _samplings(target) -> tuple[Sampling, Sampling]:
@@ -166,7 +171,7 @@ def score(btf, fit, lights=None) -> dict:
     ``lights``: None or ``"all"``, ``"heldout"`` / ``"fitted"`` (from ``fit.record``), or light indices.
     Keys: ``mean_abs_luminance_error`` (the paper's), ``rmse``, ``psnr`` (peak :data:`PSNR_PEAK`; None for an exact fit),
     ``view_theta_error`` / ``light_theta_error`` (mean abs luminance error per theta ring, keys in degrees),
-    ``delta_e2000`` (mean), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
+    ``delta_e2000`` (mean over views of the per-view mean, see :data:`DELTA_E_SAMPLES`), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
     ``memory_bytes_per_texel``, ``lights`` (label), ``n_lights_scored``, ``data_hash_match``.
     """
     if (fit.height, fit.width) != (btf.height, btf.width):
@@ -192,7 +197,9 @@ def score(btf, fit, lights=None) -> dict:
         abs_sum += float(err.sum())
         sq_sum += float((err * err).sum())
         count += err.size
-        de_sum += float(np.sum(delta_e2000(data, rgb_pred)))
+        flat_data, flat_pred = data.reshape(-1, 3), rgb_pred.reshape(-1, 3)
+        step = -(-flat_data.shape[0] // DELTA_E_SAMPLES)
+        de_sum += float(np.mean(delta_e2000(flat_data[::step], flat_pred[::step])))
         ring = float(view_ring[v])
         vr_sum[ring] = vr_sum.get(ring, 0.0) + float(err.sum())
         vr_cnt[ring] = vr_cnt.get(ring, 0) + err.size
@@ -218,7 +225,7 @@ def score(btf, fit, lights=None) -> dict:
         "psnr_peak": PSNR_PEAK,
         "view_theta_error": _ring_table(vr_sum, vr_cnt),
         "light_theta_error": _ring_table(lr_sum, lr_cnt),
-        "delta_e2000": de_sum / count,
+        "delta_e2000": de_sum / btf.n_views,
         "nan_count": nan_count,
         "memory_bytes": memory,
         "memory_bytes_per_texel": memory / (fit.height * fit.width),

@@ -108,3 +108,15 @@ def test_texel_size_mismatch_is_an_error(rng):
     fit = get_model("ptm").fit(_btf(rng))
     with pytest.raises(ValueError, match="texels"):
         score(_btf(rng, h=3, w=3), fit)
+
+
+def test_delta_e_subsample_close_to_full(rng, monkeypatch):
+    import btf.metrics as metrics
+
+    btf = _btf(rng, h=4, w=4)
+    fit = get_model("ptm").fit(btf)
+    full = score(btf, fit)["delta_e2000"]
+    monkeypatch.setattr(metrics, "DELTA_E_SAMPLES", 200)  # every 7th of 1296 samples per view
+    sub = score(btf, fit)["delta_e2000"]
+    assert sub != full
+    assert sub == pytest.approx(full, rel=0.1)
