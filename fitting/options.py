@@ -33,7 +33,7 @@ class LMOptions:
     max_iter: int = 50
     tol: float = 1e-6
     damping: float = 1e-3
-    compact_every: int = 5
+    compact_every: int = 8
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
