@@ -114,18 +114,6 @@ def bench_bare(renderer: GLRenderer, scene: str, camera: Camera, size, frames: i
     return sec
 
 
-def bench(renderer: GLRenderer, scene: str, camera: Camera, lights, size, frames: int, warmup: int) -> float:
-    """Seconds per frame, glFinish-synchronised, warm-up excluded."""
-    for _ in range(warmup):
-        renderer.draw(scene, camera, lights, size)
-    renderer.finish()
-    t0 = time.perf_counter()
-    for _ in range(frames):
-        renderer.draw(scene, camera, lights, size)
-    renderer.finish()
-    return (time.perf_counter() - t0) / frames
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--size", default="512", help="N or WxH")
@@ -160,7 +148,7 @@ def main(argv=None) -> int:
                  "pca": f"pca(c={a.components})"}.get(model_id, model_id)
         for dtype in a.dtypes.split(","):
             r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
-            sec = bench(r, a.scene, camera, lights, size, a.frames, a.warmup)
+            sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup)
             print(f"{label:<16}{dtype:<7}{texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{r.texture_bytes:>16,}")
             r.release()
     return 0

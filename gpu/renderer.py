@@ -226,6 +226,20 @@ class GLRenderer:
     def finish(self):
         self.ctx.finish()
 
+    def time_frames(self, scene: str, camera: Camera, lights: list[Light], size, frames: int = 60,
+                    warmup: int = 5, tiling: float = 1.0) -> float:
+        """Seconds per frame: ``warmup`` draws, then ``frames`` draws timed up to one glFinish."""
+        import time
+
+        for _ in range(warmup):
+            self.draw(scene, camera, lights, size, tiling)
+        self.finish()
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            self.draw(scene, camera, lights, size, tiling)
+        self.finish()
+        return (time.perf_counter() - t0) / max(frames, 1)
+
     def release(self):
         for obj in reversed(self._objects):
             obj.release()

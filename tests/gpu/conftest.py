@@ -124,3 +124,32 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
 def fit_factory():
     """:func:`make_fit` (a fixture, because test modules cannot import a conftest by name)."""
     return make_fit
+
+
+def evaluate_registered(fit, view: int, light, view_dir) -> np.ndarray:
+    """``models.<id>.evaluate_rgb`` of every texel of field ``view`` at one light/view, ``[H, W, 3]``.
+
+    The other engineers' jax code, vmapped over texels, for cross-checks (shared arrays stay unmapped).
+    """
+    import jax
+
+    from models.base import get_model
+
+    model = get_model(fit.model_id, **fit.options)
+    field = fit.field_params(view)
+    shared = model.shared_shapes(len(fit.light_sampling))
+    first = next(a for k, a in field.items() if k not in shared)
+    h, w = (first.shape[0], first.shape[1])
+    per_texel = {k: a.reshape((h * w,) + a.shape[2:]) for k, a in field.items() if k not in shared}
+    common = {k: a for k, a in field.items() if k in shared}
+    colour = None if fit.colour is None else (fit.colour[view] if fit.colour.ndim == 4 else fit.colour)
+    colour = None if colour is None else colour.reshape(h * w, 3)
+    light, view_dir = np.asarray(light, np.float32), np.asarray(view_dir, np.float32)
+    out = jax.vmap(lambda p, c: model.evaluate_rgb({**p, **common}, c, light, view_dir))(per_texel, colour)
+    return np.asarray(out).reshape(h, w, 3)
+
+
+@pytest.fixture(scope="session")
+def registered_rgb():
+    """:func:`evaluate_registered` as a fixture."""
+    return evaluate_registered

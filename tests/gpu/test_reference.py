@@ -76,3 +76,18 @@ def test_cpu_torus_renders_without_gl(fit_factory):
                            [Light.directional(30, 0)], size=32)
     assert 0.2 < mask.mean() < 0.8 and np.all(np.isfinite(img)) and img[mask].mean() > 0
     assert np.all(img[~mask] == 0)
+
+
+@pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw"])
+def test_cpu_reference_matches_the_registered_model_between_measured_lights(fit_factory, registered_rgb, model_id):
+    """At a measured view and an unmeasured light the reference equals models.<id>.evaluate_rgb (which
+    interpolates pca/raw over the lights with nearest4 as well)."""
+    pytest.importorskip(f"models.{model_id}")
+    from btf.directions import sph_to_vec
+
+    fit = fit_factory(model_id)
+    s = ubo2003()
+    vt, vp, lt, lp = 30.0, 90.0, 52.0, 107.0                           # light between rings and azimuths
+    img, _ = render_cpu(fit, "plane", Camera(vt, vp), [Light.directional(lt, lp)], size=8)
+    expect = registered_rgb(fit, s.find(vt, vp), sph_to_vec(lt, lp), sph_to_vec(vt, vp))
+    np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)

@@ -5,7 +5,6 @@ Tolerances: the reference evaluates in float64 and, where it models the shader's
 to the cube-map discretisation, which falls ~ 1/R.
 """
 
-import jax
 import numpy as np
 import pytest
 
@@ -116,28 +115,13 @@ def test_plane_at_measured_view_and_light_reproduces_the_model(renderers, model_
 
 
 @pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw"])
-def test_plane_matches_the_registered_model_evaluation(renderers, model_id):
+def test_plane_matches_the_registered_model_evaluation(renderers, registered_rgb, model_id):
     """Cross-check with models.<id>.evaluate_rgb (the other engineers' jax code) at a measured view/light."""
     pytest.importorskip(f"models.{model_id}")
-    from models.base import get_model
-
     r = renderers(model_id)
-    fit, s = r.fit, ubo2003()
-    model = get_model(model_id, **fit.options)
     vt, vp, lt, lp = 60.0, 36.0, 45.0, 100.0
-    v = s.find(vt, vp)
     img, _ = r.render("plane", Camera(vt, vp), [Light.directional(lt, lp)], size=8)
-    field = fit.field_params(v)
-    shared = model.shared_shapes(len(s))
-    per_texel = {k: a.reshape((64,) + a.shape[2:]) for k, a in field.items() if k not in shared}
-    common = {k: a for k, a in field.items() if k in shared}
-    colour = None if fit.colour is None else (fit.colour[v] if fit.colour.ndim == 4 else fit.colour).reshape(64, 3)
-    light, view = sph_to_vec(lt, lp).astype(np.float32), sph_to_vec(vt, vp).astype(np.float32)
-
-    def one(p, c):
-        return model.evaluate_rgb({**p, **common}, c, light, view)
-
-    expect = np.asarray(jax.vmap(one)(per_texel, colour)).reshape(8, 8, 3)
+    expect = registered_rgb(r.fit, ubo2003().find(vt, vp), sph_to_vec(lt, lp), sph_to_vec(vt, vp))
     np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)
 
 
