@@ -44,8 +44,9 @@ the maps are looked up there (bilinear).  What produces each effect:
   the light domain only, so reflectance fields (``v`` fixed) are smoother in ``l`` than light fields are in
   ``v``; the model is not reciprocal.
 
-Values are linear RGB like an 8-bit measurement (not clipped): mean luminance about 0.15..0.26,
-highlights up to ~1.1 (measured at 64^2, ubo2003).
+Values are linear RGB like an 8-bit measurement (not clipped).  Measured at 64^2, ubo2003, seed 0: mean
+luminance 0.16 (corduroy, knitted_wool, proposte), 0.26 (flat), 0.10 (klobe), 0.16 (lafortune); maximum
+luminance 0.84 / 1.04 / 1.13 / 0.67 / 0.90 / 0.66.
 
 Materials
 ---------
