@@ -65,6 +65,26 @@ void main() {
     v.z = max(v.z, 0.0);
     v = length(v) > 1e-8 ? normalize(v) : vec3(0.0, 0.0, 1.0);
 
+    // Lights in the tangent frame, their irradiance and (pca, raw) measured-light neighbours, once per
+    // pixel.  N_LIGHTS is a compile-time constant, so these loops unroll and the arrays live in registers.
+    vec3 l_dir[N_LIGHTS];
+    vec3 l_rgb[N_LIGHTS];
+    ivec4 l_ids[N_LIGHTS];
+    vec4 l_w[N_LIGHTS];
+    for (int i = 0; i < N_LIGHTS; ++i) {
+        vec4 lp = u_light_pos[i];
+        vec3 to_light = lp.w > 0.5 ? lp.xyz - f_position : lp.xyz;
+        float falloff = lp.w > 0.5 ? 1.0 / max(dot(to_light, to_light), 1e-12) : 1.0;
+        l_dir[i] = to_tangent(tbn, normalize(to_light));
+        // n . l <= 0: no contribution (paper 5.3)
+        l_rgb[i] = l_dir[i].z > 0.0 ? u_light_rgb[i] * falloff : vec3(0.0);
+        l_ids[i] = ivec4(0);
+        l_w[i] = vec4(0.0);
+#if LIGHT_INTERP
+        interp4(u_light_a, u_light_b, l_dir[i], l_ids[i], l_w[i]);
+#endif
+    }
+
 #if PER_VIEW
     ivec4 view_ids;
     vec4 view_w;
@@ -77,30 +97,19 @@ void main() {
     const int n_views = 1;
 #endif
 
-    // Loops without local arrays: llvmpipe (and GPUs) keep everything in registers; the light set is small,
-    // so recomputing the tangent-frame light vectors per view is cheaper than indexing arrays.
     vec3 radiance = vec3(0.0);
     for (int k = 0; k < n_views; ++k) {
-        // No skip of zero weights: a uniform branch-free loop is ~15 % faster on llvmpipe, and a zero weight
-        // times the (finite) value of a valid field id adds exactly 0.
+        // No skip of zero weights: the branch-free loop is ~15 % faster on llvmpipe, and a zero weight times
+        // the (finite) value of a valid field id adds exactly 0.
         int field = view_ids[k];
         model_load(field, texel);
         vec3 field_sum = vec3(0.0);
         for (int i = 0; i < N_LIGHTS; ++i) {
-            vec4 lp = u_light_pos[i];
-            vec3 to_light = lp.w > 0.5 ? lp.xyz - f_position : lp.xyz;
-            float falloff = lp.w > 0.5 ? 1.0 / max(dot(to_light, to_light), 1e-12) : 1.0;
-            vec3 l = to_tangent(tbn, normalize(to_light));
-            if (l.z <= 0.0) continue;     // n . l <= 0: no contribution (paper 5.3)
-            ivec4 l_ids = ivec4(0);
-            vec4 l_w = vec4(0.0);
-#if LIGHT_INTERP
-            interp4(u_light_a, u_light_b, l, l_ids, l_w);
-#endif
+            if (l_dir[i].z <= 0.0) continue;
 #if RGB_NATIVE
-            field_sum += model_rgb(l, v, l_ids, l_w) * (u_light_rgb[i] * falloff);
+            field_sum += model_rgb(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
 #else
-            field_sum += model_luminance(l, v, l_ids, l_w) * (u_light_rgb[i] * falloff);
+            field_sum += model_luminance(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
 #endif
         }
 #if !RGB_NATIVE
