@@ -1,7 +1,7 @@
 """``btfbench render FIT --scene plane|sphere|torus ... -o OUT.png [--raw OUT.npy] [--index INDEX]``.
 
-``FIT`` is a fit folder (:meth:`models.base.Fit.load`) or any data source :func:`btf.io.open_btf` reads, which
-is rendered as the ``raw`` model (:func:`gpu.render.raw_fit_from_btf`).  The PNG is the linear image
+``FIT`` is a fit folder (:meth:`models.base.Fit.load`), a ``.ptm`` file (a one-view ptm fit), or any data
+source :func:`btf.io.open_btf` reads, which is rendered as the ``raw`` model (:func:`gpu.render.raw_fit_from_btf`).  The PNG is the linear image
 sRGB-encoded with the exact transfer (:func:`btf.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw``
 saves the linear float32 ``[S, S, 3]`` image.  ``--index`` takes an index file of ``btfbench synthesize``
 (its sample origin is added, so the index addresses the full fit).
@@ -17,12 +17,17 @@ __all__ = ["cmd_render", "load_renderable", "save_png"]
 
 
 def load_renderable(path):
-    """A :class:`models.base.Fit` from a fit folder, or the raw fit of a data source."""
+    """A :class:`models.base.Fit` from a fit folder or a ``.ptm`` file, or the raw fit of a data source."""
     from models.base import Fit
 
     if Fit.is_fit(path):
         return Fit.load(path)
-    from btf.io import open_btf
+    from btf.io import detect_layout, open_btf
+
+    if detect_layout(path) == "ptm":  # a PTM file is already a fitted model (one view)
+        from btf.io.ptm import load_ptm
+
+        return load_ptm(path)
 
     from .render import raw_fit_from_btf
 

@@ -62,7 +62,7 @@ def raycast_gbuffer(scene: str, camera: Camera, size) -> dict:
         mask = disc >= 0
         t = -b - np.sqrt(np.maximum(disc, 0))
         p = origin + t[..., None] * d
-        uu = (np.arctan2(p[..., 1], p[..., 0]) / (2 * np.pi)) % 1.0
+        uu = (np.arctan2(p[..., 1], p[..., 0]) / (2 * np.pi) + 0.5) % 1.0
         vv = np.arccos(np.clip(p[..., 2], -1, 1)) / np.pi
         _, normal, tangent = sphere_position(uu, vv)
     elif scene == "torus":
@@ -78,7 +78,7 @@ def raycast_gbuffer(scene: str, camera: Camera, size) -> dict:
         a = np.arctan2(p[..., 1], p[..., 0])
         radial = np.hypot(p[..., 0], p[..., 1]) - big
         b = np.arctan2(p[..., 2], radial)
-        uu, vv = (a / (2 * np.pi)) % 1.0, (-b / (2 * np.pi)) % 1.0
+        uu, vv = (a / (2 * np.pi) + 0.5) % 1.0, (0.5 - b / (2 * np.pi)) % 1.0
         p2, normal, tangent = torus_position(uu, vv)
     else:
         raise ValueError(f"unknown scene {scene!r} for the CPU renderer; known: plane, sphere, torus")

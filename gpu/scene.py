@@ -80,17 +80,19 @@ def plane_mesh() -> Mesh:
 
 
 def sphere_position(u, v):
-    """Unit sphere point, normal and tangent at (u, v): phi = 2 pi u (east), polar angle = pi v (v = 0 north)."""
-    phi, pol = 2 * np.pi * np.asarray(u), np.pi * np.asarray(v)
+    """Unit sphere point, normal and tangent at (u, v): phi = 2 pi (u - 1/2) (east), polar angle = pi v
+    (v = 0 north).  The texture centre u = 1/2 faces +x, the default camera; the seam is at the back."""
+    phi, pol = 2 * np.pi * (np.asarray(u) - 0.5), np.pi * np.asarray(v)
     n = np.stack([np.sin(pol) * np.cos(phi), np.sin(pol) * np.sin(phi), np.cos(pol)], -1)
     t = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], -1)
     return n, n, t
 
 
 def torus_position(u, v, radii=TORUS_RADII):
-    """Torus point, normal, tangent: major angle 2 pi u, tube angle -2 pi v (so that y = N x T = -dP/dv)."""
+    """Torus point, normal, tangent: major angle 2 pi (u - 1/2), tube angle -2 pi (v - 1/2) (so that
+    y = N x T = -dP/dv); the texture centre faces +x on the outer equator."""
     big, small = radii
-    a, b = 2 * np.pi * np.asarray(u), -2 * np.pi * np.asarray(v)
+    a, b = 2 * np.pi * (np.asarray(u) - 0.5), -2 * np.pi * (np.asarray(v) - 0.5)
     n = np.stack([np.cos(b) * np.cos(a), np.cos(b) * np.sin(a), np.sin(b)], -1)
     centre = np.stack([big * np.cos(a), big * np.sin(a), np.zeros_like(a)], -1)
     t = np.stack([-np.sin(a), np.cos(a), np.zeros_like(a)], -1)
