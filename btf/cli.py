@@ -146,6 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sample", type=int, default=64, help="side of the sample crop in texels")
     s.add_argument("--size", type=int, default=256, help="side of the synthesised index texture")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--origin", default=None, help="Y,X of the sample crop in DATA (default 0,0)")
+    s.add_argument("--dims", type=int, default=16, help="PCA dimensions m of the appearance vectors")
+    s.add_argument("--textons", type=int, default=128, help="k-means textons r")
+    s.add_argument("--wrap", action="store_true", help="the sample is a tileable tile (toroidal neighbourhoods)")
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--force", action="store_true")
 

@@ -25,7 +25,7 @@ On disk (``btfbench synthesize DATA --sample S --size N -o INDEX.npz``; :func:`s
 * ``sample_size``: int64 scalar ``S`` (the crop is ``S x S``);
 * ``meta``: a JSON string: ``format = "btfbench-index"``, ``version = 1``, ``source`` (path),
   ``source_name``, ``source_hash`` (the BTF's ``content_hash``), ``seed``, ``params`` (dims, textons,
-  half_width, k, n_random, features), ``explained_variance``, ``n_textons``, ``time_s``.
+  half_width, k, n_random, features, wrap, histogram_weight, reuse_weight, dilations), ``explained_variance``, ``n_textons``, ``time_s``.
 
 :func:`load_index` raises :class:`btf.errors.BTFFormatError` naming the file for a missing file, a non-npz,
 missing keys, a wrong shape or dtype, or coordinates outside ``[0, S)``.
@@ -56,10 +56,12 @@ __all__ = [
 
 def synthesize(btf, sample: int = 64, size=256, seed: int = 0, origin=(0, 0), dims: int = 16,
                textons: int = 128, half_width: int = 2, k: int = 4, n_random: int = 2,
-               features: str = "rgb") -> TextureIndex:
+               features: str = "rgb", wrap: bool = False, histogram_weight: float = 1.0,
+               reuse_weight: float = 1.0, dilations=(1,)) -> TextureIndex:
     """Analyse the ``sample x sample`` crop of ``btf`` at ``origin`` and synthesise a ``size`` index texture.
 
-    ``size``: ``N`` (square) or ``(H', W')``.  Deterministic for ``seed``.  ``meta["time_s"]`` holds the
+    ``size``: ``N`` (square) or ``(H', W')``; ``wrap``: the sample is a tileable tile (see
+    :func:`.synthesis.synthesize_index`).  Deterministic for ``seed``.  ``meta["time_s"]`` holds the
     analysis and synthesis wall times.
     """
     h, w = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
@@ -67,7 +69,9 @@ def synthesize(btf, sample: int = 64, size=256, seed: int = 0, origin=(0, 0), di
     analysis = analyse_sample(btf, origin=origin, size=sample, dims=dims, textons=textons, seed=seed,
                               features=features)
     t1 = time.perf_counter()
-    index = synthesize_index(analysis, h, w, seed=seed, half_width=half_width, k=k, n_random=n_random)
+    index = synthesize_index(analysis, h, w, seed=seed, half_width=half_width, k=k, n_random=n_random,
+                             wrap=wrap, histogram_weight=histogram_weight, reuse_weight=reuse_weight,
+                             dilations=dilations)
     t2 = time.perf_counter()
     meta = {
         "source": str(btf.meta.get("path", "")),
@@ -75,7 +79,9 @@ def synthesize(btf, sample: int = 64, size=256, seed: int = 0, origin=(0, 0), di
         "source_hash": btf.content_hash,
         "seed": int(seed),
         "params": {"dims": int(dims), "textons": int(textons), "half_width": int(half_width), "k": int(k),
-                   "n_random": int(n_random), "features": features},
+                   "n_random": int(n_random), "features": features, "wrap": bool(wrap),
+                   "histogram_weight": float(histogram_weight), "reuse_weight": float(reuse_weight),
+                   "dilations": [int(d) for d in dilations]},
         "explained_variance": analysis.explained,
         "n_textons": analysis.n_textons,
         "time_s": {"analysis": t1 - t0, "synthesis": t2 - t1},
@@ -93,7 +99,8 @@ def default_pairs(btf) -> list[tuple[int, int]]:
 def quality_report(btf, tindex: TextureIndex, pairs=None) -> dict:
     """Seam, histogram and orientation measures (see :mod:`.quality`) averaged over ``(view, light)`` pairs.
 
-    Orientation numbers are given for the sample and the synthesis side by side (``*_sample``, ``*_synth``).
+    Orientation numbers are given for the sample and the synthesis side by side (``*_sample``, ``*_synth``),
+    ``angle_change_deg`` is the mean size of the dominant-orientation change, ``orientation`` lists each pair.
     """
     from ..colour import luminance
 
@@ -113,7 +120,12 @@ def quality_report(btf, tindex: TextureIndex, pairs=None) -> dict:
     for name, o in (("sample", o_sample), ("synth", o_synth)):
         report[f"coherence_{name}"] = float(np.mean([x["coherence"] for x in o]))
         report[f"local_coherence_{name}"] = float(np.mean([x["local_coherence"] for x in o]))
-        report[f"angle_deg_{name}"] = float(np.mean([x["angle_deg"] for x in o]))
+    # Orientation is axial (mod 180 deg): wrap the change to [-90, 90) before taking its size.
+    turn = [abs((b["angle_deg"] - a["angle_deg"] + 90.0) % 180.0 - 90.0) for a, b in zip(o_sample, o_synth)]
+    report["angle_change_deg"] = float(np.mean(turn))
+    report["orientation"] = [{"pair": list(p), "angle_deg_sample": a["angle_deg"], "angle_deg_synth": b["angle_deg"],
+                              "coherence_sample": a["coherence"], "coherence_synth": b["coherence"]}
+                             for p, a, b in zip(pairs, o_sample, o_synth)]
     report["pairs_used"] = [list(p) for p in pairs]
     return report
 
@@ -129,7 +141,8 @@ def cmd_synthesize(args) -> int:
     origin = getattr(args, "origin", None)
     origin = (0, 0) if origin is None else tuple(int(c) for c in str(origin).split(","))
     tindex = synthesize(btf, sample=args.sample, size=args.size, seed=args.seed, origin=origin,
-                        dims=getattr(args, "dims", None) or 16, textons=getattr(args, "textons", None) or 128)
+                        dims=getattr(args, "dims", None) or 16, textons=getattr(args, "textons", None) or 128,
+                        wrap=bool(getattr(args, "wrap", False)))
     save_index(tindex, out, overwrite=args.force)
     times = tindex.meta["time_s"]
     print(f"wrote {out}: {tindex.height}x{tindex.width} index into a {tindex.sample_size}^2 sample at "

@@ -14,7 +14,8 @@ synthesis looked up through the index ``[H', W']`` (:func:`btf.texsynth.indexfil
 * Histograms (:func:`histogram_distance`): chi-square distance ``0.5 sum (h1 - h2)^2 / (h1 + h2)`` of
   luminance histograms on common bins (0..1) and the earth mover's (1D Wasserstein) distance of the values,
   relative to the sample's standard deviation.
-* Orientation (:func:`orientation_coherence`): structure tensor ``J = G_sigma * (grad Y grad Y^T)``; the
+* Orientation (:func:`orientation_coherence`): structure tensor ``J = G_sigma * (grad Y grad Y^T)`` (Gaussian
+  derivatives); the
   global coherence ``|sum (J_xx - J_yy, 2 J_xy)| / sum (J_xx + J_yy)`` is 1 for a single orientation
   everywhere and ~0 for isotropic or randomly oriented structure; the dominant angle is
   ``0.5 atan2(sum 2 J_xy, sum (J_xx - J_yy))`` (degrees, gradient direction, image x to the right, y down).
@@ -89,15 +90,20 @@ def histogram_distance(sample_image, synth_image, bins: int = 32) -> dict:
     return {"chi2": chi2, "emd": emd, "emd_rel": emd / sd if sd > 0 else 0.0}
 
 
-def orientation_coherence(image, sigma: float = 1.5) -> dict:
-    """Global structure-tensor coherence and dominant orientation of a 2D luminance image ``[H, W]``."""
+def orientation_coherence(image, sigma: float = 3.0, derivative_sigma: float = 1.0) -> dict:
+    """Global structure-tensor coherence and dominant orientation of a 2D luminance image ``[H, W]``.
+
+    Gradients are Gaussian derivatives at ``derivative_sigma`` texels (so single-texel noise does not dominate),
+    the tensor is smoothed over ``sigma`` texels; ``local_coherence`` is the mean of the pointwise coherence.
+    """
     img = np.asarray(image, dtype=np.float64)
-    gy = ndimage.sobel(img, axis=0, mode="nearest")
-    gx = ndimage.sobel(img, axis=1, mode="nearest")
+    gy = ndimage.gaussian_filter(img, derivative_sigma, order=(1, 0), mode="nearest")
+    gx = ndimage.gaussian_filter(img, derivative_sigma, order=(0, 1), mode="nearest")
     jxx = ndimage.gaussian_filter(gx * gx, sigma)
     jyy = ndimage.gaussian_filter(gy * gy, sigma)
     jxy = ndimage.gaussian_filter(gx * gy, sigma)
-    inner = (slice(2, -2), slice(2, -2))  # drop the border, where 'nearest' padding invents gradients
+    b = int(np.ceil(2 * derivative_sigma)) + 1
+    inner = (slice(b, -b), slice(b, -b))  # drop the border, where 'nearest' padding invents gradients
     sxx, syy, sxy = jxx[inner].sum(), jyy[inner].sum(), jxy[inner].sum()
     trace = sxx + syy
     coherence = float(np.hypot(sxx - syy, 2 * sxy) / trace) if trace > 0 else 0.0

@@ -92,6 +92,48 @@ def test_kmeans_separates_clear_clusters(rng):
     np.testing.assert_allclose(np.sort(np.linalg.norm(c, axis=1)), [0.0, 10.0, 10.0], atol=0.1)
 
 
+def test_non_wrapping_synthesis_keeps_neighbourhoods_inside_the_sample(rng):
+    w, s = 2, 12
+    t = ts.synthesize(random_btf(rng), sample=s, size=32, seed=1, dims=6, textons=16, half_width=w)
+    # Every chosen source has its causal neighbourhood (rows y-w..y, columns x-w..x+w) inside the sample.
+    assert t.index[..., 0].min() >= w
+    assert t.index[..., 1].min() >= w and t.index[..., 1].max() <= s - 1 - w
+    wrapped = ts.synthesize(random_btf(rng), sample=s, size=32, seed=1, dims=6, textons=16, half_width=w,
+                            wrap=True)
+    assert wrapped.index.min() >= 0 and wrapped.index.max() <= s - 1 and wrapped.meta["params"]["wrap"]
+
+
+def test_coherence_sets_lead_with_self_and_skip_adjacent_positions(rng):
+    analysis = ts.analyse_sample(random_btf(rng), size=12, dims=6, textons=16, seed=0)
+    w = 2
+    sets = ts.coherence_sets(analysis, k=5, half_width=w, wrap=True)
+    assert sets.shape == (144, 5)
+    np.testing.assert_array_equal(sets[:, 0], np.arange(144))
+    sy, sx = np.divmod(sets, 12)
+    dy = np.abs(sy[:, 1:] - sy[:, :1])
+    dx = np.abs(sx[:, 1:] - sx[:, :1])
+    far = (np.minimum(dy, 12 - dy) > w) | (np.minimum(dx, 12 - dx) > w)
+    assert far.all()
+
+
+def test_histogram_and_reuse_penalties_counter_garbage_growth(rng):
+    # Sample: a small flat patch in a noisy texture.  Plain greedy matching lets the flat texton (which matches
+    # itself at zero cost) spread; the histogram penalty keeps its share close to the sample's.
+    data = rng.random((2, 3, 20, 20, 3)).astype(np.float32)
+    data[:, :, 4:10, 4:10] = 0.5
+    btf = BTF(data=data, view_sampling=Sampling(name="v", theta=[0.0, 40.0], phi=[0.0, 0.0]),
+              light_sampling=Sampling(name="l", theta=[0.0, 30.0, 60.0], phi=[0.0, 90.0, 180.0]))
+    flat_share = {}
+    for weights in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)):
+        t = ts.synthesize(btf, sample=20, size=64, seed=0, dims=6, textons=24, histogram_weight=weights[0],
+                          reuse_weight=weights[1])
+        y, x = t.index[..., 0], t.index[..., 1]
+        flat_share[weights] = float(np.mean((y >= 4) & (y < 10) & (x >= 4) & (x < 10)))
+    # Measured (3 seeds): 0.86-0.87 without, 0.26-0.27 with the texton penalty; the sample's share is 0.09.
+    assert flat_share[0.0, 0.0] > 0.6, flat_share
+    assert max(flat_share[1.0, 0.0], flat_share[0.0, 1.0], flat_share[1.0, 1.0]) < 0.4, flat_share
+
+
 def test_causal_offsets_are_causal():
     offs = ts.causal_offsets(2)
     assert len(offs) == 2 * 4 + 2 * 2
@@ -158,10 +200,12 @@ def test_cli_writes_and_refuses_to_overwrite(tmp_path, rng, capsys):
     data = tmp_path / "btf"
     save_native(random_btf(rng, size=12), data)
     out = tmp_path / "index.npz"
-    argv = ["synthesize", str(data), "--sample", "8", "--size", "20", "--seed", "2", "-o", str(out)]
+    argv = ["synthesize", str(data), "--sample", "8", "--size", "20", "--seed", "2", "--origin", "2,3",
+            "--textons", "12", "-o", str(out)]
     assert cli_main(argv) == 0
     first = ts.load_index(out)
     assert first.index.shape == (20, 20, 2) and first.sample_size == 8 and first.meta["seed"] == 2
+    assert first.sample_origin == (2, 3) and first.meta["params"]["textons"] == 12
     assert first.meta["source_hash"].startswith("sha256:")
     mtime = out.stat().st_mtime_ns
     assert cli_main(argv) == 2
