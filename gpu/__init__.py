@@ -1,1 +1,27 @@
-"""btfbench gpu package."""
+"""Real-time BTF rendering (Meseth, Mueller, Klein 2003, section 5): one GLSL program for every model.
+
+Modules:
+
+* :mod:`gpu.context` -- :func:`get_context`, the only place a GL context is created (headless EGL, OpenGL 4.5
+  core); :class:`GLUnavailableError` when there is none.
+* :mod:`gpu.program` -- ``.glsl`` loader with ``#include`` (include-once, cycle guard) and build-time defines.
+* :mod:`gpu.cubemap` -- the two RGBA cube maps of 4-nearest (id, weight) pairs (paper 5.4), for the measured
+  views and, for pca/raw, the measured lights.
+* :mod:`gpu.packing` -- a :class:`models.base.Fit` in a pinned layout -> texture arrays (layer = field).
+* :mod:`gpu.renderer` -- :class:`GLRenderer` (``render``, ``draw``, ``gbuffer``, ``time_frames``).
+* :mod:`gpu.reference` -- the numpy reference of the same equation (``render_cpu``, ``shade``,
+  ``raycast_gbuffer``), used by ``--device cpu`` and the parity tests.
+* :mod:`gpu.scene` -- plane / sphere / torus meshes, :class:`Camera`, :class:`Light`.
+* :mod:`gpu.render` -- :func:`render` (one call, GL or CPU) and :func:`raw_fit_from_btf`.
+* :mod:`gpu.cli` -- ``btfbench render``.
+
+Shaders (``gpu/shaders``): ``btf.vert.glsl``; ``btf.frag.glsl`` (eq. 3: view interpolation and light loop,
+once); ``frame.glsl`` (tangent frame, texel and index-texture lookup); ``view_interp.glsl`` (cube-map ids
+and weights); ``lobe.glsl`` (overflow-safe power); ``models/{klobe,ptm,lafortune,pca,raw}.glsl`` (one
+evaluation hook each: ``model_load(field, texel)`` + ``model_luminance(l, v, light_ids, light_w)``, raw:
+``model_rgb``); ``gbuffer.frag.glsl`` (surface attributes for the reference).
+
+The cosine: BTF values, and the models fitted to them, already contain the light's foreshortening, so
+(n . l) only removes lights below the horizon; a plane rendered at a measured view and light reproduces the
+data exactly (see ``btf.frag.glsl``).
+"""

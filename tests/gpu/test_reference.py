@@ -91,3 +91,11 @@ def test_cpu_reference_matches_the_registered_model_between_measured_lights(fit_
     img, _ = render_cpu(fit, "plane", Camera(vt, vp), [Light.directional(lt, lp)], size=8)
     expect = registered_rgb(fit, s.find(vt, vp), sph_to_vec(lt, lp), sph_to_vec(vt, vp))
     np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)
+
+
+def test_cpu_identity_index_equals_no_index(fit_factory):
+    fit = fit_factory("klobe")
+    ident = np.stack(np.mgrid[0:8, 0:8], -1)
+    a, _ = render_cpu(fit, "sphere", Camera(40, 10), [Light.directional(30, 0)], size=32, tiling=2.0)
+    b, _ = render_cpu(fit, "sphere", Camera(40, 10), [Light.directional(30, 0)], size=32, tiling=2.0, index=ident)
+    assert np.array_equal(a, b)

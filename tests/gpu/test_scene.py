@@ -1,0 +1,49 @@
+"""Meshes, frames, cameras and light parsing."""
+
+import numpy as np
+import pytest
+
+from gpu.scene import Camera, image_size, make_mesh, parse_direction, parse_lights
+
+
+@pytest.mark.parametrize("scene", ["plane", "sphere", "torus"])
+def test_tangent_frame_convention(scene):
+    """Unit normals and tangents, tangent = direction of increasing u, N x T = direction of decreasing v."""
+    m = make_mesh(scene)
+    np.testing.assert_allclose(np.linalg.norm(m.normals, axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(m.tangents, axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(np.sum(m.normals * m.tangents, 1), 0, atol=1e-12)
+    # finite differences along the grid where the position is well defined
+    tri = m.indices[len(m.indices) // 3]
+    p, uv = m.positions[tri], m.uvs[tri]
+    duv = uv[1:] - uv[0]
+    dp = p[1:] - p[0]
+    dp_du, dp_dv = np.linalg.solve(duv, dp)                   # rows: dP/du, dP/dv
+    n, t = m.normals[tri[0]], m.tangents[tri[0]]
+    assert np.dot(dp_du, t) > 0.9 * np.linalg.norm(dp_du)
+    assert np.dot(-dp_dv, np.cross(n, t)) > 0.9 * np.linalg.norm(dp_dv)
+
+
+def test_camera_projection_centres_the_origin_and_rays_agree():
+    cam = Camera(60.0, 30.0, distance=4.0)
+    clip = cam.view_projection(aspect=1.5) @ np.array([0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(clip[:2] / clip[3], 0.0, atol=1e-12)
+    origin, d = cam.rays(3, 3)
+    np.testing.assert_allclose(d[1, 1], -cam.direction, atol=1e-12)
+    # a ray through a pixel centre projects back onto that pixel's NDC
+    origin, d = cam.rays(6, 4)
+    p = origin + 2.5 * d[0, 5]
+    c = cam.view_projection(aspect=1.5) @ np.append(p, 1.0)
+    np.testing.assert_allclose(c[:2] / c[3], [(5.5 / 6) * 2 - 1, 1 - (0.5 / 4) * 2], atol=1e-9)
+
+
+def test_parsing():
+    assert image_size(512) == (512, 512) and image_size("1920x1080") == (1920, 1080)
+    with pytest.raises(ValueError, match="not N or WxH"):
+        image_size("big")
+    assert parse_direction("30,45") == (30.0, 45.0)
+    with pytest.raises(ValueError, match="THETA,PHI"):
+        parse_direction("30")
+    lights = parse_lights("0,0;45,90", point=True, distance=2.0)
+    np.testing.assert_allclose(lights[0].position, [0, 0, 2], atol=1e-12)
+    np.testing.assert_allclose(lights[1].intensity, 4.0)
