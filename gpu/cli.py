@@ -1,9 +1,10 @@
 """``btfbench render FIT --scene plane|sphere|torus ... -o OUT.png [--raw OUT.npy] [--index INDEX]``.
 
 ``FIT`` is a fit folder (:meth:`models.base.Fit.load`), a ``.ptm`` file (a one-view ptm fit), or any data
-source :func:`btf.io.open_btf` reads, which is rendered as the ``raw`` model (:func:`gpu.render.raw_fit_from_btf`).  The PNG is the linear image
-sRGB-encoded with the exact transfer (:func:`btf.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw``
-saves the linear float32 ``[S, S, 3]`` image.  ``--index`` takes an index file of ``btfbench synthesize``
+source :func:`btf.io.open_btf` reads, which is rendered as the ``raw`` model
+(:func:`gpu.render.raw_fit_from_btf`).  The PNG is the linear image sRGB-encoded with the exact transfer
+(:func:`btf.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw`` saves the linear float32 ``[S, S, 3]``
+image.  ``--index`` takes an index file of ``btfbench synthesize``
 (its sample origin is added, so the index addresses the full fit).
 """
 

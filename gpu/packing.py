@@ -24,7 +24,8 @@ import numpy as np
 
 from btf.directions import Sampling, from_vectors
 
-__all__ = ["PackedFit", "pack_fit", "texel_shape", "numpy_dtype", "MODEL_IDS", "is_per_view", "light_sampling_of"]
+__all__ = ["PackedFit", "pack_fit", "to_storage", "texel_shape", "numpy_dtype", "MODEL_IDS", "is_per_view",
+           "light_sampling_of"]
 
 MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 
@@ -37,6 +38,16 @@ def numpy_dtype(dtype: str) -> np.dtype:
         return np.dtype({"f32": np.float32, "f16": np.float16}[dtype])
     except KeyError:
         raise ValueError(f"texture dtype {dtype!r} is not f32 or f16") from None
+
+
+def to_storage(a, dtype: str) -> np.ndarray:
+    """``a`` rounded to the texture storage dtype; for f16 clipped to +-65504 first so that an out-of-range
+    parameter becomes the largest half float instead of Inf (which would turn a lobe into NaN)."""
+    store = numpy_dtype(dtype)
+    a = np.asarray(a, np.float32)
+    if store == np.float16:
+        a = np.clip(a, -65504.0, 65504.0)
+    return np.ascontiguousarray(a.astype(store))
 
 
 def is_per_view(model_id: str) -> bool:
@@ -162,6 +173,5 @@ def pack_fit(fit, dtype: str = "f32") -> PackedFit:
     defines["N_LIGHT_SAMPLES"] = n_lights
     fields = p[_TEXEL_ARRAY[mid]].shape[0] if per_view else 1
     colour = None if mid == "raw" else _colour(fit.colour)
-    store = numpy_dtype(dtype)
-    cast = (lambda a: None if a is None else np.ascontiguousarray(a.astype(store)))
+    cast = (lambda a: None if a is None else to_storage(a, dtype))
     return PackedFit(mid, cast(params), cast(colour), cast(shared), defines, int(fields), (h, w))

@@ -25,7 +25,7 @@ import numpy as np
 from btf.directions import nearest4
 
 from .cubemap import cube_lookup, interpolation_cubemaps
-from .packing import is_per_view, light_sampling_of, numpy_dtype, texel_shape
+from .packing import is_per_view, light_sampling_of, texel_shape, to_storage
 from .scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
@@ -180,9 +180,7 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     out = np.zeros(mask.shape + (3,), np.float32)
     if not mask.any():
         return out
-    store = numpy_dtype(dtype)
-    p = {k: np.asarray(a, np.float32).astype(store).astype(np.float64) for k, a in fit.params.items()
-         if k != "light_dirs"}
+    p = {k: to_storage(a, dtype).astype(np.float64) for k, a in fit.params.items() if k != "light_dirs"}
     pos = np.asarray(gbuffer["position"], np.float64)[mask]
     n = _unit(np.asarray(gbuffer["normal"], np.float64)[mask])
     t = np.asarray(gbuffer["tangent"], np.float64)[mask]
@@ -223,7 +221,7 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     if fit.model_id == "raw":
         field = np.einsum("pvlc,plc->pvc", value, e)
     else:
-        colour = np.asarray(fit.colour, np.float32).astype(store).astype(np.float64)
+        colour = to_storage(fit.colour, dtype).astype(np.float64)
         colour = colour[ids, row[:, None], col[:, None]] if colour.ndim == 4 else colour[row, col][:, None]
         field = np.einsum("pvl,plc->pvc", value, e) * colour
     out[mask] = np.einsum("pv,pvc->pc", wv, field)

@@ -47,7 +47,8 @@ def image_size(size) -> tuple[int, int]:
 
 @dataclass(frozen=True)
 class Mesh:
-    """Indexed triangle mesh: ``positions``, ``normals``, ``tangents`` ``[N, 3]``, ``uvs`` ``[N, 2]``, ``indices`` ``[M, 3]``."""
+    """Indexed triangles: ``positions``, ``normals``, ``tangents`` ``[N, 3]``, ``uvs`` ``[N, 2]``,
+    ``indices`` ``[M, 3]`` (int32)."""
 
     positions: np.ndarray
     normals: np.ndarray
@@ -193,7 +194,8 @@ class Light:
 
     @staticmethod
     def point(position, intensity=1.0) -> "Light":
-        return Light(position=np.asarray(position, float), intensity=np.broadcast_to(np.asarray(intensity, float), (3,)))
+        rgb = np.broadcast_to(np.asarray(intensity, float), (3,))
+        return Light(position=np.asarray(position, float), intensity=rgb)
 
     def packed(self) -> tuple[np.ndarray, np.ndarray]:
         """``(xyzw, rgb)``: w = 0 direction for directional lights, w = 1 position for point lights."""

@@ -37,7 +37,8 @@ def test_include_name_takes_a_define(tmp_path):
 
 
 def test_include_cycle_is_a_clear_error(tmp_path):
-    _write(tmp_path, {"a.glsl": '#include "b.glsl"\n', "b.glsl": '#include "c.glsl"\n', "c.glsl": '#include "a.glsl"\n'})
+    _write(tmp_path, {"a.glsl": '#include "b.glsl"\n', "b.glsl": '#include "c.glsl"\n',
+                      "c.glsl": '#include "a.glsl"\n'})
     with pytest.raises(ShaderIncludeError, match=r"#include cycle: a\.glsl -> b\.glsl -> c\.glsl -> a\.glsl"):
         load_source("a.glsl", root=tmp_path)
 

@@ -145,7 +145,8 @@ def test_float16_high_exponents_never_flip_pixels(gl, fit_factory):
     # lobe axes of norm slightly above 1 around the normal: d^n spans many orders of magnitude
     axis = rng.normal(0, 0.15, lobes.shape[:-1] + (3,))
     axis[..., 2] += 1.0
-    lobes[..., :3] = axis / np.linalg.norm(axis, axis=-1, keepdims=True) * rng.uniform(0.98, 1.02, lobes.shape[:-1] + (1,))
+    norm = rng.uniform(0.98, 1.02, lobes.shape[:-1] + (1,))
+    lobes[..., :3] = axis / np.linalg.norm(axis, axis=-1, keepdims=True) * norm
     cam = Camera(20.0, 45.0)
     lights = [Light.directional(10.0, 200.0)]
     imgs = {}
@@ -165,6 +166,16 @@ def test_float16_high_exponents_never_flip_pixels(gl, fit_factory):
     assert black.sum() == 0 and white.sum() == 0
     # the half-float render is the reference evaluated on half-rounded parameters
     np.testing.assert_allclose(imgs["f16"], ref, rtol=2e-3, atol=1e-4)
+
+
+def test_float16_out_of_range_parameters_stay_finite(gl, fit_factory):
+    """A parameter beyond the half-float range is clipped to 65504 on upload, never Inf (Inf * 0 = NaN)."""
+    fit = fit_factory("ptm")
+    fit.params["coeffs"][:, 2, 3, 0] = 1e6
+    r = GLRenderer(fit, dtype="f16", cube_resolution=CUBE)
+    img, _ = r.render("plane", Camera(0, 0), [Light.directional(0, 0)], size=8)   # u = 0: 1e6 * 0
+    r.release()
+    assert np.all(np.isfinite(img))
 
 
 @pytest.mark.parametrize("model_id", ["klobe", "raw"])
