@@ -43,13 +43,13 @@ def memory_table() -> None:
     print(f"paper (klobe, sec. 6): {PAPER['full_MB']:.0f} MB without synthesis; {PAPER['sample_MB']:.0f} MB "
           f"sample + < {PAPER['index_MB_below']:.0f} MB index = about {PAPER['total_MB']:.0f} MB with it")
     options = {"klobe": [{"lobes": 2}, {"lobes": 3}], "lafortune": [{"lobes": 2}], "pca": [{"components": 8}]}
-    print(f"{'model':<28}{'floats/texel':>13}{'full MB':>10}{'sample MB':>11}{'index MB':>10}{'synth MB':>10}"
+    print(f"{'model':<40}{'floats/texel':>13}{'full MB':>10}{'sample MB':>11}{'index MB':>10}{'synth MB':>10}"
           f"{'x less':>8}")
     for mid in sorted(MODELS):
         for opt in options.get(mid, [{}]):
             model = get_model(mid, **opt)
             r = ts.memory_report(model, 256, 256, 81, 81, 64, "float32")
-            print(f"{r['model']:<28}{model.param_count(81):>13}{r['full_bytes'] / MB:>10.2f}"
+            print(f"{r['model']:<40}{model.param_count(81):>13}{r['full_bytes'] / MB:>10.2f}"
                   f"{r['sample_bytes'] / MB:>11.2f}{r['index_bytes'] / MB:>10.3f}{r['synthesis_bytes'] / MB:>10.2f}"
                   f"{r['reduction']:>8.2f}")
 

@@ -25,7 +25,8 @@ On disk (``btfbench synthesize DATA --sample S --size N -o INDEX.npz``; :func:`s
 * ``sample_size``: int64 scalar ``S`` (the crop is ``S x S``);
 * ``meta``: a JSON string: ``format = "btfbench-index"``, ``version = 1``, ``source`` (path),
   ``source_name``, ``source_hash`` (the BTF's ``content_hash``), ``seed``, ``params`` (dims, textons,
-  half_width, k, n_random, features, wrap, histogram_weight, reuse_weight, dilations), ``explained_variance``, ``n_textons``, ``time_s``.
+  half_width, k, n_random, features, wrap, histogram_weight, reuse_weight, dilations),
+  ``explained_variance``, ``n_textons``, ``time_s``.
 
 :func:`load_index` raises :class:`btf.errors.BTFFormatError` naming the file for a missing file, a non-npz,
 missing keys, a wrong shape or dtype, or coordinates outside ``[0, S)``.

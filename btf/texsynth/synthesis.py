@@ -7,17 +7,20 @@ best matches the already synthesised causal L-shaped neighbourhood::
     rows y-w .. y-1, columns x-w .. x+w     and     row y, columns x-w .. x-1      (2 w^2 + 2 w texels)
 
 with cost ``sum_o dist_texton[T(src(p + o)), T((s + o) mod S)]`` over the synthesised neighbours ``p + o``
-(sample indexed toroidally with ``wrap = True`` for a tileable sample; by default only candidates whose
-neighbourhood lies inside the sample are admitted).  Candidates ``s`` (no exhaustive search): the k-coherence set (Tong et al. 2002;
-Ashikhmin 2001 for k = 1) of every neighbour -- the neighbour's source shifted back by its offset,
-``b = src(p + o) - o``, and the ``k - 1`` sample positions (more than ``w`` texels away from ``b``) whose full
-``(2w+1)^2`` texton neighbourhoods are most similar to ``b``'s -- plus ``n_random`` uniformly random sample positions.  Among equal costs the candidate
-continuing the most synthesised neighbours coherently wins (then the first one).
+(the sample indexed toroidally with ``wrap = True`` for a tileable sample; by default only candidates whose
+neighbourhood lies inside the sample are admitted).  Candidates ``s`` (no exhaustive search): the k-coherence
+set (Tong et al. 2002; Ashikhmin 2001 for k = 1) of every neighbour -- the neighbour's source shifted back by
+its offset, ``b = src(p + o) - o``, and the ``k - 1`` sample positions (more than ``w`` texels away from
+``b``) whose full ``(2w+1)^2`` texton neighbourhoods are most similar to ``b``'s -- plus ``n_random``
+uniformly random sample positions.  Two penalties (not in Tong et al.; see :func:`synthesize_index`) counter
+the garbage growth of greedy scanline synthesis: over-used textons and over-used sample positions.  Among
+equal costs the candidate continuing the most synthesised neighbours coherently wins (then the first one).
 
 Vectorisation: with this L-shape, texel ``(y, x)`` depends only on texels with a smaller wavefront number
-``t = x + (w + 1) y``, so all texels of one wavefront are solved at once.  This is *exactly* the scanline
-result (each texel's random candidates are drawn up front from the seeded generator), in
-``W + (w + 1) (H - 1)`` numpy steps instead of ``H W``.
+``t = x + (w + 1) y``, so all texels of one wavefront are solved at once, in ``W + (w + 1) (H - 1)`` numpy
+steps instead of ``H W``.  Without the penalties this is exactly the scanline result (each texel's random
+candidates are drawn up front from the seeded generator); the penalties' usage counts are updated once per
+wavefront, i.e. they count the texels of earlier wavefronts instead of the earlier texels in scanline order.
 """
 
 from __future__ import annotations
@@ -139,7 +142,8 @@ def synthesize_index(analysis: TextonAnalysis, height: int, width: int, seed: in
     allowed = np.ones(n, bool) if wrap else _inside(s, (reach, s), (reach, s - reach))
     allowed_ids = np.flatnonzero(allowed)
     positive = dist[dist > 0]
-    tie = 1e-6 * float(positive.min()) / (n_off + 1) if positive.size else 0.0  # a tie-breaker only: 1e-6 of a texton step
+    # A tie-breaker only: 1e-6 of the smallest texton step.
+    tie = 1e-6 * float(positive.min()) / (n_off + 1) if positive.size else 0.0
     rng = np.random.default_rng(seed)
     # The padding (reach rows above, reach columns each side) holds random sources: it seeds candidate
     # generation (that is how texel (0, 0) starts from a random texel) but never counts in a cost.

@@ -129,7 +129,7 @@ def test_histogram_and_reuse_penalties_counter_garbage_growth(rng):
                           reuse_weight=weights[1])
         y, x = t.index[..., 0], t.index[..., 1]
         flat_share[weights] = float(np.mean((y >= 4) & (y < 10) & (x >= 4) & (x < 10)))
-    # Measured (3 seeds): 0.86-0.87 without, 0.26-0.27 with the texton penalty; the sample's share is 0.09.
+    # Measured (seed 12345): 0.86 without penalties, 0.26 texton, 0.22 reuse, 0.18 both; the sample: 0.09.
     assert flat_share[0.0, 0.0] > 0.6, flat_share
     assert max(flat_share[1.0, 0.0], flat_share[0.0, 1.0], flat_share[1.0, 1.0]) < 0.4, flat_share
 
