@@ -1,7 +1,7 @@
 """Tests of the synthetic BTF generator: determinism, ranges, and the physics measured on the output.
 
-Small sizes throughout (16^2..32^2 texels); the full UBO2003 sampling at 16^2 takes about a second per
-depth material.  The PTM fits here are a plain numpy least-squares, independent of models/ptm.py.
+Small sizes throughout (8^2..32^2 texels, reduced samplings); depth materials alias below 32^2, so the
+physics is measured at 32^2.  The PTM fits here are a plain numpy least-squares, independent of models/ptm.py.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from btf.colour import luminance
-from btf.directions import from_vectors, sph_to_vec, ubo2003
+from btf.directions import Sampling, from_vectors, sph_to_vec
 from btf.synthetic import DEPTH_MATERIALS, MATERIALS, generate, generate_to, heightfield, visible_points
 
 #: A reduced ring sampling (theta 0..75, 25 directions) for the cheap tests.
@@ -19,10 +19,21 @@ SMALL = from_vectors(sph_to_vec(np.repeat([0, 30, 50, 75], [1, 6, 8, 10]),
                      name="small25")
 
 
+def _rings(name, ring_theta, ring_counts) -> Sampling:
+    theta = np.repeat(ring_theta, ring_counts).astype(float)
+    phi = np.concatenate([np.arange(c) * 360.0 / c for c in ring_counts])
+    return Sampling(name=name, theta=theta, phi=phi, ring_theta=np.asarray(ring_theta, float),
+                    ring_counts=np.asarray(ring_counts), ring_offsets=np.zeros(len(ring_counts)))
+
+
+#: A UBO2003-like ring sampling with fewer azimuths (45 directions, rings theta 0..75 step 15).
+RINGS45 = _rings("rings45", [0, 15, 30, 45, 60, 75], [1, 4, 8, 8, 12, 12])
+
+
 @pytest.fixture(scope="module")
 def full32():
-    """Every depth material and flat at 32^2 texels under the full UBO2003 81 x 81 sampling (~10 s)."""
-    return {m: generate(m, texels=32, seed=3) for m in DEPTH_MATERIALS + ("flat",)}
+    """Every depth material and flat at 32^2 texels under RINGS45 x RINGS45 (a few seconds)."""
+    return {m: generate(m, texels=32, sampling=RINGS45, seed=3) for m in DEPTH_MATERIALS + ("flat",)}
 
 
 # --- basics -----------------------------------------------------------------------------------------------
