@@ -226,7 +226,7 @@ class Lafortune(Model):
         for start in range(x0_all.shape[0]):
             for b0 in range(0, n, batch):
                 b1 = min(n, b0 + batch)
-                pad = batch - (b1 - b0)  # fixed batch shape: one compilation for all chunks
+                pad = batch - (b1 - b0)  # padded to the batch shape: one compilation per chunk size
                 x0 = np.pad(x0_all[start, b0:b1], ((0, pad), (0, 0)), mode="edge")
                 data_lum = np.pad(lum_t[b0:b1], ((0, pad), (0, 0)), mode="edge")
                 res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data_lum), options.lm,
