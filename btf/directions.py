@@ -105,6 +105,10 @@ class Sampling:
             raise KeyError(f"no direction of sampling {self.name!r} at theta={theta_deg}, phi={phi_deg}")
         return i
 
+    def nearest(self, theta_deg: float, phi_deg: float) -> int:
+        """Index of the direction angularly closest to ``(theta, phi)``."""
+        return int(np.argmax(self.vectors @ sph_to_vec(theta_deg, phi_deg)))
+
     def to_json(self) -> dict:
         out = {"name": self.name}
         if self.is_ring and self.name in SAMPLINGS:

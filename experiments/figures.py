@@ -123,12 +123,12 @@ def figure4(ctx) -> None:
     for mname, btf in ctx.materials.items():
         fits = [(lab, ctx.entry(mname, lab)) for lab in labels]
         fits = [(lab, e.fit) for lab, e in fits if e is not None]
-        li = btf.light_sampling.find(*light_angle)
+        li = btf.light_sampling.nearest(*light_angle)
         ncol = 1 + 2 * len(fits)
         fig, axes = plt.subplots(len(view_angles), ncol, figsize=(2.1 * ncol, 2.2 * len(view_angles)),
                                  squeeze=False)
         for r, (tv, pv) in enumerate(view_angles):
-            vi = btf.view_sampling.find(tv, pv)
+            vi = btf.view_sampling.nearest(tv, pv)
             orig = np.asarray(btf.data[vi, li], dtype=np.float32)
             y_orig = luminance(orig)
             axes[r, 0].imshow(_img(orig), interpolation="nearest")
@@ -151,7 +151,8 @@ def figure4(ctx) -> None:
             a.set_xticks([])
             a.set_yticks([])
         fig.colorbar(im, ax=axes[:, -1].tolist(), shrink=0.6, label="|dY| (linear)")
-        fig.suptitle(f"Figure 4 ({mname}): light theta={light_angle[0]}, phi={light_angle[1]}", fontsize=10)
+        lt, lp = btf.light_sampling.theta[li], btf.light_sampling.phi[li]
+        fig.suptitle(f"Figure 4 ({mname}): measured light theta={lt:g}, phi={lp:g}", fontsize=10)
         path = ctx.out / f"figure4_{mname}.png"
         save_figure(fig, path)
         ctx.add_figure("figure4", path)
@@ -173,7 +174,7 @@ def figure5(ctx) -> None:
     theta_s = np.linspace(-89, 89, 179)
     slice_dirs = sph_to_vec(np.abs(theta_s), np.where(theta_s < 0, 180.0, 0.0))
     for mname, btf in ctx.materials.items():
-        vi = btf.view_sampling.find(*view_angle)
+        vi = btf.view_sampling.nearest(*view_angle)
         y, x = btf.height // 2, btf.width // 3
         data = luminance(np.asarray(btf.data[vi, :, y, x], dtype=np.float32))
         fits = [(lab, ctx.entry(mname, lab)) for lab in labels]
@@ -204,6 +205,7 @@ def figure5(ctx) -> None:
             a.set_ylim(-1.05, 1.05)
             a.set_xticks([])
             a.set_yticks([])
+        fig.subplots_adjust(bottom=0.2, top=0.82, wspace=0.3)
         fig.colorbar(sc, ax=axes[:-1].tolist(), shrink=0.7, label="luminance")
         fig.suptitle(f"Figure 5 ({mname}): texel (y={y}, x={x}), view theta={view_angle[0]}", fontsize=10)
         path = ctx.out / f"figure5_{mname}.png"

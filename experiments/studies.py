@@ -43,10 +43,10 @@ def _sparse_mask(n_lights: int, keep: int, seed: int) -> np.ndarray:
 
 
 def _ring_error(score: dict, which: str, theta: float) -> float:
-    table = score.get(f"per_{which}_theta", {})
-    for k, v in table.items():
+    """Mean |dY| of the view or light theta ring at ``theta`` from a :func:`btf.metrics.score` dict."""
+    for k, v in score.get(f"{which}_theta_error", {}).items():
         if abs(float(k) - theta) < 1e-6:
-            return float(v["mean_abs_luminance_error"] if isinstance(v, dict) else v)
+            return float(v)
     return float("nan")
 
 

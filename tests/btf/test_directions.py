@@ -91,3 +91,9 @@ def test_nearest4_non_ring(rng):
     ids, w = nearest4(s, s.vectors)
     np.testing.assert_allclose(w.sum(-1), 1.0)
     assert np.all(ids[:, 0] == np.arange(30))
+
+
+def test_nearest_direction():
+    s = ubo2003()
+    assert s.nearest(44.0, 1.0) == s.find(45, 0)
+    assert s.theta[s.nearest(45, 90)] == 45

@@ -1,0 +1,156 @@
+"""Renders of the run through the shared GPU view-interpolation shader (:mod:`gpu`).
+
+Sphere and torus per model side by side, the measured frame time per model, float16-vs-float32 pixel
+failures (the paper's black/white pixels) and the scene-driven model choice.  Without an EGL context the
+CPU reference renderer (the same equation, :mod:`gpu.reference`) is used and the report says so.
+"""
+
+from __future__ import annotations
+
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from btf.colour import luminance, srgb_encode  # noqa: E402
+
+from .figures import save_figure  # noqa: E402
+
+__all__ = ["render_models", "scene_choice"]
+
+
+def _setup(ctx):
+    from gpu.context import gl_available
+    from gpu.scene import Camera, Light
+
+    cfg = ctx.config.renders
+    view = cfg.get("view", [60, 30])
+    light = cfg.get("light", [40, 120])
+    camera = Camera(float(view[0]), float(view[1]))
+    lights = [Light.directional(float(light[0]), float(light[1]))]
+    device = "gl" if gl_available() else "cpu"
+    return cfg, camera, lights, device
+
+
+def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
+    """``(rgb, mask, ms_per_frame)``; the frame time is measured on GL with glFinish over ``frames`` draws."""
+    from gpu.render import render
+
+    if device != "gl":
+        t0 = time.perf_counter()
+        rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
+        return rgb, mask, (time.perf_counter() - t0) * 1e3 if frames else np.nan
+    from gpu.renderer import GLRenderer
+
+    r = GLRenderer(fit, dtype=dtype)
+    try:
+        rgb, mask = r.render(scene, camera, lights, size)
+        ms = np.nan
+        if frames:
+            r.draw(scene, camera, lights, size)
+            r.finish()
+            t0 = time.perf_counter()
+            for _ in range(frames):
+                r.draw(scene, camera, lights, size)
+            r.finish()
+            ms = (time.perf_counter() - t0) * 1e3 / frames
+        return rgb, mask, ms
+    finally:
+        r.release()
+
+
+def _bad_pixels(rgb16, rgb32, mask) -> int:
+    """Pixels where float16 storage changes luminance by > 0.05 or flips a pixel to black or white."""
+    y16, y32 = luminance(rgb16), luminance(rgb32)
+    flipped = ((y16 < 1e-4) & (y32 > 0.02)) | ((y16 > 0.98) & (y32 < 0.9))
+    bad = (np.abs(y16 - y32) > 0.05) | flipped | ~np.isfinite(y16)
+    return int((bad & mask).sum())
+
+
+def render_models(ctx) -> None:
+    cfg, camera, lights, device = _setup(ctx)
+    scenes = cfg.get("scenes", ["sphere", "torus"])
+    size = int(cfg.get("size", 128))
+    frames = int(cfg.get("frames", 5))
+    rows, f16_bad, ms_by_model = [], {}, {}
+    for mname, btf in ctx.materials.items():
+        entries = [e for e in ctx.entries if e.material == mname]
+        fig, axes = plt.subplots(len(scenes), len(entries), figsize=(1.9 * len(entries), 2.0 * len(scenes)),
+                                 squeeze=False)
+        for c, e in enumerate(entries):
+            for r, scene in enumerate(scenes):
+                rgb, mask, ms = _render(e.fit, scene, camera, lights, size, "f32", device,
+                                        frames=frames if r == 0 else 0)
+                rgb16, mask16, _ = _render(e.fit, scene, camera, lights, size, "f16", device)
+                bad = _bad_pixels(rgb16, rgb, mask)
+                f16_bad[(mname, e.spec.label)] = f16_bad.get((mname, e.spec.label), 0) + bad
+                rows.append({"material": mname, "model": e.spec.label, "scene": scene, "size": size,
+                             "device": device, "ms_per_frame": ms, "f16_bad_pixels": bad,
+                             "nonfinite_pixels": int((~np.isfinite(rgb)).sum())})
+                if r == 0 and np.isfinite(ms):
+                    ms_by_model.setdefault(e.spec.label, []).append(ms)
+                axes[r, c].imshow(srgb_encode(np.where(mask[..., None], rgb, 0.0)))
+                axes[r, c].set_xticks([])
+                axes[r, c].set_yticks([])
+                if r == 0:
+                    axes[r, c].set_title(e.spec.label, fontsize=7)
+            ctx.store.records.append({"kind": "render", "material": mname, "model": e.spec.id,
+                                      "label": e.spec.label, "options": e.spec.options, "device": device,
+                                      "size": size, "scenes": scenes, "data_hash": btf.content_hash,
+                                      "ms_per_frame": ms_by_model.get(e.spec.label, [np.nan])[-1],
+                                      "f16_bad_pixels": f16_bad[(mname, e.spec.label)], "cached": False,
+                                      "error": None, "seconds": np.nan})
+        fig.suptitle(f"{mname}: {', '.join(scenes)} through the shared shader ({device}); camera theta="
+                     f"{camera.theta:g}, light {cfg.get('light', [40, 120])}", fontsize=9)
+        fig.tight_layout()
+        path = ctx.out / f"renders_{mname}.png"
+        save_figure(fig, path)
+        ctx.add_figure("renders", path)
+    df = pd.DataFrame(rows)
+    ctx.sections["f16_bad_pixels"] = f16_bad
+    ctx.sections["render_ms"] = {k: float(np.mean(v)) for k, v in ms_by_model.items()}
+    summary = (df[df["scene"] == scenes[0]].groupby("model", sort=False)
+               .agg(ms_per_frame=("ms_per_frame", "mean"), f16_bad_pixels=("f16_bad_pixels", "sum"))
+               .reset_index())
+    dev_text = ("OpenGL (EGL) renderer" if device == "gl" else
+                "CPU reference renderer (no EGL context was available, so no GL frame times)")
+    text = (f"Rendered with the {dev_text} at {size}x{size}; frame time = mean of {frames} draws of the "
+            f"{scenes[0]} with glFinish, one directional light; float16 failures = pixels whose luminance moves "
+            f"> 0.05 or flips to black/white vs float32 storage, summed over materials and scenes: "
+            f"{int(df['f16_bad_pixels'].sum())} in total.")
+    ctx.sections["renders"] = {"table": summary, "text": text, "device": device, "all": df}
+
+
+def scene_choice(ctx, budget: float):
+    """Cheapest model whose rendered scene stays within ``budget`` mean |dY| of the ``raw`` rendering."""
+    cfg, camera, lights, device = _setup(ctx)
+    scene = cfg.get("choice_scene", "sphere")
+    size = int(cfg.get("choice_size", min(int(cfg.get("size", 128)), 128)))
+    rows = []
+    for mname in ctx.materials:
+        entries = [e for e in ctx.entries if e.material == mname]
+        raw = next((e for e in entries if e.spec.id == "raw"), None)
+        if raw is None:
+            continue
+        ref, mask, _ = _render(raw.fit, scene, camera, lights, size, "f32", device)
+        y_ref = luminance(ref)[mask]
+        cands = []
+        for e in entries:
+            rgb, m2, _ = _render(e.fit, scene, camera, lights, size, "f32", device)
+            err = float(np.abs(luminance(rgb)[mask] - y_ref).mean())
+            cands.append((e.bytes_per_texel, e.spec.label, err))
+        ok = sorted(c for c in cands if c[2] <= budget and c[1] != "raw")
+        best = ok[0] if ok else None
+        rows.append({"material": mname, "scene": f"{scene} {size}px, view {cfg.get('view')}, light "
+                                                  f"{cfg.get('light')}",
+                     "budget": budget, "cheapest_model": best[1] if best else None,
+                     "image_error": best[2] if best else np.nan,
+                     "bytes_per_texel": best[0] if best else np.nan,
+                     "saving_vs_raw": raw.bytes_per_texel / best[0] if best else np.nan,
+                     **{f"err[{lab}]": err for _, lab, err in cands if lab != "raw"}})
+    return pd.DataFrame(rows)
