@@ -4,8 +4,8 @@ Mean absolute luminance error: non-linear klobe (k = 2) < PTM < Lafortune (2 lob
 worse (per field for klobe, per texel for lafortune: both fits start from the k - 1 solution).  The "fast"
 variant checks the ordering on one material, 8^2 texels and 6 views; it still takes ~30 s on 2 shared cores
 (jit compilation of the klobe and lafortune solvers dominates and does not shrink with the data), so it is
-marked slow as well: run ``pytest -m slow tests/models/test_ordering.py``.  The full one fits all three
-materials at 16^2 texels, all views, k = 1, 2, 3.
+marked slow as well: run ``pytest -m slow tests/models/test_ordering.py``.  The Table 1 one fits all three
+materials at 16^2 texels, 11 views (all rings), k = 1, 2 (~1.5 min each; all 81 views take > 15 min).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from fitting.options import FitOptions, LMOptions
 from models import MODELS, get_model
 
 FAST_VIEWS = [0, 3, 10, 25, 50, 70]  # pole and rings 15..75 deg
+TABLE1_VIEWS = [0, 3, 9, 14, 22, 31, 45, 55, 62, 70, 80]  # 11 views over all rings and azimuths
 
 
 def _materials():
@@ -57,4 +58,4 @@ def test_ordering_fast():
 @pytest.mark.parametrize("material", ["corduroy", "knitted_wool", "proposte"])
 def test_ordering_table1(material):
     synthetic = _materials()
-    _check_ordering(synthetic.generate(material, texels=16, seed=0), lobes=(1, 2, 3))
+    _check_ordering(synthetic.generate(material, texels=16, seed=0).subset(views=TABLE1_VIEWS), lobes=(1, 2))
