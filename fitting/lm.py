@@ -402,10 +402,10 @@ _finalise_jit = jax.jit(_finalise, static_argnums=(0,))
 
 
 def _bucket(count, full):
-    """Padded size of a compacted batch: ``full / 2^j`` (>= 32), so that few shapes are ever compiled."""
+    """Padded size of a compacted batch: ``full / 4^j`` (>= 16), so that few shapes are ever compiled."""
     size = full
-    while size // 2 >= max(count, 32):
-        size //= 2
+    while size // 4 >= max(count, 16):
+        size //= 4
     return size
 
 

@@ -16,15 +16,18 @@ __all__ = ["LMOptions", "FitOptions"]
 class LMOptions:
     """Levenberg-Marquardt settings.
 
-    solver: ``"jaxopt"`` (jaxopt.LevenbergMarquardt) or another backend registered in :mod:`fitting.lm`
-        (e.g. ``"optimistix"`` for comparison).
+    solver: ``"jaxopt"`` (default; jaxopt.LevenbergMarquardt, the reference the tests compare against),
+        ``"batched"`` (the hand-written LM over the whole batch with active-set compaction: 1.5-3x faster on
+        klobe, see benchmarks/bench_fit.py, but slower to converge than jaxopt on the ill-conditioned
+        Lafortune fits, hence not the default) or ``"optimistix"`` (comparison); see :mod:`fitting.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched
         backend also stops on a relative cost decrease <= tol, MINPACK's ftol).
     damping: initial LM damping relative to ``max(diag(J^T J))``.
     compact_every: ``"batched"`` only: gather the problems not yet converged into a smaller batch every this
-        many iterations (0: never; one while loop over the whole batch).
+        many iterations (0: never; one while loop over the whole batch; also what happens when
+        ``solve_batched`` is called inside a caller's ``jit``).
     """
 
     solver: str = "jaxopt"

@@ -36,7 +36,6 @@ others.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -51,6 +50,7 @@ from fitting.options import LMOptions
 from .base import Model, register
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
+           "initial_theta", "bounds",
            "N_MIN", "N_MAX", "MAX_LOG", "DARK"]
 
 N_MIN = 0.25
@@ -175,7 +175,27 @@ def _broad_lobe(field, lights):
                            axis=-1)
 
 
-def _bounds(k):
+def initial_theta(normalised, lights, k: int):
+    """Joint (unstaged) principal-direction start ``[B, 4k]`` for normalised fields ``[B, L]``: the broad
+    low-pass lobe plus lobes on the ``k - 1`` separated high-pass peaks (exponent from the peak width, scale
+    from the high-pass peak value).  :func:`fit_fields` stages instead; this is the start of a single k-lobe LM
+    solve (benchmarks compare solvers on it)."""
+    normalised = jnp.asarray(normalised, jnp.float32)
+    lights = jnp.asarray(lights, jnp.float32)
+    high = pinit.highpass(normalised, pinit.lowpass_matrix(np.asarray(lights)))
+    parts = [_broad_lobe(normalised, lights)]
+    if k > 1:
+        direction, index, _ = pinit.principal_directions(high, lights, k - 1)
+        for i in range(k - 1):
+            peak = jnp.maximum(jnp.take_along_axis(high, index[:, i:i + 1], axis=-1)[:, 0], 1e-3)
+            n = pinit.peak_exponent(high, lights, direction[:, i], peak)
+            parts.append(jnp.concatenate([_axis_to_pq(direction[:, i]), jnp.log(peak)[:, None], n[:, None]],
+                                         axis=-1))
+    return jnp.concatenate(parts, axis=-1)
+
+
+def bounds(k: int):
+    """Box bounds ``(lower [4k], upper [4k])`` of the internal parameters (module docstring)."""
     lower = np.tile(np.array([-PQ_MAX, -PQ_MAX, G_MIN, N_MIN], np.float32), k)
     upper = np.tile(np.array([PQ_MAX, PQ_MAX, G_MAX, N_MAX], np.float32), k)
     return jnp.asarray(lower), jnp.asarray(upper)
@@ -183,7 +203,7 @@ def _bounds(k):
 
 def _solve(theta0, fields, lights, options):
     k = theta0.shape[1] // 4
-    lower, upper = _bounds(k)
+    lower, upper = bounds(k)
     return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,
                          upper=upper, shared=lights)
 
@@ -261,8 +281,9 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     return out_lobes, out
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 5))
 def _fit_batch(fields, lights, k, options, lowpass, init):
+    # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
+    # active set between rounds (it needs concrete convergence flags).
     bad = ~jnp.all(jnp.isfinite(fields), axis=-1)
     clean = jnp.where(bad[:, None], 0.0, fields)
     scale = jnp.max(clean, axis=-1)

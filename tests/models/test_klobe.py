@@ -120,10 +120,11 @@ def test_principal_init_beats_fixed_guess(rng):
     options = LMOptions(solver="batched", max_iter=30, compact_every=0)
     _, principal = fit_fields(y, LIGHTS, 2, options, init="principal")
     _, fixed = fit_fields(y, LIGHTS, 2, options, init="fixed")
+    # Noise-free data: a fit either reaches the global optimum (loss ~1e-14) or sticks in a local one.
     good_principal = np.mean(principal["loss"] < 1e-8)
     good_fixed = np.mean(fixed["loss"] < 1e-8)
     assert good_principal > good_fixed, (good_principal, good_fixed)
-    assert np.median(principal["loss"]) <= np.median(fixed["loss"])
+    assert np.mean(principal["loss"]) < np.mean(fixed["loss"])
 
 
 def test_dark_saturated_and_nan_fields_stay_finite(rng):

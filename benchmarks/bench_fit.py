@@ -1,0 +1,187 @@
+"""Fits per second of the k-lobe model (paper eq. 1), k = 2, 81 lights (UBO2003), per LM backend, against a
+``scipy.optimize.least_squares(method="lm")`` per-texel loop on the same fields (prints numbers; no assertions).
+
+    python benchmarks/bench_fit.py                     # 8192 fields, scipy loop on the first 400 of them
+    python benchmarks/bench_fit.py --fields 16384 --scipy 1000 --backends batched,jaxopt
+
+Data: reflectance fields of the analytic ``klobe`` material (``btf.synthetic.analytic.klobe_truth``: a broad
+lobe plus a glossy lobe near the mirror direction), the glossy lobe removed on 30 % of the fields (1-2 lobes),
+plus Gaussian noise of 1 % of the field's maximum, clipped at 0.
+
+Two measurements:
+
+* **single solve**: one k = 2 LM solve from the same start (``models.klobe.initial_theta``: broad low-pass lobe
+  + strongest high-pass peak) on the same normalised fields, by every backend of ``fitting.lm.solve_batched``
+  (bounded, analytic Jacobian), by jaxopt with all its default options (CG linear solver, matrix-free
+  Jacobian, maxiter 30, tol 1e-3; unbounded) and by the scipy loop (float64, analytic Jacobian, unbounded:
+  method="lm" has no bounds).  The scipy rate over the first ``--scipy`` fields is the baseline of the ratio.
+* **pipeline**: ``models.klobe.fit_fields`` (what ``btfbench fit`` runs: the staged principal-direction
+  initialisation, i.e. two 1-lobe candidate solves and one 2-lobe solve, plus pinned conversion).
+
+Compile (warm-up) time is excluded from the rates and reported separately.  XLA uses all cores; scipy one.
+The machine may be shared: rates vary with its load (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+
+from btf.directions import get_sampling
+from btf.synthetic.analytic import klobe_luminance as synthetic_luminance
+from btf.synthetic.analytic import klobe_truth
+from fitting.lm import solve_batched
+from fitting.options import LMOptions
+from models.klobe import bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
+
+
+def make_fields(n_fields: int, lights: np.ndarray, seed: int) -> np.ndarray:
+    """``[n_fields, L]`` float32 luminance fields (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n_fields / 9)))
+    views = get_sampling("ubo2003").vectors[::9]  # 9 views: mirror directions at every ring
+    lobes = klobe_truth(rng, max(side, 8), views, k=2)["lobes"].reshape(-1, 2, 4)[:n_fields].copy()
+    one_lobe = rng.random(len(lobes)) < 0.3
+    lobes[one_lobe, 1, :3] = 0.0
+    y = synthetic_luminance(lobes[:, None], lights)[:, :, 0].T  # [N, L]
+    y = y + rng.normal(0.0, 0.01, y.shape) * y.max(axis=1, keepdims=True)
+    return np.clip(y, 0.0, None).astype(np.float32)
+
+
+# --- scipy baseline: the same residual and analytic Jacobian in numpy float64 -----------------------------------
+
+
+def _np_lobes(theta, lights):
+    t = theta.reshape(-1, 4)
+    p, q, g, n = t[:, 0], t[:, 1], t[:, 2], t[:, 3]
+    inv_r = 1.0 / np.sqrt(1.0 + p * p + q * q)
+    dot = (lights[:, 0:1] * p + lights[:, 1:2] * q + lights[:, 2:3]) * inv_r
+    dot_c = np.maximum(dot, 1e-6)
+    log_dot = np.log(dot_c)
+    value = np.where(dot > 0, np.exp(np.clip(g + n * log_dot, -700, 80)), 0.0)
+    return value, dot, dot_c, log_dot, p, q, n, inv_r
+
+
+def np_residual(theta, y, lights):
+    return _np_lobes(theta, lights)[0].sum(axis=1) - y
+
+
+def np_jacobian(theta, y, lights):
+    value, dot, dot_c, log_dot, p, q, n, inv_r = _np_lobes(theta, lights)
+    d_dot = value * n / dot_c
+    d_p = d_dot * (lights[:, 0:1] - dot * p * inv_r) * inv_r
+    d_q = d_dot * (lights[:, 1:2] - dot * q * inv_r) * inv_r
+    return np.stack([d_p, d_q, value, value * log_dot], axis=-1).reshape(len(lights), -1)
+
+
+def scipy_loop(theta0, fields, lights):
+    lights64 = lights.astype(np.float64)
+    out, nfev = np.empty_like(theta0, dtype=np.float64), 0
+    losses = np.empty(len(fields))
+    for i in range(len(fields)):
+        sol = scipy.optimize.least_squares(np_residual, theta0[i].astype(np.float64), jac=np_jacobian,
+                                           method="lm", args=(fields[i].astype(np.float64), lights64))
+        out[i], nfev = sol.x, nfev + sol.nfev
+        losses[i] = np.mean(sol.fun ** 2)
+    return out, losses, nfev / len(fields)
+
+
+# --- jaxopt with every option at its default ---------------------------------------------------------------------
+
+
+def jaxopt_defaults(theta0, fields, lights):
+    """``jaxopt.LevenbergMarquardt(residual_fun)`` with its defaults, vmapped and jitted (unbounded)."""
+    import jaxopt
+
+    @jax.jit
+    def run(theta0, fields):
+        solver = jaxopt.LevenbergMarquardt(residual_fun=lobe_residual)
+        sol = jax.vmap(lambda t, y: solver.run(t, y, lights))(theta0, fields)
+        return sol.params, sol.state.iter_num
+
+    return run
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return out, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fields", type=int, default=8192, help="reflectance fields (texel x view) fitted")
+    ap.add_argument("--scipy", type=int, default=400, help="fields fitted by the scipy loop (a prefix)")
+    ap.add_argument("--backends", default="batched,jaxopt,optimistix")
+    ap.add_argument("--no-pipeline", action="store_true", help="skip the fit_fields measurement")
+    ap.add_argument("--max-iter", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    lights = get_sampling("ubo2003").vectors.astype(np.float32)
+    fields = make_fields(args.fields, lights, args.seed)
+    n = len(fields)
+    normalised = fields / np.maximum(fields.max(axis=1, keepdims=True), 1e-10)
+    theta0 = np.asarray(initial_theta(normalised, lights, 2))
+    lower, upper = bounds(2)
+    print(f"{n} fields x {len(lights)} lights, k = 2; devices {jax.devices()}; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+    rows = []  # (what, backend, compile s, run s, fits/s, median rmse, mean iterations)
+
+    def rmse(loss):
+        return float(np.median(np.sqrt(np.asarray(loss))))
+
+    t0 = time.perf_counter()
+    m = min(args.scipy, n)
+    _, sp_loss, sp_nfev = scipy_loop(theta0[:m], normalised[:m], lights)
+    sp_time = time.perf_counter() - t0
+    sp_rate = m / sp_time
+    rows.append(("single solve", f"scipy lm loop ({m})", 0.0, sp_time, sp_rate, rmse(sp_loss), sp_nfev))
+
+    for backend in args.backends.split(","):
+        options = LMOptions(solver=backend, max_iter=args.max_iter)
+
+        def solve(options=options):
+            return solve_batched(lobe_residual, theta0, normalised, options, jacobian_fn=lobe_jacobian,
+                                 lower=lower, upper=upper, shared=lights)
+
+        _, first = _timed(solve)
+        result, run = _timed(solve)
+        rows.append(("single solve", backend, first - run, run, n / run, rmse(result.loss),
+                     float(np.mean(result.iterations))))
+
+    run_defaults = jaxopt_defaults(theta0, normalised, lights)
+    _, first = _timed(lambda: run_defaults(theta0, normalised))
+    (params, iters), run = _timed(lambda: run_defaults(theta0, normalised))
+    loss = jnp.mean(jax.vmap(lambda t, y: lobe_residual(t, y, lights))(params, normalised) ** 2, axis=-1)
+    finite = np.isfinite(np.asarray(loss))
+    rows.append(("single solve", f"jaxopt defaults ({np.sum(~finite)} non-finite)", first - run, run, n / run,
+                 rmse(np.asarray(loss)[finite]), float(np.mean(iters))))
+
+    if not args.no_pipeline:
+        for backend in args.backends.split(","):
+            options = LMOptions(solver=backend, max_iter=args.max_iter)
+            _, first = _timed(lambda: fit_fields(fields, lights, 2, options))
+            (_, stats), run = _timed(lambda: fit_fields(fields, lights, 2, options))
+            scale = np.maximum(fields.max(axis=1), 1e-10)
+            rows.append(("pipeline", backend, first - run, run, n / run, rmse(stats["loss"] / scale ** 2),
+                         float(np.mean(stats["iterations"]))))
+
+    print(f"{'measurement':13s} {'backend':32s} {'compile s':>9s} {'run s':>8s} {'fits/s':>9s} "
+          f"{'x scipy':>8s} {'med rmse':>9s} {'iters':>6s}")
+    for what, backend, compile_s, run_s, rate, err, iters in rows:
+        print(f"{what:13s} {backend:32s} {compile_s:9.1f} {run_s:8.2f} {rate:9.0f} {rate / sp_rate:8.1f} "
+              f"{err:9.5f} {iters:6.1f}")
+    print("rmse on fields normalised to max 1; scipy 'iters' = mean residual evaluations (nfev).")
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
