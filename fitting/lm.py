@@ -1,7 +1,8 @@
 """The one Levenberg-Marquardt seam: batched, jitted non-linear least squares for per-texel fits.
 
 Every model that fits by non-linear least squares (``klobe``, Meseth et al. 2003 eq. 1; ``lafortune``) calls
-:func:`solve_batched`; this is the only module that imports jaxopt.  One call fits ``B`` independent problems
+:func:`solve_batched`; this is the only library module that imports jaxopt (benchmarks/bench_fit.py also
+runs jaxopt with its own defaults, for comparison).  One call fits ``B`` independent problems
 (texels, or texel x reflectance field) of the same size::
 
     minimise_x  0.5 * sum_m residual_fn(x, data_i, shared)[m] ** 2      for each i in 0..B-1
@@ -18,12 +19,15 @@ Backends (``LMOptions.solver``), all behind the same call and result:
   forward mode.
 * ``"optimistix"`` -- ``optimistix.LevenbergMarquardt`` (imported lazily, optional), for comparison.  The
   analytic Jacobian reaches it through a ``jax.custom_jvp`` wrapper of the residual (:func:`_with_jacobian`).
-* ``"batched"`` -- a hand-written LM over the whole batch at once (:func:`_solve_lm_batched`): one
-  ``lax.while_loop`` whose state holds all ``B`` problems, the analytic Jacobian ``[B, M, P]``, the normal
-  matrices ``[B, P, P]`` solved by one batched Cholesky, per-problem damping
-  (Nielsen's update, as jaxopt) and per-problem convergence masks (a converged problem is frozen).  It is the
-  fastest on CPU because vmapping jaxopt turns each small LAPACK solve into a batched custom call and keeps
-  jaxopt's bookkeeping per problem.
+* ``"batched"`` -- a hand-written LM over the whole batch at once (:func:`_lm_iterate`): a ``lax.while_loop``
+  whose state holds all ``B`` problems, the analytic Jacobian ``[B, M, P]``, the normal matrices ``[B, P, P]``
+  solved by one batched Cholesky, per-problem damping (Nielsen's update, as jaxopt) and per-problem
+  convergence masks (a converged problem is frozen).  Called outside ``jit`` it also compacts: every
+  ``LMOptions.compact_every`` iterations the problems not yet done are gathered into a smaller padded batch
+  (:func:`_solve_lm_compacted`), so the slow tail does not cost whole-batch iterations; that is most of its
+  advantage over vmapped jaxopt, whose while loop runs every problem until the slowest one stops.  Measured
+  on klobe (benchmarks/bench_fit.py) it is 1.5-3x faster than jaxopt; on the ill-conditioned Lafortune fits it
+  needs more iterations than jaxopt, so jaxopt stays the default.
 
 Box bounds ``lower <= x <= upper`` (``-inf``/``inf`` for free coordinates): jaxopt and optimistix have none, so
 the seam reparametrises (MINUIT's transforms: ``x = lo + (hi - lo) (1 + sin z) / 2`` for two-sided bounds,

@@ -156,7 +156,7 @@ def _axis_to_pq(direction):
     return jnp.clip(direction[:, :2] / z[:, None], -PQ_MAX, PQ_MAX)
 
 
-def _new_lobe(field, lights, score, lowpass_free_peak=None):
+def _new_lobe(field, lights, score):
     """Initial ``(p, q, g, n)`` ``[B, 4]`` of a lobe on the strongest peak of ``score`` ``[B, L]``, sized on
     ``field`` ``[B, L]`` (the normalised data or the current residual)."""
     direction, index, _ = pinit.principal_directions(score, lights, 1)
