@@ -79,7 +79,7 @@ def raycast_gbuffer(scene: str, camera: Camera, size) -> dict:
         radial = np.hypot(p[..., 0], p[..., 1]) - big
         b = np.arctan2(p[..., 2], radial)
         uu, vv = (a / (2 * np.pi) + 0.5) % 1.0, (0.5 - b / (2 * np.pi)) % 1.0
-        p2, normal, tangent = torus_position(uu, vv)
+        _, normal, tangent = torus_position(uu, vv)
     else:
         raise ValueError(f"unknown scene {scene!r} for the CPU renderer; known: plane, sphere, torus")
     return {"mask": mask, "position": p, "normal": normal, "tangent": tangent,

@@ -119,13 +119,8 @@ class GLRenderer:
         return self._nearest(self.ctx.texture_array((w, h, layers), comps, np.ascontiguousarray(data), dtype=dt))
 
     def _texture(self, size, comps, data, dt):
-        tex = self.ctx.texture(size, comps, np.ascontiguousarray(data), dtype=dt)
-        if dt == "i4":  # integer textures cannot be filtered at all; NEAREST is the only valid filter
-            import moderngl
-
-            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            return self._keep(tex)
-        return self._nearest(tex)
+        # NEAREST everywhere: ids and texel parameters must not be blended (and integer textures cannot be)
+        return self._nearest(self.ctx.texture(size, comps, np.ascontiguousarray(data), dtype=dt))
 
     def _cube(self, faces: np.ndarray):
         r = faces.shape[1]

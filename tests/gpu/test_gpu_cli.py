@@ -1,4 +1,5 @@
-"""``btfbench render``: fit folders and data sources, PNG + raw output, index files, overwrite refusal."""
+"""``btfbench render`` (gpu/cli.py; named test_gpu_cli because tests/ has no packages and fitting has a test_cli):
+fit folders and data sources, PNG + raw output, index files, overwrite refusal."""
 
 import numpy as np
 import pytest

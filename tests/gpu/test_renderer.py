@@ -8,7 +8,7 @@ to the cube-map discretisation, which falls ~ 1/R.
 import numpy as np
 import pytest
 
-from btf.directions import nearest4, sph_to_vec, ubo2003
+from btf.directions import sph_to_vec, ubo2003
 from gpu.reference import shade
 from gpu.renderer import GLRenderer
 from gpu.scene import Camera, Light
