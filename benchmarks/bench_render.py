@@ -8,7 +8,9 @@ Renders the sphere (or ``--scene``) filling most of the frame with random parame
 ``--cube`` texels per face.  Timing: ``--warmup`` frames first (shader compilation, texture upload), then
 ``--frames`` draws followed by one glFinish; ms/frame = elapsed / frames.  Prints one line per
 (model, dtype) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
-(llvmpipe renders on the CPU) the numbers are noisy; run it twice.
+(llvmpipe renders on the CPU) the numbers are noisy; run it twice, and compare with the ``bare-klobe``
+calibration line of the same run.  ``--scene plane`` (the full frame at one view: coherent fetches) runs
+~2.5x faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from btf.directions import ubo2003  # noqa: E402
 from gpu.context import get_context  # noqa: E402
-from gpu.renderer import GLRenderer  # noqa: E402
+from gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
 from gpu.scene import Camera, Light, image_size  # noqa: E402
 from models.base import Fit  # noqa: E402
 
@@ -91,7 +93,7 @@ def bench_bare(renderer: GLRenderer, scene: str, camera: Camera, size, frames: i
     renderer.textures["u_params"].use(0)
     renderer.textures["u_colour"].use(1)
     w, h = image_size(size)
-    vp = camera.view_projection(aspect=w / h)
+    vp = plane_view_projection() if scene == "plane" else camera.view_projection(aspect=w / h)
     prog["u_view_projection"].write(vp.T.astype(np.float32).tobytes())
     vao = renderer._vao(scene, prog)
     fbo = renderer._fbo(size, "shade")
