@@ -163,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in ("fit", "score", "run", "render"):
+        from .jaxcache import enable_compilation_cache
+
+        enable_compilation_cache()
     module_name, func_name = HANDLERS[args.command].split(":")
     handler = getattr(importlib.import_module(module_name), func_name)
     try:

@@ -56,7 +56,7 @@ def _evaluator(model, rgb: bool):
     return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
 
 
-def _field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
+def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
     """Luminance ``[L, H, W]`` and RGB ``[L, H, W, 3]`` of one stored field (``field`` None: per-texel model)."""
     n_l = len(fit.light_sampling)
     shared_names = set(model.shared_shapes(n_l))
@@ -100,14 +100,14 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
     model = fit.model
     for view_vec in np.asarray(view_vecs, np.float64).reshape(-1, 3):
         if not model.per_view:
-            yield _field_prediction(fit, model, None, view_vec, light_vecs)
+            yield field_prediction(fit, model, None, view_vec, light_vecs)
             continue
         ids, weights = light_weights_host(fit.view_sampling, view_vec)  # 4-nearest views, snapped if measured
         lum = rgb = None
         for fid, wt in zip(ids.tolist(), weights.tolist()):
             if wt <= 0:
                 continue
-            y, c = _field_prediction(fit, model, int(fid), view_vec, light_vecs)
+            y, c = field_prediction(fit, model, int(fid), view_vec, light_vecs)
             lum = wt * y if lum is None else lum + wt * y
             rgb = wt * c if rgb is None else rgb + wt * c
         yield lum, rgb

@@ -12,8 +12,6 @@ matplotlib.use("Agg")
 
 import io  # noqa: E402
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -37,27 +35,16 @@ def save_figure(fig, path) -> None:
 
 
 def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
-    """Model luminance of field ``view`` (per-view models) at ``light_dirs`` ``[L, 3]``: ``[L, H, W]``.
+    """Model luminance of stored field ``view`` at ``light_dirs`` ``[L, 3]``: ``[L, H, W]``.
 
     Per-texel models (Lafortune) are evaluated at ``view_dir`` (default: the measured view ``view``).
     """
+    from btf.metrics import field_prediction
+
     model = fit.model
-    params = fit.field_params(view)
-    shared = set(model.shared_shapes(len(fit.light_sampling)))
-    per_texel = {k: v for k, v in params.items() if k not in shared}
-    shared_p = {k: jnp.asarray(v) for k, v in params.items() if k in shared}
-    h, w = next(iter(per_texel.values())).shape[:2]
-    flat = {k: jnp.asarray(v.reshape(h * w, *v.shape[2:])) for k, v in per_texel.items()}
     if view_dir is None:
         view_dir = fit.view_sampling.vectors[view]
-    light_dirs = jnp.asarray(light_dirs, dtype=jnp.float32)
-    vdir = jnp.asarray(view_dir, dtype=jnp.float32)
-
-    def one(texel_params):
-        return model.evaluate({**texel_params, **shared_p}, light_dirs, jnp.broadcast_to(vdir, light_dirs.shape))
-
-    out = jax.jit(jax.vmap(one))(flat)  # [N, L]
-    return np.asarray(out).T.reshape(len(light_dirs), h, w)
+    return field_prediction(fit, model, view if model.per_view else None, view_dir, light_dirs)[0]
 
 
 # --- Figure 3: asymmetry ------------------------------------------------------------------------------------

@@ -50,15 +50,7 @@ def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
     r = GLRenderer(fit, dtype=dtype)
     try:
         rgb, mask = r.render(scene, camera, lights, size)
-        ms = np.nan
-        if frames:
-            r.draw(scene, camera, lights, size)
-            r.finish()
-            t0 = time.perf_counter()
-            for _ in range(frames):
-                r.draw(scene, camera, lights, size)
-            r.finish()
-            ms = (time.perf_counter() - t0) * 1e3 / frames
+        ms = r.time_frames(scene, camera, lights, size, frames=frames, warmup=1) * 1e3 if frames else np.nan
         return rgb, mask, ms
     finally:
         r.release()

@@ -182,15 +182,25 @@ SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "pareto", "sta
 
 
 def run(config, out=None, force: bool = False, quick: bool = False, sections=SECTIONS,
-        materials_override: dict | None = None) -> RunContext:
+        materials_override: dict | None = None, overrides: dict | None = None,
+        models_filter=None) -> RunContext:
     """Run ``config`` (name or path); returns the context with every measured number.
 
     ``quick=True`` shrinks every synthetic material to at most 16^2 texels (and the studies accordingly).
-    ``materials_override``: per-material field overrides (``{"texels": 8}``), used by the test suite.
+    ``materials_override``: per-material field overrides (``{"texels": 8}``); ``overrides``: per-section
+    config overrides (``{"stability": {"texels": 4}}``, merged into that section); ``models_filter``: model
+    labels to keep; all three for the test suite.
     """
     from . import figures, report, studies, tables
 
     cfg = load_config(config)
+    if models_filter is not None:
+        cfg.models = [m for m in cfg.models if m.label in set(models_filter)]
+    for section, values in (overrides or {}).items():
+        current = getattr(cfg, section)
+        if not isinstance(current, dict):
+            raise ValueError(f"cannot override config section {section!r}")
+        setattr(cfg, section, {**current, **values})
     if quick or materials_override:
         import dataclasses
 

@@ -99,11 +99,10 @@ def stability(ctx) -> None:
 
 def _per_texel_error(fit, btf) -> np.ndarray:
     """Mean absolute luminance error per texel ``[H, W]`` over all measured views and lights."""
-    from .figures import field_luminance
+    from btf.metrics import iter_reconstruction
 
     total = np.zeros((btf.height, btf.width))
-    for v in range(btf.n_views):
-        pred = field_luminance(fit, v, btf.lights, btf.views[v])
+    for v, (pred, _) in enumerate(iter_reconstruction(fit, btf.views, btf.lights)):
         total += np.abs(pred - luminance(btf.reflectance_field(v))).mean(axis=0)
     return total / btf.n_views
 
@@ -131,22 +130,16 @@ def budget(ctx) -> None:
     choice_df = pd.DataFrame(choices)
     write_table(choice_df, ctx.out, "budget_choice", floatfmt=".4g", latex=False)
 
-    # Per-texel adaptive klobe: the smallest k per texel whose error meets the budget (else the largest k).
+    # Per-texel adaptive klobe: the smallest k per texel whose error meets the budget (else the largest k),
+    # from the run's own klobe fits (no refit).
     adaptive = []
-    texels = int(cfg.get("adaptive_texels", 16))
-    for mname, full in ctx.materials.items():
-        ks = sorted(int(e.spec.options.get("lobes", 2)) for e in ctx.entries
-                    if e.material == mname and e.spec.id == "klobe")
-        if not ks:
+    for mname, btf in ctx.materials.items():
+        fits = sorted(((int(e.spec.options.get("lobes", 2)), e.fit) for e in ctx.entries
+                       if e.material == mname and e.spec.id == "klobe"), key=lambda t: t[0])
+        if not fits:
             continue
-        btf = crop(full, texels)
-        from .runner import fit_model
-
-        errs = []
-        for k in ks:
-            fit, _, _, _ = fit_model(ctx, mname, btf, ModelSpec("klobe", {"lobes": k}), tag="adaptive")
-            errs.append(_per_texel_error(fit, btf))
-        errs = np.stack(errs)  # [K, H, W]
+        ks = [k for k, _ in fits]
+        errs = np.stack([_per_texel_error(fit, btf) for _, fit in fits])  # [K, H, W]
         meets = errs <= y_budget
         chosen_idx = np.where(meets.any(0), meets.argmax(0), len(ks) - 1)
         chosen_k = np.asarray(ks)[chosen_idx]
@@ -155,9 +148,10 @@ def budget(ctx) -> None:
         adaptive.append({
             "material": mname, "budget": y_budget, "texels": int(chosen_k.size),
             **{f"texels_k{k}": int((chosen_k == k).sum()) for k in ks},
+            "texels_over_budget": int((~meets.any(0)).sum()),
             "mean_error_adaptive": float(np.take_along_axis(errs, chosen_idx[None], 0).mean()),
-            "bytes_per_texel_adaptive": float(per_field.mean() * full.n_views * 4),
-            f"bytes_per_texel_k{fixed_k}": float((4 * fixed_k + 3) * full.n_views * 4),
+            "bytes_per_texel_adaptive": float(per_field.mean() * btf.n_views * 4),
+            f"bytes_per_texel_k{fixed_k}": float((4 * fixed_k + 3) * btf.n_views * 4),
             "saving_vs_fixed": float((4 * fixed_k + 3) / per_field.mean()),
         })
     adaptive_df = pd.DataFrame(adaptive)

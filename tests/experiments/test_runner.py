@@ -1,0 +1,104 @@
+"""The quick config end to end (small sizes): every output file, parseable tables, valid PNGs, cache hits."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from experiments.runner import run
+
+# Small enough for the default suite; same code paths as `btfbench run quick`.
+OVERRIDES = {
+    "stability": {"texels": 4, "noise": [0.0, 0.03], "models": ["ptm", "klobe(lobes=2)"]},
+    "renders": {"size": 32, "frames": 1},
+    "real_data": {"max_size": 6, "models": [{"id": "ptm"}, {"id": "pca", "components": 4}]},
+    "synthesis": {"sample": 8, "size": 16},
+}
+
+# The paper's three models, one more klobe and a PCA (the slow test runs every model of quick.toml).
+MODELS = ["lafortune(lobes=2)", "ptm", "klobe(lobes=1)", "klobe(lobes=2)", "pca(components=4)", "raw"]
+
+EXPECTED = ["table1.csv", "table1.md", "table1.tex", "records.jsonl", "REPORT.md", "asymmetry.csv",
+            "stability.csv", "budget_choice.csv", "synthesis_memory.csv", "synthesis_quality.csv"]
+FIGURES = ["figure3_rf_vs_lf.png"] + [f"{kind}_{m}.png" for kind in ("figure3", "figure4", "figure5", "renders",
+                                                                      "pareto", "figure6")
+                                       for m in ("corduroy", "knitted_wool", "proposte")]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    first = run("quick", out=out, materials_override={"texels": 8}, overrides=OVERRIDES, models_filter=MODELS)
+    first_records = [json.loads(x) for x in (out / "records.jsonl").read_text().splitlines()]
+    second = run("quick", out=out, materials_override={"texels": 8}, overrides=OVERRIDES, models_filter=MODELS)
+    second_records = [json.loads(x) for x in (out / "records.jsonl").read_text().splitlines()]
+    return out, first, first_records, second, second_records
+
+
+def test_every_output_exists(runs):
+    out = runs[0]
+    for name in EXPECTED + FIGURES:
+        assert (out / name).is_file(), name
+    assert not list(out.rglob(".*partial*")), "half-written files left behind"
+
+
+def test_tables_parse_with_pandas(runs):
+    out = runs[0]
+    t1 = pd.read_csv(out / "table1.csv")
+    assert set(t1["material"]) == {"corduroy", "knitted_wool", "proposte"}
+    assert {"lafortune(lobes=2)", "ptm", "klobe(lobes=2)", "raw"} <= set(t1["model"])
+    assert np.isfinite(t1["mean_abs_luminance_error"]).all()
+    raw = t1[t1["model"] == "raw"]
+    assert (raw["mean_abs_luminance_error"] < 1e-6).all()
+    for name in EXPECTED:
+        if name.endswith(".csv"):
+            assert len(pd.read_csv(out / name)) > 0, name
+    assert "Table 1" in (out / "table1.md").read_text()
+    assert "\\begin{tabular}" in (out / "table1.tex").read_text()
+
+
+def test_figures_are_valid_pngs(runs):
+    out = runs[0]
+    for name in FIGURES:
+        with Image.open(out / name) as im:
+            im.verify()
+            assert im.format == "PNG"
+
+
+def test_report_embeds_tables_and_figures(runs):
+    text = (runs[0] / "REPORT.md").read_text()
+    for name in FIGURES:
+        assert f"]({name})" in text, name
+    assert "## Stability" in text and "## The cheapest model" in text
+
+
+def test_second_run_hits_the_cache(runs):
+    _, first, rec1, second, rec2 = runs
+    fits1 = [r for r in rec1 if r["kind"] == "fit"]
+    fits2 = [r for r in rec2 if r["kind"] == "fit"]
+    assert fits1 and len(fits1) == len(fits2)
+    assert not any(r["cached"] for r in fits1 if r.get("tag") == "")
+    assert all(r["cached"] for r in fits2), [r for r in fits2 if not r["cached"]]
+    assert all(r["cached"] for r in rec2 if r["kind"] in ("score", "generate"))
+    # Same numbers from the cache.
+    t1 = first.sections["entries"].set_index(["material", "model"])["mean_abs_luminance_error"]
+    t2 = second.sections["entries"].set_index(["material", "model"])["mean_abs_luminance_error"]
+    pd.testing.assert_series_equal(t1, t2)
+
+
+def test_records_have_provenance(runs):
+    for r in runs[2]:
+        assert "kind" in r and "cached" in r
+        if r["kind"] in ("fit", "score"):
+            assert r["data_hash"].startswith("sha256:")
+
+
+@pytest.mark.slow
+def test_full_quick_config(tmp_path):
+    """``btfbench run quick`` exactly as the README runs it (every model, 16^2 texels)."""
+    ctx = run("quick", out=tmp_path)
+    t1 = pd.read_csv(tmp_path / "table1.csv")
+    assert len(t1) == 3 * len(ctx.config.models)
+    assert (tmp_path / "REPORT.md").is_file()
