@@ -7,7 +7,8 @@ runs jaxopt with its own defaults, for comparison).  One call fits ``B`` indepen
 
     minimise_x  0.5 * sum_m residual_fn(x, data_i, shared)[m] ** 2      for each i in 0..B-1
 
-Backends (``LMOptions.solver``), all behind the same call and result:
+Backends (``LMOptions.solver``), all behind the same call and result (``"auto"``, the default, means the
+model's preferred backend: ``klobe`` resolves it to ``"batched"`` before calling; here it means ``"jaxopt"``):
 
 * ``"jaxopt"`` -- ``jaxopt.LevenbergMarquardt`` vmapped over the batch (the reference implementation that the
   tests compare the others against).  ``materialize_jac=True`` with the linear solver of ``LMOptions``.
@@ -27,7 +28,7 @@ Backends (``LMOptions.solver``), all behind the same call and result:
   (:func:`_solve_lm_compacted`), so the slow tail does not cost whole-batch iterations; that is most of its
   advantage over vmapped jaxopt, whose while loop runs every problem until the slowest one stops.  Measured
   on klobe (benchmarks/bench_fit.py) it is 1.5-3x faster than jaxopt; on the ill-conditioned Lafortune fits it
-  needs more iterations than jaxopt, so jaxopt stays the default.
+  needs more iterations than jaxopt, so jaxopt stays the default there (``solver="auto"``).
 
 Box bounds ``lower <= x <= upper`` (``-inf``/``inf`` for free coordinates): jaxopt and optimistix have none, so
 the seam reparametrises (MINUIT's transforms: ``x = lo + (hi - lo) (1 + sin z) / 2`` for two-sided bounds,
@@ -44,6 +45,7 @@ functions (not a fresh lambda per call) so compiled code is reused across chunks
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
@@ -96,8 +98,11 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
 
     Returns :class:`LMResult`.  Never raises for a bad problem (see the module docstring for the fallback).
     """
+    if options.solver == "auto":
+        # "auto" = the model's preferred backend; a model without a preference gets the reference, jaxopt.
+        options = dataclasses.replace(options, solver="jaxopt")
     if options.solver not in SOLVERS:
-        raise ValueError(f"unknown LM solver {options.solver!r}; known: {SOLVERS}")
+        raise ValueError(f"unknown LM solver {options.solver!r}; known: {SOLVERS} or 'auto'")
     if options.jacobian not in ("analytic", "forward"):
         raise ValueError(f"LMOptions.jacobian must be 'analytic' or 'forward', not {options.jacobian!r}")
     x0 = jnp.asarray(x0)

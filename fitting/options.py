@@ -16,10 +16,14 @@ __all__ = ["LMOptions", "FitOptions"]
 class LMOptions:
     """Levenberg-Marquardt settings.
 
-    solver: ``"jaxopt"`` (default; jaxopt.LevenbergMarquardt, the reference the tests compare against),
+    solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, where it is
+        1.5-2.7x faster warm than jaxopt at k = 2..4 with the same losses (benchmarks/bench_fit.py), and
+        ``"jaxopt"`` for every other model, e.g. ``lafortune``), ``"jaxopt"`` (jaxopt.LevenbergMarquardt, the
+        reference the tests compare against),
         ``"batched"`` (the hand-written LM over the whole batch with active-set compaction: 1.5-3x faster on
         klobe, see benchmarks/bench_fit.py, but slower to converge than jaxopt on the ill-conditioned
-        Lafortune fits, hence not the default) or ``"optimistix"`` (comparison); see :mod:`fitting.lm`.
+        Lafortune fits, hence not what ``lafortune`` resolves ``"auto"`` to) or ``"optimistix"``
+        (comparison); see :mod:`fitting.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched
@@ -30,7 +34,7 @@ class LMOptions:
         ``solve_batched`` is called inside a caller's ``jit``).
     """
 
-    solver: str = "jaxopt"
+    solver: str = "auto"
     jacobian: str = "analytic"
     linear_solver: str = "cholesky"
     max_iter: int = 50

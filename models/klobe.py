@@ -36,6 +36,7 @@ others.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -202,6 +203,10 @@ def bounds(k: int):
 
 
 def _solve(theta0, fields, lights, options):
+    if options.solver == "auto":
+        # klobe's preferred backend: the batched LM with compaction (1.5-2.7x faster warm than vmapped jaxopt
+        # at k = 2..4, same losses; benchmarks/bench_fit.py), at the price of more compiled shapes.
+        options = dataclasses.replace(options, solver="batched")
     k = theta0.shape[1] // 4
     lower, upper = bounds(k)
     return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,

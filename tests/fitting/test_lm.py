@@ -57,6 +57,15 @@ def test_backends_agree(rng):
         np.testing.assert_allclose(np.asarray(other.loss), np.asarray(ref.loss), rtol=1e-4, err_msg=solver)
 
 
+def test_auto_means_jaxopt_here(rng):
+    """``solver="auto"`` (the default) is the reference backend for a model without a preference."""
+    assert LMOptions().solver == "auto"
+    _, y, x0 = _problems(rng, 4)
+    auto, ref = _solve(x0, y), _solve(x0, y, solver="jaxopt")
+    np.testing.assert_array_equal(np.asarray(auto.params), np.asarray(ref.params))
+    np.testing.assert_array_equal(np.asarray(auto.iterations), np.asarray(ref.iterations))
+
+
 @pytest.mark.parametrize("solver", ["jaxopt", "batched"])
 def test_loop_equals_vmap(rng, solver):
     _, y, x0 = _problems(rng, 4)

@@ -83,6 +83,15 @@ def test_internal_to_pinned_preserves_the_function(rng):
     np.testing.assert_allclose(_np_luminance(pinned, LIGHTS)[0], internal, rtol=1e-4, atol=1e-6)
 
 
+def test_auto_solver_is_batched(rng):
+    """klobe resolves the default ``solver="auto"`` to the batched backend (bit-identical results)."""
+    y = _np_luminance(_known_lobes(rng, 8), LIGHTS).astype(np.float32)
+    auto = fit_fields(y, LIGHTS, 2, LMOptions(max_iter=100, compact_every=0))
+    batched = fit_fields(y, LIGHTS, 2, OPTIONS)
+    np.testing.assert_array_equal(auto[0], batched[0])
+    np.testing.assert_array_equal(auto[1]["iterations"], batched[1]["iterations"])
+
+
 @pytest.mark.parametrize("solver", ["batched", "jaxopt"])
 def test_recovers_known_two_lobes(rng, solver):
     truth = _known_lobes(rng, 24)
