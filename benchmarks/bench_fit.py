@@ -18,6 +18,8 @@ Two measurements:
 * **pipeline**: ``models.klobe.fit_fields`` (what ``btfbench fit`` runs: the staged principal-direction
   initialisation, i.e. two 1-lobe candidate solves and one 2-lobe solve, plus pinned conversion).
 
+``batched`` is what ``klobe`` runs by default (``LMOptions.solver="auto"``); ``jaxopt`` is the reference.
+
 Compile (warm-up) time is excluded from the rates and reported separately.  XLA uses all cores; scipy one.
 The machine may be shared: rates vary with its load (printed).
 """
