@@ -19,7 +19,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
+from models.base import json_default
 
 __all__ = ["Store", "code_version", "atomic_write_text", "atomic_write_bytes", "stable_hash"]
 
@@ -45,19 +45,7 @@ def code_version() -> str:
 
 
 def stable_hash(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=_default).encode()).hexdigest()[:20]
-
-
-def _default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    if hasattr(obj, "to_json"):
-        return obj.to_json()
-    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=json_default).encode()).hexdigest()[:20]
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
@@ -77,7 +65,7 @@ def atomic_write_text(path: Path, text: str) -> Path:
 
 
 def to_json(obj: Any, **kw) -> str:
-    return json.dumps(obj, default=_default, **kw)
+    return json.dumps(obj, default=json_default, **kw)
 
 
 class Store:

@@ -215,7 +215,7 @@ class Fit:
                 "light_sampling": self.light_sampling.to_json(),
                 "record": self.record,
             }
-            (tmp / "fit.json").write_text(json.dumps(meta, indent=1, default=_json_default))
+            (tmp / "fit.json").write_text(json.dumps(meta, indent=1, default=json_default))
             if path.exists():
                 old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
                 os.replace(path, old)
@@ -267,11 +267,14 @@ class Fit:
         )
 
 
-def _json_default(obj):
+def json_default(obj):
+    """``json.dumps(default=...)`` for numpy scalars/arrays, paths and objects with ``to_json()``."""
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
+    if hasattr(obj, "to_json"):
+        return obj.to_json()
     raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
