@@ -65,6 +65,20 @@ def _table1_findings(ctx) -> list[str]:
     return out
 
 
+def _command(ctx) -> str:
+    from pathlib import Path
+
+    cfg = ctx.config
+    name = cfg.source.stem if cfg.source else cfg.name
+    cmd = f"btfbench run {name}" + (" --quick" if ctx.quick else "")
+    default = Path("results") / (cfg.name + ("-quick" if ctx.quick and not cfg.name.endswith("quick") else ""))
+    try:
+        out = ctx.out.resolve().relative_to(Path.cwd().resolve())
+    except ValueError:
+        out = ctx.out
+    return cmd if Path(out) == default else f"{cmd} --out {out.as_posix()}"
+
+
 def write_report(ctx) -> None:
     cfg = ctx.config
     s = ctx.sections
@@ -74,8 +88,7 @@ def write_report(ctx) -> None:
     mats = ", ".join(f"{n} ({b.height}x{b.width} texels, {b.n_views} views x {b.n_lights} lights)"
                      for n, b in ctx.materials.items())
     lines += [f"Materials: {mats}. Models: {', '.join(m.label for m in cfg.models)}.", "",
-              "Regenerate with `btfbench run " + (cfg.source.stem if cfg.source else cfg.name)
-              + ("" if not ctx.quick else " --quick") + "`; only wall-clock timings change between reruns.", ""]
+              "Regenerate with `" + _command(ctx) + "`; only wall-clock timings change between reruns.", ""]
 
     lines += ["## Table 1: average luminance difference between data and model", ""]
     t1 = s.get("table1")
