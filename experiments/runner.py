@@ -128,11 +128,10 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
         cached = Fit.is_fit(path) and not ctx.store.force
         if cached:
             fit = Fit.load(path)
-            seconds = float(fit.record.get("fit_seconds", np.nan))
+            seconds = float(fit.record.get("fit_wall_s", np.nan))
         else:
             fit = model.fit(btf, options)
-            seconds = time.perf_counter() - t0
-            fit.record.setdefault("fit_seconds", seconds)
+            seconds = float(fit.record.get("fit_wall_s", time.perf_counter() - t0))
             fit.save(path, overwrite=True)
     if record:
         stats = fit.record.get("convergence", {})

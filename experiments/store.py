@@ -23,25 +23,12 @@ from models.base import json_default
 
 __all__ = ["Store", "code_version", "atomic_write_text", "atomic_write_bytes", "stable_hash"]
 
-_CODE_DIRS = ("btf", "models", "fitting", "gpu")
-
-
 def code_version() -> str:
-    """Package version plus a hash of the library sources (so a code change invalidates cached fits)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for d in _CODE_DIRS:
-        for f in sorted((root / d).rglob("*")):
-            if f.suffix in (".py", ".glsl") and "__pycache__" not in f.parts:
-                h.update(f.relative_to(root).as_posix().encode())
-                h.update(f.read_bytes())
-    try:
-        from importlib.metadata import version
+    """Package version plus the library source hash (so a code change invalidates cached fits)."""
+    from fitting.driver import code_version as fit_code_version
 
-        v = version("btfbench")
-    except Exception:  # noqa: BLE001 - not installed: source tree only
-        v = "0+src"
-    return f"{v}+{h.hexdigest()[:12]}"
+    v = fit_code_version()
+    return f"{v['package']}+{v['source'][:12]}"
 
 
 def stable_hash(obj: Any) -> str:

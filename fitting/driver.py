@@ -123,9 +123,29 @@ def sanitize_params(params: dict, fallback: np.ndarray, per_view: bool) -> int:
     return int(replaced.sum())
 
 
+_SOURCE_DIRS = ("btf", "models", "fitting", "gpu")
+
+
+def source_hash() -> str:
+    """SHA-256 of the library sources (``.py`` and ``.glsl`` under btf/, models/, fitting/, gpu/).
+
+    Identifies the code that produced a fit even outside a git checkout; the experiment cache keys on it.
+    """
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for d in _SOURCE_DIRS:
+        for f in sorted((root / d).rglob("*")):
+            if f.suffix in (".py", ".glsl") and "__pycache__" not in f.parts:
+                h.update(f.relative_to(root).as_posix().encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
-    """``{"package": version, "git": describe}`` (git only when the code sits in a git checkout)."""
+    """``{"package": version, "git": describe, "source": source_hash()}`` (git only inside a git checkout)."""
     try:
         from importlib.metadata import PackageNotFoundError, version
 
@@ -151,7 +171,7 @@ def code_version() -> dict:
             git = out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
         pass
-    return {"package": pkg, "git": git}
+    return {"package": pkg, "git": git, "source": source_hash()}
 
 
 def convergence_summary(stats: dict) -> dict:
