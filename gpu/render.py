@@ -6,7 +6,6 @@ returns ``(rgb [S, S, 3] float32 linear, mask [S, S] bool)``.
 
 from __future__ import annotations
 
-import numpy as np
 
 from .scene import Camera, Light
 
@@ -14,19 +13,13 @@ __all__ = ["render", "raw_fit_from_btf"]
 
 
 def raw_fit_from_btf(btf):
-    """The ``raw`` model of a :class:`btf.container.BTF` in the pinned layout, without fitting anything.
+    """The ``raw`` model of a :class:`btf.container.BTF` (``models.raw.Raw.fit``: the data, streamed, no fitting).
 
-    ``params["rgb"]`` ``[V, H, W, L, 3]`` float32 (the data transposed); ``params["light_dirs"]``
-    ``[V, L, 3]`` (models.raw's shared light set); ``colour`` None.  Reads the data once (it may be a memmap).
+    ``params["rgb"]`` ``[V, H, W, L, 3]`` float32, ``params["light_dirs"]`` ``[V, L, 3]``; ``colour`` None.
     """
-    from models.base import Fit
+    from models import get_model
 
-    data = np.asarray(btf.data, dtype=np.float32)
-    rgb = np.ascontiguousarray(data.transpose(0, 2, 3, 1, 4))
-    dirs = np.broadcast_to(btf.light_sampling.vectors.astype(np.float32), (btf.n_views, btf.n_lights, 3))
-    return Fit(model_id="raw", options={}, params={"rgb": rgb, "light_dirs": np.ascontiguousarray(dirs)},
-               colour=None, view_sampling=btf.view_sampling, light_sampling=btf.light_sampling,
-               record={"model": "raw", "source": btf.name, "data_hash": btf.content_hash})
+    return get_model("raw").fit(btf)
 
 
 def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list[Light] | None = None,
