@@ -152,7 +152,7 @@ def main() -> None:
 
         def solve(options=options):
             return solve_batched(lobe_residual, theta0, normalised, options, jacobian_fn=lobe_jacobian,
-                                 lower=lower, upper=upper, shared=lights)
+                                 lower=lower, upper=upper, shared=lights, broadcasting=True)
 
         _, first = _timed(solve)
         result, run = _timed(solve)

@@ -17,6 +17,8 @@ flagged in ``stats["fallback"]`` (counted in ``record["convergence"]["fallback_c
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 import subprocess
 import time
@@ -195,7 +197,7 @@ def make_record(model, btf, options: FitOptions, stats: dict, wall_s: float, non
         "model": model.id,
         "label": model.label,
         "model_options": model.options(),
-        "fit_options": options.to_json(),
+        "fit_options": dataclasses.replace(options, lm=model.lm_options(options.lm)).to_json(),
         "data_name": btf.name,
         "data_hash": btf.content_hash,
         "data_shape": [btf.n_views, btf.n_lights, btf.height, btf.width],

@@ -45,7 +45,6 @@ functions (not a fresh lambda per call) so compiled code is reused across chunks
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
@@ -84,7 +83,7 @@ def make_jacobian(residual_fn: Callable) -> Callable:
 
 
 def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_fn: Callable | None = None,
-                  lower=None, upper=None, shared=None) -> LMResult:
+                  lower=None, upper=None, shared=None, broadcasting: bool = False) -> LMResult:
     """Solve ``B`` independent non-linear least-squares problems by Levenberg-Marquardt.
 
     residual_fn(x ``[P]``, data_i, shared) -> r ``[M]`` (jax, pure); ``data_i`` is one problem's slice of
@@ -95,12 +94,16 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     x0 ``[B, P]`` initial guesses (clipped into the bounds first).
     lower, upper: ``[P]`` or ``[B, P]`` box bounds (``None``: unbounded; use ``-inf``/``inf`` per coordinate).
     options: :class:`fitting.options.LMOptions` (solver backend, Jacobian, linear solver, max_iter, tol, damping).
+    broadcasting: ``residual_fn`` and ``jacobian_fn`` also accept a trailing batch dimension -- ``x`` ``[P, B]``
+    and data leaves ``[..., B]`` give ``r`` ``[M, B]`` and ``J`` ``[M, P, B]`` (``shared`` stays unbatched).
+    The batched backend then calls them once on the whole batch in its batch-last layout (XLA vectorises
+    across problems); otherwise it vmaps them over the last axis (same result, slower).  The other backends
+    always use the one-problem signature.
 
     Returns :class:`LMResult`.  Never raises for a bad problem (see the module docstring for the fallback).
     """
-    if options.solver == "auto":
-        # "auto" = the model's preferred backend; a model without a preference gets the reference, jaxopt.
-        options = dataclasses.replace(options, solver="jaxopt")
+    # "auto" / None = the model's preference; a model that resolved nothing gets the reference (GENERIC_LM).
+    options = options.resolved()
     if options.solver not in SOLVERS:
         raise ValueError(f"unknown LM solver {options.solver!r}; known: {SOLVERS} or 'auto'")
     if options.jacobian not in ("analytic", "forward"):
@@ -118,20 +121,20 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     use_analytic = options.jacobian == "analytic" and jacobian_fn is not None
     jac = jacobian_fn if use_analytic else None
     if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
-        return _solve_lm_compacted(residual_fn, jac, options, x0, data, shared, lower, upper)
-    return _solve_jit(residual_fn, jac, options, x0, data, shared, lower, upper)
+        return _solve_lm_compacted(residual_fn, jac, bool(broadcasting), options, x0, data, shared, lower, upper)
+    return _solve_jit(residual_fn, jac, bool(broadcasting), options, x0, data, shared, lower, upper)
 
 
 def _traced(*trees) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _solve_jit(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper) -> LMResult:
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _solve_jit(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper) -> LMResult:
     x0 = jnp.clip(x0, lower, upper)
     if options.solver == "batched":
-        x, iterations, converged = _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared,
-                                                     lower, upper)
+        x, iterations, converged = _solve_lm_batched(residual_fn, jacobian_fn, broadcasting, options, x0, data,
+                                                     shared, lower, upper)
     else:
         solve_one = _solve_one_jaxopt if options.solver == "jaxopt" else _solve_one_optimistix
         x, iterations, converged = jax.vmap(
@@ -146,13 +149,17 @@ def _mean_sq(residual_fn, x, data, shared):
     return jnp.mean(jnp.square(r), axis=-1)
 
 
-def _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper) -> LMResult:
-    """Recompute the loss at the result and replace non-finite problems by their (finite) initial guess."""
+def _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper, loss=None,
+              loss0=None) -> LMResult:
+    """Replace non-finite problems by their (finite) initial guess; ``loss`` / ``loss0`` (mean squared residual
+    at ``x`` / ``x0``) are recomputed unless given (the batched LM has them from its state)."""
     x = jnp.clip(x, lower, upper)
-    loss = _mean_sq(residual_fn, x, data, shared)
+    if loss is None:
+        loss = _mean_sq(residual_fn, x, data, shared)
     bad = ~(jnp.all(jnp.isfinite(x), axis=-1) & jnp.isfinite(loss))
     x = jnp.where(bad[:, None], x0, x)
-    loss0 = _mean_sq(residual_fn, x0, data, shared)
+    if loss0 is None:
+        loss0 = _mean_sq(residual_fn, x0, data, shared)
     loss = jnp.where(bad, loss0, loss)
     # x0 itself may be non-finite if the caller's initialisation saw NaN data: zero it rather than leak it.
     x = jnp.where(jnp.isfinite(x), x, 0.0)
@@ -296,26 +303,107 @@ def _solve_one_optimistix(residual_fn, jacobian_fn, options, x0, data_i, shared,
     return _to_x(sol.value, lo, hi)[0], sol.stats["num_steps"], converged
 
 
-# --- hand-written batched LM -----------------------------------------------------------------------------------
+# --- hand-written batched LM (batch-last layout) ----------------------------------------------------------------
+#
+# Everything here is "batch last" (structure of arrays): parameters ``[P, B]``, residuals ``[M, B]``, Jacobians
+# ``[M, P, B]``, normal matrices ``[P, P, B]``, per-problem scalars ``[B]``.  On CPU, XLA then vectorises every
+# elementwise operation and every reduction over the residuals across problems; the batched-matrix layout
+# ``[B, P, P]`` with batched einsums and LAPACK Cholesky calls was measured 2-3x slower per iteration for the
+# normal equations and 13x slower for the 8 x 8 solves (P = 8, B = 8192, 2-core CPU).
+
+
+def _batch_fns(residual_fn, jacobian_fn, broadcasting):
+    """Batch-last ``(r(x [P, B], data, shared) -> [M, B], J(...) -> [M, P, B])``; ``vmap`` over the last axis
+    unless the functions broadcast over a trailing batch dimension themselves."""
+    jac = jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn)
+    if broadcasting and jacobian_fn is not None:
+        return residual_fn, jac
+    if broadcasting:  # forward mode needs the one-problem signature: vmap it
+        jac_b = jax.vmap(jac, in_axes=(-1, -1, None), out_axes=-1)
+        return residual_fn, jac_b
+    return (jax.vmap(residual_fn, in_axes=(-1, -1, None), out_axes=-1),
+            jax.vmap(jac, in_axes=(-1, -1, None), out_axes=-1))
+
+
+def _normal_equations(residual_fn, jacobian_fn, broadcasting, x, data, shared):
+    """``(cost [B] = 0.5 sum r^2, J^T J [P, P, B], J^T r [P, B])`` at ``x`` ``[P, B]``.
+
+    Residual and Jacobian are traced into one computation (XLA shares their common subexpressions, e.g. the
+    lobe values); the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
+    residual axis, each vectorised across the batch (faster on CPU than any batched contraction tried).
+    """
+    res_b, jac_b = _batch_fns(residual_fn, jacobian_fn, broadcasting)
+    r = res_b(x, data, shared)  # [M, B]
+    j = jac_b(x, data, shared)  # [M, P, B]
+    n_params = x.shape[0]
+    cols = [j[:, a] for a in range(n_params)]
+    entry = {}
+    for a in range(n_params):
+        for b in range(a + 1):
+            entry[a, b] = jnp.sum(cols[a] * cols[b], axis=0)
+    jtj = jnp.stack([jnp.stack([entry[max(a, b), min(a, b)] for b in range(n_params)]) for a in range(n_params)])
+    grad = jnp.stack([jnp.sum(c * r, axis=0) for c in cols])
+    return 0.5 * jnp.sum(r * r, axis=0), jtj, grad
+
+
+#: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).
+UNROLLED_MAX_PARAMS = 16
+
+
+def _cholesky_solve(a, b):
+    """Solve ``a [P, P, B] x = b [P, B]`` for symmetric positive definite ``a`` by a Cholesky factorisation
+    unrolled over ``P`` (elementwise across the batch).  Not positive definite -> NaN (sqrt of a negative)."""
+    n = a.shape[0]
+    low = {}
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s = s - low[j, k] * low[j, k]
+        d = jnp.sqrt(s)
+        low[j, j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s = s - low[i, k] * low[j, k]
+            low[i, j] = s * inv
+    z = []
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - low[i, k] * z[k]
+        z.append(s / low[i, i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = z[i]
+        for k in range(i + 1, n):
+            s = s - low[k, i] * x[k]
+        x[i] = s / low[i, i]
+    return jnp.stack(x)
 
 
 def _linear_solve(a, b, method):
-    """Solve the damped normal equations ``a [B, P, P] x = b [B, P]``: batched LAPACK Cholesky for
-    ``"cholesky"`` (a hand-unrolled Cholesky was tried: equally fast at run time for P = 8 but 5x slower to
-    compile), LU otherwise.  A failed factorisation gives NaN, which the caller rejects as a step."""
+    """Solve the damped normal equations ``a [P, P, B] x = b [P, B]`` (batch last): the unrolled Cholesky for
+    ``"cholesky"`` and ``P <= UNROLLED_MAX_PARAMS``, batched LAPACK (Cholesky or LU) otherwise.  A failed
+    factorisation gives NaN, which the caller rejects as a step."""
+    if method == "cholesky" and a.shape[0] <= UNROLLED_MAX_PARAMS:
+        return _cholesky_solve(a, b)
+    a_t = jnp.moveaxis(a, -1, 0)
+    b_t = jnp.moveaxis(b, -1, 0)[..., None]
     if method == "cholesky":
-        factor = jax.scipy.linalg.cho_factor(a)
-        return jax.scipy.linalg.cho_solve(factor, b[..., None])[..., 0]
-    return jnp.linalg.solve(a, b[..., None])[..., 0]
+        x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a_t), b_t)
+    else:
+        x = jnp.linalg.solve(a_t, b_t)
+    return jnp.moveaxis(x[..., 0], 0, -1)
 
 
 class _LMState(NamedTuple):
-    """State of the batched LM for ``B`` problems (all arrays have leading dimension ``B``)."""
+    """State of the batched LM for ``B`` problems (batch last)."""
 
-    x: jax.Array          # [B, P]
+    x: jax.Array          # [P, B]
     cost: jax.Array       # [B]  0.5 * sum r^2
-    jtj: jax.Array        # [B, P, P]
-    grad: jax.Array       # [B, P]  J^T r
+    jtj: jax.Array        # [P, P, B]
+    grad: jax.Array       # [P, B]  J^T r
     mu: jax.Array         # [B]  damping
     nu: jax.Array         # [B]  damping increase factor
     done: jax.Array       # [B]  bool: frozen (converged, stalled or non-finite)
@@ -323,38 +411,32 @@ class _LMState(NamedTuple):
     iters: jax.Array      # [B]  int32: iterations run
 
 
-def _normal_equations(residual_fn, jacobian_fn, x, data, shared):
-    """``(r [B, M], J^T J [B, P, P], J^T r [B, P])``; residual and Jacobian in one jitted computation, so XLA
-    shares their common subexpressions (the lobe values)."""
-    jac = jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn)
-    r = jax.vmap(residual_fn, in_axes=(0, 0, None))(x, data, shared)
-    j = jax.vmap(jac, in_axes=(0, 0, None))(x, data, shared)
-    return r, jnp.einsum("bmp,bmq->bpq", j, j), jnp.einsum("bmp,bm->bp", j, r)
+def _diag_max(jtj):
+    return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
 
 
-def _lm_init(residual_fn, jacobian_fn, options, x0, data, shared) -> _LMState:
-    n_batch = x0.shape[0]
-    r, jtj, grad = _normal_equations(residual_fn, jacobian_fn, x0, data, shared)
-    cost = 0.5 * jnp.sum(jnp.square(r), axis=-1)
-    diag_max = jnp.max(jnp.diagonal(jtj, axis1=-2, axis2=-1), axis=-1)
-    mu = options.damping * jnp.maximum(diag_max, jnp.finfo(x0.dtype).tiny)
-    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=-1)
+def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared) -> _LMState:
+    n_batch = x0.shape[-1]
+    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared)
+    mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
     # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
-    stationary = finite & (jnp.max(jnp.abs(grad), axis=-1) <= options.tol)
+    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= options.tol)
     return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
                     done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32))
 
 
-def _lm_iterate(residual_fn, jacobian_fn, options, state: _LMState, n_iter, data, shared, lower, upper):
+def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
+                upper):
     """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
     jaxopt): solve ``(J^T J + mu I) h = -J^T r`` on the free coordinates, ``x_new = clip(x + h)``, gain ratio
     ``rho = (F(x) - F(x_new)) / (L(0) - L(h))``; accept when ``rho > 0`` and ``F(x_new)`` finite, then
     ``mu *= max(1/3, 1 - (2 rho - 1)^3), nu = 2``, else ``mu *= nu, nu *= 2``.  A problem is done when a
     step passes the Madsen-Nielsen test, an accepted step passes MINPACK's ftol test (relative cost decrease
-    <= tol), or
-    when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision: converged)."""
-    n_params = state.x.shape[1]
-    eye = jnp.eye(n_params, dtype=state.x.dtype)
+    <= tol), or when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision:
+    converged).  All arrays batch last (:class:`_LMState`)."""
+    n_params = state.x.shape[0]
+    eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
     tol = options.tol
 
     def cond(carry):
@@ -366,83 +448,117 @@ def _lm_iterate(residual_fn, jacobian_fn, options, state: _LMState, n_iter, data
         x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
         # Coordinates at a bound whose descent direction points outward are held fixed this step.
         active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        free = (~active).astype(x.dtype)
-        a = jtj * free[:, :, None] * free[:, None, :] + eye * (1.0 - free)[:, None, :]
-        a = a + mu[:, None, None] * eye
+        free = (~active).astype(x.dtype)  # [P, B]
+        a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye
         step = _linear_solve(a, -grad * free, options.linear_solver)
         x_new = jnp.clip(x + step, lower, upper)
         h = x_new - x
-        r_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, x_new, data, shared)
-        cost_new = 0.5 * jnp.sum(jnp.square(r_new), axis=-1)
-        predicted = -jnp.sum(h * grad, axis=-1) - 0.5 * jnp.einsum("bp,bpq,bq->b", h, jtj, h)
+        cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
+                                                        shared)
+        jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
+        predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
-        ok = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=-1) & jnp.isfinite(rho)
+        ok = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0) & jnp.isfinite(rho)
         accept = ok & (rho > 0) & ~done
         mu_accept = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu = jnp.where(accept, mu_accept, jnp.where(done, mu, mu * nu))
         nu = jnp.where(accept, 2.0, jnp.where(done, nu, 2.0 * nu))
-        x = jnp.where(accept[:, None], x_new, x)
+        x = jnp.where(accept, x_new, x)
         small_cost = (cost - cost_new) <= tol * cost
         cost = jnp.where(accept, cost_new, cost)
-        jtj = jnp.where(accept[:, None, None], jtj_new, jtj)
-        grad = jnp.where(accept[:, None], grad_new, grad)
+        jtj = jnp.where(accept, jtj_new, jtj)
+        grad = jnp.where(accept, grad_new, grad)
         # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
         # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
-        small = ~done & (_step_converged(h, x, grad * free, tol) | (accept & small_cost))
-        diag_max = jnp.max(jnp.diagonal(jtj, axis1=-2, axis2=-1), axis=-1)
-        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + diag_max))
+        small = ~done & (_step_converged(h.T, x.T, (grad * free).T, tol) | (accept & small_cost))
+        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
         iters = st.iters + (~done).astype(jnp.int32)
-        return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu, done=done | small | stalled,
-                                converged=st.converged | small | stalled, iters=iters)
+        capped = iters >= options.max_iter  # each problem's own cap: lanes run problems of different ages
+        return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu,
+                                done=done | small | stalled | capped, converged=st.converged | small | stalled,
+                                iters=iters)
 
     return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
 
 
-def _solve_lm_batched(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper):
-    """The batched LM inside one jit: a single while loop over all problems (no compaction)."""
-    state = _lm_init(residual_fn, jacobian_fn, options, x0, data, shared)
-    state = _lm_iterate(residual_fn, jacobian_fn, options, state, options.max_iter, data, shared, lower, upper)
-    return state.x, state.iters, state.converged
+def _to_batch_last(tree):
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
 
 
-_lm_init_jit = jax.jit(_lm_init, static_argnums=(0, 1, 2))
-_lm_iterate_jit = jax.jit(_lm_iterate, static_argnums=(0, 1, 2))
+def _solve_lm_batched(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper):
+    """The batched LM inside one jit: a single while loop over all problems (no compaction); inputs and
+    outputs batch first, as :func:`solve_batched`."""
+    data_t, lower_t, upper_t = _to_batch_last((data, lower, upper))
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0.T, data_t, shared)
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state, options.max_iter, data_t, shared,
+                        lower_t, upper_t)
+    return state.x.T, state.iters, state.converged
+
+
 _finalise_jit = jax.jit(_finalise, static_argnums=(0,))
 
 
+def _lm_round(residual_fn, jacobian_fn, broadcasting, options, full, index, data, shared, lower, upper):
+    """One round of :func:`_solve_lm_compacted`: gather problems ``index`` ``[W]`` of ``full`` (an
+    :class:`_LMState` stored batch first, rows contiguous) into batch-last lanes, run ``options.compact_every``
+    iterations, scatter the lanes back.  Returns ``(full, done [W])``."""
+    def lanes(a):
+        return jnp.moveaxis(a[index], 0, -1)
+
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, jax.tree.map(lanes, full),
+                        options.compact_every, jax.tree.map(lanes, data), shared, lanes(lower), lanes(upper))
+    full = jax.tree.map(lambda f, part: f.at[index].set(jnp.moveaxis(part, -1, 0)), full, state)
+    return full, state.done
+
+
+_lm_round_jit = jax.jit(_lm_round, static_argnums=(0, 1, 2, 3), donate_argnums=(4,))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared):
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0.T, _to_batch_last(data), shared)
+    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), state)
+
+
 def _bucket(count, full):
-    """Padded size of a compacted batch: ``full / 4^j`` (>= 16), so that few shapes are ever compiled."""
+    """Lane count for ``count`` remaining problems: ``full / 4^j`` (>= 16), so that few shapes are compiled."""
     size = full
     while size // 4 >= max(count, 16):
         size //= 4
     return size
 
 
-def _solve_lm_compacted(residual_fn, jacobian_fn, options, x0, data, shared, lower, upper) -> LMResult:
-    """The batched LM with active-set compaction (Python loop over jitted rounds; concrete inputs only).
+def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
+                        upper) -> LMResult:
+    """The batched LM over a fixed number of lanes, refilled as problems finish (concrete inputs only).
 
-    Every ``options.compact_every`` iterations the problems not yet done are gathered into a smaller padded
-    batch, so the last iterations of the few slow problems do not cost a whole-batch iteration each.  The
-    full LM state is carried across rounds, so the result is the one of the uncompacted loop.
+    All ``B`` problems are initialised at once; then ``min(B, options.lanes)`` of them run in the lanes for
+    ``options.compact_every`` iterations at a time, after which every finished lane is written back and refilled
+    with the next waiting problem.  So the iterations computed are the iterations the problems need (plus at most
+    ``compact_every - 1`` idle ones per problem), whatever their spread, with one compiled lane shape; once no
+    problem waits, the lanes shrink by factors of 4 as the last ones finish.  Each problem carries its own LM
+    state and iteration count across rounds, so the result is the one of a single while loop over the batch.
     """
     x0 = jnp.clip(x0, lower, upper)
-    state = _lm_init_jit(residual_fn, jacobian_fn, options, x0, data, shared)
-    n_batch = x0.shape[0]
-    used = 0
-    while used < options.max_iter:
-        active = np.flatnonzero(~np.asarray(state.done))
-        if active.size == 0:
+    full = _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared)
+    n_res = jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
+    cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
+    waiting = np.flatnonzero(~np.asarray(full.done))
+    width = min(x0.shape[0], max(int(options.lanes), 16))
+    running = np.empty(0, np.int64)
+    pos = 0
+    while True:
+        new = waiting[pos:pos + width - running.size]
+        pos += new.size
+        current = np.concatenate([running, new])
+        if current.size == 0:
             break
-        n_iter = min(options.compact_every, options.max_iter - used)
-        size = _bucket(active.size, n_batch)
-        if size == n_batch:
-            state = _lm_iterate_jit(residual_fn, jacobian_fn, options, state, n_iter, data, shared, lower, upper)
-        else:
-            index = np.concatenate([active, np.full(size - active.size, active[-1])])
-            take = lambda a: a[index]  # noqa: E731
-            sub = _lm_iterate_jit(residual_fn, jacobian_fn, options, jax.tree.map(take, state), n_iter,
-                                  jax.tree.map(take, data), shared, take(lower), take(upper))
-            real = index[:active.size]
-            state = jax.tree.map(lambda full, part: full.at[real].set(part[:active.size]), state, sub)
-        used += n_iter
-    return _finalise_jit(residual_fn, x0, state.x, state.iters, state.converged, data, shared, lower, upper)
+        if pos >= waiting.size:
+            width = _bucket(current.size, width)
+        index = np.concatenate([current, np.full(width - current.size, current[-1])])
+        full, done = _lm_round_jit(residual_fn, jacobian_fn, broadcasting, options, full, jnp.asarray(index), data,
+                                   shared, lower, upper)
+        running = current[~np.asarray(done)[:current.size]]
+    scale = 2.0 / n_res  # cost = 0.5 sum r^2 -> mean r^2
+    return _finalise_jit(residual_fn, x0, full.x, full.iters, full.converged, data, shared, lower, upper,
+                         full.cost * scale, cost0 * scale)

@@ -9,38 +9,61 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-__all__ = ["LMOptions", "FitOptions"]
+__all__ = ["LMOptions", "FitOptions", "GENERIC_LM"]
+
+#: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
+#: (``models.base.Model.lm_defaults``): the reference backend and tight tolerances.
+GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3}
 
 
 @dataclass(frozen=True)
 class LMOptions:
     """Levenberg-Marquardt settings.
 
-    solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, where it is
-        1.5-2.7x faster warm than jaxopt at k = 2..4 with the same losses (benchmarks/bench_fit.py), and
-        ``"jaxopt"`` for every other model, e.g. ``lafortune``), ``"jaxopt"`` (jaxopt.LevenbergMarquardt, the
-        reference the tests compare against),
-        ``"batched"`` (the hand-written LM over the whole batch with active-set compaction: 1.5-3x faster on
-        klobe, see benchmarks/bench_fit.py, but slower to converge than jaxopt on the ill-conditioned
-        Lafortune fits, hence not what ``lafortune`` resolves ``"auto"`` to) or ``"optimistix"``
-        (comparison); see :mod:`fitting.lm`.
+    ``"auto"`` / ``None`` fields mean the model's preference (``models.base.Model.lm_defaults``, resolved by
+    :meth:`resolved`; the fit record stores the resolved values), else :data:`GENERIC_LM`.
+
+    solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, ``"jaxopt"``
+        for every other model, e.g. ``lafortune``), ``"jaxopt"`` (jaxopt.LevenbergMarquardt, the reference the
+        tests compare against), ``"batched"`` (the hand-written batch-last LM with refilled lanes: on klobe
+        k = 2 several times faster than vmapped jaxopt at the same loss, see benchmarks/bench_fit.py, but
+        slower to converge than jaxopt on the ill-conditioned Lafortune fits, hence not what ``lafortune``
+        resolves ``"auto"`` to) or ``"optimistix"`` (comparison); see :mod:`fitting.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched
-        backend also stops on a relative cost decrease <= tol, MINPACK's ftol).
-    damping: initial LM damping relative to ``max(diag(J^T J))``.
-    compact_every: ``"batched"`` only: gather the problems not yet converged into a smaller batch every this
-        many iterations (0: never; one while loop over the whole batch; also what happens when
+        backend also stops on a relative cost decrease <= tol, MINPACK's ftol).  ``tol=None``: the model's
+        (klobe 1e-4, others 1e-6).
+    damping: initial LM damping relative to ``max(diag(J^T J))`` (``None``: the model's; klobe 1e-4, others
+        1e-3).
+    compact_every: ``"batched"`` only: every this many iterations, finished problems leave their lanes and
+        waiting ones take them (0: never; one while loop over the whole batch; also what happens when
         ``solve_batched`` is called inside a caller's ``jit``).
+    lanes: ``"batched"`` with ``compact_every > 0`` only: problems iterated side by side (the compiled batch
+        width; 1024 was the fastest of 512-4096 on klobe k = 2 on a 2-core CPU).
     """
 
     solver: str = "auto"
     jacobian: str = "analytic"
     linear_solver: str = "cholesky"
     max_iter: int = 50
-    tol: float = 1e-6
-    damping: float = 1e-3
-    compact_every: int = 8
+    tol: float | None = None
+    damping: float | None = None
+    compact_every: int = 4
+    lanes: int = 1024
+
+    def resolved(self, solver: str | None = None, tol: float | None = None,
+                 damping: float | None = None) -> "LMOptions":
+        """These options with ``"auto"`` / ``None`` fields replaced by the given preferences, then by
+        :data:`GENERIC_LM`; explicit fields are kept."""
+        prefer = {"solver": solver, "tol": tol, "damping": damping}
+        changes = {}
+        for name, generic in GENERIC_LM.items():
+            current = getattr(self, name)
+            if current is None or current == "auto":
+                choice = prefer[name] if prefer[name] not in (None, "auto") else generic
+                changes[name] = choice
+        return dataclasses.replace(self, **changes) if changes else self
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

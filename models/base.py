@@ -46,6 +46,13 @@ class Model(abc.ABC):
     id: ClassVar[str]
     per_view: ClassVar[bool]
     citation: ClassVar[str]
+    #: Levenberg-Marquardt preferences filling the ``"auto"`` / ``None`` fields of ``LMOptions`` (keys
+    #: ``solver``, ``tol``, ``damping``); empty: ``fitting.options.GENERIC_LM``.
+    lm_defaults: ClassVar[dict] = {}
+
+    def lm_options(self, lm):
+        """``lm`` (:class:`fitting.options.LMOptions`) with this model's preferences resolved."""
+        return lm.resolved(**self.lm_defaults)
 
     @abc.abstractmethod
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:

@@ -36,7 +36,6 @@ others.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -64,6 +63,11 @@ MAX_LOG = 80.0
 DARK = 1e-10
 _DOT_MIN = 1e-6
 _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
+#: klobe's LM preferences (``KLobe.lm_defaults``): the batched backend (benchmarks/bench_fit.py: several times
+#: vmapped jaxopt's rate at the same loss), a relative tolerance of 1e-4 and an initial damping of 1e-4 (the
+#: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
+#: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.
+LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
 #: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.
 MAX_BATCH = 8192
@@ -91,6 +95,7 @@ class KLobe(Model):
 
     id: ClassVar[str] = "klobe"
     per_view: ClassVar[bool] = True
+    lm_defaults: ClassVar[dict] = LM_DEFAULTS
     citation: ClassVar[str] = ("J. Meseth, G. Mueller, R. Klein, 'Preserving Realism in Real-Time Rendering of "
                                "Bidirectional Texture Functions', OpenSG Symposium 2003, eq. 1")
 
@@ -119,36 +124,43 @@ class KLobe(Model):
 
 
 def _lobe_values(theta, lights):
-    """Per-lobe values ``[L, k]`` and the pieces of their derivatives, ``theta`` ``[4k]`` = (p, q, g, n) x k."""
-    t = theta.reshape(-1, 4)
-    p, q, g, n = t[:, 0], t[:, 1], t[:, 2], t[:, 3]
+    """Per-lobe values ``[L, k, *batch]`` and the pieces of their derivatives, ``theta`` ``[4k, *batch]`` =
+    (p, q, g, n) x k; trailing batch dimensions broadcast (the batched LM passes ``[4k, B]``)."""
+    t = theta.reshape((-1, 4) + theta.shape[1:])
+    p, q, g, n = t[:, 0], t[:, 1], t[:, 2], t[:, 3]  # [k, *batch]
+    expand = (slice(None), None) + (None,) * (theta.ndim - 1)
+    lx, ly, lz = lights[:, 0][expand], lights[:, 1][expand], lights[:, 2][expand]  # [L, 1, 1...]
     inv_r = jax.lax.rsqrt(1.0 + p * p + q * q)
-    dot = (lights[:, 0:1] * p + lights[:, 1:2] * q + lights[:, 2:3]) * inv_r  # [L, k]
+    dot = (lx * p + ly * q + lz) * inv_r  # [L, k, *batch]
     positive = dot > 0
     dot_c = jnp.maximum(dot, _DOT_MIN)
     log_dot = jnp.log(dot_c)
     value = jnp.where(positive, jnp.exp(jnp.clip(g + n * log_dot, -87.0, MAX_LOG)), 0.0)
-    return value, dot, dot_c, log_dot, p, q, n, inv_r
+    return value, dot, dot_c, log_dot, p, q, n, inv_r, lx, ly
 
 
 def lobe_residual(theta, y, lights):
-    """Residual ``[L]`` = model - data of one normalised field ``y`` ``[L]`` at ``lights`` ``[L, 3]``."""
+    """Residual ``[L, *batch]`` = model - data of normalised fields ``y`` ``[L, *batch]`` at ``lights``
+    ``[L, 3]``, ``theta`` ``[4k, *batch]`` (one field: no batch dimensions)."""
     value = _lobe_values(theta, lights)[0]
-    return jnp.sum(value, axis=-1) - y
+    return jnp.sum(value, axis=1) - y
 
 
 def lobe_jacobian(theta, y, lights):
-    """Analytic ``d residual / d theta`` ``[L, 4k]`` of :func:`lobe_residual`.
+    """Analytic ``d residual / d theta`` ``[L, 4k, *batch]`` of :func:`lobe_residual`.
 
     ``d/dg = f``, ``d/dn = f log(dot)``, ``d/dp = f n / dot * (lx - dot p / r) / r`` (same for q with ly), with
     ``r = sqrt(1 + p^2 + q^2)``.
     """
-    value, dot, dot_c, log_dot, p, q, n, inv_r = _lobe_values(theta, lights)
+    value, dot, dot_c, log_dot, p, q, n, inv_r, lx, ly = _lobe_values(theta, lights)
     d_dot = value * n / dot_c
-    d_p = d_dot * (lights[:, 0:1] - dot * p * inv_r) * inv_r
-    d_q = d_dot * (lights[:, 1:2] - dot * q * inv_r) * inv_r
-    jac = jnp.stack([d_p, d_q, value, value * log_dot], axis=-1)  # [L, k, 4]
-    return jac.reshape(jac.shape[0], -1)
+    d_p = d_dot * (lx - dot * p * inv_r) * inv_r
+    d_q = d_dot * (ly - dot * q * inv_r) * inv_r
+    g_col = value
+    n_col = value * log_dot
+    # Columns in parameter order (p, q, g, n) per lobe, stacked once (no reshape: XLA can slice it back).
+    cols = [c[:, i] for i in range(value.shape[1]) for c in (d_p, d_q, g_col, n_col)]
+    return jnp.stack(cols, axis=1)
 
 
 def _axis_to_pq(direction):
@@ -203,14 +215,11 @@ def bounds(k: int):
 
 
 def _solve(theta0, fields, lights, options):
-    if options.solver == "auto":
-        # klobe's preferred backend: the batched LM with compaction (1.5-2.7x faster warm than vmapped jaxopt
-        # at k = 2..4, same losses; benchmarks/bench_fit.py), at the price of more compiled shapes.
-        options = dataclasses.replace(options, solver="batched")
+    options = options.resolved(**LM_DEFAULTS)
     k = theta0.shape[1] // 4
     lower, upper = bounds(k)
     return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,
-                         upper=upper, shared=lights)
+                         upper=upper, shared=lights, broadcasting=True)
 
 
 def _model(theta, lights):

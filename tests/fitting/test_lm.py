@@ -3,6 +3,8 @@ isolated, the analytic Jacobian is really used by jaxopt."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,15 +80,83 @@ def test_loop_equals_vmap(rng, solver):
         np.testing.assert_allclose(np.asarray(one.loss)[0], np.asarray(batch.loss)[i], atol=1e-6, rtol=0)
 
 
-def test_compaction_matches_single_loop(rng):
-    """The compacted batched LM carries the full state across rounds: same result as one while loop."""
-    _, y, x0 = _problems(rng, 64)
+@pytest.mark.parametrize("lanes, every", [(16, 2), (32, 3), (1024, 2)])
+def test_lanes_match_single_loop(rng, lanes, every):
+    """Refilled lanes (fewer lanes than problems: refills, then the shrinking tail) carry each problem's own
+    state and iteration count: the result is the one of a single while loop over the whole batch."""
+    _, y, x0 = _problems(rng, 80)
     y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
     x0 = x0 + rng.normal(0, 0.3, x0.shape).astype(np.float32)
-    plain = _solve(x0, y, solver="batched", compact_every=0)
-    compact = _solve(x0, y, solver="batched", compact_every=2)
-    np.testing.assert_allclose(np.asarray(compact.params), np.asarray(plain.params), atol=1e-6, rtol=0)
-    np.testing.assert_array_equal(np.asarray(compact.iterations), np.asarray(plain.iterations))
+    plain = _solve(x0, y, solver="batched", compact_every=0, max_iter=30)
+    laned = _solve(x0, y, solver="batched", compact_every=every, lanes=lanes, max_iter=30)
+    assert np.ptp(np.asarray(plain.iterations)) > every  # problems finish in different rounds
+    np.testing.assert_allclose(np.asarray(laned.params), np.asarray(plain.params), atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(np.asarray(laned.iterations), np.asarray(plain.iterations))
+    np.testing.assert_array_equal(np.asarray(laned.converged), np.asarray(plain.converged))
+    np.testing.assert_allclose(np.asarray(laned.loss), np.asarray(plain.loss), rtol=1e-5, atol=1e-9)
+    assert np.asarray(plain.iterations).max() <= 30
+
+
+def decay_residual_b(x, y, t):
+    """:func:`decay_residual` broadcasting over a trailing batch dimension (``x [3, B]``, ``y [24, B]``)."""
+    tt = t.reshape(t.shape + (1,) * (x.ndim - 1))
+    return x[0] * jnp.exp(-x[1] * tt) + x[2] - y
+
+
+def decay_jacobian_b(x, y, t):
+    tt = t.reshape(t.shape + (1,) * (x.ndim - 1))
+    e = jnp.exp(-x[1] * tt)
+    return jnp.stack([e, -x[0] * tt * e, jnp.ones_like(e)], axis=1)
+
+
+@pytest.mark.parametrize("every", [0, 2])
+def test_broadcasting_functions_match_vmapped(rng, every):
+    """``broadcasting=True`` (the batch-last functions called once on the batch) gives the vmapped result."""
+    _, y, x0 = _problems(rng, 12)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    options = LMOptions(solver="batched", max_iter=100, compact_every=every, lanes=16)
+    ref = solve_batched(decay_residual, x0, y, options, jacobian_fn=decay_jacobian, shared=T)
+    bro = solve_batched(decay_residual_b, x0, y, options, jacobian_fn=decay_jacobian_b, shared=T,
+                        broadcasting=True)
+    # Same algorithm, different float32 rounding (one fused batch vs vmapped ops): on these noisy, flat minima
+    # the stopping iteration may differ by one, so parameters agree to 5e-4 and losses to 1e-4 relative.
+    np.testing.assert_allclose(np.asarray(bro.params), np.asarray(ref.params), atol=5e-4, rtol=0)
+    np.testing.assert_allclose(np.asarray(bro.loss), np.asarray(ref.loss), rtol=1e-4)
+    assert np.all(np.asarray(bro.converged))
+    forward = dataclasses.replace(options, jacobian="forward")
+    fwd_ref = solve_batched(decay_residual, x0, y, forward, shared=T)
+    fwd = solve_batched(decay_residual_b, x0, y, forward, shared=T, broadcasting=True)
+    np.testing.assert_allclose(np.asarray(fwd.params), np.asarray(fwd_ref.params), atol=5e-4, rtol=0)
+    np.testing.assert_allclose(np.asarray(fwd.loss), np.asarray(ref.loss), rtol=1e-4)
+
+
+@pytest.mark.parametrize("n", [1, 3, 8, 16, 17])
+def test_linear_solve_batch_last(rng, n):
+    """The unrolled Cholesky (n <= 16) and the LAPACK path (n > 16, or LU) solve ``a [n, n, B] x = b [n, B]``;
+    an indefinite matrix gives NaN (a rejected step), not an exception."""
+    m = rng.normal(size=(5, n, n)).astype(np.float32)
+    a = np.einsum("bij,bkj->bik", m, m) + n * np.eye(n, dtype=np.float32)
+    b = rng.normal(size=(5, n)).astype(np.float32)
+    want = np.linalg.solve(a.astype(np.float64), b.astype(np.float64)[..., None])[..., 0]
+    a_t, b_t = jnp.asarray(np.moveaxis(a, 0, -1)), jnp.asarray(b.T)
+    for method in ("cholesky", "lu"):
+        got = np.asarray(lm._linear_solve(a_t, b_t, method)).T
+        np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4, err_msg=method)
+    indefinite = -jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, 2))
+    assert np.all(np.isnan(np.asarray(lm._linear_solve(indefinite, jnp.ones((n, 2)), "cholesky"))))
+
+
+def test_options_resolution():
+    """``"auto"`` / ``None`` fields take the caller's preference, then the generic defaults; explicit fields stay."""
+    from fitting.options import GENERIC_LM
+
+    generic = LMOptions().resolved()
+    assert (generic.solver, generic.tol, generic.damping) == (GENERIC_LM["solver"], GENERIC_LM["tol"],
+                                                              GENERIC_LM["damping"])
+    pref = LMOptions().resolved(solver="batched", tol=1e-4)
+    assert (pref.solver, pref.tol, pref.damping) == ("batched", 1e-4, GENERIC_LM["damping"])
+    explicit = LMOptions(solver="jaxopt", tol=1e-8).resolved(solver="batched", tol=1e-4, damping=1e-2)
+    assert (explicit.solver, explicit.tol, explicit.damping) == ("jaxopt", 1e-8, 1e-2)
 
 
 @pytest.mark.parametrize("solver", lm.SOLVERS)

@@ -75,6 +75,40 @@ def test_analytic_jacobian_matches_forward_mode(rng, k):
     np.testing.assert_allclose(np.asarray(analytic), np.asarray(forward), atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_residual_and_jacobian_broadcast_over_a_trailing_batch(rng, k):
+    """The batched LM calls the residual and Jacobian once on ``theta [4k, B]``, ``y [L, B]``: the same numbers
+    as per-field calls, laid out batch last (``[L, B]``, ``[L, 4k, B]``)."""
+    b = 5
+    theta = np.stack([np.concatenate([[rng.normal(0, 0.4), rng.normal(0, 0.4), np.log(rng.uniform(0.2, 0.8)),
+                                       rng.uniform(1, 30)] for _ in range(k)]) for _ in range(b)]).astype(np.float32)
+    y = rng.uniform(0, 1, (b, len(LIGHTS))).astype(np.float32)
+    res = np.asarray(lobe_residual(jnp.asarray(theta.T), jnp.asarray(y.T), LIGHTS))
+    jac = np.asarray(lobe_jacobian(jnp.asarray(theta.T), jnp.asarray(y.T), LIGHTS))
+    assert res.shape == (len(LIGHTS), b) and jac.shape == (len(LIGHTS), 4 * k, b)
+    for i in range(b):
+        np.testing.assert_allclose(res[:, i], np.asarray(lobe_residual(theta[i], y[i], LIGHTS)), rtol=1e-6,
+                                   atol=1e-7)
+        np.testing.assert_allclose(jac[..., i], np.asarray(lobe_jacobian(theta[i], y[i], LIGHTS)), rtol=1e-6,
+                                   atol=1e-7)
+
+
+def test_record_stores_the_resolved_lm_options():
+    """klobe's preferences fill the ``"auto"`` / ``None`` LM fields, and the fit record says what was used."""
+    from btf.synthetic import generate
+    from models.klobe import LM_DEFAULTS
+
+    btf = generate("klobe", texels=8, seed=0).subset(y=slice(0, 2), x=slice(0, 2))
+    fit = KLobe(1).fit(btf.subset(views=[0, 40]), FitOptions(lm=LMOptions(max_iter=20)))
+    lm = fit.record["fit_options"]["lm"]
+    assert (lm["solver"], lm["tol"], lm["damping"]) == (LM_DEFAULTS["solver"], LM_DEFAULTS["tol"],
+                                                        LM_DEFAULTS["damping"])
+    assert lm["max_iter"] == 20
+    explicit = KLobe(1).fit(btf.subset(views=[0]), FitOptions(lm=LMOptions(solver="jaxopt", tol=1e-6)))
+    lm = explicit.record["fit_options"]["lm"]
+    assert (lm["solver"], lm["tol"], lm["damping"]) == ("jaxopt", 1e-6, LM_DEFAULTS["damping"])
+
+
 def test_internal_to_pinned_preserves_the_function(rng):
     theta = np.array([[0.3, -0.2, np.log(0.4), 3.0, -0.5, 0.4, np.log(0.3), 25.0]], np.float32)
     scale = np.array([2.5], np.float32)
