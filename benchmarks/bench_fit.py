@@ -12,7 +12,8 @@ Two measurements:
 
 * **single solve**: one k = 2 LM solve from the same start (``models.klobe.initial_theta``: broad low-pass lobe
   + strongest high-pass peak) on the same normalised fields, by every backend of ``fitting.lm.solve_batched``
-  (bounded, analytic Jacobian), by jaxopt with all its default options (CG linear solver, matrix-free
+  (bounded, analytic Jacobian, klobe's LM settings ``models.klobe.LM_DEFAULTS``: tol 1e-4, damping 1e-4), by
+  the batched backend at the generic tight settings (tol 1e-6, damping 1e-3), by jaxopt with all its default options (CG linear solver, matrix-free
   Jacobian, maxiter 30, tol 1e-3; unbounded) and by the scipy loop (float64, analytic Jacobian, unbounded:
   method="lm" has no bounds).  The scipy rate over the first ``--scipy`` fields is the baseline of the ratio.
 * **pipeline**: ``models.klobe.fit_fields`` (what ``btfbench fit`` runs: the staged principal-direction
@@ -20,8 +21,9 @@ Two measurements:
 
 ``batched`` is what ``klobe`` runs by default (``LMOptions.solver="auto"``); ``jaxopt`` is the reference.
 
-Compile (warm-up) time is excluded from the rates and reported separately.  XLA uses all cores; scipy one.
-The machine may be shared: rates vary with its load (printed).
+Compile (warm-up) time is excluded from the rates and reported separately; each LM rate is the fastest of
+``--repeat`` timed runs.  XLA uses all cores; scipy one.  The machine may be shared: rates vary with its load
+(printed; on this 2-core machine repeated runs of the same solve varied by about 10 %).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from btf.synthetic.analytic import klobe_luminance as synthetic_luminance
 from btf.synthetic.analytic import klobe_truth
 from fitting.lm import solve_batched
 from fitting.options import LMOptions
-from models.klobe import bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
+from models.klobe import LM_DEFAULTS, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
 
 
 def make_fields(n_fields: int, lights: np.ndarray, seed: int) -> np.ndarray:
@@ -124,6 +126,7 @@ def main() -> None:
     ap.add_argument("--no-pipeline", action="store_true", help="skip the fit_fields measurement")
     ap.add_argument("--max-iter", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs per LM measurement (the fastest is shown)")
     args = ap.parse_args()
 
     lights = get_sampling("ubo2003").vectors.astype(np.float32)
@@ -147,16 +150,20 @@ def main() -> None:
     sp_rate = m / sp_time
     rows.append(("single solve", f"scipy lm loop ({m})", 0.0, sp_time, sp_rate, rmse(sp_loss), sp_nfev))
 
-    for backend in args.backends.split(","):
-        options = LMOptions(solver=backend, max_iter=args.max_iter)
+    settings = [(backend, LMOptions(solver=backend, max_iter=args.max_iter).resolved(**LM_DEFAULTS))
+                for backend in args.backends.split(",")]
+    # The batched backend once more at the generic tight settings (tol 1e-6, damping 1e-3), for the cost of them.
+    settings.append(("batched tol 1e-6", LMOptions(solver="batched", max_iter=args.max_iter).resolved()))
+    for name, options in settings:
 
         def solve(options=options):
             return solve_batched(lobe_residual, theta0, normalised, options, jacobian_fn=lobe_jacobian,
                                  lower=lower, upper=upper, shared=lights, broadcasting=True)
 
         _, first = _timed(solve)
-        result, run = _timed(solve)
-        rows.append(("single solve", backend, first - run, run, n / run, rmse(result.loss),
+        runs = [_timed(solve) for _ in range(args.repeat)]
+        result, run = min(runs, key=lambda r: r[1])
+        rows.append(("single solve", name, first - run, run, n / run, rmse(result.loss),
                      float(np.mean(result.iterations))))
 
     run_defaults = jaxopt_defaults(theta0, normalised, lights)
@@ -171,7 +178,8 @@ def main() -> None:
         for backend in args.backends.split(","):
             options = LMOptions(solver=backend, max_iter=args.max_iter)
             _, first = _timed(lambda: fit_fields(fields, lights, 2, options))
-            (_, stats), run = _timed(lambda: fit_fields(fields, lights, 2, options))
+            (_, stats), run = min((_timed(lambda: fit_fields(fields, lights, 2, options))
+                                   for _ in range(args.repeat)), key=lambda r: r[1])
             scale = np.maximum(fields.max(axis=1), 1e-10)
             rows.append(("pipeline", backend, first - run, run, n / run, rmse(stats["loss"] / scale ** 2),
                          float(np.mean(stats["iterations"]))))
