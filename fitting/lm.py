@@ -8,7 +8,8 @@ runs jaxopt with its own defaults, for comparison).  One call fits ``B`` indepen
     minimise_x  0.5 * sum_m residual_fn(x, data_i, shared)[m] ** 2      for each i in 0..B-1
 
 Backends (``LMOptions.solver``), all behind the same call and result (``"auto"``, the default, means the
-model's preferred backend: ``klobe`` resolves it to ``"batched"`` before calling; here it means ``"jaxopt"``):
+model's preferred backend: ``klobe`` resolves it to ``"batched"`` before calling; here it means ``"jaxopt"``;
+``tol``/``damping`` left ``None`` likewise take the model's values or :data:`fitting.options.GENERIC_LM`):
 
 * ``"jaxopt"`` -- ``jaxopt.LevenbergMarquardt`` vmapped over the batch (the reference implementation that the
   tests compare the others against).  ``materialize_jac=True`` with the linear solver of ``LMOptions``.
@@ -21,14 +22,24 @@ model's preferred backend: ``klobe`` resolves it to ``"batched"`` before calling
 * ``"optimistix"`` -- ``optimistix.LevenbergMarquardt`` (imported lazily, optional), for comparison.  The
   analytic Jacobian reaches it through a ``jax.custom_jvp`` wrapper of the residual (:func:`_with_jacobian`).
 * ``"batched"`` -- a hand-written LM over the whole batch at once (:func:`_lm_iterate`): a ``lax.while_loop``
-  whose state holds all ``B`` problems, the analytic Jacobian ``[B, M, P]``, the normal matrices ``[B, P, P]``
-  solved by one batched Cholesky, per-problem damping (Nielsen's update, as jaxopt) and per-problem
-  convergence masks (a converged problem is frozen).  Called outside ``jit`` it also compacts: every
-  ``LMOptions.compact_every`` iterations the problems not yet done are gathered into a smaller padded batch
-  (:func:`_solve_lm_compacted`), so the slow tail does not cost whole-batch iterations; that is most of its
-  advantage over vmapped jaxopt, whose while loop runs every problem until the slowest one stops.  Measured
-  on klobe (benchmarks/bench_fit.py) it is 1.5-3x faster than jaxopt; on the ill-conditioned Lafortune fits it
-  needs more iterations than jaxopt, so jaxopt stays the default there (``solver="auto"``).
+  whose state holds all problems *batch last* (parameters ``[P, B]``, Jacobian ``[M, P, B]``, normal matrices
+  ``[P, P, B]``), so every operation is elementwise across problems and XLA vectorises it; the ``P (P + 1) / 2``
+  distinct entries of ``J^T J`` are separate reductions over the residuals, and the damped ``P x P`` systems
+  are solved by a Cholesky factorisation unrolled over ``P`` (:func:`_cholesky_solve`).  Per-problem damping
+  (Nielsen's update, as jaxopt), per-problem convergence masks and per-problem iteration caps.  Called
+  outside ``jit`` it runs a fixed number of *lanes* (``LMOptions.lanes``) that are refilled every
+  ``LMOptions.compact_every`` iterations: finished problems leave, waiting ones enter
+  (:func:`_solve_lm_compacted`), so the iterations computed are close to the iterations the problems need,
+  whatever their spread (vmapped jaxopt's while loop runs every problem until the slowest one stops).  With
+  ``broadcasting=True`` the model's residual and Jacobian are called once on the whole batch; otherwise they
+  are vmapped.  Measured on klobe k = 2 (benchmarks/bench_fit.py, 2-core CPU): 34,084 fits/s against 5,537
+  for vmapped jaxopt at the same settings and 184 for a scipy loop.  On the ill-conditioned Lafortune fits
+  it needs more iterations than jaxopt, so jaxopt stays the default there (``solver="auto"``).
+
+  What was measured on the way (per fit and iteration, B = 2048, k = 2): the batch-first layout with batched
+  einsums for ``J^T J`` and LAPACK Cholesky calls cost about 6.5 us; batch last, 1.9 us, almost all of it the
+  residual, Jacobian and reductions (a GEMM over light monomials, variadic reductions, scans over lights and
+  tree sums were all as slow or slower in XLA on CPU).
 
 Box bounds ``lower <= x <= upper`` (``-inf``/``inf`` for free coordinates): jaxopt and optimistix have none, so
 the seam reparametrises (MINUIT's transforms: ``x = lo + (hi - lo) (1 + sin z) / 2`` for two-sided bounds,
