@@ -3,6 +3,7 @@
 
     python benchmarks/bench_fit.py                     # 8192 fields, scipy loop on the first 400 of them
     python benchmarks/bench_fit.py --fields 16384 --scipy 1000 --backends batched,jaxopt
+    python benchmarks/bench_fit.py --lobes 4 --backends batched --no-pipeline   # other lobe counts
 
 Data: reflectance fields of the analytic ``klobe`` material (``btf.synthetic.analytic.klobe_truth``: a broad
 lobe plus a glossy lobe near the mirror direction), the glossy lobe removed on 30 % of the fields (1-2 lobes),
@@ -125,6 +126,8 @@ def main() -> None:
     ap.add_argument("--backends", default="batched,jaxopt,optimistix")
     ap.add_argument("--no-pipeline", action="store_true", help="skip the fit_fields measurement")
     ap.add_argument("--max-iter", type=int, default=50)
+    ap.add_argument("--lobes", type=int, default=2, choices=(1, 2, 3, 4),
+                    help="lobes fitted (the data stay the 1-2 lobe fields; the target is stated for k = 2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per LM measurement (the fastest is shown)")
     args = ap.parse_args()
@@ -133,9 +136,10 @@ def main() -> None:
     fields = make_fields(args.fields, lights, args.seed)
     n = len(fields)
     normalised = fields / np.maximum(fields.max(axis=1, keepdims=True), 1e-10)
-    theta0 = np.asarray(initial_theta(normalised, lights, 2))
-    lower, upper = bounds(2)
-    print(f"{n} fields x {len(lights)} lights, k = 2; devices {jax.devices()}; "
+    k = args.lobes
+    theta0 = np.asarray(initial_theta(normalised, lights, k))
+    lower, upper = bounds(k)
+    print(f"{n} fields x {len(lights)} lights, k = {k}; devices {jax.devices()}; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     rows = []  # (what, backend, compile s, run s, fits/s, median rmse, mean iterations)
@@ -177,8 +181,8 @@ def main() -> None:
     if not args.no_pipeline:
         for backend in args.backends.split(","):
             options = LMOptions(solver=backend, max_iter=args.max_iter)
-            _, first = _timed(lambda: fit_fields(fields, lights, 2, options))
-            (_, stats), run = min((_timed(lambda: fit_fields(fields, lights, 2, options))
+            _, first = _timed(lambda: fit_fields(fields, lights, k, options))
+            (_, stats), run = min((_timed(lambda: fit_fields(fields, lights, k, options))
                                    for _ in range(args.repeat)), key=lambda r: r[1])
             scale = np.maximum(fields.max(axis=1), 1e-10)
             rows.append(("pipeline", backend, first - run, run, n / run, rmse(stats["loss"] / scale ** 2),

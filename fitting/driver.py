@@ -18,7 +18,6 @@ flagged in ``stats["fallback"]`` (counted in ``record["convergence"]["fallback_c
 from __future__ import annotations
 
 import dataclasses
-
 import functools
 import subprocess
 import time
