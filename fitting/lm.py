@@ -554,7 +554,11 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     full = _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared)
     n_res = jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
     cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
-    waiting = np.flatnonzero(~np.asarray(full.done))
+    done0 = np.asarray(full.done)
+    waiting = np.flatnonzero(~done0)
+    # Spare lanes hold a finished problem (frozen: rewriting it changes nothing); until one exists, a copy of a
+    # running one (the same computation, written back twice).
+    finished = int(np.flatnonzero(done0)[0]) if done0.any() else None
     width = min(x0.shape[0], max(int(options.lanes), 16))
     running = np.empty(0, np.int64)
     pos = 0
@@ -566,10 +570,14 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
             break
         if pos >= waiting.size:
             width = _bucket(current.size, width)
-        index = np.concatenate([current, np.full(width - current.size, current[-1])])
+        spare = current[-1] if finished is None else finished
+        index = np.concatenate([current, np.full(width - current.size, spare)])
         full, done = _lm_round_jit(residual_fn, jacobian_fn, broadcasting, options, full, jnp.asarray(index), data,
                                    shared, lower, upper)
-        running = current[~np.asarray(done)[:current.size]]
+        done = np.asarray(done)[:current.size]
+        if finished is None and done.any():
+            finished = int(current[np.argmax(done)])
+        running = current[~done]
     scale = 2.0 / n_res  # cost = 0.5 sum r^2 -> mean r^2
     return _finalise_jit(residual_fn, x0, full.x, full.iters, full.converged, data, shared, lower, upper,
                          full.cost * scale, cost0 * scale)
