@@ -114,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit")
     s.add_argument("--seed", type=int, default=0, help="seed of the held-out light choice")
     s.add_argument("--max-iter", type=int, default=None)
+    s.add_argument("--tol", type=float, default=None,
+                   help="LM convergence tolerance (default: the model's, klobe 1e-4, others 1e-6)")
     s.add_argument("--solver", default=None, help="LM backend: auto (default: batched for klobe, jaxopt otherwise), jaxopt, batched or optimistix")
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--force", action="store_true")

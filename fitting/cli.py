@@ -87,6 +87,10 @@ def cmd_fit(args) -> int:
         if args.max_iter < 1:
             raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
         lm_kwargs["max_iter"] = args.max_iter
+    if args.tol is not None:
+        if not args.tol > 0:
+            raise ValueError(f"--tol must be > 0, got {args.tol}")
+        lm_kwargs["tol"] = args.tol
     if args.solver is not None:
         lm_kwargs["solver"] = args.solver
     options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=holdout_mask(btf.n_lights, args.holdout, args.seed),

@@ -57,6 +57,7 @@ def test_refuses_overwrite_without_force(native, tmp_path, capsys):
     (["--model", "nonesuch"], "unknown model"),
     (["--model", "ptm", "--lobes", "2"], "takes no --lobes"),
     (["--model", "ptm", "--holdout", "1.5"], "--holdout"),
+    (["--model", "klobe", "--tol", "0"], "--tol must be > 0"),
 ])
 def test_bad_arguments_give_one_error(native, tmp_path, capsys, argv, message):
     assert main(["fit", str(native), *argv, "-o", str(tmp_path / "f")]) == 2
@@ -82,3 +83,15 @@ def test_holdout_then_score_heldout(native, tmp_path, capsys):
     assert result["lights"] == "heldout" and result["n_lights_scored"] == 20
     assert main(["score", str(native), str(out)]) == 0
     assert "mean_abs_luminance_error" in capsys.readouterr().out
+
+
+def test_klobe_fit_records_its_lm_settings(native, tmp_path):
+    """``--tol`` / ``--max-iter`` reach the LM and the record; unset ones are klobe's preferences."""
+    from models.klobe import LM_DEFAULTS
+
+    out = tmp_path / "k.fit"
+    assert main(["fit", str(native), "--model", "klobe", "--lobes", "1", "--tol", "1e-5", "--max-iter", "30",
+                 "-o", str(out), "--quiet"]) == 0
+    lm = Fit.load(out).record["fit_options"]["lm"]
+    assert (lm["tol"], lm["max_iter"], lm["solver"], lm["damping"]) == (1e-5, 30, LM_DEFAULTS["solver"],
+                                                                        LM_DEFAULTS["damping"])
