@@ -87,7 +87,17 @@ def write_report(ctx) -> None:
         lines += [cfg.description, ""]
     mats = ", ".join(f"{n} ({b.height}x{b.width} texels, {b.n_views} views x {b.n_lights} lights)"
                      for n, b in ctx.materials.items())
+    from fitting.options import GENERIC_LM
+    from models import MODELS
+
+    def lm_text(prefs):
+        return ", ".join(f"{k} {v}" for k, v in {**GENERIC_LM, **prefs}.items())
+
+    fit_cfg = ", ".join(f"{k} = {v}" for k, v in sorted(dict(cfg.fit).items()))
+    own = "; ".join(f"{mid}: {lm_text(cls.lm_defaults)}" for mid, cls in sorted(MODELS.items()) if cls.lm_defaults)
     lines += [f"Materials: {mats}. Models: {', '.join(m.label for m in cfg.models)}.", "",
+              f"Fit settings (`[fit]`): {fit_cfg or 'the defaults'}. LM settings left unset are each model's own "
+              f"({own}; the others: {lm_text({})}); every fit record in the cache states the values used.", "",
               "Regenerate with `" + _command(ctx) + "`; only wall-clock timings change between reruns.", ""]
 
     lines += ["## Table 1: average luminance difference between data and model", ""]

@@ -12,6 +12,7 @@ Pipeline (each step cached, see :mod:`experiments.store`):
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -117,8 +118,10 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
 
     model = get_model(spec.id, **spec.options)
     options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
+    # Keyed on the LM settings the model really uses ("auto"/None resolved), as the fit record states them.
+    resolved = dataclasses.replace(options, lm=model.lm_options(options.lm))
     key = {"data_hash": btf.content_hash, "model": spec.id, "options": spec.options,
-           "fit_options": options.to_json(), "tag": tag}
+           "fit_options": resolved.to_json(), "tag": tag}
     t0 = time.perf_counter()
     if spec.id == "raw":
         fit = model.fit(btf, options)
@@ -201,8 +204,6 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
             raise ValueError(f"cannot override config section {section!r}")
         setattr(cfg, section, {**current, **values})
     if quick or materials_override:
-        import dataclasses
-
         over = dict(materials_override or {})
         if quick:
             over.setdefault("texels", 16)
