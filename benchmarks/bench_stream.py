@@ -6,9 +6,10 @@ native BTF (prints numbers; no assertions).
 
 The BTF is rendered once into ``--workdir`` by :func:`btf.synthetic.generate_to` (one view at a time; 256^2 x
 81 x 81 is 5.2 GB of float32 on disk) and reused by later runs.  The fit runs in a child process, the CLI
-exactly as a user calls it, so its peak resident memory (``ru_maxrss`` of the child) is the fit's own: the
-driver holds one chunk of ``FitOptions.chunk_texels`` texels (all views and lights), the fitted parameters
-and the jit-compiled code, never the BTF.
+exactly as a user calls it, and its memory is sampled from ``/proc/PID/status`` every 0.2 s: ``RssAnon`` is what
+the fit holds (one chunk of ``FitOptions.chunk_texels`` texels with all views and lights, the fitted parameters,
+jax and its compiled code), ``RssFile`` the pages of the memory-mapped BTF the kernel keeps cached (reclaimable;
+they also inflate ``ru_maxrss``, printed too).  Linux only.
 """
 
 from __future__ import annotations
@@ -21,6 +22,17 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+
+def _status_kib(pid: int, key: str) -> int:
+    """``key`` (e.g. ``RssAnon``) of ``/proc/PID/status`` in KiB (0 once the process is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError):
+        pass
+    return 0
 
 
 def main() -> None:
@@ -48,7 +60,13 @@ def main() -> None:
     if args.model == "klobe":
         cmd += ["--lobes", str(args.lobes)]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True)
+    child = subprocess.Popen(cmd)
+    peak = {"RssAnon": 0, "RssFile": 0, "VmRSS": 0}
+    while child.poll() is None:
+        peak = {k: max(v, _status_kib(child.pid, k)) for k, v in peak.items()}
+        time.sleep(0.2)
+    if child.returncode:
+        raise SystemExit(f"fit failed with exit code {child.returncode}")
     wall = time.perf_counter() - t0
     peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB on Linux
     record = json.loads((out / "fit.json").read_text())["record"]
@@ -57,8 +75,10 @@ def main() -> None:
     conv = record["convergence"]
     print(f"data: {shape[0]} views x {shape[1]} lights x {shape[2]}x{shape[3]} texels, {size / 2**30:.2f} GiB on disk")
     print(f"fit {record['label']}: {wall:.1f} s wall (process), {record['fit_wall_s']:.1f} s in the driver, "
-          f"{fields / record['fit_wall_s']:.0f} reflectance fields/s; peak RSS {peak_kib / 2**20:.2f} GiB "
-          f"({100 * peak_kib * 1024 / size:.1f} % of the data)")
+          f"{fields / record['fit_wall_s']:.0f} reflectance fields/s")
+    print(f"peak memory: {peak['RssAnon'] / 2**20:.2f} GiB anonymous (heap, arrays, compiled code), "
+          f"{peak['RssFile'] / 2**20:.2f} GiB file-backed (pages of the memory-mapped BTF, reclaimable page cache),"
+          f" ru_maxrss {peak_kib / 2**20:.2f} GiB (counts both; the data are {size / 2**30:.2f} GiB)")
     print(f"convergence: {json.dumps(conv)}; load average {os.getloadavg()[0]:.1f}")
 
 
