@@ -24,7 +24,8 @@ Two measurements:
 
 Compile (warm-up) time is excluded from the rates and reported separately; each LM rate is the fastest of
 ``--repeat`` timed runs.  XLA uses all cores; scipy one.  The machine may be shared: rates vary with its load
-(printed; on this 2-core machine repeated runs of the same solve varied by about 10 %).
+(printed; on this shared 2-core machine the rates of whole runs varied by up to 25 %, the scipy rate with
+them).
 """
 
 from __future__ import annotations
