@@ -114,14 +114,14 @@ def fit_options(ctx: RunContext, light_mask=None, progress=True):
 def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=None, tag: str = "",
               record: bool = True):
     """Fit (or load from cache) one model; returns ``(fit, key, seconds, cached)``."""
+    from fitting.driver import resolved_fit_options
     from models import Fit, get_model
 
     model = get_model(spec.id, **spec.options)
     options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
     # Keyed on the LM settings the model really uses ("auto"/None resolved), as the fit record states them.
-    resolved = dataclasses.replace(options, lm=model.lm_options(options.lm))
     key = {"data_hash": btf.content_hash, "model": spec.id, "options": spec.options,
-           "fit_options": resolved.to_json(), "tag": tag}
+           "fit_options": resolved_fit_options(model, options).to_json(), "tag": tag}
     t0 = time.perf_counter()
     if spec.id == "raw":
         fit = model.fit(btf, options)

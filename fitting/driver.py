@@ -31,7 +31,7 @@ from btf.colour import luminance
 from .options import FitOptions
 
 __all__ = ["fit_btf", "iter_chunks", "Chunk", "field_colour", "light_indices", "code_version",
-           "make_record", "sanitize_params", "DARK_LUMINANCE"]
+           "resolved_fit_options", "make_record", "sanitize_params", "DARK_LUMINANCE"]
 
 #: Mean luminance at or below which a texel's average colour is undefined and set to neutral (1, 1, 1).
 DARK_LUMINANCE = 1e-10
@@ -188,6 +188,12 @@ def convergence_summary(stats: dict) -> dict:
     }
 
 
+def resolved_fit_options(model, options: FitOptions) -> FitOptions:
+    """``options`` with the LM settings ``model`` really uses (``"auto"`` / ``None`` resolved by
+    ``model.lm_options``): what the fit record states and the experiment cache keys on."""
+    return dataclasses.replace(options, lm=model.lm_options(options.lm))
+
+
 def make_record(model, btf, options: FitOptions, stats: dict, wall_s: float, nonfinite: int = 0) -> dict:
     """The fit record: model, options, data hash, code version, fit time, convergence, held-out lights."""
     lights = light_indices(btf.n_lights, options)
@@ -196,7 +202,7 @@ def make_record(model, btf, options: FitOptions, stats: dict, wall_s: float, non
         "model": model.id,
         "label": model.label,
         "model_options": model.options(),
-        "fit_options": dataclasses.replace(options, lm=model.lm_options(options.lm)).to_json(),
+        "fit_options": resolved_fit_options(model, options).to_json(),
         "data_name": btf.name,
         "data_hash": btf.content_hash,
         "data_shape": [btf.n_views, btf.n_lights, btf.height, btf.width],

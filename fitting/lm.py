@@ -227,10 +227,11 @@ def _z_problem(residual_fn, jacobian_fn, lo, hi):
     return residual_z, jacobian_z
 
 
-def _step_converged(delta, x, grad, tol):
-    """Madsen-Nielsen stopping test: ``||delta||_2 <= tol (||x||_2 + tol)`` or ``||grad||_inf <= tol``."""
-    small_step = jnp.linalg.norm(delta, axis=-1) <= tol * (jnp.linalg.norm(x, axis=-1) + tol)
-    small_grad = jnp.max(jnp.abs(grad), axis=-1) <= tol
+def _step_converged(delta, x, grad, tol, axis=-1):
+    """Madsen-Nielsen stopping test: ``||delta||_2 <= tol (||x||_2 + tol)`` or ``||grad||_inf <= tol``, norms
+    over the parameter ``axis``."""
+    small_step = jnp.linalg.norm(delta, axis=axis) <= tol * (jnp.linalg.norm(x, axis=axis) + tol)
+    small_grad = jnp.max(jnp.abs(grad), axis=axis) <= tol
     return small_step | small_grad
 
 
@@ -326,14 +327,14 @@ def _solve_one_optimistix(residual_fn, jacobian_fn, options, x0, data_i, shared,
 def _batch_fns(residual_fn, jacobian_fn, broadcasting):
     """Batch-last ``(r(x [P, B], data, shared) -> [M, B], J(...) -> [M, P, B])``; ``vmap`` over the last axis
     unless the functions broadcast over a trailing batch dimension themselves."""
-    jac = jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn)
+    def over_last(fn):
+        return jax.vmap(fn, in_axes=(-1, -1, None), out_axes=-1)
+
+    res_b = residual_fn if broadcasting else over_last(residual_fn)
     if broadcasting and jacobian_fn is not None:
-        return residual_fn, jac
-    if broadcasting:  # forward mode needs the one-problem signature: vmap it
-        jac_b = jax.vmap(jac, in_axes=(-1, -1, None), out_axes=-1)
-        return residual_fn, jac_b
-    return (jax.vmap(residual_fn, in_axes=(-1, -1, None), out_axes=-1),
-            jax.vmap(jac, in_axes=(-1, -1, None), out_axes=-1))
+        return res_b, jacobian_fn
+    # Forward mode differentiates the one-problem signature, so it is vmapped even for broadcasting functions.
+    return res_b, over_last(jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn))
 
 
 def _normal_equations(residual_fn, jacobian_fn, broadcasting, x, data, shared):
@@ -481,7 +482,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         grad = jnp.where(accept, grad_new, grad)
         # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
         # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
-        small = ~done & (_step_converged(h.T, x.T, (grad * free).T, tol) | (accept & small_cost))
+        small = ~done & (_step_converged(h, x, grad * free, tol, axis=0) | (accept & small_cost))
         stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
         iters = st.iters + (~done).astype(jnp.int32)
         capped = iters >= options.max_iter  # each problem's own cap: lanes run problems of different ages
