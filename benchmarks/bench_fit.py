@@ -5,19 +5,19 @@
     python benchmarks/bench_fit.py --fields 16384 --scipy 1000 --backends batched,jaxopt
     python benchmarks/bench_fit.py --lobes 4 --backends batched --no-pipeline   # other lobe counts
 
-Data: reflectance fields of the analytic ``klobe`` material (``btf.synthetic.analytic.klobe_truth``: a broad
+Data: reflectance fields of the analytic ``klobe`` material (``btfbench.data.synthetic.analytic.klobe_truth``: a broad
 lobe plus a glossy lobe near the mirror direction), the glossy lobe removed on 30 % of the fields (1-2 lobes),
 plus Gaussian noise of 1 % of the field's maximum, clipped at 0.
 
 Two measurements:
 
-* **single solve**: one k = 2 LM solve from the same start (``models.klobe.initial_theta``: broad low-pass lobe
-  + strongest high-pass peak) on the same normalised fields, by every backend of ``fitting.lm.solve_batched``
-  (bounded, analytic Jacobian, klobe's LM settings ``models.klobe.LM_DEFAULTS``: tol 1e-4, damping 1e-4), by
+* **single solve**: one k = 2 LM solve from the same start (``btfbench.models.klobe.initial_theta``: broad low-pass lobe
+  + strongest high-pass peak) on the same normalised fields, by every backend of ``btfbench.fitting.solvers.lm.solve_batched``
+  (bounded, analytic Jacobian, klobe's LM settings ``btfbench.models.klobe.LM_DEFAULTS``: tol 1e-4, damping 1e-4), by
   the batched backend at the generic tight settings (tol 1e-6, damping 1e-3), by jaxopt with all its default options (CG linear solver, matrix-free
   Jacobian, maxiter 30, tol 1e-3; unbounded) and by the scipy loop (float64, analytic Jacobian, unbounded:
   method="lm" has no bounds).  The scipy rate over the first ``--scipy`` fields is the baseline of the ratio.
-* **pipeline**: ``models.klobe.fit_fields`` (what ``btfbench fit`` runs: the staged principal-direction
+* **pipeline**: ``btfbench.models.klobe.fit_fields`` (what ``btfbench fit`` runs: the staged principal-direction
   initialisation, i.e. two 1-lobe candidate solves and one 2-lobe solve, plus pinned conversion).
 
 ``batched`` is what ``klobe`` runs by default (``LMOptions.solver="auto"``); ``jaxopt`` is the reference.
@@ -39,12 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from btf.directions import get_sampling
-from btf.synthetic.analytic import klobe_luminance as synthetic_luminance
-from btf.synthetic.analytic import klobe_truth
-from fitting.lm import solve_batched
-from fitting.options import LMOptions
-from models.klobe import LM_DEFAULTS, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
+from btfbench.data.directions import get_sampling
+from btfbench.data.synthetic.analytic import klobe_luminance as synthetic_luminance
+from btfbench.data.synthetic.analytic import klobe_truth
+from btfbench.fitting.solvers.lm import solve_batched
+from btfbench.fitting.options import LMOptions
+from btfbench.models.klobe import LM_DEFAULTS, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
 
 
 def make_fields(n_fields: int, lights: np.ndarray, seed: int) -> np.ndarray:

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from btf.colour import luminance
-from btf.synthetic import MATERIALS, generate_to, prepare
+from btfbench.data.colour import luminance
+from btfbench.data.synthetic import MATERIALS, generate_to, prepare
 
 
 def main() -> None:

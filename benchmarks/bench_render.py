@@ -24,11 +24,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from btf.directions import ubo2003  # noqa: E402
-from gpu.context import get_context  # noqa: E402
-from gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
-from gpu.scene import Camera, Light, image_size  # noqa: E402
-from models.base import Fit  # noqa: E402
+from btfbench.data.directions import ubo2003  # noqa: E402
+from btfbench.gpu.context import get_context  # noqa: E402
+from btfbench.gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
+from btfbench.gpu.scene import Camera, Light, image_size  # noqa: E402
+from btfbench.data.fit import Fit  # noqa: E402
 
 
 def random_fit(model_id: str, texels: int, lobes: int, components: int, seed: int = 0) -> Fit:
@@ -41,18 +41,18 @@ def random_fit(model_id: str, texels: int, lobes: int, components: int, seed: in
     if model_id == "klobe":
         p = f32(v, h, w, lobes, 4)
         p[..., 3] *= 30
-        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s)
+        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s, True)
     if model_id == "ptm":
-        return Fit("ptm", {}, {"coeffs": f32(v, h, w, 6)}, colour, s, s)
+        return Fit("ptm", {}, {"coeffs": f32(v, h, w, 6)}, colour, s, s, True)
     if model_id == "lafortune":
         return Fit("lafortune", {"lobes": lobes}, {"rho_d": f32(h, w, 1), "lobes": f32(h, w, lobes, 5) * 10},
-                   colour[0], s, s)
+                   colour[0], s, s, False)
     dirs = np.broadcast_to(s.vectors.astype(np.float32), (v, n_l, 3)).copy()
     if model_id == "pca":
         return Fit("pca", {"components": components}, {"weights": f32(v, h, w, components),
-                   "basis": f32(v, components, n_l), "mean": f32(v, n_l), "light_dirs": dirs}, colour, s, s)
+                   "basis": f32(v, components, n_l), "mean": f32(v, n_l), "light_dirs": dirs}, colour, s, s, True, ("basis", "mean", "light_dirs"))
     if model_id == "raw":
-        return Fit("raw", {}, {"rgb": f32(v, h, w, n_l, 3), "light_dirs": dirs}, None, s, s)
+        return Fit("raw", {}, {"rgb": f32(v, h, w, n_l, 3), "light_dirs": dirs}, None, s, s, True, ("light_dirs",))
     raise ValueError(model_id)
 
 
@@ -85,7 +85,7 @@ def bench_bare(renderer: GLRenderer, scene: str, camera: Camera, size, frames: i
     """Seconds per frame of :data:`BARE_FRAGMENT` on ``renderer``'s klobe textures and mesh."""
     import moderngl
 
-    from gpu.program import load_source
+    from btfbench.gpu.program import load_source
 
     ctx = renderer.ctx
     prog = ctx.program(vertex_shader=load_source("btf.vert.glsl"), fragment_shader=BARE_FRAGMENT)

@@ -4,7 +4,7 @@ native BTF (prints numbers; no assertions).
     python benchmarks/bench_stream.py                          # 256^2 x 81 x 81 klobe material, klobe k = 2
     python benchmarks/bench_stream.py --texels 128 --model ptm --workdir /tmp/stream
 
-The BTF is rendered once into ``--workdir`` by :func:`btf.synthetic.generate_to` (one view at a time; 256^2 x
+The BTF is rendered once into ``--workdir`` by :func:`btfbench.data.synthetic.generate_to` (one view at a time; 256^2 x
 81 x 81 is 5.2 GB of float32 on disk) and reused by later runs.  The fit runs in a child process, the CLI
 exactly as a user calls it, and its memory is sampled from ``/proc/PID/status`` every 0.2 s: ``RssAnon`` is what
 the fit holds (one chunk of ``FitOptions.chunk_texels`` texels with all views and lights, the fitted parameters,
@@ -44,7 +44,7 @@ def main() -> None:
     ap.add_argument("--workdir", default="/tmp/btfbench-stream", help="where the BTF and the fit are written")
     args = ap.parse_args()
 
-    from btf.synthetic import generate_to
+    from btfbench.data.synthetic import generate_to
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -55,7 +55,7 @@ def main() -> None:
         print(f"generated {data} in {time.perf_counter() - t0:.1f} s")
     size = sum(f.stat().st_size for f in data.rglob("*") if f.is_file())
     out = work / f"{args.model}-{args.texels}.fit"
-    cmd = [sys.executable, "-m", "btf.cli", "fit", str(data), "--model", args.model, "-o", str(out), "--force",
+    cmd = [sys.executable, "-m", "btfbench.cli", "fit", str(data), "--model", args.model, "-o", str(out), "--force",
            "--quiet"]
     if args.model == "klobe":
         cmd += ["--lobes", str(args.lobes)]

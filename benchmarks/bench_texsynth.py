@@ -1,4 +1,4 @@
-"""Benchmark of BTF texture synthesis (btf.texsynth; Tong et al. 2002 as in Meseth et al. 2003 sec. 6).
+"""Benchmark of BTF texture synthesis (btfbench.data.texsynth; Tong et al. 2002 as in Meseth et al. 2003 sec. 6).
 
 Prints (measured, nothing asserted):
 
@@ -6,7 +6,7 @@ Prints (measured, nothing asserted):
    float32; index 2 x int16 per texel) next to the paper's numbers (400 MB -> 24 MB + < 1 MB);
 2. the time to synthesise a 256^2 index from a 64^2 sample (analysis and synthesis separately), on random
    data at the full UBO2003 size (81 views x 81 lights x RGB per texel);
-3. per synthetic material (corduroy, knitted_wool, proposte; skipped when btf.synthetic is absent): seam,
+3. per synthetic material (corduroy, knitted_wool, proposte; skipped when btfbench.data.synthetic is absent): seam,
    histogram and orientation measures.  The material is rendered at ``--texels`` (default 128) so that the 64^2
    sample is a crop of a larger tile, not the periodic tile itself (whose toroidal wrap would hide every seam),
    with a subset of the views (``--views``) to keep rendering short.
@@ -26,18 +26,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from btf import texsynth as ts  # noqa: E402
-from btf.container import BTF  # noqa: E402
-from btf.directions import Sampling, ubo2003  # noqa: E402
+from btfbench.data import texsynth as ts  # noqa: E402
+from btfbench.data.container import BTF  # noqa: E402
+from btfbench.data.directions import Sampling, ubo2003  # noqa: E402
 
 PAPER = {"full_MB": 400.0, "sample_MB": 24.0, "index_MB_below": 1.0, "total_MB": 25.0}
 MB = 1e6
 
 
 def memory_table() -> None:
-    from models.base import MODELS, get_model
+    from btfbench.models import MODELS, get_model
 
-    import models  # noqa: F401  (fills the registry)
+    import btfbench.models  # noqa: F401  (fills the registry)
 
     print("== memory: 256^2 surface, 81 views x 81 lights, float32, 64^2 sample + 256^2 index (2 x int16) ==")
     print(f"paper (klobe, sec. 6): {PAPER['full_MB']:.0f} MB without synthesis; {PAPER['sample_MB']:.0f} MB "
@@ -70,8 +70,8 @@ def timing(size: int, sample: int, seed: int) -> None:
 
 def materials(texels: int, n_views: int, sample: int, size: int, seed: int, figures: Path | None,
               cache: Path | None) -> None:
-    from btf.io import load_native, save_native
-    from btf.synthetic import generate
+    from btfbench.data.io import load_native, save_native
+    from btfbench.data.synthetic import generate
 
     full = ubo2003()
     view_ids = np.unique(np.linspace(0, len(full) - 1, n_views).round().astype(int))
@@ -129,8 +129,8 @@ def main() -> int:
     memory_table()
     if not args.skip_timing:
         timing(args.size, args.sample, args.seed)
-    if importlib.util.find_spec("btf.synthetic") is None:
-        print("btf.synthetic not available: material quality skipped")
+    if importlib.util.find_spec("btfbench.data.synthetic") is None:
+        print("btfbench.data.synthetic not available: material quality skipped")
     else:
         materials(args.texels, args.views, args.sample, args.size, args.seed, args.figures, args.cache)
     return 0

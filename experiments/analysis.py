@@ -1,6 +1,6 @@
 """Measurements behind the paper's section 4.1 (BTF asymmetry) and the beyond-the-paper studies.
 
-All functions take a :class:`btf.container.BTF` (``[V, L, H, W, 3]``, linear RGB, tangent frame z = normal)
+All functions take a :class:`btfbench.data.container.BTF` (``[V, L, H, W, 3]``, linear RGB, tangent frame z = normal)
 and return plain numbers or small arrays, so that tables, figures and the report are built from them.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from btf.colour import luminance
+from btfbench.data.colour import luminance
 
 __all__ = [
     "energy_series",

@@ -5,7 +5,7 @@ renders, figures and the beyond-the-paper studies.  Example (see ``quick.toml`` 
 
     name = "quick"
     [materials.corduroy]
-    synthetic = "corduroy"      # or: path = "/data/corduroy"  (anything btf.io.open_btf reads)
+    synthetic = "corduroy"      # or: path = "/data/corduroy"  (anything btfbench.data.io.open_btf reads)
     texels = 16
     seed = 0
 
@@ -76,7 +76,7 @@ class Config:
 
 
 def _err(path, msg):
-    from btf.errors import BTFFormatError
+    from btfbench.data.errors import BTFFormatError
 
     return BTFFormatError(path, msg)
 

@@ -15,11 +15,12 @@ import io  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from btf.colour import luminance, srgb_encode  # noqa: E402
-from btf.directions import sph_to_vec  # noqa: E402
+from btfbench.data.colour import luminance, srgb_encode  # noqa: E402
+from btfbench.data.directions import sph_to_vec  # noqa: E402
 
-from .analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity  # noqa: E402
-from .store import atomic_write_bytes  # noqa: E402
+from btfbench.experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity  # noqa: E402
+from btfbench.models import model_of  # noqa: E402
+from btfbench.data.files import atomic_write_bytes  # noqa: E402
 
 __all__ = ["figure3", "figure4", "figure5", "renders", "pareto", "field_luminance", "save_figure"]
 
@@ -39,9 +40,9 @@ def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
 
     Per-texel models (Lafortune) are evaluated at ``view_dir`` (default: the measured view ``view``).
     """
-    from btf.metrics import field_prediction
+    from btfbench.fitting.evaluation import field_prediction
 
-    model = fit.model
+    model = model_of(fit)
     if view_dir is None:
         view_dir = fit.view_sampling.vectors[view]
     return field_prediction(fit, model, view if model.per_view else None, view_dir, light_dirs)[0]
@@ -89,7 +90,7 @@ def figure3(ctx) -> None:
     path = ctx.out / "figure3_rf_vs_lf.png"
     save_figure(fig, path)
     ctx.add_figure("figure3", path)
-    from .tables import write_table
+    from btfbench.experiments.tables import write_table
 
     write_table(df.drop(columns=["texel"]), ctx.out, "asymmetry", floatfmt=".5f", latex=False)
     ctx.sections["figure3"] = df
@@ -124,7 +125,7 @@ def figure4(ctx) -> None:
                 axes[r, 0].set_title("original", fontsize=9)
             for c, (lab, fit) in enumerate(fits):
                 y_fit = field_luminance(fit, vi, btf.lights[li:li + 1], btf.views[vi])[0]
-                colour = fit.colour[vi] if fit.model.per_view else fit.colour
+                colour = fit.colour[vi] if fit.per_view else fit.colour
                 rgb = y_fit[..., None] * colour
                 diff = np.abs(y_fit - y_orig)
                 summary.append({"material": mname, "model": lab, "view_theta": tv,
@@ -203,7 +204,7 @@ def figure5(ctx) -> None:
 # --- Renders ------------------------------------------------------------------------------------------------
 def renders(ctx) -> None:
     """Sphere and torus per model side by side through the shared GPU shader (CPU reference without GL)."""
-    from . import rendering
+    from btfbench.experiments import rendering
 
     rendering.render_models(ctx)
 

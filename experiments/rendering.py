@@ -2,7 +2,7 @@
 
 Sphere and torus per model side by side, the measured frame time per model, float16-vs-float32 pixel
 failures (the paper's black/white pixels) and the scene-driven model choice.  Without an EGL context the
-CPU reference renderer (the same equation, :mod:`gpu.reference`) is used and the report says so.
+CPU reference renderer (the same equation, :mod:`btfbench.gpu.reference`) is used and the report says so.
 """
 
 from __future__ import annotations
@@ -17,16 +17,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from btf.colour import luminance, srgb_encode  # noqa: E402
+from btfbench.data.colour import luminance, srgb_encode  # noqa: E402
 
-from .figures import save_figure  # noqa: E402
+from btfbench.experiments.figures import save_figure  # noqa: E402
 
 __all__ = ["render_models", "scene_choice"]
 
 
 def _setup(ctx):
-    from gpu.context import gl_available
-    from gpu.scene import Camera, Light
+    from btfbench.gpu.context import gl_available
+    from btfbench.gpu.scene import Camera, Light
 
     cfg = ctx.config.renders
     view = cfg.get("view", [60, 30])
@@ -39,13 +39,13 @@ def _setup(ctx):
 
 def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
     """``(rgb, mask, ms_per_frame)``; the frame time is measured on GL with glFinish over ``frames`` draws."""
-    from gpu.render import render
+    from btfbench.gpu.render import render
 
     if device != "gl":
         t0 = time.perf_counter()
         rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
         return rgb, mask, (time.perf_counter() - t0) * 1e3 if frames else np.nan
-    from gpu.renderer import GLRenderer
+    from btfbench.gpu.renderer import GLRenderer
 
     r = GLRenderer(fit, dtype=dtype)
     try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .store import atomic_write_text
+from btfbench.data.files import atomic_write_text
 
 __all__ = ["write_report"]
 
@@ -46,7 +46,7 @@ def _table1_findings(ctx) -> list[str]:
                 f"Lafortune (2 lobes) {_f(laf)}: klobe is {_f(ptm / k2, '.2f')}x lower than PTM and "
                 f"{_f(laf / k2, '.2f')}x lower than Lafortune. The paper's ordering klobe < PTM < Lafortune "
                 f"{'holds' if order else 'does NOT hold'} on this material.")
-        from .tables import PAPER_TABLE1
+        from btfbench.experiments.tables import PAPER_TABLE1
 
         paper = PAPER_TABLE1.get(mname)
         if paper:
@@ -87,8 +87,8 @@ def write_report(ctx) -> None:
         lines += [cfg.description, ""]
     mats = ", ".join(f"{n} ({b.height}x{b.width} texels, {b.n_views} views x {b.n_lights} lights)"
                      for n, b in ctx.materials.items())
-    from fitting.options import GENERIC_LM
-    from models import MODELS
+    from btfbench.fitting.options import GENERIC_LM
+    from btfbench.models import MODELS
 
     def lm_text(prefs):
         return ", ".join(f"{k} {v}" for k, v in {**GENERIC_LM, **prefs}.items())

@@ -1,6 +1,6 @@
 """``btfbench run CONFIG``: the paper's table and figures plus the beyond-the-paper studies.
 
-Pipeline (each step cached, see :mod:`experiments.store`):
+Pipeline (each step cached, see :mod:`btfbench.experiments.store`):
 
 1. materials: generate (synthetic) or open (path) every configured BTF; synthetic ones are written once to
    ``<out>/cache/data`` in the native format and memory-mapped from there;
@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config, MaterialSpec, ModelSpec, load_config
-from .store import Store
+from btfbench.experiments.config import Config, MaterialSpec, ModelSpec, load_config
+from btfbench.experiments.store import Store
+from btfbench.fitting.driver import fit_btf
 
 __all__ = ["run", "cmd_run", "RunContext"]
 
@@ -67,7 +68,7 @@ class RunContext:
 
 # --- materials -------------------------------------------------------------------------------------------
 def load_material(ctx: RunContext, spec: MaterialSpec):
-    from btf.io import load_native, open_btf, save_native
+    from btfbench.data.io import load_native, open_btf, save_native
 
     if spec.path is not None:
         t0 = time.perf_counter()
@@ -76,10 +77,10 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
                                   "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
                                   "cached": False, "error": None})
         return btf
-    from btf.synthetic import generate
+    from btfbench.data.synthetic import generate
 
     key = dict(spec.key(), code_version=ctx.store.version)
-    from .store import stable_hash
+    from btfbench.experiments.store import stable_hash
 
     path = ctx.store.cache / "data" / f"{spec.synthetic}-{spec.texels}-{stable_hash(key)}.btfn"
     cached = path.exists()
@@ -102,7 +103,7 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
 
 # --- fits ------------------------------------------------------------------------------------------------
 def fit_options(ctx: RunContext, light_mask=None, progress=True):
-    from fitting.options import FitOptions, LMOptions
+    from btfbench.fitting.options import FitOptions, LMOptions
 
     cfg = dict(ctx.config.fit)
     lm_keys = {"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping"}
@@ -114,8 +115,9 @@ def fit_options(ctx: RunContext, light_mask=None, progress=True):
 def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=None, tag: str = "",
               record: bool = True):
     """Fit (or load from cache) one model; returns ``(fit, key, seconds, cached)``."""
-    from fitting.driver import resolved_fit_options
-    from models import Fit, get_model
+    from btfbench.fitting.driver import resolved_fit_options
+    from btfbench.data.fit import Fit
+    from btfbench.models import get_model, load_fit
 
     model = get_model(spec.id, **spec.options)
     options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
@@ -124,16 +126,16 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
            "fit_options": resolved_fit_options(model, options).to_json(), "tag": tag}
     t0 = time.perf_counter()
     if spec.id == "raw":
-        fit = model.fit(btf, options)
+        fit = fit_btf(model, btf, options)
         seconds, cached = time.perf_counter() - t0, False
     else:
         path = ctx.store.fit_path(key)
         cached = Fit.is_fit(path) and not ctx.store.force
         if cached:
-            fit = Fit.load(path)
+            fit = load_fit(path)
             seconds = float(fit.record.get("fit_wall_s", np.nan))
         else:
-            fit = model.fit(btf, options)
+            fit = fit_btf(model, btf, options)
             seconds = float(fit.record.get("fit_wall_s", time.perf_counter() - t0))
             fit.save(path, overwrite=True)
     if record:
@@ -149,7 +151,7 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
 
 
 def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):
-    from btf.metrics import score
+    from btfbench.fitting.evaluation import score
 
     lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
 
@@ -165,7 +167,7 @@ def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, l
 
 
 def run_fits(ctx: RunContext) -> None:
-    from models import get_model
+    from btfbench.models import get_model
 
     for mname, btf in ctx.materials.items():
         for spec in ctx.config.models:
@@ -193,7 +195,7 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     config overrides (``{"stability": {"texels": 4}}``, merged into that section); ``models_filter``: model
     labels to keep; all three for the test suite.
     """
-    from . import figures, report, studies, tables
+    from btfbench.experiments import figures, report, studies, tables
 
     cfg = load_config(config)
     if models_filter is not None:

@@ -2,7 +2,7 @@
 
 Everything a run computes is a *step* keyed by what determines it (data content hash, model id, options,
 fit options, code version).  A step's result is a JSON file written atomically under ``<out>/cache/``; fitted
-models are saved with :meth:`models.base.Fit.save` (also atomic).  A rerun finds them and is fast; an
+models are saved with :meth:`btfbench.models.base.Fit.save` (also atomic).  A rerun finds them and is fast; an
 interrupted run resumes from the steps already written; ``force=True`` recomputes fits and scores.
 
 Each step also yields a record (kind, material, model, options, data hash, times, memory, errors, and
@@ -13,46 +13,23 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from models.base import json_default
+from btfbench.data.files import atomic_write_bytes, atomic_write_text, json_default, to_json
+from btfbench.data.provenance import code_version as fit_code_version
 
-__all__ = ["Store", "code_version", "atomic_write_text", "atomic_write_bytes", "stable_hash"]
+__all__ = ["Store", "code_version", "stable_hash"]
 
 def code_version() -> str:
     """Package version plus the library source hash (so a code change invalidates cached fits)."""
-    from fitting.driver import code_version as fit_code_version
-
     v = fit_code_version()
     return f"{v['package']}+{v['source'][:12]}"
 
 
 def stable_hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=json_default).encode()).hexdigest()[:20]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def to_json(obj: Any, **kw) -> str:
-    return json.dumps(obj, default=json_default, **kw)
 
 
 class Store:

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from btf.colour import luminance
+from btfbench.data.colour import luminance
 
-from .config import ModelSpec
-from .tables import write_table
+from btfbench.experiments.config import ModelSpec
+from btfbench.experiments.tables import write_table
 
 __all__ = ["stability", "budget", "real_data", "synthesis", "crop"]
 
@@ -26,7 +26,7 @@ def crop(btf, texels: int):
 
 
 def _noisy(btf, sigma: float, seed: int):
-    from btf.container import BTF
+    from btfbench.data.container import BTF
 
     rng = np.random.default_rng(seed)
     data = np.asarray(btf.data, dtype=np.float32)
@@ -43,7 +43,7 @@ def _sparse_mask(n_lights: int, keep: int, seed: int) -> np.ndarray:
 
 
 def _ring_error(score: dict, which: str, theta: float) -> float:
-    """Mean |dY| of the view or light theta ring at ``theta`` from a :func:`btf.metrics.score` dict."""
+    """Mean |dY| of the view or light theta ring at ``theta`` from a :func:`btfbench.fitting.evaluation.score` dict."""
     for k, v in score.get(f"{which}_theta_error", {}).items():
         if abs(float(k) - theta) < 1e-6:
             return float(v)
@@ -52,7 +52,7 @@ def _ring_error(score: dict, which: str, theta: float) -> float:
 
 def stability(ctx) -> None:
     """Where each method fails: non-convergence, non-finite values, float16 renders, noise, grazing, sparsity."""
-    from .runner import fit_model, score_fit
+    from btfbench.experiments.runner import fit_model, score_fit
 
     cfg = ctx.config.stability
     texels = int(cfg.get("texels", 16))
@@ -99,7 +99,7 @@ def stability(ctx) -> None:
 
 def _per_texel_error(fit, btf) -> np.ndarray:
     """Mean absolute luminance error per texel ``[H, W]`` over all measured views and lights."""
-    from btf.metrics import iter_reconstruction
+    from btfbench.fitting.evaluation import iter_reconstruction
 
     total = np.zeros((btf.height, btf.width))
     for v, (pred, _) in enumerate(iter_reconstruction(fit, btf.views, btf.lights)):
@@ -160,7 +160,7 @@ def budget(ctx) -> None:
 
     scene_df = ctx.sections.get("scene_choice")
     if scene_df is None:
-        from . import rendering
+        from btfbench.experiments import rendering
 
         scene_df = rendering.scene_choice(ctx, y_budget)
     if scene_df is not None and len(scene_df):
@@ -182,9 +182,9 @@ def real_data(ctx) -> None:
     if not folders:
         ctx.sections["real_data"] = {"note": f"skipped: no RTI captures found under {root}", "table": None}
         return
-    from btf.io.rti import read_rti
+    from btfbench.data.io.rti import read_rti
 
-    from .runner import fit_model, score_fit
+    from btfbench.experiments.runner import fit_model, score_fit
 
     holdout = float(cfg.get("holdout", 0.2))
     max_size = int(cfg.get("max_size", 48 if not ctx.quick else 16))
@@ -216,6 +216,6 @@ def real_data(ctx) -> None:
 
 def synthesis(ctx) -> None:
     """BTF texture synthesis (Tong et al. 2002): memory with and without an index texture, quality, Fig. 6."""
-    from . import synthesis_study
+    from btfbench.experiments import synthesis_study
 
     synthesis_study.run(ctx)

@@ -12,19 +12,19 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .tables import write_table
+from btfbench.experiments.tables import write_table
 
 __all__ = ["run"]
 
 
 def run(ctx) -> None:
-    from btf.texsynth import default_pairs, figure6, memory_report, quality_report, save_index, synthesize
+    from btfbench.data.texsynth import default_pairs, figure6, memory_report, quality_report, save_index, synthesize
 
     cfg = ctx.config.synthesis
     size = int(cfg.get("size", 128))
     seed = int(cfg.get("seed", 0))
     quality_rows, mem_rows = [], []
-    from models import get_model
+    from btfbench.models import get_model
 
     for mname, btf in ctx.materials.items():
         sample = min(int(cfg.get("sample", 32)), btf.height, btf.width)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .store import atomic_write_text
+from btfbench.data.files import atomic_write_text
 
 __all__ = ["PAPER_TABLE1", "table1", "write_table", "entries_frame"]
 

@@ -1,7 +1,7 @@
 """Fitting options, set explicitly (never rely on a solver's defaults: jaxopt's LM default is CG).
 
-``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`fitting.lm`); ``FitOptions`` configure the
-streaming driver (:mod:`fitting.driver`) that feeds chunks of texels to a model's ``fit_chunk``.
+``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`btfbench.fitting.solvers.lm`); ``FitOptions`` configure the
+streaming driver (:mod:`btfbench.fitting.driver`) that feeds chunks of texels to a model's ``fit_chunk``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 __all__ = ["LMOptions", "FitOptions", "GENERIC_LM"]
 
 #: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
-#: (``models.base.Model.lm_defaults``): the reference backend and tight tolerances.
+#: (``btfbench.models.base.Model.lm_defaults``): the reference backend and tight tolerances.
 GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3}
 
 
@@ -20,7 +20,7 @@ GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3}
 class LMOptions:
     """Levenberg-Marquardt settings.
 
-    ``"auto"`` / ``None`` fields mean the model's preference (``models.base.Model.lm_defaults``, resolved by
+    ``"auto"`` / ``None`` fields mean the model's preference (``btfbench.models.base.Model.lm_defaults``, resolved by
     :meth:`resolved`; the fit record stores the resolved values), else :data:`GENERIC_LM`.
 
     solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, ``"jaxopt"``
@@ -28,7 +28,7 @@ class LMOptions:
         tests compare against), ``"batched"`` (the hand-written batch-last LM with refilled lanes: on klobe
         k = 2 several times faster than vmapped jaxopt at the same loss, see benchmarks/bench_fit.py, but
         slower to converge than jaxopt on the ill-conditioned Lafortune fits, hence not what ``lafortune``
-        resolves ``"auto"`` to) or ``"optimistix"`` (comparison); see :mod:`fitting.lm`.
+        resolves ``"auto"`` to) or ``"optimistix"`` (comparison); see :mod:`btfbench.fitting.solvers.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched

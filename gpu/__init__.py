@@ -2,18 +2,18 @@
 
 Modules:
 
-* :mod:`gpu.context` -- :func:`get_context`, the only place a GL context is created (headless EGL, OpenGL 4.5
+* :mod:`btfbench.gpu.context` -- :func:`get_context`, the only place a GL context is created (headless EGL, OpenGL 4.5
   core); :class:`GLUnavailableError` when there is none.
-* :mod:`gpu.program` -- ``.glsl`` loader with ``#include`` (include-once, cycle guard) and build-time defines.
-* :mod:`gpu.cubemap` -- the two RGBA cube maps of 4-nearest (id, weight) pairs (paper 5.4), for the measured
+* :mod:`btfbench.gpu.program` -- ``.glsl`` loader with ``#include`` (include-once, cycle guard) and build-time defines.
+* :mod:`btfbench.gpu.cubemap` -- the two RGBA cube maps of 4-nearest (id, weight) pairs (paper 5.4), for the measured
   views and, for pca/raw, the measured lights.
-* :mod:`gpu.packing` -- a :class:`models.base.Fit` in a pinned layout -> texture arrays (layer = field).
-* :mod:`gpu.renderer` -- :class:`GLRenderer` (``render``, ``draw``, ``gbuffer``, ``time_frames``).
-* :mod:`gpu.reference` -- the numpy reference of the same equation (``render_cpu``, ``shade``,
+* :mod:`btfbench.gpu.packing` -- a :class:`btfbench.models.base.Fit` in a pinned layout -> texture arrays (layer = field).
+* :mod:`btfbench.gpu.renderer` -- :class:`GLRenderer` (``render``, ``draw``, ``gbuffer``, ``time_frames``).
+* :mod:`btfbench.gpu.reference` -- the numpy reference of the same equation (``render_cpu``, ``shade``,
   ``raycast_gbuffer``), used by ``--device cpu`` and the parity tests.
-* :mod:`gpu.scene` -- plane / sphere / torus meshes, :class:`Camera`, :class:`Light`.
-* :mod:`gpu.render` -- :func:`render` (one call, GL or CPU) and :func:`raw_fit_from_btf`.
-* :mod:`gpu.cli` -- ``btfbench render``.
+* :mod:`btfbench.gpu.scene` -- plane / sphere / torus meshes, :class:`Camera`, :class:`Light`.
+* :mod:`btfbench.gpu.render` -- :func:`render` (one call, GL or CPU) and :func:`raw_fit_from_btf`.
+* :mod:`btfbench.cli.render` -- ``btfbench render``.
 
 Shaders (``gpu/shaders``): ``btf.vert.glsl``; ``btf.frag.glsl`` (eq. 3: view interpolation and light loop,
 once); ``frame.glsl`` (tangent frame, texel and index-texture lookup); ``view_interp.glsl`` (cube-map ids
@@ -25,3 +25,6 @@ The cosine: BTF values, and the models fitted to them, already contain the light
 (n . l) only removes lights below the horizon; a plane rendered at a measured view and light reproduces the
 data exactly (see ``btf.frag.glsl``).
 """
+
+if not __name__.startswith("btfbench."):
+    raise ImportError(f"{__name__!r} is a subpackage of btfbench: import btfbench.{__name__}")

@@ -1,7 +1,7 @@
 """Cube maps of the 4-nearest interpolation ids and weights (Meseth et al. 2003, sections 5.2 and 5.4).
 
 For every texel of a cube map indexed by a direction in the tangent frame (z = normal), the 4 nearest
-measured directions and their bilinear weights are precomputed with :func:`btf.directions.nearest4`.  As in
+measured directions and their bilinear weights are precomputed with :func:`btfbench.data.directions.nearest4`.  As in
 the paper two RGBA cube maps hold the four pairs: ``A = (id0, w0, id1, w1)``, ``B = (id2, w2, id3, w3)``.
 Ids are stored as float32 (exact below 2^24) and sampled with NEAREST filtering so they stay integers.
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from btf.directions import Sampling, nearest4
+from btfbench.data.directions import Sampling, nearest4
 
 __all__ = ["cube_directions", "direction_to_cube", "interpolation_cubemaps", "cube_texels", "cube_lookup", "FACES"]
 

@@ -1,4 +1,4 @@
-"""Packing of a :class:`models.base.Fit` (pinned layouts, /tmp/common.md) into texture arrays (paper 5.2).
+"""Packing of a :class:`btfbench.models.base.Fit` (pinned layouts, /tmp/common.md) into texture arrays (paper 5.2).
 
 Every per-texel parameter set is flattened per reflectance field into RGBA groups and stored in one 2D
 texture array ``params`` with layer ``field * groups + g`` (the paper's "3D texture indexed by the
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from btf.directions import Sampling, from_vectors
+from btfbench.data.directions import Sampling, from_vectors
 
 __all__ = ["PackedFit", "pack_fit", "to_storage", "texel_shape", "numpy_dtype", "MODEL_IDS", "is_per_view",
            "light_sampling_of"]
@@ -70,7 +70,7 @@ def texel_shape(fit) -> tuple[int, int]:
 def light_sampling_of(fit) -> Sampling:
     """The measured lights the light dimension of pca/raw parameters belongs to.
 
-    ``params["light_dirs"]`` ``[V, L, 3]`` (models.raw/pca) when present and different from
+    ``params["light_dirs"]`` ``[V, L, 3]`` (btfbench.models.raw/pca) when present and different from
     ``fit.light_sampling`` (a fit with held-out lights keeps only the fitted ones); else the fit's sampling.
     """
     dirs = fit.params.get("light_dirs")
@@ -127,7 +127,7 @@ def raw_tiles(n_lights: int) -> int:
 
 
 def pack_fit(fit, dtype: str = "f32") -> PackedFit:
-    """Pack ``fit`` (a :class:`models.base.Fit` in a pinned layout) for the shader; ``dtype``: ``f32`` | ``f16``."""
+    """Pack ``fit`` (a :class:`btfbench.models.base.Fit` in a pinned layout) for the shader; ``dtype``: ``f32`` | ``f16``."""
     mid = fit.model_id
     per_view = is_per_view(mid)
     h, w = texel_shape(fit)

@@ -1,7 +1,7 @@
 """CPU reference renderer: the same equation as ``gpu/shaders/btf.frag.glsl``, written again in numpy.
 
 It shares no interpolation or shading code with the shader: view (and, for pca/raw, light) neighbours come
-from :func:`btf.directions.nearest4` evaluated exactly for each pixel's direction (the shader reads them from
+from :func:`btfbench.data.directions.nearest4` evaluated exactly for each pixel's direction (the shader reads them from
 cube maps of finite resolution, so the two agree up to that resolution), and each model's luminance is
 evaluated directly from its pinned parameter layout (/tmp/common.md), not from the packed textures.
 
@@ -13,7 +13,7 @@ Equation (Meseth et al. 2003, eq. 3), per pixel with tangent-frame view v and li
 light, so (n . l) only cuts lights below the horizon -- the same choice as the shader, see its header.
 Lobe powers use :func:`safe_pow`, the same bounded log-domain power as ``gpu/shaders/lobe.glsl``.
 
-The surface attributes per pixel come from a G-buffer: :meth:`gpu.renderer.GLRenderer.gbuffer` (exactly the
+The surface attributes per pixel come from a G-buffer: :meth:`btfbench.gpu.renderer.GLRenderer.gbuffer` (exactly the
 GL coverage, used by the parity tests) or :func:`raycast_gbuffer` (analytic plane / sphere / torus in numpy,
 no GL at all; used by ``btfbench render --device cpu``).
 """
@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from btf.directions import nearest4
+from btfbench.data.directions import nearest4
 
-from .cubemap import cube_lookup, interpolation_cubemaps
-from .packing import is_per_view, light_sampling_of, texel_shape, to_storage
-from .scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
+from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
+from btfbench.gpu.packing import is_per_view, light_sampling_of, texel_shape, to_storage
+from btfbench.gpu.scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
 
@@ -47,7 +47,7 @@ def raycast_gbuffer(scene: str, camera: Camera, size) -> dict:
     """Analytic G-buffer ``{mask, position, normal, tangent, uv, orthographic}`` (as GLRenderer.gbuffer).
 
     ``plane``: rectified sample, pixel centres map to uv.  ``sphere``: ray-sphere intersection.  ``torus``:
-    sphere tracing of the torus distance function (radii :data:`gpu.scene.TORUS_RADII`).
+    sphere tracing of the torus distance function (radii :data:`btfbench.gpu.scene.TORUS_RADII`).
     """
     w, h = image_size(size)
     if scene == "plane":
@@ -167,9 +167,9 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
           index=None, cube_resolution: int | None = None) -> np.ndarray:
     """Linear RGB ``[S, S, 3]`` float32 of ``fit`` on a G-buffer (0 outside ``gbuffer["mask"]``).
 
-    ``cube_resolution``: None evaluates the exact 4-nearest weights (:func:`btf.directions.nearest4`) per
+    ``cube_resolution``: None evaluates the exact 4-nearest weights (:func:`btfbench.data.directions.nearest4`) per
     pixel; an int instead reads them from the cube-map tables of that size the shader samples
-    (:func:`gpu.cubemap.cube_lookup`, a CPU model of the NEAREST sampler), which isolates the shader's
+    (:func:`btfbench.gpu.cubemap.cube_lookup`, a CPU model of the NEAREST sampler), which isolates the shader's
     arithmetic from the cube-map discretisation in parity tests.
 
     ``dtype``: parameters are rounded to the texture storage precision first (f16 renders compare with the

@@ -7,34 +7,35 @@ returns ``(rgb [S, S, 3] float32 linear, mask [S, S] bool)``.
 from __future__ import annotations
 
 
-from .scene import Camera, Light
+from btfbench.gpu.scene import Camera, Light
+from btfbench.fitting.driver import fit_btf
 
 __all__ = ["render", "raw_fit_from_btf"]
 
 
 def raw_fit_from_btf(btf):
-    """The ``raw`` model of a :class:`btf.container.BTF` (``models.raw.Raw.fit``: the data, streamed, no fitting).
+    """The ``raw`` model of a :class:`btfbench.data.container.BTF` (``btfbench.models.raw.Raw.fit``: the data, streamed, no fitting).
 
     ``params["rgb"]`` ``[V, H, W, L, 3]`` float32, ``params["light_dirs"]`` ``[V, L, 3]``; ``colour`` None.
     """
-    from models import get_model
+    from btfbench.models import get_model
 
-    return get_model("raw").fit(btf)
+    return fit_btf(get_model("raw"), btf)
 
 
 def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list[Light] | None = None,
            size: int = 512, tiling: float = 1.0, dtype: str = "f32", device: str = "gl", index=None,
            cube_resolution: int = 128):
-    """Render ``fit`` (a :class:`models.base.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
+    """Render ``fit`` (a :class:`btfbench.models.base.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
 
-    ``device="gl"``: the GLSL renderer (:class:`gpu.renderer.GLRenderer`, needs EGL).  ``device="cpu"``: the
-    numpy reference (:mod:`gpu.reference`) on an analytic G-buffer, exact 4-nearest weights, no GL at all.
+    ``device="gl"``: the GLSL renderer (:class:`btfbench.gpu.renderer.GLRenderer`, needs EGL).  ``device="cpu"``: the
+    numpy reference (:mod:`btfbench.gpu.reference`) on an analytic G-buffer, exact 4-nearest weights, no GL at all.
     Defaults: camera and one light of intensity 1 at the pole.
     """
     camera = camera or Camera()
     lights = lights or [Light.directional(0.0, 0.0)]
     if device == "gl":
-        from .renderer import GLRenderer
+        from btfbench.gpu.renderer import GLRenderer
 
         r = GLRenderer(fit, dtype=dtype, cube_resolution=cube_resolution, index=index)
         try:
@@ -42,9 +43,9 @@ def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list
         finally:
             r.release()
     if device == "cpu":
-        from .reference import render_cpu
-        from .renderer import check_index
-        from .packing import texel_shape
+        from btfbench.gpu.reference import render_cpu
+        from btfbench.gpu.renderer import check_index
+        from btfbench.gpu.packing import texel_shape
 
         idx = None if index is None else check_index(index, texel_shape(fit))
         return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx)

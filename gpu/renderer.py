@@ -7,18 +7,18 @@ Usage::
 
 ``rgb`` ``[size, size, 3]`` float32 linear radiance, row 0 = top of the image; ``mask`` ``[size, size]`` bool
 (pixels covered by the surface).  See ``gpu/shaders/btf.frag.glsl`` for the equation (paper eq. 3, the
-cosine already inside the BTF) and :mod:`gpu.packing` for the texture layouts.
+cosine already inside the BTF) and :mod:`btfbench.gpu.packing` for the texture layouts.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .context import get_context
-from .cubemap import interpolation_cubemaps
-from .packing import PackedFit, light_sampling_of, pack_fit
-from .program import build_program
-from .scene import Camera, Light, image_size, make_mesh
+from btfbench.gpu.context import get_context
+from btfbench.gpu.cubemap import interpolation_cubemaps
+from btfbench.gpu.packing import PackedFit, light_sampling_of, pack_fit
+from btfbench.gpu.program import build_program
+from btfbench.gpu.scene import Camera, Light, image_size, make_mesh
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
 
@@ -51,7 +51,7 @@ def check_index(index, texels: tuple[int, int]) -> np.ndarray:
 class GLRenderer:
     """Textures and programs of one fit on the shared GL context.
 
-    ``fit``: a :class:`models.base.Fit` in a pinned layout; ``dtype``: texture storage ``f32`` | ``f16``;
+    ``fit``: a :class:`btfbench.models.base.Fit` in a pinned layout; ``dtype``: texture storage ``f32`` | ``f16``;
     ``cube_resolution``: texels per face of the view/light interpolation cube maps; ``index``: optional
     index texture ``[H', W', 2]`` (int, (row, column) into the sample) for synthesised textures.
     """

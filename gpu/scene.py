@@ -3,7 +3,7 @@
 World frame: right-handed, z up.  Every mesh carries per-vertex positions, normals, tangents and uvs; the
 tangent frame used for shading is x = tangent (direction of increasing u), z = normal, y = z cross x, which
 points towards *decreasing* v.  Texture row 0 (v = 0) is the top row of a BTF image, so y is "up" in the
-image, as in the measured data's frame (btf.directions).
+image, as in the measured data's frame (btfbench.data.directions).
 
 Scenes:
 * ``plane``: the measured sample itself, the unit square in z = 0 seen *rectified* and orthographically: the
@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from btf.directions import sph_to_vec
+from btfbench.data.directions import sph_to_vec
 
 __all__ = ["image_size", "Mesh", "Camera", "Light", "SCENES", "make_mesh", "plane_mesh", "sphere_mesh", "torus_mesh",
            "TORUS_RADII", "parse_direction", "parse_lights"]

@@ -1,8 +1,12 @@
 """Reflectance models, one per file, registered once by id in :data:`MODELS`."""
 
-from .base import FIT_FORMAT, MODELS, Fit, Model, get_model, register
+if not __name__.startswith("btfbench."):
+    raise ImportError(f"{__name__!r} is a subpackage of btfbench: import btfbench.{__name__}")
+
+from btfbench.models.base import Model, StreamFit
+from btfbench.models.registry import MODELS, check_fit, get_model, load_fit, model_of, register
 
 # Explicit registration, one import per model file (no discovery).
-from . import klobe, lafortune, pca, ptm, raw  # noqa: E402,F401
+from btfbench.models import klobe, lafortune, pca, ptm, raw  # noqa: E402,F401
 
-__all__ = ["FIT_FORMAT", "MODELS", "Fit", "Model", "get_model", "register"]
+__all__ = ["MODELS", "Model", "StreamFit", "check_fit", "get_model", "load_fit", "model_of", "register"]

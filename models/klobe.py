@@ -8,7 +8,7 @@ away from the surface)::
 Pinned layout: ``params["lobes"]`` ``[V, H, W, k, 4]`` = (a, b, c, n) per lobe.  Evaluation is overflow-safe:
 ``exp(n log(dot))`` with the exponent clipped to :data:`MAX_LOG` and 0 where ``dot <= 0``.
 
-Fitting (per field and texel, by Levenberg-Marquardt through :func:`fitting.lm.solve_batched`) uses a better
+Fitting (per field and texel, by Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`) uses a better
 conditioned internal parametrisation per lobe, ``(p, q, g, n)``:
 
     lobe(l) = exp(g + n log(u . l)),   u = (p, q, 1) / sqrt(1 + p^2 + q^2)
@@ -22,7 +22,7 @@ Initialisation and the "more lobes never fit worse" guarantee (:func:`fit_fields
 
 1. one lobe, from two candidates fitted side by side, the better kept: the broad lobe on the axis of the field's
    low-pass (linear) part, and the lobe on the strongest high-pass principal direction (see
-   :mod:`fitting.init` for the exact filter), exponent from the peak width, scale from the peak value;
+   :mod:`btfbench.fitting.init` for the exact filter), exponent from the peak width, scale from the peak value;
 2. stage j = 2..k starts from the stage j-1 solution plus a lobe on the strongest high-pass peak of the residual
    (scale = residual peak value, exponent from its width), and LM refines all lobes jointly; if the result is
    worse than stage j-1 (LM is monotone from its start, but the start can be worse), stage j-1 plus a null lobe
@@ -30,7 +30,7 @@ Initialisation and the "more lobes never fit worse" guarantee (:func:`fit_fields
 
 So the loss of k+1 lobes is never above the loss of k lobes on the same field (up to the null lobe, < 1e-12
 relative).  Dark fields (max <= :data:`DARK`) get null lobes ``(0, 0, 0, 1)`` and loss 0; fields with non-finite
-samples get null lobes with ``fallback = True`` and loss :data:`fitting.lm.LOSS_NONFINITE`; neither disturbs the
+samples get null lobes with ``fallback = True`` and loss :data:`btfbench.fitting.solvers.lm.LOSS_NONFINITE`; neither disturbs the
 others.
 """
 
@@ -43,11 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fitting import init as pinit
-from fitting.lm import LOSS_NONFINITE, solve_batched
-from fitting.options import LMOptions
+from btfbench.fitting import init as pinit
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
+from btfbench.fitting.options import LMOptions
 
-from .base import Model, register
+from btfbench.models.base import Model
+from btfbench.models.registry import register
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds",

@@ -10,7 +10,7 @@ factor, so luminance = f).  ``max(s, 0)^n`` is taken as 0 for ``s <= 0`` (also w
 
 Layout (pinned): ``params["rho_d"]`` ``[H, W, 1]``, ``params["lobes"]`` ``[H, W, k, 5]`` = (rho_s, Cx, Cy, Cz, n).
 
-Fit: Levenberg-Marquardt through :func:`fitting.lm.solve_batched` with the analytic Jacobian
+Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched` with the analytic Jacobian
 (:func:`lafortune_jacobian`), bounds ``rho_s >= 0``, ``0 <= n <= N_MAX``.  Initialisation is
 data-driven: for each combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``,
 retro-reflection ``Cx = Cy > 0``, normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Model, register
+from btfbench.models.base import Model
+from btfbench.models.registry import register
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "STANDARD_LOBES",
            "N_MAX", "LOG_CAP"]
@@ -197,7 +198,7 @@ class Lafortune(Model):
 
     def fit_chunk(self, lum, views, lights, options):
         """LM per texel over all ``V x L`` samples; ``lum [V, L, N]`` -> ``rho_d [N, 1]``, ``lobes [N, k, 5]``."""
-        from fitting.lm import solve_batched
+        from btfbench.fitting.solvers.lm import solve_batched
 
         lum = np.asarray(lum, np.float64)
         v_count, l_count, n = lum.shape

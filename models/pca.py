@@ -9,24 +9,25 @@ texels of the field; each texel stores ``weights [c]``:
 
 Layout (pinned): ``params["weights"]`` ``[V, H, W, c]``; shared ``params["basis"]`` ``[V, c, L]``,
 ``params["mean"]`` ``[V, L]`` and ``params["light_dirs"]`` ``[V, L, 3]`` (the measured light set the columns
-belong to, see :mod:`models.raw`).  At an arbitrary light, ``mean`` and ``basis`` columns are interpolated
-with :func:`btf.directions.nearest4` on that light set.
+belong to, see :mod:`btfbench.models.raw`).  At an arbitrary light, ``mean`` and ``basis`` columns are interpolated
+with :func:`btfbench.data.directions.nearest4` on that light set.
 
-The fit couples texels, so :meth:`PCA.fit` overrides the chunked driver with two streaming passes: accumulate
+The fit couples texels, so :meth:`PCA.fit_stream` replaces the chunked driver with two streaming passes: accumulate
 the per-view sums and ``L x L`` cross products (float64), eigendecompose, then project each chunk.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import ClassVar
 
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Model, register
-from .raw import interpolate_lights, light_weights
+from btfbench.data.chunks import field_colour, iter_chunks, light_indices
+from btfbench.models.base import Model, StreamFit
+from btfbench.models.registry import register
+from btfbench.models.raw import interpolate_lights, light_weights
 
 __all__ = ["PCA"]
 
@@ -40,6 +41,7 @@ class PCA(Model):
 
     id: ClassVar[str] = "pca"
     per_view: ClassVar[bool] = True
+    couples_texels: ClassVar[bool] = True
     citation: ClassVar[str] = ("M. Sattler, R. Sarlette, R. Klein, 'Efficient and Realistic Visualization of "
                                "Cloth', Eurographics Symposium on Rendering 2003 (per-view PCA of the BTF)")
 
@@ -63,18 +65,11 @@ class PCA(Model):
         return mean + jnp.sum(basis * jnp.asarray(params["weights"], jnp.float32), axis=-1)
 
     def fit_chunk(self, lum, views, lights, options):
-        raise NotImplementedError("pca couples texels through its basis: use PCA.fit (two streaming passes)")
+        raise NotImplementedError("pca couples texels through its basis: it fits by fit_stream (two streaming passes)")
 
-    def fit(self, btf, options=None):
+    def fit_stream(self, btf, options) -> StreamFit:
         """Two passes over texel-row chunks: per-view covariance -> eigenbasis -> projected weights."""
-        from fitting.driver import field_colour, iter_chunks, light_indices, make_record
-        from fitting.options import FitOptions
-
-        from .base import Fit
-
-        options = options or FitOptions()
-        t0 = time.perf_counter()
-        lights = light_indices(btf.n_lights, options)
+        lights = light_indices(btf.n_lights, options.light_mask)
         n_l = len(lights)
         c = int(self.components)
         if c > n_l:
@@ -83,7 +78,7 @@ class PCA(Model):
         n_total = h * w
         sums = np.zeros((v, n_l))
         cross = np.zeros((v, n_l, n_l))
-        for chunk in iter_chunks(btf, options, desc="pca pass 1/2"):
+        for chunk in iter_chunks(btf, lights, options.chunk_texels, options.progress, desc="pca pass 1/2"):
             x = chunk.lum.astype(np.float64)  # [V, L, N]
             sums += x.sum(axis=2)
             cross += np.einsum("vln,vmn->vlm", x, x)
@@ -95,7 +90,7 @@ class PCA(Model):
         colour = np.zeros((v, h, w, 3), np.float32)
         loss = np.zeros((v, h, w), np.float32)
         nonfinite = 0
-        for chunk in iter_chunks(btf, options, desc="pca pass 2/2"):
+        for chunk in iter_chunks(btf, lights, options.chunk_texels, options.progress, desc="pca pass 2/2"):
             rows = chunk.y1 - chunk.y0
             x = chunk.lum.astype(np.float64) - mean[:, :, None]  # [V, L, N]
             wts = np.einsum("vcl,vln->vnc", basis, x)
@@ -109,6 +104,4 @@ class PCA(Model):
                  "loss": loss, "fallback": np.zeros((v, h, w), bool)}
         params = {"weights": weights, "basis": basis.astype(np.float32), "mean": mean.astype(np.float32),
                   "light_dirs": dirs}
-        return Fit(model_id=self.id, options=self.options(), params=params, colour=colour,
-                   view_sampling=btf.view_sampling, light_sampling=btf.light_sampling, stats=stats,
-                   record=make_record(self, btf, options, stats, time.perf_counter() - t0, nonfinite))
+        return StreamFit(params, stats, colour, nonfinite)

@@ -6,7 +6,7 @@ tangent plane (tangent frame, z = normal, light pointing away from the surface):
     L(u, v) = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5
 
 ``params["coeffs"]`` ``[V, H, W, 6]`` = (a0..a5), the pinned layout also produced by the ``.ptm`` loader
-(:mod:`btf.io.ptm`).  The fit is linear least squares: the design matrix depends only on the field's light
+(:mod:`btfbench.data.io.ptm`).  The fit is linear least squares: the design matrix depends only on the field's light
 set, so one pseudo-inverse (SVD, minimum-norm for rank-deficient light sets, e.g. all lights on one line) is
 shared by every texel of the field.
 """
@@ -19,7 +19,8 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Model, register
+from btfbench.models.base import Model
+from btfbench.models.registry import register
 
 __all__ = ["PTM", "ptm_basis", "RCOND"]
 

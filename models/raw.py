@@ -2,22 +2,21 @@
 
 Per view, texel and measured light the RGB sample is stored: ``params["rgb"]`` ``[V, H, W, L, 3]`` (RGB-native,
 ``Fit.colour`` is None).  At an arbitrary light the stored samples are interpolated with the paper's
-4-nearest rule (:func:`btf.directions.nearest4`, Meseth et al. 2003, section 5.4) on the light set.
+4-nearest rule (:func:`btfbench.data.directions.nearest4`, Meseth et al. 2003, section 5.4) on the light set.
 
 Measured light set: shared array ``params["light_dirs"]`` ``[V, L, 3]`` (float32 unit vectors, tangent frame,
 z = normal; the same set in every field).  It equals ``Fit.light_sampling`` unless the fit used a light mask,
 then it holds only the fitted lights.  :func:`light_sampling_of` turns it back into a
-:class:`btf.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
+:class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
 the ring-bilinear one; other sets use nearest4's inverse-angle rule).  The GPU renderer may ignore it and
 build its light look-up from ``Fit.light_sampling`` when no light was held out.
 
-This module also holds the light interpolation used by :mod:`models.pca` (same shared array, same rule).
+This module also holds the light interpolation used by :mod:`btfbench.models.pca` (same shared array, same rule).
 """
 
 from __future__ import annotations
 
 import functools
-import time
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -25,10 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from btf.colour import LUMINANCE_WEIGHTS
-from btf.directions import SAMPLINGS, Sampling, from_vectors, nearest4
+from btfbench.data.colour import LUMINANCE_WEIGHTS
+from btfbench.data.directions import SAMPLINGS, Sampling, from_vectors, nearest4
 
-from .base import Model, register
+from btfbench.data.chunks import iter_chunks, light_indices
+from btfbench.models.base import Model, StreamFit
+from btfbench.models.registry import register
 
 __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "SNAP_DEGREES"]
 
@@ -84,7 +85,7 @@ def _host_callback(own_ndim: int, light, dirs):
 def light_weights(light, light_dirs):
     """jax: 4-nearest light ids ``[..., 4]`` and weights ``[..., 4]`` of ``light [..., 3]`` in ``light_dirs [L, 3]``.
 
-    Calls :func:`btf.directions.nearest4` on the host (``jax.pure_callback``), so it is jittable and vmappable
+    Calls :func:`btfbench.data.directions.nearest4` on the host (``jax.pure_callback``), so it is jittable and vmappable
     and identical to the numpy rule the renderer packs into textures.
     """
     light = jnp.asarray(light, dtype=jnp.float32)
@@ -108,6 +109,7 @@ class Raw(Model):
 
     id: ClassVar[str] = "raw"
     per_view: ClassVar[bool] = True
+    couples_texels: ClassVar[bool] = True
     citation: ClassVar[str] = ("Measured data as the reference; light interpolation of Meseth, Mueller, Klein, "
                                "'Preserving Realism in Real-Time Rendering of Bidirectional Texture Functions', "
                                "OpenSG Symposium 2003, section 5.4")
@@ -128,33 +130,24 @@ class Raw(Model):
         return interpolate_lights(params["rgb"], ids, w)
 
     def evaluate(self, params: dict, light, view):
-        """Luminance ``[...]`` of :meth:`evaluate_rgb` (Rec.709 weights of :data:`btf.colour.LUMINANCE_WEIGHTS`)."""
+        """Luminance ``[...]`` of :meth:`evaluate_rgb` (Rec.709 weights of :data:`btfbench.data.colour.LUMINANCE_WEIGHTS`)."""
         rgb = self.evaluate_rgb(params, None, light, view)
         return rgb @ jnp.asarray(LUMINANCE_WEIGHTS, dtype=jnp.float32)
 
     def fit_chunk(self, lum, views, lights, options):
-        raise NotImplementedError("raw stores RGB: use Raw.fit (it streams the data itself)")
+        raise NotImplementedError("raw stores RGB: it fits by fit_stream (it streams the data itself)")
 
-    def fit(self, btf, options=None):
+    def fit_stream(self, btf, options) -> StreamFit:
         """Copy the (fitted lights of the) data into ``params["rgb"] [V, H, W, L, 3]``, streamed by texel rows."""
-        from fitting.driver import iter_chunks, light_indices, make_record
-        from fitting.options import FitOptions
-
-        from .base import Fit
-
-        options = options or FitOptions()
-        t0 = time.perf_counter()
-        lights = light_indices(btf.n_lights, options)
+        lights = light_indices(btf.n_lights, options.light_mask)
         v, h, w = btf.n_views, btf.height, btf.width
         rgb = np.zeros((v, h, w, len(lights), 3), dtype=np.float32)
         nonfinite = 0
-        for chunk in iter_chunks(btf, options, desc="raw"):
+        for chunk in iter_chunks(btf, lights, options.chunk_texels, options.progress, desc="raw"):
             rows = chunk.y1 - chunk.y0
             rgb[:, chunk.y0:chunk.y1] = chunk.rgb.reshape(v, len(lights), rows, w, 3).transpose(0, 2, 3, 1, 4)
             nonfinite += chunk.nonfinite
         dirs = np.broadcast_to(btf.lights[lights].astype(np.float32), (v, len(lights), 3)).copy()
         stats = {"converged": np.ones((v, h, w), bool), "iterations": np.zeros((v, h, w), np.int32),
                  "loss": np.zeros((v, h, w), np.float32), "fallback": np.zeros((v, h, w), bool)}
-        return Fit(model_id=self.id, options=self.options(), params={"rgb": rgb, "light_dirs": dirs},
-                   colour=None, view_sampling=btf.view_sampling, light_sampling=btf.light_sampling, stats=stats,
-                   record=make_record(self, btf, options, stats, time.perf_counter() - t0, nonfinite))
+        return StreamFit({"rgb": rgb, "light_dirs": dirs}, stats, None, nonfinite)

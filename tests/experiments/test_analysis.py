@@ -1,8 +1,8 @@
 import numpy as np
 
-from btf.container import BTF
-from btf.directions import ubo2003
-from experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
+from btfbench.experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity
 
 
 def test_pareto_front():

@@ -1,7 +1,7 @@
 import pytest
 
-from btf.errors import BTFFormatError
-from experiments.config import load_config
+from btfbench.data.errors import BTFFormatError
+from btfbench.experiments.config import load_config
 
 
 @pytest.mark.parametrize("name", ["quick", "table1"])

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from experiments.runner import run
+from btfbench.experiments.runner import run
 
 # Small enough for the default suite; same code paths as `btfbench run quick`.
 OVERRIDES = {

@@ -1,4 +1,4 @@
-"""``btfbench fit`` / ``btfbench score`` through :func:`btf.cli.main` on a small native BTF."""
+"""``btfbench fit`` / ``btfbench score`` through :func:`btfbench.cli.main` on a small native BTF."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from btf.cli import main
-from btf.container import BTF
-from btf.directions import ubo2003
-from btf.io import save_native
-from models.base import Fit
+from btfbench.cli import main
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
+from btfbench.data.io import save_native
+from btfbench.data.fit import Fit
 
 VIEWS = [0, 4, 20]
 
@@ -87,7 +87,7 @@ def test_holdout_then_score_heldout(native, tmp_path, capsys):
 
 def test_klobe_fit_records_its_lm_settings(native, tmp_path):
     """``--tol`` / ``--max-iter`` reach the LM and the record; unset ones are klobe's preferences."""
-    from models.klobe import LM_DEFAULTS
+    from btfbench.models.klobe import LM_DEFAULTS
 
     out = tmp_path / "k.fit"
     assert main(["fit", str(native), "--model", "klobe", "--lobes", "1", "--tol", "1e-5", "--max-iter", "30",

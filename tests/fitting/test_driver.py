@@ -9,15 +9,16 @@ from typing import ClassVar
 import numpy as np
 import pytest
 
-from btf.colour import luminance
-from btf.container import BTF
-from btf.directions import ubo2003
-from btf.io import load_native, save_native
-from btf.metrics import reconstruct
-from fitting.driver import DARK_LUMINANCE, fit_btf
-from fitting.options import FitOptions, LMOptions
-from models import get_model
-from models.base import Model
+from btfbench.data.colour import luminance
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
+from btfbench.data.io import load_native, save_native
+from btfbench.fitting.evaluation import reconstruct
+from btfbench.data.chunks import DARK_LUMINANCE
+from btfbench.fitting.driver import fit_btf
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models import get_model
+from btfbench.models.base import Model
 
 VIEWS = [0, 5, 20, 45]
 
@@ -32,7 +33,7 @@ def _btf(rng, h=3, w=4):
 
 
 def _lafortune_btf():
-    synthetic = pytest.importorskip("btf.synthetic")
+    from btfbench.data import synthetic as synthetic
     return synthetic.generate("lafortune", texels=8, seed=2).subset(views=VIEWS + [60, 75], y=slice(0, 3),
                                                                     x=slice(0, 4))
 

@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fitting import lm
-from fitting.lm import LOSS_NONFINITE, solve_batched
-from fitting.options import LMOptions
+from btfbench.fitting.solvers import lm
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
+from btfbench.fitting.options import LMOptions
 
 T = jnp.linspace(0.0, 2.0, 24, dtype=jnp.float32)
 
@@ -148,7 +148,7 @@ def test_linear_solve_batch_last(rng, n):
 
 def test_options_resolution():
     """``"auto"`` / ``None`` fields take the caller's preference, then the generic defaults; explicit fields stay."""
-    from fitting.options import GENERIC_LM
+    from btfbench.fitting.options import GENERIC_LM
 
     generic = LMOptions().resolved()
     assert (generic.solver, generic.tol, generic.damping) == (GENERIC_LM["solver"], GENERIC_LM["tol"],

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from btf.colour import luminance
-from btf.directions import ubo2003
-from models.base import Fit
+from btfbench.data.colour import luminance
+from btfbench.data.directions import ubo2003
+from btfbench.data.fit import Fit
 
 MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 
@@ -19,7 +19,7 @@ MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 @pytest.fixture(scope="session")
 def gl():
     """The shared moderngl context, or skip the test when no EGL OpenGL 4.5 is available."""
-    from gpu.context import GLUnavailableError, get_context
+    from btfbench.gpu.context import GLUnavailableError, get_context
 
     try:
         return get_context()
@@ -29,7 +29,7 @@ def gl():
 
 def _colour(rng, shape):
     c = rng.uniform(0.5, 1.5, shape + (3,))
-    return (c / luminance(c)[..., None]).astype(np.float32)   # Y(colour) = 1 (models.base convention)
+    return (c / luminance(c)[..., None]).astype(np.float32)   # Y(colour) = 1 (btfbench.models.base convention)
 
 
 def _smooth(rng, shape, scale):
@@ -72,7 +72,7 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
             p[..., :3] = rng.normal(0.0, 0.3, (v_n, h, w, lobes, 3))
             p[..., 2] += 0.8
             p[..., 3] = rng.uniform(1.0, 20.0, (v_n, h, w, lobes))
-        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s)
+        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s, True)
     if model_id == "ptm":
         if smooth:
             a = np.array([-0.2, -0.2, 0.05, 0.1, 0.05, 0.5])
@@ -81,7 +81,7 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
         else:
             p = rng.normal(0.0, 0.2, (v_n, h, w, 6)).astype(np.float32)
             p[..., 5] += 0.5
-        return Fit("ptm", {}, {"coeffs": p}, colour, s, s)
+        return Fit("ptm", {}, {"coeffs": p}, colour, s, s, True)
     if model_id == "lafortune":
         k = lobes
         rho_d = rng.uniform(0.05, 0.3, (h, w, 1)).astype(np.float32)
@@ -93,7 +93,7 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
         if smooth:
             rho_d[...] = (0.2 + 0.1 * _smooth(rng, (h, w), 1.0))[..., None]
             lob[..., 4] = 10.0 * (1 + base)[..., None]
-        return Fit("lafortune", {"lobes": k}, {"rho_d": rho_d, "lobes": lob}, colour[0], s, s)
+        return Fit("lafortune", {"lobes": k}, {"rho_d": rho_d, "lobes": lob}, colour[0], s, s, False)
     if model_id == "pca":
         c = components
         weights = rng.normal(0.0, 0.3, (v_n, h, w, c)).astype(np.float32)
@@ -105,7 +105,7 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
             mean = np.broadcast_to(mean[:1], mean.shape).copy()
         dirs = np.broadcast_to(s.vectors.astype(np.float32), (v_n, l_n, 3)).copy()
         params = {"weights": weights, "basis": basis, "mean": mean, "light_dirs": dirs}
-        return Fit("pca", {"components": c}, params, colour, s, s)
+        return Fit("pca", {"components": c}, params, colour, s, s, True, ("basis", "mean", "light_dirs"))
     if model_id == "raw":
         if smooth:
             lz = s.vectors[None, :, 2]
@@ -116,7 +116,7 @@ def make_fit(model_id: str, seed: int = 0, texels: int = 8, lobes: int = 2, comp
         else:
             rgb = rng.uniform(0.0, 1.0, (v_n, h, w, l_n, 3))
         dirs = np.broadcast_to(s.vectors.astype(np.float32), (v_n, l_n, 3)).copy()
-        return Fit("raw", {}, {"rgb": rgb.astype(np.float32), "light_dirs": dirs}, None, s, s)
+        return Fit("raw", {}, {"rgb": rgb.astype(np.float32), "light_dirs": dirs}, None, s, s, True, ("light_dirs",))
     raise ValueError(model_id)
 
 
@@ -133,7 +133,7 @@ def evaluate_registered(fit, view: int, light, view_dir) -> np.ndarray:
     """
     import jax
 
-    from models.base import get_model
+    from btfbench.models import get_model
 
     model = get_model(fit.model_id, **fit.options)
     field = fit.field_params(view)

@@ -2,7 +2,7 @@
 
 import pytest
 
-import gpu.context as context
+import btfbench.gpu.context as context
 
 
 def test_missing_egl_raises_gl_unavailable_and_remembers_it(monkeypatch):

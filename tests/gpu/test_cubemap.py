@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from btf.directions import nearest4, sph_to_vec, ubo2003, ubo2014
-from gpu.program import SHADER_DIR
-from gpu.cubemap import cube_directions, cube_lookup, cube_texels, direction_to_cube, interpolation_cubemaps
+from btfbench.data.directions import nearest4, sph_to_vec, ubo2003, ubo2014
+from btfbench.gpu.program import SHADER_DIR
+from btfbench.gpu.cubemap import cube_directions, cube_lookup, cube_texels, direction_to_cube, interpolation_cubemaps
 
 
 def _dense(ids, w, n):

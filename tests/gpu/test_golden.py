@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from btf.colour import srgb_encode
-from gpu.renderer import GLRenderer
-from gpu.scene import Camera, Light
+from btfbench.data.colour import srgb_encode
+from btfbench.gpu.renderer import GLRenderer
+from btfbench.gpu.scene import Camera, Light
 
 pytestmark = pytest.mark.gl
 

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from btf.cli import main
-from btf.colour import srgb_encode
-from btf.container import BTF
-from btf.directions import ubo2003
+from btfbench.cli import main
+from btfbench.data.colour import srgb_encode
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
 
 
 def _native_source(tmp_path, rng):
-    from btf.io import save_native
+    from btfbench.data.io import save_native
 
     s = ubo2003()
     data = rng.uniform(0.0, 1.0, (81, 81, 4, 4, 3)).astype(np.float32)
@@ -52,7 +52,7 @@ def test_render_a_fit_folder_on_gl_and_cpu(tmp_path, fit_factory):
 
 @pytest.mark.gl
 def test_render_with_an_index_file(tmp_path, fit_factory):
-    from btf.texsynth.indexfile import TextureIndex, save_index
+    from btfbench.data.texsynth.indexfile import TextureIndex, save_index
 
     fit = fit_factory("ptm")
     fit.save(tmp_path / "fit")

@@ -2,7 +2,7 @@
 
 import pytest
 
-from gpu.program import SHADER_DIR, ShaderIncludeError, load_source
+from btfbench.gpu.program import SHADER_DIR, ShaderIncludeError, load_source
 
 
 def _write(root, files):

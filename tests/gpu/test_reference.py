@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from btf.directions import ubo2003
-from gpu.reference import LOBE_MAX_LOG, raycast_gbuffer, render_cpu, safe_pow, texel_coordinates
-from gpu.scene import Camera, Light
+from btfbench.data.directions import ubo2003
+from btfbench.gpu.reference import LOBE_MAX_LOG, raycast_gbuffer, render_cpu, safe_pow, texel_coordinates
+from btfbench.gpu.scene import Camera, Light
 
 
 def test_safe_pow_is_the_clamped_power_and_stays_finite():
@@ -18,7 +18,7 @@ def test_safe_pow_is_the_clamped_power_and_stays_finite():
 
 
 def test_shader_and_reference_use_the_same_exponent_bound():
-    from gpu.program import SHADER_DIR
+    from btfbench.gpu.program import SHADER_DIR
 
     assert f"const float LOBE_MAX_LOG = {LOBE_MAX_LOG};" in (SHADER_DIR / "lobe.glsl").read_text()
 
@@ -53,7 +53,7 @@ def test_cpu_interpolates_between_measured_views(fit_factory):
 
 @pytest.mark.parametrize("scene", ["sphere", "torus"])
 def test_analytic_gbuffer_agrees_with_the_rasterised_mesh(gl, fit_factory, scene):
-    from gpu.renderer import GLRenderer
+    from btfbench.gpu.renderer import GLRenderer
 
     r = GLRenderer(fit_factory("ptm"), cube_resolution=16)
     cam = Camera(55.0, 20.0)
@@ -82,8 +82,7 @@ def test_cpu_torus_renders_without_gl(fit_factory):
 def test_cpu_reference_matches_the_registered_model_between_measured_lights(fit_factory, registered_rgb, model_id):
     """At a measured view and an unmeasured light the reference equals models.<id>.evaluate_rgb (which
     interpolates pca/raw over the lights with nearest4 as well)."""
-    pytest.importorskip(f"models.{model_id}")
-    from btf.directions import sph_to_vec
+    from btfbench.data.directions import sph_to_vec
 
     fit = fit_factory(model_id)
     s = ubo2003()

@@ -8,10 +8,10 @@ to the cube-map discretisation, which falls ~ 1/R.
 import numpy as np
 import pytest
 
-from btf.directions import sph_to_vec, ubo2003
-from gpu.reference import shade
-from gpu.renderer import GLRenderer
-from gpu.scene import Camera, Light
+from btfbench.data.directions import sph_to_vec, ubo2003
+from btfbench.gpu.reference import shade
+from btfbench.gpu.renderer import GLRenderer
+from btfbench.gpu.scene import Camera, Light
 
 MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 pytestmark = pytest.mark.gl
@@ -117,7 +117,6 @@ def test_plane_at_measured_view_and_light_reproduces_the_model(renderers, model_
 @pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw"])
 def test_plane_matches_the_registered_model_evaluation(renderers, registered_rgb, model_id):
     """Cross-check with models.<id>.evaluate_rgb (the other engineers' jax code) at a measured view/light."""
-    pytest.importorskip(f"models.{model_id}")
     r = renderers(model_id)
     vt, vp, lt, lp = 60.0, 36.0, 45.0, 100.0
     img, _ = r.render("plane", Camera(vt, vp), [Light.directional(lt, lp)], size=8)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gpu.scene import Camera, image_size, make_mesh, parse_direction, parse_lights
+from btfbench.gpu.scene import Camera, image_size, make_mesh, parse_direction, parse_lights
 
 
 @pytest.mark.parametrize("scene", ["plane", "sphere", "torus"])

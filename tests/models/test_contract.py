@@ -1,7 +1,7 @@
-"""The model contract, checked for every registered model (parametrized over :data:`models.MODELS`).
+"""The model contract, checked for every registered model (parametrized over :data:`btfbench.models.MODELS`).
 
 Data: a tiny BTF, 4 x 4 texels, 7 views x 81 lights of the UBO2003 sampling, rendered from known Lafortune lobes
-with per-texel colour (``btf.synthetic.generate("lafortune")``), texel (0, 0) set to all-zero (dark) and texel
+with per-texel colour (``btfbench.data.synthetic.generate("lafortune")``), texel (0, 0) set to all-zero (dark) and texel
 (0, 1) to saturated 1.0 everywhere.
 """
 
@@ -14,18 +14,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import models
-from btf.metrics import reconstruct
-from fitting.options import FitOptions, LMOptions
-from models.base import Fit
+import btfbench.models
+from btfbench.fitting.evaluation import reconstruct
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.data.fit import Fit
+from btfbench.models import load_fit, model_of
+from btfbench.fitting.driver import fit_btf
 
-MODEL_IDS = sorted(models.MODELS)
+MODEL_IDS = sorted(btfbench.models.MODELS)
 VIEWS = [0, 1, 4, 7, 13, 25, 50]  # poles and rings 15..60 deg
 
 
 @pytest.fixture(scope="module")
 def tiny_btf():
-    synthetic = pytest.importorskip("btf.synthetic")
+    from btfbench.data import synthetic as synthetic
     btf = synthetic.generate("lafortune", texels=8, seed=3).subset(views=VIEWS, y=slice(0, 4), x=slice(0, 4))
     btf.data[:, :, 0, 0] = 0.0
     btf.data[:, :, 0, 1] = 1.0
@@ -39,22 +41,22 @@ _FITS: dict[str, Fit] = {}
 def fitted(request, tiny_btf):
     model_id = request.param
     if model_id not in _FITS:
-        model = models.get_model(model_id)
-        _FITS[model_id] = model.fit(tiny_btf, FitOptions(lm=LMOptions(max_iter=30), chunk_texels=8))
-    return models.get_model(model_id), _FITS[model_id], tiny_btf
+        model = btfbench.models.get_model(model_id)
+        _FITS[model_id] = fit_btf(model, tiny_btf, FitOptions(lm=LMOptions(max_iter=30), chunk_texels=8))
+    return btfbench.models.get_model(model_id), _FITS[model_id], tiny_btf
 
 
 def test_registry_ids_match_classes():
-    for model_id, cls in models.MODELS.items():
+    for model_id, cls in btfbench.models.MODELS.items():
         assert cls.id == model_id
         assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen
 
 
 @pytest.mark.parametrize("model_id", MODEL_IDS)
 def test_citation_and_options_roundtrip(model_id):
-    model = models.get_model(model_id)
+    model = btfbench.models.get_model(model_id)
     assert isinstance(model.citation, str) and len(model.citation) > 20
-    assert models.get_model(model_id, **model.options()) == model
+    assert btfbench.models.get_model(model_id, **model.options()) == model
     hash(model)  # frozen, usable as a jit/cache key
 
 
@@ -130,8 +132,9 @@ def test_evaluate_jit_and_vmap(fitted):
 def test_save_load_roundtrip(fitted, tmp_path):
     model, fit, btf = fitted
     fit.save(tmp_path / "fit")
-    loaded = Fit.load(tmp_path / "fit")
-    assert loaded.model == model
+    loaded = load_fit(tmp_path / "fit")
+    assert model_of(loaded) == model
+    assert (loaded.per_view, loaded.shared, loaded.texel_shape) == (fit.per_view, fit.shared, fit.texel_shape)
     for name in fit.params:
         np.testing.assert_array_equal(loaded.params[name], fit.params[name])
     a = reconstruct(fit, btf, views=[1, 3], lights=[0, 10, 40], kind="rgb")

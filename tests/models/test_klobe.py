@@ -8,12 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import models
-from btf.directions import ubo2003
-from fitting.lm import LOSS_NONFINITE
-from fitting.options import FitOptions, LMOptions
-from models.klobe import (KLobe, fit_fields, internal_to_pinned, klobe_luminance, lobe_jacobian,
-                          lobe_residual)
+import btfbench.models
+from btfbench.data.directions import ubo2003
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.fitting.driver import fit_btf
+from btfbench.models.klobe import (KLobe, fit_fields, internal_to_pinned, klobe_luminance, lobe_jacobian,
+                                   lobe_residual)
 
 LIGHTS = ubo2003().vectors.astype(np.float32)
 OPTIONS = LMOptions(solver="batched", max_iter=100, compact_every=0)  # one compiled shape per stage
@@ -46,7 +47,7 @@ def _axes(lobes):
 
 
 def test_registered_with_pinned_layout():
-    model = models.get_model("klobe", lobes=3)
+    model = btfbench.models.get_model("klobe", lobes=3)
     assert isinstance(model, KLobe) and model.per_view
     assert model.param_shapes(81) == {"lobes": (3, 4)}
     assert model.param_count(81) == 3 * 4 + 3
@@ -95,16 +96,16 @@ def test_residual_and_jacobian_broadcast_over_a_trailing_batch(rng, k):
 
 def test_record_stores_the_resolved_lm_options():
     """klobe's preferences fill the ``"auto"`` / ``None`` LM fields, and the fit record says what was used."""
-    from btf.synthetic import generate
-    from models.klobe import LM_DEFAULTS
+    from btfbench.data.synthetic import generate
+    from btfbench.models.klobe import LM_DEFAULTS
 
     btf = generate("klobe", texels=8, seed=0).subset(y=slice(0, 2), x=slice(0, 2))
-    fit = KLobe(1).fit(btf.subset(views=[0, 40]), FitOptions(lm=LMOptions(max_iter=20)))
+    fit = fit_btf(KLobe(1), btf.subset(views=[0, 40]), FitOptions(lm=LMOptions(max_iter=20)))
     lm = fit.record["fit_options"]["lm"]
     assert (lm["solver"], lm["tol"], lm["damping"]) == (LM_DEFAULTS["solver"], LM_DEFAULTS["tol"],
                                                         LM_DEFAULTS["damping"])
     assert lm["max_iter"] == 20
-    explicit = KLobe(1).fit(btf.subset(views=[0]), FitOptions(lm=LMOptions(solver="jaxopt", tol=1e-6)))
+    explicit = fit_btf(KLobe(1), btf.subset(views=[0]), FitOptions(lm=LMOptions(solver="jaxopt", tol=1e-6)))
     lm = explicit.record["fit_options"]["lm"]
     assert (lm["solver"], lm["tol"], lm["damping"]) == ("jaxopt", 1e-6, LM_DEFAULTS["damping"])
 
@@ -141,8 +142,8 @@ def test_recovers_known_two_lobes(rng, solver):
 
 
 def test_fit_chunk_on_synthetic_klobe_material():
-    synthetic = pytest.importorskip("btf.synthetic")
-    from btf.colour import luminance
+    from btfbench.data import synthetic as synthetic
+    from btfbench.data.colour import luminance
 
     views = [0, 10, 30]
     btf = synthetic.generate("klobe", texels=8, seed=1)

@@ -7,12 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from btf.container import BTF
-from btf.directions import ubo2003
-from btf.metrics import reconstruct
-from fitting.options import FitOptions, LMOptions
-from models import get_model
-from models.lafortune import direction_products, lafortune_jacobian, lafortune_residual, lafortune_value
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
+from btfbench.fitting.evaluation import reconstruct
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models import get_model
+from btfbench.models.lafortune import direction_products, lafortune_jacobian, lafortune_residual, lafortune_value
+from btfbench.fitting.driver import fit_btf
 
 VIEWS = [0, 3, 8, 14, 22, 31, 45, 60, 75]  # 9 views over all rings: enough to pin down 2 lobes, fast
 
@@ -54,7 +55,7 @@ def test_jacobian_finite_at_clamp_and_huge_exponent():
 @pytest.mark.parametrize("solver", ["jaxopt", "batched"])
 def test_recovers_known_lobes(rng, solver):
     btf, truth = _known_btf(rng)
-    fit = get_model("lafortune", lobes=2).fit(btf, FitOptions(lm=LMOptions(solver=solver, max_iter=100)))
+    fit = fit_btf(get_model("lafortune", lobes=2), btf, FitOptions(lm=LMOptions(solver=solver, max_iter=100)))
     y = reconstruct(fit, btf)
     np.testing.assert_allclose(y, btf.luminance(), atol=1e-4)
     assert fit.stats["converged"].mean() >= 0.75
@@ -67,14 +68,14 @@ def test_recovers_known_lobes(rng, solver):
 
 def test_more_lobes_fit_no_worse(rng):
     btf, _ = _known_btf(rng, n_texels=3)
-    losses = [get_model("lafortune", lobes=k).fit(btf).stats["loss"] for k in (1, 2)]
+    losses = [fit_btf(get_model("lafortune", lobes=k), btf).stats["loss"] for k in (1, 2)]
     assert np.all(losses[1] <= losses[0] * (1 + 1e-5) + 1e-9), (losses[0], losses[1])  # per texel (nested start)
 
 
 def test_synthetic_lafortune_material():
-    synthetic = pytest.importorskip("btf.synthetic")
+    from btfbench.data import synthetic as synthetic
     btf = synthetic.generate("lafortune", texels=8, seed=1).subset(views=VIEWS, y=slice(0, 2), x=slice(0, 3))
-    fit = get_model("lafortune", lobes=2).fit(btf, FitOptions(lm=LMOptions(max_iter=100)))
+    fit = fit_btf(get_model("lafortune", lobes=2), btf, FitOptions(lm=LMOptions(max_iter=100)))
     err = np.abs(reconstruct(fit, btf) - btf.luminance())
     assert err.mean() < 1e-3 * max(1e-6, float(btf.luminance().mean())) + 1e-5, err.mean()
 
@@ -83,7 +84,7 @@ def test_dark_and_nan_texels_are_finite(rng):
     btf, _ = _known_btf(rng, n_texels=3)
     btf.data[:, :, 0, 0] = 0.0
     btf.data[2, 5, 0, 1] = np.nan
-    fit = get_model("lafortune").fit(btf)
+    fit = fit_btf(get_model("lafortune"), btf)
     for arr in fit.params.values():
         assert np.all(np.isfinite(arr))
     assert fit.record["nonfinite_samples"] == 3

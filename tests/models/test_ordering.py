@@ -13,19 +13,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from btf.metrics import score
-from fitting.options import FitOptions, LMOptions
-from models import MODELS, get_model
+from btfbench.fitting.evaluation import score
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models import MODELS, get_model
+from btfbench.fitting.driver import fit_btf
 
 FAST_VIEWS = [0, 3, 10, 25, 50, 70]  # pole and rings 15..75 deg
 TABLE1_VIEWS = [0, 3, 9, 14, 22, 31, 45, 55, 62, 70, 80]  # 11 views over all rings and azimuths
 
 
 def _materials():
-    synthetic = pytest.importorskip("btf.synthetic", reason="btf.synthetic (depth-varying materials) not available")
+    from btfbench.data import synthetic as synthetic
     missing = {"corduroy", "knitted_wool", "proposte"} - set(getattr(synthetic, "MATERIALS", ()))
     if missing:
-        pytest.skip(f"btf.synthetic lacks the materials {sorted(missing)}")
+        pytest.skip(f"btfbench.data.synthetic lacks the materials {sorted(missing)}")
     if "klobe" not in MODELS:
         pytest.skip("klobe model not registered")
     return synthetic
@@ -36,7 +37,7 @@ def _check_ordering(btf, lobes=(1, 2)):
     errors = {}
     losses = {}
     for model_id, opts in [("ptm", {})] + [(m, {"lobes": k}) for m in ("klobe", "lafortune") for k in lobes]:
-        fit = get_model(model_id, **opts).fit(btf, options)
+        fit = fit_btf(get_model(model_id, **opts), btf, options)
         errors[(model_id, opts.get("lobes"))] = score(btf, fit)["mean_abs_luminance_error"]
         losses[(model_id, opts.get("lobes"))] = fit.stats["loss"]
     assert errors[("klobe", 2)] < errors[("ptm", None)] < errors[("lafortune", 2)], errors

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from btf.container import BTF
-from btf.directions import sph_to_vec, ubo2003, nearest4
-from btf.metrics import reconstruct, score
-from fitting.options import FitOptions
-from models import get_model
+from btfbench.data.container import BTF
+from btfbench.data.directions import sph_to_vec, ubo2003, nearest4
+from btfbench.fitting.evaluation import reconstruct, score
+from btfbench.fitting.options import FitOptions
+from btfbench.models import get_model
+from btfbench.fitting.driver import fit_btf
 
 
 def _btf(rng):
@@ -27,14 +28,14 @@ def _btf(rng):
 
 def test_all_components_exact(rng):
     btf = _btf(rng)
-    fit = get_model("pca", components=81).fit(btf)
+    fit = fit_btf(get_model("pca", components=81), btf)
     y = reconstruct(fit, btf)
     np.testing.assert_allclose(y, btf.luminance(), atol=1e-5)
 
 
 def test_fewer_components_monotonically_worse(rng):
     btf = _btf(rng)
-    errors = [score(btf, get_model("pca", components=c).fit(btf))["rmse"] for c in (1, 2, 3, 5, 10, 30)]
+    errors = [score(btf, fit_btf(get_model("pca", components=c), btf))["rmse"] for c in (1, 2, 3, 5, 10, 30)]
     assert all(a >= b - 1e-9 for a, b in zip(errors, errors[1:])), errors
     assert errors[0] > 2 * errors[-1]
 
@@ -42,15 +43,15 @@ def test_fewer_components_monotonically_worse(rng):
 def test_streaming_matches_one_chunk(rng):
     btf = _btf(rng)
     model = get_model("pca", components=4)
-    one = reconstruct(model.fit(btf, FitOptions(chunk_texels=10_000)), btf)
-    tiny = reconstruct(model.fit(btf, FitOptions(chunk_texels=1)), btf)
+    one = reconstruct(fit_btf(model, btf, FitOptions(chunk_texels=10_000)), btf)
+    tiny = reconstruct(fit_btf(model, btf, FitOptions(chunk_texels=1)), btf)
     np.testing.assert_allclose(tiny, one, atol=1e-5)
 
 
 def test_interpolated_light_uses_nearest4(rng):
     btf = _btf(rng)
     model = get_model("pca", components=3)
-    fit = model.fit(btf)
+    fit = fit_btf(model, btf)
     light = sph_to_vec(52.0, 200.0)
     ids, w = nearest4(btf.light_sampling, light)
     measured = reconstruct(fit, btf, views=[1])[0, :, 2, 3]  # [L]
@@ -62,4 +63,4 @@ def test_interpolated_light_uses_nearest4(rng):
 
 def test_too_many_components_is_an_error(rng):
     with pytest.raises(ValueError, match="exceeds"):
-        get_model("pca", components=82).fit(_btf(rng))
+        fit_btf(get_model("pca", components=82), _btf(rng))

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from btf.directions import from_vectors, sph_to_vec, ubo2003
-from fitting.options import FitOptions
-from models import get_model
-from models.ptm import ptm_basis
+from btfbench.data.directions import from_vectors, sph_to_vec, ubo2003
+from btfbench.fitting.options import FitOptions
+from btfbench.models import get_model
+from btfbench.models.ptm import ptm_basis
 
 
 def test_exact_biquadratic_field(rng):

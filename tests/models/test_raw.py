@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from btf.colour import luminance
-from btf.container import BTF
-from btf.directions import nearest4, sph_to_vec, ubo2003
-from btf.metrics import reconstruct
-from models import get_model
-from models.raw import light_sampling_of
+from btfbench.data.colour import luminance
+from btfbench.data.container import BTF
+from btfbench.data.directions import nearest4, sph_to_vec, ubo2003
+from btfbench.fitting.evaluation import reconstruct
+from btfbench.models import get_model
+from btfbench.models.raw import light_sampling_of
+from btfbench.fitting.driver import fit_btf
 
 
 def _btf(rng, n=3):
@@ -19,7 +20,7 @@ def _btf(rng, n=3):
 
 def test_exact_at_measured_pairs(rng):
     btf = _btf(rng)
-    fit = get_model("raw").fit(btf)
+    fit = fit_btf(get_model("raw"), btf)
     assert fit.colour is None
     rgb = reconstruct(fit, btf, views=[0, 30, 80], kind="rgb")
     np.testing.assert_array_equal(rgb, btf.data[[0, 30, 80]])
@@ -28,7 +29,7 @@ def test_exact_at_measured_pairs(rng):
 def test_interpolates_with_nearest4(rng):
     btf = _btf(rng, n=2)
     model = get_model("raw")
-    fit = model.fit(btf)
+    fit = fit_btf(model, btf)
     light = sph_to_vec(37.0, 101.0)
     ids, w = nearest4(btf.light_sampling, light)
     expect = np.einsum("k,kc->c", w, btf.data[5, ids, 1, 0].astype(np.float64))

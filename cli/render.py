@@ -1,0 +1,74 @@
+"""``btfbench render FIT --scene plane|sphere|torus ... -o OUT.png [--raw OUT.npy] [--index INDEX]``.
+
+``FIT`` is a fit folder (:func:`btfbench.models.load_fit`), a ``.ptm`` file (a one-view ptm fit), or any data
+source :func:`btfbench.data.io.open_btf` reads, which is rendered as the ``raw`` model
+(:func:`btfbench.gpu.render.raw_fit_from_btf`).  The PNG is the linear image sRGB-encoded with the exact transfer
+(:func:`btfbench.data.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw`` saves the linear float32 ``[S, S, 3]``
+image.  ``--index`` takes an index file of ``btfbench synthesize``
+(its sample origin is added, so the index addresses the full fit).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["cmd_render", "load_renderable", "save_png"]
+
+
+def load_renderable(path):
+    """A :class:`btfbench.data.fit.Fit` from a fit folder or a ``.ptm`` file, or the raw fit of a data source."""
+    from btfbench.data.fit import Fit
+
+    if Fit.is_fit(path):
+        from btfbench.models import load_fit
+
+        return load_fit(path)
+    from btfbench.data.io import detect_layout, open_btf
+
+    if detect_layout(path) == "ptm":  # a PTM file is already a fitted model (one view)
+        from btfbench.data.io.ptm import load_ptm
+
+        return load_ptm(path)
+
+    from btfbench.gpu.render import raw_fit_from_btf
+
+    return raw_fit_from_btf(open_btf(path))
+
+
+def save_png(rgb: np.ndarray, path) -> None:
+    """sRGB-encode linear ``rgb`` ``[H, W, 3]`` (exact transfer, clipped to [0, 1]) and write an 8-bit PNG."""
+    from PIL import Image
+
+    from btfbench.data.colour import srgb_encode
+
+    enc = np.asarray(srgb_encode(np.clip(np.nan_to_num(rgb, nan=0.0), 0.0, 1.0)))
+    Image.fromarray(np.round(enc * 255.0).astype(np.uint8)).save(path)
+
+
+def cmd_render(args) -> int:
+    from btfbench.gpu.render import render
+    from btfbench.gpu.scene import Camera, parse_direction, parse_lights
+
+    out = Path(args.output)
+    targets = [out] + ([Path(args.raw)] if args.raw else [])
+    for t in targets:
+        if t.exists() and not args.force:
+            raise FileExistsError(f"{t}: already exists (use --force to replace it)")
+    fit = load_renderable(args.fit)
+    theta, phi = parse_direction(args.view)
+    lights = parse_lights(args.light, point=args.point_light)
+    index = None
+    if args.index:
+        from btfbench.data.texsynth.indexfile import load_index
+
+        index = load_index(args.index).source_coordinates()
+    rgb, mask = render(fit, args.scene, Camera(theta, phi), lights, size=args.size, tiling=args.tiling,
+                       dtype=args.dtype, device=args.device, index=index)
+    save_png(rgb, out)
+    if args.raw:
+        np.save(args.raw, rgb.astype(np.float32))
+    print(f"wrote {out} ({args.scene}, {args.size}x{args.size}, {fit.model_id}, {args.dtype}, {args.device}); "
+          f"covered {mask.mean():.1%}, mean linear value {float(rgb[mask].mean()) if mask.any() else 0.0:.4g}")
+    return 0

@@ -1,0 +1,99 @@
+"""Streaming a BTF in chunks of texel rows: what every fit reads, and the per-field average colour.
+
+Memory: a chunk is ``btf.texels(y0, y1)`` -> ``[V, L, rows, W, 3]`` float32, with ``rows * W`` close to
+``chunk_texels``; only the chunk is held in RAM, so a memmapped native BTF far larger than RAM is read chunk
+by chunk (a 256^2 x 81 x 81 BTF is 5 GB as float32; with 4096 texels a chunk is
+4096 * 81 * 81 * 3 * 4 B = 320 MB plus its luminance).
+
+Colour (the pinned convention of :mod:`btfbench.models.base`): ``colour = mean(RGB) / mean(Y)`` over the fitted
+samples of the field, so ``Y(colour) = 1``.  A texel whose mean luminance is <= :data:`DARK_LUMINANCE` gets the
+neutral colour ``(1, 1, 1)`` (``Y(1, 1, 1) = 1`` for Rec.709 weights) instead of a 0/0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from btfbench.data.colour import luminance
+
+__all__ = ["Chunk", "iter_chunks", "light_indices", "rows_per_chunk", "field_colour", "DARK_LUMINANCE"]
+
+#: Mean luminance at or below which a texel's average colour is undefined and set to neutral (1, 1, 1).
+DARK_LUMINANCE = 1e-10
+
+
+@dataclass
+class Chunk:
+    """One chunk of texel rows ``y0:y1`` (``N = (y1 - y0) * W`` texels, row-major).
+
+    ``rgb``: ``[V, L, N, 3]`` float32 (fitted lights only, non-finite samples set to 0);
+    ``lum``: ``[V, L, N]`` float32 luminance of ``rgb`` (:func:`btfbench.data.colour.luminance`).
+    """
+
+    y0: int
+    y1: int
+    rgb: np.ndarray
+    lum: np.ndarray
+    nonfinite: int
+
+
+def light_indices(n_lights: int, light_mask=None) -> np.ndarray:
+    """Indices ``[L']`` of the fitted lights: where ``light_mask [L]`` is True (all lights when it is None)."""
+    if light_mask is None:
+        return np.arange(n_lights)
+    mask = np.asarray(light_mask, dtype=bool)
+    if mask.shape != (n_lights,):
+        raise ValueError(f"light_mask has {mask.size} entries, the BTF has {n_lights} lights")
+    if not mask.any():
+        raise ValueError("light_mask selects no light")
+    return np.flatnonzero(mask)
+
+
+def rows_per_chunk(width: int, chunk_texels: int) -> int:
+    return max(1, int(chunk_texels) // max(1, int(width)))
+
+
+def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = False, desc: str | None = None):
+    """Yield :class:`Chunk` objects over all texel rows of ``btf``, about ``chunk_texels`` texels each.
+
+    ``lights``: indices ``[L']`` of the lights to keep (:func:`light_indices`; None: all); ``progress``: a
+    tqdm bar over texels.
+    """
+    lights = np.arange(btf.n_lights) if lights is None else np.asarray(lights)
+    all_lights = len(lights) == btf.n_lights
+    rows = rows_per_chunk(btf.width, chunk_texels)
+    starts = range(0, btf.height, rows)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=btf.height * btf.width, unit="texel", desc=desc, leave=False)
+    try:
+        for y0 in starts:
+            y1 = min(btf.height, y0 + rows)
+            block = btf.texels(y0, y1)  # [V, L, rows, W, 3] float32 copy of just these rows
+            if not all_lights:
+                block = block[:, lights]
+            v, l_count = block.shape[:2]
+            rgb = block.reshape(v, l_count, -1, 3)
+            bad = ~np.isfinite(rgb)
+            nonfinite = int(bad.sum())
+            if nonfinite:
+                rgb = np.where(bad, np.float32(0), rgb)
+            yield Chunk(y0, y1, rgb, luminance(rgb), nonfinite)
+            if bar is not None:
+                bar.update((y1 - y0) * btf.width)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def field_colour(rgb: np.ndarray, lum: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+    """``mean(RGB) / mean(Y)`` over ``axes`` of ``rgb [..., 3]`` / ``lum [...]``; neutral for dark texels."""
+    mean_rgb = rgb.mean(axis=axes, dtype=np.float64)
+    mean_y = lum.mean(axis=axes, dtype=np.float64)[..., None]
+    dark = mean_y <= DARK_LUMINANCE
+    colour = np.where(dark, 1.0, mean_rgb / np.where(dark, 1.0, mean_y))
+    return colour.astype(np.float32)

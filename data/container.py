@@ -1,0 +1,166 @@
+"""The BTF container: a ``[view, light, y, x, channel]`` array of linear RGB plus its directions.
+
+A BTF(x, l, v) is a 2D RGB texture varying with light and view direction (Dana et al. 1999).  Following
+Meseth, Mueller, Klein (2003) section 3.1:
+
+* surface reflectance field (view fixed):  ``RF_v(x, l) = data[v, l, y, x, :]``  -> :meth:`BTF.reflectance_field`
+* surface light field (light fixed):       ``LF_l(x, v) = data[v, l, y, x, :]``  -> :meth:`BTF.light_field`
+* per-texel 4D BRDF (apparent BRDF):       ``data[:, :, y, x, :]``                 -> :meth:`BTF.texel_brdf`
+
+Values are linear RGB (Rec.709/sRGB primaries, D65), float32 in memory.  ``data`` may be a read-only
+``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return float32 copies of just the
+requested slice so a 5 GB BTF is never read whole.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from btfbench.data.colour import luminance
+from btfbench.data.directions import Sampling
+
+__all__ = ["BTF", "content_hash"]
+
+
+def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_bytes: int = 64 << 20) -> str:
+    """SHA-256 over the data values (as stored), shape, dtype and both direction sets, streamed in chunks."""
+    h = hashlib.sha256()
+    h.update(repr((tuple(data.shape), str(data.dtype))).encode())
+    h.update(np.ascontiguousarray(views, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(lights, dtype=np.float64).tobytes())
+    flat = data.reshape(data.shape[0], -1) if data.ndim > 1 else data.reshape(1, -1)
+    rows = max(1, chunk_bytes // max(1, flat[0].nbytes))
+    for start in range(0, flat.shape[0], rows):
+        h.update(np.ascontiguousarray(flat[start:start + rows]).tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+@dataclass
+class BTF:
+    """A measured or synthetic BTF.
+
+    Attributes:
+        data: ``[V, L, H, W, 3]`` linear RGB (float32, or a float16/float32 read-only memmap).
+        view_sampling: the ``V`` view directions (tangent frame, z = normal, pointing away from the surface).
+        light_sampling: the ``L`` light directions (same frame).
+        name: short material name.
+        meta: free metadata (source, colour space, generator settings, ...); JSON-serialisable.
+        truth: known generating parameters for analytic materials (name -> array), else empty.
+    """
+
+    data: np.ndarray
+    view_sampling: Sampling
+    light_sampling: Sampling
+    name: str = "btf"
+    meta: dict[str, Any] = field(default_factory=dict)
+    truth: dict[str, np.ndarray] = field(default_factory=dict)
+    _hash: str | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.data.ndim != 5 or self.data.shape[-1] != 3:
+            raise ValueError(f"BTF data must be [view, light, y, x, 3], got shape {self.data.shape}")
+        if self.data.shape[0] != len(self.view_sampling):
+            raise ValueError(f"data has {self.data.shape[0]} views, sampling has {len(self.view_sampling)}")
+        if self.data.shape[1] != len(self.light_sampling):
+            raise ValueError(f"data has {self.data.shape[1]} lights, sampling has {len(self.light_sampling)}")
+
+    # --- shape -----------------------------------------------------------------------------------------
+    @property
+    def n_views(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.data.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.data.shape[2])
+
+    @property
+    def width(self) -> int:
+        return int(self.data.shape[3])
+
+    @property
+    def channels(self) -> int:
+        return int(self.data.shape[4])
+
+    @property
+    def views(self) -> np.ndarray:
+        """``[V, 3]`` unit view vectors."""
+        return self.view_sampling.vectors
+
+    @property
+    def lights(self) -> np.ndarray:
+        """``[L, 3]`` unit light vectors."""
+        return self.light_sampling.vectors
+
+    # --- the paper's slices ----------------------------------------------------------------------------
+    def reflectance_field(self, view: int) -> np.ndarray:
+        """``RF_v(x, l)``: ``[L, H, W, 3]`` float32 for measured view index ``view``."""
+        return np.asarray(self.data[view], dtype=np.float32)
+
+    def light_field(self, light: int) -> np.ndarray:
+        """``LF_l(x, v)``: ``[V, H, W, 3]`` float32 for measured light index ``light``."""
+        return np.asarray(self.data[:, light], dtype=np.float32)
+
+    def texel_brdf(self, y: int, x: int) -> np.ndarray:
+        """The texel's apparent 4D BRDF: ``[V, L, 3]`` float32."""
+        return np.asarray(self.data[:, :, y, x], dtype=np.float32)
+
+    def texels(self, y0: int, y1: int) -> np.ndarray:
+        """Rows ``y0:y1`` of all texels: ``[V, L, y1 - y0, W, 3]`` float32 (the chunk unit for streaming fits)."""
+        return np.asarray(self.data[:, :, y0:y1], dtype=np.float32)
+
+    def luminance(self) -> np.ndarray:
+        """``[V, L, H, W]`` luminance Y (reads everything: use on small BTFs or per slice)."""
+        return luminance(np.asarray(self.data, dtype=np.float32))
+
+    # --- identity --------------------------------------------------------------------------------------
+    @property
+    def content_hash(self) -> str:
+        """SHA-256 of the values and directions (cached; the native format stores it in the sidecar)."""
+        if self._hash is None:
+            self._hash = content_hash(self.data, self.views, self.lights)
+        return self._hash
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "views": self.n_views,
+            "lights": self.n_lights,
+            "height": self.height,
+            "width": self.width,
+            "channels": self.channels,
+            "view_sampling": self.view_sampling.name,
+            "light_sampling": self.light_sampling.name,
+            "dtype": str(self.data.dtype),
+            "bytes_in_memory_float32": int(np.prod(self.data.shape)) * 4,
+        }
+
+    def subset(self, views=None, lights=None, y=None, x=None) -> "BTF":
+        """A smaller in-memory BTF (float32 copy) from index arrays/slices; truth arrays are not carried."""
+        from btfbench.data.directions import Sampling as _S
+
+        vi = np.arange(self.n_views) if views is None else np.asarray(views)
+        li = np.arange(self.n_lights) if lights is None else np.asarray(lights)
+        ys = slice(None) if y is None else y
+        xs = slice(None) if x is None else x
+        data = np.asarray(self.data[vi][:, li][:, :, ys, xs], dtype=np.float32)
+
+        def sub(s: Sampling, idx, full):
+            if len(idx) == full and np.array_equal(idx, np.arange(full)):
+                return s
+            return _S(name=f"{s.name}[subset]", theta=s.theta[idx], phi=s.phi[idx])
+
+        return BTF(
+            data=data,
+            view_sampling=sub(self.view_sampling, vi, self.n_views),
+            light_sampling=sub(self.light_sampling, li, self.n_lights),
+            name=self.name,
+            meta=dict(self.meta, subset=True),
+        )

@@ -1,0 +1,183 @@
+"""The fitted-model container and its on-disk format, below the models and the fitting code.
+
+A :class:`Fit` holds arrays and facts only; it does not know the model classes.  Who needs the model asks the
+registry (:func:`btfbench.models.model_of`); who loads a fit from disk and wants it checked against its
+model's declared shapes uses :func:`btfbench.models.load_fit`.
+
+On disk a fit is a folder::
+
+    params.npz   param__NAME (parameter arrays), stat__NAME (per-texel statistics), colour (optional)
+    fit.json     {"format": "btfbench-fit", "version": 2, "model", "options", "per_view", "shared",
+                  "view_sampling", "light_sampling", "record"}
+
+Version 1 files (before the layout was stored) have no ``per_view`` / ``shared``; :meth:`Fit.load` returns
+them with ``per_view = None`` and :func:`btfbench.models.load_fit` fills both in from the model.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from btfbench.data.directions import Sampling
+from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import atomic_folder, json_default
+
+__all__ = ["Fit", "FIT_FORMAT", "FIT_VERSION", "STAT_NAMES"]
+
+FIT_FORMAT = "btfbench-fit"
+FIT_VERSION = 2
+#: Per-texel statistics every fit carries (``[V, H, W]`` or ``[H, W]``).
+STAT_NAMES = ("converged", "iterations", "loss", "fallback")
+
+
+@dataclass
+class Fit:
+    """A fitted model: parameters, average colours, per-texel convergence statistics and a record.
+
+    ``params``: name -> ``[V, H, W, *shape]`` (``per_view``) or ``[H, W, *shape]``; the arrays named in
+    ``shared`` are per field and shared by its texels: ``[V, *shape]``.
+    ``colour``: ``[V, H, W, 3]`` or ``[H, W, 3]`` (``None`` for RGB-native models).
+    ``stats``: ``converged`` (bool), ``iterations`` (int), ``loss`` (float; mean squared luminance residual),
+    each ``[V, H, W]`` or ``[H, W]``; plus ``fallback`` (bool: non-finite result replaced by the initial guess).
+    ``record``: model id, options, data content hash, code version, fit wall time, convergence summary.
+    ``per_view``: one parameter set per measured view and texel (True) or per texel (False); ``None`` only
+    for a version-1 file read by :meth:`load` (see the module docstring).
+    """
+
+    model_id: str
+    options: dict[str, Any]
+    params: dict[str, np.ndarray]
+    colour: np.ndarray | None
+    view_sampling: Sampling
+    light_sampling: Sampling
+    per_view: bool | None
+    shared: tuple[str, ...] = ()
+    stats: dict[str, np.ndarray] = field(default_factory=dict)
+    record: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def height(self) -> int:
+        return int(self.texel_shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.texel_shape[1])
+
+    @property
+    def texel_shape(self) -> tuple[int, int]:
+        """``(H, W)``, read off the first per-texel parameter array."""
+        if self.per_view is None:
+            raise ValueError(f"fit of {self.model_id!r} has no stored layout; load it with btfbench.models.load_fit")
+        names = [k for k in self.params if k not in self.shared]
+        if not names:
+            raise ValueError(f"fit of {self.model_id!r} has no per-texel parameters")
+        arr = self.params[names[0]]
+        return tuple(int(s) for s in (arr.shape[1:3] if self.per_view else arr.shape[0:2]))
+
+    @property
+    def n_fields(self) -> int:
+        """Reflectance fields stored: the views of a per-view fit, 1 for a per-texel one."""
+        if not self.per_view:
+            return 1
+        names = [k for k in self.params if k not in self.shared]
+        return int(self.params[names[0]].shape[0])
+
+    def field_params(self, view: int) -> dict[str, np.ndarray]:
+        """Parameters of one reflectance field ``view`` (per-view) or the texel arrays (per-texel models)."""
+        if not self.per_view:
+            return dict(self.params)
+        return {k: v[view] for k, v in self.params.items()}
+
+    # --- persistence -----------------------------------------------------------------------------------
+    def save(self, path, overwrite: bool = False) -> Path:
+        """Write to folder ``path`` (``params.npz`` + ``fit.json``), atomically."""
+        path = Path(path)
+        if self.per_view is None:
+            raise ValueError(f"{path}: fit has no layout (per_view); refusing to save")
+        for name, arr in self.params.items():
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{path}: parameter {name!r} holds non-finite values; refusing to save")
+        with atomic_folder(path, overwrite=overwrite) as tmp:
+            arrays = {f"param__{k}": v for k, v in self.params.items()}
+            arrays.update({f"stat__{k}": v for k, v in self.stats.items()})
+            if self.colour is not None:
+                arrays["colour"] = self.colour
+            np.savez(tmp / "params.npz", **arrays)
+            meta = {
+                "format": FIT_FORMAT,
+                "version": FIT_VERSION,
+                "model": self.model_id,
+                "options": self.options,
+                "per_view": bool(self.per_view),
+                "shared": list(self.shared),
+                "view_sampling": self.view_sampling.to_json(),
+                "light_sampling": self.light_sampling.to_json(),
+                "record": self.record,
+            }
+            (tmp / "fit.json").write_text(json.dumps(meta, indent=1, default=json_default))
+        return path
+
+    @staticmethod
+    def is_fit(path) -> bool:
+        p = Path(path) / "fit.json"
+        if not p.is_file():
+            return False
+        try:
+            return json.loads(p.read_text()).get("format") == FIT_FORMAT
+        except (OSError, ValueError):
+            return False
+
+    @staticmethod
+    def load(path) -> "Fit":
+        """Read a fit folder; any unreadable or inconsistent file raises :class:`BTFFormatError` naming it."""
+        path = Path(path)
+        meta_path = path / "fit.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except FileNotFoundError:
+            raise BTFFormatError(meta_path, "missing (not a btfbench fit)") from None
+        except (OSError, ValueError) as exc:
+            raise BTFFormatError(meta_path, f"unreadable JSON: {exc}") from None
+        if not isinstance(meta, dict) or meta.get("format") != FIT_FORMAT:
+            found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+            raise BTFFormatError(meta_path, f"format {found!r} is not {FIT_FORMAT!r}")
+        if meta.get("version", 1) > FIT_VERSION:
+            raise BTFFormatError(meta_path, f"version {meta['version']} is newer than this btfbench reads "
+                                            f"({FIT_VERSION})")
+        for key in ("model", "view_sampling", "light_sampling"):
+            if key not in meta:
+                raise BTFFormatError(meta_path, f"no {key!r} entry")
+        npz = path / "params.npz"
+        try:
+            with np.load(npz) as z:
+                params = {k[len("param__"):]: z[k] for k in z.files if k.startswith("param__")}
+                stats = {k[len("stat__"):]: z[k] for k in z.files if k.startswith("stat__")}
+                colour = z["colour"] if "colour" in z.files else None
+        except FileNotFoundError:
+            raise BTFFormatError(npz, "missing") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+            raise BTFFormatError(npz, f"unreadable ({type(exc).__name__}: {exc})") from None
+        try:
+            view_sampling = Sampling.from_json(meta["view_sampling"])
+            light_sampling = Sampling.from_json(meta["light_sampling"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BTFFormatError(meta_path, f"bad sampling entry ({exc})") from None
+        per_view = meta.get("per_view")
+        return Fit(
+            model_id=meta["model"],
+            options=meta.get("options", {}),
+            params=params,
+            colour=colour,
+            view_sampling=view_sampling,
+            light_sampling=light_sampling,
+            per_view=None if per_view is None else bool(per_view),
+            shared=tuple(meta.get("shared", ())),
+            stats=stats,
+            record=meta.get("record", {}),
+        )

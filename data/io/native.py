@@ -1,0 +1,170 @@
+"""Native on-disk BTF format: a folder with a memory-mapped ``.npy`` array and a JSON sidecar.
+
+Layout of ``PATH/``::
+
+    data.npy     [V, L, H, W, 3] float32 or float16, linear RGB (Rec.709, D65); opened with mmap_mode="r"
+    meta.json    {"format": "btfbench-native", "version": 1, "name", "shape", "dtype", "view_sampling",
+                  "light_sampling", "colour_space", "source", "content_hash", "meta": {...}}
+    truth.npz    optional known generating parameters (analytic synthetic materials)
+
+Writing is atomic: everything goes to a hidden sibling folder that is renamed onto ``PATH`` at the end, so
+an interrupted write never leaves a half BTF behind.  Loading never copies ``data.npy`` into RAM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from btfbench.data.container import BTF, content_hash
+from btfbench.data.directions import Sampling
+from btfbench.data.errors import BTFFormatError
+
+__all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter"]
+
+FORMAT = "btfbench-native"
+COLOUR_SPACE = "linear Rec.709 (sRGB primaries), D65"
+
+
+def is_native(path) -> bool:
+    p = Path(path)
+    if not (p / "meta.json").is_file():
+        return False
+    try:
+        return json.loads((p / "meta.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError):
+        return False
+
+
+def _tmp_sibling(path: Path) -> Path:
+    return path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
+
+
+class NativeWriter:
+    """Streamed writer for BTFs larger than RAM: ``with NativeWriter(...) as w: w.data[v] = ...``.
+
+    ``w.data`` is a writable memmap ``[V, L, H, W, 3]`` inside a temporary folder; on a clean exit the
+    content hash is computed (streamed), the sidecar written and the folder renamed onto ``path``.  On an
+    exception the temporary folder is removed.
+    """
+
+    def __init__(self, path, shape, view_sampling: Sampling, light_sampling: Sampling, name: str,
+                 dtype="float32", source: str = "", meta: dict | None = None, truth: dict | None = None,
+                 overwrite: bool = False):
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(f"{self.path}: already exists (pass overwrite=True / --force to replace it)")
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float32, np.float16):
+            raise ValueError(f"native BTF dtype must be float32 or float16, got {dtype}")
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = dtype
+        self.view_sampling, self.light_sampling = view_sampling, light_sampling
+        self.name, self.source, self.meta = name, source, dict(meta or {})
+        self.truth = dict(truth or {})
+        self.overwrite = overwrite
+        self._tmp = _tmp_sibling(self.path)
+        self._tmp.mkdir(parents=True)
+        self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype, shape=self.shape)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            del self.data
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            return False
+        self.close()
+        return False
+
+    def close(self) -> Path:
+        self.data.flush()
+        digest = content_hash(self.data, self.view_sampling.vectors, self.light_sampling.vectors)
+        del self.data
+        sidecar = {
+            "format": FORMAT,
+            "version": 1,
+            "name": self.name,
+            "shape": list(self.shape),
+            "dtype": str(self.dtype),
+            "layout": "[view, light, y, x, channel]",
+            "view_sampling": self.view_sampling.to_json(),
+            "light_sampling": self.light_sampling.to_json(),
+            "colour_space": COLOUR_SPACE,
+            "source": self.source,
+            "content_hash": digest,
+            "meta": self.meta,
+        }
+        (self._tmp / "meta.json").write_text(json.dumps(sidecar, indent=1))
+        if self.truth:
+            np.savez(self._tmp / "truth.npz", **self.truth)
+        if self.path.exists():
+            if not self.overwrite:
+                shutil.rmtree(self._tmp, ignore_errors=True)
+                raise FileExistsError(f"{self.path}: already exists")
+            old = _tmp_sibling(self.path)
+            os.replace(self.path, old)
+            os.replace(self._tmp, self.path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(self._tmp, self.path)
+        return self.path
+
+
+def save_native(btf: BTF, path, dtype="float32", overwrite: bool = False) -> Path:
+    """Write ``btf`` to ``path`` in the native format (atomic)."""
+    bad = ~np.isfinite(np.asarray(btf.data[:, :, :1], dtype=np.float32))
+    if bad.any():
+        raise BTFFormatError(path, "refusing to write non-finite values")
+    with NativeWriter(path, btf.data.shape, btf.view_sampling, btf.light_sampling, btf.name, dtype=dtype,
+                      source=btf.meta.get("source", ""), meta=btf.meta, truth=btf.truth,
+                      overwrite=overwrite) as w:
+        for v in range(btf.n_views):
+            w.data[v] = np.asarray(btf.data[v], dtype=dtype)
+    return Path(path)
+
+
+def load_native(path, mmap: bool = True) -> BTF:
+    """Open a native BTF; ``data`` is a read-only memmap unless ``mmap=False``."""
+    p = Path(path)
+    meta_path = p / "meta.json"
+    try:
+        sidecar = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise BTFFormatError(meta_path, "missing sidecar (not a btfbench native BTF)") from None
+    except ValueError as exc:
+        raise BTFFormatError(meta_path, f"unparsable JSON: {exc}") from None
+    if sidecar.get("format") != FORMAT:
+        raise BTFFormatError(meta_path, f"format is {sidecar.get('format')!r}, expected {FORMAT!r}")
+    data_path = p / "data.npy"
+    try:
+        data = np.load(data_path, mmap_mode="r" if mmap else None)
+    except FileNotFoundError:
+        raise BTFFormatError(data_path, "missing data array") from None
+    except ValueError as exc:
+        raise BTFFormatError(data_path, f"unreadable array: {exc}") from None
+    if list(data.shape) != list(sidecar["shape"]):
+        raise BTFFormatError(data_path, f"shape {list(data.shape)} disagrees with sidecar {sidecar['shape']}")
+    truth = {}
+    if (p / "truth.npz").is_file():
+        with np.load(p / "truth.npz") as z:
+            truth = {k: z[k] for k in z.files}
+    meta = dict(sidecar.get("meta", {}))
+    meta.setdefault("source", sidecar.get("source", ""))
+    meta["path"] = str(p)
+    btf = BTF(
+        data=data,
+        view_sampling=Sampling.from_json(sidecar["view_sampling"]),
+        light_sampling=Sampling.from_json(sidecar["light_sampling"]),
+        name=sidecar.get("name", p.stem),
+        meta=meta,
+        truth=truth,
+    )
+    btf._hash = sidecar.get("content_hash")
+    return btf

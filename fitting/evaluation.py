@@ -1,0 +1,234 @@
+"""Scoring fitted models against data: reconstruction at measured (view, light) pairs and error metrics.
+
+The paper's metric (Meseth et al. 2003, Table 1) is ``mean_abs_luminance_error``: the mean absolute
+difference of luminance Y (:func:`btfbench.data.colour.luminance`) between data and model over all texels, views and
+(scored) lights.  :func:`score` also reports RMSE and PSNR of luminance (peak 1.0, i.e. linear luminance
+1 = white), errors per view theta ring and per light theta ring (grazing angles are the hard cases), the mean
+CIE Delta E 2000 of the RGB reconstruction (on a regular subsample of at most :data:`DELTA_E_SAMPLES` samples
+per view), and the number of non-finite predictions (``nan_count``; such
+predictions count as 0, a black texel, in every error, as the renderer would show them).
+
+Reconstruction at a view: per-view models use the stored field when the view is a measured one of the
+fit, otherwise the paper's 4-nearest view interpolation (eq. 3, :func:`btfbench.data.directions.nearest4` on the fit's
+view sampling) of the neighbouring fields' predictions.  Everything streams over views, so a large BTF is
+never held in RAM twice (one view of data plus one view of prediction at a time).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from btfbench.data.colour import delta_e2000, luminance
+from btfbench.data.directions import Sampling
+from btfbench.models import model_of
+from btfbench.models.raw import light_weights_host
+
+__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS", "DELTA_E_SAMPLES"]
+
+#: Peak signal of the PSNR: linear luminance 1.0.
+PSNR_PEAK = 1.0
+#: Texels per jitted evaluation call (bounds the memory of one call).
+EVAL_TEXELS = 4096
+#: At most this many (light, texel) samples per view enter the Delta E 2000 mean (a regular stride over the
+#: view's samples; all of them for small BTFs).  colour-science's CIEDE2000 runs ~1e5 samples/s here, so the
+#: full 81 x 81 x 256^2 would take about an hour.
+DELTA_E_SAMPLES = 1 << 16
+
+
+def _samplings(target) -> tuple[Sampling, Sampling]:
+    if isinstance(target, (tuple, list)) and len(target) == 2:
+        return target[0], target[1]
+    return target.view_sampling, target.light_sampling
+
+
+@functools.lru_cache(maxsize=16)
+def _evaluator(model, rgb: bool):
+    """jit(vmap over texels) of ``model.evaluate`` / ``evaluate_rgb``: (texel params, shared, colour, lights, view)."""
+
+    def one(texel, shared, colour, lights, view):
+        params = dict(texel, **shared)
+        if rgb:
+            return model.evaluate_rgb(params, colour, lights, view)
+        return model.evaluate(params, lights, view)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
+
+
+def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance ``[L, H, W]`` and RGB ``[L, H, W, 3]`` of one stored field (``field`` None: per-texel model)."""
+    n_l = len(fit.light_sampling)
+    shared_names = set(model.shared_shapes(n_l))
+    params = fit.field_params(field) if field is not None else dict(fit.params)
+    texel = {k: v for k, v in params.items() if k not in shared_names}
+    shared = {k: jnp.asarray(v) for k, v in params.items() if k in shared_names}
+    h, w = fit.height, fit.width
+    n = h * w
+    flat = {k: np.asarray(v).reshape((n,) + v.shape[2:]) for k, v in texel.items()}
+    if fit.colour is None:
+        colour = np.ones((n, 3), np.float32)
+    else:
+        col = fit.colour[field] if field is not None and fit.colour.ndim == 4 else fit.colour
+        colour = np.asarray(col, np.float32).reshape(n, 3)
+    lights = jnp.asarray(light_vecs, jnp.float32)
+    view = jnp.asarray(view_vec, jnp.float32)
+    rgb_fn = _evaluator(model, True)
+    out = np.empty((n, lights.shape[0], 3), np.float32)
+    for t0 in range(0, n, EVAL_TEXELS):
+        t1 = min(n, t0 + EVAL_TEXELS)
+        chunk = {k: jnp.asarray(v[t0:t1]) for k, v in flat.items()}
+        out[t0:t1] = np.asarray(rgb_fn(chunk, shared, jnp.asarray(colour[t0:t1]), lights, view))
+    rgb = out.reshape(h, w, -1, 3).transpose(2, 0, 1, 3)
+    if model.rgb_native:
+        return luminance(rgb), rgb
+    # Y(colour) = 1, so the model luminance is recovered from RGB exactly up to round-off; evaluate it
+    # directly anyway so the luminance error is the model's own.
+    lum_fn = _evaluator(model, False)
+    lum = np.empty((n, lights.shape[0]), np.float32)
+    for t0 in range(0, n, EVAL_TEXELS):
+        t1 = min(n, t0 + EVAL_TEXELS)
+        chunk = {k: jnp.asarray(v[t0:t1]) for k, v in flat.items()}
+        lum[t0:t1] = np.asarray(lum_fn(chunk, shared, jnp.asarray(colour[t0:t1]), lights, view))
+    return lum.reshape(h, w, -1).transpose(2, 0, 1), rgb
+
+
+def iter_reconstruction(fit, view_vecs, light_vecs):
+    """Yield ``(lum [L, H, W], rgb [L, H, W, 3])`` for each view vector ``[V', 3]`` at lights ``[L', 3]``."""
+
+    model = model_of(fit)
+    for view_vec in np.asarray(view_vecs, np.float64).reshape(-1, 3):
+        if not model.per_view:
+            yield field_prediction(fit, model, None, view_vec, light_vecs)
+            continue
+        ids, weights = light_weights_host(fit.view_sampling, view_vec)  # 4-nearest views, snapped if measured
+        lum = rgb = None
+        for fid, wt in zip(ids.tolist(), weights.tolist()):
+            if wt <= 0:
+                continue
+            y, c = field_prediction(fit, model, int(fid), view_vec, light_vecs)
+            lum = wt * y if lum is None else lum + wt * y
+            rgb = wt * c if rgb is None else rgb + wt * c
+        yield lum, rgb
+
+
+def reconstruct(fit, btf_or_samplings, views=None, lights=None, kind: str = "luminance") -> np.ndarray:
+    """The model at the measured (view, light) pairs of a BTF (or a ``(view_sampling, light_sampling)`` pair).
+
+    ``views``/``lights``: index arrays into those samplings (default all).  Returns luminance
+    ``[V', L', H, W]`` (``kind="luminance"``) or RGB ``[V', L', H, W, 3]`` (``kind="rgb"``).  Holds the whole
+    result in RAM: for large BTFs use :func:`iter_reconstruction` or :func:`score`.
+    """
+    if kind not in ("luminance", "rgb"):
+        raise ValueError(f"kind must be 'luminance' or 'rgb', got {kind!r}")
+    view_s, light_s = _samplings(btf_or_samplings)
+    vi = np.arange(len(view_s)) if views is None else np.asarray(views).reshape(-1)
+    li = np.arange(len(light_s)) if lights is None else np.asarray(lights).reshape(-1)
+    out = [y if kind == "luminance" else c
+           for y, c in iter_reconstruction(fit, view_s.vectors[vi], light_s.vectors[li])]
+    return np.stack(out)
+
+
+def select_lights(fit, n_lights: int, lights=None) -> tuple[np.ndarray, str]:
+    """Indices of the scored lights and a label: None/"all", "heldout", "fitted" or an index array."""
+    if lights is None or (isinstance(lights, str) and lights == "all"):
+        return np.arange(n_lights), "all"
+    if isinstance(lights, str):
+        key = {"heldout": "heldout_lights", "fitted": "fitted_lights"}.get(lights)
+        if key is None:
+            raise ValueError(f"lights must be 'all', 'heldout', 'fitted' or indices, got {lights!r}")
+        if key not in fit.record and lights == "fitted":
+            return np.arange(n_lights), "fitted"
+        idx = np.asarray(fit.record.get(key, []), dtype=np.int64)
+        if idx.size == 0:
+            raise ValueError(f"the fit records no {lights} lights (fit with --holdout to hold lights out)")
+        if idx.max() >= n_lights:
+            raise ValueError(f"the fit's {lights} lights index {idx.max()} but the data has {n_lights} lights")
+        return idx, lights
+    idx = np.asarray(lights, dtype=np.int64).reshape(-1)
+    if idx.size == 0 or idx.min() < 0 or idx.max() >= n_lights:
+        raise ValueError(f"light indices must lie in [0, {n_lights}), got {idx.tolist()}")
+    return idx, "custom"
+
+
+def _theta_groups(sampling: Sampling, idx: np.ndarray) -> np.ndarray:
+    """Theta ring (degrees) of each selected direction; arbitrary sets are binned in 15-degree steps."""
+    theta = sampling.theta[idx]
+    if sampling.is_ring:
+        rings = np.asarray(sampling.ring_theta, float)
+        return rings[np.argmin(np.abs(theta[:, None] - rings[None, :]), axis=1)]
+    return np.floor(theta / 15.0) * 15.0
+
+
+def _ring_table(sum_abs: dict, count: dict) -> dict:
+    return {f"{k:g}": float(sum_abs[k] / count[k]) for k in sorted(sum_abs)}
+
+
+def score(btf, fit, lights=None) -> dict:
+    """Errors of ``fit`` against ``btf`` at the measured pairs, streamed view by view; returns a JSON-able dict.
+
+    ``lights``: None or ``"all"``, ``"heldout"`` / ``"fitted"`` (from ``fit.record``), or light indices.
+    Keys: ``mean_abs_luminance_error`` (the paper's), ``rmse``, ``psnr`` (peak :data:`PSNR_PEAK`; None for an exact fit),
+    ``view_theta_error`` / ``light_theta_error`` (mean abs luminance error per theta ring, keys in degrees),
+    ``delta_e2000`` (mean over views of the per-view mean, see :data:`DELTA_E_SAMPLES`), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
+    ``memory_bytes_per_texel``, ``lights`` (label), ``n_lights_scored``, ``data_hash_match``.
+    """
+    if (fit.height, fit.width) != (btf.height, btf.width):
+        raise ValueError(f"fit is {fit.height}x{fit.width} texels, data is {btf.height}x{btf.width}")
+    li, label = select_lights(fit, btf.n_lights, lights)
+    model = model_of(fit)
+    view_ring = _theta_groups(btf.view_sampling, np.arange(btf.n_views))
+    light_ring = _theta_groups(btf.light_sampling, li)
+    abs_sum = sq_sum = de_sum = 0.0
+    count = 0
+    nan_count = 0
+    vr_sum, vr_cnt, lr_sum, lr_cnt = {}, {}, {}, {}
+    light_vecs = btf.lights[li]
+    for v, (y_pred, rgb_pred) in enumerate(iter_reconstruction(fit, btf.views, light_vecs)):
+        data = np.asarray(btf.data[v], np.float32)[li]  # [L', H, W, 3]
+        data = np.where(np.isfinite(data), data, np.float32(0))
+        y_data = luminance(data)
+        bad = ~np.isfinite(y_pred) | ~np.isfinite(rgb_pred).all(axis=-1)
+        nan_count += int(bad.sum())
+        y_pred = np.where(bad, 0.0, y_pred)
+        rgb_pred = np.where(bad[..., None], 0.0, rgb_pred)
+        err = np.abs(y_pred.astype(np.float64) - y_data)
+        abs_sum += float(err.sum())
+        sq_sum += float((err * err).sum())
+        count += err.size
+        flat_data, flat_pred = data.reshape(-1, 3), rgb_pred.reshape(-1, 3)
+        step = -(-flat_data.shape[0] // DELTA_E_SAMPLES)
+        de_sum += float(np.mean(delta_e2000(flat_data[::step], flat_pred[::step])))
+        ring = float(view_ring[v])
+        vr_sum[ring] = vr_sum.get(ring, 0.0) + float(err.sum())
+        vr_cnt[ring] = vr_cnt.get(ring, 0) + err.size
+        per_light = err.reshape(err.shape[0], -1).sum(axis=1)
+        for r in np.unique(light_ring):
+            sel = light_ring == r
+            lr_sum[float(r)] = lr_sum.get(float(r), 0.0) + float(per_light[sel].sum())
+            lr_cnt[float(r)] = lr_cnt.get(float(r), 0) + int(sel.sum()) * btf.height * btf.width
+    rmse = float(np.sqrt(sq_sum / count))
+    n_fit_lights = len(fit.record.get("fitted_lights", range(len(fit.light_sampling))))
+    memory = int(model.memory_bytes(fit.height, fit.width, len(fit.view_sampling), n_fit_lights))
+    fit_hash = fit.record.get("data_hash")
+    return {
+        "model": fit.model_id,
+        "label": model.label,
+        "options": fit.options,
+        "data": btf.name,
+        "lights": label,
+        "n_lights_scored": int(len(li)),
+        "mean_abs_luminance_error": abs_sum / count,
+        "rmse": rmse,
+        "psnr": None if rmse == 0 else float(20.0 * np.log10(PSNR_PEAK / rmse)),
+        "psnr_peak": PSNR_PEAK,
+        "view_theta_error": _ring_table(vr_sum, vr_cnt),
+        "light_theta_error": _ring_table(lr_sum, lr_cnt),
+        "delta_e2000": de_sum / btf.n_views,
+        "nan_count": nan_count,
+        "memory_bytes": memory,
+        "memory_bytes_per_texel": memory / (fit.height * fit.width),
+        "data_hash_match": None if fit_hash is None else bool(fit_hash == btf.content_hash),
+    }

@@ -1,0 +1,123 @@
+"""Scoring: the paper's mean absolute luminance error and friends, held-out lights, streaming reconstruction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btfbench.data.colour import luminance
+from btfbench.data.container import BTF
+from btfbench.data.directions import ubo2003
+from btfbench.fitting.evaluation import PSNR_PEAK, reconstruct, score, select_lights
+from btfbench.fitting.options import FitOptions
+from btfbench.models import get_model
+from btfbench.data.fit import Fit
+from btfbench.fitting.driver import fit_btf
+
+VIEWS = [0, 3, 12, 30]
+
+
+def _btf(rng, h=2, w=3):
+    s = ubo2003()
+    views = s.__class__(name="ubo2003[4]", theta=s.theta[VIEWS], phi=s.phi[VIEWS])
+    data = rng.uniform(0.1, 0.9, size=(len(VIEWS), 81, h, w, 3)).astype(np.float32)
+    return BTF(data, views, s, name="noise")
+
+
+def _constant_ptm_fit(btf, value):
+    """A PTM fit whose luminance is ``value`` everywhere (only a5 set), neutral colour."""
+    v, h, w = btf.n_views, btf.height, btf.width
+    coeffs = np.zeros((v, h, w, 6), np.float32)
+    coeffs[..., 5] = value
+    return Fit(model_id="ptm", options={}, params={"coeffs": coeffs}, colour=np.ones((v, h, w, 3), np.float32),
+               view_sampling=btf.view_sampling, light_sampling=btf.light_sampling, per_view=True)
+
+
+def test_raw_scores_zero(rng):
+    btf = _btf(rng)
+    result = score(btf, fit_btf(get_model("raw"), btf))
+    # Luminance of the same RGB in differently shaped arrays may differ in the last float32 bit.
+    assert result["mean_abs_luminance_error"] < 1e-7 and result["rmse"] < 1e-7
+    assert result["psnr"] > 130 and result["nan_count"] == 0 and result["delta_e2000"] == pytest.approx(0, abs=1e-4)
+    assert result["model"] == "raw"
+    assert result["memory_bytes_per_texel"] == pytest.approx(81 * 3 * 4 * 4 + 4 * 81 * 3 * 4 / 6)
+
+
+def test_constant_model_errors_by_hand(rng):
+    btf = _btf(rng)
+    y = btf.luminance()
+    result = score(btf, _constant_ptm_fit(btf, 0.5))
+    err = np.abs(y.astype(np.float64) - 0.5)
+    assert result["mean_abs_luminance_error"] == pytest.approx(err.mean(), rel=1e-6)
+    rmse = np.sqrt(np.mean(err ** 2))
+    assert result["rmse"] == pytest.approx(rmse, rel=1e-6)
+    assert result["psnr"] == pytest.approx(20 * np.log10(PSNR_PEAK / rmse), rel=1e-6)
+    # Per ring: views 0 (pole), 3 (15 deg), 12 (30 deg), 30 (45 deg); lights over all six rings.
+    assert set(result["view_theta_error"]) == {"0", "15", "30", "45"}
+    assert result["view_theta_error"]["15"] == pytest.approx(err[1].mean(), rel=1e-6)
+    assert result["light_theta_error"]["75"] == pytest.approx(err[:, 57:].mean(), rel=1e-6)
+    assert result["delta_e2000"] > 0
+
+
+def test_nonfinite_predictions_counted_as_black(rng):
+    btf = _btf(rng)
+    fit = _constant_ptm_fit(btf, 0.5)
+    fit.params["coeffs"][1, 0, 2, 5] = np.nan
+    result = score(btf, fit)
+    assert result["nan_count"] == 81
+    y = btf.luminance().astype(np.float64)
+    pred = np.full_like(y, 0.5)
+    pred[1, :, 0, 2] = 0.0
+    assert result["mean_abs_luminance_error"] == pytest.approx(np.abs(y - pred).mean(), rel=1e-6)
+
+
+def test_heldout_lights(rng):
+    btf = _btf(rng)
+    mask = np.ones(81, bool)
+    mask[[2, 40, 77]] = False
+    fit = fit_btf(get_model("ptm"), btf, FitOptions(light_mask=tuple(mask.tolist())))
+    held = score(btf, fit, lights="heldout")
+    fitted = score(btf, fit, lights="fitted")
+    assert held["n_lights_scored"] == 3 and fitted["n_lights_scored"] == 78
+    y_hat = reconstruct(fit, btf, lights=[2, 40, 77])
+    expect = np.abs(y_hat - btf.luminance()[:, [2, 40, 77]]).mean()
+    assert held["mean_abs_luminance_error"] == pytest.approx(expect, rel=1e-5)
+    np.testing.assert_array_equal(select_lights(fit, 81, [5, 6])[0], [5, 6])
+    with pytest.raises(ValueError, match="heldout"):
+        select_lights(fit_btf(get_model("ptm"), btf), 81, "heldout")
+
+
+def test_reconstruct_kinds_and_view_interpolation(rng):
+    btf = _btf(rng)
+    fit = fit_btf(get_model("ptm"), btf)
+    y = reconstruct(fit, btf, views=[1, 2], lights=[0, 9])
+    rgb = reconstruct(fit, btf, views=[1, 2], lights=[0, 9], kind="rgb")
+    assert y.shape == (2, 2, 2, 3) and rgb.shape == (2, 2, 2, 3, 3)
+    np.testing.assert_allclose(luminance(rgb), y, rtol=1e-5, atol=1e-6)
+    # A view between the measured ones blends the neighbouring fields (weights sum to 1, so a texel-constant
+    # model gives the same constant).
+    const = _constant_ptm_fit(btf, 0.25)
+    s = btf.view_sampling.__class__(name="between", theta=np.array([22.0]), phi=np.array([10.0]))
+    y_mid = reconstruct(const, (s, btf.light_sampling), lights=[4])
+    np.testing.assert_allclose(y_mid, 0.25, rtol=1e-6)
+    assert np.all(np.isfinite(reconstruct(fit, (s, btf.light_sampling))))
+    with pytest.raises(ValueError, match="kind"):
+        reconstruct(fit, btf, kind="xyz")
+
+
+def test_texel_size_mismatch_is_an_error(rng):
+    fit = fit_btf(get_model("ptm"), _btf(rng))
+    with pytest.raises(ValueError, match="texels"):
+        score(_btf(rng, h=3, w=3), fit)
+
+
+def test_delta_e_subsample_close_to_full(rng, monkeypatch):
+    import btfbench.fitting.evaluation as metrics
+
+    btf = _btf(rng, h=4, w=4)
+    fit = fit_btf(get_model("ptm"), btf)
+    full = score(btf, fit)["delta_e2000"]
+    monkeypatch.setattr(metrics, "DELTA_E_SAMPLES", 200)  # every 7th of 1296 samples per view
+    sub = score(btf, fit)["delta_e2000"]
+    assert sub != full
+    assert sub == pytest.approx(full, rel=0.1)
