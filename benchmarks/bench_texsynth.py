@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from btfbench.data import texsynth as ts  # noqa: E402
 from btfbench.data.container import BTF  # noqa: E402
 from btfbench.data.directions import Sampling, ubo2003  # noqa: E402
+from btfbench.experiments.texsynth_figure import figure6  # noqa: E402
 
 PAPER = {"full_MB": 400.0, "sample_MB": 24.0, "index_MB_below": 1.0, "total_MB": 25.0}
 MB = 1e6
@@ -110,8 +111,8 @@ def materials(texels: int, n_views: int, sample: int, size: int, seed: int, figu
             print("   tiling: " + "  ".join(f"{c}={qt[c]:.3f}" for c in cols))
             if figures is not None:
                 figures.mkdir(parents=True, exist_ok=True)
-                path = ts.figure6(btf, t, [tuple(p) for p in q["pairs_used"][:3]],
-                                  figures / f"fig6_{material}_{smp}.png", title=f"{material}, {smp}^2 sample")
+                path = figure6(btf, t, [tuple(p) for p in q["pairs_used"][:3]],
+                               figures / f"fig6_{material}_{smp}.png", title=f"{material}, {smp}^2 sample")
                 print(f"   figure: {path}")
 
 

@@ -1,10 +1,15 @@
-"""Meseth et al. 2003 Fig. 6: views of the sample (small) and the same views through the index (large)."""
+"""Meseth et al. 2003 Fig. 6: views of the sample (small) and the same views through the index (large).
+
+A figure, so it sits with the experiments; the synthesis itself is :mod:`btfbench.data.texsynth`.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from btfbench.data.colour import luminance, srgb_encode
 from btfbench.data.texsynth.indexfile import _as_index, lookup
@@ -20,9 +25,6 @@ def figure6(btf, index, views, path, sample_origin=(0, 0), title: str | None = N
     Both images of a column share one exposure (99th luminance percentile of the sample -> 0.9), then the exact
     sRGB transfer.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     t = _as_index(index, sample_origin)
     y0, x0 = t.sample_origin
     s = t.sample_size

@@ -7,10 +7,19 @@ spec (:func:`load_plugin`); see :mod:`btfbench.models.plugins`.
 
 from __future__ import annotations
 
+from importlib import metadata
+
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.fit import Fit
+from btfbench.models.base import Model
 
-__all__ = ["MODELS", "register", "get_model", "model_of", "load_fit", "check_fit"]
+__all__ = ["MODELS", "register", "model_class", "get_model", "model_of", "load_fit", "check_fit", "ENTRY_POINT_GROUP",
+           "entry_point_names", "load_entry_points"]
+
+#: Entry-point group of installed plugin models (see :mod:`btfbench.models.plugins`).
+ENTRY_POINT_GROUP = "btfbench.models"
+
+_loaded_entry_points = False
 
 #: id -> model class.
 MODELS: dict[str, type] = {}
@@ -27,13 +36,20 @@ def register(cls: type) -> type:
     return cls
 
 
-def get_model(model_id: str, **options):
-    """An instance of the registered model ``model_id`` with ``options``."""
+def model_class(model_id: str) -> type:
+    """The class registered as ``model_id``; an id not registered yet is looked up among the installed plugins
+    (:func:`load_entry_points`) before it is called unknown (``ValueError``)."""
+    if model_id not in MODELS and not _loaded_entry_points:
+        load_entry_points()
     try:
-        cls = MODELS[model_id]
+        return MODELS[model_id]
     except KeyError:
-        raise ValueError(f"unknown model {model_id!r}; known: {sorted(MODELS)}") from None
-    return cls(**options)
+        raise ValueError(f"unknown model {model_id!r}; known: {', '.join(sorted(MODELS))}") from None
+
+
+def get_model(model_id: str, **options):
+    """An instance of the model ``model_id`` (:func:`model_class`) with ``options``."""
+    return model_class(model_id)(**options)
 
 
 def model_of(fit: Fit):
@@ -81,3 +97,34 @@ def _light_count(fit: Fit, model) -> int:
 def load_fit(path) -> Fit:
     """:meth:`Fit.load` followed by :func:`check_fit` (a clear error naming ``path`` for any mismatch)."""
     return check_fit(Fit.load(path), path)
+
+
+def entry_point_names() -> list[str]:
+    """Names in the ``btfbench.models`` entry-point group of the installed distributions (nothing imported)."""
+    return sorted({ep.name for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)})
+
+
+def load_entry_points() -> list[type]:
+    """Load and register every installed ``btfbench.models`` entry point (once); returns the classes.
+
+    A broken plugin raises one ``ValueError`` naming its distribution and entry point.
+    """
+    global _loaded_entry_points
+    classes = []
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        dist = getattr(ep.dist, "name", "?") if getattr(ep, "dist", None) else "?"
+        try:
+            cls = ep.load()
+        except Exception as exc:  # a third-party import can fail in any way; report it as one error
+            raise ValueError(f"plugin entry point {ep.name!r} = {ep.value!r} of {dist}: {type(exc).__name__}: "
+                             f"{exc}") from None
+        if not (isinstance(cls, type) and issubclass(cls, Model)):
+            raise ValueError(f"plugin entry point {ep.name!r} = {ep.value!r} of {dist}: not a Model subclass")
+        if getattr(cls, "id", None) != ep.name:
+            raise ValueError(f"plugin entry point {ep.name!r} = {ep.value!r} of {dist}: class id "
+                             f"{getattr(cls, 'id', None)!r} differs from the entry point's name")
+        if MODELS.get(cls.id) is not cls:
+            register(cls)
+        classes.append(cls)
+    _loaded_entry_points = True
+    return classes

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 from typing import ClassVar
 
 import numpy as np
@@ -235,11 +234,12 @@ def test_quality_measures_on_known_images(rng):
 def test_figure6_writes_png(tmp_path, rng):
     btf = random_btf(rng, size=16)
     t = ts.synthesize(btf, sample=8, size=24, seed=0, dims=4, textons=8)
-    path = ts.figure6(btf, t, [(0, 0), (2, 3)], tmp_path / "fig6.png")
+    from btfbench.experiments.texsynth_figure import figure6
+
+    path = figure6(btf, t, [(0, 0), (2, 3)], tmp_path / "fig6.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.skipif(importlib.util.find_spec("btfbench.data.synthetic") is None, reason="btfbench.data.synthetic not available")
 def test_synthetic_corduroy_index_is_valid():
     from btfbench.data.synthetic import generate
 
