@@ -42,9 +42,10 @@ import scipy.optimize
 from btfbench.data.directions import get_sampling
 from btfbench.data.synthetic.analytic import klobe_luminance as synthetic_luminance
 from btfbench.data.synthetic.analytic import klobe_truth
+from btfbench.fitting.driver import resolved_fit_options
 from btfbench.fitting.solvers.lm import solve_batched
-from btfbench.fitting.options import LMOptions
-from btfbench.models.klobe import LM_DEFAULTS, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models.klobe import KLobe, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
 
 
 def make_fields(n_fields: int, lights: np.ndarray, seed: int) -> np.ndarray:
@@ -155,8 +156,11 @@ def main() -> None:
     sp_rate = m / sp_time
     rows.append(("single solve", f"scipy lm loop ({m})", 0.0, sp_time, sp_rate, rmse(sp_loss), sp_nfev))
 
-    settings = [(backend, LMOptions(solver=backend, max_iter=args.max_iter).resolved(**LM_DEFAULTS))
-                for backend in args.backends.split(",")]
+    def klobe_lm(**kw) -> LMOptions:
+        """LM settings as ``btfbench fit`` resolves them for klobe (the seam takes resolved options only)."""
+        return resolved_fit_options(KLobe(k), FitOptions(lm=LMOptions(max_iter=args.max_iter, **kw))).lm
+
+    settings = [(backend, klobe_lm(solver=backend)) for backend in args.backends.split(",")]
     # The batched backend once more at the generic tight settings (tol 1e-6, damping 1e-3), for the cost of them.
     settings.append(("batched tol 1e-6", LMOptions(solver="batched", max_iter=args.max_iter).resolved()))
     for name, options in settings:
@@ -181,7 +185,7 @@ def main() -> None:
 
     if not args.no_pipeline:
         for backend in args.backends.split(","):
-            options = LMOptions(solver=backend, max_iter=args.max_iter)
+            options = klobe_lm(solver=backend)
             _, first = _timed(lambda: fit_fields(fields, lights, k, options))
             (_, stats), run = min((_timed(lambda: fit_fields(fields, lights, k, options))
                                    for _ in range(args.repeat)), key=lambda r: r[1])

@@ -3,8 +3,8 @@
     python benchmarks/bench_render.py                       # 512 x 512, every model, f32 and f16
     python benchmarks/bench_render.py --size 1920x1080 --texels 256 --frames 200   # on a real GPU
 
-Renders the sphere (or ``--scene``) filling most of the frame with random parameters in the pinned layouts
-(the cost does not depend on the values), ``--lights`` directional lights, the view/light cube maps at
+Renders the sphere (or ``--scene``) filling most of the frame with random parameters of each model
+(:func:`btfbench.models.testing.random_fit`; the cost does not depend on the values), ``--lights`` directional lights, the view/light cube maps at
 ``--cube`` texels per face.  Timing: ``--warmup`` frames first (shader compilation, texture upload), then
 ``--frames`` draws followed by one glFinish; ms/frame = elapsed / frames.  Prints one line per
 (model, dtype) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
@@ -28,32 +28,14 @@ from btfbench.data.directions import ubo2003  # noqa: E402
 from btfbench.gpu.context import get_context  # noqa: E402
 from btfbench.gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
 from btfbench.gpu.scene import Camera, Light, image_size  # noqa: E402
-from btfbench.data.fit import Fit  # noqa: E402
+from btfbench.models.testing import model_options, random_fit  # noqa: E402
 
 
-def random_fit(model_id: str, texels: int, lobes: int, components: int, seed: int = 0) -> Fit:
-    """A fit with random parameters in the pinned layout of ``model_id`` (ubo2003 views and lights)."""
-    rng = np.random.default_rng(seed)
-    s = ubo2003()
-    v, h, w, n_l = len(s), texels, texels, len(s)
-    colour = rng.uniform(0.5, 1.5, (v, h, w, 3)).astype(np.float32)
-    f32 = lambda *shape: rng.uniform(0.0, 1.0, shape).astype(np.float32)  # noqa: E731
-    if model_id == "klobe":
-        p = f32(v, h, w, lobes, 4)
-        p[..., 3] *= 30
-        return Fit("klobe", {"lobes": lobes}, {"lobes": p}, colour, s, s, True)
-    if model_id == "ptm":
-        return Fit("ptm", {}, {"coeffs": f32(v, h, w, 6)}, colour, s, s, True)
-    if model_id == "lafortune":
-        return Fit("lafortune", {"lobes": lobes}, {"rho_d": f32(h, w, 1), "lobes": f32(h, w, lobes, 5) * 10},
-                   colour[0], s, s, False)
-    dirs = np.broadcast_to(s.vectors.astype(np.float32), (v, n_l, 3)).copy()
-    if model_id == "pca":
-        return Fit("pca", {"components": components}, {"weights": f32(v, h, w, components),
-                   "basis": f32(v, components, n_l), "mean": f32(v, n_l), "light_dirs": dirs}, colour, s, s, True, ("basis", "mean", "light_dirs"))
-    if model_id == "raw":
-        return Fit("raw", {}, {"rgb": f32(v, h, w, n_l, 3), "light_dirs": dirs}, None, s, s, True, ("light_dirs",))
-    raise ValueError(model_id)
+def bench_fit(model_id: str, texels: int, lobes: int, components: int, seed: int = 0):
+    """A fit with random parameters of ``model_id`` (:func:`btfbench.models.testing.random_fit`; ubo2003 views and
+    lights), ``lobes`` / ``components`` where the model has that option."""
+    opts = model_options(model_id, lobes=lobes, components=components)
+    return random_fit(model_id, ubo2003(), texels, texels, np.random.default_rng(seed), **opts)
 
 
 # Calibration only (not a renderer): the bare 4-view, 2-lobe klobe fragment shader -- fixed view ids, no cube
@@ -139,13 +121,13 @@ def main(argv=None) -> int:
     lights = [Light.directional(30.0 + 10 * i, 40.0 * i) for i in range(a.lights)]
     print(f"{'model':<16}{'dtype':<7}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'texture bytes':>16}")
     if a.lobes == 2 and "klobe" in a.models.split(","):
-        r = GLRenderer(random_fit("klobe", a.texels, 2, a.components), dtype="f16", cube_resolution=a.cube)
+        r = GLRenderer(bench_fit("klobe", a.texels, 2, a.components), dtype="f16", cube_resolution=a.cube)
         sec = bench_bare(r, a.scene, camera, size, a.frames, a.warmup)
         print(f"{'bare-klobe(k=2)':<16}{'f16':<7}{a.texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{'(calibration)':>16}")
         r.release()
     for model_id in a.models.split(","):
         texels = a.raw_texels if model_id == "raw" else a.texels
-        fit = random_fit(model_id, texels, a.lobes, a.components)
+        fit = bench_fit(model_id, texels, a.lobes, a.components)
         label = {"klobe": f"klobe(k={a.lobes})", "lafortune": f"lafortune(k={a.lobes})",
                  "pca": f"pca(c={a.components})"}.get(model_id, model_id)
         for dtype in a.dtypes.split(","):

@@ -4,17 +4,32 @@
 source :func:`btfbench.data.io.open_btf` reads, which is rendered as the ``raw`` model
 (:func:`btfbench.gpu.render.raw_fit_from_btf`).  The PNG is the linear image sRGB-encoded with the exact transfer
 (:func:`btfbench.data.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw`` saves the linear float32 ``[S, S, 3]``
-image.  ``--index`` takes an index file of ``btfbench synthesize``
-(its sample origin is added, so the index addresses the full fit).
+image.  ``--index`` takes an index file of ``btfbench synthesize`` (:mod:`btfbench.cli.synthesize`;
+its sample origin is added, so the index addresses the full fit).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+HELP = "render a fit (or a data source, as the raw model) on a scene"
+USES_JAX = True
 
-import numpy as np
+__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "load_renderable", "save_png"]
 
-__all__ = ["cmd_render", "load_renderable", "save_png"]
+
+def add_arguments(p) -> None:
+    p.add_argument("fit")
+    p.add_argument("--scene", default="plane", choices=["plane", "sphere", "torus"])
+    p.add_argument("--view", default="0,0", help="THETA,PHI in degrees")
+    p.add_argument("--light", default="0,0", help="THETA,PHI in degrees (repeatable with ';')")
+    p.add_argument("--point-light", action="store_true", help="treat --light as a point light position")
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--tiling", type=float, default=1.0)
+    p.add_argument("--dtype", default="f32", choices=["f32", "f16"])
+    p.add_argument("--device", default="gl", choices=["gl", "cpu"])
+    p.add_argument("--index", default=None, help="index texture from `btfbench synthesize`")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--raw", default=None, help="also save the linear float image as .npy")
+    p.add_argument("--force", action="store_true")
 
 
 def load_renderable(path):
@@ -37,8 +52,9 @@ def load_renderable(path):
     return raw_fit_from_btf(open_btf(path))
 
 
-def save_png(rgb: np.ndarray, path) -> None:
+def save_png(rgb, path) -> None:
     """sRGB-encode linear ``rgb`` ``[H, W, 3]`` (exact transfer, clipped to [0, 1]) and write an 8-bit PNG."""
+    import numpy as np
     from PIL import Image
 
     from btfbench.data.colour import srgb_encode
@@ -47,7 +63,11 @@ def save_png(rgb: np.ndarray, path) -> None:
     Image.fromarray(np.round(enc * 255.0).astype(np.uint8)).save(path)
 
 
-def cmd_render(args) -> int:
+def run(args) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
     from btfbench.gpu.render import render
     from btfbench.gpu.scene import Camera, parse_direction, parse_lights
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from btfbench.data.errors import BTFFormatError
+
 __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 
 CONFIG_DIR = Path(__file__).resolve().parent
@@ -76,8 +78,6 @@ class Config:
 
 
 def _err(path, msg):
-    from btfbench.data.errors import BTFFormatError
-
     return BTFFormatError(path, msg)
 
 

@@ -6,33 +6,21 @@ differences in linear units on a fixed colour scale stated in the colour bar.
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+import pandas as pd
 
-matplotlib.use("Agg")
+from btfbench.data.colour import luminance, srgb_encode
+from btfbench.data.directions import sph_to_vec
+from btfbench.experiments import rendering
+from btfbench.experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.plotting import plt, save_figure
+from btfbench.experiments.step_results import AsymmetryResult, Figure4Result, ParetoResult, RenderResult
+from btfbench.experiments.tables import write_table
+from btfbench.fitting.evaluation import field_prediction
+from btfbench.models import model_of
 
-import io  # noqa: E402
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from btfbench.data.colour import luminance, srgb_encode  # noqa: E402
-from btfbench.data.directions import sph_to_vec  # noqa: E402
-
-from btfbench.experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity  # noqa: E402
-from btfbench.models import model_of  # noqa: E402
-from btfbench.data.files import atomic_write_bytes  # noqa: E402
-
-__all__ = ["figure3", "figure4", "figure5", "renders", "pareto", "field_luminance", "save_figure"]
-
-# Fixed metadata so reruns write byte-identical PNGs.
-_PNG_META = {"Software": None}
-
-
-def save_figure(fig, path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata=_PNG_META)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+__all__ = ["figure3", "figure4", "figure5", "renders", "pareto", "field_luminance"]
 
 
 def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
@@ -40,8 +28,6 @@ def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
 
     Per-texel models (Lafortune) are evaluated at ``view_dir`` (default: the measured view ``view``).
     """
-    from btfbench.fitting.evaluation import field_prediction
-
     model = model_of(fit)
     if view_dir is None:
         view_dir = fit.view_sampling.vectors[view]
@@ -49,7 +35,7 @@ def field_luminance(fit, view: int, light_dirs, view_dir=None) -> np.ndarray:
 
 
 # --- Figure 3: asymmetry ------------------------------------------------------------------------------------
-def figure3(ctx) -> None:
+def figure3(ctx: RunContext) -> AsymmetryResult:
     """Energy series E_l / E_v of one texel, their discontinuity, and RF-vs-LF biquadratic fits per material."""
     rows = []
     for mname, btf in ctx.materials.items():
@@ -75,8 +61,6 @@ def figure3(ctx) -> None:
         path = ctx.out / f"figure3_{mname}.png"
         save_figure(fig, path)
         ctx.add_figure("figure3", path)
-    import pandas as pd
-
     df = pd.DataFrame(rows)
     fig, ax = plt.subplots(figsize=(6, 3.2))
     xs = np.arange(len(df))
@@ -90,10 +74,8 @@ def figure3(ctx) -> None:
     path = ctx.out / "figure3_rf_vs_lf.png"
     save_figure(fig, path)
     ctx.add_figure("figure3", path)
-    from btfbench.experiments.tables import write_table
-
     write_table(df.drop(columns=["texel"]), ctx.out, "asymmetry", floatfmt=".5f", latex=False)
-    ctx.sections["figure3"] = df
+    return AsymmetryResult(table=df)
 
 
 # --- Figure 4: images per view ----------------------------------------------------------------------------
@@ -101,7 +83,7 @@ def _img(rgb):
     return srgb_encode(np.clip(rgb, 0, 1))
 
 
-def figure4(ctx) -> None:
+def figure4(ctx: RunContext) -> Figure4Result:
     """Original / klobe k=2 / PTM images (with |dY| images) for several views including theta_v = 75."""
     cfg = ctx.config.figures
     view_angles = cfg.get("figure4_views", [[0, 0], [45, 0], [75, 0]])
@@ -144,13 +126,11 @@ def figure4(ctx) -> None:
         path = ctx.out / f"figure4_{mname}.png"
         save_figure(fig, path)
         ctx.add_figure("figure4", path)
-    import pandas as pd
-
-    ctx.sections["figure4"] = pd.DataFrame(summary)
+    return Figure4Result(summary=pd.DataFrame(summary))
 
 
 # --- Figure 5: one texel's reflectance field on the hemisphere --------------------------------------------
-def figure5(ctx) -> None:
+def figure5(ctx: RunContext) -> None:
     """A texel's reflectance field over the light hemisphere: data vs PTM vs klobe k=2 (maps + a slice)."""
     cfg = ctx.config.figures
     view_angle = cfg.get("figure5_view", [45, 0])
@@ -202,17 +182,16 @@ def figure5(ctx) -> None:
 
 
 # --- Renders ------------------------------------------------------------------------------------------------
-def renders(ctx) -> None:
+def renders(ctx: RunContext) -> RenderResult:
     """Sphere and torus per model side by side through the shared GPU shader (CPU reference without GL)."""
-    from btfbench.experiments import rendering
-
-    rendering.render_models(ctx)
+    return rendering.render_models(ctx)
 
 
 # --- Speed / memory vs accuracy -------------------------------------------------------------------------
-def pareto(ctx) -> None:
-    df = ctx.sections["entries"].copy()
-    render_ms = ctx.sections.get("render_ms", {})
+def pareto(ctx: RunContext) -> ParetoResult:
+    """Accuracy vs fit time (and GL frame time where measured) per material, with the Pareto front."""
+    df = ctx.results.table1.entries.copy()
+    render_ms = ctx.results.renders.render_ms if ctx.results.renders is not None else {}
     df["render_ms"] = [render_ms.get(m, np.nan) for m in df["model"]]
     rows = []
     for mname, sub in df.groupby("material", sort=False):
@@ -242,6 +221,4 @@ def pareto(ctx) -> None:
         path = ctx.out / f"pareto_{mname}.png"
         save_figure(fig, path)
         ctx.add_figure("pareto", path)
-    import pandas as pd
-
-    ctx.sections["pareto"] = pd.DataFrame(rows)
+    return ParetoResult(table=pd.DataFrame(rows))

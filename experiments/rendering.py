@@ -9,25 +9,22 @@ from __future__ import annotations
 
 import time
 
-import matplotlib
+import numpy as np
+import pandas as pd
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from btfbench.data.colour import luminance, srgb_encode  # noqa: E402
-
-from btfbench.experiments.figures import save_figure  # noqa: E402
+from btfbench.data.colour import luminance, srgb_encode
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.plotting import plt, save_figure
+from btfbench.experiments.step_results import RenderResult
+from btfbench.gpu.context import gl_available
+from btfbench.gpu.render import render
+from btfbench.gpu.renderer import GLRenderer
+from btfbench.gpu.scene import Camera, Light
 
 __all__ = ["render_models", "scene_choice"]
 
 
-def _setup(ctx):
-    from btfbench.gpu.context import gl_available
-    from btfbench.gpu.scene import Camera, Light
-
+def _setup(ctx: RunContext):
     cfg = ctx.config.renders
     view = cfg.get("view", [60, 30])
     light = cfg.get("light", [40, 120])
@@ -39,14 +36,10 @@ def _setup(ctx):
 
 def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
     """``(rgb, mask, ms_per_frame)``; the frame time is measured on GL with glFinish over ``frames`` draws."""
-    from btfbench.gpu.render import render
-
     if device != "gl":
         t0 = time.perf_counter()
         rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
         return rgb, mask, (time.perf_counter() - t0) * 1e3 if frames else np.nan
-    from btfbench.gpu.renderer import GLRenderer
-
     r = GLRenderer(fit, dtype=dtype)
     try:
         rgb, mask = r.render(scene, camera, lights, size)
@@ -64,7 +57,8 @@ def _bad_pixels(rgb16, rgb32, mask) -> int:
     return int((bad & mask).sum())
 
 
-def render_models(ctx) -> None:
+def render_models(ctx: RunContext) -> RenderResult:
+    """Sphere and torus per model side by side; frame times and float16 failures per model."""
     cfg, camera, lights, device = _setup(ctx)
     scenes = cfg.get("scenes", ["sphere", "torus"])
     size = int(cfg.get("size", 128))
@@ -104,8 +98,6 @@ def render_models(ctx) -> None:
         save_figure(fig, path)
         ctx.add_figure("renders", path)
     df = pd.DataFrame(rows)
-    ctx.sections["f16_bad_pixels"] = f16_bad
-    ctx.sections["render_ms"] = {k: float(np.mean(v)) for k, v in ms_by_model.items()}
     summary = (df[df["scene"] == scenes[0]].groupby("model", sort=False)
                .agg(ms_per_frame=("ms_per_frame", "mean"), f16_bad_pixels=("f16_bad_pixels", "sum"))
                .reset_index())
@@ -115,10 +107,11 @@ def render_models(ctx) -> None:
             f"{scenes[0]} with glFinish, one directional light; float16 failures = pixels whose luminance moves "
             f"> 0.05 or flips to black/white vs float32 storage, summed over materials and scenes: "
             f"{int(df['f16_bad_pixels'].sum())} in total.")
-    ctx.sections["renders"] = {"table": summary, "text": text, "device": device, "all": df}
+    return RenderResult(table=summary, text=text, device=device, all=df, f16_bad_pixels=f16_bad,
+                        render_ms={k: float(np.mean(v)) for k, v in ms_by_model.items()})
 
 
-def scene_choice(ctx, budget: float):
+def scene_choice(ctx: RunContext, budget: float) -> pd.DataFrame:
     """Cheapest model whose rendered scene stays within ``budget`` mean |dY| of the ``raw`` rendering."""
     cfg, camera, lights, device = _setup(ctx)
     scene = cfg.get("choice_scene", "sphere")

@@ -6,10 +6,16 @@ wall-clock timings are the only values expected to change between reruns.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
 from btfbench.data.files import atomic_write_text
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.step_results import Table1Result
+from btfbench.experiments.tables import PAPER_TABLE1
+from btfbench.fitting.options import GENERIC_LM
 
 __all__ = ["write_report"]
 
@@ -33,8 +39,8 @@ def _figs(ctx, section: str) -> str:
     return "\n".join(f"![{p}]({p})" for p in ctx.figures.get(section, []))
 
 
-def _table1_findings(ctx) -> list[str]:
-    df = ctx.sections["entries"]
+def _table1_findings(t1: Table1Result) -> list[str]:
+    df = t1.entries
     out = []
     for mname, sub in df.groupby("material", sort=False):
         err = dict(zip(sub["model"], sub["mean_abs_luminance_error"]))
@@ -46,8 +52,6 @@ def _table1_findings(ctx) -> list[str]:
                 f"Lafortune (2 lobes) {_f(laf)}: klobe is {_f(ptm / k2, '.2f')}x lower than PTM and "
                 f"{_f(laf / k2, '.2f')}x lower than Lafortune. The paper's ordering klobe < PTM < Lafortune "
                 f"{'holds' if order else 'does NOT hold'} on this material.")
-        from btfbench.experiments.tables import PAPER_TABLE1
-
         paper = PAPER_TABLE1.get(mname)
         if paper:
             text += (f" The paper measured {_f(paper['klobe(lobes=2)'])} / {_f(paper['ptm'])} / "
@@ -65,9 +69,7 @@ def _table1_findings(ctx) -> list[str]:
     return out
 
 
-def _command(ctx) -> str:
-    from pathlib import Path
-
+def _command(ctx: RunContext) -> str:
     cfg = ctx.config
     name = cfg.source.stem if cfg.source else cfg.name
     cmd = f"btfbench run {name}" + (" --quick" if ctx.quick else "")
@@ -79,16 +81,16 @@ def _command(ctx) -> str:
     return cmd if Path(out) == default else f"{cmd} --out {out.as_posix()}"
 
 
-def write_report(ctx) -> None:
+def write_report(ctx: RunContext) -> None:
+    """``REPORT.md`` from the typed step results in ``ctx.results`` (sections that did not run are left out)."""
     cfg = ctx.config
-    s = ctx.sections
+    res = ctx.results
     lines = [f"# btfbench report: {cfg.name}", ""]
     if cfg.description:
         lines += [cfg.description, ""]
     mats = ", ".join(f"{n} ({b.height}x{b.width} texels, {b.n_views} views x {b.n_lights} lights)"
                      for n, b in ctx.materials.items())
-    from btfbench.fitting.options import GENERIC_LM
-    from btfbench.models import MODELS
+    from btfbench.models import MODELS  # lazy: the models import jax
 
     def lm_text(prefs):
         return ", ".join(f"{k} {v}" for k, v in {**GENERIC_LM, **prefs}.items())
@@ -101,15 +103,15 @@ def write_report(ctx) -> None:
               "Regenerate with `" + _command(ctx) + "`; only wall-clock timings change between reruns.", ""]
 
     lines += ["## Table 1: average luminance difference between data and model", ""]
-    t1 = s.get("table1")
-    if t1:
-        lines += [_md(t1["paper_layout"], ".5f"), "", "All models (memory per texel in bytes, float32; fit time "
-                  "in seconds on this machine):", "", _md(t1["all"], ".5g"), ""]
-        lines += _table1_findings(ctx)
+    t1 = res.table1
+    if t1 is not None:
+        lines += [_md(t1.paper_layout, ".5f"), "", "All models (memory per texel in bytes, float32; fit time "
+                  "in seconds on this machine):", "", _md(t1.all, ".5g"), ""]
+        lines += _table1_findings(t1)
         lines += [""]
 
-    if "figure3" in s:
-        df = s["figure3"]
+    if res.figure3 is not None:
+        df = res.figure3.table
         lines += ["## Figure 3: BTF asymmetry (reflectance fields vs light fields)", "", _figs(ctx, "figure3"), "",
                   _md(df.drop(columns=["texel"]), ".4f"), ""]
         wins = [(r.material, r.ptm_per_reflectance_field, r.ptm_per_light_field) for r in df.itertuples()]
@@ -123,8 +125,8 @@ def write_report(ctx) -> None:
                   f"reason (section 4.1) for choosing them. Ring discontinuity of the energy series "
                   f"(mean relative jump between azimuthal neighbours): {disc}.", ""]
 
-    if "figure4" in s:
-        df = s["figure4"]
+    if res.figure4 is not None:
+        df = res.figure4.summary
         lines += ["## Figure 4: original, klobe (k=2) and PTM per view", "", _figs(ctx, "figure4"), ""]
         if len(df):
             piv = df.pivot_table(index=["material", "view_theta"], columns="model",
@@ -142,33 +144,33 @@ def write_report(ctx) -> None:
         lines += ["## Figure 5: one texel's reflectance field", "", _figs(ctx, "figure5"), "",
                   "Measured light samples (dots) over the fitted hemisphere (maps) and the phi = 0/180 slice.", ""]
 
-    if "renders" in s:
-        r = s["renders"]
+    if res.renders is not None:
+        r = res.renders
         lines += ["## Renders through the shared view-interpolation shader", "", _figs(ctx, "renders"), "",
-                  r.get("text", ""), ""]
-        if r.get("table") is not None:
-            lines += [_md(r["table"], ".4g"), ""]
+                  r.text, ""]
+        if r.table is not None:
+            lines += [_md(r.table, ".4g"), ""]
 
     if "pareto" in ctx.figures:
         lines += ["## Speed and memory vs accuracy", "", _figs(ctx, "pareto"), ""]
-        pf = s.get("pareto")
+        pf = res.pareto.table if res.pareto is not None else None
         if pf is not None and len(pf):
             front = pf[(pf["pareto"]) & (pf["axis"] == "fit_seconds")].groupby("material")["model"].apply(list)
             lines += ["Pareto-optimal (fit time vs error): " + "; ".join(f"{m}: {', '.join(v)}"
                                                                           for m, v in front.items()) + ".", ""]
 
-    if "stability" in s:
-        st = s["stability"]
-        df = st["table"]
+    if res.stability is not None:
+        st = res.stability
+        df = st.table
         lines += ["## Stability: where each method fails", "",
-                  f"Computed on a centred {st['texels']}x{st['texels']} crop of each material; noise is additive "
-                  f"Gaussian (sigma = {', '.join(map(str, st['noise']))}, seeded), scored against the clean data; "
-                  f"the sparse fit uses {st['sparse']} random lights and is scored on all of them.", "",
+                  f"Computed on a centred {st.texels}x{st.texels} crop of each material; noise is additive "
+                  f"Gaussian (sigma = {', '.join(map(str, st.noise))}, seeded), scored against the clean data; "
+                  f"the sparse fit uses {st.sparse} random lights and is scored on all of them.", "",
                   _md(df, ".4g"), ""]
         if len(df):
             worst_nc = df.sort_values("lm_nonconvergence_rate", ascending=False).iloc[0]
             nonfinite = int(df["nonfinite_params"].sum())
-            hi = max(st["noise"])
+            hi = max(st.noise)
             growth = (df[f"error_noise_{hi:g}"] / df["error_noise_0"]).to_numpy()
             lines += [f"Non-finite parameters over all fits: {nonfinite}. Highest LM non-convergence: "
                       f"{worst_nc['model']} on {worst_nc['material']} ({_f(worst_nc['lm_nonconvergence_rate'], '.3f')}). "
@@ -177,38 +179,38 @@ def write_report(ctx) -> None:
                       + "; ".join(f"{r.material}/{r.model}: {_f(r.error_view_theta75)} vs {_f(r.error_view_theta0)}"
                                   for r in df.itertuples()) + ".", ""]
 
-    if "budget" in s:
-        b = s["budget"]
+    if res.budget is not None:
+        b = res.budget
         lines += ["## The cheapest model a scene needs", "",
-                  f"Budgets: mean luminance error <= {b['luminance_budget']:g}, mean Delta E 2000 <= "
-                  f"{b['delta_e_budget']:g}.", "", _md(b["choice"], ".4g"), ""]
-        if b["adaptive"] is not None and len(b["adaptive"]):
+                  f"Budgets: mean luminance error <= {b.luminance_budget:g}, mean Delta E 2000 <= "
+                  f"{b.delta_e_budget:g}.", "", _md(b.choice, ".4g"), ""]
+        if len(b.adaptive):
             lines += ["Per-texel adaptive klobe (smallest k meeting the luminance budget per texel):", "",
-                      _md(b["adaptive"], ".4g"), ""]
+                      _md(b.adaptive, ".4g"), ""]
             lines += ["Adaptive k saves " + "; ".join(f"{r.material}: {_f(r.saving_vs_fixed, '.2f')}x vs fixed k"
-                                                     for r in b["adaptive"].itertuples()) + ".", ""]
-        if b["scene"] is not None and len(b["scene"]):
+                                                     for r in b.adaptive.itertuples()) + ".", ""]
+        if len(b.scene):
             lines += ["Scene-driven choice (rendered image vs the raw rendering of the same scene):", "",
-                      _md(b["scene"], ".4g"), ""]
+                      _md(b.scene, ".4g"), ""]
 
-    if "real_data" in s:
-        rd = s["real_data"]
+    if res.real_data is not None:
+        rd = res.real_data
         lines += ["## Real RTI captures with held-out lights", ""]
-        if rd.get("table") is None:
-            lines += [rd.get("note", "skipped"), ""]
+        if rd.table is None:
+            lines += [rd.note or "skipped", ""]
         else:
-            df = rd["table"]
-            lines += [f"Each capture downsampled to at most {rd['max_size']} px; {int(rd['holdout'] * 100)} % of "
+            df = rd.table
+            lines += [f"Each capture downsampled to at most {rd.max_size} px; {int(rd.holdout * 100)} % of "
                       "its lights held out and scored.", "", _md(df, ".4g"), ""]
             best = df.loc[df.groupby("capture")["heldout_mean_abs_luminance_error"].idxmin()]
             lines += ["Best held-out model per capture: " + "; ".join(
                 f"{r.capture}: {r.model} ({_f(r.heldout_mean_abs_luminance_error)})" for r in best.itertuples())
                 + ".", ""]
 
-    if "synthesis" in s:
-        sy = s["synthesis"]
+    if res.synthesis is not None:
+        sy = res.synthesis
         lines += ["## Memory reduction by BTF texture synthesis", "", _figs(ctx, "synthesis"), "",
-                  _md(sy.get("memory"), ".4g"), "", _md(sy.get("quality"), ".4g"), "", sy.get("text", ""), ""]
+                  _md(sy.memory, ".4g"), "", _md(sy.quality, ".4g"), "", sy.text, ""]
 
     for note in ctx.notes:
         lines += [f"> {note}", ""]

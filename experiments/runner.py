@@ -15,61 +15,25 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import numpy as np
+from btfbench.data.io import load_native, open_btf, save_native
+from btfbench.experiments import figures, report, studies, tables
+from btfbench.experiments.config import MaterialSpec, load_config
+from btfbench.experiments.context import FitEntry, RunContext
+from btfbench.experiments.services import fit_model, score_fit
+from btfbench.experiments.store import Store, stable_hash
+from btfbench.models import get_model
 
-from btfbench.experiments.config import Config, MaterialSpec, ModelSpec, load_config
-from btfbench.experiments.store import Store
-from btfbench.fitting.driver import fit_btf
-
-__all__ = ["run", "cmd_run", "RunContext"]
+__all__ = ["run", "RunContext"]
 
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-@dataclass
-class FitEntry:
-    material: str
-    spec: ModelSpec
-    fit: Any
-    key: dict
-    score: dict
-    fit_seconds: float
-    cached: bool
-    bytes_per_texel: float
-
-
-@dataclass
-class RunContext:
-    config: Config
-    store: Store
-    out: Path
-    quick: bool
-    materials: dict[str, Any] = field(default_factory=dict)
-    entries: list[FitEntry] = field(default_factory=list)
-    sections: dict[str, Any] = field(default_factory=dict)
-    figures: dict[str, list[str]] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-
-    def entry(self, material: str, label: str) -> FitEntry | None:
-        for e in self.entries:
-            if e.material == material and e.spec.label == label:
-                return e
-        return None
-
-    def add_figure(self, section: str, path: Path) -> None:
-        self.figures.setdefault(section, []).append(Path(path).relative_to(self.out).as_posix())
-
-
 # --- materials -------------------------------------------------------------------------------------------
 def load_material(ctx: RunContext, spec: MaterialSpec):
-    from btfbench.data.io import load_native, open_btf, save_native
-
     if spec.path is not None:
         t0 = time.perf_counter()
         btf = open_btf(spec.path)
@@ -77,11 +41,9 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
                                   "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
                                   "cached": False, "error": None})
         return btf
-    from btfbench.data.synthetic import generate
+    from btfbench.data.synthetic import generate  # lazy: only synthetic materials need it (scipy.ndimage)
 
     key = dict(spec.key(), code_version=ctx.store.version)
-    from btfbench.experiments.store import stable_hash
-
     path = ctx.store.cache / "data" / f"{spec.synthetic}-{spec.texels}-{stable_hash(key)}.btfn"
     cached = path.exists()
     t0 = time.perf_counter()
@@ -102,73 +64,7 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
 
 
 # --- fits ------------------------------------------------------------------------------------------------
-def fit_options(ctx: RunContext, light_mask=None, progress=True):
-    from btfbench.fitting.options import FitOptions, LMOptions
-
-    cfg = dict(ctx.config.fit)
-    lm_keys = {"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping"}
-    lm = LMOptions(**{k: v for k, v in cfg.items() if k in lm_keys})
-    rest = {k: v for k, v in cfg.items() if k not in lm_keys}
-    return FitOptions(lm=lm, light_mask=light_mask, progress=progress, **rest)
-
-
-def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=None, tag: str = "",
-              record: bool = True):
-    """Fit (or load from cache) one model; returns ``(fit, key, seconds, cached)``."""
-    from btfbench.fitting.driver import resolved_fit_options
-    from btfbench.data.fit import Fit
-    from btfbench.models import get_model, load_fit
-
-    model = get_model(spec.id, **spec.options)
-    options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
-    # Keyed on the LM settings the model really uses ("auto"/None resolved), as the fit record states them.
-    key = {"data_hash": btf.content_hash, "model": spec.id, "options": spec.options,
-           "fit_options": resolved_fit_options(model, options).to_json(), "tag": tag}
-    t0 = time.perf_counter()
-    if spec.id == "raw":
-        fit = fit_btf(model, btf, options)
-        seconds, cached = time.perf_counter() - t0, False
-    else:
-        path = ctx.store.fit_path(key)
-        cached = Fit.is_fit(path) and not ctx.store.force
-        if cached:
-            fit = load_fit(path)
-            seconds = float(fit.record.get("fit_wall_s", np.nan))
-        else:
-            fit = fit_btf(model, btf, options)
-            seconds = float(fit.record.get("fit_wall_s", time.perf_counter() - t0))
-            fit.save(path, overwrite=True)
-    if record:
-        stats = fit.record.get("convergence", {})
-        ctx.store.records.append({
-            "kind": "fit" if spec.id != "raw" else "raw", "material": material, "model": spec.id,
-            "options": spec.options, "label": spec.label, "tag": tag, "data_hash": btf.content_hash,
-            "seconds": seconds, "cached": cached, "error": None,
-            "memory_bytes": model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights),
-            "convergence": stats,
-        })
-    return fit, key, seconds, cached
-
-
-def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):
-    from btfbench.fitting.evaluation import score
-
-    lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
-
-    def compute():
-        return dict(score(btf, fit, lights=None if lights is None else np.flatnonzero(lights)))
-
-    res = ctx.store.step("score", {"fit": key, "lights": lights_key}, compute,
-                         labels={"material": material, "model": fit.model_id, "label": label, "tag": tag,
-                                 "data_hash": btf.content_hash})
-    if res.get("error"):
-        raise RuntimeError(f"scoring {label} on {material} failed: {res['error']}")
-    return res["value"]
-
-
 def run_fits(ctx: RunContext) -> None:
-    from btfbench.models import get_model
-
     for mname, btf in ctx.materials.items():
         for spec in ctx.config.models:
             fit, key, seconds, cached = fit_model(ctx, mname, btf, spec)
@@ -195,8 +91,6 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     config overrides (``{"stability": {"texels": 4}}``, merged into that section); ``models_filter``: model
     labels to keep; all three for the test suite.
     """
-    from btfbench.experiments import figures, report, studies, tables
-
     cfg = load_config(config)
     if models_filter is not None:
         cfg.models = [m for m in cfg.models if m.label in set(models_filter)]
@@ -235,15 +129,12 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     }
     for s in sections:
         ts = time.perf_counter()
-        steps[s](ctx)
+        result = steps[s](ctx)
+        if result is not None:  # figure5 writes figures only
+            setattr(ctx.results, s, result)
         say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
-    ctx.sections["total_seconds"] = time.perf_counter() - t0
+    ctx.results.total_seconds = time.perf_counter() - t0
     report.write_report(ctx)
     store.write_records()
-    say(f"[run] {cfg.name}: wrote {out}/REPORT.md in {ctx.sections['total_seconds']:.1f} s")
+    say(f"[run] {cfg.name}: wrote {out}/REPORT.md in {ctx.results.total_seconds:.1f} s")
     return ctx
-
-
-def cmd_run(args) -> int:
-    run(args.config, out=args.out, force=args.force, quick=args.quick)
-    return 0

@@ -5,12 +5,21 @@ Every number here is measured in the run; the report quotes these tables.
 
 from __future__ import annotations
 
+import warnings
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
 from btfbench.data.colour import luminance
+from btfbench.data.container import BTF
+from btfbench.data.io.rti import read_rti
 
+from btfbench.experiments import rendering, synthesis_study
 from btfbench.experiments.config import ModelSpec
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.services import fit_model, score_fit
+from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
 
 __all__ = ["stability", "budget", "real_data", "synthesis", "crop"]
@@ -26,8 +35,6 @@ def crop(btf, texels: int):
 
 
 def _noisy(btf, sigma: float, seed: int):
-    from btfbench.data.container import BTF
-
     rng = np.random.default_rng(seed)
     data = np.asarray(btf.data, dtype=np.float32)
     noise = rng.normal(0.0, sigma, data.shape).astype(np.float32)
@@ -50,10 +57,8 @@ def _ring_error(score: dict, which: str, theta: float) -> float:
     return float("nan")
 
 
-def stability(ctx) -> None:
+def stability(ctx: RunContext) -> StabilityResult:
     """Where each method fails: non-convergence, non-finite values, float16 renders, noise, grazing, sparsity."""
-    from btfbench.experiments.runner import fit_model, score_fit
-
     cfg = ctx.config.stability
     texels = int(cfg.get("texels", 16))
     noise_levels = [float(s) for s in cfg.get("noise", [0.0, 0.01, 0.03])]
@@ -63,7 +68,7 @@ def stability(ctx) -> None:
     if only:
         models = [m for m in models if m.label in only]
     rows = []
-    f16 = ctx.sections.get("f16_bad_pixels", {})
+    f16 = ctx.results.renders.f16_bad_pixels if ctx.results.renders is not None else {}
     for mname, full in ctx.materials.items():
         btf = crop(full, texels)
         for spec in models:
@@ -94,12 +99,12 @@ def stability(ctx) -> None:
             rows.append(row)
     df = pd.DataFrame(rows)
     write_table(df, ctx.out, "stability", floatfmt=".4g", latex=False)
-    ctx.sections["stability"] = {"table": df, "texels": texels, "noise": noise_levels, "sparse": sparse}
+    return StabilityResult(table=df, texels=texels, noise=noise_levels, sparse=sparse)
 
 
 def _per_texel_error(fit, btf) -> np.ndarray:
     """Mean absolute luminance error per texel ``[H, W]`` over all measured views and lights."""
-    from btfbench.fitting.evaluation import iter_reconstruction
+    from btfbench.fitting.evaluation import iter_reconstruction  # lazy: imports jax
 
     total = np.zeros((btf.height, btf.width))
     for v, (pred, _) in enumerate(iter_reconstruction(fit, btf.views, btf.lights)):
@@ -107,12 +112,12 @@ def _per_texel_error(fit, btf) -> np.ndarray:
     return total / btf.n_views
 
 
-def budget(ctx) -> None:
+def budget(ctx: RunContext) -> BudgetResult:
     """The cheapest model that meets an error budget, per material, per texel (adaptive k) and per scene."""
     cfg = ctx.config.budget
     y_budget = float(cfg.get("mean_abs_luminance_error", 0.01))
     de_budget = float(cfg.get("delta_e2000", 1.0))
-    df = ctx.sections["entries"]
+    df = ctx.results.table1.entries
     choices = []
     for mname, sub in df.groupby("material", sort=False):
         sub = sub.sort_values("bytes_per_texel")
@@ -143,7 +148,11 @@ def budget(ctx) -> None:
         meets = errs <= y_budget
         chosen_idx = np.where(meets.any(0), meets.argmax(0), len(ks) - 1)
         chosen_k = np.asarray(ks)[chosen_idx]
-        per_field = 4 * chosen_k + 3  # floats per texel and field (lobes + average colour)
+        from btfbench.models import model_of  # lazy: the models import jax
+
+        # floats per texel and field of each k (the model's param_count: lobes + average colour)
+        floats = np.asarray([model_of(fit).param_count(len(fit.light_sampling)) for _, fit in fits])
+        per_field = floats[chosen_idx]
         fixed_k = max(ks)
         adaptive.append({
             "material": mname, "budget": y_budget, "texels": int(chosen_k.size),
@@ -151,49 +160,35 @@ def budget(ctx) -> None:
             "texels_over_budget": int((~meets.any(0)).sum()),
             "mean_error_adaptive": float(np.take_along_axis(errs, chosen_idx[None], 0).mean()),
             "bytes_per_texel_adaptive": float(per_field.mean() * btf.n_views * 4),
-            f"bytes_per_texel_k{fixed_k}": float((4 * fixed_k + 3) * btf.n_views * 4),
-            "saving_vs_fixed": float((4 * fixed_k + 3) / per_field.mean()),
+            f"bytes_per_texel_k{fixed_k}": float(floats[-1] * btf.n_views * 4),
+            "saving_vs_fixed": float(floats[-1] / per_field.mean()),
         })
     adaptive_df = pd.DataFrame(adaptive)
     if len(adaptive_df):
         write_table(adaptive_df, ctx.out, "budget_adaptive_klobe", floatfmt=".4g", latex=False)
 
-    scene_df = ctx.sections.get("scene_choice")
-    if scene_df is None:
-        from btfbench.experiments import rendering
-
-        scene_df = rendering.scene_choice(ctx, y_budget)
-    if scene_df is not None and len(scene_df):
+    scene_df = rendering.scene_choice(ctx, y_budget)
+    if len(scene_df):
         write_table(scene_df, ctx.out, "budget_scene", floatfmt=".4g", latex=False)
-    ctx.sections["budget"] = {"choice": choice_df, "adaptive": adaptive_df, "scene": scene_df,
-                              "luminance_budget": y_budget, "delta_e_budget": de_budget}
+    return BudgetResult(choice=choice_df, adaptive=adaptive_df, scene=scene_df, luminance_budget=y_budget,
+                        delta_e_budget=de_budget)
 
 
-def real_data(ctx) -> None:
+def real_data(ctx: RunContext) -> RealDataResult:
     """Per-view models on every RTI capture in ../shared/data with held-out lights (fit 80 %, score 20 %)."""
-    from pathlib import Path
-
     cfg = ctx.config.real_data
     if not cfg.get("enabled", True):
-        ctx.sections["real_data"] = {"note": "disabled in the config", "table": None}
-        return
+        return RealDataResult(table=None, note="disabled in the config")
     root = Path(cfg.get("root", Path(__file__).resolve().parents[2] / "shared" / "data"))
     folders = sorted({p.parent for p in root.glob("**/dirs.lp")}) if root.is_dir() else []
     if not folders:
-        ctx.sections["real_data"] = {"note": f"skipped: no RTI captures found under {root}", "table": None}
-        return
-    from btfbench.data.io.rti import read_rti
-
-    from btfbench.experiments.runner import fit_model, score_fit
-
+        return RealDataResult(table=None, note=f"skipped: no RTI captures found under {root}")
     holdout = float(cfg.get("holdout", 0.2))
     max_size = int(cfg.get("max_size", 48 if not ctx.quick else 16))
     specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
              for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
                                          {"id": "klobe", "lobes": 3}, {"id": "pca", "components": 8}])]
     rows = []
-    import warnings
-
     for folder in folders:
         name = folder.relative_to(root).as_posix()
         with warnings.catch_warnings():
@@ -211,11 +206,9 @@ def real_data(ctx) -> None:
                          "heldout_psnr_db": sc.get("psnr"), "fit_seconds": seconds})
     df = pd.DataFrame(rows)
     write_table(df, ctx.out, "real_data", floatfmt=".4g", latex=False)
-    ctx.sections["real_data"] = {"table": df, "holdout": holdout, "max_size": max_size, "note": None}
+    return RealDataResult(table=df, note=None, holdout=holdout, max_size=max_size)
 
 
-def synthesis(ctx) -> None:
+def synthesis(ctx: RunContext) -> SynthesisResult:
     """BTF texture synthesis (Tong et al. 2002): memory with and without an index texture, quality, Fig. 6."""
-    from btfbench.experiments import synthesis_study
-
-    synthesis_study.run(ctx)
+    return synthesis_study.run(ctx)

@@ -12,19 +12,21 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from btfbench.experiments.step_results import SynthesisResult
 from btfbench.experiments.tables import write_table
 
 __all__ = ["run"]
 
 
-def run(ctx) -> None:
-    from btfbench.data.texsynth import default_pairs, figure6, memory_report, quality_report, save_index, synthesize
+def run(ctx) -> SynthesisResult:
+    from btfbench.data.texsynth import default_pairs, memory_report, quality_report, save_index, synthesize
+    from btfbench.experiments.texsynth_figure import figure6
 
     cfg = ctx.config.synthesis
     size = int(cfg.get("size", 128))
     seed = int(cfg.get("seed", 0))
     quality_rows, mem_rows = [], []
-    from btfbench.models import get_model
+    from btfbench.models import get_model  # lazy: the models import jax
 
     for mname, btf in ctx.materials.items():
         sample = min(int(cfg.get("sample", 32)), btf.height, btf.width)
@@ -71,4 +73,4 @@ def run(ctx) -> None:
         text += "Orientation coherence sample -> synthesis: " + "; ".join(
             f"{r.material}: {r.coherence_sample:.3f} -> {r.coherence_synth:.3f} (dominant orientation turns "
             f"{r.angle_change_deg:.1f} deg)" for r in qdf.itertuples()) + "."
-    ctx.sections["synthesis"] = {"quality": qdf, "memory": mdf, "text": text}
+    return SynthesisResult(quality=qdf, memory=mdf, text=text)

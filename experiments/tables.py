@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 
 from btfbench.data.files import atomic_write_text
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.step_results import Table1Result
 
 __all__ = ["PAPER_TABLE1", "table1", "write_table", "entries_frame"]
 
@@ -18,7 +20,8 @@ PAPER_TABLE1 = {
 }
 
 
-def entries_frame(ctx) -> pd.DataFrame:
+def entries_frame(ctx: RunContext) -> pd.DataFrame:
+    """One row per fitted (material, model): errors, memory per texel, fit time and the paper's value."""
     rows = []
     for e in ctx.entries:
         s = e.score
@@ -51,10 +54,9 @@ def write_table(df: pd.DataFrame, out, stem: str, floatfmt: str = ".5f", latex: 
     return {"csv": csv, "md": md}
 
 
-def table1(ctx) -> None:
+def table1(ctx: RunContext) -> Table1Result:
     """``table1.csv`` (every model, tidy), ``table1.md`` (paper layout + extras) and ``table1.tex``."""
     df = entries_frame(ctx)
-    ctx.sections["entries"] = df
     main_models = [m for m in ctx.config.table1_models if m in set(df["model"])]
     wide = df.pivot(index="material", columns="model", values="mean_abs_luminance_error")
     wide = wide.reindex(index=[m.name for m in ctx.config.materials])
@@ -76,4 +78,4 @@ def table1(ctx) -> None:
     atomic_write_text(ctx.out / "table1.md", md)
     atomic_write_text(ctx.out / "table1.tex",
                       paper_layout.to_latex(index=False, float_format=lambda x: f"{x:.5f}", na_rep="--"))
-    ctx.sections["table1"] = {"paper_layout": paper_layout, "all": extras, "markdown": md}
+    return Table1Result(entries=df, paper_layout=paper_layout, all=extras, markdown=md)

@@ -1,7 +1,8 @@
 """Fitting options, set explicitly (never rely on a solver's defaults: jaxopt's LM default is CG).
 
-``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`btfbench.fitting.solvers.lm`); ``FitOptions`` configure the
-streaming driver (:mod:`btfbench.fitting.driver`) that feeds chunks of texels to a model's ``fit_chunk``.
+``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`btfbench.fitting.solvers.lm`, which takes them
+resolved only); ``FitOptions`` configure the streaming driver (:mod:`btfbench.fitting.driver`) that feeds chunks
+of texels to a model's ``fit_chunk``.
 """
 
 from __future__ import annotations
@@ -20,15 +21,19 @@ GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3}
 class LMOptions:
     """Levenberg-Marquardt settings.
 
-    ``"auto"`` / ``None`` fields mean the model's preference (``btfbench.models.base.Model.lm_defaults``, resolved by
-    :meth:`resolved`; the fit record stores the resolved values), else :data:`GENERIC_LM`.
+    ``"auto"`` / ``None`` fields mean the model's preference (``btfbench.models.base.Model.lm_defaults``), else
+    :data:`GENERIC_LM`.  They are resolved once, by :func:`btfbench.fitting.driver.resolved_fit_options` (which
+    calls :meth:`resolved`; the fit record stores the resolved values); the seam
+    (:func:`btfbench.fitting.solvers.lm.solve_batched`) refuses unresolved options with ``ValueError``.
 
     solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, ``"jaxopt"``
         for every other model, e.g. ``lafortune``), ``"jaxopt"`` (jaxopt.LevenbergMarquardt, the reference the
-        tests compare against), ``"batched"`` (the hand-written batch-last LM with refilled lanes: on klobe
-        k = 2 several times faster than vmapped jaxopt at the same loss, see benchmarks/bench_fit.py, but
-        slower to converge than jaxopt on the ill-conditioned Lafortune fits, hence not what ``lafortune``
-        resolves ``"auto"`` to) or ``"optimistix"`` (comparison); see :mod:`btfbench.fitting.solvers.lm`.
+        tests compare against; :mod:`btfbench.fitting.solvers.jaxopt_lm`), ``"batched"`` (the hand-written
+        batch-last LM with refilled lanes, :mod:`btfbench.fitting.solvers.batched_lm` and
+        :mod:`btfbench.fitting.solvers.lanes`: on klobe k = 2 several times faster than vmapped jaxopt at the
+        same loss, see benchmarks/bench_fit.py, but slower to converge than jaxopt on the ill-conditioned
+        Lafortune fits, hence not what ``lafortune`` resolves ``"auto"`` to) or ``"optimistix"`` (comparison,
+        :mod:`btfbench.fitting.solvers.optimistix_lm`); see :mod:`btfbench.fitting.solvers.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched

@@ -7,7 +7,8 @@ Modules:
 * :mod:`btfbench.gpu.program` -- ``.glsl`` loader with ``#include`` (include-once, cycle guard) and build-time defines.
 * :mod:`btfbench.gpu.cubemap` -- the two RGBA cube maps of 4-nearest (id, weight) pairs (paper 5.4), for the measured
   views and, for pca/raw, the measured lights.
-* :mod:`btfbench.gpu.packing` -- a :class:`btfbench.models.base.Fit` in a pinned layout -> texture arrays (layer = field).
+* :mod:`btfbench.gpu.packing` -- a :class:`btfbench.data.fit.Fit` -> texture arrays (layer = field), generic: the
+  layout comes from the model (:meth:`btfbench.models.base.Model.gpu_layout`).
 * :mod:`btfbench.gpu.renderer` -- :class:`GLRenderer` (``render``, ``draw``, ``gbuffer``, ``time_frames``).
 * :mod:`btfbench.gpu.reference` -- the numpy reference of the same equation (``render_cpu``, ``shade``,
   ``raycast_gbuffer``), used by ``--device cpu`` and the parity tests.
@@ -17,9 +18,10 @@ Modules:
 
 Shaders (``gpu/shaders``): ``btf.vert.glsl``; ``btf.frag.glsl`` (eq. 3: view interpolation and light loop,
 once); ``frame.glsl`` (tangent frame, texel and index-texture lookup); ``view_interp.glsl`` (cube-map ids
-and weights); ``lobe.glsl`` (overflow-safe power); ``models/{klobe,ptm,lafortune,pca,raw}.glsl`` (one
-evaluation hook each: ``model_load(field, texel)`` + ``model_luminance(l, v, light_ids, light_w)``, raw:
-``model_rgb``); ``gbuffer.frag.glsl`` (surface attributes for the reference).
+and weights); ``lobe.glsl`` (overflow-safe power); ``models/{klobe,ptm,lafortune,pca,raw}.glsl`` (the built-in
+models' evaluation hooks: ``model_load(field, texel)`` + ``model_luminance(l, v, light_ids, light_w)``, raw:
+``model_rgb``; a plugin model names its own file in ``glsl_hook``); ``gbuffer.frag.glsl`` (surface attributes
+for the reference).
 
 The cosine: BTF values, and the models fitted to them, already contain the light's foreshortening, so
 (n . l) only removes lights below the horizon; a plane rendered at a measured view and light reproduces the

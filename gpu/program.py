@@ -6,17 +6,36 @@ that includes itself, directly or through others, raises :class:`ShaderIncludeEr
 moderngl-window loader pattern).  A file already included once is not included again (include-once), so a
 shared helper may be included by several hooks.  ``defines`` are inserted right after the ``#version`` line,
 which GLSL requires to come first.  An include name may contain ``{NAME}``, replaced by the value of define
-``NAME``: this is how the shared program selects a model's hook, ``#include "models/{MODEL}.glsl"``.
+``NAME``: this is how the shared program selects a model's hook, ``#include "models/{MODEL}.glsl"``
+(:data:`HOOK_INCLUDE`).  ``includes`` maps an (expanded) include name to the source to use instead of a file
+under the root: the renderer maps the hook include to the model's ``glsl_hook`` (:func:`model_hook`), so a
+plugin model's hook ships with the plugin while built-in hooks stay in ``gpu/shaders/models/``.
 """
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
-__all__ = ["SHADER_DIR", "ShaderIncludeError", "load_source", "build_program"]
+__all__ = ["SHADER_DIR", "HOOK_INCLUDE", "ShaderIncludeError", "load_source", "build_program", "model_hook"]
 
 SHADER_DIR = Path(__file__).resolve().parent / "shaders"
+#: The include of ``btf.frag.glsl`` that is the model's evaluation hook (``MODEL`` = the model id).
+HOOK_INCLUDE = "models/{MODEL}.glsl"
+
+
+def model_hook(model):
+    """Where ``model``'s GLSL hook source is: its ``glsl_hook`` (a path or an ``importlib.resources``
+    Traversable), or for ``None`` the built-in ``gpu/shaders/models/<id>.glsl``."""
+    hook = getattr(model, "glsl_hook", None)
+    if hook is None:
+        return SHADER_DIR / HOOK_INCLUDE.format(MODEL=model.id)
+    if isinstance(hook, (str, os.PathLike)):
+        return Path(hook)
+    if not (hasattr(hook, "read_text") and hasattr(hook, "name")):
+        raise TypeError(f"model {model.id!r}: glsl_hook must be a path or a Traversable, got {type(hook).__name__}")
+    return hook
 
 _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 _VERSION = re.compile(r"^[ \t]*#version[^\n]*\n", re.MULTILINE)
@@ -26,8 +45,16 @@ class ShaderIncludeError(RuntimeError):
     """An ``#include`` that cannot be resolved, or an include cycle."""
 
 
-def _resolve(name: str, including: Path | None, root: Path) -> Path:
-    candidates = ([including.parent / name] if including is not None else []) + [root / name]
+def _resolve(name: str, including, root: Path, includes: dict):
+    if name in includes:
+        source = includes[name]
+        if isinstance(source, (str, os.PathLike)):
+            source = Path(source)
+        if not source.is_file():
+            raise ShaderIncludeError(f"shader file {name!r} -> {source} not found")
+        return source.resolve() if isinstance(source, Path) else source
+    parent = including.parent if isinstance(including, Path) else None   # a Traversable: root only
+    candidates = ([parent / name] if parent is not None else []) + [root / name]
     for c in candidates:
         if c.is_file():
             return c.resolve()
@@ -35,7 +62,7 @@ def _resolve(name: str, including: Path | None, root: Path) -> Path:
     raise ShaderIncludeError(f"shader file {name!r} not found under {root}{where}")
 
 
-def _expand(path: Path, root: Path, stack: tuple[Path, ...], done: set[Path], defines: dict) -> str:
+def _expand(path, root: Path, stack: tuple, done: set, defines: dict, includes: dict) -> str:
     if path in stack:
         chain = " -> ".join(p.name for p in stack + (path,))
         raise ShaderIncludeError(f"#include cycle: {chain}")
@@ -47,24 +74,29 @@ def _expand(path: Path, root: Path, stack: tuple[Path, ...], done: set[Path], de
             name = match.group(1).format(**defines)
         except KeyError as exc:
             raise ShaderIncludeError(f"{path.name}: #include {match.group(1)!r} needs define {exc}") from None
-        target = _resolve(name, path, root)
+        target = _resolve(name, path, root, includes)
         if target in stack + (path,):
             chain = " -> ".join(p.name for p in stack + (path, target))
             raise ShaderIncludeError(f"#include cycle: {chain}")
         if target in done:
             return f"// (already included: {name})"
-        return f"// begin {name}\n{_expand(target, root, stack + (path,), done, defines)}\n// end {name}"
+        return f"// begin {name}\n{_expand(target, root, stack + (path,), done, defines, includes)}\n// end {name}"
 
     return _INCLUDE.sub(repl, text)
 
 
-def load_source(name: str, defines: dict | None = None, root: Path | str = SHADER_DIR) -> str:
+def load_source(name: str, defines: dict | None = None, root: Path | str = SHADER_DIR,
+                includes: dict | None = None) -> str:
     """GLSL source of shader file ``name`` (relative to ``root``) with includes expanded and ``defines`` added.
 
     ``defines``: macro name -> value (``True`` gives a bare ``#define NAME``; ``None``/``False`` are skipped).
+    ``includes``: include name (after ``{NAME}`` expansion) -> the file to use for it (a path or an
+    ``importlib.resources`` Traversable; its own relative includes resolve next to it when it is a path,
+    then under ``root``).
     """
     root = Path(root).resolve()
-    text = _expand(_resolve(name, None, root), root, (), set(), dict(defines or {}))
+    includes = dict(includes or {})
+    text = _expand(_resolve(name, None, root, includes), root, (), set(), dict(defines or {}), includes)
     lines = []
     for key, value in (defines or {}).items():
         if value is None or value is False:
@@ -77,7 +109,9 @@ def load_source(name: str, defines: dict | None = None, root: Path | str = SHADE
     return text[:m.end()] + block + text[m.end():]
 
 
-def build_program(ctx, vertex: str, fragment: str, defines: dict | None = None, root: Path | str = SHADER_DIR):
-    """A ``moderngl.Program`` from the shader files ``vertex`` and ``fragment`` with the given ``defines``."""
-    return ctx.program(vertex_shader=load_source(vertex, defines, root),
-                       fragment_shader=load_source(fragment, defines, root))
+def build_program(ctx, vertex: str, fragment: str, defines: dict | None = None, root: Path | str = SHADER_DIR,
+                  includes: dict | None = None):
+    """A ``moderngl.Program`` from the shader files ``vertex`` and ``fragment`` with the given ``defines`` (and
+    ``includes`` overrides, see :func:`load_source`)."""
+    return ctx.program(vertex_shader=load_source(vertex, defines, root, includes),
+                       fragment_shader=load_source(fragment, defines, root, includes))

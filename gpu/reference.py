@@ -3,7 +3,10 @@
 It shares no interpolation or shading code with the shader: view (and, for pca/raw, light) neighbours come
 from :func:`btfbench.data.directions.nearest4` evaluated exactly for each pixel's direction (the shader reads them from
 cube maps of finite resolution, so the two agree up to that resolution), and each model's luminance is
-evaluated directly from its pinned parameter layout (/tmp/common.md), not from the packed textures.
+evaluated directly from its pinned parameter layout (the :class:`btfbench.data.fit.Fit` arrays the model
+declares in ``param_shapes`` / ``shared_shapes``, described in each ``models/<id>.py`` docstring), not from the
+packed textures.  The numpy evaluators here are per model by design, like the GLSL hooks: an independent
+second implementation for the parity tests (a model without one raises a clear ``ValueError``).
 
 Equation (Meseth et al. 2003, eq. 3), per pixel with tangent-frame view v and lights l:
 
@@ -25,8 +28,9 @@ import numpy as np
 from btfbench.data.directions import nearest4
 
 from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
-from btfbench.gpu.packing import is_per_view, light_sampling_of, texel_shape, to_storage
+from btfbench.gpu.packing import render_model, to_storage
 from btfbench.gpu.scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
+from btfbench.models.raw import light_sampling_of
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
 
@@ -175,7 +179,12 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     ``dtype``: parameters are rounded to the texture storage precision first (f16 renders compare with the
     GL f16 textures); arithmetic is float64.
     """
-    is_per_view(fit.model_id)
+    model = render_model(fit)
+    try:
+        evaluate = _EVALUATE[fit.model_id]
+    except KeyError:
+        raise ValueError(f"the CPU reference has no evaluator for model {fit.model_id!r}; "
+                         f"known: {sorted(_EVALUATE)}") from None
     mask = gbuffer["mask"]
     out = np.zeros(mask.shape + (3,), np.float32)
     if not mask.any():
@@ -211,14 +220,14 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     l = np.stack(l_list, axis=1)                                         # [P, nl, 3]
     e = np.stack(e_list, axis=1)                                         # [P, nl, 3]
 
-    h, w = texel_shape(fit)
+    h, w = fit.texel_shape
     row, col = texel_coordinates(np.asarray(gbuffer["uv"])[mask], tiling, (h, w), index)
-    if is_per_view(fit.model_id):
+    if fit.per_view:
         ids, wv = _neighbours(fit.view_sampling, v, cube_resolution)                       # [P, 4]
     else:
         ids, wv = np.zeros((len(pos), 1), np.int64), np.ones((len(pos), 1))
-    value = _EVALUATE[fit.model_id](p, ids, row, col, l, v, fit, cube_resolution)
-    if fit.model_id == "raw":
+    value = evaluate(p, ids, row, col, l, v, fit, cube_resolution)
+    if model.rgb_native:
         field = np.einsum("pvlc,plc->pvc", value, e)
     else:
         colour = to_storage(fit.colour, dtype).astype(np.float64)

@@ -26,7 +26,7 @@ def raw_fit_from_btf(btf):
 def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list[Light] | None = None,
            size: int = 512, tiling: float = 1.0, dtype: str = "f32", device: str = "gl", index=None,
            cube_resolution: int = 128):
-    """Render ``fit`` (a :class:`btfbench.models.base.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
+    """Render ``fit`` (a :class:`btfbench.data.fit.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
 
     ``device="gl"``: the GLSL renderer (:class:`btfbench.gpu.renderer.GLRenderer`, needs EGL).  ``device="cpu"``: the
     numpy reference (:mod:`btfbench.gpu.reference`) on an analytic G-buffer, exact 4-nearest weights, no GL at all.
@@ -45,8 +45,7 @@ def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list
     if device == "cpu":
         from btfbench.gpu.reference import render_cpu
         from btfbench.gpu.renderer import check_index
-        from btfbench.gpu.packing import texel_shape
 
-        idx = None if index is None else check_index(index, texel_shape(fit))
+        idx = None if index is None else check_index(index, fit.texel_shape)
         return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx)
     raise ValueError(f"unknown device {device!r}; use gl or cpu")

@@ -7,7 +7,8 @@ Usage::
 
 ``rgb`` ``[size, size, 3]`` float32 linear radiance, row 0 = top of the image; ``mask`` ``[size, size]`` bool
 (pixels covered by the surface).  See ``gpu/shaders/btf.frag.glsl`` for the equation (paper eq. 3, the
-cosine already inside the BTF) and :mod:`btfbench.gpu.packing` for the texture layouts.
+cosine already inside the BTF) and :mod:`btfbench.gpu.packing` for the texture layouts.  The model's GLSL hook
+comes from the model (``glsl_hook``, :func:`btfbench.gpu.program.model_hook`).
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ import numpy as np
 
 from btfbench.gpu.context import get_context
 from btfbench.gpu.cubemap import interpolation_cubemaps
-from btfbench.gpu.packing import PackedFit, light_sampling_of, pack_fit
+from btfbench.gpu.packing import PackedFit, pack_fit
 from btfbench.gpu.program import build_program
 from btfbench.gpu.scene import Camera, Light, image_size, make_mesh
+from btfbench.models.raw import light_sampling_of
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
 
@@ -51,7 +53,7 @@ def check_index(index, texels: tuple[int, int]) -> np.ndarray:
 class GLRenderer:
     """Textures and programs of one fit on the shared GL context.
 
-    ``fit``: a :class:`btfbench.models.base.Fit` in a pinned layout; ``dtype``: texture storage ``f32`` | ``f16``;
+    ``fit``: a :class:`btfbench.data.fit.Fit` of a registered model; ``dtype``: texture storage ``f32`` | ``f16``;
     ``cube_resolution``: texels per face of the view/light interpolation cube maps; ``index``: optional
     index texture ``[H', W', 2]`` (int, (row, column) into the sample) for synthesised textures.
     """
@@ -95,7 +97,7 @@ class GLRenderer:
         """The shading program for ``n_lights`` lights (compiled once per count, see btf.frag.glsl)."""
         if n_lights not in self._programs:
             prog = self._keep(build_program(self.ctx, "btf.vert.glsl", "btf.frag.glsl",
-                                            dict(self._defines, N_LIGHTS=n_lights)))
+                                            dict(self._defines, N_LIGHTS=n_lights), includes=self.packed.includes))
             for name, unit in _UNITS.items():
                 if name in prog:
                     prog[name].value = unit

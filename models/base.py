@@ -22,6 +22,13 @@ How a model is fitted (what the driver calls):
 * texels coupled through shared arrays or stored data (``couples_texels = True``, ``pca``, ``raw``):
   :meth:`Model.fit_stream`, which streams the BTF itself (:func:`btfbench.data.chunks.iter_chunks`).
 
+How a model is rendered (what :mod:`btfbench.gpu` asks): :attr:`Model.glsl_hook` (where its GLSL evaluation
+hook is) and :meth:`Model.gpu_layout` (its parameters in the order the hook reads them, plus the hook's build
+defines).  The GPU code holds no per-model facts; it groups the layout into RGBA texture layers.
+
+Test data: :meth:`Model.random_params` draws plausible random parameters in the model's layout;
+:func:`btfbench.models.testing.random_fit` wraps them into a :class:`btfbench.data.fit.Fit`.
+
 Frames: light and view vectors ``[..., 3]`` are unit vectors in the tangent frame (z = normal), pointing
 away from the surface.
 """
@@ -34,7 +41,19 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-__all__ = ["Model", "StreamFit"]
+__all__ = ["Model", "StreamFit", "smooth_map"]
+
+
+def smooth_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
+    """A spatially smooth random map ``[H, W]`` (float64): three low-frequency cosines over the texel grid,
+    ``scale`` times their mean.  Draws 9 uniforms from ``rng`` (for :meth:`Model.random_params`)."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w] / max(h, w)
+    out = np.zeros((h, w))
+    for _ in range(3):
+        fx, fy, ph = rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0), rng.uniform(0, 2 * np.pi)
+        out += np.cos(2 * np.pi * (fx * x + fy * y) + ph)
+    return scale * out / 3
 
 
 class StreamFit(NamedTuple):
@@ -60,6 +79,18 @@ class Model(abc.ABC):
     #: True when texels cannot be fitted independently (a basis shared by all texels, stored data): the
     #: driver calls :meth:`fit_stream` instead of :meth:`fit_chunk`.
     couples_texels: ClassVar[bool] = False
+    #: Where the model's GLSL evaluation hook is: the file the shared program ``gpu/shaders/btf.frag.glsl``
+    #: includes as ``models/{MODEL}.glsl``.  ``None`` (built-in models): ``btfbench/gpu/shaders/models/<id>.glsl``.
+    #: A plugin model sets it to the ``.glsl`` file it ships: a path (``str`` / ``os.PathLike``) or an
+    #: ``importlib.resources`` Traversable, e.g. ``importlib.resources.files("my_pkg") / "my_model.glsl"``.
+    #: The hook defines ``void model_load(int field, ivec2 texel)`` and
+    #: ``float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w)`` (RGB-native models:
+    #: ``vec3 model_rgb(...)``), reading the textures :meth:`gpu_layout` fills; its own ``#include`` s resolve
+    #: next to it first, then in ``gpu/shaders`` (e.g. ``lobe.glsl``, the overflow-safe power).
+    glsl_hook: ClassVar[Any] = None
+    #: Order in which the default :meth:`gpu_layout` concatenates the per-texel parameter arrays (the order the
+    #: GLSL hook reads them); empty: the order of :meth:`param_shapes`.
+    gpu_params: ClassVar[tuple[str, ...]] = ()
 
     @abc.abstractmethod
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
@@ -87,6 +118,68 @@ class Model(abc.ABC):
         texel_floats = self.param_count(n_lights) * height * width * fields
         shared_floats = sum(int(np.prod(s)) for s in self.shared_shapes(n_lights).values()) * fields
         return int((texel_floats + shared_floats) * itemsize)
+
+    # --- rendering (btfbench.gpu) ---------------------------------------------------------------------
+    def gpu_defines(self, n_lights: int) -> dict[str, Any]:
+        """The GLSL hook's own build defines (e.g. ``LOBES``), used by the default :meth:`gpu_layout`."""
+        return {}
+
+    def gpu_layout(self, params: dict, n_lights: int) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """The fit's parameters as the GLSL hook reads them: ``(texels, shared, defines)``.
+
+        ``params``: the fit's arrays (:class:`btfbench.data.fit.Fit` layout, float32; ``light_dirs`` left out);
+        ``n_lights``: lights the light dimension refers to.  Returns
+
+        * ``texels`` ``[F, H, W, P]`` float32: per field (F = the views of a per-view model, 1 otherwise) and
+          texel the ``P`` floats in hook order.  The GPU code zero-pads them to ``ceil(P / 4)`` RGBA groups,
+          texture layer ``field * groups + g`` holding floats ``4g .. 4g + 3`` (define ``PARAM_GROUPS``).
+          When ``defines`` holds ``PARAM_GROUPS`` itself, ``texels`` is already the texture array
+          ``[F * PARAM_GROUPS, h, w, C]`` (``C <= 4``) and is stored as it is (``raw``'s light atlas).
+        * ``shared`` ``[rows, L, 4]`` float32 per-field arrays for the 2D texture ``u_shared``, or ``None``.
+        * ``defines``: the hook's build defines (:meth:`gpu_defines` by default); the GPU code adds ``MODEL``,
+          ``PER_VIEW``, ``PARAM_GROUPS``, ``N_LIGHT_SAMPLES`` and, for RGB-native models, ``RGB_NATIVE``.
+
+        The default concatenates the per-texel arrays of :attr:`gpu_params` (default: :meth:`param_shapes`
+        order), each flattened per texel (C order); override it only where the hook reads another layout.
+        """
+        names = self.gpu_params or tuple(self.param_shapes(n_lights))
+        lead = 3 if self.per_view else 2
+        parts = []
+        for name in names:
+            a = np.asarray(params[name], np.float32)
+            parts.append(a.reshape(a.shape[:lead] + (-1,)))
+        texels = np.concatenate(parts, axis=-1)
+        if not self.per_view:
+            texels = texels[None]
+        return texels, None, dict(self.gpu_defines(n_lights))
+
+    # --- test data ------------------------------------------------------------------------------------
+    def random_params(self, rng: np.random.Generator, views, lights, height: int, width: int,
+                      smooth_base=None, colour=None) -> dict[str, np.ndarray]:
+        """Plausible random parameters of an ``height x width`` fit: name -> array in the fit layout
+        (``[V, H, W, *shape]`` / ``[H, W, *shape]`` per texel, ``[V, *shape]`` shared), for tests, benchmarks
+        and golden images (:func:`btfbench.models.testing.random_fit`).
+
+        ``views`` ``[V, 3]`` / ``lights`` ``[L, 3]``: the measured directions (V fields; L lights of the light
+        dimension).  ``smooth_base``: ``None`` for independent values per field and texel, or a smooth map
+        ``[H, W]`` (:func:`smooth_map`) the parameters should vary with, slowly over texels and views, like
+        real fits.  ``colour``: the fit's average colour ``[V, H, W, 3]``, already drawn (RGB-native models
+        may build their RGB from it).  Draws from ``rng`` only, in a fixed order.
+
+        The default draws uniform ``[0, 1)`` values for every :meth:`param_shapes` and :meth:`shared_shapes`
+        array, in that order (``light_dirs`` is set to ``lights``); models override it with values their
+        evaluation and GLSL hook handle well.
+        """
+        v, n_lights = len(views), len(lights)
+        lead = (v, height, width) if self.per_view else (height, width)
+        out = {k: rng.uniform(0.0, 1.0, lead + tuple(s)).astype(np.float32)
+               for k, s in self.param_shapes(n_lights).items()}
+        for k, s in self.shared_shapes(n_lights).items():
+            if k == "light_dirs":
+                out[k] = np.broadcast_to(np.asarray(lights, np.float32), (v, n_lights, 3)).copy()
+            else:
+                out[k] = rng.uniform(0.0, 1.0, (v,) + tuple(s)).astype(np.float32)
+        return out
 
     def options(self) -> dict[str, Any]:
         return dataclasses.asdict(self) if dataclasses.is_dataclass(self) else {}

@@ -8,8 +8,8 @@ away from the surface)::
 Pinned layout: ``params["lobes"]`` ``[V, H, W, k, 4]`` = (a, b, c, n) per lobe.  Evaluation is overflow-safe:
 ``exp(n log(dot))`` with the exponent clipped to :data:`MAX_LOG` and 0 where ``dot <= 0``.
 
-Fitting (per field and texel, by Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`) uses a better
-conditioned internal parametrisation per lobe, ``(p, q, g, n)``:
+Fitting (per field and texel, by Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`)
+uses a better conditioned internal parametrisation per lobe, ``(p, q, g, n)``:
 
     lobe(l) = exp(g + n log(u . l)),   u = (p, q, 1) / sqrt(1 + p^2 + q^2)
 
@@ -29,9 +29,12 @@ Initialisation and the "more lobes never fit worse" guarantee (:func:`fit_fields
    (peak value ``e^-30`` of the field maximum) is kept.
 
 So the loss of k+1 lobes is never above the loss of k lobes on the same field (up to the null lobe, < 1e-12
-relative).  Dark fields (max <= :data:`DARK`) get null lobes ``(0, 0, 0, 1)`` and loss 0; fields with non-finite
-samples get null lobes with ``fallback = True`` and loss :data:`btfbench.fitting.solvers.lm.LOSS_NONFINITE`; neither disturbs the
-others.
+relative).  Dark fields (max <= :data:`btfbench.data.chunks.DARK_LUMINANCE`) get null lobes ``(0, 0, 0, 1)`` and
+loss 0; fields with non-finite samples get null lobes with ``fallback = True`` and loss
+:data:`btfbench.fitting.solvers.lm.LOSS_NONFINITE`; neither disturbs the others.
+
+LM settings arrive resolved (:func:`btfbench.fitting.driver.resolved_fit_options` fills ``"auto"`` / ``None``
+from :data:`LM_DEFAULTS`); the model never resolves them itself.
 """
 
 from __future__ import annotations
@@ -43,25 +46,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from btfbench.data.chunks import DARK_LUMINANCE
 from btfbench.fitting import init as pinit
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
 from btfbench.fitting.options import LMOptions
 
 from btfbench.models.base import Model
+from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds",
-           "N_MIN", "N_MAX", "MAX_LOG", "DARK"]
+           "N_MIN", "N_MAX", "MAX_LOG"]
 
 N_MIN = 0.25
 N_MAX = 256.0
 G_MIN, G_MAX = -30.0, 4.0
 PQ_MAX = 20.0
-#: Largest log value evaluated (exp(80) ~ 5.5e34 stays finite in float32).
-MAX_LOG = 80.0
-#: Fields whose maximum luminance is at most this are dark: null lobes, not fitted.
-DARK = 1e-10
 _DOT_MIN = 1e-6
 _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: klobe's LM preferences (``KLobe.lm_defaults``): the batched backend (benchmarks/bench_fit.py: several times
@@ -110,6 +111,30 @@ class KLobe(Model):
     def evaluate(self, params: dict, light, view=None):
         """Luminance ``[...]`` at ``light`` ``[..., 3]`` from ``params["lobes"]`` ``[k, 4]`` (``view`` unused)."""
         return klobe_luminance(params["lobes"], light)
+
+    def gpu_defines(self, n_lights: int) -> dict:
+        """Hook ``models/klobe.glsl``: ``LOBES``; texels = the lobes' (a, b, c, n), one RGBA group per lobe."""
+        return {"LOBES": int(self.lobes)}
+
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """Lobes near the normal (``c`` ~ 0.8, exponents 1..20); smooth: lobe ``i`` on the mirror-ish axis of
+        each view, scaled ``0.9 - 0.3 i``, exponent ``(4 + 8 i) (1 + base)``."""
+        k = int(self.lobes)
+        views = np.asarray(views, np.float64)
+        v_n, h, w = len(views), height, width
+        p = np.zeros((v_n, h, w, k, 4), np.float32)
+        if smooth_base is not None:
+            base = smooth_base
+            for i in range(k):
+                axis = np.array([-views[:, 0], -views[:, 1], views[:, 2] + 1.0]).T * (0.9 - 0.3 * i)
+                p[:, :, :, i, :3] = axis[:, None, None, :] + 0.1 * (views[:, None, None, :] * 0.0
+                                                                    + base[None, :, :, None])
+                p[:, :, :, i, 3] = (4.0 + 8.0 * i) * (1 + base[None])
+        else:
+            p[..., :3] = rng.normal(0.0, 0.3, (v_n, h, w, k, 3))
+            p[..., 2] += 0.8
+            p[..., 3] = rng.uniform(1.0, 20.0, (v_n, h, w, k))
+        return {"lobes": p}
 
     def fit_chunk(self, lum, views, lights, options):
         """Fit every field of ``N`` texels: ``lum`` ``[V, L, N]`` -> ``lobes`` ``[V, N, k, 4]``, stats ``[V, N]``."""
@@ -216,7 +241,6 @@ def bounds(k: int):
 
 
 def _solve(theta0, fields, lights, options):
-    options = options.resolved(**LM_DEFAULTS)
     k = theta0.shape[1] // 4
     lower, upper = bounds(k)
     return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,
@@ -275,6 +299,11 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     ``"fixed"`` (a data-independent guess, for comparison).  Returns ``(lobes [B, k, 4] float32 pinned
     (a, b, c, n), stats)`` with stats ``converged``, ``iterations``, ``loss`` (mean squared luminance residual of
     the pinned parameters), ``fallback`` -> ``[B]`` numpy arrays.
+
+    ``options`` must be resolved LM settings (no ``"auto"`` / ``None``; the seam raises ``ValueError``
+    otherwise): ``btfbench.fitting.driver.resolved_fit_options(KLobe(k), FitOptions(lm=...)).lm``, or
+    ``LMOptions.resolved(**LM_DEFAULTS)`` for klobe's preferences.  Fields whose maximum is at most
+    :data:`btfbench.data.chunks.DARK_LUMINANCE` are dark (null lobes, not fitted).
     """
     fields = np.asarray(fields, dtype=np.float32)
     lights = np.asarray(lights, dtype=np.float32)
@@ -302,7 +331,7 @@ def _fit_batch(fields, lights, k, options, lowpass, init):
     bad = ~jnp.all(jnp.isfinite(fields), axis=-1)
     clean = jnp.where(bad[:, None], 0.0, fields)
     scale = jnp.max(clean, axis=-1)
-    dark = scale <= DARK
+    dark = scale <= DARK_LUMINANCE
     scale = jnp.where(dark, 1.0, scale)
     normalised = clean / scale[:, None]
     theta, _, converged, iterations, fallback = _fit_normalised(normalised, lights, k, options, lowpass, init)

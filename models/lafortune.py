@@ -6,7 +6,9 @@ One parameter set per texel (``per_view = False``), fitted to all views x lights
 
 (tangent frame, z = normal, l and v pointing away from the surface; the data already contains the cosine
 factor, so luminance = f).  ``max(s, 0)^n`` is taken as 0 for ``s <= 0`` (also when ``n = 0``) and
-``s^n`` is evaluated as ``exp(min(n log s, LOG_CAP))`` so that no exponent overflows float32.
+``s^n`` is evaluated as ``exp(min(n log s, MAX_LOG))`` (:data:`btfbench.models.lobes.MAX_LOG`) so that no
+exponent overflows float32 (and its square in the normal equations is avoided because such a start has a huge
+loss and LM steps away from it).
 
 Layout (pinned): ``params["rho_d"]`` ``[H, W, 1]``, ``params["lobes"]`` ``[H, W, k, 5]`` = (rho_s, Cx, Cy, Cz, n).
 
@@ -32,16 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.models.base import Model
+from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "STANDARD_LOBES",
-           "N_MAX", "LOG_CAP"]
+           "N_MAX", "MAX_LOG"]
 
 #: Upper bound of the lobe exponents (a sharper lobe is not resolved by a 15-degree sampling anyway).
 N_MAX = 512.0
-#: Cap of ``n * log(s)``: ``exp(80)`` ~ 5.5e34 stays finite in float32 (and its square in the normal equations
-#: is avoided because such a start has a huge loss and LM steps away from it).
-LOG_CAP = 80.0
 #: Smallest start value of rho_s relative to the texel's mean luminance: a start exactly on the bound 0 has a
 #: zero derivative in the seam's bound reparametrisation and could never leave it.
 RHO_FLOOR = 1e-2
@@ -70,7 +70,7 @@ def _lobe_terms(x, q):
     s = q @ cvec.T  # [M, k]
     pos = s > 0
     log_s = jnp.log(jnp.where(pos, s, 1.0))
-    expo = jnp.minimum(n * log_s, LOG_CAP)
+    expo = jnp.minimum(n * log_s, MAX_LOG)
     pn = jnp.where(pos, jnp.exp(expo), 0.0)
     return rho_s, n, s, pos, log_s, pn
 
@@ -111,7 +111,7 @@ def direction_products(views, lights) -> np.ndarray:
 
 def _clamped_pow(s, n):
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        return np.where(s > 0, np.exp(np.minimum(n * np.log(np.where(s > 0, s, 1.0)), LOG_CAP)), 0.0)
+        return np.where(s > 0, np.exp(np.minimum(n * np.log(np.where(s > 0, s, 1.0)), MAX_LOG)), 0.0)
 
 
 @register
@@ -125,6 +125,8 @@ class Lafortune(Model):
 
     id: ClassVar[str] = "lafortune"
     per_view: ClassVar[bool] = False
+    #: Hook ``models/lafortune.glsl`` reads (rho_s, Cx, Cy, Cz, n) per lobe, then rho_d.
+    gpu_params: ClassVar[tuple[str, ...]] = ("lobes", "rho_d")
     citation: ClassVar[str] = ("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial "
                                "Bi-directional Reflectance Distribution Functions', Graphics Hardware 2002; "
                                "E. P. F. Lafortune, S.-C. Foo, K. E. Torrance, D. P. Greenberg, 'Non-linear "
@@ -153,12 +155,32 @@ class Lafortune(Model):
         shape = q.shape[:-1]
         return lafortune_value(x, q.reshape(-1, 3)).reshape(shape)
 
+    def gpu_defines(self, n_lights: int) -> dict:
+        return {"LOBES": int(self.lobes)}
+
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """Forward-scattering lobes (``Cx = Cy`` in [-1.1, -0.6], ``Cz`` in [0.6, 1.1], n in [2, 30]); smooth:
+        rho_d a smooth map around 0.2, exponents ``10 (1 + base)``."""
+        from btfbench.models.base import smooth_map
+
+        k, h, w = int(self.lobes), height, width
+        rho_d = rng.uniform(0.05, 0.3, (h, w, 1)).astype(np.float32)
+        lob = np.zeros((h, w, k, 5), np.float32)
+        lob[..., 0] = rng.uniform(0.2, 1.0, (h, w, k))
+        lob[..., 1:3] = -rng.uniform(0.6, 1.1, (h, w, k, 1))
+        lob[..., 3] = rng.uniform(0.6, 1.1, (h, w, k))
+        lob[..., 4] = rng.uniform(2.0, 30.0, (h, w, k))
+        if smooth_base is not None:
+            rho_d[...] = (0.2 + 0.1 * smooth_map(rng, (h, w), 1.0))[..., None]
+            lob[..., 4] = 10.0 * (1 + smooth_base)[..., None]
+        return {"rho_d": rho_d, "lobes": lob}
+
     # --- fitting -------------------------------------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower/upper bounds ``[1 + 5k]``: rho_s >= 0, 0 <= n <= N_MAX; rho_d and C free.
 
         C is left unbounded: a two-sided bound would make the seam's sine reparametrisation scale C by the
-        bound's half width; overflow is prevented by :data:`LOG_CAP` instead.
+        bound's half width; overflow is prevented by :data:`MAX_LOG` instead.
         """
         lo_lobe = [0.0, -np.inf, -np.inf, -np.inf, 0.0]
         hi_lobe = [np.inf, np.inf, np.inf, np.inf, N_MAX]
@@ -197,7 +219,11 @@ class Lafortune(Model):
         return x0.astype(np.float32), np.take_along_axis(losses, order, axis=0)
 
     def fit_chunk(self, lum, views, lights, options):
-        """LM per texel over all ``V x L`` samples; ``lum [V, L, N]`` -> ``rho_d [N, 1]``, ``lobes [N, k, 5]``."""
+        """LM per texel over all ``V x L`` samples; ``lum [V, L, N]`` -> ``rho_d [N, 1]``, ``lobes [N, k, 5]``.
+
+        ``options.lm`` must be resolved (the driver's :func:`btfbench.fitting.driver.resolved_fit_options`); the
+        model does not resolve LM settings itself.
+        """
         from btfbench.fitting.solvers.lm import solve_batched
 
         lum = np.asarray(lum, np.float64)

@@ -56,6 +56,43 @@ class PCA(Model):
         c = int(self.components)
         return {"basis": (c, n_lights), "mean": (n_lights,), "light_dirs": (n_lights, 3)}
 
+    def gpu_defines(self, n_lights: int) -> dict:
+        return {"COMPONENTS": int(self.components), "LIGHT_INTERP": 1}
+
+    def gpu_layout(self, params: dict, n_lights: int):
+        """Hook ``models/pca.glsl``: texels = ``weights`` (``G = ceil(c / 4)`` RGBA groups); shared
+        ``[V * (G + 1), L, 4]``: row ``field * (G + 1) + g``, column j = ``basis[field, 4g:4g+4, j]`` (zero
+        padded), row ``field * (G + 1) + G`` = ``(mean[field, j], 0, 0, 0)``; light cube maps (``LIGHT_INTERP``)."""
+        texels, _, defines = super().gpu_layout(params, n_lights)
+        v, c = texels.shape[0], texels.shape[-1]
+        g = -(-c // 4)
+        basis = np.zeros((v, 4 * g, n_lights), np.float32)
+        basis[:, :c] = np.asarray(params["basis"], np.float32)
+        rows = basis.reshape(v, g, 4, n_lights).transpose(0, 1, 3, 2)  # [V, G, L, 4]
+        mean = np.zeros((v, 1, n_lights, 4), np.float32)
+        mean[:, 0, :, 0] = np.asarray(params["mean"], np.float32)
+        shared = np.concatenate([rows, mean], axis=1).reshape(v * (g + 1), n_lights, 4)
+        return texels, shared, defines
+
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """Weights ~ N(0, 0.3), basis ~ N(0, 1/sqrt(L)), mean ``0.3 + 0.2 lz`` + U(0, 0.1); smooth: the weights a
+        smooth map, basis and mean those of field 0 in every field."""
+        from btfbench.models.base import smooth_map
+
+        c, h, w = int(self.components), height, width
+        lights = np.asarray(lights, np.float64)
+        v_n, l_n = len(views), len(lights)
+        weights = rng.normal(0.0, 0.3, (v_n, h, w, c)).astype(np.float32)
+        basis = rng.normal(0.0, 1.0 / np.sqrt(l_n), (v_n, c, l_n)).astype(np.float32)
+        mean = (0.3 + 0.2 * lights[None, :, 2] + rng.uniform(0, 0.1, (v_n, l_n))).astype(np.float32)
+        if smooth_base is not None:
+            weights = np.broadcast_to(0.3 * smooth_map(rng, (h, w), 1.0)[None, :, :, None],
+                                      weights.shape).astype(np.float32)
+            basis = np.broadcast_to(basis[:1], basis.shape).copy()
+            mean = np.broadcast_to(mean[:1], mean.shape).copy()
+        dirs = np.broadcast_to(lights.astype(np.float32), (v_n, l_n, 3)).copy()
+        return {"weights": weights, "basis": basis, "mean": mean, "light_dirs": dirs}
+
     def evaluate(self, params: dict, light, view):
         """Luminance ``[...]`` at ``light [..., 3]`` (``view`` unused): interpolated mean + weights . basis."""
         ids, w = light_weights(light, params["light_dirs"])

@@ -53,6 +53,20 @@ class PTM(Model):
         light = jnp.asarray(light, dtype=jnp.float32)
         return ptm_basis(light) @ jnp.asarray(params["coeffs"], dtype=jnp.float32)
 
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """Coefficients ~ N(0, 0.2), constant term + 0.5; smooth: a fixed gently peaked polynomial plus
+        ``0.1 base`` and a small view-dependent term.  (GPU layout: the default, ``coeffs`` in order.)"""
+        views = np.asarray(views, np.float64)
+        v_n, h, w = len(views), height, width
+        if smooth_base is not None:
+            a = np.array([-0.2, -0.2, 0.05, 0.1, 0.05, 0.5])
+            wiggle = views[:, None, None, :] * 0.0 + smooth_base[None, :, :, None]
+            p = a + 0.1 * wiggle[..., :1] + 0.05 * views[:, None, None, :1]
+            return {"coeffs": np.broadcast_to(p, (v_n, h, w, 6)).astype(np.float32).copy()}
+        p = rng.normal(0.0, 0.2, (v_n, h, w, 6)).astype(np.float32)
+        p[..., 5] += 0.5
+        return {"coeffs": p}
+
     def fit_chunk(self, lum, views, lights, options):
         """Least squares per texel, one pseudo-inverse for the light set: ``coeffs = pinv(A) @ lum[v]``.
 

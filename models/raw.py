@@ -6,10 +6,15 @@ Per view, texel and measured light the RGB sample is stored: ``params["rgb"]`` `
 
 Measured light set: shared array ``params["light_dirs"]`` ``[V, L, 3]`` (float32 unit vectors, tangent frame,
 z = normal; the same set in every field).  It equals ``Fit.light_sampling`` unless the fit used a light mask,
-then it holds only the fitted lights.  :func:`light_sampling_of` turns it back into a
+then it holds only the fitted lights.  :func:`light_sampling_of` turns it (or a whole fit) back into a
 :class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
-the ring-bilinear one; other sets use nearest4's inverse-angle rule).  The GPU renderer may ignore it and
-build its light look-up from ``Fit.light_sampling`` when no light was held out.
+the ring-bilinear one; other sets use nearest4's inverse-angle rule); the GPU renderer builds its light
+cube maps from ``light_sampling_of(fit)``.
+
+GPU layout (:meth:`Raw.gpu_layout`, hook ``gpu/shaders/models/raw.glsl``): the light dimension is a
+``tiles_x x tiles_y`` atlas (``tiles_x = ceil(sqrt(L))``) of ``H x W`` tiles in each field's texture layer,
+texel ``(x + (j % tiles_x) W, y + (j // tiles_x) H)`` = ``rgb[field, y, x, j]``, because ``V x L`` layers
+would exceed GL_MAX_ARRAY_TEXTURE_LAYERS (2048 on llvmpipe and NVIDIA).
 
 This module also holds the light interpolation used by :mod:`btfbench.models.pca` (same shared array, same rule).
 """
@@ -26,12 +31,13 @@ import numpy as np
 
 from btfbench.data.colour import LUMINANCE_WEIGHTS
 from btfbench.data.directions import SAMPLINGS, Sampling, from_vectors, nearest4
+from btfbench.data.fit import Fit
 
 from btfbench.data.chunks import iter_chunks, light_indices
 from btfbench.models.base import Model, StreamFit
 from btfbench.models.registry import register
 
-__all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "SNAP_DEGREES"]
+__all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "atlas_tiles", "SNAP_DEGREES"]
 
 #: A query light within this angle (degrees) of a measured light takes that sample alone, so evaluating at
 #: the measured directions reproduces the stored values exactly despite float32 round-off in the angles.
@@ -48,10 +54,30 @@ def _sampling_from_bytes(raw: bytes, count: int) -> Sampling:
     return from_vectors(dirs, name="measured")
 
 
-def light_sampling_of(light_dirs) -> Sampling:
-    """The :class:`Sampling` of a measured light set ``[L, 3]`` (a named ring sampling when it is one)."""
-    d = np.ascontiguousarray(np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3))
+def light_sampling_of(source) -> Sampling:
+    """The :class:`Sampling` the light dimension of parameters refers to.
+
+    ``source``: a measured light set ``[L, 3]`` (a named ring sampling when it is one), or a
+    :class:`btfbench.data.fit.Fit`: its ``params["light_dirs"]`` ``[V, L, 3]`` (pca, raw) when present and
+    different from ``fit.light_sampling`` (a fit with held-out lights keeps only the fitted ones; field 0's set,
+    the same in every field), else ``fit.light_sampling``.
+    """
+    if isinstance(source, Fit):
+        dirs = source.params.get("light_dirs")
+        s = source.light_sampling
+        if dirs is None:
+            return s
+        d = np.asarray(dirs, np.float64).reshape(-1, np.shape(dirs)[-2], 3)[0]
+        if len(s) == len(d) and np.allclose(s.vectors, d, atol=1e-5):
+            return s
+        source = d
+    d = np.ascontiguousarray(np.asarray(source, dtype=np.float32).reshape(-1, 3))
     return _sampling_from_bytes(d.tobytes(), d.shape[0])
+
+
+def atlas_tiles(n_lights: int) -> int:
+    """Tiles per row of the raw light atlas (``ceil(sqrt(L))``)."""
+    return int(np.ceil(np.sqrt(n_lights)))
 
 
 def light_weights_host(sampling: Sampling, lights) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +149,36 @@ class Raw(Model):
 
     def shared_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"light_dirs": (n_lights, 3)}
+
+    def gpu_layout(self, params: dict, n_lights: int):
+        """The light atlas (module docstring) ``[V, tiles_y H, tiles_x W, 3]``, one layer per field (so
+        ``PARAM_GROUPS = 1``, stored as it is); defines ``RAW_TILES_X`` and ``LIGHT_INTERP``."""
+        rgb = np.asarray(params["rgb"], np.float32)
+        v, h, w = rgb.shape[:3]
+        tx = atlas_tiles(n_lights)
+        ty = -(-n_lights // tx)
+        atlas = np.zeros((v, ty * h, tx * w, 3), np.float32)
+        for j in range(n_lights):
+            y0, x0 = (j // tx) * h, (j % tx) * w
+            atlas[:, y0:y0 + h, x0:x0 + w] = rgb[:, :, :, j]
+        return atlas, None, {"RAW_TILES_X": tx, "LIGHT_INTERP": 1, "PARAM_GROUPS": 1}
+
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """RGB ~ U(0, 1); smooth: luminance ``0.2 + 0.5 lz (0.5 + 0.5 vz)`` times a smooth map and ``colour``."""
+        from btfbench.models.base import smooth_map
+
+        views, lights = np.asarray(views, np.float64), np.asarray(lights, np.float64)
+        v_n, l_n, h, w = len(views), len(lights), height, width
+        if smooth_base is not None:
+            if colour is None:
+                raise ValueError("raw.random_params(smooth) needs the colour [V, H, W, 3] to multiply")
+            y = 0.2 + 0.5 * lights[None, :, 2] * (0.5 + 0.5 * views[:, None, 2])     # [V, L]
+            rgb = y[:, None, None, :, None] * (1 + smooth_map(rng, (h, w), 0.3))[None, :, :, None, None]
+            rgb = rgb * np.asarray(colour)[:, :, :, None, :]
+        else:
+            rgb = rng.uniform(0.0, 1.0, (v_n, h, w, l_n, 3))
+        dirs = np.broadcast_to(lights.astype(np.float32), (v_n, l_n, 3)).copy()
+        return {"rgb": rgb.astype(np.float32), "light_dirs": dirs}
 
     def evaluate_rgb(self, params: dict, colour, light, view):
         """RGB ``[..., 3]`` at ``light [..., 3]``: nearest4-weighted stored samples (``colour`` ignored)."""

@@ -13,10 +13,7 @@ they are written here too (:func:`write_png16`), with the unfiltered scanlines a
 
 from __future__ import annotations
 
-import os
-import shutil
 import struct
-import uuid
 import zlib
 from functools import lru_cache
 from pathlib import Path
@@ -27,7 +24,7 @@ from btfbench.data.colour import srgb_decode, srgb_encode
 from btfbench.data.errors import BTFFormatError
 
 __all__ = ["read_linear_rgb", "write_srgb", "decode_lut", "quantise_srgb", "quantisation_error_bound", "box_downsample",
-           "atomic_folder", "ArraySink", "exr_available"]
+           "ArraySink", "exr_available"]
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -262,38 +259,6 @@ def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:
         raise ValueError(f"downsample factor {factor} larger than the image {img.shape[:2]}")
     cut = img[:h * factor, :w * factor]
     return cut.reshape(h, factor, w, factor, -1).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
-
-
-class atomic_folder:
-    """``with atomic_folder(path, overwrite) as tmp:`` write into ``tmp``; it is renamed onto ``path`` on success.
-
-    On an exception the temporary folder is removed, so nothing half-written is left behind.
-    """
-
-    def __init__(self, path, overwrite: bool = False):
-        self.path = Path(path)
-        if self.path.exists() and not overwrite:
-            raise FileExistsError(f"{self.path}: already exists (pass overwrite=True / --force to replace it)")
-        self.overwrite = overwrite
-        self.tmp = self.path.parent / f".{self.path.name}.partial-{uuid.uuid4().hex[:8]}"
-
-    def __enter__(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp.mkdir()
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return False
-        if self.path.exists():
-            old = self.path.parent / f".{self.path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(self.path, old)
-            os.replace(self.tmp, self.path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self.tmp, self.path)
-        return False
 
 
 class ArraySink:

@@ -14,9 +14,7 @@ an interrupted write never leaves a half BTF behind.  Loading never copies ``dat
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +22,7 @@ import numpy as np
 from btfbench.data.container import BTF, content_hash
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import replace_path, tmp_sibling
 
 __all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter"]
 
@@ -39,10 +38,6 @@ def is_native(path) -> bool:
         return json.loads((p / "meta.json").read_text()).get("format") == FORMAT
     except (OSError, ValueError):
         return False
-
-
-def _tmp_sibling(path: Path) -> Path:
-    return path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
 
 
 class NativeWriter:
@@ -68,7 +63,7 @@ class NativeWriter:
         self.name, self.source, self.meta = name, source, dict(meta or {})
         self.truth = dict(truth or {})
         self.overwrite = overwrite
-        self._tmp = _tmp_sibling(self.path)
+        self._tmp = tmp_sibling(self.path)
         self._tmp.mkdir(parents=True)
         self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype, shape=self.shape)
 
@@ -108,12 +103,7 @@ class NativeWriter:
             if not self.overwrite:
                 shutil.rmtree(self._tmp, ignore_errors=True)
                 raise FileExistsError(f"{self.path}: already exists")
-            old = _tmp_sibling(self.path)
-            os.replace(self.path, old)
-            os.replace(self._tmp, self.path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self._tmp, self.path)
+        replace_path(self._tmp, self.path)
         return self.path
 
 

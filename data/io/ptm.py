@@ -53,8 +53,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,6 +60,7 @@ import numpy as np
 
 from btfbench.data.colour import LUMINANCE_WEIGHTS, srgb_decode
 from btfbench.data.directions import Sampling
+from btfbench.data.files import atomic_write_bytes
 from btfbench.data.fit import Fit
 from btfbench.data.errors import BTFFormatError
 
@@ -400,20 +399,6 @@ def _header(fmt: str, width: int, height: int, scale, bias) -> bytes:
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
-def _atomic_write(path, blob: bytes, overwrite: bool) -> Path:
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
-    tmp = path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
-    try:
-        tmp.write_bytes(blob)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_ptm_lrgb(path, coeffs, rgb, scale, bias, overwrite: bool = False) -> Path:
     """Write a ``PTM_FORMAT_LRGB`` file (atomic).
 
@@ -427,7 +412,7 @@ def write_ptm_lrgb(path, coeffs, rgb, scale, bias, overwrite: bool = False) -> P
         raise ValueError(f"need coeffs [H, W, 6] and uint8 rgb [H, W, 3], got {q.shape} and {rgb.shape} {rgb.dtype}")
     h, w = q.shape[:2]
     blob = _header("PTM_FORMAT_LRGB", w, h, scale, bias) + q[::-1].tobytes() + rgb[::-1].tobytes()
-    return _atomic_write(path, blob, overwrite)
+    return atomic_write_bytes(path, blob, overwrite=overwrite)
 
 
 def write_ptm_rgb(path, coeffs, scale, bias, overwrite: bool = False) -> Path:
@@ -437,7 +422,7 @@ def write_ptm_rgb(path, coeffs, scale, bias, overwrite: bool = False) -> Path:
         raise ValueError(f"need coeffs [3, H, W, 6], got {q.shape}")
     h, w = q.shape[1:3]
     blob = _header("PTM_FORMAT_RGB", w, h, scale, bias) + q[:, ::-1].tobytes()
-    return _atomic_write(path, blob, overwrite)
+    return atomic_write_bytes(path, blob, overwrite=overwrite)
 
 
 def write_ptm_jpeg_lrgb(path, coeffs, rgb, scale, bias, quality: int = 95, predict=None,
@@ -512,4 +497,4 @@ def _write_jpeg(path, fmt: str, planes: list, scale, bias, quality: int, predict
     lines = [str(quality), " ".join(map(str, transform)), zeros, zeros, " ".join(map(str, order)),
              " ".join(map(str, reference)), " ".join(str(len(s)) for s in streams), zeros]
     blob = _header(fmt, w, h, scale, bias) + ("\n".join(lines) + "\n").encode() + b"".join(streams)
-    return _atomic_write(path, blob, overwrite)
+    return atomic_write_bytes(path, blob, overwrite=overwrite)

@@ -214,7 +214,8 @@ def write_rti(btf: BTF, path, view: int = 0, overwrite: bool = False, fmt: str =
 
     For tests and export; atomic.  ``subdir`` puts the images in a sub-folder (as rti-loewenkopf64 does).
     """
-    from btfbench.data.io.images import atomic_folder, write_srgb
+    from btfbench.data.files import atomic_folder
+    from btfbench.data.io.images import write_srgb
 
     with atomic_folder(path, overwrite) as tmp:
         folder = tmp / subdir if subdir else tmp

@@ -32,7 +32,8 @@ import numpy as np
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, ubo2003
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.io.images import ArraySink, atomic_folder, read_linear_rgb, write_exr, write_srgb
+from btfbench.data.files import atomic_folder
+from btfbench.data.io.images import ArraySink, read_linear_rgb, write_exr, write_srgb
 
 __all__ = ["looks_like", "parse_name", "read_ubo2003", "write_ubo2003", "read_angle_folders",
            "write_angle_folders", "VIEW_FOLDER"]

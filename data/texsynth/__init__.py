@@ -35,12 +35,10 @@ missing keys, a wrong shape or dtype, or coordinates outside ``[0, S)``.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
 from btfbench.data.texsynth.analysis import TextonAnalysis, analyse_sample, kmeans, streamed_pca
-from btfbench.data.texsynth.figure import figure6
 from btfbench.data.texsynth.indexfile import INDEX_FORMAT, TextureIndex, load_index, lookup, save_index
 from btfbench.data.texsynth.memory import INDEX_BYTES_PER_TEXEL, memory_report
 from btfbench.data.texsynth.quality import histogram_distance, orientation_coherence, seam_statistics
@@ -51,7 +49,6 @@ __all__ = [
     "analyse_sample", "streamed_pca", "kmeans", "causal_offsets", "coherence_sets", "synthesize_index",
     "synthesize", "save_index", "load_index", "lookup", "memory_report",
     "seam_statistics", "histogram_distance", "orientation_coherence", "quality_report", "default_pairs",
-    "figure6", "cmd_synthesize",
 ]
 
 
@@ -129,25 +126,3 @@ def quality_report(btf, tindex: TextureIndex, pairs=None) -> dict:
                              for p, a, b in zip(pairs, o_sample, o_synth)]
     report["pairs_used"] = [list(p) for p in pairs]
     return report
-
-
-def cmd_synthesize(args) -> int:
-    """``btfbench synthesize DATA --sample S --size N [--seed] -o INDEX [--force]``: write an index file."""
-    from btfbench.data.io import open_btf
-
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out}: already exists (use --force to replace it)")
-    btf = open_btf(args.data)
-    origin = getattr(args, "origin", None)
-    origin = (0, 0) if origin is None else tuple(int(c) for c in str(origin).split(","))
-    tindex = synthesize(btf, sample=args.sample, size=args.size, seed=args.seed, origin=origin,
-                        dims=getattr(args, "dims", None) or 16, textons=getattr(args, "textons", None) or 128,
-                        wrap=bool(getattr(args, "wrap", False)))
-    save_index(tindex, out, overwrite=args.force)
-    times = tindex.meta["time_s"]
-    print(f"wrote {out}: {tindex.height}x{tindex.width} index into a {tindex.sample_size}^2 sample at "
-          f"{tindex.sample_origin} of {btf.name}; {tindex.meta['n_textons']} textons, "
-          f"{100 * tindex.meta['explained_variance']:.1f}% variance in {tindex.meta['params']['dims']} dims; "
-          f"analysis {times['analysis']:.2f} s, synthesis {times['synthesis']:.2f} s")
-    return 0

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import atomic_file
 
 __all__ = ["INDEX_FORMAT", "TextureIndex", "save_index", "load_index", "lookup"]
 
@@ -76,16 +76,10 @@ def save_index(tindex: TextureIndex, path, overwrite: bool = False) -> Path:
     size = np.asarray(int(tindex.sample_size), dtype=np.int64)
     _check(path, index, origin, size)
     meta = dict(tindex.meta, format=INDEX_FORMAT, version=1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:8]}"
-    try:
+    with atomic_file(path, overwrite=overwrite) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, index=index.astype(np.int16), sample_origin=origin, sample_size=size,
                      meta=np.array(json.dumps(meta)))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -1,5 +1,5 @@
-"""``btfbench render`` (gpu/cli.py; named test_gpu_cli because tests/ has no packages and fitting has a test_cli):
-fit folders and data sources, PNG + raw output, index files, overwrite refusal."""
+"""``btfbench render`` (:mod:`btfbench.cli.render`): fit folders and data sources, PNG + raw output, index files,
+overwrite refusal."""
 
 import numpy as np
 import pytest
@@ -35,7 +35,7 @@ def test_render_a_data_source_as_raw_reproduces_the_measured_image(tmp_path, rng
 
 
 @pytest.mark.gl
-def test_render_a_fit_folder_on_gl_and_cpu(tmp_path, fit_factory):
+def test_render_a_fit_folder_on_gl_and_cpu(tmp_path, fit_factory, gl):
     fit = fit_factory("klobe", smooth=True)
     fit.save(tmp_path / "fit")
     out = {}
@@ -51,7 +51,7 @@ def test_render_a_fit_folder_on_gl_and_cpu(tmp_path, fit_factory):
 
 
 @pytest.mark.gl
-def test_render_with_an_index_file(tmp_path, fit_factory):
+def test_render_with_an_index_file(tmp_path, fit_factory, gl):
     from btfbench.data.texsynth.indexfile import TextureIndex, save_index
 
     fit = fit_factory("ptm")

@@ -1,7 +1,5 @@
 """The quick config end to end (small sizes): every output file, parseable tables, valid PNGs, cache hits."""
 
-import json
-
 import numpy as np
 import pandas as pd
 import pytest
@@ -9,32 +7,13 @@ from PIL import Image
 
 from btfbench.experiments.runner import run
 
-# Small enough for the default suite; same code paths as `btfbench run quick`.
-OVERRIDES = {
-    "stability": {"texels": 4, "noise": [0.0, 0.03], "models": ["ptm", "klobe(lobes=2)"]},
-    "renders": {"size": 32, "frames": 1},
-    "real_data": {"max_size": 6, "models": [{"id": "ptm"}, {"id": "pca", "components": 4}]},
-    "synthesis": {"sample": 8, "size": 16},
-}
-
-# The paper's three models, one more klobe and a PCA (the slow test runs every model of quick.toml).
-MODELS = ["lafortune(lobes=2)", "ptm", "klobe(lobes=1)", "klobe(lobes=2)", "pca(components=4)", "raw"]
+# The run itself is the session fixture ``runs`` in conftest.py (smallest sizes, a model subset).
 
 EXPECTED = ["table1.csv", "table1.md", "table1.tex", "records.jsonl", "REPORT.md", "asymmetry.csv",
             "stability.csv", "budget_choice.csv", "synthesis_memory.csv", "synthesis_quality.csv"]
 FIGURES = ["figure3_rf_vs_lf.png"] + [f"{kind}_{m}.png" for kind in ("figure3", "figure4", "figure5", "renders",
                                                                       "pareto", "figure6")
                                        for m in ("corduroy", "knitted_wool", "proposte")]
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("quick")
-    first = run("quick", out=out, materials_override={"texels": 8}, overrides=OVERRIDES, models_filter=MODELS)
-    first_records = [json.loads(x) for x in (out / "records.jsonl").read_text().splitlines()]
-    second = run("quick", out=out, materials_override={"texels": 8}, overrides=OVERRIDES, models_filter=MODELS)
-    second_records = [json.loads(x) for x in (out / "records.jsonl").read_text().splitlines()]
-    return out, first, first_records, second, second_records
 
 
 def test_every_output_exists(runs):
@@ -83,8 +62,8 @@ def test_second_run_hits_the_cache(runs):
     assert all(r["cached"] for r in fits2), [r for r in fits2 if not r["cached"]]
     assert all(r["cached"] for r in rec2 if r["kind"] in ("score", "generate"))
     # Same numbers from the cache.
-    t1 = first.sections["entries"].set_index(["material", "model"])["mean_abs_luminance_error"]
-    t2 = second.sections["entries"].set_index(["material", "model"])["mean_abs_luminance_error"]
+    t1 = first.results.table1.entries.set_index(["material", "model"])["mean_abs_luminance_error"]
+    t2 = second.results.table1.entries.set_index(["material", "model"])["mean_abs_luminance_error"]
     pd.testing.assert_series_equal(t1, t2)
 
 

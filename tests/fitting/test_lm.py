@@ -1,16 +1,21 @@
 """The Levenberg-Marquardt seam: backends agree, batching changes nothing, bounds hold, bad problems stay
-isolated, the analytic Jacobian is really used by jaxopt."""
+isolated, the analytic Jacobian is really used by jaxopt, unresolved settings are refused, backends are
+imported only when they run."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from btfbench.fitting.solvers import lm
+from btfbench.fitting.solvers import batched_lm, bounds, jaxopt_lm, lm
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
 from btfbench.fitting.options import LMOptions
 
@@ -35,7 +40,8 @@ def _problems(rng, n):
 
 
 def _solve(x0, y, **kw):
-    options = LMOptions(**{"max_iter": 100, **kw})
+    """Solve with ``kw`` over the generic settings (the seam takes resolved options only)."""
+    options = LMOptions(**{"max_iter": 100, **kw}).resolved()
     return solve_batched(decay_residual, x0, y, options, jacobian_fn=decay_jacobian, shared=T)
 
 
@@ -60,8 +66,9 @@ def test_backends_agree(rng):
 
 
 def test_auto_means_jaxopt_here(rng):
-    """``solver="auto"`` (the default) is the reference backend for a model without a preference."""
+    """``solver="auto"`` (the default) resolves to the reference backend for a model without a preference."""
     assert LMOptions().solver == "auto"
+    assert LMOptions().resolved().solver == "jaxopt"
     _, y, x0 = _problems(rng, 4)
     auto, ref = _solve(x0, y), _solve(x0, y, solver="jaxopt")
     np.testing.assert_array_equal(np.asarray(auto.params), np.asarray(ref.params))
@@ -114,7 +121,7 @@ def test_broadcasting_functions_match_vmapped(rng, every):
     """``broadcasting=True`` (the batch-last functions called once on the batch) gives the vmapped result."""
     _, y, x0 = _problems(rng, 12)
     y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
-    options = LMOptions(solver="batched", max_iter=100, compact_every=every, lanes=16)
+    options = LMOptions(solver="batched", max_iter=100, compact_every=every, lanes=16).resolved()
     ref = solve_batched(decay_residual, x0, y, options, jacobian_fn=decay_jacobian, shared=T)
     bro = solve_batched(decay_residual_b, x0, y, options, jacobian_fn=decay_jacobian_b, shared=T,
                         broadcasting=True)
@@ -140,10 +147,10 @@ def test_linear_solve_batch_last(rng, n):
     want = np.linalg.solve(a.astype(np.float64), b.astype(np.float64)[..., None])[..., 0]
     a_t, b_t = jnp.asarray(np.moveaxis(a, 0, -1)), jnp.asarray(b.T)
     for method in ("cholesky", "lu"):
-        got = np.asarray(lm._linear_solve(a_t, b_t, method)).T
+        got = np.asarray(batched_lm._linear_solve(a_t, b_t, method)).T
         np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4, err_msg=method)
     indefinite = -jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, 2))
-    assert np.all(np.isnan(np.asarray(lm._linear_solve(indefinite, jnp.ones((n, 2)), "cholesky"))))
+    assert np.all(np.isnan(np.asarray(batched_lm._linear_solve(indefinite, jnp.ones((n, 2)), "cholesky"))))
 
 
 def test_options_resolution():
@@ -164,7 +171,7 @@ def test_bounds_are_respected(rng, solver):
     truth, y, x0 = _problems(rng, 6)
     lower = np.array([0.0, 0.0, -np.inf], np.float32)
     upper = np.array([np.inf, 0.4, np.inf], np.float32)  # every true decay rate is above 0.5
-    result = solve_batched(decay_residual, x0, y, LMOptions(solver=solver, max_iter=100),
+    result = solve_batched(decay_residual, x0, y, LMOptions(solver=solver, max_iter=100).resolved(),
                            jacobian_fn=decay_jacobian, lower=lower, upper=upper, shared=T)
     params = np.asarray(result.params)
     assert np.all(params[:, 1] <= 0.4 + 1e-6) and np.all(params[:, 1] >= 0.0)
@@ -199,11 +206,11 @@ def test_analytic_jacobian_is_used_by_jaxopt_and_agrees_with_forward(rng):
 
     _, y, x0 = _problems(rng, 3)
     y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
-    analytic = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="analytic"),
+    analytic = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="analytic").resolved(),
                              jacobian_fn=counting_jacobian, shared=T)
     assert calls, "jaxopt never called the analytic Jacobian"
     n_calls = len(calls)
-    forward = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="forward"),
+    forward = solve_batched(decay_residual, x0, y, LMOptions(solver="jaxopt", jacobian="forward").resolved(),
                             jacobian_fn=counting_jacobian, shared=T)
     assert len(calls) == n_calls, "jacobian='forward' must not call the analytic Jacobian"
     np.testing.assert_allclose(np.asarray(analytic.params), np.asarray(forward.params), atol=1e-5)
@@ -211,8 +218,8 @@ def test_analytic_jacobian_is_used_by_jaxopt_and_agrees_with_forward(rng):
 
 def test_jaxopt_jac_fun_fix():
     """jaxopt 0.8.5 drops ``jac_fun`` when ``materialize_jac=True``; the seam's subclass keeps it."""
-    solver = lm._JaxoptLM(residual_fun=decay_residual, jac_fun=decay_jacobian, materialize_jac=True,
-                          solver="cholesky")
+    solver = jaxopt_lm._JaxoptLM(residual_fun=decay_residual, jac_fun=decay_jacobian, materialize_jac=True,
+                                 solver="cholesky")
     assert solver._jac_fun is decay_jacobian
 
 
@@ -220,10 +227,10 @@ def test_reparametrisation_round_trip_and_derivative():
     lo = jnp.array([0.0, -jnp.inf, 1.0, -jnp.inf])
     hi = jnp.array([2.0, 3.0, jnp.inf, jnp.inf])
     x = jnp.array([0.5, -4.0, 7.0, 1.5])
-    z = lm._to_z(x, lo, hi)
-    back, dxdz = lm._to_x(z, lo, hi)
+    z = bounds._to_z(x, lo, hi)
+    back, dxdz = bounds._to_x(z, lo, hi)
     np.testing.assert_allclose(np.asarray(back), np.asarray(x), atol=1e-5)
-    numeric = jax.jacfwd(lambda z: lm._to_x(z, lo, hi)[0])(z)
+    numeric = jax.jacfwd(lambda z: bounds._to_x(z, lo, hi)[0])(z)
     np.testing.assert_allclose(np.asarray(jnp.diag(numeric)), np.asarray(dxdz), atol=1e-6)
 
 
@@ -231,3 +238,52 @@ def test_rejects_unknown_solver():
     with pytest.raises(ValueError, match="unknown LM solver"):
         solve_batched(decay_residual, np.zeros((1, 3), np.float32), np.zeros((1, 24), np.float32),
                       LMOptions(solver="nope"), shared=T)
+
+
+@pytest.mark.parametrize("options", [LMOptions(), LMOptions(solver="auto", tol=1e-6, damping=1e-3),
+                                     LMOptions(solver="jaxopt", damping=1e-3),
+                                     LMOptions(solver="batched", tol=1e-6)],
+                         ids=["default", "auto", "tol-none", "damping-none"])
+def test_refuses_unresolved_settings(options):
+    """The seam resolves nothing: ``"auto"`` / ``None`` settings are the driver's to resolve."""
+    with pytest.raises(ValueError, match="LM settings must be resolved by btfbench.fitting.driver"):
+        solve_batched(decay_residual, np.zeros((1, 3), np.float32), np.zeros((1, 24), np.float32), options,
+                      shared=T)
+
+
+_LAZY_IMPORTS = textwrap.dedent("""
+    import json, sys
+    import jax.numpy as jnp
+    import numpy as np
+    from btfbench.fitting.options import LMOptions
+    from btfbench.fitting.solvers.lm import solve_batched
+
+    def residual(x, y, t):
+        return x[0] * t + x[1] - y
+
+    t = jnp.linspace(0.0, 1.0, 6)
+    y = np.stack([2.0 * np.asarray(t) + 1.0] * 4).astype(np.float32)
+    x0 = np.zeros((4, 2), np.float32)
+    names = ("jaxopt", "optimistix", "btfbench.fitting.solvers.jaxopt_lm", "btfbench.fitting.solvers.optimistix_lm")
+    seen = {"import": [n for n in names if n in sys.modules]}
+    for every in (0, 2):  # one while loop, then the refilled lanes
+        r = solve_batched(residual, x0, y, LMOptions(solver="batched", compact_every=every).resolved(), shared=t)
+        assert np.allclose(np.asarray(r.params), [2.0, 1.0], atol=1e-3), r.params
+    seen["batched"] = [n for n in names if n in sys.modules]
+    r = solve_batched(residual, x0, y, LMOptions(solver="jaxopt").resolved(), shared=t)
+    assert np.allclose(np.asarray(r.params), [2.0, 1.0], atol=1e-3), r.params
+    seen["jaxopt"] = [n for n in names if n in sys.modules]
+    print(json.dumps(seen))
+""")
+
+
+def test_backends_are_imported_only_when_they_run():
+    """Importing the seam and running the batched backend loads neither jaxopt nor optimistix; running
+    ``solver="jaxopt"`` loads jaxopt (and still not optimistix).  A fresh interpreter, so nothing else loaded
+    them first."""
+    proc = subprocess.run([sys.executable, "-c", _LAZY_IMPORTS], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert seen["import"] == []
+    assert "jaxopt" not in seen["batched"] and "optimistix" not in seen["batched"], seen
+    assert "jaxopt" in seen["jaxopt"] and "optimistix" not in seen["jaxopt"], seen

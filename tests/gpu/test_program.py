@@ -57,3 +57,35 @@ def test_every_model_hook_exists_and_the_shared_program_expands():
         src = load_source("btf.frag.glsl", {"MODEL": model, "MAX_LIGHTS": 8})
         assert src.count("void interp4(") == 1
         assert src.count("void model_load(") == 1
+
+
+def test_includes_map_an_include_to_a_file_outside_the_root(tmp_path):
+    """How a plugin's hook enters the shared program: the (expanded) include name maps to its file, whose own
+    relative includes resolve next to it, then under the root."""
+    _write(tmp_path, {"root/m.glsl": '#include "hooks/{MODEL}.glsl"\n', "root/lib.glsl": "float lib_fn();\n",
+                      "plugin/h.glsl": '#include "near.glsl"\n#include "lib.glsl"\n// plugin hook\n',
+                      "plugin/near.glsl": "float near_fn();\n"})
+    src = load_source("m.glsl", {"MODEL": "mine"}, root=tmp_path / "root",
+                      includes={"hooks/mine.glsl": tmp_path / "plugin" / "h.glsl"})
+    assert "// plugin hook" in src and "float near_fn();" in src and "float lib_fn();" in src
+    with pytest.raises(ShaderIncludeError, match="not found"):
+        load_source("m.glsl", {"MODEL": "mine"}, root=tmp_path / "root",
+                    includes={"hooks/mine.glsl": tmp_path / "plugin" / "missing.glsl"})
+
+
+def test_model_hook_is_the_builtin_file_or_the_models_own():
+    from importlib.resources import files
+
+    from btfbench.gpu.program import model_hook
+    from btfbench.models import get_model
+
+    assert model_hook(get_model("klobe")) == SHADER_DIR / "models" / "klobe.glsl"
+
+    class Plugin:
+        id = "mine"
+        glsl_hook = files("btfbench.gpu") / "shaders" / "models" / "ptm.glsl"      # a Traversable
+
+    hook = model_hook(Plugin())
+    src = load_source("btf.frag.glsl", {"MODEL": "mine", "N_LIGHTS": 1}, includes={"models/mine.glsl": hook})
+    assert src.count("void model_load(") == 1 and "ptm hook" in src.lower()
+

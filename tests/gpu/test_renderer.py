@@ -12,6 +12,8 @@ from btfbench.data.directions import sph_to_vec, ubo2003
 from btfbench.gpu.reference import shade
 from btfbench.gpu.renderer import GLRenderer
 from btfbench.gpu.scene import Camera, Light
+from btfbench.models import MODELS
+from btfbench.models.testing import random_fit
 
 MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
 pytestmark = pytest.mark.gl
@@ -205,3 +207,28 @@ def test_permuted_index_matches_the_reference(renderers):
     ri.release()
     with pytest.raises(ValueError, match="outside"):
         GLRenderer(r.fit, index=index + h)
+
+
+@pytest.mark.parametrize("model_id", sorted(set(MODELS) - set(MODEL_IDS)))
+def test_plugin_models_render_through_their_own_hook(gl, registered_rgb, model_id):
+    """A registered plugin model (the example hsh, registered by tests/conftest.py) packs generically, renders
+    through its ``glsl_hook`` and matches its own evaluate_rgb on the plane at a measured view and light."""
+    fit = random_fit(model_id, ubo2003(), 8, 8, np.random.default_rng(1))
+    r = GLRenderer(fit, cube_resolution=CUBE)
+    try:
+        vt, vp, lt, lp = 60.0, 36.0, 45.0, 100.0
+        img, _ = r.render("plane", Camera(vt, vp), [Light.directional(lt, lp)], size=8)
+    finally:
+        r.release()
+    expect = registered_rgb(fit, ubo2003().find(vt, vp), sph_to_vec(lt, lp), sph_to_vec(vt, vp))
+    np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)
+
+
+def test_unknown_model_is_a_clear_error(fit_factory):
+    from btfbench.gpu.packing import pack_fit
+
+    fit = fit_factory("ptm")
+    fit.model_id = "no-such-model"
+    with pytest.raises(ValueError, match="cannot render a fit of model 'no-such-model'"):
+        pack_fit(fit)
+

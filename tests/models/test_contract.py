@@ -150,3 +150,34 @@ def test_dark_and_saturated_texels(fitted):
     assert np.mean(np.abs(y[:, :, 0, 0])) < 0.05
     if fit.colour is not None:
         np.testing.assert_allclose(fit.colour[..., 0, 0, :], 1.0, atol=1e-6)  # neutral colour of a dark texel
+
+
+@pytest.mark.parametrize("model_id", MODEL_IDS)
+def test_random_fit_checks_and_packs_its_declared_parameters(model_id):
+    """random_fit builds the declared layout (check_fit accepts it) and the GPU packing stores exactly the
+    model's per-texel floats: param_count minus the average colour (RGB-native: no colour texture)."""
+    from btfbench.data.directions import ubo2003
+    from btfbench.gpu.packing import pack_fit
+    from btfbench.models.testing import random_fit
+
+    model = btfbench.models.get_model(model_id)
+    h, w = 4, 3
+    fit = random_fit(model, ubo2003(), h, w, np.random.default_rng(0))
+    assert btfbench.models.check_fit(fit) is fit
+    assert model_of(fit) == model and fit.texel_shape == (h, w) and fit.per_view == model.per_view
+    n_l = len(fit.light_sampling)
+    per_texel = model.param_count(n_l) - (0 if model.rgb_native else 3)
+    p = {k: np.asarray(v, np.float32) for k, v in fit.params.items() if k != "light_dirs"}
+    texels, shared, defines = model.gpu_layout(p, n_l)
+    assert texels.shape[0] == fit.n_fields
+    assert texels.size == per_texel * fit.n_fields * h * w       # no float lost or added (padding aside)
+    packed = pack_fit(fit)
+    groups = packed.defines["PARAM_GROUPS"]
+    assert packed.params.shape[0] == fit.n_fields * groups
+    if "PARAM_GROUPS" not in defines:                            # grouped by the GPU code: RGBA, zero padded
+        assert groups == -(-per_texel // 4) and packed.params.shape[1:] == (h, w, 4)
+        flat = packed.params.reshape(fit.n_fields, groups, h, w, 4).transpose(0, 2, 3, 1, 4)
+        np.testing.assert_array_equal(flat.reshape(fit.n_fields, h, w, -1)[..., :per_texel], texels)
+    assert (packed.colour is None) == model.rgb_native
+    assert packed.hook is not None and packed.hook.is_file()
+

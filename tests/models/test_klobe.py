@@ -12,12 +12,19 @@ import btfbench.models
 from btfbench.data.directions import ubo2003
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE
 from btfbench.fitting.options import FitOptions, LMOptions
-from btfbench.fitting.driver import fit_btf
+from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.models.klobe import (KLobe, fit_fields, internal_to_pinned, klobe_luminance, lobe_jacobian,
                                    lobe_residual)
 
 LIGHTS = ubo2003().vectors.astype(np.float32)
-OPTIONS = LMOptions(solver="batched", max_iter=100, compact_every=0)  # one compiled shape per stage
+
+
+def _lm(**kw) -> LMOptions:
+    """LM settings resolved as the driver resolves them for klobe (``fit_fields`` takes resolved options)."""
+    return resolved_fit_options(KLobe(), FitOptions(lm=LMOptions(**kw))).lm
+
+
+OPTIONS = _lm(solver="batched", max_iter=100, compact_every=0)  # one compiled shape per stage
 
 
 def _np_luminance(lobes, lights):
@@ -110,6 +117,24 @@ def test_record_stores_the_resolved_lm_options():
     assert (lm["solver"], lm["tol"], lm["damping"]) == ("jaxopt", 1e-6, LM_DEFAULTS["damping"])
 
 
+def test_fit_fields_takes_resolved_options(rng):
+    """The model resolves nothing: unresolved LM settings reach the seam, which refuses them."""
+    y = _np_luminance(_known_lobes(rng, 2), LIGHTS).astype(np.float32)
+    with pytest.raises(ValueError, match="LM settings must be resolved"):
+        fit_fields(y, LIGHTS, 1, LMOptions(max_iter=5))
+
+
+def test_one_name_per_constant():
+    """The exponent cap is ``btfbench.models.lobes.MAX_LOG`` for both lobe models; the dark threshold is the
+    data core's ``DARK_LUMINANCE``."""
+    from btfbench.data.chunks import DARK_LUMINANCE
+    from btfbench.models import klobe, lafortune, lobes
+
+    assert klobe.MAX_LOG is lobes.MAX_LOG and lafortune.MAX_LOG is lobes.MAX_LOG and lobes.MAX_LOG == 80.0
+    assert not hasattr(klobe, "DARK") and not hasattr(lafortune, "LOG_CAP")
+    assert klobe.DARK_LUMINANCE is DARK_LUMINANCE
+
+
 def test_internal_to_pinned_preserves_the_function(rng):
     theta = np.array([[0.3, -0.2, np.log(0.4), 3.0, -0.5, 0.4, np.log(0.3), 25.0]], np.float32)
     scale = np.array([2.5], np.float32)
@@ -121,7 +146,7 @@ def test_internal_to_pinned_preserves_the_function(rng):
 def test_auto_solver_is_batched(rng):
     """klobe resolves the default ``solver="auto"`` to the batched backend (bit-identical results)."""
     y = _np_luminance(_known_lobes(rng, 8), LIGHTS).astype(np.float32)
-    auto = fit_fields(y, LIGHTS, 2, LMOptions(max_iter=100, compact_every=0))
+    auto = fit_fields(y, LIGHTS, 2, _lm(max_iter=100, compact_every=0))
     batched = fit_fields(y, LIGHTS, 2, OPTIONS)
     np.testing.assert_array_equal(auto[0], batched[0])
     np.testing.assert_array_equal(auto[1]["iterations"], batched[1]["iterations"])
@@ -131,7 +156,7 @@ def test_auto_solver_is_batched(rng):
 def test_recovers_known_two_lobes(rng, solver):
     truth = _known_lobes(rng, 24)
     y = _np_luminance(truth, LIGHTS).astype(np.float32)
-    lobes, stats = fit_fields(y, LIGHTS, 2, LMOptions(solver=solver, max_iter=100))
+    lobes, stats = fit_fields(y, LIGHTS, 2, _lm(solver=solver, max_iter=100))
     fitted = _np_luminance(lobes, LIGHTS)
     assert np.max(np.abs(fitted - y)) < 1e-3
     assert np.all(stats["converged"]) and not np.any(stats["fallback"])
@@ -161,7 +186,7 @@ def test_fit_chunk_on_synthetic_klobe_material():
 def test_principal_init_beats_fixed_guess(rng):
     truth = _known_lobes(rng, 64)
     y = _np_luminance(truth, LIGHTS).astype(np.float32)
-    options = LMOptions(solver="batched", max_iter=30, compact_every=0)
+    options = _lm(solver="batched", max_iter=30, compact_every=0)
     _, principal = fit_fields(y, LIGHTS, 2, options, init="principal")
     _, fixed = fit_fields(y, LIGHTS, 2, options, init="fixed")
     # Noise-free data: a fit either reaches the global optimum (loss ~1e-14) or sticks in a local one.

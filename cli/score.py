@@ -1,0 +1,78 @@
+"""``btfbench score DATA FIT [--json] [--lights all|heldout|fitted]``.
+
+FIT is a fit folder (:func:`btfbench.models.load_fit`) or a ``.ptm`` file
+(:func:`btfbench.data.io.ptm.load_ptm`).  ``--json`` prints one JSON object
+(:func:`btfbench.fitting.evaluation.score`, non-finite floats as null); otherwise one ``key  value`` line each.
+``--lights heldout`` scores the lights a fit made with ``btfbench fit --holdout`` (:mod:`btfbench.cli.fit`)
+held out.  Bad input raises exactly one error that :func:`btfbench.cli.main` prints
+(BTFFormatError / ValueError / FileExistsError / FileNotFoundError).
+"""
+
+from __future__ import annotations
+
+HELP = "score a fit against data"
+USES_JAX = True
+
+__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "load_fit"]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("data")
+    p.add_argument("fit")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--lights", default="all", choices=["all", "heldout", "fitted"],
+                   help="which lights to score (a fit made with --holdout records its held-out lights)")
+
+
+def load_fit(path):
+    """A fit folder, or a ``.ptm`` file through :func:`btfbench.data.io.ptm.load_ptm`."""
+    from pathlib import Path
+
+    from btfbench.models import load_fit as load_checked
+
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".ptm":
+        from btfbench.data.io.ptm import load_ptm
+
+        return load_ptm(p)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such fit")
+    return load_checked(p)
+
+
+def _json_safe(obj):
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    return obj
+
+
+def run(args) -> int:
+    import json
+
+    from btfbench.data.io import open_btf
+    from btfbench.fitting.evaluation import score
+
+    fit = load_fit(args.fit)
+    btf = open_btf(args.data)
+    result = _json_safe(score(btf, fit, lights=args.lights))
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        if isinstance(value, float):
+            value = f"{value:.6g}"
+        elif isinstance(value, dict):
+            value = ", ".join(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}" for k, v in value.items())
+        print(f"{key:<{width}}  {value}")
+    return 0

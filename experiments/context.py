@@ -1,0 +1,47 @@
+"""The state one run carries through its steps: config, store, materials, the fitted entries, results, figures."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from btfbench.experiments.config import Config, ModelSpec
+from btfbench.experiments.step_results import RunResults
+from btfbench.experiments.store import Store
+
+__all__ = ["FitEntry", "RunContext"]
+
+
+@dataclass
+class FitEntry:
+    material: str
+    spec: ModelSpec
+    fit: Any
+    key: dict
+    score: dict
+    fit_seconds: float
+    cached: bool
+    bytes_per_texel: float
+
+
+@dataclass
+class RunContext:
+    config: Config
+    store: Store
+    out: Path
+    quick: bool
+    materials: dict[str, Any] = field(default_factory=dict)
+    entries: list[FitEntry] = field(default_factory=list)
+    results: RunResults = field(default_factory=RunResults)
+    figures: dict[str, list[str]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def entry(self, material: str, label: str) -> FitEntry | None:
+        for e in self.entries:
+            if e.material == material and e.spec.label == label:
+                return e
+        return None
+
+    def add_figure(self, section: str, path: Path) -> None:
+        self.figures.setdefault(section, []).append(Path(path).relative_to(self.out).as_posix())

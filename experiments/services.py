@@ -1,0 +1,90 @@
+"""Fit and score services shared by the runner's main fits and the studies, both cached in the run's store.
+
+:func:`fit_model` fits one model (or loads it from the fit cache, keyed by :func:`fit_key`); :func:`score_fit`
+scores a fit (a cached JSON step keyed by the fit key and the scored lights).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from btfbench.data.fit import Fit
+from btfbench.experiments.config import ModelSpec
+from btfbench.experiments.context import RunContext
+from btfbench.fitting.driver import fit_btf, resolved_fit_options
+from btfbench.fitting.options import FitOptions, LMOptions
+
+__all__ = ["fit_options", "fit_key", "fit_model", "score_fit"]
+
+#: ``[fit]`` keys that belong to the LM solver (the rest are :class:`FitOptions` fields).
+LM_KEYS = frozenset({"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping"})
+
+
+def fit_options(ctx: RunContext, light_mask=None, progress=True) -> FitOptions:
+    """The run's ``[fit]`` section as :class:`FitOptions`."""
+    cfg = dict(ctx.config.fit)
+    lm = LMOptions(**{k: v for k, v in cfg.items() if k in LM_KEYS})
+    rest = {k: v for k, v in cfg.items() if k not in LM_KEYS}
+    return FitOptions(lm=lm, light_mask=light_mask, progress=progress, **rest)
+
+
+def fit_key(btf, spec: ModelSpec, model, options: FitOptions, tag: str = "") -> dict:
+    """Cache key of one fit: the data content, the model and its options, the resolved fit options, a tag.
+
+    Keyed on the LM settings the model really uses ("auto"/None resolved), as the fit record states them.
+    """
+    return {"data_hash": btf.content_hash, "model": spec.id, "options": spec.options,
+            "fit_options": resolved_fit_options(model, options).to_json(), "tag": tag}
+
+
+def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=None, tag: str = "",
+              record: bool = True):
+    """Fit (or load from cache) one model; returns ``(fit, key, seconds, cached)``."""
+    from btfbench.models import get_model, load_fit  # lazy: the models import jax
+
+    model = get_model(spec.id, **spec.options)
+    options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
+    key = fit_key(btf, spec, model, options, tag)
+    t0 = time.perf_counter()
+    if spec.id == "raw":
+        fit = fit_btf(model, btf, options)
+        seconds, cached = time.perf_counter() - t0, False
+    else:
+        path = ctx.store.fit_path(key)
+        cached = Fit.is_fit(path) and not ctx.store.force
+        if cached:
+            fit = load_fit(path)
+            seconds = float(fit.record.get("fit_wall_s", np.nan))
+        else:
+            fit = fit_btf(model, btf, options)
+            seconds = float(fit.record.get("fit_wall_s", time.perf_counter() - t0))
+            fit.save(path, overwrite=True)
+    if record:
+        stats = fit.record.get("convergence", {})
+        ctx.store.records.append({
+            "kind": "fit" if spec.id != "raw" else "raw", "material": material, "model": spec.id,
+            "options": spec.options, "label": spec.label, "tag": tag, "data_hash": btf.content_hash,
+            "seconds": seconds, "cached": cached, "error": None,
+            "memory_bytes": model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights),
+            "convergence": stats,
+        })
+    return fit, key, seconds, cached
+
+
+def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):
+    """:func:`btfbench.fitting.evaluation.score` of ``fit`` on ``btf`` (on the ``lights`` mask if given), cached."""
+    from btfbench.fitting.evaluation import score  # lazy: imports jax
+
+    lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
+
+    def compute():
+        return dict(score(btf, fit, lights=None if lights is None else np.flatnonzero(lights)))
+
+    res = ctx.store.step("score", {"fit": key, "lights": lights_key}, compute,
+                         labels={"material": material, "model": fit.model_id, "label": label, "tag": tag,
+                                 "data_hash": btf.content_hash})
+    if res.get("error"):
+        raise RuntimeError(f"scoring {label} on {material} failed: {res['error']}")
+    return res["value"]

@@ -1,0 +1,120 @@
+"""Typed results of the run's steps: what each step returns, what later steps and the report read.
+
+Each output step of :func:`btfbench.experiments.runner.run` returns one of these frozen records; the runner keeps
+them in :class:`RunResults` (one attribute per section, ``None`` where the section did not run) and
+:mod:`btfbench.experiments.report` writes ``REPORT.md`` from their attributes.  (Named ``step_results`` because
+``experiments/results/`` holds committed run outputs.)
+
+The records hold pandas frames, so they compare by identity (``eq=False``) rather than by value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+
+__all__ = ["Table1Result", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
+           "BudgetResult", "RealDataResult", "SynthesisResult", "RunResults"]
+
+
+@dataclass(frozen=True, eq=False)
+class Table1Result:
+    """Table 1: ``entries`` is the tidy per-(material, model) frame of ``table1.csv`` (read by pareto, budget and
+    the report's findings); ``paper_layout`` and ``all`` are the two views of ``table1.md``."""
+
+    entries: pd.DataFrame
+    paper_layout: pd.DataFrame
+    all: pd.DataFrame
+    markdown: str
+
+
+@dataclass(frozen=True, eq=False)
+class AsymmetryResult:
+    """Figure 3: per material the energy-series discontinuities and the RF-vs-LF biquadratic errors
+    (``asymmetry.csv`` is ``table`` without the ``texel`` column)."""
+
+    table: pd.DataFrame
+
+
+@dataclass(frozen=True, eq=False)
+class Figure4Result:
+    """Figure 4: mean |dY| of every shown image (material, model, view_theta)."""
+
+    summary: pd.DataFrame
+
+
+@dataclass(frozen=True, eq=False)
+class RenderResult:
+    """Renders: the per-model summary ``table``, the report paragraph ``text``, the device, every render
+    (``all``), float16 failures per ``(material, label)`` (read by stability) and the mean GL frame time per
+    model label (read by pareto; empty on the CPU reference)."""
+
+    table: pd.DataFrame
+    text: str
+    device: str
+    all: pd.DataFrame
+    f16_bad_pixels: dict[tuple[str, str], int]
+    render_ms: dict[str, float]
+
+
+@dataclass(frozen=True, eq=False)
+class ParetoResult:
+    """Speed/memory vs accuracy: one row per (material, axis, model) with its ``pareto`` flag."""
+
+    table: pd.DataFrame
+
+
+@dataclass(frozen=True, eq=False)
+class StabilityResult:
+    table: pd.DataFrame
+    texels: int
+    noise: list[float]
+    sparse: int
+
+
+@dataclass(frozen=True, eq=False)
+class BudgetResult:
+    """The cheapest model per error budget (``choice``), per texel (``adaptive``, klobe) and per scene."""
+
+    choice: pd.DataFrame
+    adaptive: pd.DataFrame
+    scene: pd.DataFrame
+    luminance_budget: float
+    delta_e_budget: float
+
+
+@dataclass(frozen=True, eq=False)
+class RealDataResult:
+    """Real RTI captures with held-out lights; ``table`` is ``None`` (and ``note`` says why) when skipped."""
+
+    table: pd.DataFrame | None
+    note: str | None = None
+    holdout: float | None = None
+    max_size: int | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SynthesisResult:
+    quality: pd.DataFrame
+    memory: pd.DataFrame
+    text: str
+
+
+@dataclass(slots=True)
+class RunResults:
+    """The results of the sections that ran (``slots``: a misspelt section cannot be stored).
+
+    Figure 5 writes figures only, so it has no result here.
+    """
+
+    table1: Table1Result | None = None
+    figure3: AsymmetryResult | None = None
+    figure4: Figure4Result | None = None
+    renders: RenderResult | None = None
+    pareto: ParetoResult | None = None
+    stability: StabilityResult | None = None
+    budget: BudgetResult | None = None
+    real_data: RealDataResult | None = None
+    synthesis: SynthesisResult | None = None
+    total_seconds: float | None = None

@@ -1,0 +1,222 @@
+"""The ``"batched"`` LM backend: a hand-written Levenberg-Marquardt over the whole batch at once.
+
+A ``lax.while_loop`` (:func:`_lm_iterate`) whose state holds all problems *batch last* (parameters ``[P, B]``,
+Jacobian ``[M, P, B]``, normal matrices ``[P, P, B]``), so every operation is elementwise across problems and
+XLA vectorises it; the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
+residuals, and the damped ``P x P`` systems are solved by a Cholesky factorisation unrolled over ``P``
+(:func:`_cholesky_solve`).  Per-problem damping (Nielsen's update, as jaxopt), per-problem convergence masks and
+per-problem iteration caps.  Bounds are projected (clipped), coordinates whose bound is active are fixed.  With
+``broadcasting=True`` the model's residual and Jacobian are called once on the whole batch; otherwise they are
+vmapped.  Called outside ``jit`` the seam runs this LM in refilled lanes (:mod:`btfbench.fitting.solvers.lanes`);
+inside a caller's ``jit`` (or with ``compact_every=0``) as one while loop over the batch (:func:`solve`).
+Measured on klobe k = 2 (benchmarks/bench_fit.py, 2-core CPU): 34,084 fits/s against 5,537 for vmapped jaxopt
+at the same settings and 184 for a scipy loop.  On the ill-conditioned Lafortune fits it needs more iterations
+than jaxopt, so jaxopt stays the default there (``solver="auto"``).
+
+What was measured on the way (per fit and iteration, B = 2048, k = 2): the batch-first layout with batched
+einsums for ``J^T J`` and LAPACK Cholesky calls cost about 6.5 us; batch last, 1.9 us, almost all of it the
+residual, Jacobian and reductions (a GEMM over light monomials, variadic reductions, scans over lights and
+tree sums were all as slow or slower in XLA on CPU).
+
+Everything here is "batch last" (structure of arrays): parameters ``[P, B]``, residuals ``[M, B]``, Jacobians
+``[M, P, B]``, normal matrices ``[P, P, B]``, per-problem scalars ``[B]``.  On CPU, XLA then vectorises every
+elementwise operation and every reduction over the residuals across problems; the batched-matrix layout
+``[B, P, P]`` with batched einsums and LAPACK Cholesky calls was measured 2-3x slower per iteration for the
+normal equations and 13x slower for the 8 x 8 solves (P = 8, B = 8192, 2-core CPU).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from btfbench.fitting.solvers.bounds import _step_converged
+from btfbench.fitting.solvers.lm import make_jacobian
+
+__all__ = ["solve", "UNROLLED_MAX_PARAMS"]
+
+
+def _batch_fns(residual_fn, jacobian_fn, broadcasting):
+    """Batch-last ``(r(x [P, B], data, shared) -> [M, B], J(...) -> [M, P, B])``; ``vmap`` over the last axis
+    unless the functions broadcast over a trailing batch dimension themselves."""
+    def over_last(fn):
+        return jax.vmap(fn, in_axes=(-1, -1, None), out_axes=-1)
+
+    res_b = residual_fn if broadcasting else over_last(residual_fn)
+    if broadcasting and jacobian_fn is not None:
+        return res_b, jacobian_fn
+    # Forward mode differentiates the one-problem signature, so it is vmapped even for broadcasting functions.
+    return res_b, over_last(jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn))
+
+
+def _normal_equations(residual_fn, jacobian_fn, broadcasting, x, data, shared):
+    """``(cost [B] = 0.5 sum r^2, J^T J [P, P, B], J^T r [P, B])`` at ``x`` ``[P, B]``.
+
+    Residual and Jacobian are traced into one computation (XLA shares their common subexpressions, e.g. the
+    lobe values); the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
+    residual axis, each vectorised across the batch (faster on CPU than any batched contraction tried).
+    """
+    res_b, jac_b = _batch_fns(residual_fn, jacobian_fn, broadcasting)
+    r = res_b(x, data, shared)  # [M, B]
+    j = jac_b(x, data, shared)  # [M, P, B]
+    n_params = x.shape[0]
+    cols = [j[:, a] for a in range(n_params)]
+    entry = {}
+    for a in range(n_params):
+        for b in range(a + 1):
+            entry[a, b] = jnp.sum(cols[a] * cols[b], axis=0)
+    jtj = jnp.stack([jnp.stack([entry[max(a, b), min(a, b)] for b in range(n_params)]) for a in range(n_params)])
+    grad = jnp.stack([jnp.sum(c * r, axis=0) for c in cols])
+    return 0.5 * jnp.sum(r * r, axis=0), jtj, grad
+
+
+#: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).
+UNROLLED_MAX_PARAMS = 16
+
+
+def _cholesky_solve(a, b):
+    """Solve ``a [P, P, B] x = b [P, B]`` for symmetric positive definite ``a`` by a Cholesky factorisation
+    unrolled over ``P`` (elementwise across the batch).  Not positive definite -> NaN (sqrt of a negative)."""
+    n = a.shape[0]
+    low = {}
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s = s - low[j, k] * low[j, k]
+        d = jnp.sqrt(s)
+        low[j, j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s = s - low[i, k] * low[j, k]
+            low[i, j] = s * inv
+    z = []
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - low[i, k] * z[k]
+        z.append(s / low[i, i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = z[i]
+        for k in range(i + 1, n):
+            s = s - low[k, i] * x[k]
+        x[i] = s / low[i, i]
+    return jnp.stack(x)
+
+
+def _linear_solve(a, b, method):
+    """Solve the damped normal equations ``a [P, P, B] x = b [P, B]`` (batch last): the unrolled Cholesky for
+    ``"cholesky"`` and ``P <= UNROLLED_MAX_PARAMS``, batched LAPACK (Cholesky or LU) otherwise.  A failed
+    factorisation gives NaN, which the caller rejects as a step."""
+    if method == "cholesky" and a.shape[0] <= UNROLLED_MAX_PARAMS:
+        return _cholesky_solve(a, b)
+    a_t = jnp.moveaxis(a, -1, 0)
+    b_t = jnp.moveaxis(b, -1, 0)[..., None]
+    if method == "cholesky":
+        x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a_t), b_t)
+    else:
+        x = jnp.linalg.solve(a_t, b_t)
+    return jnp.moveaxis(x[..., 0], 0, -1)
+
+
+class _LMState(NamedTuple):
+    """State of the batched LM for ``B`` problems (batch last)."""
+
+    x: jax.Array          # [P, B]
+    cost: jax.Array       # [B]  0.5 * sum r^2
+    jtj: jax.Array        # [P, P, B]
+    grad: jax.Array       # [P, B]  J^T r
+    mu: jax.Array         # [B]  damping
+    nu: jax.Array         # [B]  damping increase factor
+    done: jax.Array       # [B]  bool: frozen (converged, stalled or non-finite)
+    converged: jax.Array  # [B]  bool
+    iters: jax.Array      # [B]  int32: iterations run
+
+
+def _diag_max(jtj):
+    return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
+
+
+def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared) -> _LMState:
+    n_batch = x0.shape[-1]
+    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared)
+    mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
+    # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
+    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= options.tol)
+    return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
+                    done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32))
+
+
+def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
+                upper):
+    """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
+    jaxopt): solve ``(J^T J + mu I) h = -J^T r`` on the free coordinates, ``x_new = clip(x + h)``, gain ratio
+    ``rho = (F(x) - F(x_new)) / (L(0) - L(h))``; accept when ``rho > 0`` and ``F(x_new)`` finite, then
+    ``mu *= max(1/3, 1 - (2 rho - 1)^3), nu = 2``, else ``mu *= nu, nu *= 2``.  A problem is done when a
+    step passes the Madsen-Nielsen test, an accepted step passes MINPACK's ftol test (relative cost decrease
+    <= tol), or when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision:
+    converged).  All arrays batch last (:class:`_LMState`)."""
+    n_params = state.x.shape[0]
+    eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
+    tol = options.tol
+
+    def cond(carry):
+        it, st = carry
+        return (it < n_iter) & ~jnp.all(st.done)
+
+    def body(carry):
+        it, st = carry
+        x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
+        # Coordinates at a bound whose descent direction points outward are held fixed this step.
+        active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        free = (~active).astype(x.dtype)  # [P, B]
+        a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye
+        step = _linear_solve(a, -grad * free, options.linear_solver)
+        x_new = jnp.clip(x + step, lower, upper)
+        h = x_new - x
+        cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
+                                                        shared)
+        jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
+        predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
+        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
+        ok = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0) & jnp.isfinite(rho)
+        accept = ok & (rho > 0) & ~done
+        mu_accept = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        mu = jnp.where(accept, mu_accept, jnp.where(done, mu, mu * nu))
+        nu = jnp.where(accept, 2.0, jnp.where(done, nu, 2.0 * nu))
+        x = jnp.where(accept, x_new, x)
+        small_cost = (cost - cost_new) <= tol * cost
+        cost = jnp.where(accept, cost_new, cost)
+        jtj = jnp.where(accept, jtj_new, jtj)
+        grad = jnp.where(accept, grad_new, grad)
+        # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
+        # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
+        small = ~done & (_step_converged(h, x, grad * free, tol, axis=0) | (accept & small_cost))
+        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
+        iters = st.iters + (~done).astype(jnp.int32)
+        capped = iters >= options.max_iter  # each problem's own cap: lanes run problems of different ages
+        return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu,
+                                done=done | small | stalled | capped, converged=st.converged | small | stalled,
+                                iters=iters)
+
+    return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
+
+
+def _to_batch_last(tree):
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
+def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper):
+    """The batched LM inside one jit: a single while loop over all problems (no compaction); inputs and
+    outputs batch first, as :func:`btfbench.fitting.solvers.lm.solve_batched`: ``(x [B, P], iterations [B],
+    converged [B])``."""
+    data_t, lower_t, upper_t = _to_batch_last((data, lower, upper))
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0.T, data_t, shared)
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state, options.max_iter, data_t, shared,
+                        lower_t, upper_t)
+    return state.x.T, state.iters, state.converged
