@@ -23,7 +23,7 @@ import argparse
 import importlib
 import sys
 
-__all__ = ["COMMANDS", "build_parser", "command_module", "main"]
+__all__ = ["COMMANDS", "PLUGIN_COMMANDS", "build_parser", "command_module", "main"]
 
 #: subcommand -> (module under btfbench.cli, one-line help); in the order ``btfbench --help`` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -35,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synthesize": ("synthesize", "BTF texture synthesis (Tong et al. 2002): write an index texture"),
     "run": ("run", "run an experiment config (TOML) and write tables, figures and a report"),
 }
+
+
+#: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
+PLUGIN_COMMANDS = ("fit", "score", "render", "run")
 
 
 def command_module(name: str):
@@ -59,6 +63,10 @@ def build_parser(*with_arguments: str) -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=help_line)
         if name in with_arguments:
             command_module(name).add_arguments(s)
+            if name in PLUGIN_COMMANDS:
+                s.add_argument("--plugin", action="append", default=[], metavar="MODULE:CLASS",
+                               help="register a model class from another package first (repeatable; installed "
+                                    "plugins of the btfbench.models entry-point group need no flag)")
     return p
 
 
@@ -74,6 +82,10 @@ def main(argv=None) -> int:
     from btfbench.data.errors import BTFFormatError
 
     try:
+        if getattr(args, "plugin", None):
+            from btfbench.models.plugins import load_plugins
+
+            load_plugins(args.plugin)
         return int(module.run(args) or 0)
     except (BTFFormatError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"btfbench {args.command}: error: {exc}", file=sys.stderr)

@@ -21,6 +21,9 @@ def add_arguments(p) -> None:
     p.add_argument("--model", required=True)
     p.add_argument("--lobes", type=int, default=None, help="lobes k (klobe, lafortune)")
     p.add_argument("--components", type=int, default=None, help="components c (pca)")
+    p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other option of the model's class, e.g. --model-option order=2 (repeatable; VALUE is "
+                        "read as JSON when it parses, else as a string)")
     p.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out light choice")
     p.add_argument("--max-iter", type=int, default=None)
@@ -52,6 +55,7 @@ def holdout_mask(n_lights: int, fraction: float, seed: int) -> tuple[bool, ...] 
 def model_from_args(args):
     """The model named by ``--model`` with the options given on the command line (``--lobes``, ``--components``)."""
     import dataclasses
+    import json
 
     from btfbench.models import get_model, model_class
 
@@ -60,6 +64,14 @@ def model_from_args(args):
         opts["lobes"] = args.lobes
     if args.components is not None:
         opts["components"] = args.components
+    for item in getattr(args, "model_option", None) or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--model-option {item!r}: expected KEY=VALUE")
+        try:
+            opts[key] = json.loads(value)
+        except ValueError:
+            opts[key] = value
     cls = model_class(args.model)
     fields = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
     unknown = sorted(set(opts) - fields)

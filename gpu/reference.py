@@ -163,6 +163,30 @@ def _rgb_raw(p, ids, row, col, l, v, fit, cube):
     return (sel * lw[:, None, :, :, None]).sum(-2)                       # [P, 4, nl, 3]
 
 
+def _luminance_model(p, ids, row, col, l, v, fit, cube):
+    """Any other registered luminance model without shared arrays (a plugin has no numpy twin here): its own
+    jax ``evaluate``, vmapped over pixels, neighbouring fields and lights.  ``[P, K, nl]``."""
+    import jax
+    import jax.numpy as jnp
+
+    model = render_model(fit)
+    if fit.shared or model.rgb_native:
+        raise ValueError(f"the CPU reference has no evaluator for model {fit.model_id!r} (shared arrays or RGB "
+                         f"output); render it with --device gl")
+    n_pix, k = ids.shape
+    n_l = l.shape[1]
+    if fit.per_view:
+        texel = {name: a[ids, row[:, None], col[:, None]] for name, a in p.items()}         # [P, K, *s]
+    else:
+        texel = {name: np.broadcast_to(a[row, col][:, None], (n_pix, k) + a.shape[2:]) for name, a in p.items()}
+    flat = {name: jnp.asarray(np.repeat(a.reshape((n_pix * k, 1) + a.shape[2:]), n_l, axis=1)
+                              .reshape((n_pix * k * n_l,) + a.shape[2:]), jnp.float32) for name, a in texel.items()}
+    lights = jnp.asarray(np.broadcast_to(l[:, None], (n_pix, k, n_l, 3)).reshape(-1, 3), jnp.float32)
+    views = jnp.asarray(np.broadcast_to(v[:, None, None], (n_pix, k, n_l, 3)).reshape(-1, 3), jnp.float32)
+    y = jax.vmap(model.evaluate)(flat, lights, views)
+    return np.asarray(y, np.float64).reshape(n_pix, k, n_l)
+
+
 _EVALUATE = {"klobe": _luminance_klobe, "ptm": _luminance_ptm, "lafortune": _luminance_lafortune,
              "pca": _luminance_pca, "raw": _rgb_raw}
 
@@ -180,11 +204,7 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     GL f16 textures); arithmetic is float64.
     """
     model = render_model(fit)
-    try:
-        evaluate = _EVALUATE[fit.model_id]
-    except KeyError:
-        raise ValueError(f"the CPU reference has no evaluator for model {fit.model_id!r}; "
-                         f"known: {sorted(_EVALUATE)}") from None
+    evaluate = _EVALUATE.get(fit.model_id, _luminance_model)
     mask = gbuffer["mask"]
     out = np.zeros(mask.shape + (3,), np.float32)
     if not mask.any():

@@ -78,4 +78,4 @@ def test_report_is_written_from_the_results_alone(runs, tmp_path):
     assert "## Table 1" in text and "## The cheapest model a scene needs" in text
     empty = dataclasses.replace(ctx, out=tmp_path, results=RunResults())
     write_report(empty)
-    assert "## Table 1" not in (tmp_path / "REPORT.md").read_text()
+    assert "All models (memory per texel" not in (tmp_path / "REPORT.md").read_text()

@@ -224,6 +224,22 @@ def test_plugin_models_render_through_their_own_hook(gl, registered_rgb, model_i
     np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("model_id", sorted(set(MODELS) - set(MODEL_IDS)))
+def test_plugin_models_gl_matches_the_cpu_reference_on_a_sphere(gl, model_id):
+    """Between measured views the shared shader's view interpolation of a plugin's hook equals the CPU reference,
+    which evaluates the plugin through its own jax ``evaluate`` (no numpy twin exists for a plugin)."""
+    fit = random_fit(model_id, ubo2003(), 8, 8, np.random.default_rng(2))
+    r = GLRenderer(fit, cube_resolution=CUBE)
+    try:
+        cam = Camera(50.0, 100.0)
+        img, mask = r.render("sphere", cam, LIGHTS, size=32)
+        ref = shade(fit, r.gbuffer("sphere", cam, 32), cam, LIGHTS, cube_resolution=CUBE)
+    finally:
+        r.release()
+    assert mask.mean() > 0.3 and np.all(np.isfinite(img))
+    assert np.abs(img - ref).mean() < 1e-3
+
+
 def test_unknown_model_is_a_clear_error(fit_factory):
     from btfbench.gpu.packing import pack_fit
 

@@ -109,3 +109,22 @@ def test_installed_entry_point_is_found_by_the_cli(installed_plugin, tmp_path, r
 def test_example_ships_its_glsl_hook():
     hook = Path(hsh.HSH.glsl_hook)
     assert hook.is_file() and "model_luminance" in hook.read_text() and "model_load" in hook.read_text()
+
+
+def test_cli_plugin_flag_registers_a_model_that_is_not_installed(tmp_path, rng):
+    btf, coeffs = _hsh_btf(rng, order=2, views=(0, 12), texels=2)
+    save_native(btf, tmp_path / "data.btfn")
+    out = tmp_path / "hsh2.fit"
+    spec = ["--plugin", "btfbench_hsh:HSH"]
+    fit = _cli(["fit", str(tmp_path / "data.btfn"), "--model", "hsh", "--model-option", "order=2", "-o", str(out),
+                "--quiet", *spec], EXAMPLE_PLUGIN, tmp_path)
+    assert fit.returncode == 0, fit.stderr
+    params = np.load(out / "params.npz")["param__coeffs"]
+    assert params.shape == coeffs.shape  # order 2: 4 coefficients
+    np.testing.assert_allclose(params, coeffs, atol=2e-5)
+    score = _cli(["score", str(tmp_path / "data.btfn"), str(out), "--json", *spec], EXAMPLE_PLUGIN, tmp_path)
+    assert score.returncode == 0, score.stderr
+    bad = _cli(["fit", str(tmp_path / "data.btfn"), "--model", "hsh", "-o", str(tmp_path / "x.fit"),
+                "--plugin", "btfbench_hsh:Missing"], EXAMPLE_PLUGIN, tmp_path)
+    assert bad.returncode == 2 and "btfbench_hsh:Missing" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "x.fit").exists()
