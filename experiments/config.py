@@ -13,6 +13,8 @@ renders, figures and the beyond-the-paper studies.  Example (see ``quick.toml`` 
     id = "klobe"
     lobes = 2
 
+    plugins = ["my_pkg.models:MyModel"]   # optional: models from other packages (btfbench.models.plugins)
+
 Unknown keys are errors (a typo must not silently change an experiment).
 """
 
@@ -30,7 +32,7 @@ __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 CONFIG_DIR = Path(__file__).resolve().parent
 
 _TOP_KEYS = {"name", "description", "materials", "models", "fit", "figures", "renders", "stability", "budget",
-             "real_data", "synthesis", "table1_models", "paper"}
+             "real_data", "synthesis", "table1_models", "paper", "plugins"}
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,7 @@ class Config:
     table1_models: list[str]
     paper: dict[str, Any]
     source: Path | None = None
+    plugins: list[str] = field(default_factory=list)
 
 
 def _err(path, msg):
@@ -115,6 +118,10 @@ def load_config(name_or_path) -> Config:
         models.append(ModelSpec(id=mid, options=m))
     if not models:
         raise _err(p, "no [[models]]")
+    plugins = raw.get("plugins", [])
+    if not isinstance(plugins, list) or not all(isinstance(s, str) for s in plugins):
+        raise _err(p, "plugins must be a list of 'module:Class' strings")
+    _check_models(p, plugins, models)
     return Config(
         name=raw.get("name", p.stem),
         description=raw.get("description", ""),
@@ -130,4 +137,20 @@ def load_config(name_or_path) -> Config:
         table1_models=raw.get("table1_models", ["lafortune(lobes=2)", "ptm", "klobe(lobes=2)"]),
         paper=raw.get("paper", {}),
         source=p,
+        plugins=plugins,
     )
+
+
+def _check_models(path, plugins, models) -> None:
+    """Register the config's plugins and check that every model id and option is known, before any work."""
+    from btfbench.models import get_model, load_plugins
+
+    try:
+        load_plugins(plugins)
+    except ValueError as exc:
+        raise _err(path, str(exc)) from None
+    for spec in models:
+        try:
+            get_model(spec.id, **spec.options)
+        except (TypeError, ValueError) as exc:
+            raise _err(path, f"model {spec.label}: {exc}") from None

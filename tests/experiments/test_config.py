@@ -34,3 +34,20 @@ def test_material_needs_exactly_one_source(tmp_path):
 def test_missing_config_names_known_ones():
     with pytest.raises(FileNotFoundError, match="quick"):
         load_config("no_such_config")
+
+
+def test_plugins_are_registered_and_every_model_is_checked_before_any_work(tmp_path):
+    p = tmp_path / "plugin.toml"
+    body = '[materials.a]\nsynthetic = "flat"\ntexels = 4\n[[models]]\nid = "hsh"\norder = {order}\n'
+    p.write_text('plugins = ["btfbench_hsh:HSH"]\n' + body.format(order=2))
+    cfg = load_config(p)  # tests/conftest.py put examples/hsh-plugin on sys.path
+    assert cfg.plugins == ["btfbench_hsh:HSH"] and cfg.models[0].options == {"order": 2}
+    p.write_text('plugins = ["btfbench_hsh:HSH"]\n' + body.format(order=7))
+    with pytest.raises(BTFFormatError, match=r"hsh\(order=7\).*order must be 2 or 3"):
+        load_config(p)
+    p.write_text('plugins = ["no_such_pkg_xyz:Model"]\n' + body.format(order=2))
+    with pytest.raises(BTFFormatError, match="no_such_pkg_xyz"):
+        load_config(p)
+    p.write_text('[materials.a]\nsynthetic = "flat"\n[[models]]\nid = "no_such_model"\n')
+    with pytest.raises(BTFFormatError, match="unknown model 'no_such_model'"):
+        load_config(p)
