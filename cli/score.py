@@ -40,31 +40,16 @@ def load_fit(path):
     return load_checked(p)
 
 
-def _json_safe(obj):
-    import math
-
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    return obj
-
-
 def run(args) -> int:
     import json
 
+    from btfbench.data.files import json_safe
     from btfbench.data.io import open_btf
     from btfbench.fitting.evaluation import score
 
     fit = load_fit(args.fit)
     btf = open_btf(args.data)
-    result = _json_safe(score(btf, fit, lights=args.lights))
+    result = json_safe(score(btf, fit, lights=args.lights))
     if args.json:
         print(json.dumps(result, indent=1))
         return 0

@@ -155,7 +155,7 @@ class Fit:
                 raise BTFFormatError(meta_path, f"no {key!r} entry")
         npz = path / "params.npz"
         try:
-            with np.load(npz) as z:
+            with open(npz, "rb") as fh, np.load(fh) as z:  # our handle: closed even when np.load fails
                 params = {k[len("param__"):]: z[k] for k in z.files if k.startswith("param__")}
                 stats = {k[len("stat__"):]: z[k] for k in z.files if k.startswith("stat__")}
                 colour = z["colour"] if "colour" in z.files else None
