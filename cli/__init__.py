@@ -10,8 +10,23 @@ One module per subcommand, ``btfbench.cli.<module>``, holding its arguments and 
 
 :data:`COMMANDS` maps each name to ``(module, one-line help)`` without importing any subcommand module, and
 :func:`main` imports only the module of the subcommand being run, so ``btfbench --help`` imports neither numpy
-nor jax (``tests/cli/test_main.py`` checks that).  Bad input raises one of BTFFormatError / FileExistsError /
-FileNotFoundError / ValueError; :func:`main` prints ``btfbench <cmd>: error: <msg>`` on stderr and returns 2.
+nor jax (``tests/cli/test_main.py`` checks that).
+
+Errors: :func:`main` turns every failure into one line ``btfbench <cmd>: error: <msg>`` on stderr and an exit
+code per class (:data:`EXIT_CODES`, :func:`exit_code_for`); a traceback is printed only with the global
+``--debug`` flag (accepted before or after the subcommand: ``btfbench --debug fit ...``, ``btfbench fit ... --debug``).
+
+====  ==========================================================================================
+code  meaning
+====  ==========================================================================================
+0     success
+1     unexpected internal error (a bug: rerun with ``--debug`` and report the traceback)
+2     bad input or usage: BTFFormatError, ValueError, FileExistsError, FileNotFoundError,
+      argparse usage errors
+3     I/O or resource error: any other OSError (permission denied, not a directory, disk full
+      ``ENOSPC``, read-only file system), MemoryError
+130   interrupted (Ctrl-C / SIGINT; 143 for SIGTERM); partial output is removed by the atomic writers
+====  ==========================================================================================
 """
 
 from __future__ import annotations
@@ -20,10 +35,12 @@ if not __name__.startswith("btfbench."):
     raise ImportError(f"{__name__!r} is a subpackage of btfbench: import btfbench.{__name__}")
 
 import argparse
+import errno
 import importlib
+import signal
 import sys
 
-__all__ = ["COMMANDS", "PLUGIN_COMMANDS", "build_parser", "command_module", "main"]
+__all__ = ["COMMANDS", "PLUGIN_COMMANDS", "EXIT_CODES", "build_parser", "command_module", "exit_code_for", "main"]
 
 #: subcommand -> (module under btfbench.cli, one-line help); in the order ``btfbench --help`` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,7 +51,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("render", "render a fit (or a data source, as the raw model) on a scene"),
     "synthesize": ("synthesize", "BTF texture synthesis (Tong et al. 2002): write an index texture"),
     "run": ("run", "run an experiment config (TOML) and write tables, figures and a report"),
+    "verify": ("verify", "check a native store's data against its recorded content hash"),
+    "convert": ("convert", "convert a data source (e.g. a UBO2014 .btf file) to .npy, a native store or a UBO2003 folder"),
 }
+
+#: Exit codes of :func:`main`, one per class of failure (see the module docstring).
+EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "interrupted": 130, "terminated": 143}
 
 
 #: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
@@ -54,13 +76,24 @@ def _command_in(argv) -> str | None:
     return None
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argparse parser whose usage errors are one line too: ``btfbench <cmd>: error: <msg>``, exit code 2."""
+
+    def error(self, message):
+        self.exit(EXIT_CODES["usage"], f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(*with_arguments: str) -> argparse.ArgumentParser:
     """The ``btfbench`` parser: every subcommand with its help line; those named in ``with_arguments`` also get
     their arguments (importing their modules).  ``build_parser(*COMMANDS)`` is the full parser."""
-    p = argparse.ArgumentParser(prog="btfbench", description="Fit, score and render BTF reflectance models.")
+    p = _Parser(prog="btfbench", description="Fit, score and render BTF reflectance models.")
+    p.add_argument("--debug", action="store_true", help="print the traceback of an error (any subcommand)")
     sub = p.add_subparsers(dest="command", required=True)
     for name, (_module, help_line) in COMMANDS.items():
         s = sub.add_parser(name, help=help_line)
+        # SUPPRESS: a subparser's own default would overwrite a --debug given before the subcommand.
+        s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="print the traceback of an error")
         if name in with_arguments:
             command_module(name).add_arguments(s)
             if name in PLUGIN_COMMANDS:
@@ -70,23 +103,83 @@ def build_parser(*with_arguments: str) -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM, so that the atomic writers clean up as for Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def exit_code_for(exc: BaseException) -> int:
+    """The exit code of :func:`main` for ``exc`` (:data:`EXIT_CODES`)."""
+    from btfbench.data.errors import BTFFormatError
+
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_CODES["interrupted"]
+    if isinstance(exc, Terminated):
+        return EXIT_CODES["terminated"]
+    if isinstance(exc, (BTFFormatError, FileExistsError, FileNotFoundError, ValueError)):
+        return EXIT_CODES["usage"]
+    if isinstance(exc, (OSError, MemoryError)):
+        return EXIT_CODES["io"]
+    return EXIT_CODES["internal"]
+
+
+def error_message(exc: BaseException) -> str:
+    """One line describing ``exc`` for the user."""
+    if isinstance(exc, MemoryError):
+        return f"out of memory{': ' + str(exc) if str(exc) else ''}"
+    if isinstance(exc, OSError) and exc.strerror and exc.filename and not isinstance(exc, FileExistsError):
+        text = f"{exc.filename}: {exc.strerror}"
+    elif isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        text = "no space left on device"
+    else:
+        text = str(exc) or type(exc).__name__
+    if exit_code_for(exc) == EXIT_CODES["internal"]:
+        text = f"internal error: {type(exc).__name__}: {text} (rerun with --debug for the traceback)"
+    return " ".join(text.split())
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     name = _command_in(argv)
-    args = build_parser(*([name] if name else [])).parse_args(argv)
-    module = command_module(args.command)
-    if getattr(module, "USES_JAX", False):
-        from btfbench.cli.jaxcache import enable_compilation_cache
-
-        enable_compilation_cache()
-    from btfbench.data.errors import BTFFormatError
-
     try:
+        args = build_parser(*([name] if name else [])).parse_args(argv)
+    except KeyboardInterrupt:
+        print(f"btfbench{' ' + name if name else ''}: error: interrupted", file=sys.stderr)
+        return EXIT_CODES["interrupted"]
+    debug = bool(getattr(args, "debug", False))
+    previous = None
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (main() called from a thread): leave SIGTERM alone
+        pass
+    try:
+        module = command_module(args.command)
+        if getattr(module, "USES_JAX", False):
+            from btfbench.cli.jaxcache import enable_compilation_cache
+
+            enable_compilation_cache()
         if getattr(args, "plugin", None):
             from btfbench.models.plugins import load_plugins
 
             load_plugins(args.plugin)
         return int(module.run(args) or 0)
-    except (BTFFormatError, FileExistsError, FileNotFoundError, ValueError) as exc:
-        print(f"btfbench {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (KeyboardInterrupt, Terminated) as exc:
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        print(f"btfbench {args.command}: error: interrupted", file=sys.stderr)
+        return exit_code_for(exc)
+    except Exception as exc:
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        print(f"btfbench {args.command}: error: {error_message(exc)}", file=sys.stderr)
+        return exit_code_for(exc)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

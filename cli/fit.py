@@ -6,6 +6,11 @@ Fits any data source :func:`btfbench.data.io.open_btf` reads and writes a fit fo
 recorded in the fit) so that ``btfbench score --lights heldout`` (:mod:`btfbench.cli.score`) measures
 interpolation to unseen lights (the ``-E`` idea of the ``relight`` RTI tools).  Bad input raises exactly one
 error that :func:`btfbench.cli.main` prints (BTFFormatError / ValueError / FileExistsError / FileNotFoundError).
+
+Checked before the fit (:mod:`btfbench.cli.checks`): ``-o`` is not the input, not inside it and does not hold
+it (``fit X -o X --force`` is refused), its folder is writable (not under a file, not read-only); the model and
+its options; a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves at least as many
+fitted lights as the model has parameters per texel and field (the average colour not counted).
 """
 
 from __future__ import annotations
@@ -33,6 +38,11 @@ def add_arguments(p) -> None:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--force", action="store_true")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native store (trust the hash its sidecar records)")
+    from btfbench.cli.checks import add_allow_subset
+
+    add_allow_subset(p)
 
 
 def holdout_mask(n_lights: int, fraction: float, seed: int) -> tuple[bool, ...] | None:
@@ -50,6 +60,26 @@ def holdout_mask(n_lights: int, fraction: float, seed: int) -> tuple[bool, ...] 
     mask = np.ones(n_lights, bool)
     mask[held] = False
     return tuple(bool(m) for m in mask)
+
+
+def min_lights(model, n_lights: int) -> int:
+    """The fewest fitted lights a fit of ``model`` needs: its luminance parameters per texel and field (the
+    average colour excluded; an RGB-native model fits each channel on its own)."""
+    import numpy as np
+
+    floats = sum(int(np.prod(s)) for s in model.param_shapes(n_lights).values())
+    return -(-floats // 3) if model.rgb_native else floats
+
+
+def check_holdout(model, n_lights: int, mask) -> None:
+    """Refuse a held-out light choice that leaves fewer lights than :func:`min_lights`."""
+    if mask is None:
+        return
+    kept = int(sum(mask))
+    need = min_lights(model, kept)
+    if kept < need:
+        raise ValueError(f"--holdout leaves {kept} of {n_lights} lights, fewer than the {need} parameters per "
+                         f"texel of {model.label}: hold out fewer lights")
 
 
 def model_from_args(args):
@@ -78,21 +108,24 @@ def model_from_args(args):
     if unknown:
         flags = ", ".join(f"--{u}" for u in unknown)
         raise ValueError(f"model {args.model!r} takes no {flags}")
-    return get_model(args.model, **opts)
+    try:
+        return get_model(args.model, **opts)
+    except TypeError as exc:  # an option of the wrong type is bad input, not an internal error
+        raise ValueError(f"model {args.model!r}: {exc}") from None
 
 
 def run(args) -> int:
     from pathlib import Path
 
-    from btfbench.data.io import open_btf
+    from btfbench.cli.checks import check_output, open_data
     from btfbench.fitting.driver import fit_btf
     from btfbench.fitting.options import FitOptions, LMOptions
 
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out}: already exists (use --force to replace it)")
+    if not Path(args.data).exists():
+        raise FileNotFoundError(f"{args.data}: does not exist")
+    out = check_output(args.output, inputs=[args.data], force=args.force)
     model = model_from_args(args)
-    btf = open_btf(args.data)
+    btf = open_data(args.data, verify=not args.no_verify, allow_subset=args.allow_subset)
     lm_kwargs = {}
     if args.max_iter is not None:
         if args.max_iter < 1:
@@ -104,8 +137,18 @@ def run(args) -> int:
         lm_kwargs["tol"] = args.tol
     if args.solver is not None:
         lm_kwargs["solver"] = args.solver
-    options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=holdout_mask(btf.n_lights, args.holdout, args.seed),
-                         seed=args.seed, progress=not args.quiet)
+    light_mask = holdout_mask(btf.n_lights, args.holdout, args.seed)
+    check_holdout(model, btf.n_lights, light_mask)
+    # The fit's size is known up front (parameters + per-texel convergence): a full disk fails now, not after it.
+    from btfbench.data.io.native import check_free_space
+
+    fields = btf.n_views if model.per_view else 1
+    need = model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights) + 12 * btf.height * btf.width * fields
+    folder = out.resolve().parent
+    while not folder.exists():
+        folder = folder.parent
+    check_free_space(folder, int(1.25 * need), out)
+    options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=light_mask, seed=args.seed, progress=not args.quiet)
     fit = fit_btf(model, btf, options)
     fit.record["holdout_fraction"] = float(args.holdout)
     fit.record["holdout_seed"] = int(args.seed)

@@ -23,14 +23,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from btfbench.data.io import save_native
     from btfbench.data.synthetic import generate
 
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out}: already exists (use --force to replace it)")
+    from btfbench.cli.checks import check_output
+
+    out = check_output(args.output, force=args.force)
     if args.layout == "native" and args.texels > 128:
         # Too large to hold in memory (5 GB at 256^2): stream view by view into the native writer.
         from btfbench.data.synthetic import generate_to

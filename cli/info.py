@@ -3,6 +3,11 @@
 Prints one ``key  value`` line per field of :meth:`btfbench.data.container.BTF.describe` (plus ``layout``,
 ``content_hash`` and ``size_on_disk_bytes``), or one JSON object with ``--json``; a ``.ptm`` file is described
 from its fit (``model``, ``ptm_format``, ``lights`` None).
+
+A native store's ``content_hash`` is the one its sidecar records (``content_hash_verified`` false); ``--verify``
+recomputes it first and fails on a mismatch (as ``btfbench verify``).  ``stale_partial_output`` lists hidden
+``.NAME.partial-*`` / ``.NAME.old-*`` siblings a killed writer left (:func:`btfbench.data.files.stale_siblings`;
+the next write to ``PATH`` removes them).
 """
 
 from __future__ import annotations
@@ -13,6 +18,10 @@ HELP = "describe a BTF data source (native, UBO2003, UTIA, RTI folder, .ptm)"
 def add_arguments(p) -> None:
     p.add_argument("path")
     p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.add_argument("--verify", action="store_true", help="recompute a native store's content hash and check it")
+    from btfbench.cli.checks import add_allow_subset
+
+    add_allow_subset(p)
 
 
 def _dir_size(path) -> int:
@@ -25,9 +34,14 @@ def run(args) -> int:
     import json
     from pathlib import Path
 
+    from btfbench.data.files import stale_siblings
     from btfbench.data.io import detect_layout, open_btf
 
     path = Path(args.path)
+    stale = stale_siblings(path)
+    if not path.exists():
+        found = f" (stale partial output of a killed writer: {', '.join(p.name for p in stale)})" if stale else ""
+        raise FileNotFoundError(f"{path}: does not exist{found}")
     layout = detect_layout(path)
     if layout == "ptm":
         from btfbench.data.io.ptm import load_ptm
@@ -37,10 +51,25 @@ def run(args) -> int:
                 "height": fit.height, "width": fit.width, "channels": 3,
                 "ptm_format": fit.record.get("ptm_format")}
     else:
-        btf = open_btf(path)
+        btf = open_btf(path, **({"allow_subset": True} if args.allow_subset and layout in ("ubo2003", "utia")
+                                else {}))
         info = dict(btf.describe(), layout=layout)
+        if layout == "native":
+            from btfbench.data.io.native import verify_content
+
+            if args.verify:
+                verify_content(btf)
+            info["content_hash_verified"] = bool(args.verify)
         info["content_hash"] = btf.content_hash
+        if layout == "ubo2014":  # the file's own facts and btfbench's reading of them (linear RGB, cosine in)
+            u = btf.meta["ubo2014"]
+            info.update(format=u["format"], signature=u["signature"], colour_model=u["colour_model"],
+                        components_per_channel=u["components"], scalar_bytes=u["scalar_bytes"],
+                        cosine_in_file=u["cosine_in_file"], cosine_applied_on_read=u["cosine_applied_on_read"],
+                        dynamic_range_reduction=u["dynamic_range_reduction"])
     info["size_on_disk_bytes"] = _dir_size(path)
+    if stale:
+        info["stale_partial_output"] = [str(p) for p in stale]
     if args.json:
         print(json.dumps(info, indent=1))
     else:

@@ -2,7 +2,8 @@
 
 Compiling a batched Levenberg-Marquardt solve costs seconds on a 2-core CPU, often more than the fit of a
 small BTF itself; jax can keep compiled executables on disk.  Location: ``$BTFBENCH_JAX_CACHE`` or
-``~/.cache/btfbench/jax``; set ``BTFBENCH_JAX_CACHE=off`` to disable.
+``~/.cache/btfbench/jax``; set ``BTFBENCH_JAX_CACHE=off`` to disable.  A folder that cannot be created or
+written (read-only HOME) disables the cache silently.
 """
 
 from __future__ import annotations
@@ -18,14 +19,24 @@ _enabled: str | None = None
 def enable_compilation_cache(path=None) -> str | None:
     """Turn the cache on (idempotent); returns its folder, or None when disabled."""
     global _enabled
-    setting = path or os.environ.get("BTFBENCH_JAX_CACHE") or str(Path.home() / ".cache" / "btfbench" / "jax")
+    try:
+        setting = path or os.environ.get("BTFBENCH_JAX_CACHE") or str(Path.home() / ".cache" / "btfbench" / "jax")
+    except (RuntimeError, KeyError):  # no HOME and no passwd entry: run without a cache
+        return None
     if str(setting).lower() == "off":
         return None
     if _enabled == setting:
         return _enabled
+    # The cache is an optimisation: a folder that cannot be created or written (read-only or missing HOME,
+    # a file in the way) means no cache, silently, never a failed command.
+    try:
+        Path(setting).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(setting, os.W_OK | os.X_OK):
+        return None
     import jax
 
-    Path(setting).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(setting))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -6,6 +6,12 @@ source :func:`btfbench.data.io.open_btf` reads, which is rendered as the ``raw``
 (:func:`btfbench.data.colour.srgb_encode`), clipped to [0, 1], 8 bit; ``--raw`` saves the linear float32 ``[S, S, 3]``
 image.  ``--index`` takes an index file of ``btfbench synthesize`` (:mod:`btfbench.cli.synthesize`;
 its sample origin is added, so the index addresses the full fit).
+
+Arguments are checked before anything is loaded (:mod:`btfbench.cli.checks`): ``--view THETA,PHI`` finite with
+theta in [0, 90), every ``--light`` direction finite with theta in [0, 90] (negative values parse both as
+``--light -10,0`` and ``--light=-10,0``, and are then refused as below the horizon), ``--size`` in [1, 8192],
+``--tiling`` > 0, the folders of ``-o`` and ``--raw`` existing and writable.  The PNG and the ``--raw`` array are
+written atomically as a pair: both appear or neither does.
 """
 
 from __future__ import annotations
@@ -16,14 +22,24 @@ USES_JAX = True
 __all__ = ["HELP", "USES_JAX", "add_arguments", "run", "load_renderable", "save_png"]
 
 
+#: Largest image side ``--size`` accepts (a 8192^2 float image is 800 MB).
+MAX_SIZE = 8192
+
+
 def add_arguments(p) -> None:
+    from btfbench.cli.checks import allow_negative_values, direction, direction_list, int_range, positive_float
+
+    allow_negative_values(p)
     p.add_argument("fit")
     p.add_argument("--scene", default="plane", choices=["plane", "sphere", "torus"])
-    p.add_argument("--view", default="0,0", help="THETA,PHI in degrees")
-    p.add_argument("--light", default="0,0", help="THETA,PHI in degrees (repeatable with ';')")
+    p.add_argument("--view", default="0,0", type=direction(90.0, closed=False),
+                   help="THETA,PHI in degrees, theta in [0, 90)")
+    p.add_argument("--light", default="0,0", type=direction_list(90.0, closed=True),
+                   help="THETA,PHI in degrees, theta in [0, 90] (several separated by ';'; a negative value "
+                        "also as --light=-10,0)")
     p.add_argument("--point-light", action="store_true", help="treat --light as a point light position")
-    p.add_argument("--size", type=int, default=512)
-    p.add_argument("--tiling", type=float, default=1.0)
+    p.add_argument("--size", type=int_range(1, MAX_SIZE), default=512, help=f"image side in pixels (1..{MAX_SIZE})")
+    p.add_argument("--tiling", type=positive_float, default=1.0)
     p.add_argument("--dtype", default="f32", choices=["f32", "f16"])
     p.add_argument("--device", default="gl", choices=["gl", "cpu"])
     p.add_argument("--index", default=None, help="index texture from `btfbench synthesize`")
@@ -53,14 +69,15 @@ def load_renderable(path):
 
 
 def save_png(rgb, path) -> None:
-    """sRGB-encode linear ``rgb`` ``[H, W, 3]`` (exact transfer, clipped to [0, 1]) and write an 8-bit PNG."""
+    """sRGB-encode linear ``rgb`` ``[H, W, 3]`` (exact transfer, clipped to [0, 1]) and write an 8-bit PNG
+    (PNG whatever the name's suffix, so it can write into an atomic writer's temporary)."""
     import numpy as np
     from PIL import Image
 
     from btfbench.data.colour import srgb_encode
 
     enc = np.asarray(srgb_encode(np.clip(np.nan_to_num(rgb, nan=0.0), 0.0, 1.0)))
-    Image.fromarray(np.round(enc * 255.0).astype(np.uint8)).save(path)
+    Image.fromarray(np.round(enc * 255.0).astype(np.uint8)).save(path, format="PNG")
 
 
 def run(args) -> int:
@@ -71,11 +88,13 @@ def run(args) -> int:
     from btfbench.gpu.render import render
     from btfbench.gpu.scene import Camera, parse_direction, parse_lights
 
-    out = Path(args.output)
-    targets = [out] + ([Path(args.raw)] if args.raw else [])
-    for t in targets:
-        if t.exists() and not args.force:
-            raise FileExistsError(f"{t}: already exists (use --force to replace it)")
+    from btfbench.cli.checks import check_output
+    from btfbench.data.files import atomic_file
+
+    out = check_output(args.output, inputs=[args.fit], force=args.force, create_parents=False, allow_inside=True)
+    if args.raw:
+        check_output(args.raw, inputs=[args.fit, args.output], force=args.force, flag="--raw",
+                     create_parents=False, allow_inside=True)
     fit = load_renderable(args.fit)
     theta, phi = parse_direction(args.view)
     lights = parse_lights(args.light, point=args.point_light)
@@ -86,9 +105,15 @@ def run(args) -> int:
         index = load_index(args.index).source_coordinates()
     rgb, mask = render(fit, args.scene, Camera(theta, phi), lights, size=args.size, tiling=args.tiling,
                        dtype=args.dtype, device=args.device, index=index)
-    save_png(rgb, out)
-    if args.raw:
-        np.save(args.raw, rgb.astype(np.float32))
+    # Both files or neither: each goes to a temporary; the renames come only after both are complete.
+    with atomic_file(out, overwrite=args.force) as tmp_png:
+        if args.raw:
+            with atomic_file(args.raw, overwrite=args.force) as tmp_raw:
+                save_png(rgb, tmp_png)
+                with open(tmp_raw, "wb") as fh:
+                    np.save(fh, rgb.astype(np.float32))
+        else:
+            save_png(rgb, tmp_png)
     print(f"wrote {out} ({args.scene}, {args.size}x{args.size}, {fit.model_id}, {args.dtype}, {args.device}); "
           f"covered {mask.mean():.1%}, mean linear value {float(rgb[mask].mean()) if mask.any() else 0.0:.4g}")
     return 0

@@ -5,7 +5,9 @@ FIT is a fit folder (:func:`btfbench.models.load_fit`) or a ``.ptm`` file
 (:func:`btfbench.fitting.evaluation.score`, non-finite floats as null); otherwise one ``key  value`` line each.
 ``--lights heldout`` scores the lights a fit made with ``btfbench fit --holdout`` (:mod:`btfbench.cli.fit`)
 held out.  Bad input raises exactly one error that :func:`btfbench.cli.main` prints
-(BTFFormatError / ValueError / FileExistsError / FileNotFoundError).
+(BTFFormatError / ValueError / FileExistsError / FileNotFoundError).  A native store's content hash is checked
+first (:func:`btfbench.cli.checks.open_data`; ``--no-verify`` skips it), so changed data is an error, not a
+silently different score.
 """
 
 from __future__ import annotations
@@ -22,6 +24,11 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true")
     p.add_argument("--lights", default="all", choices=["all", "heldout", "fitted"],
                    help="which lights to score (a fit made with --holdout records its held-out lights)")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native store (trust the hash its sidecar records)")
+    from btfbench.cli.checks import add_allow_subset
+
+    add_allow_subset(p)
 
 
 def load_fit(path):
@@ -43,12 +50,12 @@ def load_fit(path):
 def run(args) -> int:
     import json
 
+    from btfbench.cli.checks import open_data
     from btfbench.data.files import json_safe
-    from btfbench.data.io import open_btf
     from btfbench.fitting.evaluation import score
 
     fit = load_fit(args.fit)
-    btf = open_btf(args.data)
+    btf = open_data(args.data, verify=not args.no_verify, allow_subset=args.allow_subset)
     result = json_safe(score(btf, fit, lights=args.lights))
     if args.json:
         print(json.dumps(result, indent=1))

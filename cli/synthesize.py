@@ -25,14 +25,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from btfbench.data.io import open_btf
     from btfbench.data.texsynth import save_index, synthesize
 
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out}: already exists (use --force to replace it)")
+    from btfbench.cli.checks import check_output
+
+    out = check_output(args.output, inputs=[args.data], force=args.force)
     btf = open_btf(args.data)
     origin = getattr(args, "origin", None)
     origin = (0, 0) if origin is None else tuple(int(c) for c in str(origin).split(","))

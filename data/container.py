@@ -27,7 +27,14 @@ __all__ = ["BTF", "content_hash"]
 
 
 def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_bytes: int = 64 << 20) -> str:
-    """SHA-256 over the data values (as stored), shape, dtype and both direction sets, streamed in chunks."""
+    """SHA-256 over the data values (as stored), shape, dtype and both direction sets, streamed in chunks.
+
+    A lazily decoded source (``data`` with a ``content_hash()`` method, e.g. a UBO2014 file) hashes itself
+    without decoding every value.
+    """
+    own = getattr(data, "content_hash", None)
+    if callable(own):
+        return own()
     h = hashlib.sha256()
     h.update(repr((tuple(data.shape), str(data.dtype))).encode())
     h.update(np.ascontiguousarray(views, dtype=np.float64).tobytes())
@@ -35,7 +42,7 @@ def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_
     flat = data.reshape(data.shape[0], -1) if data.ndim > 1 else data.reshape(1, -1)
     rows = max(1, chunk_bytes // max(1, flat[0].nbytes))
     for start in range(0, flat.shape[0], rows):
-        h.update(np.ascontiguousarray(flat[start:start + rows]).tobytes())
+        h.update(memoryview(np.ascontiguousarray(flat[start:start + rows])).cast("B"))  # no extra copy
     return "sha256:" + h.hexdigest()
 
 

@@ -1,9 +1,19 @@
 """Writing files safely and JSON: the one implementation every writer in btfbench uses.
 
-Atomic writes: the content goes to a hidden temporary sibling (``.NAME.partial-XXXXXXXX``) in the same folder,
-is flushed, and is renamed onto ``NAME`` with ``os.replace`` only when complete, so a reader never sees a
+Atomic writes: the content goes to a hidden temporary sibling (``.NAME.partial-PID@HOST-XXXXXXXX``) in the same
+folder, is flushed, and is renamed onto ``NAME`` with ``os.replace`` only when complete, so a reader never sees a
 half-written file and a failure (an exception, Ctrl-C) removes the temporary.  Replacing an existing folder
-moves the old one aside first (``.NAME.old-XXXXXXXX``), then renames the new one in, then deletes the old one.
+swaps the two in one step where the OS can (Linux ``renameat2(RENAME_EXCHANGE)``), then deletes the old one
+(now under the temporary's name); elsewhere it moves the old one aside first (``.NAME.old-PID@HOST-XXXXXXXX``),
+then renames the new one in.
+
+Stale siblings (a process killed with SIGKILL, a power cut): :func:`stale_siblings` lists the ``.NAME.partial-*``
+and ``.NAME.old-*`` siblings whose writer is gone, and :func:`clean_stale`, which every write to ``NAME`` calls
+first, removes them.  The rule, safe for concurrent writers: a sibling written on this machine (the host tag in
+its name) is stale when the process id in its name is not running; one written elsewhere (another host or
+container sharing the folder) or without a process id, when it is older than :data:`STALE_AGE_S`; a sibling of
+a running process is never touched.  If ``NAME`` itself is missing and a
+stale ``.NAME.old-*`` is there (killed between the two renames of the fallback), it is moved back to ``NAME``.
 
 JSON: :func:`json_default` serialises numpy scalars and arrays, paths and objects with ``to_json()``;
 :func:`json_safe` turns non-finite floats into ``null`` (JSON has no NaN).
@@ -12,24 +22,117 @@ JSON: :func:`json_default` serialises numpy scalars and arrays, paths and object
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
+import re
 import shutil
+import socket
+import sys
+import time
 import uuid
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-__all__ = ["tmp_sibling", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
+__all__ = ["tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
            "replace_path", "json_default", "to_json", "json_safe", "refuse_existing"]
 
 
+#: A temporary sibling without a process id in its name is stale after this many seconds.
+STALE_AGE_S = 3600.0
+
+_SIBLING = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)(?:@(?P<host>[0-9a-f]{6}))?-)?"
+                      r"[0-9a-f]{8}$")
+
+#: This machine in a temporary's name: a process id is only checked on the machine (container) that wrote it.
+_HOST = hashlib.blake2b(socket.gethostname().encode(), digest_size=3).hexdigest()
+
+
 def tmp_sibling(path, kind: str = "partial") -> Path:
-    """A hidden, unique sibling of ``path``: ``.NAME.<kind>-XXXXXXXX``."""
+    """A hidden, unique sibling of ``path``: ``.NAME.<kind>-PID@HOST-XXXXXXXX`` (this process and machine)."""
     path = Path(path)
-    return path.parent / f".{path.name}.{kind}-{uuid.uuid4().hex[:8]}"
+    return path.parent / f".{path.name}.{kind}-{os.getpid()}@{_HOST}-{uuid.uuid4().hex[:8]}"
+
+
+def _pid_running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):  # exists, owned by someone else (or cannot tell): treat as running
+        return True
+    return True
+
+
+def stale_siblings(path) -> list[Path]:
+    """The ``.NAME.partial-*`` / ``.NAME.old-*`` siblings of ``path`` left by a writer that is gone (see the
+    module docstring for the rule)."""
+    path = Path(path)
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return []
+    out = []
+    for entry in entries:
+        m = _SIBLING.match(entry.name)
+        if not m or m["name"] != path.name:
+            continue
+        if m["pid"] is not None and m["host"] in (None, _HOST):
+            stale = not _pid_running(int(m["pid"]))
+        else:
+            try:
+                stale = time.time() - entry.lstat().st_mtime > STALE_AGE_S
+            except OSError:
+                continue
+        if stale:
+            out.append(entry)
+    return sorted(out)
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        p.unlink(missing_ok=True)
+
+
+def clean_stale(path) -> list[Path]:
+    """Remove the stale siblings of ``path`` (restoring a stale ``.old`` copy when ``path`` is missing);
+    returns what was removed or restored.  Never raises for a sibling it cannot remove."""
+    path = Path(path)
+    stale = stale_siblings(path)
+    if not stale:
+        return []
+    if not os.path.lexists(path):
+        olds = [p for p in stale if _SIBLING.match(p.name)["kind"] == "old"]
+        if len(olds) == 1:
+            with contextlib.suppress(OSError):
+                os.replace(olds[0], path)
+                stale.remove(olds[0])
+    for p in stale:
+        _remove(p)
+    return stale
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap ``a`` and ``b`` atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    return rc == 0
 
 
 def refuse_existing(path, overwrite: bool) -> Path:
@@ -43,6 +146,9 @@ def refuse_existing(path, overwrite: bool) -> Path:
 def replace_path(tmp: Path, path: Path) -> None:
     """Move the finished ``tmp`` (file or folder) onto ``path``, replacing what is there."""
     if path.is_dir() and not path.is_symlink():
+        if _exchange(tmp, path):  # one step: there is always a complete folder at ``path``
+            shutil.rmtree(tmp, ignore_errors=True)
+            return
         old = tmp_sibling(path, "old")
         os.replace(path, old)
         os.replace(tmp, path)
@@ -57,6 +163,7 @@ def atomic_file(path, overwrite: bool = True) -> Iterator[Path]:
     ``path``, on an exception removed.  Refuses an existing ``path`` unless ``overwrite``."""
     path = refuse_existing(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(path)
     tmp = tmp_sibling(path)
     try:
         yield tmp
@@ -75,6 +182,7 @@ def atomic_folder(path, overwrite: bool = False) -> Iterator[Path]:
     on an exception it is removed.  Refuses an existing ``path`` unless ``overwrite``."""
     path = refuse_existing(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(path)
     tmp = tmp_sibling(path)
     tmp.mkdir()
     try:

@@ -15,7 +15,10 @@ renders, figures and the beyond-the-paper studies.  Example (see ``quick.toml`` 
 
     plugins = ["my_pkg.models:MyModel"]   # optional: models from other packages (btfbench.models.plugins)
 
-Unknown keys are errors (a typo must not silently change an experiment).
+Unknown keys are errors (a typo must not silently change an experiment): :func:`load_config` checks every
+section, key, value type and range (:mod:`btfbench.experiments.config_schema`), that every material path
+exists, and every model id and option (``[[models]]`` and ``[real_data] models``), before anything is generated
+or fitted.
 """
 
 from __future__ import annotations
@@ -99,6 +102,9 @@ def load_config(name_or_path) -> Config:
     unknown = set(raw) - _TOP_KEYS
     if unknown:
         raise _err(p, f"unknown top-level keys {sorted(unknown)}")
+    from btfbench.experiments.config_schema import check_config
+
+    check_config(p, raw)
     materials = []
     for mname, m in raw.get("materials", {}).items():
         bad = set(m) - {"synthetic", "path", "texels", "seed", "sampling"}
@@ -121,7 +127,9 @@ def load_config(name_or_path) -> Config:
     plugins = raw.get("plugins", [])
     if not isinstance(plugins, list) or not all(isinstance(s, str) for s in plugins):
         raise _err(p, "plugins must be a list of 'module:Class' strings")
-    _check_models(p, plugins, models)
+    real_models = [ModelSpec(id=m["id"], options={k: v for k, v in m.items() if k != "id"})
+                   for m in raw.get("real_data", {}).get("models", [])]
+    _check_models(p, plugins, models + real_models)
     return Config(
         name=raw.get("name", p.stem),
         description=raw.get("description", ""),

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from btfbench.data.io import load_native, open_btf, save_native
+from btfbench.data.io.native import verify_content
 from btfbench.experiments import figures, report, studies, tables
 from btfbench.experiments.config import MaterialSpec, load_config
 from btfbench.experiments.context import FitEntry, RunContext
@@ -37,6 +38,9 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
     if spec.path is not None:
         t0 = time.perf_counter()
         btf = open_btf(spec.path)
+        # The fit cache is keyed on content_hash: recompute it (a native store's is checked against its sidecar)
+        # so that changed data never gets a cached result.
+        verify_content(btf)
         ctx.store.records.append({"kind": "load", "material": spec.name, "path": spec.path,
                                   "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
                                   "cached": False, "error": None})
@@ -52,7 +56,7 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
                        progress=True)
         btf.name = spec.name
         save_native(btf, path)
-    btf = load_native(path)
+    btf = load_native(path, verify=True)
     btf.name = spec.name
     seconds = time.perf_counter() - t0
     ctx.store.records.append({"kind": "generate", "material": spec.name, "synthetic": spec.synthetic,

@@ -47,6 +47,8 @@ def figure6(btf, index, views, path, sample_origin=(0, 0), title: str | None = N
     if title:
         fig.suptitle(title)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    from btfbench.data.files import atomic_file
+
+    with atomic_file(path) as tmp:  # a figure is complete or absent, never half-written
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
     return path

@@ -1,4 +1,4 @@
-"""Readers and writers for BTF data: native, Bonn UBO2003/ATRIUM, UTIA, RTI captures, HP PTM.
+"""Readers and writers for BTF data: native, Bonn UBO2003/ATRIUM, Bonn UBO2014 (.btf), UTIA, RTI captures, HP PTM.
 
 :func:`open_btf` recognises the layout of a path and returns a :class:`btfbench.data.container.BTF`.
 """
@@ -14,7 +14,7 @@ __all__ = ["open_btf", "detect_layout", "load_native", "save_native"]
 
 
 def detect_layout(path) -> str:
-    """One of ``native``, ``ubo2003``, ``utia``, ``rti``, ``ptm``; raises :class:`BTFFormatError`."""
+    """One of ``native``, ``ubo2003``, ``utia``, ``rti``, ``ptm``, ``ubo2014``; raises :class:`BTFFormatError`."""
     p = Path(path)
     if not p.exists():
         raise BTFFormatError(p, "does not exist")
@@ -23,7 +23,13 @@ def detect_layout(path) -> str:
             return "ptm"
         if p.name.lower().endswith(".lp"):
             return "rti"
-        raise BTFFormatError(p, "unrecognised file (expected a .ptm file or a folder)")
+        from btfbench.data.io import ubo2014
+
+        if ubo2014.looks_like(p):
+            return "ubo2014"
+        if p.suffix.lower() == ".btf":
+            raise BTFFormatError(p, "not a UBO2014 BTF file (no known signature such as !DFMF08FCR or !FMF12FCER)")
+        raise BTFFormatError(p, "unrecognised file (expected a UBO2014 .btf file, a .ptm file or a folder)")
     if is_native(p):
         return "native"
     if (p / "dirs.lp").is_file() or any(p.glob("*.lp")):
@@ -61,4 +67,8 @@ def open_btf(path, **kwargs):
         from btfbench.data.io.rti import read_rti
 
         return read_rti(path, **kwargs)
+    if layout == "ubo2014":
+        from btfbench.data.io.ubo2014 import read_ubo2014
+
+        return read_ubo2014(path, **kwargs)
     raise BTFFormatError(path, "a .ptm file is a fitted PTM model, not a BTF: load it with btfbench.data.io.ptm.load_ptm")

@@ -14,6 +14,7 @@ they are written here too (:func:`write_png16`), with the unfiltered scanlines a
 from __future__ import annotations
 
 import struct
+import warnings
 import zlib
 from functools import lru_cache
 from pathlib import Path
@@ -62,6 +63,29 @@ def exr_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+#: Largest image (pixels) a loader decodes; more is refused before decoding (a "decompression bomb": a small
+#: file whose header announces a huge image).  PIL's own default bound, 89.5 M pixels (about 9459^2).
+MAX_IMAGE_PIXELS = 89_478_485
+
+
+def check_image_size(path, width: int, height: int) -> None:
+    """Raise :class:`BTFFormatError` naming ``path`` for an image of more than :data:`MAX_IMAGE_PIXELS`."""
+    if width <= 0 or height <= 0:
+        raise BTFFormatError(path, f"image header gives a size of {width}x{height} pixels")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise BTFFormatError(path, f"image header gives {width}x{height} pixels, more than the limit of "
+                                   f"{MAX_IMAGE_PIXELS} (refusing a possible decompression bomb)")
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's IHDR, ``None`` for other files."""
+    with open(path, "rb") as f:
+        head = f.read(33)
+    if len(head) < 33 or head[:8] != _PNG_MAGIC or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
 
 
 def _png_header(path: Path) -> tuple[int, int] | None:
@@ -208,18 +232,28 @@ def read_linear_rgb(path) -> np.ndarray:
     except OSError as exc:
         raise BTFFormatError(path, f"unreadable file: {exc}") from None
     if header is not None and header[0] == 16:
+        check_image_size(path, *_png_size(path))
         codes = _read_png16(path)
         bits = 16
     else:
         from PIL import Image, UnidentifiedImageError
 
         try:
-            with Image.open(path) as im:
+            with warnings.catch_warnings():
+                # Our own bound (check_image_size) comes first; PIL's warning would be an error under -W error.
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                im = Image.open(path)
+            with im:
+                check_image_size(path, *im.size)
                 im.load()
                 if im.mode in ("I;16", "I;16B", "I;16L", "I"):
                     codes, bits = np.asarray(im).astype(np.uint16), 16
                 else:
                     codes, bits = np.asarray(im.convert("RGB")), 8
+        except Image.DecompressionBombError as exc:
+            raise BTFFormatError(path, f"image too large (decompression bomb?): {exc}") from None
+        except BTFFormatError:
+            raise
         except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
             raise BTFFormatError(path, f"unreadable or corrupt image: {exc}") from None
     if codes.ndim == 2:

@@ -8,12 +8,22 @@ Layout of ``PATH/``::
     truth.npz    optional known generating parameters (analytic synthetic materials)
 
 Writing is atomic: everything goes to a hidden sibling folder that is renamed onto ``PATH`` at the end, so
-an interrupted write never leaves a half BTF behind.  Loading never copies ``data.npy`` into RAM.
+an interrupted write never leaves a half BTF behind; the free space the array needs is checked and reserved
+(``posix_fallocate``) before the memmap is created, so a full disk is one clear ``OSError(ENOSPC)`` up front,
+never a bus error in a memory-mapped write.  Loading never copies ``data.npy`` into RAM.
+
+Verification: ``content_hash`` in the sidecar is the SHA-256 of the data written (:func:`btfbench.data.container.
+content_hash`).  :func:`load_native` trusts it unless ``verify=True``; :func:`verify_content` recomputes it and
+raises :class:`BTFFormatError` on a mismatch (data changed after it was written).  Reading for a fit, a score or
+an experiment run verifies; ``btfbench verify PATH`` does it on demand.  Cost: about 1 s per GB (sha256 runs at
+~1.2 GB/s on one core of the 2-core CI machine, on top of reading the file).
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -22,9 +32,24 @@ import numpy as np
 from btfbench.data.container import BTF, content_hash
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import replace_path, tmp_sibling
+from btfbench.data.files import clean_stale, replace_path, tmp_sibling
 
-__all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter"]
+__all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter", "verify_content", "recorded_hash",
+           "check_free_space"]
+
+#: Head-room kept free beyond the array itself (sidecar, truth.npz, the file system's own needs).
+_FREE_MARGIN_BYTES = 16 << 20
+
+
+def check_free_space(folder, nbytes: int, what) -> None:
+    """Raise ``OSError(ENOSPC)`` naming ``what`` when ``folder``'s file system has less than ``nbytes`` free."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < nbytes + _FREE_MARGIN_BYTES:
+        raise OSError(errno.ENOSPC, f"no space left on device: needs {nbytes / 1e6:.1f} MB, "
+                                    f"{free / 1e6:.1f} MB free", str(what))
 
 FORMAT = "btfbench-native"
 COLOUR_SPACE = "linear Rec.709 (sRGB primaries), D65"
@@ -63,9 +88,20 @@ class NativeWriter:
         self.name, self.source, self.meta = name, source, dict(meta or {})
         self.truth = dict(truth or {})
         self.overwrite = overwrite
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(self.path)
+        nbytes = int(np.prod(self.shape, dtype=np.int64)) * dtype.itemsize
+        check_free_space(self.path.parent, nbytes, self.path)
         self._tmp = tmp_sibling(self.path)
         self._tmp.mkdir(parents=True)
-        self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype, shape=self.shape)
+        try:
+            self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype,
+                                                  shape=self.shape)
+            _reserve(self._tmp / "data.npy")
+        except BaseException:
+            self.__dict__.pop("data", None)
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise
 
     def __enter__(self):
         return self
@@ -96,7 +132,10 @@ class NativeWriter:
             "content_hash": digest,
             "meta": self.meta,
         }
-        (self._tmp / "meta.json").write_text(json.dumps(sidecar, indent=1))
+        with open(self._tmp / "meta.json", "w") as fh:
+            fh.write(json.dumps(sidecar, indent=1))
+            fh.flush()
+            os.fsync(fh.fileno())
         if self.truth:
             np.savez(self._tmp / "truth.npz", **self.truth)
         if self.path.exists():
@@ -105,6 +144,40 @@ class NativeWriter:
                 raise FileExistsError(f"{self.path}: already exists")
         replace_path(self._tmp, self.path)
         return self.path
+
+
+def _reserve(file: Path) -> None:
+    """Allocate the blocks of the (sparse) memmap file now: ENOSPC here instead of SIGBUS in a later write."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    fd = os.open(file, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise OSError(errno.ENOSPC, "no space left on device", str(file)) from None
+        # EOPNOTSUPP / EINVAL: the file system cannot reserve; the free-space check above is all we have
+    finally:
+        os.close(fd)
+
+
+def recorded_hash(btf: BTF) -> str | None:
+    """The content hash the native sidecar of ``btf`` recorded (None for a BTF not read from a native store)."""
+    return getattr(btf, "_recorded_hash", None)
+
+
+def verify_content(btf: BTF) -> str:
+    """Recompute ``btf``'s content hash and return it; raises :class:`BTFFormatError` when it differs from the
+    hash its native sidecar recorded.  Afterwards ``btf.content_hash`` is the verified value, so caches keyed on
+    it never serve a result for changed data.  A BTF not read from a native store is hashed from its data."""
+    actual = content_hash(btf.data, btf.views, btf.lights)
+    btf._hash = actual
+    recorded = recorded_hash(btf)
+    if recorded is not None and recorded != actual:
+        where = Path(btf.meta.get("path", btf.name)) / "data.npy"
+        raise BTFFormatError(where, f"content hash mismatch: the sidecar records {recorded}, the data hashes to "
+                                    f"{actual} (the data changed after it was written)")
+    return actual
 
 
 def save_native(btf: BTF, path, dtype="float32", overwrite: bool = False) -> Path:
@@ -120,8 +193,9 @@ def save_native(btf: BTF, path, dtype="float32", overwrite: bool = False) -> Pat
     return Path(path)
 
 
-def load_native(path, mmap: bool = True) -> BTF:
-    """Open a native BTF; ``data`` is a read-only memmap unless ``mmap=False``."""
+def load_native(path, mmap: bool = True, verify: bool = False) -> BTF:
+    """Open a native BTF; ``data`` is a read-only memmap unless ``mmap=False``; ``verify=True`` checks the data
+    against the recorded content hash (:func:`verify_content`)."""
     p = Path(path)
     meta_path = p / "meta.json"
     try:
@@ -157,4 +231,7 @@ def load_native(path, mmap: bool = True) -> BTF:
         truth=truth,
     )
     btf._hash = sidecar.get("content_hash")
+    btf._recorded_hash = btf._hash
+    if verify:
+        verify_content(btf)
     return btf

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,9 +146,13 @@ class _Reader:
         for i in range(n):
             tok = self.token(f"{what}[{i}]")
             try:
-                out.append(kind(tok) if kind is float else int(tok))
+                value = kind(tok) if kind is float else int(tok)
             except ValueError:
                 raise BTFFormatError(self.path, f"header: {what}[{i}] = {tok!r} is not a number") from None
+            # Checked before any use: a huge integer would overflow int64 (OverflowError) or size an allocation.
+            if kind is float and not math.isfinite(value) or kind is not float and abs(value) >= 1 << 31:
+                raise BTFFormatError(self.path, f"header: {what}[{i}] = {tok!r} is out of range")
+            out.append(value)
         return np.array(out, dtype=np.float64 if kind is float else np.int64)
 
     def end_of_header(self):

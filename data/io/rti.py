@@ -16,6 +16,7 @@ Quirks handled (seen in the shared real captures, /work/shared/data/rti-*/SOURCE
   header is honoured when its ``N`` lines are complete, the rest is reported with an :class:`RTIWarning`;
   fewer lines than the header is an error;
 * blank lines, trailing spaces, CRLF line ends, no final newline: ignored;
+* paths outside the capture folder (absolute POSIX paths, ``..`` components) are refused naming the line;
 * paths with a sub-folder (``jpg/...`` in rti-loewenkopf64) or Windows back-slashes: resolved against
   the ``.lp`` file's folder; a listed path that does not exist falls back to its base name there, and
   if that is missing too a :class:`BTFFormatError` names it.
@@ -29,6 +30,7 @@ applied first, then an integer box average in linear space.
 from __future__ import annotations
 
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -76,10 +78,20 @@ def find_lp(path) -> Path:
     raise BTFFormatError(p, f"several .lp files and no dirs.lp: {[q.name for q in lps]}")
 
 
+_DRIVE = re.compile(r"^[A-Za-z]:/")
+
+
+def _outside(name: str) -> bool:
+    """True for a listed path that leaves the capture folder: absolute (POSIX) or with a ``..`` component."""
+    rel = name.replace("\\", "/")
+    return rel.startswith("/") or ".." in rel.split("/")
+
+
 def _resolve(lp: Path, name: str) -> Path | None:
     rel = name.replace("\\", "/")
     candidate = lp.parent / rel
-    if candidate.is_file():
+    # A Windows drive path (C:/capture/img.jpg, written by the capture PC) is only ever looked up by its base name.
+    if not _DRIVE.match(rel) and not _outside(name) and candidate.is_file():
         return candidate
     base = lp.parent / rel.rsplit("/", 1)[-1]
     return base if base.is_file() else None
@@ -112,6 +124,9 @@ def read_lp(path) -> LightList:
             vec = []
         if len(parts) != 4 or len(vec) != 3 or not all(math.isfinite(x) for x in vec):
             raise BTFFormatError(lp, f"line {no}: expected '<file> <lx> <ly> <lz>', got {ln!r}")
+        if _outside(parts[0]):
+            raise BTFFormatError(lp, f"line {no}: image path {parts[0]!r} lies outside the capture folder "
+                                     f"{lp.parent} (absolute or with '..'; only files inside it are read)")
         entries.append((no, parts[0], np.array(vec)))
     if len(entries) < count:
         raise BTFFormatError(lp, f"header announces {count} images but only {len(entries)} lines follow")

@@ -14,7 +14,10 @@ PNG) sRGB and are decoded with the exact sRGB EOTF into linear float32 (:mod:`bt
 
 Directions: when the angles are the 81 UBO2003 directions they map onto :func:`btfbench.data.directions.ubo2003`
 (ring order); a subset of them gives a ``"ubo2003[subset]"`` sampling in the same order, and any other
-set a ``"custom"`` sampling sorted by (theta, phi).  Data order is ``[view, light]`` in sampling order;
+set a ``"custom"`` sampling sorted by (theta, phi).  Missing view folders: a folder holding more than half of
+the 81 UBO2003 views but not all of them looks like a capture with folders lost, and is refused naming the
+missing ``tvTTT_pvPPP`` folders unless ``allow_subset=True`` (``--allow-subset``); a small deliberate subset
+(at most 40 views) is read as such.  Data order is ``[view, light]`` in sampling order;
 pixel rows are image rows, row 0 at the top (tangent x = +column, y = up = towards row 0).
 
 The folder-of-views machinery here (:func:`read_angle_folders`, :func:`write_angle_folders`) is shared
@@ -91,12 +94,29 @@ def _sampling_for(angles: list[tuple[float, float]], what: str, root: Path) -> t
     return sampling, [order.index(i) for i in range(len(angles))]
 
 
+#: A view subset of more than this many UBO2003 views is taken for a capture with missing folders.
+SUBSET_MAX_VIEWS = 40
+
+
+def _check_missing_views(root: Path, view_sampling: Sampling, allow_subset: bool) -> None:
+    if allow_subset or view_sampling.name != "ubo2003[subset]" or len(view_sampling) <= SUBSET_MAX_VIEWS:
+        return
+    full = ubo2003()
+    present = {full.find(t, p) for t, p in zip(view_sampling.theta, view_sampling.phi)}
+    missing = [f"tv{int(round(full.theta[i])):03d}_pv{int(round(full.phi[i])):03d}"
+               for i in range(len(full)) if i not in present]
+    shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    raise BTFFormatError(root, f"{len(missing)} of the 81 UBO2003 view folders are missing ({shown}); pass "
+                               f"allow_subset=True / --allow-subset to read the {len(view_sampling)} views present")
+
+
 def read_angle_folders(path, parse: AngleParser, layout: str, out=None, overwrite: bool = False,
-                       dtype="float32", strict: bool = False) -> BTF:
+                       dtype="float32", strict: bool = False, allow_subset: bool = False) -> BTF:
     """Read a folder of ``tvTTT_pvPPP`` view folders whose image names ``parse`` into angles.
 
     ``out``: stream into a native BTF folder at this path (returned opened as a memmap) instead of RAM.
-    ``strict``: require the full 81-direction UBO2003 view and light sets.
+    ``strict``: require the full 81-direction UBO2003 view and light sets.  ``allow_subset``: accept a folder
+    with UBO2003 view folders missing (see the module docstring).
     Raises :class:`BTFFormatError` (naming the file) for unparsable or duplicate names, a view folder whose
     lights differ from the others, images of different sizes and unreadable images.
     """
@@ -154,6 +174,7 @@ def read_angle_folders(path, parse: AngleParser, layout: str, out=None, overwrit
     if strict and (view_sampling.name != "ubo2003" or light_sampling.name != "ubo2003"):
         raise BTFFormatError(root, f"strict: expected the 81 UBO2003 views and lights, found "
                              f"{len(view_keys)} views x {len(light_keys)} lights")
+    _check_missing_views(root, view_sampling, allow_subset)
 
     probe = read_linear_rgb(per_view[first_key][light_keys[0]])
     shape = (len(view_keys), len(light_keys)) + probe.shape
@@ -217,14 +238,16 @@ def write_angle_folders(btf: BTF, path, name: Callable[[int, int, int, int, int]
     return Path(path)
 
 
-def read_ubo2003(path, out=None, overwrite: bool = False, dtype="float32", strict: bool = False) -> BTF:
+def read_ubo2003(path, out=None, overwrite: bool = False, dtype="float32", strict: bool = False,
+                 allow_subset: bool = False) -> BTF:
     """Read a UBO2003/ATRIUM folder into a :class:`BTF` ``[V, L, H, W, 3]`` linear float32.
 
     ``out``: optional path of a native BTF to stream into (for sets larger than RAM; returned memmapped).
     ``strict``: require all 81 x 81 UBO2003 directions (otherwise subsets and custom sets are accepted).
+    ``allow_subset``: accept a capture with view folders missing (refused by default, see the module docstring).
     """
     return read_angle_folders(path, parse_name, "ubo2003", out=out, overwrite=overwrite, dtype=dtype,
-                              strict=strict)
+                              strict=strict, allow_subset=allow_subset)
 
 
 def write_ubo2003(btf: BTF, path, overwrite: bool = False, fmt: str = "png", quality: int = 95) -> Path:

@@ -39,9 +39,12 @@ def looks_like(filename) -> bool:
     return parse_name(str(filename)) is not None
 
 
-def read_utia(path, out=None, overwrite: bool = False, dtype="float32", strict: bool = False) -> BTF:
-    """Read a UTIA folder into a :class:`BTF` ``[V, L, H, W, 3]`` linear float32 (see module docstring)."""
-    return read_angle_folders(path, parse_name, "utia", out=out, overwrite=overwrite, dtype=dtype, strict=strict)
+def read_utia(path, out=None, overwrite: bool = False, dtype="float32", strict: bool = False,
+              allow_subset: bool = False) -> BTF:
+    """Read a UTIA folder into a :class:`BTF` ``[V, L, H, W, 3]`` linear float32 (see module docstring);
+    ``allow_subset`` accepts a capture with view folders missing."""
+    return read_angle_folders(path, parse_name, "utia", out=out, overwrite=overwrite, dtype=dtype, strict=strict,
+                              allow_subset=allow_subset)
 
 
 def write_utia(btf: BTF, path, overwrite: bool = False, fmt: str = "png", bits: int = 8) -> Path:

@@ -89,15 +89,16 @@ def load_index(path) -> TextureIndex:
     if not path.is_file():
         raise BTFFormatError(path, "index file does not exist")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # Our own handle: np.load leaks the one it opens when the zip is truncated.
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             missing = [k for k in ("index", "sample_origin", "sample_size", "meta") if k not in z.files]
             if missing:
                 raise BTFFormatError(path, f"not a btfbench index file: missing {missing}")
             index, origin, size, meta_raw = z["index"], z["sample_origin"], z["sample_size"], z["meta"]
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:  # EOFError: empty / truncated
         if isinstance(exc, BTFFormatError):
             raise
-        raise BTFFormatError(path, f"unreadable index file: {exc}") from None
+        raise BTFFormatError(path, f"unreadable index file: {exc or type(exc).__name__}") from None
     try:
         meta = json.loads(str(meta_raw))
     except ValueError as exc:

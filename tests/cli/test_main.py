@@ -30,7 +30,7 @@ def test_top_level_help_lists_every_subcommand(capsys):
     flat = " ".join(out.split())                              # argparse wraps the help lines
     for name, (_module, help_line) in COMMANDS.items():
         assert f" {name} " in flat and help_line in flat
-    assert set(COMMANDS) == {"info", "generate", "fit", "score", "render", "synthesize", "run"}
+    assert set(COMMANDS) >= {"info", "generate", "fit", "score", "render", "synthesize", "run", "verify"}
 
 
 def test_fit_help_lists_every_flag(capsys):

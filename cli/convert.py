@@ -1,0 +1,91 @@
+"""``btfbench convert SRC -o DST [--components K] [--layout native|npy|ubo2003] [--force] [--force-large]``.
+
+Converts any data source :func:`btfbench.data.io.open_btf` reads (a UBO2014 ``.btf`` file, a native store,
+UBO2003/UTIA/RTI folders) into:
+
+* ``DST.npy``: the dense float32 ``[view, light, y, x, 3]`` array (linear RGB, cosine included), for small
+  data only: refused above :data:`NPY_LIMIT_BYTES` (2 GiB) unless ``--force-large``; written view by view
+  into a memory-mapped ``.npy``, atomically;
+* a native store folder (``DST.btfn`` or any other folder name, the default): decoded view by view through
+  :class:`btfbench.data.io.native.NativeWriter`, never holding the dense tensor (a 400^2 x 151 x 151 file
+  needs 43.8 GB of disk and about 300 MB of RAM per view);
+* ``--layout ubo2003``: a UBO2003 folder of 8-bit sRGB PNGs (values clipped to [0, 1] by that format; its
+  names need integer-degree directions, which the Dome 1 rings 11, 23.5, 37.5, ... are not: refused then).
+
+``--components K`` truncates a UBO2014 source to at most K components per channel.  Outputs are atomic and an
+existing DST is refused unless ``--force``.
+"""
+
+from __future__ import annotations
+
+HELP = "convert a data source (e.g. a UBO2014 .btf file) to .npy, a native store or a UBO2003 folder"
+
+__all__ = ["HELP", "add_arguments", "run", "NPY_LIMIT_BYTES"]
+
+#: Largest dense ``.npy`` written without ``--force-large``.
+NPY_LIMIT_BYTES = 2 << 30
+
+
+def add_arguments(p) -> None:
+    p.add_argument("src", help="any data source btfbench reads (UBO2014 .btf, native store, UBO2003 folder, ...)")
+    p.add_argument("-o", "--output", required=True, help="DST: a .npy file or a folder")
+    p.add_argument("--layout", choices=["native", "npy", "ubo2003"], default=None,
+                   help="output layout (default: npy for a DST ending in .npy, else a native store)")
+    p.add_argument("--components", type=int, default=None, help="UBO2014 sources: use at most K components")
+    p.add_argument("--dtype", choices=["float32", "float16"], default="float32", help="native store dtype")
+    p.add_argument("--force", action="store_true", help="replace an existing DST")
+    p.add_argument("--force-large", action="store_true",
+                   help=f"allow a dense .npy larger than {NPY_LIMIT_BYTES >> 30} GiB")
+    p.add_argument("--quiet", action="store_true", help="no summary line")
+
+
+def run(args) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from btfbench.data.files import atomic_file, refuse_existing
+    from btfbench.data.io import detect_layout, open_btf
+
+    src, dst = Path(args.src), Path(args.output)
+    if not src.exists():
+        raise FileNotFoundError(f"{src}: no such data source")
+    layout = args.layout or ("npy" if dst.suffix.lower() == ".npy" else "native")
+    if args.components is not None and args.components < 1:
+        raise ValueError(f"--components must be >= 1, got {args.components}")
+    refuse_existing(dst, args.force)
+    if dst.resolve() == src.resolve():
+        raise ValueError(f"{dst}: the output is the source")
+    kind = detect_layout(src)
+    kwargs = {}
+    if args.components is not None:
+        if kind != "ubo2014":
+            raise ValueError(f"--components applies to UBO2014 .btf sources, {src} is {kind}")
+        kwargs["components"] = args.components
+    btf = open_btf(src, **kwargs)
+    t0 = time.perf_counter()
+    if layout == "npy":
+        nbytes = int(np.prod(btf.data.shape, dtype=np.int64)) * 4
+        if nbytes > NPY_LIMIT_BYTES and not args.force_large:
+            raise ValueError(f"{dst}: a dense float32 .npy of shape {tuple(btf.data.shape)} is {nbytes / 2**30:.1f} "
+                             f"GiB (limit {NPY_LIMIT_BYTES >> 30} GiB); write a native store (a folder DST) or "
+                             "pass --force-large")
+        with atomic_file(dst, overwrite=args.force) as tmp:
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=tuple(btf.data.shape))
+            for v in range(btf.n_views):
+                out[v] = np.asarray(btf.data[v], dtype=np.float32)
+            out.flush()
+            del out
+    elif layout == "native":
+        from btfbench.data.io.ubo2014 import stream_to_native
+
+        stream_to_native(btf, dst, dtype=args.dtype, overwrite=args.force)
+    else:
+        from btfbench.data.io.ubo2003 import write_ubo2003
+
+        write_ubo2003(btf, dst, overwrite=args.force)
+    if not args.quiet:
+        print(f"{src} ({kind}) -> {dst} ({layout}): {btf.n_views} views x {btf.n_lights} lights x "
+              f"{btf.height} x {btf.width}, {time.perf_counter() - t0:.2f} s")
+    return 0
