@@ -56,7 +56,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 #: Exit codes of :func:`main`, one per class of failure (see the module docstring).
-EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "interrupted": 130, "terminated": 143}
+EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "interrupted": 130, "broken_pipe": 141,
+                              "terminated": 143}
 
 
 #: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
@@ -165,7 +166,14 @@ def main(argv=None) -> int:
             from btfbench.models.plugins import load_plugins
 
             load_plugins(args.plugin)
-        return int(module.run(args) or 0)
+        code = int(module.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows up here, inside the handlers below
+        return code
+    except BrokenPipeError:  # the reader of stdout went away (`btfbench score ... | head`): quiet, as Unix tools are
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_CODES["broken_pipe"]
     except (KeyboardInterrupt, Terminated) as exc:
         if debug:
             import traceback

@@ -97,3 +97,20 @@ def test_unwritable_home_command_still_runs(tmp_path, monkeypatch, capsys, tiny_
     code, out, err = run_cli(capsys, "fit", tiny_native, "--model", "ptm", "-o", tmp_path / "f", "--quiet")
     assert code == 0, err
     assert (tmp_path / "f").is_dir()
+
+
+def test_a_closed_stdout_pipe_exits_quietly():
+    """``btfbench ... | head``: the reader goes away; no traceback, no 'Exception ignored', exit 141."""
+    import subprocess
+    import sys
+
+    child = ("import sys, types, btfbench.cli as c\n"
+             "fake = types.SimpleNamespace(add_arguments=lambda p: None, USES_JAX=False,\n"
+             "                             run=lambda a: print('x' * 1_000_000))\n"
+             "c.command_module = lambda name: fake\n"
+             "sys.exit(c.main(['info']))\n")
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the child writes
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == EXIT_CODES["broken_pipe"], err
+    assert b"Traceback" not in err and b"Exception ignored" not in err
