@@ -44,7 +44,7 @@ __all__ = ["COMMANDS", "PLUGIN_COMMANDS", "EXIT_CODES", "build_parser", "command
 
 #: subcommand -> (module under btfbench.cli, one-line help); in the order ``btfbench --help`` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "info": ("info", "describe a BTF data source (native, UBO2003, UTIA, RTI folder, .ptm)"),
+    "info": ("info", "describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm)"),
     "generate": ("generate", "render a synthetic BTF material"),
     "fit": ("fit", "fit a model to a data source"),
     "score": ("score", "score a fit against data"),
@@ -52,7 +52,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synthesize": ("synthesize", "BTF texture synthesis (Tong et al. 2002): write an index texture"),
     "run": ("run", "run an experiment config (TOML) and write tables, figures and a report"),
     "verify": ("verify", "check a native store's data against its recorded content hash"),
-    "convert": ("convert", "convert a data source (e.g. a UBO2014 .btf file) to .npy, a native store or a UBO2003 folder"),
+    "convert": ("convert", "convert a data source (e.g. a UBO2014 .btf) to .npy, a native store, a UBO2003 folder or a UBO2014 .btf"),
 }
 
 #: Exit codes of :func:`main`, one per class of failure (see the module docstring).

@@ -10,32 +10,52 @@ UBO2003/UTIA/RTI folders) into:
   :class:`btfbench.data.io.native.NativeWriter`, never holding the dense tensor (a 400^2 x 151 x 151 file
   needs 43.8 GB of disk and about 300 MB of RAM per view);
 * ``--layout ubo2003``: a UBO2003 folder of 8-bit sRGB PNGs (values clipped to [0, 1] by that format; its
-  names need integer-degree directions, which the Dome 1 rings 11, 23.5, 37.5, ... are not: refused then).
+  names need integer-degree directions, which the Dome 1 rings 11, 23.5, 37.5, ... are not: refused then);
+* ``DST.btf`` (or ``--layout btf``): a UBO2014 DFMF file (``!DFMF08FCR``) through
+  :func:`btfbench.data.io.ubo2014_write.write_btf`: a truncated SVD per channel of the decorrelated values,
+  ``--colour-model yuv`` (default, as the UBO2014 distribution) or ``rgb``, ``--scalar half`` (default; or
+  ``float``, ``double``), ``--components K`` per channel (default ``min(64, V L, H W)``), cosine flag 1
+  (btfbench's values include ``cos(theta_l)``).  The SVD needs the dense tensor in memory (float64), so a
+  source whose dense float32 tensor exceeds :data:`BTF_LIMIT_BYTES` (1 GiB) is refused unless
+  ``--force-large``.
 
-``--components K`` truncates a UBO2014 source to at most K components per channel.  Outputs are atomic and an
-existing DST is refused unless ``--force``.
+``--components K`` truncates a UBO2014 source to at most K components per channel (for a ``.btf`` DST: the
+components written; the source is then read with all of its own).  Outputs are atomic and an existing DST is
+refused unless ``--force``.
 """
 
 from __future__ import annotations
 
-HELP = "convert a data source (e.g. a UBO2014 .btf file) to .npy, a native store or a UBO2003 folder"
+HELP = "convert a data source (e.g. a UBO2014 .btf) to .npy, a native store, a UBO2003 folder or a UBO2014 .btf"
 
-__all__ = ["HELP", "add_arguments", "run", "NPY_LIMIT_BYTES"]
+__all__ = ["HELP", "add_arguments", "run", "NPY_LIMIT_BYTES", "BTF_LIMIT_BYTES", "BTF_DEFAULT_COMPONENTS"]
 
 #: Largest dense ``.npy`` written without ``--force-large``.
 NPY_LIMIT_BYTES = 2 << 30
+#: Largest source (dense float32 bytes) factorised into a ``.btf`` without ``--force-large``.
+BTF_LIMIT_BYTES = 1 << 30
+#: Components per channel of a written ``.btf`` when ``--components`` is not given (at most the matrix rank).
+BTF_DEFAULT_COMPONENTS = 64
+_SCALARS = {"half": 2, "float": 4, "double": 8}
+_COLOUR_MODELS = {"rgb": 0, "yuv": 1}
 
 
 def add_arguments(p) -> None:
     p.add_argument("src", help="any data source btfbench reads (UBO2014 .btf, native store, UBO2003 folder, ...)")
     p.add_argument("-o", "--output", required=True, help="DST: a .npy file or a folder")
-    p.add_argument("--layout", choices=["native", "npy", "ubo2003"], default=None,
-                   help="output layout (default: npy for a DST ending in .npy, else a native store)")
-    p.add_argument("--components", type=int, default=None, help="UBO2014 sources: use at most K components")
+    p.add_argument("--layout", choices=["native", "npy", "ubo2003", "btf"], default=None,
+                   help="output layout (default: npy for a DST ending in .npy, btf (UBO2014 DFMF) for .btf, "
+                        "else a native store)")
+    p.add_argument("--components", type=int, default=None,
+                   help="UBO2014 sources: use at most K components; a .btf DST: K components per channel "
+                        f"(default {BTF_DEFAULT_COMPONENTS} or the rank)")
+    p.add_argument("--colour-model", choices=list(_COLOUR_MODELS), default="yuv", help=".btf DST: colour model")
+    p.add_argument("--scalar", choices=list(_SCALARS), default="half", help=".btf DST: factor precision")
     p.add_argument("--dtype", choices=["float32", "float16"], default="float32", help="native store dtype")
     p.add_argument("--force", action="store_true", help="replace an existing DST")
     p.add_argument("--force-large", action="store_true",
-                   help=f"allow a dense .npy larger than {NPY_LIMIT_BYTES >> 30} GiB")
+                   help=f"allow a dense .npy larger than {NPY_LIMIT_BYTES >> 30} GiB, or a .btf from a source "
+                        f"larger than {BTF_LIMIT_BYTES >> 30} GiB (dense float32)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
 
 
@@ -51,7 +71,7 @@ def run(args) -> int:
     src, dst = Path(args.src), Path(args.output)
     if not src.exists():
         raise FileNotFoundError(f"{src}: no such data source")
-    layout = args.layout or ("npy" if dst.suffix.lower() == ".npy" else "native")
+    layout = args.layout or {".npy": "npy", ".btf": "btf"}.get(dst.suffix.lower(), "native")
     if args.components is not None and args.components < 1:
         raise ValueError(f"--components must be >= 1, got {args.components}")
     refuse_existing(dst, args.force)
@@ -59,7 +79,7 @@ def run(args) -> int:
         raise ValueError(f"{dst}: the output is the source")
     kind = detect_layout(src)
     kwargs = {}
-    if args.components is not None:
+    if args.components is not None and layout != "btf":
         if kind != "ubo2014":
             raise ValueError(f"--components applies to UBO2014 .btf sources, {src} is {kind}")
         kwargs["components"] = args.components
@@ -77,6 +97,20 @@ def run(args) -> int:
                 out[v] = np.asarray(btf.data[v], dtype=np.float32)
             out.flush()
             del out
+    elif layout == "btf":
+        from btfbench.data.io.ubo2014_write import write_btf
+
+        nbytes = int(np.prod(btf.data.shape, dtype=np.int64)) * 4
+        if nbytes > BTF_LIMIT_BYTES and not args.force_large:
+            raise ValueError(f"{dst}: writing a .btf factorises the dense tensor in memory; the source's "
+                             f"{tuple(btf.data.shape)} is {nbytes / 2**30:.1f} GiB as float32 (limit "
+                             f"{BTF_LIMIT_BYTES >> 30} GiB, several times that in working memory); pass "
+                             "--force-large to try anyway")
+        rank = min(btf.n_views * btf.n_lights, btf.height * btf.width)
+        k = min(rank, args.components if args.components is not None else BTF_DEFAULT_COMPONENTS)
+        write_btf(btf, dst, fmt="DFMF", components=k, colour_model=_COLOUR_MODELS[args.colour_model],
+                  scalar_size=_SCALARS[args.scalar], cosine_in_data=True, overwrite=args.force)
+        layout = f"UBO2014 DFMF, {args.colour_model.upper()}, {args.scalar}, {k} components per channel"
     elif layout == "native":
         from btfbench.data.io.ubo2014 import stream_to_native
 

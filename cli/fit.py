@@ -7,6 +7,12 @@ recorded in the fit) so that ``btfbench score --lights heldout`` (:mod:`btfbench
 interpolation to unseen lights (the ``-E`` idea of the ``relight`` RTI tools).  Bad input raises exactly one
 error that :func:`btfbench.cli.main` prints (BTFFormatError / ValueError / FileExistsError / FileNotFoundError).
 
+``--workers N`` (a LocalCluster of N single-threaded worker processes on 127.0.0.1, dashboard with
+``--dashboard``) or ``--scheduler ADDRESS`` (an existing Dask cluster) fits the texel-row tiles as tasks
+(:mod:`btfbench.fitting.distributed`; a bar over tiles): the same bits as without, for the same
+``--chunk-texels``; the tiles go to ``OUTPUT.parts`` next to the output, so an interrupted fit run again resumes
+from its finished tiles; the folder is removed once the fit is saved.
+
 Checked before the fit (:mod:`btfbench.cli.checks`): ``-o`` is not the input, not inside it and does not hold
 it (``fit X -o X --force`` is refused), its folder is writable (not under a file, not read-only); the model and
 its options; a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves at least as many
@@ -40,6 +46,16 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
+    p.add_argument("--chunk-texels", type=int, default=None,
+                   help="texels per chunk, the unit of work of a fit and a tile of a distributed one (default 4096; "
+                        "the result depends on it, not on the worker count)")
+    cluster = p.add_mutually_exclusive_group()
+    cluster.add_argument("--workers", type=int, default=None, metavar="N",
+                         help="fit the tiles on a Dask LocalCluster of N single-threaded worker processes (127.0.0.1)")
+    cluster.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                         help="fit the tiles on an existing Dask cluster, e.g. tcp://host:8786 (its workers must see "
+                              "DATA and the output folder under the same paths)")
+    p.add_argument("--dashboard", action="store_true", help="with --workers: serve the Dask dashboard (address printed)")
     from btfbench.cli.checks import add_allow_subset
 
     add_allow_subset(p)
@@ -114,6 +130,51 @@ def model_from_args(args):
         raise ValueError(f"model {args.model!r}: {exc}") from None
 
 
+def _fit_on_cluster(args, model, btf, options, out):
+    """The tiled fit of :mod:`btfbench.fitting.distributed` on ``--workers N`` / ``--scheduler ADDRESS``, with a
+    progress bar over tiles; returns ``(fit, parts folder)`` (the parts are removed once the fit is saved; an
+    interrupted fit resumes from them)."""
+    from btfbench.cli.jaxcache import enable_compilation_cache
+    from btfbench.fitting.distributed import connect, fit_tiled, parts_folder
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.dashboard and args.scheduler is not None:
+        raise ValueError("--dashboard is for --workers (an existing cluster serves its own dashboard)")
+    parts = parts_folder(out)
+    bar = None
+    with connect(scheduler=args.scheduler, workers=args.workers, dashboard=args.dashboard) as client:
+        if not args.quiet:
+            where = args.scheduler or f"LocalCluster of {args.workers} worker(s)"
+            print(f"Dask: {where}, {len(client.scheduler_info()['workers'])} worker(s)")
+            link = getattr(client, "dashboard_link", None) if (args.dashboard or args.scheduler) else None
+            if link:
+                print(f"Dask dashboard: {link}")
+        client.run(enable_compilation_cache)
+
+        def on_tile(done, total, info):
+            nonlocal bar
+            if args.quiet:
+                return
+            if bar is None:
+                from tqdm import tqdm
+
+                bar = tqdm(total=total, unit="tile", desc=f"fit {model.label}", leave=False)
+            bar.update(done - bar.n)
+
+        try:
+            from btfbench.data.io import detect_layout
+
+            open_kwargs = ({"allow_subset": True} if args.allow_subset and detect_layout(args.data) in ("ubo2003", "utia")
+                           else {})
+            fit = fit_tiled(model, args.data, options, client=client, parts=parts, btf=btf, open_kwargs=open_kwargs,
+                            on_tile=on_tile)
+        finally:
+            if bar is not None:
+                bar.close()
+    return fit, parts
+
+
 def run(args) -> int:
     from pathlib import Path
 
@@ -148,12 +209,24 @@ def run(args) -> int:
     while not folder.exists():
         folder = folder.parent
     check_free_space(folder, int(1.25 * need), out)
-    options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=light_mask, seed=args.seed, progress=not args.quiet)
-    fit = fit_btf(model, btf, options)
+    chunk = {} if args.chunk_texels is None else {"chunk_texels": args.chunk_texels}
+    if args.chunk_texels is not None and args.chunk_texels < 1:
+        raise ValueError(f"--chunk-texels must be >= 1, got {args.chunk_texels}")
+    options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=light_mask, seed=args.seed, progress=not args.quiet,
+                         **chunk)
+    parts = None
+    if args.workers is not None or args.scheduler is not None:
+        fit, parts = _fit_on_cluster(args, model, btf, options, out)
+    else:
+        fit = fit_btf(model, btf, options)
     fit.record["holdout_fraction"] = float(args.holdout)
     fit.record["holdout_seed"] = int(args.seed)
     fit.record["source"] = str(args.data)
     fit.save(out, overwrite=args.force)
+    if parts is not None:
+        import shutil
+
+        shutil.rmtree(parts, ignore_errors=True)
     conv = fit.record["convergence"]
     if not args.quiet:
         print(f"wrote {out}: {model.label} on {btf.name} ({btf.n_views} views x {btf.n_lights} lights x "

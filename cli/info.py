@@ -1,4 +1,4 @@
-"""``btfbench info PATH [--json]``: describe a BTF data source (native, UBO2003, UTIA, RTI folder, .ptm).
+"""``btfbench info PATH [--json]``: describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm).
 
 Prints one ``key  value`` line per field of :meth:`btfbench.data.container.BTF.describe` (plus ``layout``,
 ``content_hash`` and ``size_on_disk_bytes``), or one JSON object with ``--json``; a ``.ptm`` file is described
@@ -12,7 +12,7 @@ the next write to ``PATH`` removes them).
 
 from __future__ import annotations
 
-HELP = "describe a BTF data source (native, UBO2003, UTIA, RTI folder, .ptm)"
+HELP = "describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm)"
 
 
 def add_arguments(p) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from btfbench.data.colour import luminance
 
-__all__ = ["Chunk", "iter_chunks", "light_indices", "rows_per_chunk", "field_colour", "DARK_LUMINANCE"]
+__all__ = ["Chunk", "iter_chunks", "light_indices", "rows_per_chunk", "tile_bounds", "field_colour", "DARK_LUMINANCE"]
 
 #: Mean luminance at or below which a texel's average colour is undefined and set to neutral (1, 1, 1).
 DARK_LUMINANCE = 1e-10
@@ -55,24 +55,40 @@ def rows_per_chunk(width: int, chunk_texels: int) -> int:
     return max(1, int(chunk_texels) // max(1, int(width)))
 
 
-def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = False, desc: str | None = None):
-    """Yield :class:`Chunk` objects over all texel rows of ``btf``, about ``chunk_texels`` texels each.
+def tile_bounds(height: int, width: int, chunk_texels: int = 4096, chunks_per_tile: int = 1) -> list[tuple[int, int]]:
+    """Texel-row tiles ``[(y0, y1), ...]`` covering ``height`` rows, each ``chunks_per_tile`` whole chunks of
+    :func:`iter_chunks` (the last one may be shorter).
+
+    A tile starts on a chunk boundary, so fitting tile by tile (``iter_chunks(..., y0=y0, y1=y1)``) feeds a
+    model exactly the chunks a fit over all rows does: the tiling of a distributed fit
+    (:mod:`btfbench.fitting.distributed`) cannot change its result.
+    """
+    rows = rows_per_chunk(width, chunk_texels) * max(1, int(chunks_per_tile))
+    return [(y0, min(int(height), y0 + rows)) for y0 in range(0, int(height), rows)]
+
+
+def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = False, desc: str | None = None,
+                y0: int = 0, y1: int | None = None):
+    """Yield :class:`Chunk` objects over the texel rows ``y0:y1`` of ``btf`` (default: all), about
+    ``chunk_texels`` texels each.
 
     ``lights``: indices ``[L']`` of the lights to keep (:func:`light_indices`; None: all); ``progress``: a
-    tqdm bar over texels.
+    tqdm bar over texels.  ``y0`` should lie on a chunk boundary (:func:`tile_bounds`) for the chunks to be
+    those of a fit over all rows.
     """
     lights = np.arange(btf.n_lights) if lights is None else np.asarray(lights)
     all_lights = len(lights) == btf.n_lights
     rows = rows_per_chunk(btf.width, chunk_texels)
-    starts = range(0, btf.height, rows)
+    stop = btf.height if y1 is None else min(btf.height, int(y1))
+    starts = range(int(y0), stop, rows)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=btf.height * btf.width, unit="texel", desc=desc, leave=False)
+        bar = tqdm(total=(stop - int(y0)) * btf.width, unit="texel", desc=desc, leave=False)
     try:
         for y0 in starts:
-            y1 = min(btf.height, y0 + rows)
+            y1 = min(stop, y0 + rows)
             block = btf.texels(y0, y1)  # [V, L, rows, W, 3] float32 copy of just these rows
             if not all_lights:
                 block = block[:, lights]

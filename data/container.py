@@ -157,7 +157,11 @@ class BTF:
         li = np.arange(self.n_lights) if lights is None else np.asarray(lights)
         ys = slice(None) if y is None else y
         xs = slice(None) if x is None else x
-        data = np.asarray(self.data[vi][:, li][:, :, ys, xs], dtype=np.float32)
+        if isinstance(ys, slice) and isinstance(xs, slice) and vi.ndim == 1 and li.ndim == 1:
+            # one outer index, so a memmap or a lazily decoded source (UBO2014) reads only the selection
+            data = np.asarray(self.data[vi[:, None], li[None, :], ys, xs], dtype=np.float32)
+        else:
+            data = np.asarray(self.data[vi][:, li][:, :, ys, xs], dtype=np.float32)
 
         def sub(s: Sampling, idx, full):
             if len(idx) == full and np.array_equal(idx, np.arange(full)):

@@ -151,7 +151,7 @@ def figure5(ctx: RunContext) -> None:
         vmax = max(float(data.max()), 1e-3)
         lv = btf.lights
         sc = axes[0].scatter(lv[:, 0], lv[:, 1], c=data, vmin=0, vmax=vmax, cmap="viridis", s=30)
-        axes[0].set_title("measured RF (81 lights)", fontsize=9)
+        axes[0].set_title(f"measured RF ({btf.n_lights} lights)", fontsize=9)
         for c, (lab, fit) in enumerate(fits):
             full = field_luminance(fit, vi, grid, btf.views[vi])[:, y, x].reshape(n, n)
             full = np.where(inside, full, np.nan)

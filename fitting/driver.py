@@ -24,13 +24,13 @@ import time
 
 import numpy as np
 
-from btfbench.data.chunks import field_colour, iter_chunks, light_indices
+from btfbench.data.chunks import field_colour, iter_chunks, light_indices, tile_bounds
 from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
 from btfbench.fitting.options import FitOptions
 
-__all__ = ["fit_btf", "fitted_lights", "resolved_fit_options", "make_record", "sanitize_params",
-           "convergence_summary"]
+__all__ = ["fit_btf", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
+           "make_record", "sanitize_params", "convergence_summary"]
 
 
 def fitted_lights(btf, options: FitOptions) -> np.ndarray:
@@ -107,22 +107,50 @@ def _stat_dtype(name: str):
     return {"converged": bool, "fallback": bool, "iterations": np.int32}.get(name, np.float32)
 
 
-def _fit_chunks(model, btf, options: FitOptions):
-    """Chunk loop over independent texels: ``(params, stats, colour, nonfinite)`` as in :class:`Fit`."""
-    lights = fitted_lights(btf, options)
-    n_fit_lights = len(lights)
-    views = np.asarray(btf.views, dtype=np.float32)
-    light_vecs = np.asarray(btf.lights[lights], dtype=np.float32)
-    height, width, n_views = btf.height, btf.width, btf.n_views
-    lead = (n_views, height, width) if model.per_view else (height, width)
+def _fit_layout(model, btf, options: FitOptions, rows: int):
+    """Zeroed ``(params, stats, colour)`` for ``rows`` texel rows of ``btf`` (``[V, rows, W, ...]`` per view)."""
+    n_fit_lights = len(fitted_lights(btf, options))
+    lead = (btf.n_views, rows, btf.width) if model.per_view else (rows, btf.width)
     params = {name: np.zeros(lead + tuple(shape), dtype=np.float32)
               for name, shape in model.param_shapes(n_fit_lights).items()}
     stats = {name: np.zeros(lead, dtype=_stat_dtype(name)) for name in STAT_NAMES}
     colour = None if model.rgb_native else np.zeros(lead + (3,), dtype=np.float32)
+    return params, stats, colour
+
+
+def place_tile(model, target: tuple, part: tuple, y0: int, y1: int) -> None:
+    """Copy a tile's ``(params, stats, colour)`` (rows ``y0:y1``, from :func:`fit_tile`) into the full
+    ``target`` arrays, in place."""
+    rows = (slice(None), slice(y0, y1)) if model.per_view else (slice(y0, y1),)
+    for dst, src in zip(target, part):
+        if dst is None:
+            continue
+        if isinstance(dst, dict):
+            for name in dst:
+                dst[name][rows] = src[name]
+        else:
+            dst[rows] = src
+
+
+def fit_tile(model, btf, options: FitOptions, y0: int, y1: int):
+    """Fit the texel rows ``y0:y1`` (a tile of :func:`btfbench.data.chunks.tile_bounds`) of an independent-texel
+    model; returns ``(params, stats, colour, nonfinite)`` for those rows only (``[V, y1 - y0, W, ...]`` or
+    ``[y1 - y0, W, ...]``).
+
+    ``options`` must be resolved (:func:`resolved_fit_options`).  The chunks are those of
+    :func:`btfbench.data.chunks.iter_chunks` over all rows, so a fit assembled from tiles -- in one process
+    (:func:`fit_btf`) or on a cluster (:mod:`btfbench.fitting.distributed`) -- is bit for bit the same.
+    """
+    lights = fitted_lights(btf, options)
+    views = np.asarray(btf.views, dtype=np.float32)
+    light_vecs = np.asarray(btf.lights[lights], dtype=np.float32)
+    width, n_views = btf.width, btf.n_views
+    params, stats, colour = _fit_layout(model, btf, options, y1 - y0)
     nonfinite = 0
-    for chunk in iter_chunks(btf, lights, options.chunk_texels, options.progress, desc=f"fit {model.label}"):
+    for chunk in iter_chunks(btf, lights, options.chunk_texels, y0=y0, y1=y1):
         n = chunk.lum.shape[-1]
         rows = chunk.y1 - chunk.y0
+        r0, r1 = chunk.y0 - y0, chunk.y1 - y0
         p, s = model.fit_chunk(chunk.lum, views, light_vecs, options)
         p = {k: np.array(v, dtype=np.float32) for k, v in p.items()}
         s = {k: np.asarray(v) for k, v in s.items()}
@@ -134,21 +162,47 @@ def _fit_chunks(model, btf, options: FitOptions):
         nonfinite += chunk.nonfinite
         if model.per_view:
             for name, arr in p.items():
-                params[name][:, chunk.y0:chunk.y1] = arr.reshape((n_views, rows, width) + arr.shape[2:])
+                params[name][:, r0:r1] = arr.reshape((n_views, rows, width) + arr.shape[2:])
             for name in stats:
-                stats[name][:, chunk.y0:chunk.y1] = np.broadcast_to(s[name], (n_views, n)).reshape(
-                    n_views, rows, width)
+                stats[name][:, r0:r1] = np.broadcast_to(s[name], (n_views, n)).reshape(n_views, rows, width)
             if colour is not None:
-                colour[:, chunk.y0:chunk.y1] = field_colour(chunk.rgb, chunk.lum, (1,)).reshape(
-                    n_views, rows, width, 3)
+                colour[:, r0:r1] = field_colour(chunk.rgb, chunk.lum, (1,)).reshape(n_views, rows, width, 3)
         else:
             for name, arr in p.items():
-                params[name][chunk.y0:chunk.y1] = arr.reshape((rows, width) + arr.shape[1:])
+                params[name][r0:r1] = arr.reshape((rows, width) + arr.shape[1:])
             for name in stats:
-                stats[name][chunk.y0:chunk.y1] = np.broadcast_to(s[name], (n,)).reshape(rows, width)
+                stats[name][r0:r1] = np.broadcast_to(s[name], (n,)).reshape(rows, width)
             if colour is not None:
-                colour[chunk.y0:chunk.y1] = field_colour(chunk.rgb, chunk.lum, (0, 1)).reshape(rows, width, 3)
+                colour[r0:r1] = field_colour(chunk.rgb, chunk.lum, (0, 1)).reshape(rows, width, 3)
     return params, stats, colour, nonfinite
+
+
+def empty_fit_arrays(model, btf, options: FitOptions):
+    """Zeroed full-size ``(params, stats, colour)`` of a fit of ``model`` to ``btf`` (tiles are placed in)."""
+    return _fit_layout(model, btf, options, btf.height)
+
+
+def _fit_chunks(model, btf, options: FitOptions):
+    """Tile loop over independent texels (:func:`btfbench.data.chunks.tile_bounds`, one chunk per tile, the
+    tiling of a distributed fit): ``(params, stats, colour, nonfinite)`` as in :class:`Fit`."""
+    target = empty_fit_arrays(model, btf, options)
+    nonfinite = 0
+    bar = None
+    if options.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=btf.height * btf.width, unit="texel", desc=f"fit {model.label}", leave=False)
+    try:
+        for y0, y1 in tile_bounds(btf.height, btf.width, options.chunk_texels):
+            *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1)
+            place_tile(model, target, part, y0, y1)
+            nonfinite += tile_nonfinite
+            if bar is not None:
+                bar.update((y1 - y0) * btf.width)
+    finally:
+        if bar is not None:
+            bar.close()
+    return (*target, nonfinite)
 
 
 def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:

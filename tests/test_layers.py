@@ -1,7 +1,8 @@
 """The import rule of docs/ARCHITECTURE.md, checked on the real tree and shown to fail on a violation.
 
 * ``lint-imports`` (import-linter) keeps the contracts in ``pyproject.toml``: the layers
-  data <- fitting.solvers/init/options <- models <- fitting.driver <- gpu | fitting.evaluation <- experiments <- cli,
+  data <- fitting.solvers/init/options <- models <- fitting.driver <- gpu | fitting.evaluation |
+  fitting.distributed <- experiments <- cli,
   and a data core free of optimiser, GL and plotting libraries.
 * No import circle between modules, counting function-level imports too (grimp records them), so no
   function-level import can be there to dodge a circle; the ones left are laziness.
