@@ -46,7 +46,7 @@ from btfbench.data.chunks import tile_bounds
 from btfbench.data.files import atomic_file, json_safe, to_json
 from btfbench.data.fit import Fit
 from btfbench.data.provenance import code_version
-from btfbench.fitting.driver import (empty_fit_arrays, fit_btf, fit_tile, fitted_lights, make_record, place_tile,
+from btfbench.fitting.driver import (assemble_fit, empty_fit_arrays, fit_btf, fit_tile, fitted_lights, place_tile,
                                      resolved_fit_options)
 from btfbench.fitting.options import FitOptions
 
@@ -240,19 +240,7 @@ def fit_tiled(model, source, options: FitOptions | None = None, *, client=None, 
         place_tile(model, target, arrays, *t)
         nonfinite += tile_nonfinite
     params, stats, colour = target
-    wall = time.perf_counter() - t0
-    fit = Fit(
-        model_id=model.id,
-        options=model.options(),
-        params=params,
-        colour=colour,
-        view_sampling=btf.view_sampling,
-        light_sampling=btf.light_sampling,
-        per_view=bool(model.per_view),
-        shared=tuple(model.shared_shapes(len(fitted_lights(btf, options)))),
-        stats=stats,
-        record=make_record(model, btf, options, stats, wall, nonfinite),
-    )
+    fit = assemble_fit(model, btf, options, params, stats, colour, nonfinite, time.perf_counter() - t0)
     n_workers = None if client is None else len(client.scheduler_info()["workers"])
     fit.record["tiles"] = {"count": len(tiles), "resumed": len(tiles) - len(todo), "fitted": len(todo),
                            "workers": n_workers}

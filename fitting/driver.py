@@ -29,7 +29,7 @@ from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
 from btfbench.fitting.options import FitOptions
 
-__all__ = ["fit_btf", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
+__all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
            "make_record", "sanitize_params", "convergence_summary"]
 
 
@@ -219,7 +219,11 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
         params, stats, colour, nonfinite = model.fit_stream(btf, options)
     else:
         params, stats, colour, nonfinite = _fit_chunks(model, btf, options)
-    wall = time.perf_counter() - t0
+    return assemble_fit(model, btf, options, params, stats, colour, nonfinite, time.perf_counter() - t0)
+
+
+def assemble_fit(model, btf, options: FitOptions, params, stats, colour, nonfinite: int, wall_s: float) -> Fit:
+    """The :class:`Fit` of ``model`` on ``btf`` from its arrays, with the record (``options`` resolved)."""
     return Fit(
         model_id=model.id,
         options=model.options(),
@@ -230,5 +234,5 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
         per_view=bool(model.per_view),
         shared=tuple(model.shared_shapes(len(fitted_lights(btf, options)))),
         stats=stats,
-        record=make_record(model, btf, options, stats, wall, nonfinite),
+        record=make_record(model, btf, options, stats, wall_s, nonfinite),
     )
