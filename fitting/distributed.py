@@ -150,7 +150,10 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
         if workers is None or int(workers) < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
         cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=":0" if dashboard else None, silence_logs=logging.ERROR)
+                               # ":0": a free port for the scheduler's HTTP server, never the fixed 8787 another
+                               # cluster (or a parallel test run) may hold; None would still bind 8787
+                               dashboard_address=":0", scheduler_kwargs={"dashboard": bool(dashboard)},
+                               silence_logs=logging.ERROR)
         client = Client(cluster, set_as_default=False)
     try:
         yield client
