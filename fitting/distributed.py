@@ -137,6 +137,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
     ``tcp://host:8786``) or on a new LocalCluster of ``workers`` single-threaded worker processes on 127.0.0.1
     (dashboard off unless ``dashboard``).  Closes what it opened.  Raises ``ConnectionError`` when the
     scheduler cannot be reached within ``timeout`` seconds, ``ValueError`` for a bad worker count."""
+    import dask
     from distributed import Client, LocalCluster
 
     cluster = None
@@ -149,11 +150,15 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
     else:
         if workers is None or int(workers) < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                               # ":0": a free port for the scheduler's HTTP server, never the fixed 8787 another
-                               # cluster (or a parallel test run) may hold; None would still bind 8787
-                               dashboard_address=":0", scheduler_kwargs={"dashboard": bool(dashboard)},
-                               silence_logs=logging.ERROR)
+        # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers; a fixed trim threshold switches off
+        # glibc's adaptive mmap threshold and halved the fit rate here (1 core: 19.1k -> 10.3k fields/s on
+        # klobe k = 2), so the workers of a cluster we start keep glibc's default (None unsets the variable).
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   # ":0": a free port for the scheduler's HTTP server, never the fixed 8787 another
+                                   # cluster (or a parallel test run) may hold; None would still bind 8787
+                                   dashboard_address=":0", scheduler_kwargs={"dashboard": bool(dashboard)},
+                                   silence_logs=logging.ERROR)
         client = Client(cluster, set_as_default=False)
     try:
         yield client
