@@ -37,7 +37,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-__all__ = ["tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
+__all__ = ["read_sidecar", "has_sidecar", "tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
            "replace_path", "json_default", "to_json", "json_safe", "refuse_existing"]
 
 
@@ -203,6 +203,33 @@ def atomic_write_bytes(path, data: bytes, overwrite: bool = True) -> Path:
 
 def atomic_write_text(path, text: str, overwrite: bool = True) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+
+
+def read_sidecar(path, fmt: str, missing: str) -> dict:
+    """The JSON object in ``path`` whose ``"format"`` is ``fmt``; a missing file (``missing`` says what it means),
+    unreadable JSON or another format raises :class:`btfbench.data.errors.BTFFormatError` naming ``path``."""
+    from btfbench.data.errors import BTFFormatError
+
+    path = Path(path)
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BTFFormatError(path, f"missing ({missing})") from None
+    except (OSError, ValueError) as exc:
+        raise BTFFormatError(path, f"unreadable JSON: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise BTFFormatError(path, f"format {found!r} is not {fmt!r}")
+    return meta
+
+
+def has_sidecar(path, fmt: str) -> bool:
+    """True when ``path`` is a readable JSON object whose ``"format"`` is ``fmt`` (never raises)."""
+    try:
+        meta = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == fmt
 
 
 def json_default(obj):

@@ -26,7 +26,7 @@ import numpy as np
 
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import atomic_folder, json_default
+from btfbench.data.files import atomic_folder, has_sidecar, json_default, read_sidecar
 
 __all__ = ["Fit", "FIT_FORMAT", "FIT_VERSION", "STAT_NAMES"]
 
@@ -125,28 +125,14 @@ class Fit:
 
     @staticmethod
     def is_fit(path) -> bool:
-        p = Path(path) / "fit.json"
-        if not p.is_file():
-            return False
-        try:
-            return json.loads(p.read_text()).get("format") == FIT_FORMAT
-        except (OSError, ValueError):
-            return False
+        return has_sidecar(Path(path) / "fit.json", FIT_FORMAT)
 
     @staticmethod
     def load(path) -> "Fit":
         """Read a fit folder; any unreadable or inconsistent file raises :class:`BTFFormatError` naming it."""
         path = Path(path)
         meta_path = path / "fit.json"
-        try:
-            meta = json.loads(meta_path.read_text())
-        except FileNotFoundError:
-            raise BTFFormatError(meta_path, "missing (not a btfbench fit)") from None
-        except (OSError, ValueError) as exc:
-            raise BTFFormatError(meta_path, f"unreadable JSON: {exc}") from None
-        if not isinstance(meta, dict) or meta.get("format") != FIT_FORMAT:
-            found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-            raise BTFFormatError(meta_path, f"format {found!r} is not {FIT_FORMAT!r}")
+        meta = read_sidecar(meta_path, FIT_FORMAT, "not a btfbench fit")
         if meta.get("version", 1) > FIT_VERSION:
             raise BTFFormatError(meta_path, f"version {meta['version']} is newer than this btfbench reads "
                                             f"({FIT_VERSION})")

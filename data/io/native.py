@@ -32,7 +32,7 @@ import numpy as np
 from btfbench.data.container import BTF, content_hash
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import clean_stale, replace_path, tmp_sibling
+from btfbench.data.files import clean_stale, has_sidecar, read_sidecar, replace_path, tmp_sibling
 
 __all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter", "verify_content", "recorded_hash",
            "check_free_space"]
@@ -56,13 +56,7 @@ COLOUR_SPACE = "linear Rec.709 (sRGB primaries), D65"
 
 
 def is_native(path) -> bool:
-    p = Path(path)
-    if not (p / "meta.json").is_file():
-        return False
-    try:
-        return json.loads((p / "meta.json").read_text()).get("format") == FORMAT
-    except (OSError, ValueError):
-        return False
+    return has_sidecar(Path(path) / "meta.json", FORMAT)
 
 
 class NativeWriter:
@@ -198,14 +192,7 @@ def load_native(path, mmap: bool = True, verify: bool = False) -> BTF:
     against the recorded content hash (:func:`verify_content`)."""
     p = Path(path)
     meta_path = p / "meta.json"
-    try:
-        sidecar = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise BTFFormatError(meta_path, "missing sidecar (not a btfbench native BTF)") from None
-    except ValueError as exc:
-        raise BTFFormatError(meta_path, f"unparsable JSON: {exc}") from None
-    if sidecar.get("format") != FORMAT:
-        raise BTFFormatError(meta_path, f"format is {sidecar.get('format')!r}, expected {FORMAT!r}")
+    sidecar = read_sidecar(meta_path, FORMAT, "not a btfbench native BTF")
     data_path = p / "data.npy"
     try:
         data = np.load(data_path, mmap_mode="r" if mmap else None)
