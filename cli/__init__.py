@@ -49,6 +49,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit": ("fit", "fit a model to a data source"),
     "score": ("score", "score a fit against data"),
     "render": ("render", "render a fit (or a data source, as the raw model) on a scene"),
+    "view": ("view", "view fits in a browser (WebGL2): serve the viewer, write it as a static page, or take a screenshot"),
     "synthesize": ("synthesize", "BTF texture synthesis (Tong et al. 2002): write an index texture"),
     "run": ("run", "run an experiment config (TOML) and write tables, figures and a report"),
     "verify": ("verify", "check a native store's data against its recorded content hash"),
@@ -61,7 +62,7 @@ EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "inte
 
 
 #: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
-PLUGIN_COMMANDS = ("fit", "score", "render", "run")
+PLUGIN_COMMANDS = ("fit", "score", "render", "view", "run")
 
 
 def command_module(name: str):

@@ -31,6 +31,7 @@ from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
 from btfbench.gpu.packing import render_model, to_storage
 from btfbench.gpu.scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
 from btfbench.models.raw import light_sampling_of
+from btfbench.models.registry import model_of
 
 __all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
 
@@ -131,7 +132,22 @@ def _luminance_lafortune(p, ids, row, col, l, v, fit, cube):
     rho_d = p["rho_d"][row, col, 0]                                      # [P]
     d = np.einsum("pkc,plc,pc->plk", lobes[..., 1:4], l, v)
     y = rho_d[:, None] + (lobes[:, None, :, 0] * safe_pow(d, lobes[:, None, :, 4])).sum(-1)
+    if model_of(fit).cosine:
+        y = y * np.maximum(l[..., 2], 0.0)                               # the light's cosine (lz, tangent frame)
     return y[:, None, :]                                                 # [P, 1, nl]
+
+
+def _luminance_neural(p, ids, row, col, l, v, fit, cube):
+    """models/neural.py: ReLU MLP over (latent, l, v), written out in numpy (float64).  ``[P, 1, nl]``."""
+    latent = p["latent"][row, col]                                       # [P, c]
+    n_pix, n_l = l.shape[:2]
+    x = np.concatenate([np.broadcast_to(latent[:, None], (n_pix, n_l, latent.shape[-1])), l,
+                        np.broadcast_to(v[:, None], (n_pix, n_l, 3))], axis=-1)
+    k = 0
+    while f"w{k}" in p:
+        x = np.maximum(x @ p[f"w{k}"] + p[f"b{k}"], 0.0)
+        k += 1
+    return (x @ p["w_out"] + p["b_out"][0])[:, None, :]
 
 
 def _neighbours(sampling, vectors, cube_resolution):
@@ -188,7 +204,7 @@ def _luminance_model(p, ids, row, col, l, v, fit, cube):
 
 
 _EVALUATE = {"klobe": _luminance_klobe, "ptm": _luminance_ptm, "lafortune": _luminance_lafortune,
-             "pca": _luminance_pca, "raw": _rgb_raw}
+             "pca": _luminance_pca, "raw": _rgb_raw, "neural": _luminance_neural}
 
 
 def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float = 1.0, dtype: str = "f32",

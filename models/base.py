@@ -92,6 +92,12 @@ class Model(abc.ABC):
     #: GLSL hook reads them); empty: the order of :meth:`param_shapes`.
     gpu_params: ClassVar[tuple[str, ...]] = ()
 
+    @classmethod
+    def legacy_options(cls, options: dict) -> dict:
+        """``options`` of a stored fit completed with what an option added later meant before it existed
+        (e.g. ``lafortune``'s ``cosine``); default: unchanged."""
+        return options
+
     @abc.abstractmethod
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         """Per-texel (per texel and field for per-view models) parameter arrays: name -> trailing shape."""

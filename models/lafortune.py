@@ -1,25 +1,39 @@
 """``lafortune``: per-texel Lafortune lobes over the whole 4D data (McAllister et al. 2002; Lafortune et al. 1997).
 
-One parameter set per texel (``per_view = False``), fitted to all views x lights of the texel's apparent BRDF:
+One parameter set per texel (``per_view = False``), fitted to all views x lights of the texel's BTF values:
 
-    f(l, v) = rho_d + sum_{i=1..k} rho_s,i * max(Cx,i lx vx + Cy,i ly vy + Cz,i lz vz, 0) ^ n_i
+    Y(l, v) = ( rho_d + sum_{i=1..k} rho_s,i * max(Cx,i lx vx + Cy,i ly vy + Cz,i lz vz, 0) ^ n_i ) * cos(theta_l)
 
-(tangent frame, z = normal, l and v pointing away from the surface; the data already contains the cosine
-factor, so luminance = f).  ``max(s, 0)^n`` is taken as 0 for ``s <= 0`` (also when ``n = 0``) and
-``s^n`` is evaluated as ``exp(min(n log s, MAX_LOG))`` (:data:`btfbench.models.lobes.MAX_LOG`) so that no
-exponent overflows float32 (and its square in the normal equations is avoided because such a start has a huge
-loss and LM steps away from it).
+(tangent frame, z = normal, l and v pointing away from the surface, ``cos(theta_l) = max(lz, 0)``).  The bracket
+is the Lafortune BRDF; BTF values in btfbench include the foreshortening cosine (the renderer relies on that:
+see :mod:`btfbench.models.base`), and McAllister et al. fit the lobes to BRDF values, so the model multiplies
+the cosine in (``cosine=True``, the default).  ``cosine=False`` fits the bracket to the values as they are: right
+only for data whose cosine was divided out (an apparent-BRDF table), and what fits written before the option
+existed meant (:meth:`Lafortune.legacy_options`).
+
+``max(s, 0)^n`` is taken as 0 for ``s <= 0`` (also when ``n = 0``) and ``s^n`` is evaluated as
+``exp(min(n log s, MAX_LOG))`` (:data:`btfbench.models.lobes.MAX_LOG`) so that no exponent overflows float32.
 
 Layout (pinned): ``params["rho_d"]`` ``[H, W, 1]``, ``params["lobes"]`` ``[H, W, k, 5]`` = (rho_s, Cx, Cy, Cz, n).
 
-Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched` with the analytic Jacobian
-(:func:`lafortune_jacobian`), bounds ``rho_s >= 0``, ``0 <= n <= N_MAX``.  Initialisation is
-data-driven: for each combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``,
-retro-reflection ``Cx = Cy > 0``, normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients
-``rho_d, rho_s`` are solved by least squares (one pseudo-inverse per combination, shared by all texels since
-the shapes only depend on the directions); each texel starts LM from its ``starts`` best combinations and
-keeps the lowest loss.  With ``nested`` (default) the ``k - 1`` lobe fit plus a null lobe is one more start,
-so ``k`` lobes never fit a texel worse than ``k - 1`` (LM does not increase the loss from its start).
+Generalisation: a lobe narrower than the spacing of the measured directions is not determined by the samples
+(LM can park it between them, where it then blows up).  The exponents are therefore bounded by what the light
+sampling resolves: :func:`exponent_bound` allows a full width at half maximum down to the mean angular spacing
+of the fitted lights (``n <= ln(1/2) / ln(cos(spacing / 2))``: 80 for the 15-degree Bonn sampling), never above
+:data:`N_MAX`.
+
+Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`, by default on the batched
+backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian`); residual and Jacobian
+broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
+:data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
+Jacobian in cache.  Bounds ``rho_s >= 0``, ``0 <= n <= exponent_bound``.  Initialisation is data-driven: for each
+combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``, retro-reflection ``Cx = Cy > 0``,
+normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients ``rho_d, rho_s`` are solved by
+least squares (one pseudo-inverse per combination, shared by all texels since the shapes only depend on the
+directions); each texel starts LM from its ``starts`` best combinations -- all starts of all texels in one
+batched solve -- and keeps the lowest loss.  With ``nested`` (default) the ``k - 1`` lobe fit plus a null lobe
+is one more start, so ``k`` lobes never fit a texel worse than ``k - 1`` (LM does not increase the loss from its
+start).
 """
 
 from __future__ import annotations
@@ -37,16 +51,24 @@ from btfbench.models.base import Model
 from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
-__all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "STANDARD_LOBES",
-           "N_MAX", "MAX_LOG"]
+__all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "direction_products",
+           "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK"]
 
-#: Upper bound of the lobe exponents (a sharper lobe is not resolved by a 15-degree sampling anyway).
+#: Upper bound of the lobe exponents whatever the sampling (:func:`exponent_bound` is usually lower).
 N_MAX = 512.0
 #: Smallest start value of rho_s relative to the texel's mean luminance: a start exactly on the bound 0 has a
-#: zero derivative in the seam's bound reparametrisation and could never leave it.
+#: zero derivative and could never leave it.
 RHO_FLOOR = 1e-2
-#: Floats of Jacobian (``M x P``) per LM batch; bounds memory of one solver call.
-JACOBIAN_BUDGET = 24_000_000
+#: Samples per chunk of the normal equations (3 Bonn views x 81 lights); 1.9x faster per LM iteration than one
+#: pass over all 6561 samples (2-core CPU, 128-512 texels per batch).
+RESIDUAL_CHUNK = 243
+#: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
+BATCH_PROBLEMS = 8192
+#: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
+#: (:func:`coarse_rows`, see ``Lafortune._solve_starts``).
+COARSE_MIN_SAMPLES = 2048
+#: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``).
+LANES = 256
 
 #: A lobe contributing nothing (rho_s = 0) appended to a (k-1)-lobe solution as a start for k lobes.
 NULL_LOBE = (0.0, 0.0, 0.0, 1.0, 1.0)
@@ -63,43 +85,66 @@ STANDARD_LOBES = (
 )
 
 
-def _lobe_terms(x, q):
-    """``x [1 + 5k]``, ``q [M, 3] = (lx vx, ly vy, lz vz)`` -> (s [M, k], positive, log s, s^n) pieces."""
-    lobes = x[1:].reshape(-1, 5)
-    rho_s, cvec, n = lobes[:, 0], lobes[:, 1:4], lobes[:, 4]
-    s = q @ cvec.T  # [M, k]
+def _expand(x, a):
+    """``a [M, ...]`` with singleton axes appended so that it broadcasts against ``x [P, ...]``'s batch axes."""
+    return a.reshape(a.shape + (1,) * (x.ndim - 1))
+
+
+def _lobe_terms(x, q, i):
+    """Lobe ``i`` of ``x [1 + 5k, *batch]`` at ``q [M, 3]``: ``(rho_s, n, s, positive, log s, s^n)``, the last
+    four ``[M, *batch]``."""
+    rho_s, cx, cy, cz, n = (x[1 + 5 * i + j] for j in range(5))
+    s = _expand(x, q[:, 0]) * cx + _expand(x, q[:, 1]) * cy + _expand(x, q[:, 2]) * cz
     pos = s > 0
     log_s = jnp.log(jnp.where(pos, s, 1.0))
-    expo = jnp.minimum(n * log_s, MAX_LOG)
-    pn = jnp.where(pos, jnp.exp(expo), 0.0)
+    pn = jnp.where(pos, jnp.exp(jnp.minimum(n * log_s, MAX_LOG)), 0.0)
     return rho_s, n, s, pos, log_s, pn
 
 
-def lafortune_value(x, q):
-    """``f`` at the ``M`` direction pairs: ``x [1 + 5k]`` (rho_d, then (rho_s, Cx, Cy, Cz, n) per lobe) -> ``[M]``."""
-    rho_s, _, _, _, _, pn = _lobe_terms(x, q)
-    return x[0] + pn @ rho_s
+def _unpack(shared):
+    """``shared`` is ``q [M, 3]`` or ``(q, w)`` with per-sample weights ``w [M]`` (the light cosines)."""
+    if isinstance(shared, (tuple, list)):
+        return shared[0], shared[1]
+    return shared, None
 
 
-def lafortune_residual(x, lum, q):
-    """Residual ``f(x) - lum`` ``[M]`` of one texel: ``lum [M]``, ``q [M, 3]`` (shared by all texels)."""
-    return lafortune_value(x, q) - lum
+def lafortune_value(x, shared):
+    """``Y`` at the ``M`` direction pairs: ``x [1 + 5k]`` (rho_d, then (rho_s, Cx, Cy, Cz, n) per lobe) or
+    ``[1 + 5k, B]`` (a trailing batch axis); ``shared`` = ``q [M, 3]`` (:func:`direction_products`) or
+    ``(q, w)`` with the cosine weights ``w [M]`` (:func:`cosine_weights`) -> ``[M]`` / ``[M, B]``."""
+    q, w = _unpack(shared)
+    k = (x.shape[0] - 1) // 5
+    y = x[0] + jnp.zeros(q.shape[:1] + x.shape[1:], x.dtype)
+    for i in range(k):
+        rho_s, _, _, _, _, pn = _lobe_terms(x, q, i)
+        y = y + rho_s * pn
+    return y if w is None else _expand(x, w) * y
 
 
-def lafortune_jacobian(x, lum, q):
-    """Analytic Jacobian ``[M, 1 + 5k]`` of :func:`lafortune_residual`.
+def lafortune_residual(x, lum, shared):
+    """Residual ``Y(x) - lum`` ``[M]`` (or ``[M, B]``) of one texel (of ``B`` texels): ``lum [M]`` / ``[M, B]``,
+    ``shared`` as in :func:`lafortune_value` (the same for all texels)."""
+    return lafortune_value(x, shared) - lum
 
-    d/d rho_d = 1;  d/d rho_s = p^n;  d/dC = rho_s n p^(n-1) q;  d/dn = rho_s p^n log p   (p = s > 0, else 0).
+
+def lafortune_jacobian(x, lum, shared):
+    """Analytic Jacobian ``[M, 1 + 5k]`` (or ``[M, 1 + 5k, B]``) of :func:`lafortune_residual`.
+
+    With ``c = w`` (the cosine weight, 1 without): d/d rho_d = c;  d/d rho_s = c p^n;
+    d/dC = c rho_s n p^(n-1) q;  d/dn = c rho_s p^n log p   (p = s > 0, else 0).
     """
-    rho_s, n, s, pos, log_s, pn = _lobe_terms(x, q)
-    m = q.shape[0]
-    # n p^(n-1) = n p^n / p: formed from the capped p^n, zero where the lobe is clamped.
-    dpow = jnp.where(pos, n * pn / jnp.where(pos, s, 1.0), 0.0)  # [M, k]
-    d_rho_s = pn
-    d_c = (rho_s * dpow)[:, :, None] * q[:, None, :]  # [M, k, 3]
-    d_n = rho_s * pn * log_s
-    lobe_cols = jnp.concatenate([d_rho_s[:, :, None], d_c, d_n[:, :, None]], axis=2)  # [M, k, 5]
-    return jnp.concatenate([jnp.ones((m, 1), x.dtype), lobe_cols.reshape(m, -1)], axis=1)
+    q, w = _unpack(shared)
+    k = (x.shape[0] - 1) // 5
+    weight = jnp.ones(q.shape[:1], x.dtype) if w is None else w
+    c = _expand(x, weight)
+    cols = [jnp.broadcast_to(c, q.shape[:1] + x.shape[1:])]
+    for i in range(k):
+        rho_s, n, s, pos, log_s, pn = _lobe_terms(x, q, i)
+        # n p^(n-1) = n p^n / p: formed from the capped p^n, zero where the lobe is clamped.
+        dpow = c * rho_s * jnp.where(pos, n * pn / jnp.where(pos, s, 1.0), 0.0)
+        cols += [c * pn, dpow * _expand(x, q[:, 0]), dpow * _expand(x, q[:, 1]), dpow * _expand(x, q[:, 2]),
+                 c * rho_s * pn * log_s]
+    return jnp.stack(cols, axis=1)
 
 
 def direction_products(views, lights) -> np.ndarray:
@@ -107,6 +152,31 @@ def direction_products(views, lights) -> np.ndarray:
     v = np.asarray(views, np.float64)[:, None, :]
     lt = np.asarray(lights, np.float64)[None, :, :]
     return (v * lt).reshape(-1, 3)
+
+
+def cosine_weights(n_views: int, lights) -> np.ndarray:
+    """``w [V * L] = max(lz, 0)`` for every (view, light) pair, view-major like :func:`direction_products`."""
+    lz = np.maximum(np.asarray(lights, np.float64)[:, 2], 0.0)
+    return np.tile(lz, int(n_views))
+
+
+def exponent_bound(lights) -> float:
+    """Largest lobe exponent the light sampling ``lights [L, 3]`` resolves (at most :data:`N_MAX`).
+
+    A lobe ``cos(a)^n`` falls to half its peak at ``a = acos(2^(-1/n))``; its full width at half maximum is
+    allowed down to the mean angle ``d`` between a light and its nearest neighbour, so ``n <= ln(1/2) /
+    ln(cos(d / 2))`` (80 for the 15-degree Bonn sampling).  Fewer than two lights: :data:`N_MAX`.
+    """
+    dirs = np.asarray(lights, np.float64).reshape(-1, 3)
+    if len(dirs) < 2:
+        return N_MAX
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    cos = np.clip(dirs @ dirs.T, -1.0, 1.0)
+    np.fill_diagonal(cos, -1.0)
+    spacing = float(np.mean(np.arccos(cos.max(axis=1))))
+    if spacing <= 0:
+        return N_MAX
+    return float(min(N_MAX, np.log(0.5) / np.log(np.cos(spacing / 2))))
 
 
 def _clamped_pow(s, n):
@@ -117,14 +187,19 @@ def _clamped_pow(s, n):
 @register
 @dataclass(frozen=True)
 class Lafortune(Model):
-    """Sum of ``lobes`` generalized cosine lobes plus a diffuse term, one set per texel for all views/lights."""
+    """Sum of ``lobes`` generalized cosine lobes plus a diffuse term, one set per texel for all views/lights,
+    times the light's cosine (``cosine``)."""
 
     lobes: int = 2
     starts: int = 2
     nested: bool = True
+    cosine: bool = True
 
     id: ClassVar[str] = "lafortune"
     per_view: ClassVar[bool] = False
+    #: The batched LM backend: on 81 x 81 samples it fitted the same texels to the same loss as jaxopt and a
+    #: scipy loop, many times faster (benchmarks/bench_fit.py --model lafortune).
+    lm_defaults: ClassVar[dict] = {"solver": "batched", "tol": 1e-6, "damping": 1e-3}
     #: Hook ``models/lafortune.glsl`` reads (rho_s, Cx, Cy, Cz, n) per lobe, then rho_d.
     gpu_params: ClassVar[tuple[str, ...]] = ("lobes", "rho_d")
     citation: ClassVar[str] = ("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial "
@@ -138,6 +213,11 @@ class Lafortune(Model):
         if int(self.starts) < 1:
             raise ValueError(f"lafortune needs starts >= 1, got {self.starts}")
 
+    @classmethod
+    def legacy_options(cls, options: dict) -> dict:
+        """Fits written before the ``cosine`` option existed evaluated the bracket alone (``cosine=False``)."""
+        return options if "cosine" in options else {**options, "cosine": False}
+
     @property
     def n_params(self) -> int:
         return 1 + 5 * int(self.lobes)
@@ -149,14 +229,16 @@ class Lafortune(Model):
         """Luminance ``[...]`` for ``light``, ``view`` ``[..., 3]`` (broadcast together)."""
         light = jnp.asarray(light, jnp.float32)
         view = jnp.asarray(view, jnp.float32)
+        light, view = jnp.broadcast_arrays(light, view)
         q = light * view  # [..., 3]
         lobes = jnp.asarray(params["lobes"], jnp.float32)
         x = jnp.concatenate([jnp.asarray(params["rho_d"], jnp.float32).reshape(1), lobes.reshape(-1)])
         shape = q.shape[:-1]
-        return lafortune_value(x, q.reshape(-1, 3)).reshape(shape)
+        y = lafortune_value(x, q.reshape(-1, 3)).reshape(shape)
+        return y * jnp.maximum(light[..., 2], 0.0) if self.cosine else y
 
     def gpu_defines(self, n_lights: int) -> dict:
-        return {"LOBES": int(self.lobes)}
+        return {"LOBES": int(self.lobes), "LAFORTUNE_COSINE": int(bool(self.cosine))}
 
     def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
         """Forward-scattering lobes (``Cx = Cy`` in [-1.1, -0.6], ``Cz`` in [0.6, 1.1], n in [2, 30]); smooth:
@@ -176,40 +258,48 @@ class Lafortune(Model):
         return {"rho_d": rho_d, "lobes": lob}
 
     # --- fitting -------------------------------------------------------------------------------------------
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Lower/upper bounds ``[1 + 5k]``: rho_s >= 0, 0 <= n <= N_MAX; rho_d and C free.
+    def bounds(self, n_max: float = N_MAX) -> tuple[np.ndarray, np.ndarray]:
+        """Lower/upper bounds ``[1 + 5k]``: rho_s >= 0, 0 <= n <= ``n_max``; rho_d and C free.
 
-        C is left unbounded: a two-sided bound would make the seam's sine reparametrisation scale C by the
-        bound's half width; overflow is prevented by :data:`MAX_LOG` instead.
+        C is left unbounded (its scale trades off against rho_s); overflow is prevented by :data:`MAX_LOG`.
         """
         lo_lobe = [0.0, -np.inf, -np.inf, -np.inf, 0.0]
-        hi_lobe = [np.inf, np.inf, np.inf, np.inf, N_MAX]
+        hi_lobe = [np.inf, np.inf, np.inf, np.inf, float(n_max)]
         lower = np.array([-np.inf] + lo_lobe * int(self.lobes), np.float32)
         upper = np.array([np.inf] + hi_lobe * int(self.lobes), np.float32)
         return lower, upper
 
-    def initial_guesses(self, lum: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def initial_guesses(self, lum: np.ndarray, q: np.ndarray, weights: np.ndarray | None = None,
+                        n_max: float = N_MAX) -> tuple[np.ndarray, np.ndarray]:
         """Data-driven starts: ``lum [M, N]`` -> ``x0 [starts, N, P]`` and their losses ``[starts, N]``.
 
-        For every combination of ``k`` :data:`STANDARD_LOBES` the linear part (rho_d, rho_s) is solved by least
-        squares (pseudo-inverse of the ``[M, 1 + k]`` shape matrix, shared by all texels), rho_s clipped to >= 0
-        (then floored at :data:`RHO_FLOOR` times the mean so LM can move it);
-        the ``starts`` combinations with the lowest loss are kept per texel.
+        For every combination of ``k`` :data:`STANDARD_LOBES` (exponents clipped to ``n_max``) the linear part
+        (rho_d, rho_s) is solved by least squares (pseudo-inverse of the ``[M, 1 + k]`` shape matrix, rows times
+        ``weights [M]`` (the cosines; ``None``: 1), shared by all texels), rho_s clipped to >= 0 (then floored
+        at :data:`RHO_FLOOR` times the mean so LM can move it); the ``starts`` combinations with the lowest loss
+        are kept per texel.
         """
         k = int(self.lobes)
         m, n = lum.shape
+        wcol = np.ones((m, 1)) if weights is None else np.asarray(weights, np.float64).reshape(m, 1)
         combos = list(itertools.combinations(range(len(STANDARD_LOBES)), k))
         guesses = np.zeros((len(combos), n, self.n_params))
         losses = np.zeros((len(combos), n))
+        floor = RHO_FLOOR * np.abs(lum).mean(axis=0) + 1e-6
+        lum_sq = np.einsum("mn,mn->n", lum, lum)
         for ci, combo in enumerate(combos):
             shapes = np.array([STANDARD_LOBES[j] for j in combo])  # [k, 4]
+            shapes[:, 3] = np.minimum(shapes[:, 3], n_max)
             s = q @ shapes[:, :3].T  # [M, k]
-            g = np.concatenate([np.ones((m, 1)), _clamped_pow(s, shapes[:, 3])], axis=1)  # [M, 1 + k]
-            coef = np.linalg.pinv(g, rcond=1e-8) @ lum  # [1 + k, N]
+            g = wcol * np.concatenate([np.ones((m, 1)), _clamped_pow(s, shapes[:, 3])], axis=1)  # [M, 1 + k]
+            gtl = g.T @ lum  # [1 + k, N]
+            gtg = g.T @ g
+            coef = np.linalg.pinv(gtg, rcond=1e-10, hermitian=True) @ gtl  # least squares, [1 + k, N]
             coef[1:] = np.maximum(coef[1:], 0.0)
-            resid = g @ coef - lum
-            coef[1:] = np.maximum(coef[1:], RHO_FLOOR * np.abs(lum).mean(axis=0) + 1e-6)
-            losses[ci] = np.mean(resid * resid, axis=0)
+            # mean squared residual of the clipped coefficients, from the normal equations (exact)
+            sq = lum_sq - 2 * np.einsum("cn,cn->n", coef, gtl) + np.einsum("cn,cd,dn->n", coef, gtg, coef)
+            losses[ci] = np.maximum(sq, 0.0) / m
+            coef[1:] = np.maximum(coef[1:], floor)
             guesses[ci, :, 0] = coef[0]
             lobe = guesses[ci, :, 1:].reshape(n, k, 5)
             lobe[:, :, 0] = coef[1:].T
@@ -221,17 +311,18 @@ class Lafortune(Model):
     def fit_chunk(self, lum, views, lights, options):
         """LM per texel over all ``V x L`` samples; ``lum [V, L, N]`` -> ``rho_d [N, 1]``, ``lobes [N, k, 5]``.
 
+        Every start of every texel goes into one batched solve (up to :data:`BATCH_PROBLEMS` problems per call).
         ``options.lm`` must be resolved (the driver's :func:`btfbench.fitting.driver.resolved_fit_options`); the
-        model does not resolve LM settings itself.
+        model does not resolve LM settings itself.  The exponent bound is :func:`exponent_bound` of ``lights``.
         """
-        from btfbench.fitting.solvers.lm import solve_batched
-
         lum = np.asarray(lum, np.float64)
         v_count, l_count, n = lum.shape
         k = int(self.lobes)
         q = direction_products(views, lights)  # [M, 3]
+        weights = cosine_weights(v_count, lights) if self.cosine else None
+        n_max = exponent_bound(lights)
         lum_m = lum.reshape(v_count * l_count, n)  # [M, N] (view-major like q)
-        x0_all, init_loss = self.initial_guesses(lum_m, q)
+        x0_all, init_loss = self.initial_guesses(lum_m, q, weights, n_max)
         if k > 1 and self.nested:
             # The (k-1)-lobe fit plus a null lobe (rho_s = 0) is one more start: LM never increases the loss
             # from its start, so k lobes never fit worse than k - 1 on the same texel.
@@ -239,37 +330,8 @@ class Lafortune(Model):
             null = np.tile(np.array(NULL_LOBE, np.float32), (n, 1))
             x_sub = np.concatenate([sub["rho_d"], sub["lobes"].reshape(n, -1), null], axis=1)
             x0_all = np.concatenate([x0_all, x_sub[None]], axis=0)
-        lower, upper = self.bounds()
-        jac = lafortune_jacobian if options.lm.jacobian == "analytic" else None
-        m = q.shape[0]
-        batch = int(max(1, min(n, JACOBIAN_BUDGET // (m * self.n_params))))
-        q32 = jnp.asarray(q, jnp.float32)
-        lum_t = lum_m.T.astype(np.float32)  # [N, M]
-        best_x = x0_all[0].copy()
-        best_loss = np.full(n, np.inf)
-        conv = np.zeros(n, bool)
-        iters = np.zeros(n, np.int32)
-        fallback = np.zeros(n, bool)
-        for start in range(x0_all.shape[0]):
-            for b0 in range(0, n, batch):
-                b1 = min(n, b0 + batch)
-                pad = batch - (b1 - b0)  # padded to the batch shape: one compilation per chunk size
-                x0 = np.pad(x0_all[start, b0:b1], ((0, pad), (0, 0)), mode="edge")
-                data_lum = np.pad(lum_t[b0:b1], ((0, pad), (0, 0)), mode="edge")
-                res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data_lum), options.lm,
-                                    jacobian_fn=jac, lower=jnp.asarray(lower), upper=jnp.asarray(upper),
-                                    shared=q32)
-                xs = np.asarray(res.params)[: b1 - b0]
-                loss = np.asarray(res.loss, np.float64)[: b1 - b0]  # mean squared residual
-                finite = np.isfinite(xs).all(axis=1) & np.isfinite(loss)
-                loss = np.where(finite, loss, np.inf)
-                better = loss < best_loss[b0:b1]
-                sl = slice(b0, b1)
-                best_x[sl] = np.where(better[:, None], xs, best_x[sl])
-                best_loss[sl] = np.where(better, loss, best_loss[sl])
-                conv[sl] = np.where(better, np.asarray(res.converged)[: b1 - b0], conv[sl])
-                iters[sl] = np.where(better, np.asarray(res.iterations)[: b1 - b0], iters[sl])
-                fallback[sl] = np.where(better, np.asarray(res.fallback)[: b1 - b0], fallback[sl])
+        best_x, best_loss, conv, iters, fallback = self._solve_starts(x0_all, lum_m, q, weights, n_max, options,
+                                                                      l_count)
         # A texel where no LM run gave a finite result keeps its best linear start.
         failed = ~np.isfinite(best_loss)
         if failed.any():
@@ -282,3 +344,103 @@ class Lafortune(Model):
                  "fallback": fallback}
         return params, stats
 
+    def _solve_starts(self, x0_all, lum_m, q, weights, n_max, options, n_lights):
+        """LM from every start ``x0_all [S, N, P]`` on ``lum_m [M, N]``; per texel the lowest loss wins.
+
+        With at least :data:`COARSE_MIN_SAMPLES` samples the starts are first refined on a stratified quarter of
+        the samples (:func:`coarse_rows`), the best of the refined and the original starts on *all* samples is
+        kept per texel, and LM finishes from it on all samples: the result is an LM solution of the full
+        problem, at a loss no higher than its start's (LM never increases the loss), at about a third of the
+        cost of running every start on all samples.
+
+        Returns ``(x [N, P], loss [N], converged [N], iterations [N] (coarse + full, of the winning start),
+        fallback [N])``.
+        """
+        n_starts, n, n_params = x0_all.shape
+        m = q.shape[0]
+        w = np.ones(m) if weights is None else np.asarray(weights, np.float64)
+        lum_t = np.ascontiguousarray(lum_m.T, np.float32)  # [N, M]
+        rows = coarse_rows(m // n_lights, n_lights) if m >= COARSE_MIN_SAMPLES else None
+        if rows is None:
+            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q, w, n_max, options)
+            coarse_iters = np.zeros(n, np.int32)
+        else:
+            xc, _, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
+            candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
+            full = _losses(candidates, lum_t, q, w)  # [2S, N] on all samples
+            pick = np.argmin(full, axis=0)
+            cols = np.arange(n)
+            x_sel = candidates[pick, cols]
+            coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
+            xs, loss, conv, iters, bad = self._solve(x_sel[None], lum_t, q, w, n_max, options)
+        win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
+        cols = np.arange(n)
+        best_loss = loss[win, cols]
+        best_x = np.where(np.isfinite(best_loss)[:, None], xs[win, cols], x0_all[0])
+        return (best_x.astype(np.float32), best_loss, conv[win, cols], coarse_iters + iters[win, cols],
+                ~np.isfinite(best_loss))
+
+    def _solve(self, x0_all, lum_t, q, w, n_max, options):
+        """One batched LM solve of every start: ``x0_all [S, N, P]``, ``lum_t [N, M]``, ``q [M, 3]``,
+        ``w [M]`` -> ``(x [S, N, P], loss [S, N] (inf where not finite), converged, iterations, fallback)``."""
+        from btfbench.fitting.solvers.lm import solve_batched
+
+        n_starts, n, n_params = x0_all.shape
+        lower, upper = self.bounds(n_max)
+        jac = lafortune_jacobian if options.lm.jacobian == "analytic" else None
+        lm = options.lm
+        if lm.solver == "batched":
+            lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES))
+        shared = (jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32))
+        out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
+               np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
+        block = max(1, BATCH_PROBLEMS // n_starts)  # texels per call; all their starts together
+        for b0 in range(0, n, block):
+            b1 = min(n, b0 + block)
+            width = b1 - b0
+            x0 = x0_all[:, b0:b1].reshape(-1, n_params)  # [S * width, P], start-major
+            data = np.tile(lum_t[b0:b1], (n_starts, 1))  # [S * width, M]
+            res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
+                                lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
+                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK)
+            xs = np.asarray(res.params).reshape(n_starts, width, n_params)
+            loss = np.asarray(res.loss, np.float64).reshape(n_starts, width)  # mean squared residual
+            fb = np.asarray(res.fallback).reshape(n_starts, width)
+            finite = np.isfinite(xs).all(axis=2) & np.isfinite(loss) & ~fb
+            out[0][:, b0:b1] = xs
+            out[1][:, b0:b1] = np.where(finite, loss, np.inf)
+            out[2][:, b0:b1] = np.asarray(res.converged).reshape(n_starts, width)
+            out[3][:, b0:b1] = np.asarray(res.iterations).reshape(n_starts, width)
+            out[4][:, b0:b1] = ~finite
+        return tuple(out)
+
+
+def coarse_rows(n_views: int, n_lights: int, stride: int = 4) -> np.ndarray:
+    """Indices ``[~V L / stride]`` of the view-major samples ``m = v L + l`` with ``(v + l) % stride == 0``: a
+    diagonal pattern in which every view and every light keeps about ``1 / stride`` of its samples."""
+    v, l = np.divmod(np.arange(int(n_views) * int(n_lights)), int(n_lights))
+    return np.flatnonzero((v + l) % int(stride) == 0)
+
+
+@jax.jit
+def _losses_jit(x, lum, q, w):
+    r = lafortune_value(x.T, (q, w)) - lum.T  # [M, B]
+    return jnp.mean(r * r, axis=0)
+
+
+def _losses(x_all, lum_t, q, w, block: int = 1024) -> np.ndarray:
+    """Mean squared residual ``[S, N]`` of every candidate ``x_all [S, N, P]`` on all samples of ``lum_t [N, M]``
+    (non-finite -> inf), in blocks of ``block`` problems (one compiled shape)."""
+    s_count, n, n_params = x_all.shape
+    x = x_all.reshape(-1, n_params)
+    data = np.tile(lum_t, (s_count, 1))
+    out = np.empty(len(x))
+    qj, wj = jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32)
+    size = min(block, len(x))
+    for b0 in range(0, len(x), size):
+        b1 = min(len(x), b0 + size)
+        pad = size - (b1 - b0)
+        xb = np.pad(x[b0:b1], ((0, pad), (0, 0)), mode="edge")
+        db = np.pad(data[b0:b1], ((0, pad), (0, 0)), mode="edge")
+        out[b0:b1] = np.asarray(_losses_jit(jnp.asarray(xb, jnp.float32), jnp.asarray(db), qj, wj))[: b1 - b0]
+    return np.where(np.isfinite(out), out, np.inf).reshape(s_count, n)

@@ -53,8 +53,10 @@ def get_model(model_id: str, **options):
 
 
 def model_of(fit: Fit):
-    """The model instance a :class:`Fit` was made with."""
-    return get_model(fit.model_id, **fit.options)
+    """The model instance a :class:`Fit` was made with (options missing from older files read as the model's
+    :meth:`btfbench.models.base.Model.legacy_options` says)."""
+    cls = model_class(fit.model_id)
+    return cls(**cls.legacy_options(dict(fit.options)))
 
 
 def check_fit(fit: Fit, path=None) -> Fit:

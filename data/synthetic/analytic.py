@@ -105,10 +105,13 @@ def lafortune_truth(rng, n: int, k: int = 2) -> dict[str, np.ndarray]:
 
 
 def lafortune_luminance(rho_d: np.ndarray, lobes: np.ndarray, lights: np.ndarray, view) -> np.ndarray:
-    """Lafortune luminance for one view ``[3]``: ``rho_d`` ``[N, N, 1]``, ``lobes`` ``[N, N, k, 5]``,
-    ``lights`` ``[L, 3]`` -> ``[L, N, N]``."""
+    """Lafortune BTF luminance for one view ``[3]``: ``rho_d`` ``[N, N, 1]``, ``lobes`` ``[N, N, k, 5]``,
+    ``lights`` ``[L, 3]`` -> ``[L, N, N]``: the BRDF ``rho_d + sum_i rho_s,i max(C_i . (l * v), 0)^n_i`` times
+    the light's cosine ``max(lz, 0)`` (BTF values include the foreshortening; McAllister et al. 2002 fit BRDF
+    values).  Written independently of ``btfbench.models.lafortune``."""
     lobes = np.asarray(lobes, dtype=np.float64)
     lv = np.asarray(lights, dtype=np.float64) * np.asarray(view, dtype=np.float64)[None]   # [L, 3]
     dots = np.einsum("lc,yxkc->lyxk", lv, lobes[..., 1:4]).clip(0, None)
     specular = (lobes[None, ..., 0] * dots ** lobes[None, ..., 4]).sum(-1)
-    return np.asarray(rho_d, dtype=np.float64)[None, ..., 0] + specular
+    brdf = np.asarray(rho_d, dtype=np.float64)[None, ..., 0] + specular
+    return brdf * np.maximum(np.asarray(lights, dtype=np.float64)[:, 2], 0.0)[:, None, None]

@@ -51,14 +51,47 @@ def _batch_fns(residual_fn, jacobian_fn, broadcasting):
     return res_b, over_last(jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn))
 
 
-def _normal_equations(residual_fn, jacobian_fn, broadcasting, x, data, shared):
+def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared):
     """``(cost [B] = 0.5 sum r^2, J^T J [P, P, B], J^T r [P, B])`` at ``x`` ``[P, B]``.
 
     Residual and Jacobian are traced into one computation (XLA shares their common subexpressions, e.g. the
     lobe values); the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
     residual axis, each vectorised across the batch (faster on CPU than any batched contraction tried).
+    ``layout`` (see :func:`btfbench.fitting.solvers.lm.solve_batched`): 0 vmapped, 1 broadcasting, ``c >= 2``
+    broadcasting with the sums accumulated over chunks of ``c`` residuals (data leaves ``[M, ..., B]``, shared
+    leaves ``[M, ...]``): a ``lax.scan`` over the full chunks plus one pass over the remainder.
     """
-    res_b, jac_b = _batch_fns(residual_fn, jacobian_fn, broadcasting)
+    chunk = int(layout) if int(layout) >= 2 else 0
+    n_res = jax.tree.leaves(data)[0].shape[0]
+    if not chunk or chunk >= n_res:
+        return _normal_terms(residual_fn, jacobian_fn, layout, x, data, shared)
+    n_chunks, rest = divmod(n_res, chunk)
+    head = n_chunks * chunk
+
+    def rows(tree, start, stop):
+        return jax.tree.map(lambda a: a[start:stop], tree)
+
+    def split(tree):
+        return jax.tree.map(lambda a: a[:head].reshape((n_chunks, chunk) + a.shape[1:]), tree)
+
+    def body(acc, part):
+        terms = _normal_terms(residual_fn, jacobian_fn, layout, x, part[0], part[1])
+        return jax.tree.map(jnp.add, acc, terms), None
+
+    n_params, n_batch = x.shape
+    zeros = (jnp.zeros((n_batch,), x.dtype), jnp.zeros((n_params, n_params, n_batch), x.dtype),
+             jnp.zeros((n_params, n_batch), x.dtype))
+    total, _ = jax.lax.scan(body, zeros, (split(data), split(shared)))
+    if rest:
+        tail = _normal_terms(residual_fn, jacobian_fn, layout, x, rows(data, head, n_res),
+                             rows(shared, head, n_res))
+        total = jax.tree.map(jnp.add, total, tail)
+    return total
+
+
+def _normal_terms(residual_fn, jacobian_fn, layout, x, data, shared):
+    """The sums of :func:`_normal_equations` over all residuals of ``data`` / ``shared`` in one pass."""
+    res_b, jac_b = _batch_fns(residual_fn, jacobian_fn, layout)
     r = res_b(x, data, shared)  # [M, B]
     j = jac_b(x, data, shared)  # [M, P, B]
     n_params = x.shape[0]
@@ -74,6 +107,10 @@ def _normal_equations(residual_fn, jacobian_fn, broadcasting, x, data, shared):
 
 #: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).
 UNROLLED_MAX_PARAMS = 16
+#: Above this many residuals per problem the damped systems go to LAPACK even for small ``P``: forming the normal
+#: equations then dominates an iteration (lafortune, M = 6561, P = 11: LAPACK's 4.4 us per solve against ~150 us
+#: for the sums), while the unrolled Cholesky's P^3 code cost 3.4 s of compile time (2-core CPU).
+UNROLLED_MAX_RESIDUALS = 1024
 
 
 def _cholesky_solve(a, b):
@@ -108,11 +145,12 @@ def _cholesky_solve(a, b):
     return jnp.stack(x)
 
 
-def _linear_solve(a, b, method):
+def _linear_solve(a, b, method, n_res: int = 0):
     """Solve the damped normal equations ``a [P, P, B] x = b [P, B]`` (batch last): the unrolled Cholesky for
-    ``"cholesky"`` and ``P <= UNROLLED_MAX_PARAMS``, batched LAPACK (Cholesky or LU) otherwise.  A failed
-    factorisation gives NaN, which the caller rejects as a step."""
-    if method == "cholesky" and a.shape[0] <= UNROLLED_MAX_PARAMS:
+    ``"cholesky"``, ``P <= UNROLLED_MAX_PARAMS`` and ``n_res <= UNROLLED_MAX_RESIDUALS`` residuals per problem,
+    batched LAPACK (Cholesky or LU) otherwise.  A failed factorisation gives NaN, which the caller rejects as a
+    step."""
+    if method == "cholesky" and a.shape[0] <= UNROLLED_MAX_PARAMS and n_res <= UNROLLED_MAX_RESIDUALS:
         return _cholesky_solve(a, b)
     a_t = jnp.moveaxis(a, -1, 0)
     b_t = jnp.moveaxis(b, -1, 0)[..., None]
@@ -162,6 +200,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     <= tol), or when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision:
     converged).  All arrays batch last (:class:`_LMState`)."""
     n_params = state.x.shape[0]
+    n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
     tol = options.tol
 
@@ -176,7 +215,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = (~active).astype(x.dtype)  # [P, B]
         a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye
-        step = _linear_solve(a, -grad * free, options.linear_solver)
+        step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
         x_new = jnp.clip(x + step, lower, upper)
         h = x_new - x
         cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,

@@ -224,7 +224,8 @@ def test_lafortune_reproduces_its_truth(k):
     assert rho_d.shape == (16, 16, 1) and lobes.shape == (16, 16, k, 5)
     lv = btf.lights[None, :, :] * btf.views[:, None, :]                        # [V, L, 3]
     dots = np.maximum(np.einsum("vlc,yxkc->vlyxk", lv, lobes[..., 1:4]), 0.0)
-    y = rho_d[None, None, ..., 0] + (lobes[..., 0] * dots ** lobes[..., 4]).sum(-1)
+    brdf = rho_d[None, None, ..., 0] + (lobes[..., 0] * dots ** lobes[..., 4]).sum(-1)
+    y = brdf * np.maximum(btf.lights[None, :, 2], 0.0)[..., None, None]        # BTF value: times cos(theta_l)
     np.testing.assert_allclose(btf.data, y[..., None] * colour, atol=1e-5)
 
 

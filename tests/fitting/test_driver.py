@@ -42,7 +42,9 @@ def _lafortune_btf():
 def test_tiny_chunks_equal_one_chunk(rng, model_id):
     """Same fit whatever the chunking.  Lafortune: chunk luminance can differ in the last float32 bit (numpy's
     matmul kernel depends on the chunk shape) and its parameters are not identifiable (rho_s |C|^n trade off),
-    so for it the fitted function and loss are compared, on converged fits."""
+    so for it the fitted function and loss are compared, on converged fits (the batched LM stops at a relative
+    cost decrease of 1e-6, so two float32 runs in different lane compositions may stop a step apart: 3e-4 on
+    values of 0.1-0.3)."""
     btf = _btf(rng) if model_id == "ptm" else _lafortune_btf()
     model = get_model(model_id)
     lm = LMOptions(max_iter=100)
@@ -51,7 +53,7 @@ def test_tiny_chunks_equal_one_chunk(rng, model_id):
     if model_id == "ptm":
         np.testing.assert_allclose(tiny.params["coeffs"], one.params["coeffs"], rtol=1e-5, atol=1e-6)
     else:
-        np.testing.assert_allclose(reconstruct(tiny, btf), reconstruct(one, btf), atol=1e-4)
+        np.testing.assert_allclose(reconstruct(tiny, btf), reconstruct(one, btf), atol=3e-4)
         np.testing.assert_allclose(tiny.stats["loss"], one.stats["loss"], atol=1e-7)
     np.testing.assert_allclose(tiny.colour, one.colour, rtol=1e-6)  # float32 summation order only
     for name in one.stats:

@@ -109,6 +109,7 @@ def test_plane_at_measured_view_and_light_reproduces_the_model(renderers, model_
     elif model_id == "lafortune":
         d = np.einsum("hwkc,c->hwk", p["lobes"][..., 1:4], l * vv)
         y = p["rho_d"][..., 0] + (p["lobes"][..., 0] * np.maximum(d, 0) ** p["lobes"][..., 4]).sum(-1)
+        y = y * max(l[2], 0.0)  # the light's cosine (lafortune's default cosine=True)
     else:
         y = p["mean"][v, j] + p["weights"][v] @ p["basis"][v, :, j]
     colour = fit.colour[v] if fit.colour.ndim == 4 else fit.colour

@@ -1,7 +1,12 @@
 // lafortune hook: McAllister et al. 2002, per texel over all views and lights,
-// f(l, v) = rho_d + sum_i rho_s,i max(Cx lx vx + Cy ly vy + Cz lz vz, 0)^n_i  (luminance; cosine included).
+// Y(l, v) = (rho_d + sum_i rho_s,i max(Cx lx vx + Cy ly vy + Cz lz vz, 0)^n_i) * max(lz, 0)   (luminance)
+// (the light's cosine only with LAFORTUNE_COSINE = 1, models/lafortune.py's default; 0: fits made without it).
 // u_params layers g of field 0: flat (rho_s, Cx, Cy, Cz, n) per lobe, then rho_d (gpu/packing.py).
 #include "../lobe.glsl"
+
+#ifndef LAFORTUNE_COSINE
+#define LAFORTUNE_COSINE 1
+#endif
 
 vec4 laf_groups[PARAM_GROUPS];
 
@@ -17,5 +22,8 @@ float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
         vec3 c = vec3(laf_param(5 * i + 1), laf_param(5 * i + 2), laf_param(5 * i + 3));
         y += laf_param(5 * i) * safe_pow(dot(c * l, v), laf_param(5 * i + 4));
     }
+#if LAFORTUNE_COSINE
+    y *= max(l.z, 0.0);
+#endif
     return y;
 }
