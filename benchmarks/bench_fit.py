@@ -1,9 +1,12 @@
 """Fits per second of the k-lobe model (paper eq. 1), k = 2, 81 lights (UBO2003), per LM backend, against a
 ``scipy.optimize.least_squares(method="lm")`` per-texel loop on the same fields (prints numbers; no assertions).
+With ``--model lafortune``: texels per second of the per-texel Lafortune fit on all 81 x 81 samples against a
+scipy loop from the same starts (see :func:`lafortune_main`).
 
     python benchmarks/bench_fit.py                     # 8192 fields, scipy loop on the first 400 of them
     python benchmarks/bench_fit.py --fields 16384 --scipy 1000 --backends batched,jaxopt
     python benchmarks/bench_fit.py --lobes 4 --backends batched --no-pipeline   # other lobe counts
+    python benchmarks/bench_fit.py --model lafortune   # 16 x 16 texels of two materials, scipy on 24 of them
 
 Data: reflectance fields of the analytic ``klobe`` material (``btfbench.data.synthetic.analytic.klobe_truth``: a broad
 lobe plus a glossy lobe near the mirror direction), the glossy lobe removed on 30 % of the fields (1-2 lobes),
@@ -121,8 +124,103 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
+def lafortune_main(args) -> None:
+    """Lafortune k = 2 (``btfbench.models.lafortune``, with the light's cosine) on the 81 x 81 samples of each
+    texel of synthetic materials (``--materials``, ``--texels``^2 texels each, 1 % Gaussian noise of the texel
+    maximum added with ``--seed``), three measurements in one run:
+
+    * **scipy**: ``scipy.optimize.least_squares(method="lm")`` per texel, float64, the same residual and analytic
+      Jacobian written in numpy, from each of the texel's two best linear-least-squares starts
+      (``Lafortune.initial_guesses``), the better result kept; over the first ``--scipy`` texels (the baseline of
+      the ratios; unbounded: method="lm" has no bounds);
+    * **same starts**: btfbench's LM (``Lafortune._solve_starts``: batched backend, coarse-to-fine) from exactly
+      those two starts, on every texel;
+    * **btfbench fit**: what ``btfbench fit --model lafortune --lobes 2`` runs per chunk (``fit_chunk``: the
+      starts, the nested 1-lobe start, the solve), on every texel.
+
+    Each rate is the faster of two warm runs; the compile time (first run minus warm run) is printed apart.
+    Errors: mean squared residual per texel over the scipy subset, as a ratio to scipy's (<= 1: equal or lower).
+    """
+    from btfbench.data import synthetic
+    from btfbench.models.lafortune import Lafortune, cosine_weights, direction_products, exponent_bound
+
+    model = Lafortune(lobes=2)
+    options = resolved_fit_options(model, FitOptions(lm=LMOptions(max_iter=args.max_iter)))
+    print(f"lafortune k = 2, {args.texels}^2 texels x 81 x 81 samples per material; LM {options.lm.solver}; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'material':12s} {'measurement':14s} {'compile s':>9s} {'run s':>7s} {'texels/s':>9s} {'x scipy':>8s} "
+          f"{'loss/scipy':>10s} {'mean loss':>10s}")
+    rng = np.random.default_rng(args.seed)
+    for material in args.materials.split(","):
+        btf = synthetic.generate(material, texels=args.texels, seed=args.seed)
+        lum = btf.luminance().reshape(btf.n_views, btf.n_lights, -1).astype(np.float64)
+        lum = lum + rng.normal(0.0, 0.01, lum.shape) * lum.max(axis=(0, 1), keepdims=True)
+        views, lights = btf.views, btf.lights
+        n = lum.shape[-1]
+        q = direction_products(views, lights)
+        w = cosine_weights(len(views), lights)
+        n_max = exponent_bound(lights)
+        lum_m = lum.reshape(-1, n)
+        x0, _ = model.initial_guesses(lum_m, q, w, n_max)  # [2, N, P]
+
+        m = min(args.scipy, n)
+        t0 = time.perf_counter()
+        sp_loss = np.full(m, np.inf)
+        q64, w64 = q.astype(np.float64), w.astype(np.float64)
+        for i in range(m):
+            for start in x0[:, i]:
+                sol = scipy.optimize.least_squares(
+                    lambda x, y=lum_m[:, i]: _np_lafortune(x, q64, w64)[0] - y, start.astype(np.float64),
+                    jac=lambda x: _np_lafortune(x, q64, w64)[1], method="lm")
+                sp_loss[i] = min(sp_loss[i], float(np.mean(sol.fun ** 2)))
+        sp_time = time.perf_counter() - t0
+        sp_rate = m / sp_time
+        print(f"{material:12s} {'scipy lm loop':14s} {0.0:9.1f} {sp_time:7.2f} {sp_rate:9.1f} {1.0:8.1f} "
+              f"{1.0:10.3f} {sp_loss.mean():10.3e}")
+
+        def same_starts():
+            return model._solve_starts(x0, lum_m, q, w, n_max, options, btf.n_lights)[1]
+
+        def pipeline():
+            return model.fit_chunk(lum, views, lights, options)[1]["loss"]
+
+        for name, fn in (("same starts", same_starts), ("btfbench fit", pipeline)):
+            t0 = time.perf_counter()
+            fn()
+            first = time.perf_counter() - t0
+            runs = []
+            for _ in range(2):
+                t0 = time.perf_counter()
+                loss = np.asarray(fn(), np.float64)
+                runs.append(time.perf_counter() - t0)
+            run = min(runs)
+            print(f"{material:12s} {name:14s} {first - run:9.1f} {run:7.2f} {n / run:9.1f} {n / run / sp_rate:8.1f} "
+                  f"{loss[:m].mean() / sp_loss.mean():10.3f} {loss.mean():10.3e}")
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
+def _np_lafortune(x, q, w):
+    """Cosine-weighted Lafortune value ``[M]`` and Jacobian ``[M, 1 + 5k]`` in numpy float64 (scipy baseline)."""
+    value = np.full(len(q), x[0])
+    cols = [np.ones(len(q))]
+    for i in range((len(x) - 1) // 5):
+        rho_s, cx, cy, cz, n = x[1 + 5 * i: 6 + 5 * i]
+        s = q @ np.array([cx, cy, cz])
+        pos = s > 0
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            log_s = np.log(np.where(pos, s, 1.0))
+            pn = np.where(pos, np.exp(np.minimum(n * log_s, 80.0)), 0.0)
+            dpow = rho_s * np.where(pos, n * pn / np.where(pos, s, 1.0), 0.0)
+        value = value + rho_s * pn
+        cols += [pn, dpow * q[:, 0], dpow * q[:, 1], dpow * q[:, 2], rho_s * pn * log_s]
+    return w * value, w[:, None] * np.stack(cols, axis=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="klobe", choices=("klobe", "lafortune"))
+    ap.add_argument("--materials", default="lafortune,corduroy", help="lafortune only: synthetic materials")
+    ap.add_argument("--texels", type=int, default=16, help="lafortune only: texels per side")
     ap.add_argument("--fields", type=int, default=8192, help="reflectance fields (texel x view) fitted")
     ap.add_argument("--scipy", type=int, default=400, help="fields fitted by the scipy loop (a prefix)")
     ap.add_argument("--backends", default="batched,jaxopt,optimistix")
@@ -133,6 +231,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per LM measurement (the fastest is shown)")
     args = ap.parse_args()
+    if args.model == "lafortune":
+        if "--scipy" not in os.sys.argv:
+            args.scipy = 24
+        return lafortune_main(args)
 
     lights = get_sampling("ubo2003").vectors.astype(np.float32)
     fields = make_fields(args.fields, lights, args.seed)

@@ -3,6 +3,11 @@
 Renders a synthetic BTF material (:func:`btfbench.data.synthetic.generate`) and writes it in the native
 format or the UBO2003 layout; refuses to overwrite without ``--force``.  A native output of more than 128
 texels per side is streamed view by view (:func:`btfbench.data.synthetic.generate_to`).
+
+``--measured`` makes it a measured-like capture (:mod:`btfbench.data.synthetic.measured`): per-view sub-texel
+registration error, Poisson shot + Gaussian read noise, clipping at full scale, 8-bit sRGB JPEG; seeded by
+``--seed``.  The finer options (``--registration-px`` .. ``--jpeg-subsampling``) change one step each, their
+defaults are :class:`btfbench.data.synthetic.measured.MeasuredSettings`'s, and they need ``--measured``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,45 @@ def add_arguments(p) -> None:
     p.add_argument("--dtype", default="float32", choices=["float32", "float16"], help="native on-disk dtype")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.add_argument("--quiet", action="store_true")
+    g = p.add_argument_group("measured-like capture (see btfbench.data.synthetic.measured for the sources)")
+    g.add_argument("--measured", action="store_true",
+                   help="add registration error, sensor noise, clipped highlights and 8-bit sRGB JPEG")
+    for flag, (cast, help_text) in MEASURED_FLAGS.items():
+        g.add_argument(flag, dest=flag[2:].replace("-", "_"), default=None, type=cast, help=help_text)
+
+
+#: The finer options of ``--measured``: flag -> (argparse type, help), one per
+#: :data:`btfbench.data.synthetic.measured.MEASURED_KEYS` entry.  Ranges and choices are checked by
+#: :class:`~btfbench.data.synthetic.measured.MeasuredSettings` in :func:`run`, before any work (``--help``
+#: imports no numpy); the defaults quoted here are that class's (a test compares them).
+MEASURED_FLAGS = {
+    "--registration-px": (float, "largest registration shift in texels (default 0.5)"),
+    "--registration-per": (str, "one registration shift per 'view' or per 'image' (default view)"),
+    "--photons": (float, "electrons at full scale, 0 = no sensor noise (default 10000)"),
+    "--read-noise": (float, "read noise in electrons RMS (default 10)"),
+    "--exposure": (float, "gain before the sensor; full scale (clipping) at 1/exposure (default 1)"),
+    "--jpeg-quality": (int, "JPEG quality 1..100, 0 = 8-bit sRGB without JPEG (default 75)"),
+    "--jpeg-subsampling": (str, "JPEG chroma subsampling: 4:4:4, 4:2:2 or 4:2:0 (default 4:2:0)"),
+}
+
+
+def measured_from_args(args):
+    """The :class:`~btfbench.data.synthetic.measured.MeasuredSettings` of ``--measured`` and its options, or
+    None.  A finer option without ``--measured``, or a value out of range, is a ``ValueError`` naming the flag."""
+    given = {flag: getattr(args, flag[2:].replace("-", "_")) for flag in MEASURED_FLAGS}
+    given = {flag: v for flag, v in given.items() if v is not None}
+    if not args.measured:
+        if given:
+            raise ValueError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} --measured")
+        return None
+    from btfbench.data.synthetic.measured import measured_settings
+
+    for flag, value in given.items():  # one error naming the flag, before any work
+        try:
+            measured_settings({flag[2:].replace("-", "_"): value})
+        except ValueError as exc:
+            raise ValueError(f"{flag}: {str(exc).split(': ', 1)[1]}") from None
+    return measured_settings({flag[2:].replace("-", "_"): v for flag, v in given.items()})
 
 
 def run(args) -> int:
@@ -28,18 +72,19 @@ def run(args) -> int:
 
     from btfbench.cli.checks import check_output
 
+    measured = measured_from_args(args)
     out = check_output(args.output, force=args.force)
     if args.layout == "native" and args.texels > 128:
         # Too large to hold in memory (5 GB at 256^2): stream view by view into the native writer.
         from btfbench.data.synthetic import generate_to
 
         generate_to(out, args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
-                    progress=not args.quiet, dtype=args.dtype, overwrite=args.force)
-        print(f"wrote {out} (native, streamed): {args.material} {args.texels}x{args.texels} texels, "
-              f"sampling {args.sampling}")
+                    progress=not args.quiet, dtype=args.dtype, overwrite=args.force, measured=measured)
+        print(f"wrote {out} (native, streamed): {args.material}{'-measured' if measured else ''} "
+              f"{args.texels}x{args.texels} texels, sampling {args.sampling}")
         return 0
     btf = generate(args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
-                   progress=not args.quiet)
+                   progress=not args.quiet, measured=measured)
     if args.layout == "native":
         save_native(btf, out, dtype=args.dtype, overwrite=args.force)
     else:

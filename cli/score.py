@@ -3,6 +3,8 @@
 FIT is a fit folder (:func:`btfbench.models.load_fit`) or a ``.ptm`` file
 (:func:`btfbench.data.io.ptm.load_ptm`).  ``--json`` prints one JSON object
 (:func:`btfbench.fitting.evaluation.score`, non-finite floats as null); otherwise one ``key  value`` line each.
+Besides the mean |dY| it holds the tail errors over the same samples: ``p99_abs_luminance_error``,
+``max_abs_luminance_error`` and ``frac_abs_luminance_error_over_0.1``.
 ``--lights heldout`` scores the lights a fit made with ``btfbench fit --holdout`` (:mod:`btfbench.cli.fit`)
 held out.  Bad input raises exactly one error that :func:`btfbench.cli.main` prints
 (BTFFormatError / ValueError / FileExistsError / FileNotFoundError).  A native store's content hash is checked

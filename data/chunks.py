@@ -29,7 +29,10 @@ class Chunk:
     """One chunk of texel rows ``y0:y1`` (``N = (y1 - y0) * W`` texels, row-major).
 
     ``rgb``: ``[V, L, N, 3]`` float32 (fitted lights only, non-finite samples set to 0);
-    ``lum``: ``[V, L, N]`` float32 luminance of ``rgb`` (:func:`btfbench.data.colour.luminance`).
+    ``lum``: ``[V, L, N]`` float32 luminance of ``rgb`` (:func:`btfbench.data.colour.luminance`);
+    ``nonfinite``: non-finite values replaced (counted per channel);
+    ``finite``: ``[V, L, N]`` bool, False where any channel of the sample was non-finite, so that a model can
+    leave those samples out of its loss instead of fitting the zeros; ``None`` when every sample is finite.
     """
 
     y0: int
@@ -37,6 +40,7 @@ class Chunk:
     rgb: np.ndarray
     lum: np.ndarray
     nonfinite: int
+    finite: np.ndarray | None = None
 
 
 def light_indices(n_lights: int, light_mask=None) -> np.ndarray:
@@ -96,9 +100,11 @@ def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = Fal
             rgb = block.reshape(v, l_count, -1, 3)
             bad = ~np.isfinite(rgb)
             nonfinite = int(bad.sum())
+            finite = None
             if nonfinite:
                 rgb = np.where(bad, np.float32(0), rgb)
-            yield Chunk(y0, y1, rgb, luminance(rgb), nonfinite)
+                finite = ~bad.any(axis=-1)
+            yield Chunk(y0, y1, rgb, luminance(rgb), nonfinite, finite)
             if bar is not None:
                 bar.update((y1 - y0) * btf.width)
     finally:

@@ -41,7 +41,8 @@ class Fit:
     """A fitted model: parameters, average colours, per-texel convergence statistics and a record.
 
     ``params``: name -> ``[V, H, W, *shape]`` (``per_view``) or ``[H, W, *shape]``; the arrays named in
-    ``shared`` are per field and shared by its texels: ``[V, *shape]``.
+    ``shared`` are per field and shared by its texels: ``[V, *shape]`` (per-view), ``[*shape]`` (per-texel
+    models have one field).
     ``colour``: ``[V, H, W, 3]`` or ``[H, W, 3]`` (``None`` for RGB-native models).
     ``stats``: ``converged`` (bool), ``iterations`` (int), ``loss`` (float; mean squared luminance residual),
     each ``[V, H, W]`` or ``[H, W]``; plus ``fallback`` (bool: non-finite result replaced by the initial guess).

@@ -9,6 +9,11 @@ renders, figures and the beyond-the-paper studies.  Example (see ``quick.toml`` 
     texels = 16
     seed = 0
 
+    [materials.corduroy_measured]   # the same material as a measured-like capture (synthetic only):
+    synthetic = "corduroy"          # measured = true (the defaults) or a table of
+    texels = 16                     # btfbench.data.synthetic.measured.MEASURED_KEYS, e.g.
+    measured = true                 # measured = { jpeg_quality = 90, registration_px = 0.25 }
+
     [[models]]
     id = "klobe"
     lobes = 2
@@ -46,10 +51,23 @@ class MaterialSpec:
     texels: int = 64
     seed: int = 0
     sampling: str = "ubo2003"
+    #: None/False: the clean rendering; True or a table of settings: a measured-like capture
+    #: (:func:`btfbench.data.synthetic.measured.measured_settings`), seeded by ``seed``.
+    measured: Any = None
+
+    def measured_settings(self):
+        """The :class:`~btfbench.data.synthetic.measured.MeasuredSettings` of this material, or None (clean)."""
+        from btfbench.data.synthetic.measured import measured_settings  # lazy: the data core imports numpy
+
+        return measured_settings(self.measured)
 
     def key(self) -> dict:
-        return {"synthetic": self.synthetic, "path": self.path, "texels": self.texels, "seed": self.seed,
-                "sampling": self.sampling}
+        key = {"synthetic": self.synthetic, "path": self.path, "texels": self.texels, "seed": self.seed,
+               "sampling": self.sampling}
+        settings = self.measured_settings()
+        if settings is not None:  # only then, so a clean material keeps the cache key it always had
+            key["measured"] = settings.to_json()
+        return key
 
 
 @dataclass(frozen=True)
@@ -107,7 +125,7 @@ def load_config(name_or_path) -> Config:
     check_config(p, raw)
     materials = []
     for mname, m in raw.get("materials", {}).items():
-        bad = set(m) - {"synthetic", "path", "texels", "seed", "sampling"}
+        bad = set(m) - {"synthetic", "path", "texels", "seed", "sampling", "measured"}
         if bad:
             raise _err(p, f"material {mname!r}: unknown keys {sorted(bad)}")
         if ("synthetic" in m) == ("path" in m):

@@ -9,7 +9,9 @@ tables of a few scalar kinds, and a checker of ~100 lines gives messages in the 
 A key's kind is one of: ``int``, ``float`` (an int is accepted), ``bool``, ``str``, ``direction`` (``[THETA,
 PHI]`` degrees, theta in [0, 90)), ``light`` (the same, theta in [0, 90]), ``directions`` (a list of
 ``direction``), ``floats``, ``strs`` (lists), ``models`` (a list of ``{id = ..., option = ...}`` tables),
-optionally with a range ``(lo, hi)`` (inclusive, None for open) or a set of choices.
+optionally with a range ``(lo, hi)`` (inclusive, None for open) or a set of choices; ``measured`` (a
+material's measured-like capture: true/false or a table checked against
+:data:`btfbench.data.synthetic.measured.MEASURED_KEYS`).
 """
 
 from __future__ import annotations
@@ -53,12 +55,12 @@ _TOP_SCALARS = {"name": ("str", None), "description": ("str", None), "table1_mod
                 "plugins": ("strs", None)}
 
 MATERIAL_KEYS = {"synthetic": ("str", None), "path": ("str", None), "texels": ("int", (4, 4096)),
-                 "seed": ("int", None), "sampling": ("str", ("ubo2003", "ubo2014"))}
+                 "seed": ("int", None), "sampling": ("str", ("ubo2003", "ubo2014")), "measured": ("measured", None)}
 
 _KIND_TEXT = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
               "direction": "[THETA, PHI] in degrees", "light": "[THETA, PHI] in degrees",
               "directions": "a list of [THETA, PHI]", "floats": "a list of numbers", "strs": "a list of strings",
-              "models": "a list of {id = ...} tables"}
+              "models": "a list of {id = ...} tables", "measured": "true, false or a table of capture settings"}
 
 
 def _is_int(v) -> bool:
@@ -126,6 +128,16 @@ def check_value(kind: str, spec, value) -> str | None:
                                                 for v in value)):
             return want
         return None
+    if kind == "measured":
+        if not isinstance(value, (bool, dict)):
+            return want
+        from btfbench.data.synthetic.measured import measured_settings
+
+        try:
+            measured_settings(value)
+        except ValueError as exc:  # "measured jpeg_quality: 101 lies outside [0, 100]" -> after the key name
+            return str(exc).removeprefix("measured").lstrip(": ")
+        return None
     raise AssertionError(kind)
 
 
@@ -168,6 +180,9 @@ def check_config(path, raw: dict) -> None:
             if m["synthetic"] not in MATERIALS:
                 raise BTFFormatError(path, f"[materials.{name}] synthetic: unknown material {m['synthetic']!r} "
                                            f"(known: {list(MATERIALS)})")
+        if m.get("measured") and "synthetic" not in m:
+            raise BTFFormatError(path, f"[materials.{name}] measured: a measured-like capture is made from a "
+                                       f"synthetic material (give 'synthetic', not 'path')")
         if "path" in m:  # read as the runner reads it: relative to the working folder
             if not Path(m["path"]).expanduser().exists():
                 raise BTFFormatError(path, f"[materials.{name}] path: {m['path']} does not exist")

@@ -98,15 +98,22 @@ def render_models(ctx: RunContext) -> RenderResult:
         save_figure(fig, path)
         ctx.add_figure("renders", path)
     df = pd.DataFrame(rows)
-    summary = (df[df["scene"] == scenes[0]].groupby("model", sort=False)
-               .agg(ms_per_frame=("ms_per_frame", "mean"), f16_bad_pixels=("f16_bad_pixels", "sum"))
-               .reset_index())
+    # Frame time from the first scene (the timed one); float16 failures of every scene, one column each, summed
+    # over materials, and their total: the prose below quotes exactly these columns.
+    summary = df[df["scene"] == scenes[0]].groupby("model", sort=False).agg(ms_per_frame=("ms_per_frame", "mean"))
+    per_scene = (df.groupby(["model", "scene"], sort=False)["f16_bad_pixels"].sum().unstack("scene")
+                 .reindex(index=summary.index, columns=scenes))
+    for scene in scenes:
+        summary[f"f16_bad_pixels[{scene}]"] = per_scene[scene].astype(int)
+    summary["f16_bad_pixels_total"] = per_scene.sum(axis=1).astype(int)
+    summary = summary.reset_index()
     dev_text = ("OpenGL (EGL) renderer" if device == "gl" else
                 "CPU reference renderer (no EGL context was available, so no GL frame times)")
+    by_scene = ", ".join(f"{scene} {int(summary[f'f16_bad_pixels[{scene}]'].sum())}" for scene in scenes)
     text = (f"Rendered with the {dev_text} at {size}x{size}; frame time = mean of {frames} draws of the "
             f"{scenes[0]} with glFinish, one directional light; float16 failures = pixels whose luminance moves "
-            f"> 0.05 or flips to black/white vs float32 storage, summed over materials and scenes: "
-            f"{int(df['f16_bad_pixels'].sum())} in total.")
+            f"> 0.05 or flips to black/white vs float32 storage, summed over materials, one column per scene: "
+            f"{by_scene}; {int(summary['f16_bad_pixels_total'].sum())} in total.")
     return RenderResult(table=summary, text=text, device=device, all=df, f16_bad_pixels=f16_bad,
                         render_ms={k: float(np.mean(v)) for k, v in ms_by_model.items()})
 

@@ -14,7 +14,8 @@ import pandas as pd
 from btfbench.data.files import atomic_write_text
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.step_results import Table1Result
-from btfbench.experiments.tables import PAPER_TABLE1
+from btfbench.experiments.studies import COLLAPSE_DB, TAIL_GUARD
+from btfbench.experiments.tables import PAPER_TABLE1, REFERENCE_MODEL
 from btfbench.fitting.options import GENERIC_LM
 
 __all__ = ["write_report"]
@@ -52,10 +53,11 @@ def _table1_findings(t1: Table1Result) -> list[str]:
                 f"Lafortune (2 lobes) {_f(laf)}: klobe is {_f(ptm / k2, '.2f')}x lower than PTM and "
                 f"{_f(laf / k2, '.2f')}x lower than Lafortune. The paper's ordering klobe < PTM < Lafortune "
                 f"{'holds' if order else 'does NOT hold'} on this material.")
-        paper = PAPER_TABLE1.get(mname)
+        pname = sub["paper_material"].iloc[0] if "paper_material" in sub else mname
+        paper = PAPER_TABLE1.get(pname)
         if paper:
             text += (f" The paper measured {_f(paper['klobe(lobes=2)'])} / {_f(paper['ptm'])} / "
-                     f"{_f(paper['lafortune(lobes=2)'])} on the real Bonn {mname} BTF (ratios "
+                     f"{_f(paper['lafortune(lobes=2)'])} on the real Bonn {pname} BTF (ratios "
                      f"{_f(paper['ptm'] / paper['klobe(lobes=2)'], '.2f')}x and "
                      f"{_f(paper['lafortune(lobes=2)'] / paper['klobe(lobes=2)'], '.2f')}x); our material is a "
                      f"synthetic stand-in, so only orderings and ratios are comparable, not absolute values.")
@@ -66,6 +68,25 @@ def _table1_findings(t1: Table1Result) -> list[str]:
                      + (" (never worse with more lobes)." if mono else " (NOT monotone: more lobes fit worse "
                         "somewhere, see the stability table)."))
         out.append(text)
+    return out
+
+
+def _measured_findings(side: pd.DataFrame) -> list[str]:
+    """One sentence per material of the clean-vs-measured table: the ratios to klobe on each and the paper's."""
+    out = []
+    ratio_cols = [c for c in side.columns if c.endswith(f" / {REFERENCE_MODEL} clean")]
+    for r in side.to_dict("records"):
+        parts = []
+        for col in ratio_cols:
+            model = col.split(" / ")[0]
+            stem = f"{model} / {REFERENCE_MODEL}"
+            parts.append(f"{model}/klobe {_f(r[f'{stem} clean'], '.2f')}x clean, "
+                         f"{_f(r[f'{stem} measured-like'], '.2f')}x measured-like, "
+                         f"{_f(r[f'{stem} paper'], '.2f')}x in the paper")
+        k_clean, k_meas = r.get(f"{REFERENCE_MODEL} clean"), r.get(f"{REFERENCE_MODEL} measured-like")
+        k_paper = r.get(f"{REFERENCE_MODEL} paper")
+        out.append(f"**{r['material']} (clean vs measured-like).** klobe(k=2) mean |dY| {_f(k_clean)} clean, "
+                   f"{_f(k_meas)} measured-like, {_f(k_paper)} in the paper; " + "; ".join(parts) + ".")
     return out
 
 
@@ -106,9 +127,18 @@ def write_report(ctx: RunContext) -> None:
     t1 = res.table1
     if t1 is not None:
         lines += [_md(t1.paper_layout, ".5f"), "", "All models (memory per texel in bytes, float32; fit time "
-                  "in seconds on this machine):", "", _md(t1.all, ".5g"), ""]
+                  "in seconds on this machine; the tail of |dY| over the same samples as the mean: its 99th "
+                  "percentile, its maximum and the fraction of samples above 0.1):", "", _md(t1.all, ".5g"), ""]
         lines += _table1_findings(t1)
         lines += [""]
+        if t1.clean_vs_measured is not None:
+            lines += ["### Clean and measured-like captures side by side", "",
+                      "A measured-like capture is the clean rendering after what a gonioreflectometer adds "
+                      "(`btfbench.data.synthetic.measured`, each step's source in its docstring): per-view "
+                      "sub-texel registration error, Poisson shot and Gaussian read noise, clipped highlights and "
+                      "8-bit sRGB JPEG; models are fitted to and scored against the capture itself, as the paper "
+                      "scored against its measured data.", "", _md(t1.clean_vs_measured, ".4g"), ""]
+            lines += _measured_findings(t1.clean_vs_measured) + [""]
 
     if res.figure3 is not None:
         df = res.figure3.table
@@ -161,23 +191,31 @@ def write_report(ctx: RunContext) -> None:
 
     if res.stability is not None:
         st = res.stability
-        df = st.table
+        conv, cdf = st.convergence, st.crop
         lines += ["## Stability: where each method fails", "",
-                  f"Computed on a centred {st.texels}x{st.texels} crop of each material; noise is additive "
-                  f"Gaussian (sigma = {', '.join(map(str, st.noise))}, seeded), scored against the clean data; "
-                  f"the sparse fit uses {st.sparse} random lights and is scored on all of them.", "",
-                  _md(df, ".4g"), ""]
-        if len(df):
-            worst_nc = df.sort_values("lm_nonconvergence_rate", ascending=False).iloc[0]
-            nonfinite = int(df["nonfinite_params"].sum())
+                  "### Full-size fits: convergence, non-finite values, float16 renders", "",
+                  "The Table 1 fits at full size: LM non-convergence rate, non-finite parameters, fallback texels, "
+                  "float16 render failures per scene (as in the render table) and the full-size score's maximum "
+                  "|dY|, fraction of samples above 0.1 and non-finite predictions.", "",
+                  _md(conv, ".4g"), ""]
+        if len(conv):
+            worst_nc = conv.sort_values("lm_nonconvergence_rate", ascending=False).iloc[0]
+            lines += [f"Non-finite parameters over all full-size fits: {int(conv['nonfinite_params'].sum())}. "
+                      f"Highest LM non-convergence: {worst_nc['model']} on {worst_nc['material']} "
+                      f"({_f(worst_nc['lm_nonconvergence_rate'], '.3f')}).", ""]
+        lines += [f"### On a centred {st.texels}x{st.texels} crop: noise, grazing angles, sparse lights", "",
+                  f"Refitted on a centred {st.texels}x{st.texels} crop of each material; noise is additive "
+                  f"Gaussian (sigma = {', '.join(map(str, st.noise))}, seeded), scored against the clean crop "
+                  f"(mean and p99 of |dY|); the sparse fit uses {st.sparse} random lights and is scored on all of "
+                  "them. These errors are of the crop, not comparable with Table 1's full-size values.", "",
+                  _md(cdf, ".4g"), ""]
+        if len(cdf):
             hi = max(st.noise)
-            growth = (df[f"error_noise_{hi:g}"] / df["error_noise_0"]).to_numpy()
-            lines += [f"Non-finite parameters over all fits: {nonfinite}. Highest LM non-convergence: "
-                      f"{worst_nc['model']} on {worst_nc['material']} ({_f(worst_nc['lm_nonconvergence_rate'], '.3f')}). "
-                      f"Error growth from sigma 0 to {hi:g}: {_f(np.nanmin(growth), '.2f')}x to "
+            growth = (cdf[f"error_noise_{hi:g}"] / cdf["error_noise_0"]).to_numpy()
+            lines += [f"Error growth from sigma 0 to {hi:g}: {_f(np.nanmin(growth), '.2f')}x to "
                       f"{_f(np.nanmax(growth), '.2f')}x. Grazing views (theta_v = 75) vs overhead: "
                       + "; ".join(f"{r.material}/{r.model}: {_f(r.error_view_theta75)} vs {_f(r.error_view_theta0)}"
-                                  for r in df.itertuples()) + ".", ""]
+                                  for r in cdf.itertuples()) + ".", ""]
 
     if res.budget is not None:
         b = res.budget
@@ -187,8 +225,15 @@ def write_report(ctx: RunContext) -> None:
         if len(b.adaptive):
             lines += ["Per-texel adaptive klobe (smallest k meeting the luminance budget per texel):", "",
                       _md(b.adaptive, ".4g"), ""]
-            lines += ["Adaptive k saves " + "; ".join(f"{r.material}: {_f(r.saving_vs_fixed, '.2f')}x vs fixed k"
-                                                     for r in b.adaptive.itertuples()) + ".", ""]
+            lines += ["Adaptive k against the cheapest fixed k whose mean error meets the budget (the largest k "
+                      "where none does); the adaptive choice also keeps every texel within the budget where some "
+                      "k can, a fixed k only the mean: " + "; ".join(
+                          f"{r.material}: fixed k = {r.fixed_k} "
+                          f"({'meets' if r.fixed_k_meets_budget else 'does NOT meet'} the budget: mean "
+                          f"{_f(r.mean_error_fixed)}, {r.texels_over_budget_fixed} texels over, "
+                          f"{_f(r.bytes_per_texel_fixed, '.0f')} B/texel) vs adaptive "
+                          f"{_f(r.bytes_per_texel_adaptive, '.0f')} B/texel ({r.texels_over_budget} texels over): "
+                          f"{_f(r.saving_vs_fixed, '.2f')}x" for r in b.adaptive.itertuples()) + ".", ""]
         if len(b.scene):
             lines += ["Scene-driven choice (rendered image vs the raw rendering of the same scene):", "",
                       _md(b.scene, ".4g"), ""]
@@ -201,11 +246,27 @@ def write_report(ctx: RunContext) -> None:
         else:
             df = rd.table
             lines += [f"Each capture downsampled to at most {rd.max_size} px; {int(rd.holdout * 100)} % of "
-                      "its lights held out and scored.", "", _md(df, ".4g"), ""]
-            best = df.loc[df.groupby("capture")["heldout_mean_abs_luminance_error"].idxmin()]
+                      "its lights held out and scored (mean, p99 and maximum of |dY| and the fraction above 0.1 "
+                      "over the held-out lights only).", "", _md(df, ".4g"), ""]
+            lines += [f"Best model, by a stated robust rule: the highest held-out PSNR (the lowest RMSE) among the "
+                      f"models whose held-out PSNR lies no more than {COLLAPSE_DB:g} dB below the simplest model's "
+                      f"(the fewest stored floats per texel on that capture) and whose held-out p99 |dY| is at most "
+                      f"{TAIL_GUARD:g}x the capture's smallest. The mean |dY| alone is not used: it rewards a fit "
+                      "that is exact on most held-out samples and far off on a few.", ""]
+            best = df[df["robust_best"]]
+            mean_best = df.loc[df.groupby("capture", sort=False)["heldout_mean_abs_luminance_error"].idxmin()]
+            by_mean = dict(zip(mean_best["capture"], mean_best["model"]))
             lines += ["Best held-out model per capture: " + "; ".join(
-                f"{r.capture}: {r.model} ({_f(r.heldout_mean_abs_luminance_error)})" for r in best.itertuples())
-                + ".", ""]
+                f"{r.capture}: {r.model} ({_f(r.heldout_psnr_db, '.1f')} dB, p99 "
+                f"{_f(r.heldout_p99_abs_luminance_error)}; simplest: {r.simplest_model}"
+                + (f"; by mean |dY| alone: {by_mean[r.capture]}" if by_mean[r.capture] != r.model else "") + ")"
+                for r in best.itertuples()) + ".", ""]
+            flagged = df[df["collapsed"]]
+            lines += [(f"Flagged: held-out PSNR more than {COLLAPSE_DB:g} dB below the simplest model's: "
+                       + "; ".join(f"{r.capture}: {r.model} {_f(r.heldout_psnr_db, '.1f')} dB "
+                                   f"({_f(r.psnr_drop_vs_simplest_db, '.1f')} dB below {r.simplest_model})"
+                                   for r in flagged.itertuples()) + ".") if len(flagged) else
+                      f"No model's held-out PSNR lies more than {COLLAPSE_DB:g} dB below the simplest model's.", ""]
 
     if res.synthesis is not None:
         sy = res.synthesis

@@ -48,12 +48,14 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
     from btfbench.data.synthetic import generate  # lazy: only synthetic materials need it (scipy.ndimage)
 
     key = dict(spec.key(), code_version=ctx.store.version)
-    path = ctx.store.cache / "data" / f"{spec.synthetic}-{spec.texels}-{stable_hash(key)}.btfn"
+    measured = spec.measured_settings()  # None: the clean rendering; else a measured-like capture of it
+    kind = "-measured" if measured is not None else ""
+    path = ctx.store.cache / "data" / f"{spec.synthetic}{kind}-{spec.texels}-{stable_hash(key)}.btfn"
     cached = path.exists()
     t0 = time.perf_counter()
     if not cached:
         btf = generate(spec.synthetic, texels=spec.texels, sampling=spec.sampling, seed=spec.seed,
-                       progress=True)
+                       progress=True, measured=measured)
         btf.name = spec.name
         save_native(btf, path)
     btf = load_native(path, verify=True)
@@ -61,7 +63,8 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
     seconds = time.perf_counter() - t0
     ctx.store.records.append({"kind": "generate", "material": spec.name, "synthetic": spec.synthetic,
                               "texels": spec.texels, "data_hash": btf.content_hash, "seconds": seconds,
-                              "cached": cached, "error": None})
+                              "cached": cached, "error": None,
+                              "measured": None if measured is None else btf.meta.get("measured")})
     say(f"[data] {spec.name}: {btf.n_views}x{btf.n_lights} x {btf.height}x{btf.width} "
         f"({'cached' if cached else f'generated in {seconds:.1f} s'})")
     return btf

@@ -74,8 +74,11 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
 
 
 def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):
-    """:func:`btfbench.fitting.evaluation.score` of ``fit`` on ``btf`` (on the ``lights`` mask if given), cached."""
-    from btfbench.fitting.evaluation import score  # lazy: imports jax
+    """:func:`btfbench.fitting.evaluation.score` of ``fit`` on ``btf`` (on the ``lights`` mask if given), cached.
+
+    Its record in ``records.jsonl`` carries the metric values (:data:`btfbench.fitting.evaluation.METRIC_KEYS`).
+    """
+    from btfbench.fitting.evaluation import METRIC_KEYS, score  # lazy: imports jax
 
     lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
 
@@ -84,7 +87,7 @@ def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, l
 
     res = ctx.store.step("score", {"fit": key, "lights": lights_key}, compute,
                          labels={"material": material, "model": fit.model_id, "label": label, "tag": tag,
-                                 "data_hash": btf.content_hash})
+                                 "data_hash": btf.content_hash}, record_keys=METRIC_KEYS)
     if res.get("error"):
         raise RuntimeError(f"scoring {label} on {material} failed: {res['error']}")
     return res["value"]

@@ -21,12 +21,15 @@ __all__ = ["Table1Result", "AsymmetryResult", "Figure4Result", "RenderResult", "
 @dataclass(frozen=True, eq=False)
 class Table1Result:
     """Table 1: ``entries`` is the tidy per-(material, model) frame of ``table1.csv`` (read by pareto, budget and
-    the report's findings); ``paper_layout`` and ``all`` are the two views of ``table1.md``."""
+    the report's findings); ``paper_layout`` and ``all`` are the two views of ``table1.md``;
+    ``clean_vs_measured`` (``table1_clean_vs_measured.csv``) puts clean and measured-like captures of the same
+    material side by side with the paper's values and ratios (None when the config has no such pair)."""
 
     entries: pd.DataFrame
     paper_layout: pd.DataFrame
     all: pd.DataFrame
     markdown: str
+    clean_vs_measured: pd.DataFrame | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,9 +49,10 @@ class Figure4Result:
 
 @dataclass(frozen=True, eq=False)
 class RenderResult:
-    """Renders: the per-model summary ``table``, the report paragraph ``text``, the device, every render
-    (``all``), float16 failures per ``(material, label)`` (read by stability) and the mean GL frame time per
-    model label (read by pareto; empty on the CPU reference)."""
+    """Renders: the per-model summary ``table`` (frame time; float16 failures per scene, summed over materials,
+    and their total), the report paragraph ``text``, the device, every render (``all``: one row per material,
+    model and scene, read by stability), float16 failures per ``(material, label)`` summed over the scenes and
+    the mean GL frame time per model label (read by pareto; empty on the CPU reference)."""
 
     table: pd.DataFrame
     text: str
@@ -67,7 +71,12 @@ class ParetoResult:
 
 @dataclass(frozen=True, eq=False)
 class StabilityResult:
-    table: pd.DataFrame
+    """Stability in two tables: ``convergence`` (``stability_convergence.csv``: the full-size Table 1 fits) and
+    ``crop`` (``stability_crop.csv``: fits on a centred ``texels x texels`` crop with ``noise`` sigmas and
+    ``sparse`` lights)."""
+
+    convergence: pd.DataFrame
+    crop: pd.DataFrame
     texels: int
     noise: list[float]
     sparse: int

@@ -6,7 +6,8 @@ models are saved with :meth:`btfbench.models.base.Fit.save` (also atomic).  A re
 interrupted run resumes from the steps already written; ``force=True`` recomputes fits and scores.
 
 Each step also yields a record (kind, material, model, options, data hash, times, memory, errors, and
-``cached``); :meth:`Store.write_records` writes ``records.jsonl`` once at the end, atomically.
+``cached``; a score record also carries its metric values, so every table can be audited from the records);
+:meth:`Store.write_records` writes ``records.jsonl`` once at the end, atomically.
 """
 
 from __future__ import annotations
@@ -45,11 +46,12 @@ class Store:
 
     # --- JSON steps --------------------------------------------------------------------------------
     def step(self, kind: str, key: dict, compute: Callable[[], dict], labels: dict | None = None,
-             recompute: bool | None = None) -> dict:
+             recompute: bool | None = None, record_keys=()) -> dict:
         """Return the cached result of step ``(kind, key)`` or compute, cache and record it.
 
         ``compute()`` returns a JSON-serialisable dict.  The record gets ``kind``, the labels, ``seconds``
-        (compute wall time; of the original computation when cached) and ``cached``.
+        (compute wall time; of the original computation when cached), ``cached``, and the value's
+        ``data_hash``, ``memory_bytes`` and ``record_keys`` entries (a score's metrics).
         """
         full_key = dict(key, kind=kind, code_version=self.version)
         digest = stable_hash(full_key)
@@ -71,7 +73,8 @@ class Store:
             cached = False
         rec = {"kind": kind, **(labels or {}), "seconds": result["seconds"], "cached": cached,
                "error": result.get("error"), "step": digest}
-        rec.update({k: v for k, v in result["value"].items() if k in ("data_hash", "memory_bytes")})
+        wanted = {"data_hash", "memory_bytes", *record_keys}
+        rec.update({k: v for k, v in result["value"].items() if k in wanted})
         self.records.append(rec)
         return result
 

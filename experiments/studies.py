@@ -22,7 +22,7 @@ from btfbench.experiments.services import fit_model, score_fit
 from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
 
-__all__ = ["stability", "budget", "real_data", "synthesis", "crop"]
+__all__ = ["stability", "budget", "real_data", "synthesis", "crop", "robust_choice", "COLLAPSE_DB", "TAIL_GUARD"]
 
 
 def crop(btf, texels: int):
@@ -58,7 +58,13 @@ def _ring_error(score: dict, which: str, theta: float) -> float:
 
 
 def stability(ctx: RunContext) -> StabilityResult:
-    """Where each method fails: non-convergence, non-finite values, float16 renders, noise, grazing, sparsity."""
+    """Where each method fails, in two tables that must not be read as one.
+
+    ``convergence``: the full-size fits of Table 1 (LM non-convergence, non-finite parameters, fallback texels,
+    float16 render failures per scene, the full-size score's tail errors and non-finite predictions).
+    ``crop``: fits on a centred ``texels x texels`` crop (noise, grazing angles, sparse lights; mean and p99 of
+    |dY| against the clean crop).
+    """
     cfg = ctx.config.stability
     texels = int(cfg.get("texels", 16))
     noise_levels = [float(s) for s in cfg.get("noise", [0.0, 0.01, 0.03])]
@@ -67,8 +73,9 @@ def stability(ctx: RunContext) -> StabilityResult:
     only = cfg.get("models")
     if only:
         models = [m for m in models if m.label in only]
-    rows = []
-    f16 = ctx.results.renders.f16_bad_pixels if ctx.results.renders is not None else {}
+    renders = ctx.results.renders.all if ctx.results.renders is not None else None
+    scenes = list(dict.fromkeys(renders["scene"])) if renders is not None and len(renders) else []
+    conv_rows, crop_rows = [], []
     for mname, full in ctx.materials.items():
         btf = crop(full, texels)
         for spec in models:
@@ -77,15 +84,26 @@ def stability(ctx: RunContext) -> StabilityResult:
             conv = stats.get("converged")
             nonconv = float(1.0 - np.mean(conv)) if conv is not None else float("nan")
             nonfinite = int(sum((~np.isfinite(v)).sum() for v in entry.fit.params.values())) if entry else -1
-            row = {"material": mname, "model": spec.label, "lm_nonconvergence_rate": nonconv,
-                   "nonfinite_params": nonfinite,
-                   "fallback_texels": int(np.sum(stats["fallback"])) if "fallback" in stats else 0,
-                   "f16_bad_render_pixels": f16.get((mname, spec.label), np.nan)}
+            row = {"material": mname, "model": spec.label, "texels": f"{full.height}x{full.width}",
+                   "lm_nonconvergence_rate": nonconv, "nonfinite_params": nonfinite,
+                   "fallback_texels": int(np.sum(stats["fallback"])) if "fallback" in stats else 0}
+            for scene in scenes:
+                sel = renders[(renders["material"] == mname) & (renders["model"] == spec.label)
+                              & (renders["scene"] == scene)]
+                row[f"f16_bad_pixels[{scene}]"] = int(sel["f16_bad_pixels"].sum()) if len(sel) else np.nan
+            sc = entry.score if entry is not None else {}
+            row["max_abs_luminance_error"] = sc.get("max_abs_luminance_error", np.nan)
+            row["frac_abs_luminance_error_over_0.1"] = sc.get("frac_abs_luminance_error_over_0.1", np.nan)
+            row["nan_in_reconstruction"] = sc.get("nan_count", np.nan)
+            conv_rows.append(row)
+
+            row = {"material": mname, "model": spec.label, "texels": f"{btf.height}x{btf.width}"}
             for sigma in noise_levels:
                 noisy = _noisy(btf, sigma, seed=1) if sigma > 0 else btf
                 fit, key, _, _ = fit_model(ctx, mname, noisy, spec, tag=f"stability-noise-{sigma}")
                 sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-noise-{sigma}")
                 row[f"error_noise_{sigma:g}"] = sc["mean_abs_luminance_error"]
+                row[f"p99_noise_{sigma:g}"] = sc["p99_abs_luminance_error"]
                 if sigma == 0:
                     row["error_view_theta0"] = _ring_error(sc, "view", 0.0)
                     row["error_view_theta75"] = _ring_error(sc, "view", 75.0)
@@ -95,11 +113,13 @@ def stability(ctx: RunContext) -> StabilityResult:
             fit, key, _, _ = fit_model(ctx, mname, btf, spec, light_mask=mask, tag=f"stability-sparse-{sparse}")
             sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-sparse-{sparse}")
             row[f"error_sparse_{sparse}_lights"] = sc["mean_abs_luminance_error"]
+            row[f"p99_sparse_{sparse}_lights"] = sc["p99_abs_luminance_error"]
             row["nan_in_reconstruction"] = sc.get("nan_count", 0)
-            rows.append(row)
-    df = pd.DataFrame(rows)
-    write_table(df, ctx.out, "stability", floatfmt=".4g", latex=False)
-    return StabilityResult(table=df, texels=texels, noise=noise_levels, sparse=sparse)
+            crop_rows.append(row)
+    conv_df, crop_df = pd.DataFrame(conv_rows), pd.DataFrame(crop_rows)
+    write_table(conv_df, ctx.out, "stability_convergence", floatfmt=".4g", latex=False)
+    write_table(crop_df, ctx.out, "stability_crop", floatfmt=".4g", latex=False)
+    return StabilityResult(convergence=conv_df, crop=crop_df, texels=texels, noise=noise_levels, sparse=sparse)
 
 
 def _per_texel_error(fit, btf) -> np.ndarray:
@@ -136,7 +156,8 @@ def budget(ctx: RunContext) -> BudgetResult:
     write_table(choice_df, ctx.out, "budget_choice", floatfmt=".4g", latex=False)
 
     # Per-texel adaptive klobe: the smallest k per texel whose error meets the budget (else the largest k),
-    # from the run's own klobe fits (no refit).
+    # from the run's own klobe fits (no refit), against the cheapest *fixed* k whose mean error meets the same
+    # budget (the largest k when none does): what one would store without the per-texel choice.
     adaptive = []
     for mname, btf in ctx.materials.items():
         fits = sorted(((int(e.spec.options.get("lobes", 2)), e.fit) for e in ctx.entries
@@ -153,15 +174,20 @@ def budget(ctx: RunContext) -> BudgetResult:
         # floats per texel and field of each k (the model's param_count: lobes + average colour)
         floats = np.asarray([model_of(fit).param_count(len(fit.light_sampling)) for _, fit in fits])
         per_field = floats[chosen_idx]
-        fixed_k = max(ks)
+        mean_err = errs.reshape(len(ks), -1).mean(axis=1)  # each fixed k's mean |dY| over texels
+        meeting = np.flatnonzero(mean_err <= y_budget)
+        fixed = int(meeting[0]) if meeting.size else len(ks) - 1
         adaptive.append({
             "material": mname, "budget": y_budget, "texels": int(chosen_k.size),
             **{f"texels_k{k}": int((chosen_k == k).sum()) for k in ks},
             "texels_over_budget": int((~meets.any(0)).sum()),
             "mean_error_adaptive": float(np.take_along_axis(errs, chosen_idx[None], 0).mean()),
             "bytes_per_texel_adaptive": float(per_field.mean() * btf.n_views * 4),
-            f"bytes_per_texel_k{fixed_k}": float(floats[-1] * btf.n_views * 4),
-            "saving_vs_fixed": float(floats[-1] / per_field.mean()),
+            "fixed_k": ks[fixed], "fixed_k_meets_budget": bool(meeting.size),
+            "mean_error_fixed": float(mean_err[fixed]),
+            "texels_over_budget_fixed": int((errs[fixed] > y_budget).sum()),
+            "bytes_per_texel_fixed": float(floats[fixed] * btf.n_views * 4),
+            "saving_vs_fixed": float(floats[fixed] / per_field.mean()),
         })
     adaptive_df = pd.DataFrame(adaptive)
     if len(adaptive_df):
@@ -188,6 +214,8 @@ def real_data(ctx: RunContext) -> RealDataResult:
     specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
              for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
                                          {"id": "klobe", "lobes": 3}, {"id": "pca", "components": 8}])]
+    from btfbench.models import get_model  # lazy: the models import jax
+
     rows = []
     for folder in folders:
         name = folder.relative_to(root).as_posix()
@@ -200,13 +228,61 @@ def real_data(ctx: RunContext) -> RealDataResult:
         for spec in specs:
             fit, key, seconds, _ = fit_model(ctx, name, btf, spec, light_mask=mask, tag="real")
             sc = score_fit(ctx, name, btf, fit, key, spec.label, lights=~mask, tag="real-heldout")
+            texels = btf.height * btf.width
+            floats = get_model(spec.id, **spec.options).memory_bytes(
+                btf.height, btf.width, btf.n_views, int(mask.sum())) / 4 / texels
             rows.append({"capture": name, "lights": btf.n_lights, "held_out": int((~mask).sum()),
-                         "size": f"{btf.height}x{btf.width}", "model": spec.label,
+                         "size": f"{btf.height}x{btf.width}", "model": spec.label, "floats_per_texel": floats,
                          "heldout_mean_abs_luminance_error": sc["mean_abs_luminance_error"],
-                         "heldout_psnr_db": sc.get("psnr"), "fit_seconds": seconds})
-    df = pd.DataFrame(rows)
+                         "heldout_psnr_db": sc.get("psnr"),
+                         "heldout_p99_abs_luminance_error": sc["p99_abs_luminance_error"],
+                         "heldout_max_abs_luminance_error": sc["max_abs_luminance_error"],
+                         "heldout_frac_abs_luminance_error_over_0.1": sc["frac_abs_luminance_error_over_0.1"],
+                         "fit_seconds": seconds})
+    df = robust_choice(pd.DataFrame(rows))
     write_table(df, ctx.out, "real_data", floatfmt=".4g", latex=False)
     return RealDataResult(table=df, note=None, holdout=holdout, max_size=max_size)
+
+
+#: A model whose held-out PSNR lies more than this many dB below the simplest model's is flagged as collapsed.
+COLLAPSE_DB = 3.0
+#: Tail guard of the robust choice: a model is eligible only if its held-out p99 |dY| is at most this multiple
+#: of the smallest held-out p99 on the same capture.
+TAIL_GUARD = 1.5
+
+
+def robust_choice(df: pd.DataFrame) -> pd.DataFrame:
+    """Add the simplest model, the PSNR drop against it, the collapse flag and the robust best model per capture.
+
+    ``df``: one row per (capture, model) with ``floats_per_texel``, ``heldout_psnr_db`` (None/NaN for an exact
+    fit: +inf) and ``heldout_p99_abs_luminance_error``.  Per capture, the *simplest* model is the one with the
+    fewest stored floats per texel (shared bases amortised over the texels).  ``psnr_drop_vs_simplest_db`` =
+    simplest PSNR - PSNR; ``collapsed`` when that exceeds :data:`COLLAPSE_DB`.  ``robust_best``: the highest
+    held-out PSNR (the lowest RMSE) among the models that are not collapsed and whose held-out p99 is within
+    :data:`TAIL_GUARD` x the capture's smallest held-out p99 (the model with that smallest p99 always is, and
+    the simplest model always passes the collapse test, so a capture always has one).
+    """
+    if not len(df):
+        return df
+    df = df.copy()
+    psnr = pd.to_numeric(df["heldout_psnr_db"], errors="coerce").fillna(np.inf)
+    df["simplest_model"] = ""
+    df["psnr_drop_vs_simplest_db"] = np.nan
+    df["collapsed"] = False
+    df["robust_best"] = False
+    for _, idx in df.groupby("capture", sort=False).groups.items():
+        sub = df.loc[idx]
+        simplest = sub["floats_per_texel"].idxmin()
+        drop = psnr[simplest] - psnr[idx]
+        df.loc[idx, "simplest_model"] = sub.loc[simplest, "model"]
+        df.loc[idx, "psnr_drop_vs_simplest_db"] = drop.to_numpy()
+        df.loc[idx, "collapsed"] = (drop > COLLAPSE_DB).to_numpy()
+        p99 = sub["heldout_p99_abs_luminance_error"]
+        eligible = ~df.loc[idx, "collapsed"] & (p99 <= TAIL_GUARD * p99.min())
+        if not eligible.any():  # only when the smallest-p99 model itself collapsed: fall back to the simplest
+            eligible = pd.Series(sub.index == simplest, index=idx)
+        df.loc[psnr[idx][eligible].idxmax(), "robust_best"] = True
+    return df
 
 
 def synthesis(ctx: RunContext) -> SynthesisResult:

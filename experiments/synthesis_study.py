@@ -36,7 +36,11 @@ def run(ctx) -> SynthesisResult:
         q = quality_report(btf, tindex)
         quality_rows.append({
             "material": mname, "sample": sample, "size": size,
-            "seam_ratio": q.get("seam_ratio"), "chi2": q["chi2"], "emd_rel": q["emd_rel"],
+            # seam_statistics (btfbench.data.texsynth.quality): the fraction of neighbour pairs that are seams,
+            # their mean luminance step relative to the sample's own (~1: seams look like ordinary neighbours)
+            # and the continuation error relative to the same step.
+            "seam_fraction": q["seam_fraction"], "seam_step_ratio": q["step_ratio"],
+            "seam_continuation_error": q["continuation_error"], "chi2": q["chi2"], "emd_rel": q["emd_rel"],
             "coherence_sample": q["coherence_sample"], "coherence_synth": q["coherence_synth"],
             "angle_change_deg": q["angle_change_deg"],
             "synthesis_seconds": sum(tindex.meta["time_s"].values()),
@@ -70,6 +74,9 @@ def run(ctx) -> SynthesisResult:
                 f"the paper: about 400 MB) vs {r['synthesis_MB']:.1f} MB with a 64^2 sample plus a "
                 f"{r['index_MB']:.2f} MB index (the paper: about 25 MB), a {r['reduction']:.1f}x reduction. ")
     if len(qdf):
+        text += "Seams (neighbour pairs whose sources are not neighbours in the sample): " + "; ".join(
+            f"{r.material}: {100 * r.seam_fraction:.1f} % of pairs, luminance step {r.seam_step_ratio:.2f}x the "
+            f"sample's" for r in qdf.itertuples()) + ". "
         text += "Orientation coherence sample -> synthesis: " + "; ".join(
             f"{r.material}: {r.coherence_sample:.3f} -> {r.coherence_synth:.3f} (dominant orientation turns "
             f"{r.angle_change_deg:.1f} deg)" for r in qdf.itertuples()) + "."

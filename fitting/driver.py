@@ -215,15 +215,22 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
     options = resolved_fit_options(model, options)
     fitted_lights(btf, options)  # validate the light mask before any work
     t0 = time.perf_counter()
+    extra = None
     if model.couples_texels:
-        params, stats, colour, nonfinite = model.fit_stream(btf, options)
+        result = model.fit_stream(btf, options)
+        params, stats, colour, nonfinite = result[:4]
+        extra = getattr(result, "record", None)
     else:
         params, stats, colour, nonfinite = _fit_chunks(model, btf, options)
-    return assemble_fit(model, btf, options, params, stats, colour, nonfinite, time.perf_counter() - t0)
+    return assemble_fit(model, btf, options, params, stats, colour, nonfinite, time.perf_counter() - t0, extra)
 
 
-def assemble_fit(model, btf, options: FitOptions, params, stats, colour, nonfinite: int, wall_s: float) -> Fit:
-    """The :class:`Fit` of ``model`` on ``btf`` from its arrays, with the record (``options`` resolved)."""
+def assemble_fit(model, btf, options: FitOptions, params, stats, colour, nonfinite: int, wall_s: float,
+                 extra_record: dict | None = None) -> Fit:
+    """The :class:`Fit` of ``model`` on ``btf`` from its arrays, with the record (``options`` resolved);
+    ``extra_record``: model-specific record entries (:class:`btfbench.models.base.StreamFit`), with those of
+    ``model.record_entries(params)``, under the driver's own keys."""
+    extra_record = {**model.record_entries(params), **(extra_record or {})}
     return Fit(
         model_id=model.id,
         options=model.options(),
@@ -234,5 +241,5 @@ def assemble_fit(model, btf, options: FitOptions, params, stats, colour, nonfini
         per_view=bool(model.per_view),
         shared=tuple(model.shared_shapes(len(fitted_lights(btf, options)))),
         stats=stats,
-        record=make_record(model, btf, options, stats, wall_s, nonfinite),
+        record={**extra_record, **make_record(model, btf, options, stats, wall_s, nonfinite)},
     )

@@ -8,6 +8,12 @@ CIE Delta E 2000 of the RGB reconstruction (on a regular subsample of at most :d
 per view), and the number of non-finite predictions (``nan_count``; such
 predictions count as 0, a black texel, in every error, as the renderer would show them).
 
+Tail errors, over exactly the samples of the mean (all texels, views and scored lights; the held-out lights
+when scoring held-out): ``p99_abs_luminance_error`` (the 99th percentile of |dY|, numpy's default "linear"
+percentile), ``max_abs_luminance_error`` and ``frac_abs_luminance_error_over_0.1`` (the fraction of samples
+with |dY| > :data:`TAIL_THRESHOLD`).  A mean hides a model that is exact on most samples and wildly wrong on a
+few (an over-fitted lobe on held-out lights); these do not.
+
 Reconstruction at a view: per-view models use the stored field when the view is a measured one of the
 fit, otherwise the paper's 4-nearest view interpolation (eq. 3, :func:`btfbench.data.directions.nearest4` on the fit's
 view sampling) of the neighbouring fields' predictions.  Everything streams over views, so a large BTF is
@@ -27,7 +33,8 @@ from btfbench.data.directions import Sampling
 from btfbench.models import model_of
 from btfbench.models.raw import light_weights_host
 
-__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS", "DELTA_E_SAMPLES"]
+__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS", "DELTA_E_SAMPLES",
+           "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
@@ -37,6 +44,15 @@ EVAL_TEXELS = 4096
 #: view's samples; all of them for small BTFs).  colour-science's CIEDE2000 runs ~1e5 samples/s here, so the
 #: full 81 x 81 x 256^2 would take about an hour.
 DELTA_E_SAMPLES = 1 << 16
+#: |dY| above this (linear luminance; 1.0 = white) counts into ``frac_abs_luminance_error_over_0.1``: about 60 %
+#: of the synthetic materials' mean luminance (0.16) and 10x the klobe k = 2 mean error on them.
+TAIL_THRESHOLD = 0.1
+#: The percentile of |dY| reported as ``p99_abs_luminance_error``.
+TAIL_PERCENTILE = 99.0
+#: The scalar and per-ring metric keys of a :func:`score` dict (the values an experiment record carries).
+METRIC_KEYS = ("mean_abs_luminance_error", "rmse", "psnr", "p99_abs_luminance_error", "max_abs_luminance_error",
+               "frac_abs_luminance_error_over_0.1", "delta_e2000", "nan_count", "n_lights_scored", "lights",
+               "view_theta_error", "light_theta_error")
 
 
 def _samplings(target) -> tuple[Sampling, Sampling]:
@@ -162,6 +178,46 @@ def _theta_groups(sampling: Sampling, idx: np.ndarray) -> np.ndarray:
     return np.floor(theta / 15.0) * 15.0
 
 
+class _UpperTail:
+    """Exact ``q``-th percentile (numpy's "linear" method) of ``n`` values that arrive in parts.
+
+    Only the largest ``n - floor(q / 100 * (n - 1))`` values can enter the result, so only those are kept:
+    about 1 % of the samples for q = 99 (float64; 8 MB per 1e8 samples).  A part adds only its values above
+    the current cut once the buffer is full, so later views cost little.
+    """
+
+    def __init__(self, n: int, q: float):
+        self.n = int(n)
+        self.q = float(q)
+        self.pos = (self.n - 1) * (self.q / 100.0)
+        self.keep = self.n - int(np.floor(self.pos))
+        self.top = np.empty(0, np.float64)
+
+    def add(self, values: np.ndarray) -> None:
+        v = np.asarray(values, np.float64).reshape(-1)
+        if self.top.size >= self.keep:
+            v = v[v > self.top[0]]  # top[0] is the current cut (the smallest kept value)
+            if v.size == 0:
+                return
+        merged = np.concatenate([self.top, v])
+        if merged.size > self.keep:
+            merged = np.partition(merged, merged.size - self.keep)[merged.size - self.keep:]
+        # Keep the smallest kept value at index 0 (the cut); the rest stay unordered.
+        i = int(np.argmin(merged))
+        merged[[0, i]] = merged[[i, 0]]
+        self.top = merged
+
+    def value(self) -> float:
+        if self.n == 0 or self.top.size != self.keep:
+            raise ValueError(f"_UpperTail got {self.top.size} of the {self.keep} largest of {self.n} values")
+        lo_hi = np.sort(self.top)[:2]
+        a = float(lo_hi[0])
+        b = float(lo_hi[1]) if lo_hi.size > 1 else a
+        t = self.pos - np.floor(self.pos)
+        # numpy's _lerp: a + (b - a) t, or b - (b - a)(1 - t) for t >= 0.5 (same rounding as np.percentile)
+        return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
+
+
 def _ring_table(sum_abs: dict, count: dict) -> dict:
     return {f"{k:g}": float(sum_abs[k] / count[k]) for k in sorted(sum_abs)}
 
@@ -171,6 +227,8 @@ def score(btf, fit, lights=None) -> dict:
 
     ``lights``: None or ``"all"``, ``"heldout"`` / ``"fitted"`` (from ``fit.record``), or light indices.
     Keys: ``mean_abs_luminance_error`` (the paper's), ``rmse``, ``psnr`` (peak :data:`PSNR_PEAK`; None for an exact fit),
+    the tail errors over the same samples ``p99_abs_luminance_error``, ``max_abs_luminance_error`` and
+    ``frac_abs_luminance_error_over_0.1`` (module docstring; luminance units, 1.0 = white),
     ``view_theta_error`` / ``light_theta_error`` (mean abs luminance error per theta ring, keys in degrees),
     ``delta_e2000`` (mean over views of the per-view mean, see :data:`DELTA_E_SAMPLES`), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
     ``memory_bytes_per_texel``, ``lights`` (label), ``n_lights_scored``, ``data_hash_match``.
@@ -185,6 +243,9 @@ def score(btf, fit, lights=None) -> dict:
     count = 0
     nan_count = 0
     vr_sum, vr_cnt, lr_sum, lr_cnt = {}, {}, {}, {}
+    tail = _UpperTail(btf.n_views * len(li) * btf.height * btf.width, TAIL_PERCENTILE)
+    max_err = 0.0
+    over = 0
     light_vecs = btf.lights[li]
     for v, (y_pred, rgb_pred) in enumerate(iter_reconstruction(fit, btf.views, light_vecs)):
         data = np.asarray(btf.data[v], np.float32)[li]  # [L', H, W, 3]
@@ -198,6 +259,9 @@ def score(btf, fit, lights=None) -> dict:
         abs_sum += float(err.sum())
         sq_sum += float((err * err).sum())
         count += err.size
+        tail.add(err)
+        max_err = max(max_err, float(err.max()))
+        over += int((err > TAIL_THRESHOLD).sum())
         flat_data, flat_pred = data.reshape(-1, 3), rgb_pred.reshape(-1, 3)
         step = -(-flat_data.shape[0] // DELTA_E_SAMPLES)
         de_sum += float(np.mean(delta_e2000(flat_data[::step], flat_pred[::step])))
@@ -224,6 +288,9 @@ def score(btf, fit, lights=None) -> dict:
         "rmse": rmse,
         "psnr": None if rmse == 0 else float(20.0 * np.log10(PSNR_PEAK / rmse)),
         "psnr_peak": PSNR_PEAK,
+        "p99_abs_luminance_error": tail.value(),
+        "max_abs_luminance_error": max_err,
+        "frac_abs_luminance_error_over_0.1": over / count,
         "view_theta_error": _ring_table(vr_sum, vr_cnt),
         "light_theta_error": _ring_table(lr_sum, lr_cnt),
         "delta_e2000": de_sum / btf.n_views,

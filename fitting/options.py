@@ -14,7 +14,7 @@ __all__ = ["LMOptions", "FitOptions", "GENERIC_LM"]
 
 #: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
 #: (``btfbench.models.base.Model.lm_defaults``): the reference backend and tight tolerances.
-GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3}
+GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3, "scaling": "identity"}
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,10 @@ class LMOptions:
         (klobe 1e-4, others 1e-6).
     damping: initial LM damping relative to ``max(diag(J^T J))`` (``None``: the model's; klobe 1e-4, others
         1e-3).
+    scaling: the damping term of the batched backend: ``"identity"`` (``mu I``, as jaxopt and optimistix),
+        ``"marquardt"`` (``mu diag(J^T J)``, as MINPACK / scipy's ``method="lm"``: invariant to the units of the
+        parameters) or ``"auto"`` (the model's: ``"marquardt"`` for ``lafortune``, else ``"identity"``).  The
+        jaxopt and optimistix backends always damp with ``mu I``.
     compact_every: ``"batched"`` only: every this many iterations, finished problems leave their lanes and
         waiting ones take them (0: never; one while loop over the whole batch; also what happens when
         ``solve_batched`` is called inside a caller's ``jit``).
@@ -54,14 +58,15 @@ class LMOptions:
     max_iter: int = 50
     tol: float | None = None
     damping: float | None = None
+    scaling: str = "auto"
     compact_every: int = 4
     lanes: int = 1024
 
     def resolved(self, solver: str | None = None, tol: float | None = None,
-                 damping: float | None = None) -> "LMOptions":
+                 damping: float | None = None, scaling: str | None = None) -> "LMOptions":
         """These options with ``"auto"`` / ``None`` fields replaced by the given preferences, then by
         :data:`GENERIC_LM`; explicit fields are kept."""
-        prefer = {"solver": solver, "tol": tol, "damping": damping}
+        prefer = {"solver": solver, "tol": tol, "damping": damping, "scaling": scaling}
         changes = {}
         for name, generic in GENERIC_LM.items():
             current = getattr(self, name)

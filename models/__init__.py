@@ -8,7 +8,7 @@ from btfbench.models.registry import MODELS, check_fit, get_model, load_fit, mod
 from btfbench.models.plugins import load_plugin, load_plugins
 
 # Explicit registration, one import per model file (no discovery).
-from btfbench.models import klobe, lafortune, pca, ptm, raw  # noqa: E402,F401
+from btfbench.models import klobe, lafortune, neural, pca, ptm, raw  # noqa: E402,F401
 
 __all__ = ["MODELS", "Model", "StreamFit", "check_fit", "get_model", "load_fit", "load_plugin", "load_plugins", "model_class", "model_of",
            "register"]

@@ -9,7 +9,8 @@ Meseth et al. 2003:
 * ``per_view = False``: one parameter set per texel for the whole 4D data, e.g. ``lafortune``.
   Arrays are ``[H, W, *shape]``.
 
-Arrays shared by all texels of a field (the PCA basis) are ``[V, *shape]`` and named in ``shared_shapes``.
+Arrays shared by all texels of a field (the PCA basis) are ``[V, *shape]`` and named in ``shared_shapes``;
+a per-texel model has one field, so its shared arrays (the ``neural`` decoder) are ``[*shape]``.
 
 Colour is handled the same way for every luminance model (paper section 4): the model predicts luminance Y
 and the RGB reconstruction is ``Y * colour`` with ``colour`` the texel's average chromatic colour in that
@@ -57,13 +58,16 @@ def smooth_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -
 
 
 class StreamFit(NamedTuple):
-    """What :meth:`Model.fit_stream` returns: the arrays of a :class:`btfbench.data.fit.Fit` and the number of
-    non-finite input samples it replaced (the driver adds the record)."""
+    """What :meth:`Model.fit_stream` returns: the arrays of a :class:`btfbench.data.fit.Fit`, the number of
+    non-finite input samples it replaced and, optionally, model-specific entries for the fit record (e.g. the
+    ``neural`` model's ``training``: optimiser, schedule, seed, loss curve); the driver adds the rest of the
+    record, and its own keys win over these."""
 
     params: dict
     stats: dict
     colour: Any
     nonfinite: int
+    record: dict | None = None
 
 
 class Model(abc.ABC):
@@ -73,7 +77,7 @@ class Model(abc.ABC):
     per_view: ClassVar[bool]
     citation: ClassVar[str]
     #: Levenberg-Marquardt preferences filling the ``"auto"`` / ``None`` fields of ``LMOptions`` (keys
-    #: ``solver``, ``tol``, ``damping``); empty: ``btfbench.fitting.options.GENERIC_LM``.  Resolved once, by
+    #: ``solver``, ``tol``, ``damping``, ``scaling``); empty: ``btfbench.fitting.options.GENERIC_LM``.  Resolved once, by
     #: the driver (:func:`btfbench.fitting.driver.resolved_fit_options`).
     lm_defaults: ClassVar[dict] = {}
     #: True when texels cannot be fitted independently (a basis shared by all texels, stored data): the
@@ -158,6 +162,13 @@ class Model(abc.ABC):
         if not self.per_view:
             texels = texels[None]
         return texels, None, dict(self.gpu_defines(n_lights))
+
+    # --- the fit record -------------------------------------------------------------------------------
+    def record_entries(self, params: dict) -> dict[str, Any]:
+        """Model-specific entries for the fit record, computed from the fitted ``params`` (the fit layout,
+        :meth:`param_shapes`); JSON-able.  :func:`btfbench.fitting.driver.assemble_fit` adds them under the
+        driver's own keys (e.g. ``klobe``'s ``lobes_used`` histogram).  Default: none."""
+        return {}
 
     # --- test data ------------------------------------------------------------------------------------
     def random_params(self, rng: np.random.Generator, views, lights, height: int, width: int,

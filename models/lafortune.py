@@ -67,6 +67,8 @@ BATCH_PROBLEMS = 8192
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
 #: (:func:`coarse_rows`, see ``Lafortune._solve_starts``).
 COARSE_MIN_SAMPLES = 2048
+#: One sample in this many takes part in the coarse stage.
+COARSE_STRIDE = 4
 #: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``).
 LANES = 256
 
@@ -197,9 +199,10 @@ class Lafortune(Model):
 
     id: ClassVar[str] = "lafortune"
     per_view: ClassVar[bool] = False
-    #: The batched LM backend: on 81 x 81 samples it fitted the same texels to the same loss as jaxopt and a
-    #: scipy loop, many times faster (benchmarks/bench_fit.py --model lafortune).
-    lm_defaults: ClassVar[dict] = {"solver": "batched", "tol": 1e-6, "damping": 1e-3}
+    #: The batched LM backend with Marquardt's scaling (``mu diag(J^T J)``, as MINPACK): the parameters have
+    #: very different units (rho_s ~ 0.05, C ~ 1, n ~ 20) and rho_s |C|^n is degenerate; with it the iterations
+    #: from the same starts halved and the loss was lower (benchmarks/bench_fit.py --model lafortune).
+    lm_defaults: ClassVar[dict] = {"solver": "batched", "tol": 1e-6, "damping": 1e-3, "scaling": "marquardt"}
     #: Hook ``models/lafortune.glsl`` reads (rho_s, Cx, Cy, Cz, n) per lobe, then rho_d.
     gpu_params: ClassVar[tuple[str, ...]] = ("lobes", "rho_d")
     citation: ClassVar[str] = ("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial "
@@ -292,8 +295,9 @@ class Lafortune(Model):
             shapes[:, 3] = np.minimum(shapes[:, 3], n_max)
             s = q @ shapes[:, :3].T  # [M, k]
             g = wcol * np.concatenate([np.ones((m, 1)), _clamped_pow(s, shapes[:, 3])], axis=1)  # [M, 1 + k]
-            gtl = g.T @ lum  # [1 + k, N]
-            gtg = g.T @ g
+            gt = np.ascontiguousarray(g.T)  # a transposed operand made numpy's matmul ~20x slower here
+            gtl = gt @ lum  # [1 + k, N]
+            gtg = gt @ g
             coef = np.linalg.pinv(gtg, rcond=1e-10, hermitian=True) @ gtl  # least squares, [1 + k, N]
             coef[1:] = np.maximum(coef[1:], 0.0)
             # mean squared residual of the clipped coefficients, from the normal equations (exact)
@@ -323,15 +327,22 @@ class Lafortune(Model):
         n_max = exponent_bound(lights)
         lum_m = lum.reshape(v_count * l_count, n)  # [M, N] (view-major like q)
         x0_all, init_loss = self.initial_guesses(lum_m, q, weights, n_max)
+        x_sub = None
         if k > 1 and self.nested:
-            # The (k-1)-lobe fit plus a null lobe (rho_s = 0) is one more start: LM never increases the loss
-            # from its start, so k lobes never fit worse than k - 1 on the same texel.
-            sub, _ = dataclasses.replace(self, lobes=k - 1).fit_chunk(lum, views, lights, options)
+            # The (k-1)-lobe fit plus a null lobe (rho_s = 0) is one more start, and the result if nothing beats
+            # it: so k lobes never fit a texel worse than k - 1.
+            sub, sub_stats = dataclasses.replace(self, lobes=k - 1).fit_chunk(lum, views, lights, options)
             null = np.tile(np.array(NULL_LOBE, np.float32), (n, 1))
             x_sub = np.concatenate([sub["rho_d"], sub["lobes"].reshape(n, -1), null], axis=1)
             x0_all = np.concatenate([x0_all, x_sub[None]], axis=0)
         best_x, best_loss, conv, iters, fallback = self._solve_starts(x0_all, lum_m, q, weights, n_max, options,
                                                                       l_count)
+        if x_sub is not None:
+            keep = np.asarray(sub_stats["loss"], np.float64) < best_loss
+            best_x[keep] = x_sub[keep]
+            best_loss[keep] = sub_stats["loss"][keep]
+            conv[keep] = sub_stats["converged"][keep]
+            fallback[keep] = sub_stats["fallback"][keep]
         # A texel where no LM run gave a finite result keeps its best linear start.
         failed = ~np.isfinite(best_loss)
         if failed.any():
@@ -347,11 +358,10 @@ class Lafortune(Model):
     def _solve_starts(self, x0_all, lum_m, q, weights, n_max, options, n_lights):
         """LM from every start ``x0_all [S, N, P]`` on ``lum_m [M, N]``; per texel the lowest loss wins.
 
-        With at least :data:`COARSE_MIN_SAMPLES` samples the starts are first refined on a stratified quarter of
-        the samples (:func:`coarse_rows`), the best of the refined and the original starts on *all* samples is
-        kept per texel, and LM finishes from it on all samples: the result is an LM solution of the full
-        problem, at a loss no higher than its start's (LM never increases the loss), at about a third of the
-        cost of running every start on all samples.
+        With at least :data:`COARSE_MIN_SAMPLES` samples every start is first refined on a stratified
+        ``1 / COARSE_STRIDE`` of the samples (:func:`coarse_rows`), the refined start with the lowest loss there
+        is kept per texel, and LM finishes from it on all samples: the result is an LM solution of the full
+        problem, at a fraction of the cost of running every start on all samples.
 
         Returns ``(x [N, P], loss [N], converged [N], iterations [N] (coarse + full, of the winning start),
         fallback [N])``.
@@ -360,19 +370,17 @@ class Lafortune(Model):
         m = q.shape[0]
         w = np.ones(m) if weights is None else np.asarray(weights, np.float64)
         lum_t = np.ascontiguousarray(lum_m.T, np.float32)  # [N, M]
-        rows = coarse_rows(m // n_lights, n_lights) if m >= COARSE_MIN_SAMPLES else None
+        rows = coarse_rows(m // n_lights, n_lights, COARSE_STRIDE) if m >= COARSE_MIN_SAMPLES else None
         if rows is None:
             xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q, w, n_max, options)
             coarse_iters = np.zeros(n, np.int32)
         else:
-            xc, _, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
-            candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
-            full = _losses(candidates, lum_t, q, w)  # [2S, N] on all samples
-            pick = np.argmin(full, axis=0)
+            # The coarse losses estimate the full ones (a stratified sample): the best refined start goes on.
+            xc, loss_c, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
+            pick = np.argmin(loss_c, axis=0)
             cols = np.arange(n)
-            x_sel = candidates[pick, cols]
-            coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
-            xs, loss, conv, iters, bad = self._solve(x_sel[None], lum_t, q, w, n_max, options)
+            coarse_iters = iters_c[pick, cols]
+            xs, loss, conv, iters, bad = self._solve(xc[pick, cols][None], lum_t, q, w, n_max, options)
         win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
         cols = np.arange(n)
         best_loss = loss[win, cols]
@@ -420,27 +428,3 @@ def coarse_rows(n_views: int, n_lights: int, stride: int = 4) -> np.ndarray:
     diagonal pattern in which every view and every light keeps about ``1 / stride`` of its samples."""
     v, l = np.divmod(np.arange(int(n_views) * int(n_lights)), int(n_lights))
     return np.flatnonzero((v + l) % int(stride) == 0)
-
-
-@jax.jit
-def _losses_jit(x, lum, q, w):
-    r = lafortune_value(x.T, (q, w)) - lum.T  # [M, B]
-    return jnp.mean(r * r, axis=0)
-
-
-def _losses(x_all, lum_t, q, w, block: int = 1024) -> np.ndarray:
-    """Mean squared residual ``[S, N]`` of every candidate ``x_all [S, N, P]`` on all samples of ``lum_t [N, M]``
-    (non-finite -> inf), in blocks of ``block`` problems (one compiled shape)."""
-    s_count, n, n_params = x_all.shape
-    x = x_all.reshape(-1, n_params)
-    data = np.tile(lum_t, (s_count, 1))
-    out = np.empty(len(x))
-    qj, wj = jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32)
-    size = min(block, len(x))
-    for b0 in range(0, len(x), size):
-        b1 = min(len(x), b0 + size)
-        pad = size - (b1 - b0)
-        xb = np.pad(x[b0:b1], ((0, pad), (0, 0)), mode="edge")
-        db = np.pad(data[b0:b1], ((0, pad), (0, 0)), mode="edge")
-        out[b0:b1] = np.asarray(_losses_jit(jnp.asarray(xb, jnp.float32), jnp.asarray(db), qj, wj))[: b1 - b0]
-    return np.where(np.isfinite(out), out, np.inf).reshape(s_count, n)

@@ -75,8 +75,11 @@ the same material at every texel count).
 
 Public API
 ----------
-``generate(material, texels, sampling, seed, progress, *, light_sampling, view_sampling, lobes, settings)``
-returns an in-memory :class:`btfbench.data.container.BTF` (up to 128^2); :func:`generate_to` streams view by view
+``generate(material, texels, sampling, seed, progress, *, light_sampling, view_sampling, lobes, settings,
+measured)`` returns an in-memory :class:`btfbench.data.container.BTF` (up to 128^2); ``measured`` (a
+:class:`~btfbench.data.synthetic.measured.MeasuredSettings`) turns the clean rendering into a measured-like
+capture (registration error, sensor noise, clipping, 8-bit sRGB JPEG; :mod:`btfbench.data.synthetic.measured`),
+seeded by ``seed``.  :func:`generate_to` streams view by view
 into :class:`btfbench.data.io.native.NativeWriter` (any size, 256^2 is 5 GB); :func:`prepare` returns the
 :class:`SyntheticScene` both use (``render_view(i)`` -> ``RF_v`` ``[L, H, W, 3]``); :func:`heightfield` and
 :func:`visible_points` expose the geometry for tests and figures.
@@ -208,12 +211,14 @@ def _progress(it, total, enabled, desc):
 def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
              progress: bool = False, *, light_sampling: str | Sampling | None = None,
              view_sampling: str | Sampling | None = None, lobes: int = 2,
-             settings: RenderSettings | None = None) -> BTF:
+             settings: RenderSettings | None = None, measured=None) -> BTF:
     """Render a synthetic material into an in-memory BTF ``[V, L, N, N, 3]`` float32 (N <= 128).
 
     ``sampling``: ``"ubo2003"`` (81 x 81), ``"ubo2014"`` (151 x 151) or a :class:`Sampling` for both
     directions; ``light_sampling``/``view_sampling`` override one of them.  Known parameters go to
-    ``BTF.truth``.  Use :func:`generate_to` for larger textures.
+    ``BTF.truth``.  ``measured``: a :class:`~btfbench.data.synthetic.measured.MeasuredSettings` (or None, the
+    clean rendering) applied view by view (:func:`btfbench.data.synthetic.measured.measure_view`, seeded by
+    ``seed``); the name gets ``-measured``.  Use :func:`generate_to` for larger textures.
     """
     if int(texels) > MAX_IN_MEMORY_TEXELS:
         raise ValueError(f"texels={texels} > {MAX_IN_MEMORY_TEXELS} does not fit in memory here; "
@@ -221,26 +226,69 @@ def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo200
     scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
                     view_sampling=view_sampling, lobes=lobes, settings=settings)
     data = np.empty(scene.shape, dtype=np.float32)
+    capture = _Capture(measured, seed)
     for i in _progress(range(scene.shape[0]), scene.shape[0], progress, material):
-        data[i] = scene.render_view(i)
+        data[i] = capture(scene.render_view(i), i)
     return BTF(data=data, view_sampling=scene.view_sampling, light_sampling=scene.light_sampling,
-               name=material, meta=scene.meta, truth=scene.truth)
+               name=capture.name(material), meta=capture.meta(scene.meta, data.size),
+               truth=capture.truth(scene.truth))
+
+
+class _Capture:
+    """Per-view measured-like capture (or the identity for a clean one) and what it adds to meta and truth."""
+
+    def __init__(self, measured, seed: int):
+        self.settings = measured
+        self.seed = int(seed)
+        self.shifts: list[np.ndarray] = []
+        self.clipped = 0
+
+    def __call__(self, rf: np.ndarray, view: int) -> np.ndarray:
+        if self.settings is None:
+            return rf
+        from btfbench.data.synthetic.measured import measure_view
+
+        out, info = measure_view(rf, view, self.settings, self.seed)
+        self.shifts.append(info["shift_px"])
+        self.clipped += info["clipped"]
+        return out
+
+    def name(self, material: str) -> str:
+        return material if self.settings is None else f"{material}-measured"
+
+    def meta(self, meta: dict, values: int) -> dict:
+        if self.settings is None:
+            return meta
+        from btfbench.data.synthetic.measured import measured_meta
+
+        return dict(meta, measured=measured_meta(self.settings, self.seed, self.clipped, values),
+                    source=meta["source"] + " (measured-like capture)")
+
+    def truth(self, truth: dict) -> dict:
+        if self.settings is None:
+            return truth
+        return dict(truth, registration_shift_px=np.asarray(self.shifts, np.float32))
 
 
 def generate_to(path, material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
                 progress: bool = False, *, light_sampling: str | Sampling | None = None,
                 view_sampling: str | Sampling | None = None, lobes: int = 2,
                 settings: RenderSettings | None = None, dtype: str = "float32",
-                overwrite: bool = False) -> Path:
+                overwrite: bool = False, measured=None) -> Path:
     """Render straight into a native BTF folder at ``path``, one reflectance field at a time (atomic,
-    never holds more than one view in RAM; 256^2 x 81 x 81 is 5 GB on disk in float32)."""
+    never holds more than one view in RAM; 256^2 x 81 x 81 is 5 GB on disk in float32).  ``measured``: as in
+    :func:`generate` (the same values: each view's capture draws from its own seeded stream)."""
     from btfbench.data.io.native import NativeWriter
 
     scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
                     view_sampling=view_sampling, lobes=lobes, settings=settings)
-    with NativeWriter(path, scene.shape, scene.view_sampling, scene.light_sampling, material, dtype=dtype,
-                      source=scene.meta["source"], meta=scene.meta, truth=scene.truth,
-                      overwrite=overwrite) as w:
+    capture = _Capture(measured, seed)
+    with NativeWriter(path, scene.shape, scene.view_sampling, scene.light_sampling, capture.name(material),
+                      dtype=dtype, source=capture.meta(scene.meta, 0).get("source", ""), meta=scene.meta,
+                      truth=scene.truth, overwrite=overwrite) as w:
         for i in _progress(range(scene.shape[0]), scene.shape[0], progress, material):
-            w.data[i] = scene.render_view(i).astype(dtype)
+            w.data[i] = capture(scene.render_view(i), i).astype(dtype)
+        # The writer reads meta and truth when it closes: the capture's shifts and clipped count are known now.
+        w.meta = capture.meta(scene.meta, int(np.prod(scene.shape)))
+        w.truth = capture.truth(scene.truth)
     return Path(path)

@@ -94,6 +94,9 @@ def _check_options(options: LMOptions) -> None:
     if options.solver == "auto" or options.tol is None or options.damping is None:
         raise ValueError(f"{_UNRESOLVED} (got solver={options.solver!r}, tol={options.tol!r}, "
                          f"damping={options.damping!r})")
+    if options.scaling not in ("identity", "marquardt"):
+        raise ValueError(f"LMOptions.scaling must be 'identity' or 'marquardt' once resolved, not "
+                         f"{options.scaling!r}")
     if options.jacobian not in ("analytic", "forward"):
         raise ValueError(f"LMOptions.jacobian must be 'analytic' or 'forward', not {options.jacobian!r}")
 

@@ -35,10 +35,17 @@ def test_fit_then_score_json(native, tmp_path, capsys):
     capsys.readouterr()
     assert main(["score", str(native), str(out), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    for key in ("mean_abs_luminance_error", "rmse", "psnr", "nan_count", "model"):
+    for key in ("mean_abs_luminance_error", "rmse", "psnr", "nan_count", "model", "p99_abs_luminance_error",
+                "max_abs_luminance_error", "frac_abs_luminance_error_over_0.1"):
         assert key in result, key
     assert result["model"] == "ptm" and result["nan_count"] == 0
     assert 0 <= result["mean_abs_luminance_error"] < 0.1
+    assert result["mean_abs_luminance_error"] <= result["p99_abs_luminance_error"] <= result["max_abs_luminance_error"]
+    assert 0 <= result["frac_abs_luminance_error_over_0.1"] <= 1
+    # The plain output prints them too.
+    assert main(["score", str(native), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "p99_abs_luminance_error" in text and "frac_abs_luminance_error_over_0.1" in text
 
 
 def test_refuses_overwrite_without_force(native, tmp_path, capsys):

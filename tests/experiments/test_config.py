@@ -7,7 +7,17 @@ from btfbench.experiments.config import load_config
 @pytest.mark.parametrize("name", ["quick", "table1"])
 def test_shipped_configs_load(name):
     cfg = load_config(name)
-    assert {m.name for m in cfg.materials} == {"corduroy", "knitted_wool", "proposte"}
+    clean = {"corduroy", "knitted_wool", "proposte"}
+    assert {m.name for m in cfg.materials if not m.measured} == clean
+    measured = {m.name: m for m in cfg.materials if m.measured}
+    if name == "quick":
+        assert measured == {}  # quick stays fast
+    else:  # Table 1 side by side: every material also as a measured-like capture of the same rendering
+        assert {m.synthetic for m in measured.values()} == clean
+        for m in measured.values():
+            twin = next(c for c in cfg.materials if c.name == m.synthetic)
+            assert (m.texels, m.seed, m.sampling) == (twin.texels, twin.seed, twin.sampling)
+            assert m.measured_settings() is not None and m.key() != twin.key()
     labels = [m.label for m in cfg.models]
     for required in ("lafortune(lobes=2)", "ptm", "klobe(lobes=2)", "raw"):
         assert required in labels
@@ -51,3 +61,33 @@ def test_plugins_are_registered_and_every_model_is_checked_before_any_work(tmp_p
     p.write_text('[materials.a]\nsynthetic = "flat"\n[[models]]\nid = "no_such_model"\n')
     with pytest.raises(BTFFormatError, match="unknown model 'no_such_model'"):
         load_config(p)
+
+
+@pytest.mark.parametrize("value, fragment", [
+    ("{ jpeg_quality = 101 }", "[materials.a] measured: jpeg_quality: 101 lies outside [0, 100]"),
+    ("{ photon = 3.0 }", "[materials.a] measured: unknown keys ['photon']"),
+    ('"yes"', "[materials.a] measured: expected true, false or a table"),
+    ('{ registration_per = "pixel" }', "measured: registration_per: 'pixel' is not one of"),
+    ("{ exposure = 0.0 }", "measured: exposure: 0.0 lies outside"),
+])
+def test_measured_material_values_are_checked(tmp_path, value, fragment):
+    p = tmp_path / "bad.toml"
+    p.write_text(f'[materials.a]\nsynthetic = "corduroy"\ntexels = 8\nmeasured = {value}\n[[models]]\nid = "ptm"\n')
+    with pytest.raises(BTFFormatError) as info:
+        load_config(p)
+    assert fragment in str(info.value) and str(p) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_measured_material_needs_a_synthetic_source_and_keys_its_cache(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(f'[materials.a]\npath = "{tmp_path}"\nmeasured = true\n[[models]]\nid = "ptm"\n')
+    with pytest.raises(BTFFormatError, match="made from a synthetic material"):
+        load_config(p)
+    p.write_text('[materials.a]\nsynthetic = "corduroy"\nmeasured = { jpeg_quality = 90 }\n'
+                 '[materials.b]\nsynthetic = "corduroy"\nmeasured = true\n'
+                 '[materials.c]\nsynthetic = "corduroy"\nmeasured = false\n'
+                 '[materials.d]\nsynthetic = "corduroy"\n[[models]]\nid = "ptm"\n')
+    a, b, c, d = load_config(p).materials
+    assert a.measured_settings().jpeg_quality == 90 and b.measured_settings().jpeg_quality == 75
+    assert c.measured_settings() is None and c.key() == d.key() and "measured" not in d.key()
+    assert len({str(a.key()), str(b.key()), str(d.key())}) == 3  # each capture has its own cache entry

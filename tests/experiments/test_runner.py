@@ -10,7 +10,8 @@ from btfbench.experiments.runner import run
 # The run itself is the session fixture ``runs`` in conftest.py (smallest sizes, a model subset).
 
 EXPECTED = ["table1.csv", "table1.md", "table1.tex", "records.jsonl", "REPORT.md", "asymmetry.csv",
-            "stability.csv", "budget_choice.csv", "synthesis_memory.csv", "synthesis_quality.csv"]
+            "stability_convergence.csv", "stability_crop.csv", "budget_choice.csv", "synthesis_memory.csv",
+            "synthesis_quality.csv", "real_data.csv"]
 FIGURES = ["figure3_rf_vs_lf.png"] + [f"{kind}_{m}.png" for kind in ("figure3", "figure4", "figure5", "renders",
                                                                       "pareto", "figure6")
                                        for m in ("corduroy", "knitted_wool", "proposte")]

@@ -37,12 +37,14 @@ def test_typed_results_match_the_tables_on_disk(runs):
     r = ctx.results
     pd.testing.assert_frame_equal(pd.read_csv(out / "table1.csv"), r.table1.entries, check_dtype=False,
                                   check_exact=False, rtol=1e-5)
-    assert len(pd.read_csv(out / "stability.csv")) == len(r.stability.table)
+    assert len(pd.read_csv(out / "stability_convergence.csv")) == len(r.stability.convergence)
+    assert len(pd.read_csv(out / "stability_crop.csv")) == len(r.stability.crop)
     assert len(pd.read_csv(out / "budget_choice.csv")) == len(r.budget.choice)
     # Results read by later steps: entries (pareto, budget), frame times and float16 failures (pareto, stability).
     assert set(r.pareto.table["model"]) <= set(r.table1.entries["model"])
-    f16 = dict(zip(zip(r.stability.table["material"], r.stability.table["model"]),
-                   r.stability.table["f16_bad_render_pixels"]))
+    conv = r.stability.convergence
+    scenes = list(dict.fromkeys(r.renders.all["scene"]))
+    f16 = dict(zip(zip(conv["material"], conv["model"]), conv[[f"f16_bad_pixels[{s}]" for s in scenes]].sum(axis=1)))
     assert f16 == {k: v for k, v in r.renders.f16_bad_pixels.items() if k in f16}
     assert len(r.budget.scene) == len(ctx.materials)  # the scene choice the budget step computes itself
 
@@ -55,7 +57,8 @@ def test_typed_results_reach_the_report(runs):
     assert r.table1.all.to_markdown(index=False, floatfmt=".5g") in text
     assert r.figure3.table.drop(columns=["texel"]).to_markdown(index=False, floatfmt=".4f") in text
     assert r.renders.text in text and r.renders.table.to_markdown(index=False, floatfmt=".4g") in text
-    assert r.stability.table.to_markdown(index=False, floatfmt=".4g") in text
+    assert r.stability.convergence.to_markdown(index=False, floatfmt=".4g") in text
+    assert r.stability.crop.to_markdown(index=False, floatfmt=".4g") in text
     assert f"{r.stability.texels}x{r.stability.texels} crop" in text
     assert r.budget.choice.to_markdown(index=False, floatfmt=".4g") in text
     assert r.budget.scene.to_markdown(index=False, floatfmt=".4g") in text

@@ -121,3 +121,38 @@ def test_delta_e_subsample_close_to_full(rng, monkeypatch):
     sub = score(btf, fit)["delta_e2000"]
     assert sub != full
     assert sub == pytest.approx(full, rel=0.1)
+
+
+@pytest.mark.parametrize("n, parts", [(1, 1), (2, 2), (101, 3), (1000, 7), (4321, 5)])
+def test_streamed_percentile_equals_numpy(n, parts):
+    from btfbench.fitting.evaluation import _UpperTail
+
+    rng = np.random.default_rng(n)
+    values = rng.exponential(size=n)
+    values[: n // 3] = np.round(values[: n // 3], 1)  # ties
+    tail = _UpperTail(n, 99.0)
+    for chunk in np.array_split(values, parts):
+        tail.add(chunk)
+    assert tail.value() == pytest.approx(np.percentile(values, 99), rel=1e-13, abs=0)
+
+
+def test_tail_errors_by_hand(rng):
+    """p99, max and the fraction over 0.1 of |dY| over every scored sample, all lights and held-out lights only."""
+    btf = _btf(rng, h=3, w=4)
+    fit = _constant_ptm_fit(btf, 0.5)
+    err = np.abs(btf.luminance().astype(np.float64) - 0.5)  # [V, L, H, W]
+    result = score(btf, fit)
+    assert result["p99_abs_luminance_error"] == pytest.approx(np.percentile(err, 99), rel=1e-12)
+    assert result["max_abs_luminance_error"] == pytest.approx(err.max(), rel=1e-12)
+    assert result["frac_abs_luminance_error_over_0.1"] == pytest.approx((err > 0.1).mean(), rel=1e-12)
+    assert 0 < result["frac_abs_luminance_error_over_0.1"] < 1
+    # The p99 is not the mean nor the max here (a real tail statistic).
+    assert result["mean_abs_luminance_error"] < result["p99_abs_luminance_error"] < result["max_abs_luminance_error"]
+    held = [1, 30, 70]
+    fit.record["heldout_lights"] = held
+    sub = score(btf, fit, lights="heldout")
+    e_held = err[:, held]
+    assert sub["p99_abs_luminance_error"] == pytest.approx(np.percentile(e_held, 99), rel=1e-12)
+    assert sub["max_abs_luminance_error"] == pytest.approx(e_held.max(), rel=1e-12)
+    assert sub["frac_abs_luminance_error_over_0.1"] == pytest.approx((e_held > 0.1).mean(), rel=1e-12)
+    assert sub["p99_abs_luminance_error"] != result["p99_abs_luminance_error"]

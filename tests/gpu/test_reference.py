@@ -78,7 +78,7 @@ def test_cpu_torus_renders_without_gl(fit_factory):
     assert np.all(img[~mask] == 0)
 
 
-@pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw"])
+@pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw", "neural"])
 def test_cpu_reference_matches_the_registered_model_between_measured_lights(fit_factory, registered_rgb, model_id):
     """At a measured view and an unmeasured light the reference equals models.<id>.evaluate_rgb (which
     interpolates pca/raw over the lights with nearest4 as well)."""

@@ -15,7 +15,7 @@ from btfbench.gpu.scene import Camera, Light
 from btfbench.models import MODELS
 from btfbench.models.testing import random_fit
 
-MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw")
+MODEL_IDS = ("klobe", "ptm", "lafortune", "pca", "raw", "neural")
 pytestmark = pytest.mark.gl
 
 CUBE = 64
@@ -117,7 +117,7 @@ def test_plane_at_measured_view_and_light_reproduces_the_model(renderers, model_
     np.testing.assert_allclose(img, y[..., None] * colour, rtol=2e-5, atol=2e-6)
 
 
-@pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw"])
+@pytest.mark.parametrize("model_id", ["klobe", "ptm", "lafortune", "pca", "raw", "neural"])
 def test_plane_matches_the_registered_model_evaluation(renderers, registered_rgb, model_id):
     """Cross-check with models.<id>.evaluate_rgb (the other engineers' jax code) at a measured view/light."""
     r = renderers(model_id)

@@ -66,8 +66,9 @@ def test_param_shapes_and_finite(fitted):
     lead = (btf.n_views, 4, 4) if model.per_view else (4, 4)
     for name, shape in model.param_shapes(n_l).items():
         assert fit.params[name].shape == lead + tuple(shape), name
+    shared_lead = (btf.n_views,) if model.per_view else ()   # per field; a per-texel model has one field
     for name, shape in model.shared_shapes(n_l).items():
-        assert fit.params[name].shape == (btf.n_views,) + tuple(shape), name
+        assert fit.params[name].shape == shared_lead + tuple(shape), name
     expected = set(model.param_shapes(n_l)) | set(model.shared_shapes(n_l))
     assert set(fit.params) == expected
     for name, arr in fit.params.items():

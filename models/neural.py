@@ -1,0 +1,549 @@
+"""``neural``: a per-texel latent code decoded by one small MLP shared by the material (neural BTF baseline).
+
+The family of Rainer, Jakob, Ghosh, Weyrich, 'Neural BTF Compression and Interpolation' (Eurographics 2019):
+each texel stores a short latent vector ``z(x)`` (``latent`` = c floats, 8 by default), and one decoder
+network, shared by every texel of the material, maps (latent, light, view) to the texel's reflectance:
+
+    Y(x, l, v) = w_out . h_L + b_out,     h_k = relu(W_k h_{k-1} + b_k),     h_0 = (z(x), l, v)
+
+with ``layers`` hidden layers of ``hidden`` units (2 x 32 by default).  ``l`` and ``v`` are unit vectors in
+the tangent frame (z = normal, pointing away from the surface), fed raw (6 floats): the decoder is a
+continuous function of both directions, so it evaluates at any light and view -- the Bonn 81 x 81 set, the
+UBO2014 Dome 1, an RTI light list (one view) -- and needs no view interpolation.  Unlike Rainer et al. the
+latents are not produced by an encoder network: they are free parameters optimised jointly with the decoder
+(an auto-decoder); the comparison here is about the representation (memory, error, frame time), which is the
+same.
+
+Decisions (and why):
+
+* **Luminance x per-texel colour, not RGB.**  The decoder predicts luminance Y and colour is the texel's
+  average colour (``colour [H, W, 3]``, :mod:`btfbench.models.base`), exactly like ``lafortune``, ``ptm``,
+  ``klobe`` and ``pca``: Table 1's metric is a luminance error, and with the same colour reconstruction
+  every difference between the models in the tables comes from how they represent the reflectance function,
+  not from how they store chroma.  An RGB head would only change the last layer (3 outputs), but it would
+  also make the neural column the only one whose colour varies with direction.
+* **Decoder size.**  Two hidden layers of 32 ReLU units (``layers = 2``, ``hidden = 32``, ``latent = 8``): 1,569
+  floats (6.3 KB) of which the latent rows of ``w0`` are folded by the GLSL hook into a per-pixel constant in
+  ``model_load``, leaving 6 + 32 + 1 rows per light.  Measured on the synthetic corduroy at 16^2 texels (2000
+  steps, mean |dY| on 65 fitted lights): hidden 16 / 32 / 64: 0.027 / 0.022 / 0.019 (64 is 2.5x slower to
+  train and to render), three hidden layers 0.021; softplus and SiLU instead of ReLU 0.031 and 0.027.  ReLU is
+  also exact to evaluate in GLSL and numpy alike.
+* **Optimiser.**  optax Adam (``optax.scale_by_adam``: b1 0.9, b2 0.999, eps 1e-8; the step is
+  ``-lr * update``) with ``lr`` from ``optax.warmup_cosine_decay_schedule`` at the global step: linear warm-up
+  over the first 5 % of the steps (at most 100) to ``learning_rate``, cosine decay to 1 % of it at the last
+  step.  Mean squared luminance error on minibatches of ``batch`` samples (texel, view, light) drawn uniformly
+  with replacement (numpy, seeded) from the current chunk's fitted-light samples.  Defaults: 2000 steps of 4096
+  samples, peak 0.01 (``experiments/quick.toml`` trains 300 steps of 2048 at 0.03).
+* **Streaming.**  The texture is read in texel-row chunks (:func:`btfbench.data.chunks.iter_chunks`,
+  ``FitOptions.chunk_texels``); a texture of one chunk is read once and trained for ``steps`` steps, larger
+  ones in ``epochs`` passes over the chunks with ``ceil(steps / (chunks * epochs))`` steps per visit.  Only
+  the latents (and their Adam moments) of the visited chunk are updated; the decoder is updated every step.
+  With several chunks the decoder keeps moving after a chunk's last visit, so a last pass refits each chunk's
+  latents to the final decoder (``ceil(steps / chunks)`` steps, decoder frozen) before the per-texel loss is
+  measured.  Only the fitted lights (``FitOptions.light_mask``) are ever read, so held-out scores mean what
+  they say.  Every jitted function has shapes that depend on the decoder, the minibatch and the chunk size
+  rounded up to a power of two (at least 256) only, so one compilation serves every material and light set.
+* **Seed.**  ``FitOptions.seed`` seeds the initialisation (He-normal weights, zero biases, output bias = the
+  mean luminance of the first chunk, latents ~ N(0, 0.1^2)) and the minibatch draws: the same seed, data and
+  options give the same fit.
+* **Bad data.**  A non-finite input sample is left out of the loss (never fitted as the 0
+  :func:`~btfbench.data.chunks.iter_chunks` puts in its place) and its texel is flagged in
+  ``stats["fallback"]``; a step whose loss or gradient is non-finite is skipped (counted in the record's
+  ``training.skipped_steps``), so one bad texel cannot spoil a batch.
+
+Layout (pinned): ``params["latent"]`` ``[H, W, c]``; shared (one field, so no leading view axis):
+``params["w0"]`` ``[c + 6, hidden]`` (rows: latent, then l xyz, then v xyz), ``params["b0"]`` ``[hidden]``,
+``params["w{k}"]`` ``[hidden, hidden]`` / ``params["b{k}"]`` ``[hidden]`` for k = 1 .. layers - 1,
+``params["w_out"]`` ``[hidden]``, ``params["b_out"]`` ``[1]``.
+
+Memory: ``c + 3`` floats per texel (latent, average colour) plus the decoder once, amortised over the texture
+(:meth:`Model.memory_bytes`).
+
+Fit record (``record["training"]``): optimiser, schedule, steps, batch, seed, chunks and epochs, the loss curve
+(minibatch MSE, averaged over windows of ``loss_curve_every`` steps), the final training MSE over every
+fitted sample, the training time and its throughput in samples per second (first-call compilation included).
+Per-texel stats: ``loss`` = mean squared luminance residual over the texel's fitted samples; ``iterations`` =
+optimiser steps taken while its chunk was visited; ``converged`` = finite loss and no fallback (gradient
+descent has no convergence test here: it runs its fixed number of steps).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from btfbench.data.chunks import field_colour, iter_chunks, light_indices, rows_per_chunk, tile_bounds
+from btfbench.models.base import Model, StreamFit, smooth_map
+from btfbench.models.registry import register
+
+__all__ = ["Neural", "decode", "decoder_names", "LOSS_CURVE_POINTS"]
+
+#: At most this many points of the loss curve are stored in the fit record.
+LOSS_CURVE_POINTS = 200
+#: Standard deviation of the initial latents.
+LATENT_INIT = 0.1
+#: Adam's moment decay rates and epsilon (optax.scale_by_adam).
+ADAM = {"b1": 0.9, "b2": 0.999, "eps": 1e-8}
+#: Final learning rate of the cosine decay, relative to the peak.
+END_LR_FRACTION = 1e-2
+
+
+def decoder_names(layers: int) -> tuple[str, ...]:
+    """Names of the decoder arrays, in evaluation order: ``w0, b0, ..., w_out, b_out``."""
+    names = []
+    for k in range(int(layers)):
+        names += [f"w{k}", f"b{k}"]
+    return tuple(names) + ("w_out", "b_out")
+
+
+def decode(weights: dict, latent, light, view, layers: int):
+    """The decoder: luminance ``[...]`` from ``latent [..., c]``, ``light [..., 3]``, ``view [..., 3]`` (jax).
+
+    Leading dimensions broadcast against each other; ``weights`` holds the arrays of :func:`decoder_names`.
+    """
+    latent, light, view = (jnp.asarray(a, jnp.float32) for a in (latent, light, view))
+    lead = jnp.broadcast_shapes(latent.shape[:-1], light.shape[:-1], view.shape[:-1])
+    x = jnp.concatenate([jnp.broadcast_to(latent, lead + latent.shape[-1:]),
+                         jnp.broadcast_to(light, lead + (3,)), jnp.broadcast_to(view, lead + (3,))], axis=-1)
+    for k in range(int(layers)):
+        x = jax.nn.relu(x @ weights[f"w{k}"] + weights[f"b{k}"])
+    return x @ weights["w_out"] + weights["b_out"][0]
+
+
+@register
+@dataclass(frozen=True)
+class Neural(Model):
+    """Per-texel latent codes (``latent`` floats) and one shared ReLU decoder (``layers`` x ``hidden``) over
+    (latent, light, view); trained with optax Adam for ``steps`` minibatches of ``batch`` samples."""
+
+    latent: int = 8
+    hidden: int = 32
+    layers: int = 2
+    steps: int = 2000
+    batch: int = 4096
+    learning_rate: float = 1e-2
+    epochs: int = 4
+
+    id: ClassVar[str] = "neural"
+    per_view: ClassVar[bool] = False
+    couples_texels: ClassVar[bool] = True
+    citation: ClassVar[str] = ("G. Rainer, W. Jakob, A. Ghosh, T. Weyrich, 'Neural BTF Compression and "
+                               "Interpolation', Computer Graphics Forum (Eurographics) 38(2), 2019 (per-texel "
+                               "latent code, one decoder MLP shared by the material)")
+    gpu_params: ClassVar[tuple[str, ...]] = ("latent",)
+
+    def __post_init__(self):
+        for name, lo in (("latent", 1), ("hidden", 1), ("layers", 1), ("steps", 1), ("batch", 1), ("epochs", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+                raise ValueError(f"neural needs an integer {name} >= {lo}, got {value!r}")
+        lr = self.learning_rate
+        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"neural needs a learning_rate > 0, got {lr!r}")
+
+    # --- layout ---------------------------------------------------------------------------------------
+    def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        return {"latent": (self.latent,)}
+
+    def shared_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
+        shapes = {}
+        fan_in = self.latent + 6
+        for k in range(self.layers):
+            shapes[f"w{k}"] = (fan_in, self.hidden)
+            shapes[f"b{k}"] = (self.hidden,)
+            fan_in = self.hidden
+        shapes["w_out"] = (self.hidden,)
+        shapes["b_out"] = (1,)
+        return shapes
+
+    @property
+    def hidden_groups(self) -> int:
+        """RGBA groups of a hidden layer (``ceil(hidden / 4)``): the width of the decoder texture."""
+        return -(-self.hidden // 4)
+
+    def gpu_defines(self, n_lights: int) -> dict:
+        return {"LATENT": self.latent, "HIDDEN": self.hidden, "HIDDEN_LAYERS": self.layers,
+                "HIDDEN_GROUPS": self.hidden_groups}
+
+    def decoder_rows(self, params: dict) -> np.ndarray:
+        """The decoder as the hook's texture ``u_shared`` ``[rows, HIDDEN_GROUPS, 4]`` float32.
+
+        Row ``i`` of a weight matrix ``W [in, hidden]`` is one texture row, column ``g`` holding
+        ``W[i, 4g:4g + 4]`` (zero padded); its bias is the next row.  Rows ``0 .. c + 5``: ``w0`` (latent, l,
+        v), row ``c + 6``: ``b0``; then per hidden layer k >= 1 ``hidden`` rows of ``w{k}`` and one of
+        ``b{k}``; then ``w_out`` (one row) and ``(b_out, 0, 0, 0)`` in column 0 of the last row.
+        """
+        g = self.hidden_groups
+        width = 4 * g
+
+        def rows(a):
+            a = np.asarray(a, np.float32).reshape(-1, self.hidden)
+            out = np.zeros((a.shape[0], width), np.float32)
+            out[:, :self.hidden] = a
+            return out
+
+        parts = []
+        for k in range(self.layers):
+            parts += [rows(params[f"w{k}"]), rows(params[f"b{k}"])]
+        parts.append(rows(params["w_out"]))
+        last = np.zeros((1, width), np.float32)
+        last[0, 0] = np.asarray(params["b_out"], np.float32).reshape(-1)[0]
+        parts.append(last)
+        return np.concatenate(parts).reshape(-1, g, 4)
+
+    def gpu_layout(self, params: dict, n_lights: int):
+        """Hook ``models/neural.glsl``: texels = ``latent`` (``ceil(c / 4)`` RGBA groups, one field); shared =
+        :meth:`decoder_rows`."""
+        texels, _, defines = super().gpu_layout(params, n_lights)
+        return texels, self.decoder_rows(params), defines
+
+    # --- evaluation -----------------------------------------------------------------------------------
+    def evaluate(self, params: dict, light, view):
+        """Luminance ``[...]`` of one texel (``params["latent"] [c]`` + the decoder) at ``light [..., 3]``,
+        ``view [..., 3]`` (:func:`decode`)."""
+        weights = {k: jnp.asarray(params[k], jnp.float32) for k in decoder_names(self.layers)}
+        return decode(weights, params["latent"], light, view, self.layers)
+
+    def init_decoder(self, rng: np.random.Generator, mean_luminance: float) -> dict[str, np.ndarray]:
+        """He-normal weights, zero hidden biases, output weights scaled by 0.1 and output bias
+        ``mean_luminance``: the start predicts about the mean everywhere."""
+        out = {}
+        for name, shape in self.shared_shapes(1).items():
+            if name.startswith("w"):
+                fan_in = shape[0]
+                scale = np.sqrt(2.0 / fan_in) * (0.1 if name == "w_out" else 1.0)
+                out[name] = (scale * rng.standard_normal(shape)).astype(np.float32)
+            else:
+                out[name] = np.zeros(shape, np.float32)
+        out["b_out"][0] = np.float32(mean_luminance)
+        return out
+
+    def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
+        """Latents ~ N(0, 0.5^2) (smooth: a smooth map per latent dimension), the decoder of
+        :meth:`init_decoder` with output weights ~ N(0, 0.06^2) and the output bias set so that the mean
+        luminance over the texels, the lights and the first view is 0.4 (a few tenths, varying with light,
+        view and texel)."""
+        c, h, w = self.latent, int(height), int(width)
+        if smooth_base is not None:
+            latent = np.stack([smooth_map(rng, (h, w), 2.5) for _ in range(c)], axis=-1)
+        else:
+            latent = rng.normal(0.0, 0.5, (h, w, c))
+        out = {"latent": latent.astype(np.float32)}
+        out.update(self.init_decoder(rng, 0.0))
+        out["w_out"] = rng.normal(0.0, 0.06, (self.hidden,)).astype(np.float32)
+        x = np.concatenate([np.broadcast_to(out["latent"].reshape(-1, 1, c), (h * w, len(lights), c)),
+                            np.broadcast_to(np.asarray(lights, np.float32), (h * w, len(lights), 3)),
+                            np.broadcast_to(np.asarray(views, np.float32)[0], (h * w, len(lights), 3))], axis=-1)
+        for k in range(self.layers):
+            x = np.maximum(x @ out[f"w{k}"] + out[f"b{k}"], 0.0)
+        out["b_out"][0] = np.float32(0.4 - float(np.mean(x @ out["w_out"])))
+        return out
+
+    def fit_chunk(self, lum, views, lights, options):
+        raise NotImplementedError("neural couples texels through its shared decoder: it fits by fit_stream")
+
+    # --- training -------------------------------------------------------------------------------------
+    def fit_stream(self, btf, options) -> StreamFit:
+        """Train latents and decoder on the fitted lights, streaming texel-row chunks (module docstring)."""
+        import optax
+
+        lights_idx = light_indices(btf.n_lights, options.light_mask)
+        views = np.asarray(btf.views, np.float32)
+        lights = np.asarray(btf.lights[lights_idx], np.float32)
+        h, w, c = btf.height, btf.width, self.latent
+        n_total = h * w
+        n_chunks = len(tile_bounds(h, w, options.chunk_texels))
+        n_pad = _bucket(min(rows_per_chunk(w, options.chunk_texels), h) * w)
+        epochs = 1 if n_chunks == 1 else self.epochs
+        per_visit = -(-self.steps // (n_chunks * epochs))
+        total_steps = per_visit * n_chunks * epochs
+        schedule = _schedule(self.learning_rate, total_steps)
+        rng = np.random.default_rng(options.seed)
+
+        colour = np.ones((h, w, 3), np.float32)
+        bad_input = np.zeros(n_total, bool)
+        nonfinite = 0
+        kept = None          # the one chunk of a single-chunk texture, read once
+        decoder = None
+        latent = lat_mu = lat_nu = None
+        dec_mu = dec_nu = None
+        count = 0
+        losses, skipped, step = [], 0, 0
+        train_s = 0.0
+        bar = _bar(options, n_chunks * epochs, self.label)
+        try:
+            for epoch in range(epochs):
+                for chunk in [kept] if kept is not None else iter_chunks(btf, lights_idx, options.chunk_texels):
+                    t0, n = chunk.y0 * w, chunk.lum.shape[-1]
+                    if epoch == 0:
+                        nonfinite += chunk.nonfinite
+                        colour[chunk.y0:chunk.y1] = field_colour(chunk.rgb, chunk.lum, (0, 1)).reshape(-1, w, 3)
+                        if chunk.finite is not None:
+                            bad_input[t0:t0 + n] = ~chunk.finite.all(axis=(0, 1))
+                    if decoder is None:
+                        ok = chunk.lum if chunk.finite is None else chunk.lum[chunk.finite]
+                        decoder = {k: jnp.asarray(v) for k, v in self.init_decoder(rng, float(ok.mean()) if ok.size
+                                                                                      else 0.0).items()}
+                        dec_mu = jax.tree.map(jnp.zeros_like, decoder)
+                        dec_nu = jax.tree.map(jnp.zeros_like, decoder)
+                        latent = rng.normal(0.0, LATENT_INIT, (n_total, c)).astype(np.float32)
+                        lat_mu, lat_nu = np.zeros_like(latent), np.zeros_like(latent)
+                    rows = slice(t0, t0 + n)
+                    params = {"decoder": decoder, "latent": _pad_rows(latent[rows], n_pad)}
+                    opt = optax.ScaleByAdamState(
+                        count=jnp.asarray(count, jnp.int32),
+                        mu={"decoder": dec_mu, "latent": _pad_rows(lat_mu[rows], n_pad)},
+                        nu={"decoder": dec_nu, "latent": _pad_rows(lat_nu[rows], n_pad)})
+                    ts = time.perf_counter()
+                    for first in range(0, per_visit, BLOCK_STEPS):
+                        active = min(BLOCK_STEPS, per_visit - first)
+                        batch = _draw(rng, chunk, views, lights, self.batch)
+                        lr = np.zeros(BLOCK_STEPS, np.float32)
+                        lr[:active] = np.asarray(schedule(np.arange(step, step + active)), np.float32)
+                        params, opt, block_loss, block_ok = _train_block(self.layers)(params, opt, *batch,
+                                                                                      jnp.asarray(lr))
+                        block_ok = np.asarray(block_ok)[:active]
+                        losses.append(np.asarray(block_loss)[:active])
+                        skipped += int(np.sum(~block_ok))
+                        step += active
+                    decoder, dec_mu, dec_nu = params["decoder"], opt.mu["decoder"], opt.nu["decoder"]
+                    count = int(opt.count)
+                    latent[rows] = np.asarray(params["latent"])[:n]
+                    lat_mu[rows] = np.asarray(opt.mu["latent"])[:n]
+                    lat_nu[rows] = np.asarray(opt.nu["latent"])[:n]
+                    train_s += time.perf_counter() - ts
+                    if n_chunks == 1:
+                        kept = chunk
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+
+        decoder = {k: np.array(v, np.float32) for k, v in decoder.items()}
+        dec_j = {k: jnp.asarray(v) for k, v in decoder.items()}
+        # Last pass: the per-texel training loss over every fitted sample.  With several chunks the decoder
+        # kept changing after a chunk's last visit, so that chunk's latents are first refitted to the final
+        # decoder (latents only, decoder frozen: no chunk can pull the decoder away from another).
+        loss = np.zeros(n_total, np.float32)
+        refit_steps = 0 if n_chunks == 1 else -(-self.steps // n_chunks)
+        refit_schedule = _schedule(self.learning_rate, refit_steps) if refit_steps else None
+        ts = time.perf_counter()
+        for chunk in [kept] if kept is not None else iter_chunks(btf, lights_idx, options.chunk_texels):
+            t0, n = chunk.y0 * w, chunk.lum.shape[-1]
+            rows = slice(t0, t0 + n)
+            if refit_steps:
+                lat = _pad_rows(latent[rows], n_pad)
+                opt = optax.ScaleByAdamState(count=jnp.zeros((), jnp.int32), mu=jnp.zeros_like(lat),
+                                             nu=jnp.zeros_like(lat))
+                for first in range(0, refit_steps, BLOCK_STEPS):
+                    active = min(BLOCK_STEPS, refit_steps - first)
+                    batch = _draw(rng, chunk, views, lights, self.batch)
+                    lr = np.zeros(BLOCK_STEPS, np.float32)
+                    lr[:active] = np.asarray(refit_schedule(np.arange(first, first + active)), np.float32)
+                    lat, opt = _refit_block(self.layers)(dec_j, lat, opt, *batch, jnp.asarray(lr))
+                latent[rows] = np.asarray(lat)[:n]
+            loss[rows] = _texel_mse(dec_j, latent[rows], chunk, views, lights, self.layers)
+        if refit_steps:
+            train_s += time.perf_counter() - ts
+        bad_latent = ~np.isfinite(latent).all(axis=-1)
+        latent[bad_latent] = 0.0
+        fallback = bad_input | bad_latent
+        loss = np.where(np.isfinite(loss) & ~bad_latent, loss, np.inf).astype(np.float32)
+        curve = np.concatenate(losses)
+        every = max(1, -(-len(curve) // LOSS_CURVE_POINTS))
+        windows = [curve[i:i + every] for i in range(0, len(curve), every)]
+        samples = (total_steps + refit_steps * n_chunks) * self.batch
+        record = {"training": {
+            "optimizer": "optax.scale_by_adam, step -lr * update", **ADAM,
+            "schedule": "optax.warmup_cosine_decay_schedule over the steps",
+            "peak_learning_rate": float(self.learning_rate),
+            "warmup_steps": _warmup(total_steps), "end_learning_rate": float(self.learning_rate * END_LR_FRACTION),
+            "steps": int(total_steps), "batch": int(self.batch), "seed": int(options.seed),
+            "chunks": int(n_chunks), "epochs": int(epochs), "steps_per_visit": int(per_visit),
+            "latent_refit_steps_per_chunk": int(refit_steps),
+            "loss": "mean squared luminance error over the fitted samples (non-finite samples left out)",
+            "loss_curve_every": int(every),
+            "loss_curve": [float(np.mean(x)) for x in windows],
+            "final_train_mse": float(np.mean(loss[np.isfinite(loss)])) if np.isfinite(loss).any() else None,
+            "skipped_steps": int(skipped), "train_seconds": float(train_s),
+            "samples": int(samples), "samples_per_s": float(samples / train_s) if train_s > 0 else None,
+        }}
+        stats = {"converged": (np.isfinite(loss) & ~fallback).reshape(h, w),
+                 "iterations": np.full((h, w), per_visit * epochs, np.int32),
+                 "loss": loss.reshape(h, w), "fallback": fallback.reshape(h, w)}
+        params = {"latent": latent.reshape(h, w, c), **decoder}
+        return StreamFit(params, stats, colour, nonfinite, record)
+
+
+# --- training internals ---------------------------------------------------------------------------------
+# Every jitted function below has shapes that depend only on the decoder size, the minibatch size, BLOCK_STEPS /
+# EVAL_SAMPLES and the chunk's texel count rounded up to a power of two, never on the number of views, lights or
+# steps: one compilation serves every material, light mask and training length (minibatches are drawn on the
+# host, learning rates are inputs).
+
+#: Optimiser steps per jitted call (a lax.scan); a shorter last block is padded with learning rate 0 steps
+#: that change nothing.
+BLOCK_STEPS = 64
+#: Samples per jitted call when the per-texel training loss is evaluated.
+EVAL_SAMPLES = 1 << 16
+
+
+def _bucket(n: int) -> int:
+    """Latent rows of a chunk as compiled: ``n`` rounded up to a power of two, at least 256 (so that every texture of
+    up to 16 x 16 texels, crops and RTI captures included, shares one compilation)."""
+    return max(256, 1 << (int(n) - 1).bit_length())
+
+
+def _pad_rows(a: np.ndarray, rows: int):
+    out = np.zeros((rows,) + a.shape[1:], np.float32)
+    out[:len(a)] = a
+    return jnp.asarray(out)
+
+
+def _warmup(total_steps: int) -> int:
+    return int(min(100, max(1, total_steps // 20)))
+
+
+def _schedule(peak: float, total_steps: int):
+    import optax
+
+    return optax.warmup_cosine_decay_schedule(init_value=0.0, peak_value=float(peak),
+                                              warmup_steps=_warmup(total_steps),
+                                              decay_steps=max(int(total_steps), _warmup(total_steps) + 1),
+                                              end_value=float(peak) * END_LR_FRACTION)
+
+
+def _bar(options, total: int, label: str):
+    if not options.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="chunk", desc=f"fit {label}", leave=False)
+
+
+def _draw(rng: np.random.Generator, chunk, views, lights, batch: int):
+    """``BLOCK_STEPS`` minibatches of ``batch`` samples (texel, view, light) drawn uniformly with replacement from
+    a chunk: ``(texel [K, B] int32, light [K, B, 3], view [K, B, 3], target [K, B], weight [K, B])``."""
+    v_count, l_count, n = chunk.lum.shape
+    idx = rng.integers(0, v_count * l_count * n, size=(BLOCK_STEPS, batch))
+    texel, rest = idx % n, idx // n
+    l_idx, v_idx = rest % l_count, rest // l_count
+    target = chunk.lum[v_idx, l_idx, texel]
+    weight = (np.ones(target.shape, np.float32) if chunk.finite is None
+              else chunk.finite[v_idx, l_idx, texel].astype(np.float32))
+    return (jnp.asarray(texel.astype(np.int32)), jnp.asarray(lights[l_idx]), jnp.asarray(views[v_idx]),
+            jnp.asarray(target), jnp.asarray(weight))
+
+
+def _batch_loss(decoder, latent, texel, light, view, target, weight, layers):
+    pred = decode(decoder, latent[texel], light, view, layers)
+    return jnp.sum(weight * (pred - target) ** 2) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def _all_finite(tree):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+@functools.lru_cache(maxsize=8)
+def _train_block(layers: int):
+    """jit: ``BLOCK_STEPS`` Adam steps of decoder and chunk latents.  Args ``(params, adam state, texel, light,
+    view, target, weight, lr [K])``; returns ``(params, adam state, loss [K], ok [K])``.  A step whose loss or
+    gradient is not finite is skipped (``ok`` False), and so is a padding step (``lr = 0``): both keep the
+    previous parameters and Adam moments."""
+    import optax
+
+    adam = optax.scale_by_adam(**ADAM)
+
+    def block(params, opt, texel, light, view, target, weight, lr):
+        def step(carry, xs):
+            params, opt = carry
+            tx, lx, vx, yx, wx, rate = xs
+            loss, grads = jax.value_and_grad(
+                lambda p: _batch_loss(p["decoder"], p["latent"], tx, lx, vx, yx, wx, layers))(params)
+            updates, new_opt = adam.update(grads, opt)
+            ok = jnp.isfinite(loss) & _all_finite(grads)
+            keep = ok & (rate > 0)
+            new_params = jax.tree.map(lambda p, u: p - rate * u, params, updates)
+            params = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_params, params)
+            opt = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_opt, opt)
+            return (params, opt), (loss, ok)
+
+        (params, opt), (losses, ok) = jax.lax.scan(step, (params, opt), (texel, light, view, target, weight, lr))
+        return params, opt, losses, ok
+
+    return jax.jit(block)
+
+
+@functools.lru_cache(maxsize=8)
+def _refit_block(layers: int):
+    """jit: ``BLOCK_STEPS`` Adam steps of the chunk latents alone, the decoder frozen.  Args ``(decoder, latent,
+    adam state, texel, light, view, target, weight, lr [K])``; returns ``(latent, adam state)``."""
+    import optax
+
+    adam = optax.scale_by_adam(**ADAM)
+
+    def block(decoder, latent, opt, texel, light, view, target, weight, lr):
+        def step(carry, xs):
+            latent, opt = carry
+            tx, lx, vx, yx, wx, rate = xs
+            loss, grad = jax.value_and_grad(
+                lambda z: _batch_loss(decoder, z, tx, lx, vx, yx, wx, layers))(latent)
+            update, new_opt = adam.update(grad, opt)
+            keep = jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad)) & (rate > 0)
+            latent = jnp.where(keep, latent - rate * update, latent)
+            opt = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_opt, opt)
+            return (latent, opt), None
+
+        (latent, opt), _ = jax.lax.scan(step, (latent, opt), (texel, light, view, target, weight, lr))
+        return latent, opt
+
+    return jax.jit(block)
+
+
+@functools.lru_cache(maxsize=8)
+def _squared_errors(layers: int):
+    """jit: per-texel sums of squared residual and of weight over ``EVAL_SAMPLES`` consecutive samples
+    ``start ..`` of a chunk flattened view-major (index = (v * L + l) * n + texel), added to ``(sq, cnt)``
+    ``[n_pad]``.  Args ``(decoder, latent [n_pad, c], views [D, 3], lights [D, 3], lum [S], weight [S], start,
+    n, L, sq, cnt)``; the direction tables are zero padded to ``D`` rows, padded samples have weight 0."""
+
+    def block(decoder, latent, views, lights, lum, weight, start, n, l_count, sq, cnt):
+        idx = start + jnp.arange(lum.shape[0])
+        texel, rest = idx % n, idx // n
+        l_idx, v_idx = rest % l_count, jnp.minimum(rest // l_count, views.shape[0] - 1)
+        pred = decode(decoder, latent[texel], lights[l_idx], views[v_idx], layers)
+        rows = latent.shape[0]
+        sq = sq + jax.ops.segment_sum(weight * (pred - lum) ** 2, texel, num_segments=rows)
+        cnt = cnt + jax.ops.segment_sum(weight, texel, num_segments=rows)
+        return sq, cnt
+
+    return jax.jit(block)
+
+
+def _texel_mse(decoder, latent: np.ndarray, chunk, views, lights, layers: int) -> np.ndarray:
+    """Mean squared residual ``[N]`` of each texel of ``chunk`` over its finite fitted samples (``latent [N, c]``),
+    in fixed blocks of :data:`EVAL_SAMPLES` samples."""
+    v_count, l_count, n = chunk.lum.shape
+    n_pad, d_pad = _bucket(n), _bucket(max(v_count, l_count))
+    total = v_count * l_count * n
+    lum = chunk.lum.reshape(-1)
+    weight = np.ones(total, np.float32) if chunk.finite is None else chunk.finite.reshape(-1).astype(np.float32)
+    lat, vp, lp = _pad_rows(latent, n_pad), _pad_rows(views, d_pad), _pad_rows(lights, d_pad)
+    sq = cnt = jnp.zeros(n_pad, jnp.float32)
+    fn = _squared_errors(layers)
+    for start in range(0, total, EVAL_SAMPLES):
+        stop = min(total, start + EVAL_SAMPLES)
+        y = np.zeros(EVAL_SAMPLES, np.float32)
+        wt = np.zeros(EVAL_SAMPLES, np.float32)
+        y[:stop - start], wt[:stop - start] = lum[start:stop], weight[start:stop]
+        sq, cnt = fn(decoder, lat, vp, lp, jnp.asarray(y), jnp.asarray(wt), jnp.int32(start), jnp.int32(n),
+                     jnp.int32(l_count), sq, cnt)
+    return (np.asarray(sq, np.float64) / np.maximum(np.asarray(cnt, np.float64), 1.0))[:n].astype(np.float32)
