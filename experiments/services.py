@@ -56,17 +56,19 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
         cached = Fit.is_fit(path) and not ctx.store.force
         if cached:
             fit = load_fit(path)
-            seconds = float(fit.record.get("fit_wall_s", np.nan))
         else:
             fit = fit_btf(model, btf, options)
-            seconds = float(fit.record.get("fit_wall_s", time.perf_counter() - t0))
             fit.save(path, overwrite=True)
+        # Fit time without jax compilation (btfbench.fitting.compile_clock): the first fit of a shape in a
+        # process would otherwise carry the compile of every later one.
+        seconds = float(fit.record.get("fit_wall_s", np.nan)) - float(fit.record.get("compile_s", 0.0))
     if record:
         stats = fit.record.get("convergence", {})
         ctx.store.records.append({
             "kind": "fit" if spec.id != "raw" else "raw", "material": material, "model": spec.id,
             "options": spec.options, "label": spec.label, "tag": tag, "data_hash": btf.content_hash,
-            "seconds": seconds, "cached": cached, "error": None,
+            "seconds": seconds, "compile_seconds": float(fit.record.get("compile_s", 0.0)),
+            "wall_seconds": float(fit.record.get("fit_wall_s", seconds)), "cached": cached, "error": None,
             "memory_bytes": model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights),
             "convergence": stats,
         })

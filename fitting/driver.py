@@ -27,6 +27,7 @@ import numpy as np
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices, tile_bounds
 from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
+from btfbench.fitting.compile_clock import compile_clock
 from btfbench.fitting.options import FitOptions
 
 __all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
@@ -216,13 +217,17 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
     fitted_lights(btf, options)  # validate the light mask before any work
     t0 = time.perf_counter()
     extra = None
-    if model.couples_texels:
-        result = model.fit_stream(btf, options)
-        params, stats, colour, nonfinite = result[:4]
-        extra = getattr(result, "record", None)
-    else:
-        params, stats, colour, nonfinite = _fit_chunks(model, btf, options)
-    return assemble_fit(model, btf, options, params, stats, colour, nonfinite, time.perf_counter() - t0, extra)
+    with compile_clock() as clock:
+        if model.couples_texels:
+            result = model.fit_stream(btf, options)
+            params, stats, colour, nonfinite = result[:4]
+            extra = getattr(result, "record", None)
+        else:
+            params, stats, colour, nonfinite = _fit_chunks(model, btf, options)
+    wall = time.perf_counter() - t0
+    # compile_s: jax compilation inside the fit (btfbench.fitting.compile_clock); fit_wall_s includes it.
+    extra = {**(extra or {}), "compile_s": float(clock.seconds)}
+    return assemble_fit(model, btf, options, params, stats, colour, nonfinite, wall, extra)
 
 
 def assemble_fit(model, btf, options: FitOptions, params, stats, colour, nonfinite: int, wall_s: float,

@@ -1,0 +1,62 @@
+"""Seconds jax spends compiling while a block of code runs, from ``jax.monitoring`` duration events.
+
+Fit times in the records and tables exclude compilation: the first fit of a shape in a process pays for tracing,
+lowering and XLA's compile (seconds on CPU), every later fit of that shape does not, so a wall time with the
+compile inside compares a material fitted first with one fitted second (the issue that asked for it: klobe k = 1
+took 15.0 s on corduroy, fitted first, against 2.95 s on knitted_wool).  Counted events:
+:data:`COMPILE_EVENTS`; a compile served by the persistent compilation cache counts its (short) load only.
+Clocks are per thread and nest (each open clock on the thread counts the event).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+__all__ = ["CompileClock", "compile_clock", "COMPILE_EVENTS"]
+
+#: The ``jax.monitoring`` duration events that make up a compilation (jax 0.4.30 - 0.10).
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+_local = threading.local()
+_install_lock = threading.Lock()
+_installed = False
+
+
+class CompileClock:
+    """Accumulated compile seconds (``seconds``) of one :func:`compile_clock` block."""
+
+    def __init__(self):
+        self.seconds = 0.0
+
+
+def _listener(event: str, duration: float, **_kwargs) -> None:
+    if event in COMPILE_EVENTS:
+        for clock in getattr(_local, "clocks", ()):
+            clock.seconds += float(duration)
+
+
+def _install() -> None:
+    global _installed
+    with _install_lock:
+        if not _installed:
+            import jax.monitoring
+
+            jax.monitoring.register_event_duration_secs_listener(_listener)
+            _installed = True
+
+
+@contextlib.contextmanager
+def compile_clock():
+    """``with compile_clock() as clock: ...``; afterwards ``clock.seconds`` is the compile time inside."""
+    _install()
+    clock = CompileClock()
+    stack = getattr(_local, "clocks", None)
+    if stack is None:
+        stack = _local.clocks = []
+    stack.append(clock)
+    try:
+        yield clock
+    finally:
+        stack.remove(clock)
