@@ -359,9 +359,9 @@ class Lafortune(Model):
         """LM from every start ``x0_all [S, N, P]`` on ``lum_m [M, N]``; per texel the lowest loss wins.
 
         With at least :data:`COARSE_MIN_SAMPLES` samples every start is first refined on a stratified
-        ``1 / COARSE_STRIDE`` of the samples (:func:`coarse_rows`), the refined start with the lowest loss there
-        is kept per texel, and LM finishes from it on all samples: the result is an LM solution of the full
-        problem, at a fraction of the cost of running every start on all samples.
+        ``1 / COARSE_STRIDE`` of the samples (:func:`coarse_rows`), the refined or original start with the lowest
+        loss on *all* samples is kept per texel, and LM finishes from it on all samples: the result is an LM
+        solution of the full problem, at a fraction of the cost of running every start on all samples.
 
         Returns ``(x [N, P], loss [N], converged [N], iterations [N] (coarse + full, of the winning start),
         fallback [N])``.
@@ -375,12 +375,14 @@ class Lafortune(Model):
             xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q, w, n_max, options)
             coarse_iters = np.zeros(n, np.int32)
         else:
-            # The coarse losses estimate the full ones (a stratified sample): the best refined start goes on.
-            xc, loss_c, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
-            pick = np.argmin(loss_c, axis=0)
+            xc, _, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
+            # Chosen on all samples, not on the coarse ones: on corduroy the coarse loss preferred narrow lobes
+            # that fit the quarter and missed the rest (1.18x scipy's loss against 1.00x).
+            candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
+            pick = np.argmin(_losses(candidates, lum_t, q, w), axis=0)
             cols = np.arange(n)
-            coarse_iters = iters_c[pick, cols]
-            xs, loss, conv, iters, bad = self._solve(xc[pick, cols][None], lum_t, q, w, n_max, options)
+            coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
+            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q, w, n_max, options)
         win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
         cols = np.arange(n)
         best_loss = loss[win, cols]
@@ -428,3 +430,27 @@ def coarse_rows(n_views: int, n_lights: int, stride: int = 4) -> np.ndarray:
     diagonal pattern in which every view and every light keeps about ``1 / stride`` of its samples."""
     v, l = np.divmod(np.arange(int(n_views) * int(n_lights)), int(n_lights))
     return np.flatnonzero((v + l) % int(stride) == 0)
+
+
+@jax.jit
+def _losses_jit(x, lum, q, w):
+    r = lafortune_value(x.T, (q, w)) - lum.T  # [M, B]
+    return jnp.mean(r * r, axis=0)
+
+
+def _losses(x_all, lum_t, q, w, block: int = 512) -> np.ndarray:
+    """Mean squared residual ``[S, N]`` of every candidate ``x_all [S, N, P]`` on all samples of ``lum_t [N, M]``
+    (non-finite -> inf), in blocks of ``block`` problems (one compiled shape per block size)."""
+    s_count, n, n_params = x_all.shape
+    x = x_all.reshape(-1, n_params)
+    out = np.empty(len(x))
+    qj, wj = jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32)
+    size = min(block, len(x))
+    for b0 in range(0, len(x), size):
+        b1 = min(len(x), b0 + size)
+        idx = np.arange(b0, b1) % n  # candidate row -> texel
+        pad = size - (b1 - b0)
+        xb = np.pad(x[b0:b1], ((0, pad), (0, 0)), mode="edge")
+        db = np.pad(lum_t[idx], ((0, pad), (0, 0)), mode="edge")
+        out[b0:b1] = np.asarray(_losses_jit(jnp.asarray(xb, jnp.float32), jnp.asarray(db), qj, wj))[: b1 - b0]
+    return np.where(np.isfinite(out), out, np.inf).reshape(s_count, n)
