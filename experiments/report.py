@@ -189,6 +189,15 @@ def write_report(ctx: RunContext) -> None:
             lines += ["Pareto-optimal (fit time vs error): " + "; ".join(f"{m}: {', '.join(v)}"
                                                                           for m, v in front.items()) + ".", ""]
 
+    vh = res.view_holdout.table if res.view_holdout is not None else None
+    if vh is not None and len(vh):
+        lines += ["## Held-out views: what a rendered frame contains", "",
+                  "Each model fitted on every other azimuth of each view ring (the poles kept) of a centred crop, "
+                  "and scored at the views it never saw, reconstructed from the fitted views by the shader's "
+                  "4-nearest view weights (all lights). The `raw` row interpolates the measured data of the fitted "
+                  "views the same way: the floor of view interpolation.", "",
+                  _md(vh, ".4g"), ""]
+
     if res.stability is not None:
         st = res.stability
         conv, cdf = st.convergence, st.crop

@@ -19,10 +19,11 @@ from pathlib import Path
 
 from btfbench.data.io import load_native, open_btf, save_native
 from btfbench.data.io.native import verify_content
-from btfbench.experiments import figures, report, studies, tables
+from btfbench.experiments import figures, generalisation, report, studies, tables
 from btfbench.experiments.config import MaterialSpec, load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.services import fit_model, score_fit
+from btfbench.experiments.step_results import ViewHoldoutResult
 from btfbench.experiments.store import Store, stable_hash
 from btfbench.models import get_model
 
@@ -84,8 +85,16 @@ def run_fits(ctx: RunContext) -> None:
 
 
 # --- entry points ----------------------------------------------------------------------------------------
-SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "pareto", "stability", "budget",
-            "real_data", "synthesis")
+SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "pareto", "stability", "view_holdout",
+            "budget", "real_data", "synthesis")
+
+
+def _view_holdout(ctx: RunContext):
+    """Held-out views for the stability study's models on its crop size (every other azimuth fitted)."""
+    cfg = ctx.config.stability
+    only = cfg.get("models")
+    specs = [m for m in ctx.config.models if m.id != "raw" and (not only or m.label in only)]
+    return ViewHoldoutResult(generalisation.view_holdout_study(ctx, models=specs, texels=int(cfg.get("texels", 16))))
 
 
 def run(config, out=None, force: bool = False, quick: bool = False, sections=SECTIONS,
@@ -130,6 +139,7 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
         "renders": figures.renders,
         "pareto": figures.pareto,
         "stability": studies.stability,
+        "view_holdout": _view_holdout,
         "budget": studies.budget,
         "real_data": studies.real_data,
         "synthesis": studies.synthesis,

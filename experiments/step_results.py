@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-__all__ = ["Table1Result", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
+__all__ = ["Table1Result", "ViewHoldoutResult", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
            "BudgetResult", "RealDataResult", "SynthesisResult", "RunResults"]
 
 
@@ -30,6 +30,14 @@ class Table1Result:
     all: pd.DataFrame
     markdown: str
     clean_vs_measured: pd.DataFrame | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ViewHoldoutResult:
+    """Held-out views (``view_holdout.csv``, :func:`btfbench.experiments.generalisation.view_holdout_study`): one
+    row per (material, model), the ``raw`` interpolation floor included."""
+
+    table: pd.DataFrame
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +131,7 @@ class RunResults:
     renders: RenderResult | None = None
     pareto: ParetoResult | None = None
     stability: StabilityResult | None = None
+    view_holdout: ViewHoldoutResult | None = None
     budget: BudgetResult | None = None
     real_data: RealDataResult | None = None
     synthesis: SynthesisResult | None = None

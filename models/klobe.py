@@ -9,14 +9,49 @@ Pinned layout: ``params["lobes"]`` ``[V, H, W, k, 4]`` = (a, b, c, n) per lobe. 
 ``exp(n log(dot))`` with the exponent clipped to :data:`MAX_LOG` and 0 where ``dot <= 0``.
 
 Fitting (per field and texel, by Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`)
-uses a better conditioned internal parametrisation per lobe, ``(p, q, g, n)``:
+uses a better conditioned internal parametrisation per lobe, ``(p, q, h, n)``:
 
-    lobe(l) = exp(g + n log(u . l)),   u = (p, q, 1) / sqrt(1 + p^2 + q^2)
+    lobe(l) = exp(g + n log(u . l)),   u = (p, q, 1) / sqrt(1 + p^2 + q^2),   g = h + n kappa
 
 i.e. peak value ``s = exp(g)`` along the unit axis ``u`` (smooth at the normal, any axis in the open upper
-hemisphere), on the field normalised by its maximum.  The pinned form is ``(a, b, c) = u * (s * scale) ** (1/n)``.
-Bounds: ``|p|, |q| <= 20`` (axis up to 87 deg from the normal), ``g`` in [-30, 4], ``n`` in [:data:`N_MIN`,
-:data:`N_MAX`].  The Jacobian is analytic (:func:`lobe_jacobian`).
+hemisphere), on the field normalised by its maximum over the fitted lights, and ``h`` the log of the lobe's
+value ``s cos(d / 2)^n`` half a light spacing off its axis (``kappa = -log cos(d / 2)``, :func:`peak_kappa`;
+``kappa = 0``: ``h = g``).  The pinned form is ``(a, b, c) = u * (s * scale) ** (1/n)``.  Bounds: ``|p|, |q| <=
+20`` (axis up to 87 deg from the normal), ``h`` in [-30, log(peak_max)], ``n`` in [:data:`N_MIN`, exponent
+bound].  The Jacobian is analytic (:func:`lobe_jacobian`).
+
+Generalisation (the bounds a lobe may not leave, so that it cannot blow up between the fitted lights; issue 11):
+
+* **peak**: a lobe's value half the mean light spacing ``d`` off its axis is at most ``peak_max`` (default
+  :data:`PEAK_MAX` = 1.1) times the field's largest fitted sample (``peak_reference="half_spacing"``).  Lights
+  lie about ``d / 2`` from a lobe's axis, so the lobe cannot rise far above what the samples around it show: a
+  broad lobe 1.11x the brightest sample (n = 1, Bonn sampling), a lobe at the exponent bound 2.2x
+  (``cos(d / 2)^n = 1/2`` there).  The old bound ``g <= 4`` allowed a peak of e^4 ~ 55x the field maximum: on
+  sparse RTI lights LM parked such a lobe between the fitted lights (one held-out value 27.3 where the data was
+  0.055).  Why 1.1 (measured; RTI: captures of ../shared/data at 16 px, 3 held-out draws of 20 %, mean
+  held-out PSNR k = 1 / 2 / 3): 1.0: 31.6 / 33.6 / 33.4 dB; 1.1: 31.6 / 33.6 / 33.3 dB; 1.25: 31.6 / 33.5 /
+  33.0 dB; 2.0: 31.5 / 33.1 / 32.0 dB, so tighter generalises better, but the bound must not exclude lobes
+  the samples do show: on the Bonn UBO2003 sampling every lobe of the analytic ``klobe`` material (seeds 0-2,
+  k = 2 and 4) lies within 1.088x and the random lobes of tests/models/test_klobe.py within 1.053x, while 1.0
+  excluded 4 % of the latter (UBO2014's irregular rings: up to 1.177x, so a few lobes there are fitted
+  slightly low).  A bound on the peak itself (``peak_reference="axis"``, 1x) held out at 31.5 / 34.0 /
+  34.0 dB but biases every lobe whose axis falls between the lights (noise-free one-lobe fields on the Bonn
+  sampling: relative RMSE 2.8e-3; the half-spacing bound: 1.3e-4 with 1.0, 9e-8 with 1.1, as unbounded).
+* **exponent**: at most :func:`btfbench.models.lafortune.exponent_bound` of the fitted lights (the largest
+  exponent whose full width at half maximum is at least the mean nearest-neighbour light spacing; 84 for the
+  Bonn sampling, 56-94 for 38 fitted lights of an RTI dome), never above :data:`N_MAX`.  A klobe lobe is
+  ``s max(u . l, 0)^n`` with unit ``u`` and ``l``, i.e. ``s cos(angle)^n``: the same lobe shape the Lafortune
+  bound is derived for, so the same function applies unchanged (and gives ``kappa = ln 2 / exponent_bound``).
+
+:data:`LEGACY_BOUNDS` (``peak_max = exp(4)`` on the axis, ``exponent_max = 256``) restores the old bounds.
+
+Per-field choice of k (``select="cv"``, ``lobes`` = the largest k): the fitted lights are split into
+``folds`` seeded random folds; per fold the staged fit (below) runs on the other folds' lights and each stage
+j = 1..k is scored on the fold's lights; per field the smallest j whose validation squared error (summed over
+all fitted lights) is within one standard error of the smallest is chosen (the one-standard-error rule of
+cross-validation), and the stage-j fit on all fitted lights is kept, the remaining lobes stored as null lobes
+(same layout, same shader).  The number of lobes used per field is
+:func:`lobes_used`, counted into the fit record (``lobes_used``: histogram).
 
 Initialisation and the "more lobes never fit worse" guarantee (:func:`fit_fields`), staged:
 
@@ -40,7 +75,7 @@ from :data:`LM_DEFAULTS`); the model never resolves them itself.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,17 +87,38 @@ from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
 from btfbench.fitting.options import LMOptions
 
 from btfbench.models.base import Model
+from btfbench.models.lafortune import exponent_bound
 from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
-           "initial_theta", "bounds",
-           "N_MIN", "N_MAX", "MAX_LOG"]
+           "initial_theta", "bounds", "lobes_used", "lobe_exponent_bound", "peak_kappa", "cv_folds",
+           "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS"]
 
 N_MIN = 0.25
+#: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
 N_MAX = 256.0
-G_MIN, G_MAX = -30.0, 4.0
+#: Lower bound of the third internal parameter (``h``, or ``g``: log value on the normalised field); a null
+#: lobe sits there.  The upper bound is ``log(peak_max)``.
+G_MIN = -30.0
+#: Default ``peak_max``: a lobe's value half a light spacing off its axis is at most the field's largest fitted
+#: sample (module docstring).
+PEAK_MAX = 1.1
+#: The bounds before issue 11 (a peak up to e^4 ~ 55x the field maximum, exponents up to 256): pass them as
+#: ``KLobe(..., **LEGACY_BOUNDS)`` to measure against.
+LEGACY_BOUNDS = {"peak_max": float(np.exp(4.0)), "exponent_max": 256.0, "peak_reference": "axis"}
+#: Where ``peak_max`` bounds a lobe: half the mean light spacing off its axis, or on it (module docstring).
+PEAK_REFERENCES = ("half_spacing", "axis")
 PQ_MAX = 20.0
+#: ``select="cv"``: folds of the fitted lights.
+CV_FOLDS = 4
+SELECTIONS = ("fixed", "cv")
+#: A new lobe starts at most at this fraction of ``peak_max``: a start on the bound would stay there under the
+#: MINUIT reparametrisation of the jaxopt and optimistix backends (zero derivative at the bound).
+START_PEAK = 0.9
+#: A lobe whose peak is below this fraction of the field's largest lobe peak counts as unused
+#: (:func:`lobes_used`); null lobes have e^-30.
+NULL_PEAK = 1e-6
 _DOT_MIN = 1e-6
 _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: klobe's LM preferences (``KLobe.lm_defaults``): the batched backend (benchmarks/bench_fit.py: several times
@@ -91,9 +147,21 @@ def klobe_luminance(lobes, light):
 @register
 @dataclass(frozen=True)
 class KLobe(Model):
-    """Sum of ``lobes`` cosine-power lobes per reflectance field and texel (paper eq. 1)."""
+    """Sum of ``lobes`` cosine-power lobes per reflectance field and texel (paper eq. 1).
+
+    ``peak_max``: largest value of a lobe at ``peak_reference`` (``"half_spacing"``: half the mean fitted-light
+    spacing off its axis; ``"axis"``: its peak), relative to the field's largest fitted sample; ``exponent_max``:
+    largest exponent (``None``: :func:`lobe_exponent_bound` of the fitted lights); ``select``: ``"fixed"``
+    (``lobes`` lobes, the staged fit) or ``"cv"`` (per field the k <= ``lobes`` chosen by cross-validation on
+    ``folds`` folds of the fitted lights; module docstring).  ``LEGACY_BOUNDS`` gives the old bounds.
+    """
 
     lobes: int = 2
+    peak_max: float = PEAK_MAX
+    peak_reference: str = "half_spacing"
+    exponent_max: float | None = None
+    select: str = "fixed"
+    folds: int = CV_FOLDS
 
     id: ClassVar[str] = "klobe"
     per_view: ClassVar[bool] = True
@@ -104,6 +172,16 @@ class KLobe(Model):
     def __post_init__(self):
         if not 1 <= int(self.lobes) <= 4:
             raise ValueError(f"klobe needs 1..4 lobes, got {self.lobes}")
+        if not float(self.peak_max) > 0:
+            raise ValueError(f"klobe peak_max must be positive, got {self.peak_max}")
+        if self.exponent_max is not None and not float(self.exponent_max) >= N_MIN:
+            raise ValueError(f"klobe exponent_max must be at least {N_MIN} (or None), got {self.exponent_max}")
+        if self.peak_reference not in PEAK_REFERENCES:
+            raise ValueError(f"klobe peak_reference must be one of {PEAK_REFERENCES}, got {self.peak_reference!r}")
+        if self.select not in SELECTIONS:
+            raise ValueError(f"klobe select must be one of {SELECTIONS}, got {self.select!r}")
+        if not 2 <= int(self.folds) <= 20:
+            raise ValueError(f"klobe folds must lie in 2..20, got {self.folds}")
 
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"lobes": (int(self.lobes), 4)}
@@ -137,54 +215,78 @@ class KLobe(Model):
         return {"lobes": p}
 
     def fit_chunk(self, lum, views, lights, options):
-        """Fit every field of ``N`` texels: ``lum`` ``[V, L, N]`` -> ``lobes`` ``[V, N, k, 4]``, stats ``[V, N]``."""
+        """Fit every field of ``N`` texels: ``lum`` ``[V, L, N]`` -> ``lobes`` ``[V, N, k, 4]``, stats ``[V, N]``
+        (``lights`` ``[L, 3]``: the fitted lights; ``options.seed`` seeds the CV folds)."""
         lum = np.asarray(lum, dtype=np.float32)
         n_views, n_lights, n = lum.shape
         fields = lum.transpose(0, 2, 1).reshape(n_views * n, n_lights)
-        lobes, stats = fit_fields(fields, lights, int(self.lobes), options.lm)
+        lobes, stats = fit_fields(fields, lights, int(self.lobes), options.lm, peak_max=self.peak_max,
+                                  exponent_max=self.exponent_max, select=self.select, folds=self.folds,
+                                  seed=options.seed, peak_reference=self.peak_reference)
         params = {"lobes": lobes.reshape(n_views, n, int(self.lobes), 4)}
         return params, {k: v.reshape(n_views, n) for k, v in stats.items()}
+
+    def record_entries(self, params: dict) -> dict:
+        """``lobes_used``: how many fields (views x texels) use 0..k lobes (:func:`lobes_used`), keys ``"0"``..
+        ``"k"``; ``select="cv"`` chooses them, a fixed-k fit has fewer only where a stage did not improve."""
+        used = lobes_used(np.asarray(params["lobes"]))
+        counts = np.bincount(used.reshape(-1), minlength=int(self.lobes) + 1)
+        return {"lobes_used": {str(i): int(c) for i, c in enumerate(counts)}}
 
 
 # --- internal parametrisation: residual and analytic Jacobian ----------------------------------------------------
 
 
-def _lobe_values(theta, lights):
+def _unpack(shared):
+    """``shared`` is ``lights [L, 3]`` (``kappa = 0``: the third parameter is ``g``) or ``(lights, kappa)``."""
+    if isinstance(shared, (tuple, list)):
+        return shared[0], shared[1]
+    return shared, 0.0
+
+
+def _lobe_values(theta, shared):
     """Per-lobe values ``[L, k, *batch]`` and the pieces of their derivatives, ``theta`` ``[4k, *batch]`` =
-    (p, q, g, n) x k; trailing batch dimensions broadcast (the batched LM passes ``[4k, B]``)."""
+    (p, q, h, n) x k with ``g = h + n kappa`` (``shared`` = ``lights`` or ``(lights, kappa)``, see
+    :func:`lobe_residual`); trailing batch dimensions broadcast (the batched LM passes ``[4k, B]``).  The
+    returned ``log_dot`` is ``log(dot) + kappa``."""
+    lights, kappa = _unpack(shared)
     t = theta.reshape((-1, 4) + theta.shape[1:])
-    p, q, g, n = t[:, 0], t[:, 1], t[:, 2], t[:, 3]  # [k, *batch]
+    p, q, h, n = t[:, 0], t[:, 1], t[:, 2], t[:, 3]  # [k, *batch]
     expand = (slice(None), None) + (None,) * (theta.ndim - 1)
     lx, ly, lz = lights[:, 0][expand], lights[:, 1][expand], lights[:, 2][expand]  # [L, 1, 1...]
     inv_r = jax.lax.rsqrt(1.0 + p * p + q * q)
     dot = (lx * p + ly * q + lz) * inv_r  # [L, k, *batch]
     positive = dot > 0
     dot_c = jnp.maximum(dot, _DOT_MIN)
-    log_dot = jnp.log(dot_c)
-    value = jnp.where(positive, jnp.exp(jnp.clip(g + n * log_dot, -87.0, MAX_LOG)), 0.0)
+    log_dot = jnp.log(dot_c) + kappa
+    value = jnp.where(positive, jnp.exp(jnp.clip(h + n * log_dot, -87.0, MAX_LOG)), 0.0)
     return value, dot, dot_c, log_dot, p, q, n, inv_r, lx, ly
 
 
-def lobe_residual(theta, y, lights):
-    """Residual ``[L, *batch]`` = model - data of normalised fields ``y`` ``[L, *batch]`` at ``lights``
-    ``[L, 3]``, ``theta`` ``[4k, *batch]`` (one field: no batch dimensions)."""
-    value = _lobe_values(theta, lights)[0]
+def lobe_residual(theta, y, shared):
+    """Residual ``[L, *batch]`` = model - data of normalised fields ``y`` ``[L, *batch]``, ``theta``
+    ``[4k, *batch]`` (one field: no batch dimensions).
+
+    ``shared``: the lights ``[L, 3]`` (theta = (p, q, g, n) per lobe), or ``(lights, kappa)``: theta = (p, q, h, n)
+    with ``h = g - n kappa`` the log of the lobe's value at the angle ``acos(exp(-kappa))`` off its axis (the
+    parametrisation of the half-spacing peak bound, module docstring)."""
+    value = _lobe_values(theta, shared)[0]
     return jnp.sum(value, axis=1) - y
 
 
-def lobe_jacobian(theta, y, lights):
+def lobe_jacobian(theta, y, shared):
     """Analytic ``d residual / d theta`` ``[L, 4k, *batch]`` of :func:`lobe_residual`.
 
-    ``d/dg = f``, ``d/dn = f log(dot)``, ``d/dp = f n / dot * (lx - dot p / r) / r`` (same for q with ly), with
-    ``r = sqrt(1 + p^2 + q^2)``.
+    ``d/dh = f``, ``d/dn = f (log(dot) + kappa)``, ``d/dp = f n / dot * (lx - dot p / r) / r`` (same for q with
+    ly), with ``r = sqrt(1 + p^2 + q^2)`` (``kappa = 0``: h = g).
     """
-    value, dot, dot_c, log_dot, p, q, n, inv_r, lx, ly = _lobe_values(theta, lights)
+    value, dot, dot_c, log_dot, p, q, n, inv_r, lx, ly = _lobe_values(theta, shared)
     d_dot = value * n / dot_c
     d_p = d_dot * (lx - dot * p * inv_r) * inv_r
     d_q = d_dot * (ly - dot * q * inv_r) * inv_r
     g_col = value
     n_col = value * log_dot
-    # Columns in parameter order (p, q, g, n) per lobe, stacked once (no reshape: XLA can slice it back).
+    # Columns in parameter order (p, q, h, n) per lobe, stacked once (no reshape: XLA can slice it back).
     cols = [c[:, i] for i in range(value.shape[1]) for c in (d_p, d_q, g_col, n_col)]
     return jnp.stack(cols, axis=1)
 
@@ -233,82 +335,181 @@ def initial_theta(normalised, lights, k: int):
     return jnp.concatenate(parts, axis=-1)
 
 
-def bounds(k: int):
-    """Box bounds ``(lower [4k], upper [4k])`` of the internal parameters (module docstring)."""
+def lobe_exponent_bound(lights) -> float:
+    """Largest klobe exponent the light sampling ``lights [L, 3]`` (the fitted lights) resolves:
+    :func:`btfbench.models.lafortune.exponent_bound` (FWHM of ``cos(angle)^n`` >= the mean nearest-neighbour
+    light spacing; a klobe lobe has exactly that shape), within ``[N_MIN, N_MAX]``."""
+    return float(min(N_MAX, max(N_MIN, exponent_bound(lights))))
+
+
+class _Limits(NamedTuple):
+    """What bounds a fit: ``peak_max`` and ``n_max`` of :func:`bounds`, ``kappa`` of :func:`lobe_residual`."""
+
+    peak_max: float
+    n_max: float
+    kappa: float
+
+
+def peak_kappa(lights, peak_reference: str = "half_spacing") -> float:
+    """``kappa = -log cos(d / 2)`` of the mean nearest-neighbour spacing ``d`` of ``lights [L, 3]``
+    (``"half_spacing"``; from :func:`btfbench.models.lafortune.exponent_bound`, whose ``n`` has
+    ``cos(d / 2)^n = 1/2``: ``kappa = ln 2 / n``), or 0 (``"axis"``: the bound is on the peak itself)."""
+    if peak_reference not in PEAK_REFERENCES:
+        raise ValueError(f"peak_reference must be one of {PEAK_REFERENCES}, got {peak_reference!r}")
+    return float(np.log(2.0) / exponent_bound(lights)) if peak_reference == "half_spacing" else 0.0
+
+
+def bounds(k: int, peak_max: float = PEAK_MAX, n_max: float = N_MAX):
+    """Box bounds ``(lower [4k], upper [4k])`` of the internal parameters ``(p, q, h, n)`` per lobe:
+    ``|p|, |q| <= PQ_MAX``, ``G_MIN <= h <= log(peak_max)``, ``N_MIN <= n <= n_max`` (module docstring; ``h``
+    is ``g`` when ``kappa = 0``)."""
+    g_max = float(np.log(peak_max))
     lower = np.tile(np.array([-PQ_MAX, -PQ_MAX, G_MIN, N_MIN], np.float32), k)
-    upper = np.tile(np.array([PQ_MAX, PQ_MAX, G_MAX, N_MAX], np.float32), k)
+    upper = np.tile(np.array([PQ_MAX, PQ_MAX, g_max, n_max], np.float32), k)
     return jnp.asarray(lower), jnp.asarray(upper)
 
 
-def _solve(theta0, fields, lights, options):
-    k = theta0.shape[1] // 4
-    lower, upper = bounds(k)
+def _solve(theta0, fields, lights, options, limits: _Limits):
+    """One LM solve of internal ``theta0 [B, 4k]`` (``(p, q, h, n)``) on normalised ``fields [B, L]``."""
+    lower, upper = bounds(theta0.shape[1] // 4, limits.peak_max, limits.n_max)
+    shared = (lights, jnp.asarray(limits.kappa, jnp.float32))
     return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,
-                         upper=upper, shared=lights, broadcasting=True)
+                         upper=upper, shared=shared, broadcasting=True)
 
 
-def _model(theta, lights):
-    return jax.vmap(lambda t: jnp.sum(_lobe_values(t, lights)[0], axis=-1))(theta)
+def _model(theta, lights, kappa: float = 0.0):
+    """Normalised model ``[B, L]`` of internal ``theta [B, 4k]`` at ``lights [L, 3]``."""
+    shared = (lights, jnp.asarray(kappa, jnp.float32))
+    return jax.vmap(lambda t: jnp.sum(_lobe_values(t, shared)[0], axis=-1))(theta)
 
 
-def _fit_normalised(fields, lights, k, options, lowpass, init):
-    """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]``; internal theta ``[B, 4k]``."""
+def _pad_null(theta, k: int):
+    """``theta [B, 4j]`` with ``k - j`` null lobes appended -> ``[B, 4k]``."""
+    missing = k - theta.shape[1] // 4
+    if missing <= 0:
+        return theta
+    null = jnp.broadcast_to(jnp.tile(jnp.asarray(_NULL_LOBE, theta.dtype), missing), (theta.shape[0], 4 * missing))
+    return jnp.concatenate([theta, null], axis=-1)
+
+
+def _inside(lobe, limits: _Limits):
+    """New-lobe starts ``[B, 4j]`` given as ``(p, q, g, n)`` -> internal ``(p, q, h, n)``, ``h = g - n kappa``
+    at most ``log(START_PEAK * peak_max)`` (see :data:`START_PEAK`)."""
+    t = lobe.reshape(lobe.shape[0], -1, 4)
+    h = jnp.minimum(t[..., 2] - t[..., 3] * limits.kappa, float(np.log(START_PEAK * limits.peak_max)))
+    return t.at[..., 2].set(h).reshape(lobe.shape)
+
+
+def _fit_normalised(fields, lights, k, options, lowpass, init, limits):
+    """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]``.
+
+    Returns ``(stages, iterations [B], fallback [B])``: ``stages`` lists ``(theta [B, 4j], converged [B])`` for
+    j = 1..k (the stage-j solution; ``init="fixed"``: one entry, j = k); ``iterations`` is the sum over stages.
+    """
     b = fields.shape[0]
     if init == "fixed":
         # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
         guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
-        result = _solve(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), fields, lights, options)
-        return result.params, result.loss, result.converged, result.iterations, result.fallback
+        start = _inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), limits)
+        result = _solve(start, fields, lights, options, limits)
+        return [(result.params, result.converged)], result.iterations, result.fallback
     high = pinit.highpass(fields, lowpass)
-    candidates = jnp.concatenate([_broad_lobe(fields, lights), _new_lobe(fields, lights, high)], axis=0)
-    result = _solve(candidates, jnp.concatenate([fields, fields], axis=0), lights, options)
+    candidates = _inside(jnp.concatenate([_broad_lobe(fields, lights), _new_lobe(fields, lights, high)], axis=0),
+                         limits)
+    result = _solve(candidates, jnp.concatenate([fields, fields], axis=0), lights, options, limits)
     first_better = result.loss[:b] <= result.loss[b:]
     theta = jnp.where(first_better[:, None], result.params[:b], result.params[b:])
     loss = jnp.where(first_better, result.loss[:b], result.loss[b:])
     converged = jnp.where(first_better, result.converged[:b], result.converged[b:])
     iterations = jnp.maximum(result.iterations[:b], result.iterations[b:])
     fallback = result.fallback[:b] & result.fallback[b:]
+    stages = [(theta, converged)]
     for _ in range(2, k + 1):
-        unexplained = fields - _model(theta, lights)
-        lobe = _new_lobe(unexplained, lights, pinit.highpass(unexplained, lowpass))
-        stage = _solve(jnp.concatenate([theta, lobe], axis=-1), fields, lights, options)
-        null = jnp.broadcast_to(jnp.asarray(_NULL_LOBE, theta.dtype), (b, 4))
+        unexplained = fields - _model(theta, lights, limits.kappa)
+        lobe = _inside(_new_lobe(unexplained, lights, pinit.highpass(unexplained, lowpass)), limits)
+        stage = _solve(jnp.concatenate([theta, lobe], axis=-1), fields, lights, options, limits)
         keep_new = stage.loss <= loss
-        theta = jnp.where(keep_new[:, None], stage.params, jnp.concatenate([theta, null], axis=-1))
+        theta = jnp.where(keep_new[:, None], stage.params, _pad_null(theta, theta.shape[1] // 4 + 1))
         converged = jnp.where(keep_new, stage.converged, converged)
         loss = jnp.minimum(stage.loss, loss)
         iterations = iterations + stage.iterations
         fallback = fallback | stage.fallback
-    return theta, loss, converged, iterations, fallback
+        stages.append((theta, converged))
+    return stages, iterations, fallback
 
 
-def internal_to_pinned(theta, scale):
-    """Pinned ``(a, b, c, n)`` ``[B, k, 4]`` from internal ``theta`` ``[B, 4k]`` of fields normalised by
-    ``scale`` ``[B]``: ``(a, b, c) = u * exp((g + log scale) / n)`` (exponent clipped to :data:`MAX_LOG`)."""
+def internal_to_pinned(theta, scale, kappa: float = 0.0):
+    """Pinned ``(a, b, c, n)`` ``[B, k, 4]`` from internal ``theta`` ``[B, 4k]`` = ``(p, q, h, n)`` per lobe of
+    fields normalised by ``scale`` ``[B]``: ``(a, b, c) = u * exp((g + log scale) / n)`` with ``g = h + n kappa``
+    (exponent clipped to :data:`MAX_LOG`; ``kappa = 0``: the third parameter is ``g``)."""
     t = theta.reshape(theta.shape[0], -1, 4)
-    p, q, g, n = t[..., 0], t[..., 1], t[..., 2], t[..., 3]
+    p, q, n = t[..., 0], t[..., 1], t[..., 3]
+    g = t[..., 2] + n * kappa
     axis = jnp.stack([p, q, jnp.ones_like(p)], axis=-1) * jax.lax.rsqrt(1.0 + p * p + q * q)[..., None]
     length = jnp.exp(jnp.minimum((g + jnp.log(scale)[:, None]) / n, MAX_LOG))
     return jnp.concatenate([axis * length[..., None], n[..., None]], axis=-1)
 
 
-def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principal"):
-    """Fit k lobes to reflectance fields ``fields`` ``[B, L]`` (luminance) at ``lights`` ``[L, 3]``.
+def lobes_used(lobes) -> np.ndarray:
+    """Lobes in use per field: pinned ``lobes [..., k, 4]`` -> ``[...]`` int, counting the lobes whose peak
+    ``|(a, b, c)|^n`` is at least :data:`NULL_PEAK` x the field's largest lobe peak (0 for a dark field's
+    all-zero lobes).  Null lobes (a stage that did not improve, a k not chosen by ``select="cv"``) have e^-30."""
+    lobes = np.asarray(lobes, np.float64)
+    length = np.linalg.norm(lobes[..., :3], axis=-1)
+    with np.errstate(divide="ignore"):
+        log_peak = lobes[..., 3] * np.log(length)  # -inf for a zero lobe
+    top = np.max(log_peak, axis=-1, keepdims=True)
+    used = np.isfinite(log_peak) & (log_peak >= top + np.log(NULL_PEAK))
+    return used.sum(axis=-1).astype(np.int64)
+
+
+def cv_folds(n_lights: int, folds: int, seed: int = 0) -> np.ndarray:
+    """Fold of each fitted light ``[L]`` (int, ``0..folds-1``): a seeded random permutation dealt round-robin,
+    so fold sizes differ by at most one."""
+    if not 2 <= folds <= n_lights:
+        raise ValueError(f"select='cv' needs 2 <= folds <= fitted lights, got {folds} folds for {n_lights} lights")
+    order = np.random.default_rng(seed).permutation(n_lights)
+    fold_of = np.empty(n_lights, np.int64)
+    fold_of[order] = np.arange(n_lights) % folds
+    return fold_of
+
+
+def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principal", peak_max: float = PEAK_MAX,
+               exponent_max: float | None = None, select: str = "fixed", folds: int = CV_FOLDS, seed: int = 0,
+               peak_reference: str = "half_spacing"):
+    """Fit k lobes to reflectance fields ``fields`` ``[B, L]`` (luminance) at ``lights`` ``[L, 3]`` (unit, tangent
+    frame, z = normal; the fitted lights).
 
     ``init``: ``"principal"`` (the staged principal-direction initialisation of the module docstring) or
-    ``"fixed"`` (a data-independent guess, for comparison).  Returns ``(lobes [B, k, 4] float32 pinned
-    (a, b, c, n), stats)`` with stats ``converged``, ``iterations``, ``loss`` (mean squared luminance residual of
-    the pinned parameters), ``fallback`` -> ``[B]`` numpy arrays.
+    ``"fixed"`` (a data-independent guess, for comparison).  ``peak_max``: largest value of a lobe at
+    ``peak_reference`` (``"half_spacing"``: half the mean light spacing off its axis; ``"axis"``: its peak)
+    relative to the field's maximum (module docstring); ``exponent_max``: largest exponent (``None``: :func:`lobe_exponent_bound` of ``lights``;
+    capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or ``"cv"`` (per field the k' <= k chosen on
+    ``folds`` folds of ``lights``, seeded by ``seed``; needs ``init="principal"``; module docstring).
+
+    Returns ``(lobes [B, k, 4] float32 pinned (a, b, c, n), stats)`` with stats ``converged``, ``iterations``
+    (every LM iteration spent on the field, CV folds included), ``loss`` (mean squared luminance residual of the
+    pinned parameters), ``fallback`` and ``lobes_used`` (:func:`lobes_used`) -> ``[B]`` numpy arrays.
 
     ``options`` must be resolved LM settings (no ``"auto"`` / ``None``; the seam raises ``ValueError``
     otherwise): ``btfbench.fitting.driver.resolved_fit_options(KLobe(k), FitOptions(lm=...)).lm``, or
     ``LMOptions.resolved(**LM_DEFAULTS)`` for klobe's preferences.  Fields whose maximum is at most
     :data:`btfbench.data.chunks.DARK_LUMINANCE` are dark (null lobes, not fitted).
     """
+    if select not in SELECTIONS:
+        raise ValueError(f"select must be one of {SELECTIONS}, got {select!r}")
+    if select == "cv" and init != "principal":
+        raise ValueError("select='cv' scores the stages of the staged fit: it needs init='principal'")
     fields = np.asarray(fields, dtype=np.float32)
     lights = np.asarray(lights, dtype=np.float32)
     n_fields = fields.shape[0]
+    n_max = lobe_exponent_bound(lights) if exponent_max is None else float(min(N_MAX, exponent_max))
+    limits = _Limits(float(peak_max), n_max, peak_kappa(lights, peak_reference))
     lowpass = pinit.lowpass_matrix(lights)
+    cv = None
+    if select == "cv" and k > 1:
+        fold_of = cv_folds(len(lights), int(folds), seed)
+        cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
     batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),
@@ -318,28 +519,73 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         m = part.shape[0]
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
-        lobes, stats = _fit_batch(jnp.asarray(part), jnp.asarray(lights), k, options, jnp.asarray(lowpass), init)
+        lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
             out[name][start:start + m] = np.asarray(value)[:m]
+    out["lobes_used"] = lobes_used(out_lobes)
     return out_lobes, out
 
 
-def _fit_batch(fields, lights, k, options, lowpass, init):
-    # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
-    # active set between rounds (it needs concrete convergence flags).
+def _normalise(fields):
+    """``(clean [B, L], normalised [B, L], scale [B], dark [B], bad [B])``: non-finite fields zeroed, each
+    divided by its maximum (1 for dark fields)."""
     bad = ~jnp.all(jnp.isfinite(fields), axis=-1)
     clean = jnp.where(bad[:, None], 0.0, fields)
     scale = jnp.max(clean, axis=-1)
     dark = scale <= DARK_LUMINANCE
     scale = jnp.where(dark, 1.0, scale)
-    normalised = clean / scale[:, None]
-    theta, _, converged, iterations, fallback = _fit_normalised(normalised, lights, k, options, lowpass, init)
-    lobes = internal_to_pinned(theta, scale)
+    return clean, clean / scale[:, None], scale, dark, bad
+
+
+def _cv_choice(clean, lights, k, options, limits, cv):
+    """Per field the index ``j - 1`` ``[B]`` of the chosen stage j in 1..k, by the one-standard-error rule on
+    the folds ``cv`` (``[(train mask [L], lowpass of the training lights)]``): the smallest j whose validation
+    squared error, summed over all fitted lights, is at most the smallest one plus its standard error
+    (``sqrt(L var)`` of the per-light squared errors); also the LM iterations spent ``[B]``."""
+    sse = jnp.zeros((k, clean.shape[0]), jnp.float32)
+    sq_sq = jnp.zeros((k, clean.shape[0]), jnp.float32)
+    iterations = jnp.zeros(clean.shape[0], jnp.int32)
+    # Each fold is normalised by the maximum over *all* fitted lights, as the final fit is: the peak bound is
+    # then the same for the fold fits as for the fit they choose for (with the training maximum instead, a held-
+    # out brightest sample tightened the bound and k = 1 lost to stacked lobes on one-lobe fields).
+    _, _, scale, _, _ = _normalise(clean)
+    for train, lowpass in cv:
+        train_lights, test_lights = jnp.asarray(lights[train]), jnp.asarray(lights[~train])
+        normalised = clean[:, train] / scale[:, None]
+        stages, its, _ = _fit_normalised(normalised, train_lights, k, options, lowpass, "principal", limits)
+        iterations = iterations + its
+        truth = clean[:, ~train]
+        for j, (theta, _) in enumerate(stages):
+            squared = jnp.square(scale[:, None] * _model(theta, test_lights, limits.kappa) - truth)
+            sse = sse.at[j].add(jnp.sum(squared, axis=-1))
+            sq_sq = sq_sq.at[j].add(jnp.sum(squared * squared, axis=-1))
+    n = float(len(lights))
+    se = jnp.sqrt(jnp.maximum(sq_sq / n - jnp.square(sse / n), 0.0) * n)
+    best = jnp.argmin(sse, axis=0)
+    limit = jnp.take_along_axis(sse + se, best[None], axis=0)
+    return jnp.argmax(sse <= limit, axis=0), iterations
+
+
+def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv):
+    # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
+    # active set between rounds (it needs concrete convergence flags).
+    clean, normalised, scale, dark, bad = _normalise(fields)
+    lights_j = jnp.asarray(lights)
+    stages, iterations, fallback = _fit_normalised(normalised, lights_j, k, options, lowpass, init, limits)
+    if cv is None:
+        theta, converged = stages[-1]
+    else:
+        chosen, cv_iterations = _cv_choice(clean, lights, k, options, limits, cv)
+        iterations = iterations + cv_iterations
+        every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
+        theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]
+        converged = jnp.take_along_axis(jnp.stack([c for _, c in stages]), chosen[None], axis=0)[0]
+    lobes = internal_to_pinned(theta, scale, limits.kappa)
     null = dark | bad
     lobes = jnp.where(null[:, None, None], jnp.asarray([0.0, 0.0, 0.0, 1.0], lobes.dtype), lobes)
     lobes = jnp.where(jnp.isfinite(lobes), lobes, 0.0)
-    residual = klobe_luminance(lobes[:, None], lights[None]) - clean
+    residual = klobe_luminance(lobes[:, None], lights_j[None]) - clean
     loss = jnp.where(bad, LOSS_NONFINITE, jnp.mean(residual * residual, axis=-1))
     stats = {"converged": (converged | dark) & ~bad, "iterations": jnp.where(null, 0, iterations),
              "loss": loss, "fallback": (fallback & ~dark) | bad}

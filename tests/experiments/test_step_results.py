@@ -9,10 +9,11 @@ from btfbench.experiments.report import write_report
 from btfbench.experiments.runner import SECTIONS
 from btfbench.experiments.step_results import (AsymmetryResult, BudgetResult, Figure4Result, ParetoResult,
                                                RealDataResult, RenderResult, RunResults, StabilityResult,
-                                               SynthesisResult, Table1Result)
+                                               SynthesisResult, Table1Result, ViewHoldoutResult)
 
 TYPES = {"table1": Table1Result, "figure3": AsymmetryResult, "figure4": Figure4Result, "renders": RenderResult,
-         "pareto": ParetoResult, "stability": StabilityResult, "budget": BudgetResult,
+         "pareto": ParetoResult, "stability": StabilityResult, "view_holdout": ViewHoldoutResult,
+         "budget": BudgetResult,
          "real_data": RealDataResult, "synthesis": SynthesisResult}
 
 

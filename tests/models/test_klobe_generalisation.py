@@ -1,0 +1,211 @@
+"""klobe fits that generalise (issue 11): bounded lobes do not blow up between sparse lights, and the per-field
+choice of k by cross-validation inside the fitted lights (``select="cv"``).
+
+The failure these tests catch: with the old bounds (a lobe peak up to e^4 ~ 55x the field maximum, exponents up
+to 256; ``LEGACY_BOUNDS``) LM parks a tall, narrow lobe between sparse fitted lights, and k = 3 scores far worse
+than k = 1 on held-out lights.  Each generalisation test first shows the old bounds failing on its data.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from btfbench.data.directions import Sampling, sph_to_vec, ubo2003
+from btfbench.fitting.driver import fit_btf, resolved_fit_options
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit_fields, klobe_luminance,
+                                   lobe_exponent_bound, lobes_used, peak_kappa)
+from btfbench.models.lafortune import exponent_bound
+
+#: The stated bound: k = 3's held-out RMSE is at most this multiple of k = 1's.
+HELDOUT_RATIO = 1.1
+
+
+def _lm(**kw) -> LMOptions:
+    return resolved_fit_options(KLobe(), FitOptions(lm=LMOptions(**kw))).lm
+
+
+OPTIONS = _lm(max_iter=50, compact_every=0)  # one while loop per solve: fewer compiled shapes
+
+
+def _axes(rng, n, theta_lo, theta_hi):
+    t = np.deg2rad(rng.uniform(theta_lo, theta_hi, n))
+    p = rng.uniform(0, 2 * np.pi, n)
+    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+
+
+def _fields(lights, n, seed, exponents=(20.0, 60.0), two=True, noise=0.01):
+    """Luminance fields ``[n, L]``: a broad lobe (n 1..3, peak 0.3..0.6, <= 20 deg off the normal) plus, with
+    ``two``, a glossy one (exponent in ``exponents``, peak 0.3..0.8, 20..50 deg off), Gaussian noise of ``noise``
+    x the field maximum, clipped at 0."""
+    rng = np.random.default_rng(seed)
+    y = rng.uniform(0.3, 0.6, n)[:, None] * np.clip(_axes(rng, n, 0, 20) @ lights.T, 0, None) ** rng.uniform(1, 3, n)[:, None]
+    if two:
+        glossy = np.clip(_axes(rng, n, 20, 50) @ lights.T, 0, None) ** rng.uniform(*exponents, n)[:, None]
+        y = y + rng.uniform(0.3, 0.8, n)[:, None] * glossy
+    y = y + rng.normal(0, noise, y.shape) * y.max(axis=1, keepdims=True)
+    return np.clip(y, 0, None).astype(np.float32)
+
+
+def _dome():
+    """48 lights like a hand-built RTI dome: 4 rings x 12 azimuths (theta 15, 35, 55, 72 deg), jittered."""
+    rng = np.random.default_rng(0)
+    theta = np.repeat([15.0, 35.0, 55.0, 72.0], 12) + rng.uniform(-4, 4, 48)
+    phi = np.tile(np.arange(12) * 30.0, 4) + np.repeat([0, 15, 0, 15], 12) + rng.uniform(-6, 6, 48)
+    return sph_to_vec(theta, phi).astype(np.float32)
+
+
+def _heldout_rmse(fields, lights, held, k, **bounds):
+    lobes, _ = fit_fields(fields[:, ~held], lights[~held], k, OPTIONS, **bounds)
+    pred = np.asarray(klobe_luminance(jnp.asarray(lobes)[:, None], jnp.asarray(lights[held])[None]))
+    return float(np.sqrt(np.mean((pred - fields[:, held]) ** 2))), lobes
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_half_spacing_parametrisation_jacobian_and_pinned_form(rng, k):
+    """With ``kappa`` (the half-spacing peak bound) the analytic Jacobian still matches forward mode, and the
+    pinned lobes evaluate to the internal model: ``h = g - n kappa``."""
+    import jax
+
+    from btfbench.models.klobe import internal_to_pinned, lobe_jacobian, lobe_residual
+
+    lights = ubo2003().vectors.astype(np.float32)
+    shared = (jnp.asarray(lights), jnp.asarray(0.05, jnp.float32))
+    theta = np.concatenate([[rng.normal(0, 0.4), rng.normal(0, 0.4), np.log(rng.uniform(0.2, 0.8)),
+                             rng.uniform(1, 30)] for _ in range(k)]).astype(np.float32)
+    y = rng.uniform(0, 1, len(lights)).astype(np.float32)
+    analytic = lobe_jacobian(jnp.asarray(theta), y, shared)
+    forward = jax.jacfwd(lobe_residual)(jnp.asarray(theta), y, shared)
+    np.testing.assert_allclose(np.asarray(analytic), np.asarray(forward), atol=1e-5, rtol=1e-5)
+    internal = 2.0 * np.asarray(lobe_residual(jnp.asarray(theta), np.zeros(len(lights), np.float32), shared))
+    pinned = np.asarray(internal_to_pinned(jnp.asarray(theta[None]), jnp.asarray([2.0]), 0.05))
+    got = np.asarray(klobe_luminance(jnp.asarray(pinned)[:, None], jnp.asarray(lights)[None]))[0]
+    np.testing.assert_allclose(got, internal, rtol=1e-4, atol=1e-6)
+
+
+def test_exponent_bound_is_lafortunes_and_the_fit_keeps_both_bounds():
+    """klobe's exponent bound is Lafortune's light-spacing bound (same cos^n lobe shape); fitted lobes respect
+    it and the peak bound: a lobe's value half a light spacing off its axis, ``peak cos(d / 2)^n``, is at most
+    peak_max x the field's largest fitted sample, so its peak is at most twice that."""
+    bonn = ubo2003().vectors
+    assert lobe_exponent_bound(bonn) == pytest.approx(exponent_bound(bonn))
+    lights = _dome()
+    fields = _fields(lights, 64, seed=3, exponents=(100.0, 400.0))
+    lobes, stats = fit_fields(fields, lights, 2, OPTIONS)
+    n_max = lobe_exponent_bound(lights)
+    assert 40 < n_max < 120  # a 48-light dome resolves far less than the old 256
+    assert lobes[..., 3].max() <= n_max * (1 + 1e-5)
+    peaks = np.linalg.norm(lobes[..., :3], axis=-1).astype(np.float64) ** lobes[..., 3]
+    field_max = fields.max(axis=1, keepdims=True)
+    kappa = peak_kappa(lights)
+    assert kappa == pytest.approx(np.log(2) / exponent_bound(lights))
+    assert np.all(peaks * np.exp(-lobes[..., 3] * kappa) <= PEAK_MAX * field_max * (1 + 1e-3))
+    assert np.all(peaks <= 2 * PEAK_MAX * field_max * (1 + 1e-3))
+    assert np.any(lobes[..., 3] > 0.99 * n_max)  # the true exponents (100-400) are beyond it: the bound acts
+    np.testing.assert_array_equal(stats["lobes_used"], lobes_used(lobes))
+
+
+def test_sparse_lights_k3_stays_within_bound_of_k1_and_old_bounds_do_not():
+    """Synthetic sparse-light capture (48-light dome, 10 lights held out, a broad and a glossy lobe per field):
+    k = 3's held-out RMSE stays within HELDOUT_RATIO x k = 1's; with the old bounds it does not."""
+    lights = _dome()
+    held = np.zeros(len(lights), bool)
+    held[np.random.default_rng(1).choice(len(lights), 10, replace=False)] = True
+    fields = _fields(lights, 512, seed=2)
+    k1, _ = _heldout_rmse(fields, lights, held, 1)
+    k3, _ = _heldout_rmse(fields, lights, held, 3)
+    old_k1, _ = _heldout_rmse(fields, lights, held, 1, **LEGACY_BOUNDS)
+    old_k3, old_lobes = _heldout_rmse(fields, lights, held, 3, **LEGACY_BOUNDS)
+    assert old_k3 > 2 * old_k1, (old_k3, old_k1)  # the real failure, reproduced
+    assert old_lobes[..., 3].max() > 2 * lobe_exponent_bound(lights[~held])
+    assert k3 <= HELDOUT_RATIO * k1, (k3, k1)
+
+
+def _rti(data: Path, name: str):
+    folder = data / name
+    if not (folder / "dirs.lp").is_file():
+        pytest.skip(f"real capture {folder} not present")
+    from btfbench.data.io.rti import read_rti
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return read_rti(folder, max_size=16)
+
+
+@pytest.mark.parametrize("capture", ["rti-realrti/item9", "rti-realrti/item10"])
+def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture):
+    """The issue's captures (48 lights, the real-data study's held-out 20 %, 16 px): k = 3 keeps its held-out
+    RMSE within HELDOUT_RATIO x k = 1's; the old bounds do not (item10 k = 3 was 10x k = 1 here)."""
+    from btfbench.fitting.evaluation import score
+
+    btf = _rti(shared_data, capture)
+    rng = np.random.default_rng(0)  # as btfbench.experiments.studies.real_data draws the held-out lights
+    mask = np.ones(btf.n_lights, dtype=bool)
+    mask[rng.choice(btf.n_lights, size=max(1, int(round(0.2 * btf.n_lights))), replace=False)] = False
+    options = FitOptions(lm=LMOptions(max_iter=50, compact_every=0), light_mask=tuple(bool(b) for b in mask))
+
+    def rmse(**kw):
+        return score(btf, fit_btf(KLobe(**kw), btf, options), lights="heldout")["rmse"]
+
+    k1, k3 = rmse(lobes=1), rmse(lobes=3)
+    old_k1, old_k3 = rmse(lobes=1, **LEGACY_BOUNDS), rmse(lobes=3, **LEGACY_BOUNDS)
+    assert old_k3 > 1.5 * old_k1, (old_k3, old_k1)
+    assert k3 <= HELDOUT_RATIO * k1, (k3, k1)
+
+
+def test_cv_folds_are_seeded_and_balanced():
+    a, b = cv_folds(38, 4, seed=0), cv_folds(38, 4, seed=0)
+    np.testing.assert_array_equal(a, b)
+    assert sorted(np.bincount(a).tolist()) == [9, 9, 10, 10]
+    assert not np.array_equal(a, cv_folds(38, 4, seed=1))
+    with pytest.raises(ValueError, match="folds"):
+        cv_folds(3, 4)
+
+
+@pytest.mark.slow  # about 45 s on the shared 2-core machine (CV: 3 folds + the final fit, 3 stages each)
+def test_cv_picks_one_lobe_for_one_lobe_fields_and_two_for_two():
+    """``select="cv"`` with up to 3 lobes on the Bonn lights: one-lobe fields get k = 1, two-lobe fields (a
+    broad and a glossy lobe) k = 2; the unused lobes are null lobes, so the fit equals the chosen k's."""
+    lights = ubo2003().vectors.astype(np.float32)
+    one = _fields(lights, 64, seed=5, two=False, noise=0.005)
+    two = _fields(lights, 64, seed=6, noise=0.005)
+    lobes, stats = fit_fields(np.concatenate([one, two]), lights, 3, OPTIONS, select="cv", folds=3, seed=0)
+    used = stats["lobes_used"]
+    assert np.mean(used[:64] == 1) >= 0.9, np.bincount(used[:64], minlength=4)
+    assert np.mean(used[64:] == 2) >= 0.8 and np.mean(used[64:] >= 2) >= 0.85, np.bincount(used[64:], minlength=4)
+    fixed2, _ = fit_fields(two, lights, 2, OPTIONS)
+    picked = used[64:] == 2
+    np.testing.assert_allclose(klobe_luminance(lobes[64:][picked][:, None], lights[None]),
+                               klobe_luminance(fixed2[picked][:, None], lights[None]), atol=1e-5)
+
+
+@pytest.mark.slow  # about 22 s on the shared 2-core machine, nearly all of it XLA compiling the fold solves
+def test_cv_choice_is_recorded_in_the_fit():
+    """The chosen-k histogram of a ``select="cv"`` fit is in its record (``lobes_used``), layout unchanged."""
+    from btfbench.data.container import BTF
+
+    bonn = ubo2003()
+    lum = np.concatenate([_fields(bonn.vectors, 16, seed=7, two=False), _fields(bonn.vectors, 16, seed=8)])
+    grey = np.repeat(lum.reshape(2, 4, 4, -1).transpose(0, 3, 1, 2)[..., None], 3, axis=-1)  # [2 views, L, 4, 4, 3]
+    views = Sampling(name="two", theta=bonn.theta[[0, 20]], phi=bonn.phi[[0, 20]])
+    btf = BTF(data=np.ascontiguousarray(grey), view_sampling=views, light_sampling=bonn)
+    fit = fit_btf(KLobe(lobes=2, select="cv", folds=3), btf, FitOptions(lm=LMOptions(max_iter=30, compact_every=0)))
+    assert fit.params["lobes"].shape == (2, 4, 4, 2, 4)
+    used = fit.record["lobes_used"]
+    assert set(used) == {"0", "1", "2"} and sum(used.values()) == 2 * 4 * 4
+    counts = np.bincount(lobes_used(fit.params["lobes"]).ravel(), minlength=3)
+    assert [used[str(i)] for i in range(3)] == counts.tolist()
+    assert used["1"] >= 12 and used["2"] >= 12  # view 0: one-lobe fields, view 1: two-lobe fields
+
+
+def test_options_are_checked():
+    for bad in ({"peak_max": 0.0}, {"exponent_max": 0.1}, {"select": "aic"}, {"folds": 1}):
+        with pytest.raises(ValueError):
+            KLobe(**bad)
+    with pytest.raises(ValueError, match="init='principal'"):
+        fit_fields(np.ones((2, 81), np.float32), ubo2003().vectors, 2, OPTIONS, init="fixed", select="cv")
