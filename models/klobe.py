@@ -74,6 +74,7 @@ from :data:`LM_DEFAULTS`); the model never resolves them itself.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
@@ -182,6 +183,14 @@ class KLobe(Model):
             raise ValueError(f"klobe select must be one of {SELECTIONS}, got {self.select!r}")
         if not 2 <= int(self.folds) <= 20:
             raise ValueError(f"klobe folds must lie in 2..20, got {self.folds}")
+
+    @property
+    def label(self) -> str:
+        """``klobe(lobes=k)`` plus the options that differ from their defaults (``options()`` keeps them all),
+        so a default fit keeps the label it had before the bound options existed."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        opts = {k: v for k, v in self.options().items() if k == "lobes" or v != defaults[k]}
+        return "klobe(" + ",".join(f"{k}={v}" for k, v in opts.items()) + ")"
 
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"lobes": (int(self.lobes), 4)}

@@ -204,6 +204,9 @@ def test_cv_choice_is_recorded_in_the_fit():
 
 
 def test_options_are_checked():
+    assert KLobe(2).label == "klobe(lobes=2)"  # default fits keep their label; the options are all recorded
+    assert KLobe(3, select="cv").label == "klobe(lobes=3,select=cv)"
+    assert KLobe(2).options()["peak_max"] == PEAK_MAX
     for bad in ({"peak_max": 0.0}, {"exponent_max": 0.1}, {"select": "aic"}, {"folds": 1}):
         with pytest.raises(ValueError):
             KLobe(**bad)
