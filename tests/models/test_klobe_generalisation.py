@@ -22,8 +22,9 @@ from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit
                                    lobe_exponent_bound, lobes_used, peak_kappa)
 from btfbench.models.lafortune import exponent_bound
 
-#: The stated bound: k = 3's held-out RMSE is at most this multiple of k = 1's.
-HELDOUT_RATIO = 1.1
+#: The stated bound: k = 3's held-out RMSE is at most this multiple of k = 1's, i.e. its held-out PSNR at most
+#: 1 dB below (the issue's criterion).
+HELDOUT_RATIO = 10 ** (1 / 20)
 
 
 def _lm(**kw) -> LMOptions:
