@@ -6,7 +6,7 @@ table1's), with the real-data study's held-out lights (``experiments/studies.py`
 lights drawn by ``numpy.random.default_rng(0)``).  Each model is fitted on the other 80 % and scored on the
 held-out lights by :func:`btfbench.fitting.evaluation.score`: PTM, klobe k = 1, 2, 3 with the old bounds
 (``btfbench.models.klobe.LEGACY_BOUNDS``: peak <= e^4 x the field maximum, exponents <= 256), with the new
-defaults (a lobe's value half a light spacing off its axis <= the field maximum, exponents <= the
+defaults (a lobe's value half a light spacing off its axis <= 1.1 x the field maximum, exponents <= the
 light-spacing bound) and klobe with the per-field k <= 2 or 3 chosen by cross-validation inside the fitted
 lights (``select="cv"``).
 
@@ -17,7 +17,9 @@ materials at ``--texels`` texels, 81 x 81 Bonn sampling, old bounds against new 
     python benchmarks/bench_generalisation.py --size 32 --csv out.csv
     python benchmarks/bench_generalisation.py --no-real --synthetic --texels 8
 
-Prints tables; no assertions.  Fit times are wall seconds on whatever the machine is doing (shared here).
+Prints tables; no assertions.  Fit times are wall seconds on whatever the machine is doing (shared here), and
+the first fit of each (lights, k) shape includes XLA compilation (the old-bounds rows run first), so they are
+not rates.  LM settings: klobe's own (tol 1e-4); table1.toml's real-data study runs with ``tol = 1e-6``.
 """
 
 from __future__ import annotations

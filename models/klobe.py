@@ -492,9 +492,10 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     ``init``: ``"principal"`` (the staged principal-direction initialisation of the module docstring) or
     ``"fixed"`` (a data-independent guess, for comparison).  ``peak_max``: largest value of a lobe at
     ``peak_reference`` (``"half_spacing"``: half the mean light spacing off its axis; ``"axis"``: its peak)
-    relative to the field's maximum (module docstring); ``exponent_max``: largest exponent (``None``: :func:`lobe_exponent_bound` of ``lights``;
-    capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or ``"cv"`` (per field the k' <= k chosen on
-    ``folds`` folds of ``lights``, seeded by ``seed``; needs ``init="principal"``; module docstring).
+    relative to the field's maximum (module docstring); ``exponent_max``: largest exponent (``None``:
+    :func:`lobe_exponent_bound` of ``lights``; capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or
+    ``"cv"`` (per field the k' <= k chosen by cross-validation on ``folds`` folds of ``lights``, seeded by
+    ``seed``; needs ``init="principal"``; module docstring).
 
     Returns ``(lobes [B, k, 4] float32 pinned (a, b, c, n), stats)`` with stats ``converged``, ``iterations``
     (every LM iteration spent on the field, CV folds included), ``loss`` (mean squared luminance residual of the

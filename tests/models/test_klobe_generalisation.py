@@ -11,6 +11,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -18,8 +19,9 @@ import pytest
 from btfbench.data.directions import Sampling, sph_to_vec, ubo2003
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
-from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit_fields, klobe_luminance,
-                                   lobe_exponent_bound, lobes_used, peak_kappa)
+from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit_fields, internal_to_pinned,
+                                   klobe_luminance, lobe_exponent_bound, lobe_jacobian, lobe_residual, lobes_used,
+                                   peak_kappa)
 from btfbench.models.lafortune import exponent_bound
 
 #: The stated bound: k = 3's held-out RMSE is at most this multiple of k = 1's, i.e. its held-out PSNR at most
@@ -45,7 +47,8 @@ def _fields(lights, n, seed, exponents=(20.0, 60.0), two=True, noise=0.01):
     ``two``, a glossy one (exponent in ``exponents``, peak 0.3..0.8, 20..50 deg off), Gaussian noise of ``noise``
     x the field maximum, clipped at 0."""
     rng = np.random.default_rng(seed)
-    y = rng.uniform(0.3, 0.6, n)[:, None] * np.clip(_axes(rng, n, 0, 20) @ lights.T, 0, None) ** rng.uniform(1, 3, n)[:, None]
+    amplitude = rng.uniform(0.3, 0.6, n)[:, None]
+    y = amplitude * np.clip(_axes(rng, n, 0, 20) @ lights.T, 0, None) ** rng.uniform(1, 3, n)[:, None]
     if two:
         glossy = np.clip(_axes(rng, n, 20, 50) @ lights.T, 0, None) ** rng.uniform(*exponents, n)[:, None]
         y = y + rng.uniform(0.3, 0.8, n)[:, None] * glossy
@@ -71,10 +74,6 @@ def _heldout_rmse(fields, lights, held, k, **bounds):
 def test_half_spacing_parametrisation_jacobian_and_pinned_form(rng, k):
     """With ``kappa`` (the half-spacing peak bound) the analytic Jacobian still matches forward mode, and the
     pinned lobes evaluate to the internal model: ``h = g - n kappa``."""
-    import jax
-
-    from btfbench.models.klobe import internal_to_pinned, lobe_jacobian, lobe_residual
-
     lights = ubo2003().vectors.astype(np.float32)
     shared = (jnp.asarray(lights), jnp.asarray(0.05, jnp.float32))
     theta = np.concatenate([[rng.normal(0, 0.4), rng.normal(0, 0.4), np.log(rng.uniform(0.2, 0.8)),
