@@ -2,9 +2,12 @@
 
 Mean absolute luminance error: non-linear klobe (k = 2) < PTM < Lafortune (2 lobes); more lobes never fit
 worse (per field for klobe, per texel for lafortune: both fits start from the k - 1 solution).  The "fast"
-variant checks the ordering on one material, 8^2 texels and 6 views; it still takes ~30 s on 2 shared cores
-(jit compilation of the klobe and lafortune solvers dominates and does not shrink with the data), so it is
-marked slow as well: run ``pytest -m slow tests/models/test_ordering.py``.  The Table 1 one fits all three
+variant checks the ordering on knitted_wool at 8^2 texels with all 81 views; it still takes ~20 s on 2 shared
+cores (jit compilation of the klobe and lafortune solvers dominates and does not shrink with the data), so it
+is marked slow as well: run ``pytest -m slow tests/models/test_ordering.py``.  The ordering is a claim about
+the full view sampling and a representative patch: a per-texel Lafortune fit has an easier job on a handful of
+views, and corduroy's 8 x 8 corner lies on one ridge (Lafortune 0.010 < PTM 0.017 there, 0.078 > 0.030 at
+32^2), so neither a view subset nor that crop is used for the fast check.  The Table 1 one fits all three
 materials at 16^2 texels, 11 views (all rings), k = 1, 2 (~1.5 min each; all 81 views take > 15 min).
 """
 
@@ -18,7 +21,6 @@ from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models import MODELS, get_model
 from btfbench.fitting.driver import fit_btf
 
-FAST_VIEWS = [0, 3, 10, 25, 50, 70]  # pole and rings 15..75 deg
 TABLE1_VIEWS = [0, 3, 9, 14, 22, 31, 45, 55, 62, 70, 80]  # 11 views over all rings and azimuths
 
 
@@ -51,8 +53,7 @@ def _check_ordering(btf, lobes=(1, 2)):
 @pytest.mark.slow
 def test_ordering_fast():
     synthetic = _materials()
-    btf = synthetic.generate("corduroy", texels=8, seed=0).subset(views=FAST_VIEWS)
-    _check_ordering(btf, lobes=(2,))
+    _check_ordering(synthetic.generate("knitted_wool", texels=8, seed=0), lobes=(2,))
 
 
 @pytest.mark.slow
