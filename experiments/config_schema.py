@@ -45,7 +45,8 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]] | None] = {
                   "models": ("strs", None)},
     "budget": {"mean_abs_luminance_error": ("float", (0.0, None)), "delta_e2000": ("float", (0.0, None))},
     "real_data": {"enabled": ("bool", None), "root": ("str", None), "holdout": ("float", (0.0, 0.99)),
-                  "max_size": ("int", (1, None)), "models": ("models", None)},
+                  "max_size": ("int", (1, None)), "models": ("models", None),
+                  "reject_outliers": ("bool", None)},
     "synthesis": {"sample": ("int", (1, None)), "size": ("int", _SIZE), "seed": ("int", None),
                   "textons": ("int", (1, None))},
     "paper": None,  # free-form

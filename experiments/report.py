@@ -14,7 +14,8 @@ import pandas as pd
 from btfbench.data.files import atomic_write_text
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.step_results import Table1Result
-from btfbench.experiments.studies import COLLAPSE_DB, TAIL_GUARD
+from btfbench.data.quality import OUTLIER_RATIO, OUTLIER_Z
+from btfbench.experiments.studies import COLLAPSE_DB, LOBE_TOLERANCE_DB, TAIL_GUARD, lobe_criterion
 from btfbench.experiments.tables import PAPER_TABLE1, REFERENCE_MODEL
 from btfbench.fitting.options import GENERIC_LM
 
@@ -257,6 +258,24 @@ def write_report(ctx: RunContext) -> None:
             lines += [f"Each capture downsampled to at most {rd.max_size} px; {int(rd.holdout * 100)} % of "
                       "its lights held out and scored (mean, p99 and maximum of |dY| and the fraction above 0.1 "
                       "over the held-out lights only).", "", _md(df, ".4g"), ""]
+            if "rejected_images" in df:
+                rejected = df.drop_duplicates("capture")
+                rejected = rejected[rejected["rejected_images"] != "-"]
+                lines += [("Images whose light failed are neither fitted nor scored (`btfbench.data.quality`: "
+                           f"mean luminance below {OUTLIER_RATIO:g}x a robust biquadratic fit over the light "
+                           f"directions and a robust z-score below -{OUTLIER_Z:g}; only darkening is flagged, "
+                           "since highlights are reflectance): "
+                           + "; ".join(f"{r.capture}: {r.rejected_images}" for r in rejected.itertuples()) + ".")
+                          if len(rejected) else "No image was rejected as a failed light.", ""]
+            crit = lobe_criterion(df)
+            if len(crit):
+                kept = crit.groupby("model", sort=False).agg(captures=("capture", "size"),
+                                                              keeps_k1=("keeps_k1", "sum"),
+                                                              reaches_ptm=("reaches_ptm", "sum")).reset_index()
+                lines += [f"More lobes must not cost held-out accuracy: per klobe variant, the captures on which "
+                          f"its held-out PSNR is at least k = 1's minus {LOBE_TOLERANCE_DB:g} dB (`keeps_k1`) "
+                          "and at least PTM's (`reaches_ptm`):", "", _md(kept, ".4g"), "",
+                          _md(crit, ".4g"), ""]
             lines += [f"Best model, by a stated robust rule: the highest held-out PSNR (the lowest RMSE) among the "
                       f"models whose held-out PSNR lies no more than {COLLAPSE_DB:g} dB below the simplest model's "
                       f"(the fewest stored floats per texel on that capture) and whose held-out p99 |dY| is at most "

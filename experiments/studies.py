@@ -14,6 +14,7 @@ import pandas as pd
 from btfbench.data.colour import luminance
 from btfbench.data.container import BTF
 from btfbench.data.io.rti import read_rti
+from btfbench.data.quality import photometric_outliers
 
 from btfbench.experiments import rendering, synthesis_study
 from btfbench.experiments.config import ModelSpec
@@ -22,7 +23,8 @@ from btfbench.experiments.services import fit_model, score_fit
 from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
 
-__all__ = ["stability", "budget", "real_data", "synthesis", "crop", "robust_choice", "COLLAPSE_DB", "TAIL_GUARD"]
+__all__ = ["stability", "budget", "real_data", "synthesis", "crop", "robust_choice", "lobe_criterion", "COLLAPSE_DB",
+           "TAIL_GUARD", "LOBE_TOLERANCE_DB"]
 
 
 def crop(btf, texels: int):
@@ -201,7 +203,12 @@ def budget(ctx: RunContext) -> BudgetResult:
 
 
 def real_data(ctx: RunContext) -> RealDataResult:
-    """Per-view models on every RTI capture in ../shared/data with held-out lights (fit 80 %, score 20 %)."""
+    """Per-view models on every RTI capture in ../shared/data with held-out lights (fit 80 %, score 20 %).
+
+    Images whose light failed (:func:`btfbench.data.quality.photometric_outliers`: much darker than their light
+    direction predicts) are left out of both the fit and the held-out score when ``reject_outliers`` is on (the
+    default); the table names them per capture.
+    """
     cfg = ctx.config.real_data
     if not cfg.get("enabled", True):
         return RealDataResult(table=None, note="disabled in the config")
@@ -210,6 +217,7 @@ def real_data(ctx: RunContext) -> RealDataResult:
     if not folders:
         return RealDataResult(table=None, note=f"skipped: no RTI captures found under {root}")
     holdout = float(cfg.get("holdout", 0.2))
+    reject = bool(cfg.get("reject_outliers", True))
     max_size = int(cfg.get("max_size", 48 if not ctx.quick else 16))
     specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
              for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
@@ -222,16 +230,21 @@ def real_data(ctx: RunContext) -> RealDataResult:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             btf = read_rti(folder, max_size=max_size)
+        rejected = photometric_outliers(btf).mask[0] if reject else np.zeros(btf.n_lights, dtype=bool)
+        usable = np.flatnonzero(~rejected)
         rng = np.random.default_rng(0)
-        mask = np.ones(btf.n_lights, dtype=bool)
-        mask[rng.choice(btf.n_lights, size=max(1, int(round(holdout * btf.n_lights))), replace=False)] = False
+        heldout = np.zeros(btf.n_lights, dtype=bool)
+        heldout[rng.choice(usable, size=max(1, int(round(holdout * usable.size))), replace=False)] = True
+        mask = ~heldout & ~rejected  # fitted lights; rejected images are neither fitted nor scored
+        rejected_names = ", ".join(Path(btf.meta["images"][i]).name for i in np.flatnonzero(rejected)) or "-"
         for spec in specs:
             fit, key, seconds, _ = fit_model(ctx, name, btf, spec, light_mask=mask, tag="real")
-            sc = score_fit(ctx, name, btf, fit, key, spec.label, lights=~mask, tag="real-heldout")
+            sc = score_fit(ctx, name, btf, fit, key, spec.label, lights=heldout, tag="real-heldout")
             texels = btf.height * btf.width
             floats = get_model(spec.id, **spec.options).memory_bytes(
                 btf.height, btf.width, btf.n_views, int(mask.sum())) / 4 / texels
-            rows.append({"capture": name, "lights": btf.n_lights, "held_out": int((~mask).sum()),
+            rows.append({"capture": name, "lights": btf.n_lights, "held_out": int(heldout.sum()),
+                         "rejected_images": rejected_names,
                          "size": f"{btf.height}x{btf.width}", "model": spec.label, "floats_per_texel": floats,
                          "heldout_mean_abs_luminance_error": sc["mean_abs_luminance_error"],
                          "heldout_psnr_db": sc.get("psnr"),
@@ -283,6 +296,34 @@ def robust_choice(df: pd.DataFrame) -> pd.DataFrame:
             eligible = pd.Series(sub.index == simplest, index=idx)
         df.loc[psnr[idx][eligible].idxmax(), "robust_best"] = True
     return df
+
+
+#: Generalisation criterion for klobe on real captures (issue 11): held-out PSNR of k = 2 and k = 3 at least
+#: that of k = 1 minus this many dB.
+LOBE_TOLERANCE_DB = 1.0
+
+
+def lobe_criterion(df: pd.DataFrame) -> pd.DataFrame:
+    """Per capture and klobe variant: does adding lobes keep the held-out PSNR, and does it reach PTM's?
+
+    ``df``: the real-data table (one row per capture and model label).  For every klobe label with ``lobes >=
+    2`` (fixed or ``select=cv``), one row: its held-out PSNR, k = 1's, the difference, ``keeps_k1`` (difference
+    >= -:data:`LOBE_TOLERANCE_DB`) and ``reaches_ptm`` (PSNR >= PTM's on that capture).  Empty when the table
+    lacks ``klobe(lobes=1)``.
+    """
+    rows = []
+    for capture, sub in df.groupby("capture", sort=False):
+        psnr = dict(zip(sub["model"], pd.to_numeric(sub["heldout_psnr_db"], errors="coerce").fillna(np.inf)))
+        k1, ptm = psnr.get("klobe(lobes=1)"), psnr.get("ptm")
+        if k1 is None:
+            continue
+        for label, value in psnr.items():
+            if not label.startswith("klobe(") or label == "klobe(lobes=1)":
+                continue
+            rows.append({"capture": capture, "model": label, "heldout_psnr_db": value, "k1_psnr_db": k1,
+                         "vs_k1_db": value - k1, "keeps_k1": bool(value - k1 >= -LOBE_TOLERANCE_DB),
+                         "ptm_psnr_db": ptm, "reaches_ptm": None if ptm is None else bool(value >= ptm)})
+    return pd.DataFrame(rows)
 
 
 def synthesis(ctx: RunContext) -> SynthesisResult:

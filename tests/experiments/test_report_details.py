@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from btfbench.experiments.studies import COLLAPSE_DB, TAIL_GUARD, robust_choice
+from btfbench.experiments.studies import COLLAPSE_DB, LOBE_TOLERANCE_DB, TAIL_GUARD, lobe_criterion, robust_choice
 from btfbench.experiments.tables import TAIL_COLUMNS
 
 SCORE_METRICS = ("mean_abs_luminance_error", "rmse", "psnr", *TAIL_COLUMNS, "delta_e2000", "nan_count")
@@ -135,6 +135,33 @@ def test_real_data_flags_collapsed_models_and_states_the_rule(runs):
     text = (out / "REPORT.md").read_text()
     assert f"no more than {COLLAPSE_DB:g} dB below the simplest model's" in text
     assert f"at most {TAIL_GUARD:g}x the capture's smallest" in text
+    # Failed lights (RealRTI item7 image31.jpg, item12 image10.jpg) are left out and named.
+    rejected = dict(zip(df["capture"], df["rejected_images"]))
+    if "rti-realrti/item7" in rejected:
+        assert rejected["rti-realrti/item7"] == "image31.jpg" and rejected["rti-realrti/item12"] == "image10.jpg"
+        assert rejected["rti-realrti/item9"] == "-"
+        assert "rti-realrti/item7: image31.jpg" in text
+        item7 = df[df["capture"] == "rti-realrti/item7"].iloc[0]
+        assert item7["held_out"] == round(0.2 * (item7["lights"] - 1))
+
+
+def test_lobe_criterion_per_variant():
+    df = pd.DataFrame({
+        "capture": ["a"] * 5 + ["b"] * 3,
+        "model": ["ptm", "klobe(lobes=1)", "klobe(lobes=2)", "klobe(lobes=3)", "klobe(lobes=3,select=cv)",
+                  "ptm", "klobe(lobes=1)", "klobe(lobes=2)"],
+        "heldout_psnr_db": [30.0, 32.0, 31.5, 30.5, None, 35.0, 34.0, 33.2],
+    })
+    out = lobe_criterion(df).set_index(["capture", "model"])
+    assert list(out.index) == [("a", "klobe(lobes=2)"), ("a", "klobe(lobes=3)"), ("a", "klobe(lobes=3,select=cv)"),
+                               ("b", "klobe(lobes=2)")]
+    assert out.loc[("a", "klobe(lobes=2)"), "vs_k1_db"] == pytest.approx(-0.5)
+    assert out.loc[("a", "klobe(lobes=2)"), "keeps_k1"] and out.loc[("a", "klobe(lobes=2)"), "reaches_ptm"]
+    assert not out.loc[("a", "klobe(lobes=3)"), "keeps_k1"]  # 1.5 dB below k = 1 > LOBE_TOLERANCE_DB
+    assert LOBE_TOLERANCE_DB == 1.0
+    assert out.loc[("a", "klobe(lobes=3,select=cv)"), "keeps_k1"]  # an exact fit (None) counts as +inf
+    assert out.loc[("b", "klobe(lobes=2)"), "keeps_k1"] and not out.loc[("b", "klobe(lobes=2)"), "reaches_ptm"]
+    assert lobe_criterion(df[df["model"] != "klobe(lobes=1)"]).empty
 
 
 def test_robust_choice_on_a_collapsed_klobe():
