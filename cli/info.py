@@ -7,7 +7,9 @@ from its fit (``model``, ``ptm_format``, ``lights`` None).
 A native store's ``content_hash`` is the one its sidecar records (``content_hash_verified`` false); ``--verify``
 recomputes it first and fails on a mismatch (as ``btfbench verify``).  ``stale_partial_output`` lists hidden
 ``.NAME.partial-*`` / ``.NAME.old-*`` siblings a killed writer left (:func:`btfbench.data.files.stale_siblings`;
-the next write to ``PATH`` removes them).
+the next write to ``PATH`` removes them).  An RTI capture lists ``failed_light_images``: images much darker than
+their light direction predicts (:func:`btfbench.data.quality.photometric_outliers`), which the real-data study
+leaves out.
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ def run(args) -> int:
                         components_per_channel=u["components"], scalar_bytes=u["scalar_bytes"],
                         cosine_in_file=u["cosine_in_file"], cosine_applied_on_read=u["cosine_applied_on_read"],
                         dynamic_range_reduction=u["dynamic_range_reduction"])
+        if layout == "rti":  # one view, every image in RAM already: name the images whose light failed
+            from btfbench.data.quality import photometric_outliers
+
+            info["failed_light_images"] = [Path(btf.meta["images"][i]).name
+                                           for i in photometric_outliers(btf).lights()]
     info["size_on_disk_bytes"] = _dir_size(path)
     if stale:
         info["stale_partial_output"] = [str(p) for p in stale]

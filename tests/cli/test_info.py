@@ -48,6 +48,20 @@ def test_info_on_rti_folder(tmp_path, capsys, rng):
     out = info(tmp_path / "c", capsys)
     assert out["layout"] == "rti"
     assert (out["views"], out["lights"], out["height"], out["width"], out["channels"]) == (1, 4, 6, 7, 3)
+    assert out["failed_light_images"] == []  # 4 lights: too few to judge
+
+
+def test_info_names_a_failed_light_image(tmp_path, capsys):
+    """A Lambertian dome capture of 24 lights, one image at 25 % brightness: info names that image."""
+    elev = np.radians(np.linspace(15, 75, 24))
+    azim = np.linspace(0, 2 * np.pi, 24, endpoint=False) * 5 % (2 * np.pi)
+    vectors = np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], -1)
+    albedo = np.linspace(0.3, 0.7, 6 * 7 * 3).reshape(6, 7, 3)
+    data = (albedo[None] * vectors[:, 2, None, None, None])[None].astype(np.float32)
+    data[0, 11] *= 0.25
+    write_rti(BTF(data, Sampling("v", [0], [0]), from_vectors(vectors)), tmp_path / "c", fmt="png")
+    out = info(tmp_path / "c", capsys)
+    assert len(out["failed_light_images"]) == 1 and "11" in out["failed_light_images"][0]
 
 
 def test_info_on_ptm(tmp_path, capsys, rng):
