@@ -12,13 +12,16 @@ neutral colour ``(1, 1, 1)`` (``Y(1, 1, 1) = 1`` for Rec.709 weights) instead of
 
 from __future__ import annotations
 
+import queue
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from btfbench.data.colour import luminance
 
-__all__ = ["Chunk", "iter_chunks", "light_indices", "rows_per_chunk", "tile_bounds", "field_colour", "DARK_LUMINANCE"]
+__all__ = ["Chunk", "iter_chunks", "prefetch", "light_indices", "rows_per_chunk", "tile_bounds", "field_colour",
+           "DARK_LUMINANCE"]
 
 #: Mean luminance at or below which a texel's average colour is undefined and set to neutral (1, 1, 1).
 DARK_LUMINANCE = 1e-10
@@ -110,6 +113,57 @@ def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = Fal
     finally:
         if bar is not None:
             bar.close()
+
+
+def prefetch(items, depth: int = 1):
+    """Yield the items of the iterable ``items`` in order, computing up to ``depth`` of them ahead in a
+    background thread (reading and converting the next chunk while the caller fits this one).
+
+    The producer is plain numpy / file reading, which releases the GIL, so on a machine whose second core the
+    fit leaves idle the read is hidden behind the fit.  An exception in the producer is raised in the caller
+    at the item where it occurred; closing the generator early (``break``, an exception or Ctrl-C in the
+    caller) stops the producer after the item it is reading.  Memory: at most ``depth + 1`` items alive.
+    """
+    if depth < 1:
+        yield from items
+        return
+    slots: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def produce():
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        slots.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            slots.put((done, None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            slots.put((done, exc))
+
+    worker = threading.Thread(target=produce, name="btfbench-prefetch", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item, exc = slots.get()
+            if item is done:
+                if exc is not None:
+                    raise exc
+                return
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                slots.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        worker.join()
 
 
 def field_colour(rgb: np.ndarray, lum: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:

@@ -19,12 +19,13 @@ flagged in ``stats["fallback"]`` (counted in ``record["convergence"]["fallback_c
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 
 import numpy as np
 
-from btfbench.data.chunks import field_colour, iter_chunks, light_indices, tile_bounds
+from btfbench.data.chunks import field_colour, iter_chunks, light_indices, prefetch, tile_bounds
 from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
 from btfbench.fitting.compile_clock import compile_clock
@@ -133,7 +134,12 @@ def place_tile(model, target: tuple, part: tuple, y0: int, y1: int) -> None:
             dst[rows] = src
 
 
-def fit_tile(model, btf, options: FitOptions, y0: int, y1: int):
+def _tile_chunks(btf, options: FitOptions, y0: int, y1: int):
+    """The chunks of :func:`btfbench.data.chunks.iter_chunks` over the rows ``y0:y1`` (fitted lights only)."""
+    return iter_chunks(btf, fitted_lights(btf, options), options.chunk_texels, y0=y0, y1=y1)
+
+
+def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None):
     """Fit the texel rows ``y0:y1`` (a tile of :func:`btfbench.data.chunks.tile_bounds`) of an independent-texel
     model; returns ``(params, stats, colour, nonfinite)`` for those rows only (``[V, y1 - y0, W, ...]`` or
     ``[y1 - y0, W, ...]``).
@@ -141,6 +147,7 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int):
     ``options`` must be resolved (:func:`resolved_fit_options`).  The chunks are those of
     :func:`btfbench.data.chunks.iter_chunks` over all rows, so a fit assembled from tiles -- in one process
     (:func:`fit_btf`) or on a cluster (:mod:`btfbench.fitting.distributed`) -- is bit for bit the same.
+    ``chunks``: those chunks already read (:func:`fit_btf` reads the next tile while this one is fitted).
     """
     lights = fitted_lights(btf, options)
     views = np.asarray(btf.views, dtype=np.float32)
@@ -148,7 +155,7 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int):
     width, n_views = btf.width, btf.n_views
     params, stats, colour = _fit_layout(model, btf, options, y1 - y0)
     nonfinite = 0
-    for chunk in iter_chunks(btf, lights, options.chunk_texels, y0=y0, y1=y1):
+    for chunk in (_tile_chunks(btf, options, y0, y1) if chunks is None else chunks):
         n = chunk.lum.shape[-1]
         rows = chunk.y1 - chunk.y0
         r0, r1 = chunk.y0 - y0, chunk.y1 - y0
@@ -185,7 +192,10 @@ def empty_fit_arrays(model, btf, options: FitOptions):
 
 def _fit_chunks(model, btf, options: FitOptions):
     """Tile loop over independent texels (:func:`btfbench.data.chunks.tile_bounds`, one chunk per tile, the
-    tiling of a distributed fit): ``(params, stats, colour, nonfinite)`` as in :class:`Fit`."""
+    tiling of a distributed fit): ``(params, stats, colour, nonfinite)`` as in :class:`Fit`.
+
+    The next tile is read in a background thread while this one is fitted
+    (:func:`btfbench.data.chunks.prefetch`): two tiles' chunks are in memory at a time."""
     target = empty_fit_arrays(model, btf, options)
     nonfinite = 0
     bar = None
@@ -194,12 +204,14 @@ def _fit_chunks(model, btf, options: FitOptions):
 
         bar = tqdm(total=btf.height * btf.width, unit="texel", desc=f"fit {model.label}", leave=False)
     try:
-        for y0, y1 in tile_bounds(btf.height, btf.width, options.chunk_texels):
-            *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1)
-            place_tile(model, target, part, y0, y1)
-            nonfinite += tile_nonfinite
-            if bar is not None:
-                bar.update((y1 - y0) * btf.width)
+        bounds = tile_bounds(btf.height, btf.width, options.chunk_texels)
+        with contextlib.closing(prefetch(list(_tile_chunks(btf, options, y0, y1)) for y0, y1 in bounds)) as tiles:
+            for (y0, y1), chunks in zip(bounds, tiles):
+                *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks)
+                place_tile(model, target, part, y0, y1)
+                nonfinite += tile_nonfinite
+                if bar is not None:
+                    bar.update((y1 - y0) * btf.width)
     finally:
         if bar is not None:
             bar.close()
