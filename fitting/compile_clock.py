@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import threading
 
-__all__ = ["CompileClock", "compile_clock", "COMPILE_EVENTS"]
+__all__ = ["CompileClock", "compile_clock", "COMPILE_EVENTS", "BACKEND_COMPILE_EVENT"]
 
 #: The ``jax.monitoring`` duration events that make up a compilation (jax 0.4.30 - 0.10).
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
@@ -24,17 +24,26 @@ _install_lock = threading.Lock()
 _installed = False
 
 
+#: The event of one XLA backend compilation, or its load from the persistent cache (counted in
+#: :attr:`CompileClock.compiles`).
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
 class CompileClock:
-    """Accumulated compile seconds (``seconds``) of one :func:`compile_clock` block."""
+    """Accumulated compile seconds (``seconds``) and the number of XLA backend compilations (``compiles``;
+    one served by the persistent cache counts too) of one :func:`compile_clock` block."""
 
     def __init__(self):
         self.seconds = 0.0
+        self.compiles = 0
 
 
 def _listener(event: str, duration: float, **_kwargs) -> None:
     if event in COMPILE_EVENTS:
         for clock in getattr(_local, "clocks", ()):
             clock.seconds += float(duration)
+            if event == BACKEND_COMPILE_EVENT:
+                clock.compiles += 1
 
 
 def _install() -> None:
@@ -49,7 +58,8 @@ def _install() -> None:
 
 @contextlib.contextmanager
 def compile_clock():
-    """``with compile_clock() as clock: ...``; afterwards ``clock.seconds`` is the compile time inside."""
+    """``with compile_clock() as clock: ...``; afterwards ``clock.seconds`` is the compile time inside and
+    ``clock.compiles`` the number of backend compilations."""
     _install()
     clock = CompileClock()
     stack = getattr(_local, "clocks", None)

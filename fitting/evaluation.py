@@ -33,8 +33,8 @@ from btfbench.data.directions import Sampling
 from btfbench.models import model_of
 from btfbench.models.raw import light_weights_host
 
-__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS", "DELTA_E_SAMPLES",
-           "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS"]
+__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS",
+           "DELTA_E_SAMPLES", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS", "EVAL_LIGHT_BUCKET"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
@@ -61,17 +61,32 @@ def _samplings(target) -> tuple[Sampling, Sampling]:
     return target.view_sampling, target.light_sampling
 
 
-@functools.lru_cache(maxsize=16)
-def _evaluator(model, rgb: bool):
-    """jit(vmap over texels) of ``model.evaluate`` / ``evaluate_rgb``: (texel params, shared, colour, lights, view)."""
+#: Light and texel counts of one evaluation call are padded up to these buckets (lights: a multiple of
+#: :data:`EVAL_LIGHT_BUCKET`; texels: a power of two, at most :data:`EVAL_TEXELS`), so that scoring on held-out
+#: lights of captures with 9, 10 or 15 of them, or on crops of different sizes, reuses one compiled evaluator.
+#: Every (texel, light) sample is evaluated on its own, so the padding (copies of the last light and texel,
+#: sliced off) does not change the values.
+EVAL_LIGHT_BUCKET = 16
+
+
+@functools.lru_cache(maxsize=256)
+def _evaluator(model):
+    """jit(vmap over texels) of ``model.evaluate_rgb`` and (unless ``model.rgb_native``) ``model.evaluate``:
+    (texel params, shared, colour, lights, view) -> ``(rgb [n, L, 3], luminance [n, L] or None)``."""
 
     def one(texel, shared, colour, lights, view):
         params = dict(texel, **shared)
-        if rgb:
-            return model.evaluate_rgb(params, colour, lights, view)
-        return model.evaluate(params, lights, view)
+        rgb = model.evaluate_rgb(params, colour, lights, view)
+        return rgb, None if model.rgb_native else model.evaluate(params, lights, view)
 
     return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
+
+
+def _padded(array: np.ndarray, size: int) -> np.ndarray:
+    """``array [m, ...]`` extended to ``[size, ...]`` by copies of its last row."""
+    if array.shape[0] == size:
+        return array
+    return np.concatenate([array, np.repeat(array[-1:], size - array.shape[0], axis=0)], axis=0)
 
 
 def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
@@ -89,25 +104,26 @@ def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tup
     else:
         col = fit.colour[field] if field is not None and fit.colour.ndim == 4 else fit.colour
         colour = np.asarray(col, np.float32).reshape(n, 3)
-    lights = jnp.asarray(light_vecs, jnp.float32)
+    light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
+    n_lights = light_vecs.shape[0]
+    lights = jnp.asarray(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
     view = jnp.asarray(view_vec, jnp.float32)
-    rgb_fn = _evaluator(model, True)
-    out = np.empty((n, lights.shape[0], 3), np.float32)
+    evaluate = _evaluator(model)
+    rgb = np.empty((n, n_lights, 3), np.float32)
+    lum = None if model.rgb_native else np.empty((n, n_lights), np.float32)
     for t0 in range(0, n, EVAL_TEXELS):
         t1 = min(n, t0 + EVAL_TEXELS)
-        chunk = {k: jnp.asarray(v[t0:t1]) for k, v in flat.items()}
-        out[t0:t1] = np.asarray(rgb_fn(chunk, shared, jnp.asarray(colour[t0:t1]), lights, view))
-    rgb = out.reshape(h, w, -1, 3).transpose(2, 0, 1, 3)
+        size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
+        chunk = {k: jnp.asarray(_padded(v[t0:t1], size)) for k, v in flat.items()}
+        rgb_part, lum_part = evaluate(chunk, shared, jnp.asarray(_padded(colour[t0:t1], size)), lights, view)
+        rgb[t0:t1] = np.asarray(rgb_part)[:t1 - t0, :n_lights]
+        if lum is not None:
+            lum[t0:t1] = np.asarray(lum_part)[:t1 - t0, :n_lights]
+    rgb = rgb.reshape(h, w, -1, 3).transpose(2, 0, 1, 3)
     if model.rgb_native:
         return luminance(rgb), rgb
-    # Y(colour) = 1, so the model luminance is recovered from RGB exactly up to round-off; evaluate it
-    # directly anyway so the luminance error is the model's own.
-    lum_fn = _evaluator(model, False)
-    lum = np.empty((n, lights.shape[0]), np.float32)
-    for t0 in range(0, n, EVAL_TEXELS):
-        t1 = min(n, t0 + EVAL_TEXELS)
-        chunk = {k: jnp.asarray(v[t0:t1]) for k, v in flat.items()}
-        lum[t0:t1] = np.asarray(lum_fn(chunk, shared, jnp.asarray(colour[t0:t1]), lights, view))
+    # Y(colour) = 1, so the model luminance is recovered from RGB exactly up to round-off; it is evaluated
+    # directly anyway (same call) so that the luminance error is the model's own.
     return lum.reshape(h, w, -1).transpose(2, 0, 1), rgb
 
 

@@ -68,6 +68,22 @@ relative).  Dark fields (max <= :data:`btfbench.data.chunks.DARK_LUMINANCE`) get
 loss 0; fields with non-finite samples get null lobes with ``fallback = True`` and loss
 :data:`btfbench.fitting.solvers.lm.LOSS_NONFINITE`; neither disturbs the others.
 
+Compiled shapes (a compile of one LM solve costs seconds on a 2-core CPU, more than a small fit itself): each
+solve is compiled per (parameter count, light count, batch), so
+
+* the LM solves of a small fit (at most :data:`ONE_LOOP_FIELDS` fields: an RTI capture at 16 px) with at most
+  :data:`SMALL_LIGHT_BUCKET` lights see the light axis padded to that many (:func:`light_bucket`) with
+  :data:`PAD_LIGHT` lights, below the horizon of every lobe axis, and data 0: every lobe is exactly 0 there, so
+  the padded residual and Jacobian rows are exactly 0 and the fit equals the unpadded one up to float round-off
+  (the RTI captures of ../shared/data, 38, 58 and 192 fitted lights, then need 2 light shapes instead of 3);
+* fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
+  start on null lobes, where they are stationary, so the LM is done with them before its first step;
+* a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
+  refilled lanes (an initialisation, one compile per lane width, a finalisation): the same iterations per field,
+  so the same result, and its few fields cost little even when they all run until the slowest one stops;
+* the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions, a few
+  compiles instead of about a hundred small op-by-op ones per shape.
+
 LM settings arrive resolved (:func:`btfbench.fitting.driver.resolved_fit_options` fills ``"auto"`` / ``None``
 from :data:`LM_DEFAULTS`); the model never resolves them itself.
 """
@@ -75,6 +91,7 @@ from :data:`LM_DEFAULTS`); the model never resolves them itself.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
@@ -84,7 +101,7 @@ import numpy as np
 
 from btfbench.data.chunks import DARK_LUMINANCE
 from btfbench.fitting import init as pinit
-from btfbench.fitting.solvers.lm import LOSS_NONFINITE, solve_batched
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
 from btfbench.fitting.options import LMOptions
 
 from btfbench.models.base import Model
@@ -93,8 +110,9 @@ from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
-           "initial_theta", "bounds", "lobes_used", "lobe_exponent_bound", "peak_kappa", "cv_folds",
-           "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS"]
+           "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
+           "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
+           "SMALL_LIGHT_BUCKET", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
@@ -130,6 +148,15 @@ LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
 #: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.
 MAX_BATCH = 8192
+#: A padded light: below the horizon of every lobe axis (which has z > 0), so every lobe is 0 there.
+PAD_LIGHT = (0.0, 0.0, -1.0)
+#: A :func:`fit_fields` call of at most this many fields solves each batch in one LM while loop
+#: (``LMOptions.compact_every = 0``) instead of refilled lanes (module docstring, "Compiled shapes").  Not more:
+#: on 16^2 texels x 81 views (20,736 fields, k = 2, 2-core CPU at load 7-10) one loop compiled in 33 s instead of
+#: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.
+ONE_LOOP_FIELDS = 4096
+#: Light bucket of a small fit with at most this many lights (:func:`light_bucket`).
+SMALL_LIGHT_BUCKET = 64
 
 
 def klobe_luminance(lobes, light):
@@ -378,15 +405,39 @@ def bounds(k: int, peak_max: float = PEAK_MAX, n_max: float = N_MAX):
     return jnp.asarray(lower), jnp.asarray(upper)
 
 
-def _solve(theta0, fields, lights, options, limits: _Limits):
-    """One LM solve of internal ``theta0 [B, 4k]`` (``(p, q, h, n)``) on normalised ``fields [B, L]``."""
+def light_bucket(n_lights: int, small: bool = False) -> int:
+    """Light count the LM solves are compiled for: :data:`SMALL_LIGHT_BUCKET` for a ``small`` fit (at most
+    :data:`ONE_LOOP_FIELDS` fields) of at most that many lights, else ``n_lights`` (a large fit amortises its
+    compiles, and padding would cost it compute in every iteration; module docstring, "Compiled shapes")."""
+    if small and int(n_lights) <= SMALL_LIGHT_BUCKET:
+        return SMALL_LIGHT_BUCKET
+    return int(n_lights)
+
+
+def _pad_lights(lights, n_padded: int) -> np.ndarray:
+    """``lights [L, 3]`` followed by copies of :data:`PAD_LIGHT` -> ``[n_padded, 3]`` float32."""
+    lights = np.asarray(lights, np.float32)
+    extra = np.tile(np.asarray(PAD_LIGHT, np.float32), (n_padded - lights.shape[0], 1))
+    return np.concatenate([lights, extra], axis=0)
+
+
+def _pad_axis(fields, n_padded: int):
+    """``fields [B, L]`` with zeros appended on the light axis -> ``[B, n_padded]``."""
+    return jnp.pad(fields, ((0, 0), (0, n_padded - fields.shape[1])))
+
+
+def _solve(theta0, target, lights_padded, options, limits: _Limits):
+    """One LM solve of internal ``theta0 [B, 4k]`` (``(p, q, h, n)``) on normalised fields ``target [B, Lp]`` at
+    ``lights_padded [Lp, 3]``, padded on the light axis to :func:`light_bucket` (module docstring: the padded
+    residual and Jacobian rows are exactly 0; the returned loss is the mean over all ``Lp`` rows, which only the
+    comparisons between solves of the same fields read)."""
     lower, upper = bounds(theta0.shape[1] // 4, limits.peak_max, limits.n_max)
-    shared = (lights, jnp.asarray(limits.kappa, jnp.float32))
-    return solve_batched(lobe_residual, theta0, fields, options, jacobian_fn=lobe_jacobian, lower=lower,
+    shared = (lights_padded, jnp.asarray(limits.kappa, jnp.float32))
+    return solve_batched(lobe_residual, theta0, target, options, jacobian_fn=lobe_jacobian, lower=lower,
                          upper=upper, shared=shared, broadcasting=True)
 
 
-def _model(theta, lights, kappa: float = 0.0):
+def _model(theta, lights, kappa=0.0):
     """Normalised model ``[B, L]`` of internal ``theta [B, 4k]`` at ``lights [L, 3]``."""
     shared = (lights, jnp.asarray(kappa, jnp.float32))
     return jax.vmap(lambda t: jnp.sum(_lobe_values(t, shared)[0], axis=-1))(theta)
@@ -401,48 +452,101 @@ def _pad_null(theta, k: int):
     return jnp.concatenate([theta, null], axis=-1)
 
 
-def _inside(lobe, limits: _Limits):
+def _null_where(theta, null):
+    """``theta [B, 4j]`` with the rows ``null [B]`` (dark fields, padded rows) replaced by null lobes: on an
+    all-zero field that start is stationary, so the LM is done with it before its first step."""
+    nulls = jnp.tile(jnp.asarray(_NULL_LOBE, theta.dtype), theta.shape[1] // 4)
+    return jnp.where(null[:, None], nulls, theta)
+
+
+def _inside(lobe, kappa, h_cap):
     """New-lobe starts ``[B, 4j]`` given as ``(p, q, g, n)`` -> internal ``(p, q, h, n)``, ``h = g - n kappa``
-    at most ``log(START_PEAK * peak_max)`` (see :data:`START_PEAK`)."""
+    at most ``h_cap`` = ``log(START_PEAK * peak_max)`` (see :data:`START_PEAK`)."""
     t = lobe.reshape(lobe.shape[0], -1, 4)
-    h = jnp.minimum(t[..., 2] - t[..., 3] * limits.kappa, float(np.log(START_PEAK * limits.peak_max)))
+    h = jnp.minimum(t[..., 2] - t[..., 3] * kappa, h_cap)
     return t.at[..., 2].set(h).reshape(lobe.shape)
 
 
-def _fit_normalised(fields, lights, k, options, lowpass, init, limits):
-    """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]``.
+# The steps between the LM solves, each one jitted function (compiled once per shape; run op by op they cost
+# about a hundred small compilations per light count).  The solves themselves stay outside jit, so that the
+# batched backend can compact its active set between rounds.
 
-    Returns ``(stages, iterations [B], fallback [B])``: ``stages`` lists ``(theta [B, 4j], converged [B])`` for
-    j = 1..k (the stage-j solution; ``init="fixed"``: one entry, j = k); ``iterations`` is the sum over stages.
-    """
-    b = fields.shape[0]
-    if init == "fixed":
-        # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
-        guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
-        start = _inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), limits)
-        result = _solve(start, fields, lights, options, limits)
-        return [(result.params, result.converged)], result.iterations, result.fallback
-    high = pinit.highpass(fields, lowpass)
-    candidates = _inside(jnp.concatenate([_broad_lobe(fields, lights), _new_lobe(fields, lights, high)], axis=0),
-                         limits)
-    result = _solve(candidates, jnp.concatenate([fields, fields], axis=0), lights, options, limits)
+
+@functools.partial(jax.jit, static_argnames=("n_padded",))
+def _first_starts(normalised, dark, lights, lowpass, kappa, h_cap, n_padded: int):
+    """Stage 1: the two candidate starts ``[2B, 4]`` (the broad low-pass lobe, then the lobe on the strongest
+    high-pass peak) and the target ``[2B, n_padded]`` they are solved on, for normalised fields ``[B, L]``."""
+    high = pinit.highpass(normalised, lowpass)
+    starts = jnp.concatenate([_broad_lobe(normalised, lights), _new_lobe(normalised, lights, high)], axis=0)
+    target = _pad_axis(normalised, n_padded)
+    return (_null_where(_inside(starts, kappa, h_cap), jnp.concatenate([dark, dark])),
+            jnp.concatenate([target, target], axis=0))
+
+
+@jax.jit
+def _better_candidate(result: LMResult):
+    """Per field the better of the two stage-1 solves ``result`` (``[2B]`` problems): ``(theta [B, 4], loss,
+    converged, iterations, fallback)`` ``[B]`` (iterations: the larger, fallback: both)."""
+    b = result.params.shape[0] // 2
     first_better = result.loss[:b] <= result.loss[b:]
     theta = jnp.where(first_better[:, None], result.params[:b], result.params[b:])
     loss = jnp.where(first_better, result.loss[:b], result.loss[b:])
     converged = jnp.where(first_better, result.converged[:b], result.converged[b:])
     iterations = jnp.maximum(result.iterations[:b], result.iterations[b:])
-    fallback = result.fallback[:b] & result.fallback[b:]
+    return theta, loss, converged, iterations, result.fallback[:b] & result.fallback[b:]
+
+
+@jax.jit
+def _next_start(theta, normalised, dark, lights, lowpass, kappa, h_cap):
+    """Stage j: ``theta [B, 4(j-1)]`` plus a lobe on the strongest high-pass peak of the residual -> ``[B, 4j]``."""
+    unexplained = normalised - _model(theta, lights, kappa)
+    lobe = _inside(_new_lobe(unexplained, lights, pinit.highpass(unexplained, lowpass)), kappa, h_cap)
+    return _null_where(jnp.concatenate([theta, lobe], axis=-1), dark)
+
+
+@jax.jit
+def _keep_better(stage: LMResult, theta, loss, converged, iterations, fallback):
+    """Stage j's solve where it fits better than stage j-1 (``theta [B, 4(j-1)]``), else stage j-1 plus a null
+    lobe: ``(theta [B, 4j], loss, converged, iterations, fallback)`` ``[B]``."""
+    keep_new = stage.loss <= loss
+    theta = jnp.where(keep_new[:, None], stage.params, _pad_null(theta, theta.shape[1] // 4 + 1))
+    converged = jnp.where(keep_new, stage.converged, converged)
+    return (theta, jnp.minimum(stage.loss, loss), converged, iterations + stage.iterations,
+            fallback | stage.fallback)
+
+
+def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, small=False):
+    """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]`` (``dark [B]``: all-zero or dark
+    fields, started on null lobes) at ``lights [L, 3]``; ``small``: the light bucket of a small fit
+    (:func:`light_bucket`).
+
+    Returns ``(stages, iterations [B], fallback [B])``: ``stages`` lists ``(theta [B, 4j], converged [B])`` for
+    j = 1..k (the stage-j solution; ``init="fixed"``: one entry, j = k); ``iterations`` is the sum over stages.
+    """
+    b = fields.shape[0]
+    lights_host = np.asarray(lights, np.float32)
+    n_padded = light_bucket(lights_host.shape[0], small)
+    lights_padded = jnp.asarray(_pad_lights(lights_host, n_padded))
+    lights = jnp.asarray(lights_host)
+    lowpass = jnp.asarray(lowpass)
+    kappa = jnp.asarray(limits.kappa, jnp.float32)
+    h_cap = jnp.asarray(np.log(START_PEAK * limits.peak_max), jnp.float32)
+    if init == "fixed":
+        # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
+        guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
+        start = _null_where(_inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), kappa, h_cap), dark)
+        result = _solve(start, _pad_axis(fields, n_padded), lights_padded, options, limits)
+        return [(result.params, result.converged)], result.iterations, result.fallback
+    starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
+    theta, loss, converged, iterations, fallback = _better_candidate(
+        _solve(starts, target2, lights_padded, options, limits))
+    target = target2[:b]
     stages = [(theta, converged)]
     for _ in range(2, k + 1):
-        unexplained = fields - _model(theta, lights, limits.kappa)
-        lobe = _inside(_new_lobe(unexplained, lights, pinit.highpass(unexplained, lowpass)), limits)
-        stage = _solve(jnp.concatenate([theta, lobe], axis=-1), fields, lights, options, limits)
-        keep_new = stage.loss <= loss
-        theta = jnp.where(keep_new[:, None], stage.params, _pad_null(theta, theta.shape[1] // 4 + 1))
-        converged = jnp.where(keep_new, stage.converged, converged)
-        loss = jnp.minimum(stage.loss, loss)
-        iterations = iterations + stage.iterations
-        fallback = fallback | stage.fallback
+        start = _next_start(theta, fields, dark, lights, lowpass, kappa, h_cap)
+        stage = _solve(start, target, lights_padded, options, limits)
+        theta, loss, converged, iterations, fallback = _keep_better(stage, theta, loss, converged, iterations,
+                                                                    fallback)
         stages.append((theta, converged))
     return stages, iterations, fallback
 
@@ -521,6 +625,9 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         fold_of = cv_folds(len(lights), int(folds), seed)
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
     batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
+    small = n_fields <= ONE_LOOP_FIELDS
+    if small and options.compact_every > 0:
+        options = dataclasses.replace(options, compact_every=0)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),
            "loss": np.empty(n_fields, np.float32), "fallback": np.empty(n_fields, bool)}
@@ -529,7 +636,8 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         m = part.shape[0]
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
-        lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv)
+        lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv,
+                                  small)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
             out[name][start:start + m] = np.asarray(value)[:m]
@@ -537,6 +645,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     return out_lobes, out
 
 
+@jax.jit
 def _normalise(fields):
     """``(clean [B, L], normalised [B, L], scale [B], dark [B], bad [B])``: non-finite fields zeroed, each
     divided by its maximum (1 for dark fields)."""
@@ -548,7 +657,7 @@ def _normalise(fields):
     return clean, clean / scale[:, None], scale, dark, bad
 
 
-def _cv_choice(clean, lights, k, options, limits, cv):
+def _cv_choice(clean, dark, lights, k, options, limits, cv, small=False):
     """Per field the index ``j - 1`` ``[B]`` of the chosen stage j in 1..k, by the one-standard-error rule on
     the folds ``cv`` (``[(train mask [L], lowpass of the training lights)]``): the smallest j whose validation
     squared error, summed over all fitted lights, is at most the smallest one plus its standard error
@@ -563,7 +672,8 @@ def _cv_choice(clean, lights, k, options, limits, cv):
     for train, lowpass in cv:
         train_lights, test_lights = jnp.asarray(lights[train]), jnp.asarray(lights[~train])
         normalised = clean[:, train] / scale[:, None]
-        stages, its, _ = _fit_normalised(normalised, train_lights, k, options, lowpass, "principal", limits)
+        stages, its, _ = _fit_normalised(normalised, dark, train_lights, k, options, lowpass, "principal", limits,
+                                         small)
         iterations = iterations + its
         truth = clean[:, ~train]
         for j, (theta, _) in enumerate(stages):
@@ -577,26 +687,35 @@ def _cv_choice(clean, lights, k, options, limits, cv):
     return jnp.argmax(sse <= limit, axis=0), iterations
 
 
-def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv):
-    # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
-    # active set between rounds (it needs concrete convergence flags).
-    clean, normalised, scale, dark, bad = _normalise(fields)
-    lights_j = jnp.asarray(lights)
-    stages, iterations, fallback = _fit_normalised(normalised, lights_j, k, options, lowpass, init, limits)
-    if cv is None:
-        theta, converged = stages[-1]
-    else:
-        chosen, cv_iterations = _cv_choice(clean, lights, k, options, limits, cv)
-        iterations = iterations + cv_iterations
-        every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
-        theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]
-        converged = jnp.take_along_axis(jnp.stack([c for _, c in stages]), chosen[None], axis=0)[0]
-    lobes = internal_to_pinned(theta, scale, limits.kappa)
+@jax.jit
+def _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, lights, kappa):
+    """Pinned lobes ``[B, k, 4]`` of the internal ``theta [B, 4k]`` and the per-field stats (``loss``: mean
+    squared luminance residual of the pinned lobes at the unpadded ``lights [L, 3]``); dark and non-finite
+    fields get the lobes ``(0, 0, 0, 1)``."""
+    lobes = internal_to_pinned(theta, scale, kappa)
     null = dark | bad
     lobes = jnp.where(null[:, None, None], jnp.asarray([0.0, 0.0, 0.0, 1.0], lobes.dtype), lobes)
     lobes = jnp.where(jnp.isfinite(lobes), lobes, 0.0)
-    residual = klobe_luminance(lobes[:, None], lights_j[None]) - clean
+    residual = klobe_luminance(lobes[:, None], lights[None]) - clean
     loss = jnp.where(bad, LOSS_NONFINITE, jnp.mean(residual * residual, axis=-1))
     stats = {"converged": (converged | dark) & ~bad, "iterations": jnp.where(null, 0, iterations),
              "loss": loss, "fallback": (fallback & ~dark) | bad}
     return lobes, stats
+
+
+def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, small=False):
+    # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
+    # active set between rounds (it needs concrete convergence flags).
+    clean, normalised, scale, dark, bad = _normalise(fields)
+    stages, iterations, fallback = _fit_normalised(normalised, dark, lights, k, options, lowpass, init, limits,
+                                                   small)
+    if cv is None:
+        theta, converged = stages[-1]
+    else:
+        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, small)
+        iterations = iterations + cv_iterations
+        every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
+        theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]
+        converged = jnp.take_along_axis(jnp.stack([c for _, c in stages]), chosen[None], axis=0)[0]
+    return _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, jnp.asarray(lights),
+                   jnp.asarray(limits.kappa, jnp.float32))

@@ -1,0 +1,116 @@
+"""klobe compiles its LM solves once per shape bucket (``btfbench.models.klobe`` module docstring, "Compiled
+shapes"): small fits pad the light axis with lights below every lobe's horizon, and the padded fit is the
+unpadded one up to float round-off, with fewer compilations when light counts differ."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btfbench.fitting.compile_clock import compile_clock
+from btfbench.models import klobe
+from btfbench.models.klobe import (LM_DEFAULTS, ONE_LOOP_FIELDS, PAD_LIGHT, SMALL_LIGHT_BUCKET, fit_fields,
+                                   klobe_luminance, light_bucket, lobe_jacobian, lobe_residual)
+from btfbench.fitting.options import LMOptions
+
+OPTIONS = LMOptions(max_iter=50).resolved(**LM_DEFAULTS)
+#: Fields of the small fits below (an RTI capture at 16 px has 256): under ONE_LOOP_FIELDS, batch 256.
+N_FIELDS = 200
+
+
+def _hemisphere(rng, n: int) -> np.ndarray:
+    """``n`` unit light directions ``[n, 3]`` with z >= 0.2 (an RTI dome's lights)."""
+    v = rng.normal(size=(n, 3))
+    v[:, 2] = np.abs(v[:, 2]) + 0.3
+    return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _fields(rng, lights: np.ndarray) -> np.ndarray:
+    """Two-lobe luminance fields ``[N_FIELDS, L]`` at ``lights [L, 3]`` plus one dark and one NaN field."""
+    axes = rng.normal(0.0, 0.2, (N_FIELDS, 2, 3)) + np.array([0.0, 0.0, 1.0])
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    exponents = rng.uniform([1.0, 8.0], [4.0, 30.0], (N_FIELDS, 2))
+    peaks = rng.uniform([0.2, 0.1], [0.6, 0.5], (N_FIELDS, 2))  # a broad and a narrower lobe, peak values
+    lobes = np.concatenate([axes * peaks[..., None] ** (1.0 / exponents[..., None]), exponents[..., None]],
+                           axis=-1).astype(np.float32)
+    fields = np.array(klobe_luminance(lobes[:, None], lights[None]), np.float32)
+    fields[0] = 0.0
+    fields[1, 3] = np.nan
+    return fields
+
+
+def _fit(fields, lights):
+    return fit_fields(fields, lights, 2, OPTIONS)
+
+
+def _unpadded(n_lights: int, small: bool = False) -> int:
+    return int(n_lights)
+
+
+def test_padded_lights_give_exactly_zero_residual_and_jacobian_rows(rng):
+    theta = np.asarray(rng.normal(0.0, 1.0, (8, 16)), np.float32)  # [4k, B], k = 2, any axes and exponents
+    lights = np.asarray([PAD_LIGHT] * 3, np.float32)
+    y = np.zeros((3, 16), np.float32)
+    assert np.all(np.asarray(lobe_residual(theta, y, (lights, 0.01))) == 0.0)
+    assert np.all(np.asarray(lobe_jacobian(theta, y, (lights, 0.01))) == 0.0)
+
+
+def test_light_bucket():
+    assert light_bucket(38, small=True) == light_bucket(58, small=True) == SMALL_LIGHT_BUCKET == 64
+    assert light_bucket(192, small=True) == 192 and light_bucket(81, small=True) == light_bucket(81) == 81
+    assert light_bucket(38) == 38
+
+
+def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
+    """Padding 37 fitted lights to 64 changes the fit by float round-off only (lobes' luminance within 1e-4 of
+    the field maximum, losses within 1e-3 relative + 1e-9); a second capture with 35 lights then reuses the
+    compiled solves (one per stage), while without buckets 33 lights compile them again."""
+    assert N_FIELDS <= ONE_LOOP_FIELDS
+    all_lights = _hemisphere(rng, 37)
+    fields = _fields(rng, all_lights)
+
+    padded_lobes, padded = _fit(fields, all_lights)
+    with monkeypatch.context() as m:
+        m.setattr(klobe, "light_bucket", _unpadded)
+        plain_lobes, plain = _fit(fields, all_lights)
+    y_padded = np.asarray(klobe_luminance(padded_lobes[:, None], all_lights[None]))
+    y_plain = np.asarray(klobe_luminance(plain_lobes[:, None], all_lights[None]))
+    scale = np.nanmax(np.where(np.isfinite(fields), fields, np.nan), axis=1, keepdims=True)
+    good = slice(2, None)
+    np.testing.assert_allclose(y_padded[good] / scale[good], y_plain[good] / scale[good], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(padded["loss"][good], plain["loss"][good], rtol=1e-3, atol=1e-9)
+    for name in ("converged", "fallback"):
+        np.testing.assert_array_equal(padded[name], plain[name])
+    # The dark field gets null lobes, the NaN field null lobes and the fallback flag, padded or not.
+    np.testing.assert_array_equal(padded_lobes[:2], np.tile([0.0, 0.0, 0.0, 1.0], (2, 2, 1)))
+    assert padded["fallback"][1] and not padded["fallback"][0] and padded["iterations"][:2].tolist() == [0, 0]
+
+    lights_35, lights_33 = _hemisphere(rng, 35), _hemisphere(rng, 33)
+    fields_35, fields_33 = _fields(rng, lights_35), _fields(rng, lights_33)
+    with compile_clock() as bucketed:
+        _fit(fields_35, lights_35)
+    with monkeypatch.context() as m:
+        m.setattr(klobe, "light_bucket", _unpadded)
+        with compile_clock() as unbucketed:
+            _fit(fields_33, lights_33)
+    # Both compile the steps between the solves for their own light count; only the unbucketed one its two
+    # LM solves (stage 1: 4 parameters, stage 2: 8).
+    assert bucketed.compiles + 2 <= unbucketed.compiles, (bucketed.compiles, unbucketed.compiles)
+
+
+@pytest.mark.parametrize("k", [2])
+def test_one_loop_small_fit_equals_lanes(rng, monkeypatch, k):
+    """A small fit solves each batch in one while loop; the refilled lanes give the same fit (float round-off:
+    luminance within 1e-4 of the field maximum)."""
+    lights = _hemisphere(rng, 30)
+    fields = _fields(rng, lights)
+    one_loop, one_stats = fit_fields(fields, lights, k, OPTIONS)
+    with monkeypatch.context() as m:
+        m.setattr(klobe, "ONE_LOOP_FIELDS", 0)
+        m.setattr(klobe, "light_bucket", lambda n_lights, small=False: light_bucket(n_lights, small=True))
+        lanes, lane_stats = fit_fields(fields, lights, k, OPTIONS)
+    y_one = np.asarray(klobe_luminance(one_loop[2:, None], lights[None]))
+    y_lanes = np.asarray(klobe_luminance(lanes[2:, None], lights[None]))
+    np.testing.assert_allclose(y_one / fields[2:].max(axis=1, keepdims=True),
+                               y_lanes / fields[2:].max(axis=1, keepdims=True), rtol=0, atol=1e-4)
+    np.testing.assert_array_equal(one_stats["fallback"], lane_stats["fallback"])
