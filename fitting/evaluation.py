@@ -31,6 +31,7 @@ import numpy as np
 from btfbench.data.colour import delta_e2000, luminance
 from btfbench.data.directions import Sampling
 from btfbench.models import model_of
+from btfbench.models.base import Model
 from btfbench.models.raw import light_weights_host
 
 __all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS",
@@ -69,13 +70,30 @@ def _samplings(target) -> tuple[Sampling, Sampling]:
 EVAL_LIGHT_BUCKET = 16
 
 
+def _luminance_times_colour(model) -> bool:
+    """True for a model whose RGB is its luminance times the stored colour (the base
+    :meth:`btfbench.models.base.Model.evaluate_rgb`, not overridden, and not ``rgb_native``)."""
+    return not model.rgb_native and type(model).evaluate_rgb is Model.evaluate_rgb
+
+
 @functools.lru_cache(maxsize=256)
 def _evaluator(model):
-    """jit(vmap over texels) of ``model.evaluate_rgb`` and (unless ``model.rgb_native``) ``model.evaluate``:
-    (texel params, shared, colour, lights, view) -> ``(rgb [n, L, 3], luminance [n, L] or None)``."""
+    """jit(vmap over texels) of the model: (texel params, shared, colour, lights, view) ->
+    ``(rgb [n, L, 3] or None, luminance [n, L] or None)``.
+
+    A luminance-times-colour model (:func:`_luminance_times_colour`) returns only its luminance; the caller forms
+    RGB = Y x colour on the host, which is the definition of :meth:`btfbench.models.base.Model.evaluate_rgb`.
+    Besides saving the second output, this avoids a wrong result seen with jax/jaxlib 0.10.2 on CPU: jit(vmap)
+    of pca's ``evaluate_rgb`` (light interpolation, then times the colour) returned the luminance of other
+    texels for 256 texels x 81 lights (max |RGB - Y x colour| 1.2), while the same function without jit, or
+    with <= 128 texels, or its ``evaluate`` alone, were right (``tests/fitting/test_evaluation.py``).
+    """
+    lum_only = _luminance_times_colour(model)
 
     def one(texel, shared, colour, lights, view):
         params = dict(texel, **shared)
+        if lum_only:
+            return None, model.evaluate(params, lights, view)
         rgb = model.evaluate_rgb(params, colour, lights, view)
         return rgb, None if model.rgb_native else model.evaluate(params, lights, view)
 
@@ -116,14 +134,16 @@ def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tup
         size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
         chunk = {k: jnp.asarray(_padded(v[t0:t1], size)) for k, v in flat.items()}
         rgb_part, lum_part = evaluate(chunk, shared, jnp.asarray(_padded(colour[t0:t1], size)), lights, view)
-        rgb[t0:t1] = np.asarray(rgb_part)[:t1 - t0, :n_lights]
         if lum is not None:
             lum[t0:t1] = np.asarray(lum_part)[:t1 - t0, :n_lights]
+        if rgb_part is None:  # RGB = Y x colour (see _evaluator)
+            rgb[t0:t1] = lum[t0:t1, :, None] * colour[t0:t1, None, :]
+        else:
+            rgb[t0:t1] = np.asarray(rgb_part)[:t1 - t0, :n_lights]
     rgb = rgb.reshape(h, w, -1, 3).transpose(2, 0, 1, 3)
     if model.rgb_native:
         return luminance(rgb), rgb
-    # Y(colour) = 1, so the model luminance is recovered from RGB exactly up to round-off; it is evaluated
-    # directly anyway (same call) so that the luminance error is the model's own.
+    # The luminance error is the model's own luminance, never one recovered from RGB.
     return lum.reshape(h, w, -1).transpose(2, 0, 1), rgb
 
 

@@ -156,3 +156,21 @@ def test_tail_errors_by_hand(rng):
     assert sub["max_abs_luminance_error"] == pytest.approx(e_held.max(), rel=1e-12)
     assert sub["frac_abs_luminance_error_over_0.1"] == pytest.approx((e_held > 0.1).mean(), rel=1e-12)
     assert sub["p99_abs_luminance_error"] != result["p99_abs_luminance_error"]
+
+
+def test_rgb_is_luminance_times_colour_for_pca_at_full_size():
+    """Regression: jit(vmap) of pca's evaluate_rgb returned other texels' luminance on CPU (jax 0.10.2) for 256
+    texels x 81 lights (max |Y(RGB) - Y| 1.2, delta E 2000 7.8 instead of 2.1); RGB is now Y x colour."""
+    from btfbench.data import synthetic
+    from btfbench.data.colour import luminance as lum_of
+    from btfbench.fitting.driver import fit_btf
+    from btfbench.fitting.evaluation import field_prediction
+    from btfbench.models import get_model, model_of
+
+    btf = synthetic.generate("corduroy", texels=16, seed=0)
+    fit = fit_btf(get_model("pca", components=8), btf)
+    model = model_of(fit)
+    for view in (0, 40):
+        lum, rgb = field_prediction(fit, model, view, btf.views[view], btf.lights)
+        np.testing.assert_allclose(lum_of(rgb), lum, atol=1e-5)
+        np.testing.assert_allclose(rgb, lum[..., None] * fit.colour[view][None], rtol=1e-6, atol=1e-7)
