@@ -49,13 +49,9 @@ def add_arguments(p) -> None:
     p.add_argument("--chunk-texels", type=int, default=None,
                    help="texels per chunk, the unit of work of a fit and a tile of a distributed one (default 4096; "
                         "the result depends on it, not on the worker count)")
-    cluster = p.add_mutually_exclusive_group()
-    cluster.add_argument("--workers", type=int, default=None, metavar="N",
-                         help="fit the tiles on a Dask LocalCluster of N single-threaded worker processes (127.0.0.1)")
-    cluster.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                         help="fit the tiles on an existing Dask cluster, e.g. tcp://host:8786 (its workers must see "
-                              "DATA and the output folder under the same paths)")
-    p.add_argument("--dashboard", action="store_true", help="with --workers: serve the Dask dashboard (address printed)")
+    from btfbench.cli.dask_options import add_cluster_arguments
+
+    add_cluster_arguments(p, what="fit the tiles", sees="DATA and the output folder")
     from btfbench.cli.checks import add_allow_subset
 
     add_allow_subset(p)
@@ -134,44 +130,17 @@ def _fit_on_cluster(args, model, btf, options, out):
     """The tiled fit of :mod:`btfbench.fitting.distributed` on ``--workers N`` / ``--scheduler ADDRESS``, with a
     progress bar over tiles; returns ``(fit, parts folder)`` (the parts are removed once the fit is saved; an
     interrupted fit resumes from them)."""
-    from btfbench.cli.jaxcache import enable_compilation_cache
-    from btfbench.fitting.distributed import connect, fit_tiled, parts_folder
+    from btfbench.cli.dask_options import cluster_client, task_bar
+    from btfbench.data.io import detect_layout
+    from btfbench.fitting.distributed import fit_tiled, parts_folder
 
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    if args.dashboard and args.scheduler is not None:
-        raise ValueError("--dashboard is for --workers (an existing cluster serves its own dashboard)")
     parts = parts_folder(out)
-    bar = None
-    with connect(scheduler=args.scheduler, workers=args.workers, dashboard=args.dashboard) as client:
-        if not args.quiet:
-            where = args.scheduler or f"LocalCluster of {args.workers} worker(s)"
-            print(f"Dask: {where}, {len(client.scheduler_info()['workers'])} worker(s)")
-            link = getattr(client, "dashboard_link", None) if (args.dashboard or args.scheduler) else None
-            if link:
-                print(f"Dask dashboard: {link}")
-        client.run(enable_compilation_cache)
-
-        def on_tile(done, total, info):
-            nonlocal bar
-            if args.quiet:
-                return
-            if bar is None:
-                from tqdm import tqdm
-
-                bar = tqdm(total=total, unit="tile", desc=f"fit {model.label}", leave=False)
-            bar.update(done - bar.n)
-
-        try:
-            from btfbench.data.io import detect_layout
-
-            open_kwargs = ({"allow_subset": True} if args.allow_subset and detect_layout(args.data) in ("ubo2003", "utia")
-                           else {})
-            fit = fit_tiled(model, args.data, options, client=client, parts=parts, btf=btf, open_kwargs=open_kwargs,
-                            on_tile=on_tile)
-        finally:
-            if bar is not None:
-                bar.close()
+    open_kwargs = ({"allow_subset": True} if args.allow_subset and detect_layout(args.data) in ("ubo2003", "utia")
+                   else {})
+    with cluster_client(args, quiet=args.quiet) as client, \
+            task_bar(f"fit {model.label}", unit="tile", quiet=args.quiet) as on_tile:
+        fit = fit_tiled(model, args.data, options, client=client, parts=parts, btf=btf, open_kwargs=open_kwargs,
+                        on_tile=on_tile)
     return fit, parts
 
 

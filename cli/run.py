@@ -1,6 +1,12 @@
-"""``btfbench run CONFIG [--out DIR] [--force] [--quick]``: run an experiment config
-(:func:`btfbench.experiments.runner.run`): the paper's table and figures plus the beyond-the-paper studies,
+"""``btfbench run CONFIG [--out DIR] [--force] [--quick] [--workers N | --scheduler ADDRESS]``: run an experiment
+config (:func:`btfbench.experiments.runner.run`): the paper's table and figures plus the beyond-the-paper studies,
 written with ``REPORT.md`` under ``--out``.
+
+``--workers N`` (a LocalCluster of N single-threaded worker processes on 127.0.0.1, dashboard with
+``--dashboard``) or ``--scheduler ADDRESS`` (an existing Dask cluster, whose workers must see the output folder
+and every material path under the same paths) runs the steps -- materials, fits, scores, sections -- as tasks
+(:mod:`btfbench.experiments.cluster`; a bar over steps), into the same step cache: the report and the records are
+those of a run without them, apart from wall-clock times.
 """
 
 from __future__ import annotations
@@ -14,10 +20,26 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None)
     p.add_argument("--force", action="store_true", help="refit even when a cached fit exists")
     p.add_argument("--quick", action="store_true", help="small materials, finishes in minutes")
+    from btfbench.cli.dask_options import add_cluster_arguments
+
+    add_cluster_arguments(p, what="run the steps (fits, scores, sections)", sees="the output folder and every "
+                                                                               "material path")
 
 
 def run(args) -> int:
     from btfbench.experiments import runner
 
-    runner.run(args.config, out=args.out, force=args.force, quick=args.quick)
+    if args.workers is None and args.scheduler is None:
+        runner.run(args.config, out=args.out, force=args.force, quick=args.quick)
+        return 0
+    import functools
+
+    from btfbench.cli.dask_options import cluster_client, task_bar
+    from btfbench.fitting.distributed import setup_plugin
+    from btfbench.models.plugins import load_plugins
+
+    with cluster_client(args) as client, task_bar("run", unit="step") as on_step:
+        if args.plugin:  # the workers look models up by id too (a config's own plugins go with the config)
+            client.register_plugin(setup_plugin(functools.partial(load_plugins, list(args.plugin))))
+        runner.run(args.config, out=args.out, force=args.force, quick=args.quick, client=client, on_step=on_step)
     return 0

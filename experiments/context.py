@@ -24,6 +24,11 @@ class FitEntry:
     cached: bool
     bytes_per_texel: float
 
+    def summary(self) -> str:
+        """The runner's one-line progress message for this entry."""
+        return (f"[fit] {self.material} {self.spec.label}: mean |dY| = {self.score['mean_abs_luminance_error']:.5f}, "
+                f"{self.bytes_per_texel:.0f} B/texel, {'cached' if self.cached else f'{self.fit_seconds:.1f} s'}")
+
 
 @dataclass
 class RunContext:

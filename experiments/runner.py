@@ -8,6 +8,9 @@ Pipeline (each step cached, see :mod:`btfbench.experiments.store`):
 3. outputs: Table 1 (CSV, Markdown, LaTeX), Figures 3-5, renders, speed/memory-vs-accuracy charts, the
    stability table, the cheapest-model study, real RTI data with held-out lights, texture synthesis memory,
    ``records.jsonl`` and ``REPORT.md``.
+
+With a Dask ``client`` the same steps run as tasks on its cluster (:mod:`btfbench.experiments.cluster`): a
+material, a fit, a score and a section each one task, in the same cache and with the same records and report.
 """
 
 from __future__ import annotations
@@ -17,58 +20,19 @@ import sys
 import time
 from pathlib import Path
 
-from btfbench.data.io import load_native, open_btf, save_native
-from btfbench.data.io.native import verify_content
 from btfbench.experiments import figures, generalisation, report, studies, tables
-from btfbench.experiments.config import MaterialSpec, load_config
+from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
-from btfbench.experiments.services import fit_model, score_fit
+from btfbench.experiments.materials import load_material
+from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit
 from btfbench.experiments.step_results import ViewHoldoutResult
-from btfbench.experiments.store import Store, stable_hash
-from btfbench.models import get_model
+from btfbench.experiments.store import Store
 
-__all__ = ["run", "RunContext"]
+__all__ = ["run", "RunContext", "load_material", "SECTIONS", "SECTION_STEPS", "SECTION_NEEDS"]
 
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-# --- materials -------------------------------------------------------------------------------------------
-def load_material(ctx: RunContext, spec: MaterialSpec):
-    if spec.path is not None:
-        t0 = time.perf_counter()
-        btf = open_btf(spec.path)
-        # The fit cache is keyed on content_hash: recompute it (a native store's is checked against its sidecar)
-        # so that changed data never gets a cached result.
-        verify_content(btf)
-        ctx.store.records.append({"kind": "load", "material": spec.name, "path": spec.path,
-                                  "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
-                                  "cached": False, "error": None})
-        return btf
-    from btfbench.data.synthetic import generate  # lazy: only synthetic materials need it (scipy.ndimage)
-
-    key = dict(spec.key(), code_version=ctx.store.version)
-    measured = spec.measured_settings()  # None: the clean rendering; else a measured-like capture of it
-    kind = "-measured" if measured is not None else ""
-    path = ctx.store.cache / "data" / f"{spec.synthetic}{kind}-{spec.texels}-{stable_hash(key)}.btfn"
-    cached = path.exists()
-    t0 = time.perf_counter()
-    if not cached:
-        btf = generate(spec.synthetic, texels=spec.texels, sampling=spec.sampling, seed=spec.seed,
-                       progress=True, measured=measured)
-        btf.name = spec.name
-        save_native(btf, path)
-    btf = load_native(path, verify=True)
-    btf.name = spec.name
-    seconds = time.perf_counter() - t0
-    ctx.store.records.append({"kind": "generate", "material": spec.name, "synthetic": spec.synthetic,
-                              "texels": spec.texels, "data_hash": btf.content_hash, "seconds": seconds,
-                              "cached": cached, "error": None,
-                              "measured": None if measured is None else btf.meta.get("measured")})
-    say(f"[data] {spec.name}: {btf.n_views}x{btf.n_lights} x {btf.height}x{btf.width} "
-        f"({'cached' if cached else f'generated in {seconds:.1f} s'})")
-    return btf
 
 
 # --- fits ------------------------------------------------------------------------------------------------
@@ -77,11 +41,9 @@ def run_fits(ctx: RunContext) -> None:
         for spec in ctx.config.models:
             fit, key, seconds, cached = fit_model(ctx, mname, btf, spec)
             sc = score_fit(ctx, mname, btf, fit, key, spec.label)
-            model = get_model(spec.id, **spec.options)
-            bpt = model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights) / (btf.height * btf.width)
-            ctx.entries.append(FitEntry(mname, spec, fit, key, sc, seconds, cached, bpt))
-            say(f"[fit] {mname} {spec.label}: mean |dY| = {sc['mean_abs_luminance_error']:.5f}, "
-                f"{bpt:.0f} B/texel, {'cached' if cached else f'{seconds:.1f} s'}")
+            entry = FitEntry(mname, spec, fit, key, sc, seconds, cached, bytes_per_texel(spec, btf))
+            ctx.entries.append(entry)
+            say(entry.summary())
 
 
 # --- entry points ----------------------------------------------------------------------------------------
@@ -97,10 +59,39 @@ def _view_holdout(ctx: RunContext):
     return ViewHoldoutResult(generalisation.view_holdout_study(ctx, models=specs, texels=int(cfg.get("texels", 16))))
 
 
+#: The output sections: each takes the run context (materials, fitted entries, earlier results) and returns its
+#: typed result (:mod:`btfbench.experiments.step_results`), or None when it writes figures only.
+SECTION_STEPS = {
+    "table1": tables.table1,
+    "figure3": figures.figure3,
+    "figure4": figures.figure4,
+    "figure5": figures.figure5,
+    "renders": figures.renders,
+    "pareto": figures.pareto,
+    "stability": studies.stability,
+    "view_holdout": _view_holdout,
+    "budget": studies.budget,
+    "real_data": studies.real_data,
+    "synthesis": studies.synthesis,
+}
+
+#: The earlier sections whose results (``ctx.results``) a section reads, besides the materials and the fitted
+#: entries every section may read: on a Dask cluster a section waits for these and sees only them.
+SECTION_NEEDS = {
+    "pareto": ("table1", "renders"),
+    "stability": ("renders",),
+    "budget": ("table1",),
+}
+
+
 def run(config, out=None, force: bool = False, quick: bool = False, sections=SECTIONS,
         materials_override: dict | None = None, overrides: dict | None = None,
-        models_filter=None) -> RunContext:
+        models_filter=None, client=None, on_step=None) -> RunContext:
     """Run ``config`` (name or path); returns the context with every measured number.
+
+    ``client``: a ``distributed.Client``: the steps (materials, fits, scores, sections) run as tasks on its
+    cluster (:func:`btfbench.experiments.cluster.run_steps`), into the same step cache, with the same report and
+    records; ``on_step(done, total, label)`` is then called as each task finishes.
 
     ``quick=True`` shrinks every synthetic material to at most 16^2 texels (and the studies accordingly).
     ``materials_override``: per-material field overrides (``{"texels": 8}``); ``overrides``: per-section
@@ -128,28 +119,20 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     store = Store(out, force=force)
     ctx = RunContext(config=cfg, store=store, out=out, quick=quick)
     t0 = time.perf_counter()
-    for m in cfg.materials:
-        ctx.materials[m.name] = load_material(ctx, m)
-    run_fits(ctx)
-    steps = {
-        "table1": tables.table1,
-        "figure3": figures.figure3,
-        "figure4": figures.figure4,
-        "figure5": figures.figure5,
-        "renders": figures.renders,
-        "pareto": figures.pareto,
-        "stability": studies.stability,
-        "view_holdout": _view_holdout,
-        "budget": studies.budget,
-        "real_data": studies.real_data,
-        "synthesis": studies.synthesis,
-    }
-    for s in sections:
-        ts = time.perf_counter()
-        result = steps[s](ctx)
-        if result is not None:  # figure5 writes figures only
-            setattr(ctx.results, s, result)
-        say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
+    if client is None:
+        for m in cfg.materials:
+            ctx.materials[m.name] = load_material(ctx, m)
+        run_fits(ctx)
+        for s in sections:
+            ts = time.perf_counter()
+            result = SECTION_STEPS[s](ctx)
+            if result is not None:  # figure5 writes figures only
+                setattr(ctx.results, s, result)
+            say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
+    else:
+        from btfbench.experiments.cluster import run_steps  # lazy: imports dask.distributed
+
+        run_steps(ctx, client, sections, steps=SECTION_STEPS, needs=SECTION_NEEDS, on_step=on_step)
     ctx.results.total_seconds = time.perf_counter() - t0
     report.write_report(ctx)
     store.write_records()

@@ -16,7 +16,7 @@ from btfbench.experiments.context import RunContext
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 
-__all__ = ["fit_options", "fit_key", "fit_model", "score_fit"]
+__all__ = ["fit_options", "fit_key", "fit_model", "cached_fit", "bytes_per_texel", "score_fit"]
 
 #: ``[fit]`` keys that belong to the LM solver (the rest are :class:`FitOptions` fields).
 LM_KEYS = frozenset({"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping"})
@@ -73,6 +73,25 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
             "convergence": stats,
         })
     return fit, key, seconds, cached
+
+
+def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):
+    """The fit :func:`fit_model` returned for ``key`` in this run, without fitting again: loaded from the fit
+    cache (``raw`` is never cached: its "fit" is the data itself, taken again); for a step of this run that runs
+    in another process than the fit (a Dask task)."""
+    from btfbench.models import get_model, load_fit  # lazy: the models import jax
+
+    if spec.id == "raw":
+        return fit_btf(get_model(spec.id, **spec.options), btf, fit_options(ctx))
+    return load_fit(ctx.store.fit_path(key))
+
+
+def bytes_per_texel(spec: ModelSpec, btf) -> float:
+    """Stored bytes per texel of ``spec`` on ``btf`` (shared bases amortised over the texels)."""
+    from btfbench.models import get_model  # lazy: the models import jax
+
+    model = get_model(spec.id, **spec.options)
+    return model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights) / (btf.height * btf.width)
 
 
 def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):

@@ -36,13 +36,15 @@ def stable_hash(obj: Any) -> str:
 class Store:
     """Step cache and record list for one output folder."""
 
-    def __init__(self, out: Path, force: bool = False):
+    def __init__(self, out: Path, force: bool = False, version: str | None = None):
+        """``version``: the :func:`code_version` the cache keys carry (None: this process's; a Dask task gets the
+        driver's, checked once against its worker's, so that no task runs ``git describe`` again)."""
         self.out = Path(out)
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.force = force
         self.records: list[dict] = []
-        self.version = code_version()
+        self.version = code_version() if version is None else version
 
     # --- JSON steps --------------------------------------------------------------------------------
     def step(self, kind: str, key: dict, compute: Callable[[], dict], labels: dict | None = None,

@@ -50,7 +50,7 @@ from btfbench.fitting.driver import (assemble_fit, empty_fit_arrays, fit_btf, fi
                                      resolved_fit_options)
 from btfbench.fitting.options import FitOptions
 
-__all__ = ["fit_tiled", "connect", "parts_folder", "tile_key", "save_part", "load_part", "PART_VERSION"]
+__all__ = ["fit_tiled", "connect", "setup_plugin", "parts_folder", "tile_key", "save_part", "load_part", "PART_VERSION"]
 
 #: Version of the part format and of the key's content; a change makes old parts recompute.
 PART_VERSION = 1
@@ -116,13 +116,17 @@ def _open_on_worker(source: str, open_kwargs: dict, expect_shape):
 
 def _tile_task(source: str, open_kwargs: dict, expect_shape, model, options: FitOptions, y0: int, y1: int,
                part_path: str, key: str) -> dict:
-    """One task: open the source, fit rows ``y0:y1``, write the part; returns a small summary."""
+    """One task: open the source, fit rows ``y0:y1``, write the part; returns a small summary (where, and the
+    seconds spent opening, fitting and saving)."""
     t0 = time.perf_counter()
     btf = _open_on_worker(source, open_kwargs, expect_shape)
+    t1 = time.perf_counter()
     part = fit_tile(model, btf, options, y0, y1)
+    t2 = time.perf_counter()
     save_part(part_path, key, part)
-    return {"y0": y0, "y1": y1, "path": part_path, "wall_s": time.perf_counter() - t0,
-            "host": socket.gethostname(), "pid": os.getpid()}
+    t3 = time.perf_counter()
+    return {"y0": y0, "y1": y1, "path": part_path, "wall_s": t3 - t0, "open_s": t1 - t0, "fit_s": t2 - t1,
+            "save_s": t3 - t2, "host": socket.gethostname(), "pid": os.getpid()}
 
 
 def _whole_task(source: str, open_kwargs: dict, expect_shape, model, options: FitOptions) -> Fit:
@@ -130,13 +134,32 @@ def _whole_task(source: str, open_kwargs: dict, expect_shape, model, options: Fi
     return fit_btf(model, btf, options)
 
 
+def setup_plugin(function):
+    """A Dask ``WorkerPlugin`` that calls ``function()`` (picklable, e.g.
+    :func:`btfbench.cli.jaxcache.enable_compilation_cache`) in every worker process when it starts: the workers
+    there now, workers that join later and workers the nanny restarts (after a crash, a kill or ``client.restart``)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class WorkerSetup(WorkerPlugin):
+        name = f"btfbench-setup-{getattr(function, '__module__', '')}.{getattr(function, '__qualname__', function)}"
+
+        def __init__(self, fn):
+            self.fn = fn
+
+        def setup(self, worker):
+            self.fn()
+
+    return WorkerSetup(function)
+
+
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None, dashboard: bool = False,
-            timeout: float = 5.0):
+            timeout: float = 5.0, worker_setup=None):
     """``with connect(...) as client:`` a Dask client on an existing scheduler (``scheduler``, an address such as
     ``tcp://host:8786``) or on a new LocalCluster of ``workers`` single-threaded worker processes on 127.0.0.1
-    (dashboard off unless ``dashboard``).  Closes what it opened.  Raises ``ConnectionError`` when the
-    scheduler cannot be reached within ``timeout`` seconds, ``ValueError`` for a bad worker count."""
+    (dashboard off unless ``dashboard``); ``worker_setup()`` runs in every worker process, restarted ones included
+    (:func:`setup_plugin`).  Closes what it opened.  Raises ``ConnectionError`` when the scheduler cannot be
+    reached within ``timeout`` seconds, ``ValueError`` for a bad worker count."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -161,6 +184,8 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
                                    silence_logs=logging.ERROR)
         client = Client(cluster, set_as_default=False)
     try:
+        if worker_setup is not None:
+            client.register_plugin(setup_plugin(worker_setup))
         yield client
     finally:
         client.close()

@@ -42,8 +42,7 @@ def store(tmp_path_factory):
 def client():
     from btfbench.cli.jaxcache import enable_compilation_cache
 
-    with dist.connect(workers=2) as c:
-        c.run(enable_compilation_cache)
+    with dist.connect(workers=2, worker_setup=enable_compilation_cache) as c:
         yield c
 
 
@@ -88,6 +87,7 @@ def test_killed_worker_has_its_tiles_retried_elsewhere(store, client, reference,
     assert fit.record["tiles"]["count"] == 8 and fit.record["tiles"]["fitted"] == 8
     assert sorted(p.name for p in (tmp_path / "parts").glob("tile-*.npz")) == [
         f"tile-{y:06d}-{y + 1:06d}.npz" for y in range(8)]
+    client.wait_for_workers(2)  # the nanny restarts the killed worker: the later tests count on two
 
 
 @pytest.mark.parametrize("model_id", sorted(MODELS))
@@ -166,3 +166,29 @@ def test_path_the_workers_cannot_see_is_one_clear_error(store, client, tmp_path,
                                                 r"must see the data path"):
         dist.fit_tiled(get_model("ptm"), hidden, OPTIONS, client=client, parts=tmp_path / "parts",
                        btf=load_native(store))
+
+
+def _compilation_cache_dir():
+    import jax
+
+    return jax.config.jax_compilation_cache_dir
+
+
+def test_restarted_workers_get_the_compilation_cache_back():
+    """``worker_setup`` is a worker plugin: the worker its nanny starts again after a SIGKILL runs it too (a cluster
+    of its own, one worker)."""
+    from btfbench.cli.jaxcache import enable_compilation_cache
+
+    expected = enable_compilation_cache()
+    assert expected is not None
+    with dist.connect(workers=1, worker_setup=enable_compilation_cache) as client:
+        assert list(client.run(_compilation_cache_dir).values()) == [expected]
+        (pid,) = client.run(os.getpid).values()
+        os.kill(pid, signal.SIGKILL)
+        while True:  # until the nanny's new worker process has registered (no timed assertion: pytest's timeout)
+            client.wait_for_workers(1)
+            pids = [v for v in client.run(os.getpid, on_error="return").values() if isinstance(v, int)]
+            if pids and pids != [pid]:
+                break
+            time.sleep(0.2)
+        assert list(client.run(_compilation_cache_dir).values()) == [expected]
