@@ -127,19 +127,27 @@ def _timed(fn):
 def lafortune_main(args) -> None:
     """Lafortune k = 2 (``btfbench.models.lafortune``, with the light's cosine) on the 81 x 81 samples of each
     texel of synthetic materials (``--materials``, ``--texels``^2 texels each, 1 % Gaussian noise of the texel
-    maximum added with ``--seed``), three measurements in one run:
+    maximum added with ``--seed``), four measurements in one run:
 
-    * **scipy**: ``scipy.optimize.least_squares(method="lm")`` per texel, float64, the same residual and analytic
-      Jacobian written in numpy, from each of the texel's two best linear-least-squares starts
-      (``Lafortune.initial_guesses``), the better result kept; over the first ``--scipy`` texels (the baseline of
-      the ratios; unbounded: method="lm" has no bounds);
+    * **scipy bounded**: ``scipy.optimize.least_squares(method="lm")`` per texel, float64, the same residual and
+      analytic Jacobian written in numpy, from each of the texel's two best linear-least-squares starts
+      (``Lafortune.initial_guesses``), the better result kept, over the first ``--scipy`` texels, with the
+      model's bounds (``rho_s >= 0``, ``0 <= n <= exponent_bound``) by the MINUIT reparametrisation that the seam
+      documents (:mod:`btfbench.fitting.solvers.bounds`; method="lm" has no bounds of its own), the Jacobian
+      times ``dx/dz``.  This is the reference of the error ratio: the same problem, bounds included.
+    * **scipy unbounded**: the same loop without the bounds (what this benchmark ran before the bounded row was
+      added).  It is shown for its rate and its error: on corduroy it reaches a loss about 1 % lower by lobes with
+      ``rho_s < 0``, which the model does not allow (the bounded optimum found by ``method="trf"`` with the bounds
+      was as high as the bounded row's).  The speed ratio is against the *faster* of the two scipy loops, so
+      the reparametrisation cannot make the baseline slower than it was.
     * **same starts**: btfbench's LM (``Lafortune._solve_starts``: batched backend, coarse-to-fine) from exactly
       those two starts, on every texel;
     * **btfbench fit**: what ``btfbench fit --model lafortune --lobes 2`` runs per chunk (``fit_chunk``: the
       starts, the nested 1-lobe start, the solve), on every texel.
 
     Each rate is the faster of two warm runs; the compile time (first run minus warm run) is printed apart.
-    Errors: mean squared residual per texel over the scipy subset, as a ratio to scipy's (<= 1: equal or lower).
+    Errors: mean squared residual per texel over the scipy subset, as a ratio to the bounded scipy loop's
+    (``loss/scipy``, <= 1: equal or lower) and to the unbounded one's (``loss/unb``).
     """
     from btfbench.data import synthetic
     from btfbench.models.lafortune import Lafortune, cosine_weights, direction_products, exponent_bound
@@ -148,8 +156,8 @@ def lafortune_main(args) -> None:
     options = resolved_fit_options(model, FitOptions(lm=LMOptions(max_iter=args.max_iter)))
     print(f"lafortune k = 2, {args.texels}^2 texels x 81 x 81 samples per material; LM {options.lm.solver}; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'material':12s} {'measurement':14s} {'compile s':>9s} {'run s':>7s} {'texels/s':>9s} {'x scipy':>8s} "
-          f"{'loss/scipy':>10s} {'mean loss':>10s}")
+    print(f"{'material':12s} {'measurement':16s} {'compile s':>9s} {'run s':>7s} {'texels/s':>9s} {'x scipy':>8s} "
+          f"{'loss/scipy':>10s} {'loss/unb':>8s} {'mean loss':>10s}")
     rng = np.random.default_rng(args.seed)
     for material in args.materials.split(","):
         btf = synthetic.generate(material, texels=args.texels, seed=args.seed)
@@ -164,19 +172,17 @@ def lafortune_main(args) -> None:
         x0, _ = model.initial_guesses(lum_m, q, w, n_max)  # [2, N, P]
 
         m = min(args.scipy, n)
-        t0 = time.perf_counter()
-        sp_loss = np.full(m, np.inf)
-        q64, w64 = q.astype(np.float64), w.astype(np.float64)
-        for i in range(m):
-            for start in x0[:, i]:
-                sol = scipy.optimize.least_squares(
-                    lambda x, y=lum_m[:, i]: _np_lafortune(x, q64, w64)[0] - y, start.astype(np.float64),
-                    jac=lambda x: _np_lafortune(x, q64, w64)[1], method="lm")
-                sp_loss[i] = min(sp_loss[i], float(np.mean(sol.fun ** 2)))
-        sp_time = time.perf_counter() - t0
-        sp_rate = m / sp_time
-        print(f"{material:12s} {'scipy lm loop':14s} {0.0:9.1f} {sp_time:7.2f} {sp_rate:9.1f} {1.0:8.1f} "
-              f"{1.0:10.3f} {sp_loss.mean():10.3e}")
+        lower, upper = (b.astype(np.float64) for b in model.bounds(n_max))
+        scipy_runs = {bounded: _scipy_lafortune(x0[:, :m], lum_m[:, :m], q, w, lower, upper, bounded)
+                      for bounded in (True, False)}
+        sp_loss, unb_loss = scipy_runs[True][0].mean(), scipy_runs[False][0].mean()
+        sp_rate = max(m / run[1] for run in scipy_runs.values())
+        for bounded in (True, False):
+            loss, sp_time = scipy_runs[bounded]
+            name = "scipy bounded" if bounded else "scipy unbounded"
+            print(f"{material:12s} {name:16s} {0.0:9.1f} {sp_time:7.2f} {m / sp_time:9.1f} "
+                  f"{m / sp_time / sp_rate:8.2f} {loss.mean() / sp_loss:10.4f} {loss.mean() / unb_loss:8.4f} "
+                  f"{loss.mean():10.3e}")
 
         def same_starts():
             return model._solve_starts(x0, lum_m, q, w, n_max, options, btf.n_lights)[1]
@@ -194,9 +200,56 @@ def lafortune_main(args) -> None:
                 loss = np.asarray(fn(), np.float64)
                 runs.append(time.perf_counter() - t0)
             run = min(runs)
-            print(f"{material:12s} {name:14s} {first - run:9.1f} {run:7.2f} {n / run:9.1f} {n / run / sp_rate:8.1f} "
-                  f"{loss[:m].mean() / sp_loss.mean():10.3f} {loss.mean():10.3e}")
+            print(f"{material:12s} {name:16s} {first - run:9.1f} {run:7.2f} {n / run:9.1f} {n / run / sp_rate:8.2f} "
+                  f"{loss[:m].mean() / sp_loss:10.4f} {loss[:m].mean() / unb_loss:8.4f} {loss.mean():10.3e}")
     print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
+def _scipy_lafortune(x0, lum_m, q, w, lower, upper, bounded):
+    """The scipy loop of :func:`lafortune_main` on ``lum_m [M, m]`` from the starts ``x0 [S, m, P]``: per texel the
+    lowest mean squared residual ``[m]`` over its starts, and the seconds taken.  ``bounded``: in the MINUIT
+    coordinates ``z`` of ``lower <= x <= upper`` (:func:`_np_to_x`)."""
+    q64, w64 = q.astype(np.float64), w.astype(np.float64)
+    t0 = time.perf_counter()
+    losses = np.full(lum_m.shape[1], np.inf)
+    for i in range(lum_m.shape[1]):
+        y = lum_m[:, i]
+        for start in x0[:, i].astype(np.float64):
+            if bounded:
+                sol = scipy.optimize.least_squares(
+                    lambda z: _np_lafortune(_np_to_x(z, lower, upper)[0], q64, w64)[0] - y,
+                    _np_to_z(np.clip(start, lower, upper), lower, upper),
+                    jac=lambda z: _np_lafortune_jz(z, lower, upper, q64, w64), method="lm")
+            else:
+                sol = scipy.optimize.least_squares(lambda x: _np_lafortune(x, q64, w64)[0] - y, start,
+                                                   jac=lambda x: _np_lafortune(x, q64, w64)[1], method="lm")
+            losses[i] = min(losses[i], float(np.mean(sol.fun ** 2)))
+    return losses, time.perf_counter() - t0
+
+
+def _np_lafortune_jz(z, lower, upper, q, w):
+    """Jacobian ``[M, P]`` of the bounded scipy residual with respect to the MINUIT coordinates ``z``."""
+    x, dxdz = _np_to_x(z, lower, upper)
+    return _np_lafortune(x, q, w)[1] * dxdz[None, :]
+
+
+def _np_to_x(z, lower, upper):
+    """``(x, dx/dz)`` of the MINUIT transforms in numpy (the formulas of ``btfbench.fitting.solvers.bounds``):
+    two-sided ``lo + (hi - lo) (1 + sin z) / 2``, lower only ``lo - 1 + sqrt(z^2 + 1)``, else ``x = z``."""
+    two, low = np.isfinite(lower) & np.isfinite(upper), np.isfinite(lower) & ~np.isfinite(upper)
+    lo, half = np.where(np.isfinite(lower), lower, 0.0), 0.5 * np.where(two, upper - lower, 0.0)
+    root = np.sqrt(z * z + 1.0)
+    x = np.where(two, lo + half * (1.0 + np.sin(z)), np.where(low, lo - 1.0 + root, z))
+    return x, np.where(two, half * np.cos(z), np.where(low, z / root, 1.0))
+
+
+def _np_to_z(x, lower, upper):
+    """Inverse of :func:`_np_to_x` for ``x`` inside the bounds."""
+    two, low = np.isfinite(lower) & np.isfinite(upper), np.isfinite(lower) & ~np.isfinite(upper)
+    lo, span = np.where(np.isfinite(lower), lower, 0.0), np.where(two, upper - lower, 1.0)
+    z_two = np.arcsin(np.clip(2.0 * (x - lo) / span - 1.0, -1.0, 1.0))
+    z_low = np.sqrt(np.maximum((x - lo + 1.0) ** 2 - 1.0, 0.0))
+    return np.where(two, z_two, np.where(low, z_low, x))
 
 
 def _np_lafortune(x, q, w):

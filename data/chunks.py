@@ -122,47 +122,48 @@ def prefetch(items, depth: int = 1):
     The producer is plain numpy / file reading, which releases the GIL, so on a machine whose second core the
     fit leaves idle the read is hidden behind the fit.  An exception in the producer is raised in the caller
     at the item where it occurred; closing the generator early (``break``, an exception or Ctrl-C in the
-    caller) stops the producer after the item it is reading.  Memory: at most ``depth + 1`` items alive.
+    caller) stops the producer after the item it is reading.  Memory: the producer starts an item only once
+    the caller has taken the one before it (a semaphore of ``depth`` slots), so at most ``depth + 1`` items are
+    alive: the caller's and those read ahead.
     """
     if depth < 1:
         yield from items
         return
-    slots: queue.Queue = queue.Queue(maxsize=depth)
+    ready: queue.Queue = queue.Queue()
+    slots = threading.Semaphore(depth)
     stop = threading.Event()
     done = object()
 
     def produce():
         try:
-            for item in items:
-                while not stop.is_set():
-                    try:
-                        slots.put((item, None), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
+            iterator = iter(items)
+            while True:
+                while not slots.acquire(timeout=0.1):
+                    if stop.is_set():
+                        return
                 if stop.is_set():
                     return
-            slots.put((done, None))
+                item = next(iterator, done)
+                ready.put((item, None))
+                if item is done:
+                    return
         except BaseException as exc:  # handed to the consumer, raised there
-            slots.put((done, exc))
+            ready.put((done, exc))
 
     worker = threading.Thread(target=produce, name="btfbench-prefetch", daemon=True)
     worker.start()
     try:
         while True:
-            item, exc = slots.get()
+            item, exc = ready.get()
             if item is done:
                 if exc is not None:
                     raise exc
                 return
+            slots.release()
             yield item
+            del item
     finally:
         stop.set()
-        while worker.is_alive():  # unblock a producer waiting on a full queue
-            try:
-                slots.get(timeout=0.1)
-            except queue.Empty:
-                pass
         worker.join()
 
 

@@ -26,7 +26,10 @@ Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batche
 backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian`); residual and Jacobian
 broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
 :data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
-Jacobian in cache.  Bounds ``rho_s >= 0``, ``0 <= n <= exponent_bound``.  Initialisation is data-driven: for each
+Jacobian in cache.  Samples with equal ``l * v`` (on the Bonn sampling, ``(v, l)`` and ``(l, v)``) are merged
+into one row first (:func:`merge_equal_samples`, exact: 6561 samples -> 3106 rows).  Bounds ``rho_s >= 0``,
+``0 <= n <= exponent_bound``, kept by the MINUIT reparametrisation (the seam's ``bounds="transform"``, see
+:data:`BOUNDS`), so a lobe can leave ``rho_s = 0`` again.  Initialisation is data-driven: for each
 combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``, retro-reflection ``Cx = Cy > 0``,
 normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients ``rho_d, rho_s`` are solved by
 least squares (one pseudo-inverse per combination, shared by all texels since the shapes only depend on the
@@ -52,7 +55,8 @@ from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "direction_products",
-           "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK"]
+           "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK",
+           "merge_equal_samples", "coarse_rows", "BOUNDS"]
 
 #: Upper bound of the lobe exponents whatever the sampling (:func:`exponent_bound` is usually lower).
 N_MAX = 512.0
@@ -69,10 +73,24 @@ BATCH_PROBLEMS = 8192
 COARSE_MIN_SAMPLES = 2048
 #: One sample in this many takes part in the coarse stage.
 COARSE_STRIDE = 4
-#: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``).
-LANES = 256
+#: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``), refilled
+#: every :data:`COMPACT_EVERY` iterations.  An iteration over 3106 rows costs so much more than a refill that
+#: narrow lanes refilled after every iteration lose the least to finished problems: 64 lanes refilled every
+#: iteration fitted 1.2-1.3x more texels/s than 256 refilled every 4 (the lanes had been 51-82 % busy).
+LANES = 64
+COMPACT_EVERY = 1
+#: Iteration cap and tolerance of the coarse stage (``_solve_starts``), which only chooses the start: against 50 and
+#: 1e-6, 1.3-1.4x the texels/s at 0.995x (corduroy) and 1.000x (lafortune) the bounded scipy loop's loss
+#: (benchmarks/bench_fit.py --model lafortune).
+COARSE_MAX_ITER = 20
+COARSE_TOL = 1e-4
 
-#: A lobe contributing nothing (rho_s = 0) appended to a (k-1)-lobe solution as a start for k lobes.
+#: Bounds of the LM (the seam's ``bounds``): ``"transform"``, LM in MINUIT coordinates, so that a lobe whose rho_s
+#: approaches 0 can come back (projected, corduroy lost a lobe for good on 2 of 3 texels: loss 1.19x scipy's).
+BOUNDS = "transform"
+#: A lobe (rho_s, Cx, Cy, Cz, n) appended to a (k-1)-lobe solution as a start for k lobes; its rho_s is set to
+#: the texel's start floor (:data:`RHO_FLOOR`): in the MINUIT coordinates of the LM a lobe starting at exactly 0
+#: has a zero derivative and could never grow.
 NULL_LOBE = (0.0, 0.0, 0.0, 1.0, 1.0)
 
 #: Standard start lobes ``(Cx, Cy, Cz, n)``: forward scattering (specular-like), retro-reflection, normal-centred.
@@ -290,14 +308,18 @@ class Lafortune(Model):
         losses = np.zeros((len(combos), n))
         floor = RHO_FLOOR * np.abs(lum).mean(axis=0) + 1e-6
         lum_sq = np.einsum("mn,mn->n", lum, lum)
+        every = np.array(STANDARD_LOBES, np.float64)  # [7, 4]
+        every[:, 3] = np.minimum(every[:, 3], n_max)
+        # The columns of every combination are among 1 + 7 shared ones: their products are formed once.
+        basis = wcol * np.concatenate([np.ones((m, 1)), _clamped_pow(q @ every[:, :3].T, every[:, 3])], axis=1)
+        basis_t = np.ascontiguousarray(basis.T)  # a transposed operand made numpy's matmul ~20x slower here
+        basis_lum = basis_t @ lum  # [8, N]
+        basis_sq = basis_t @ basis  # [8, 8]
         for ci, combo in enumerate(combos):
-            shapes = np.array([STANDARD_LOBES[j] for j in combo])  # [k, 4]
-            shapes[:, 3] = np.minimum(shapes[:, 3], n_max)
-            s = q @ shapes[:, :3].T  # [M, k]
-            g = wcol * np.concatenate([np.ones((m, 1)), _clamped_pow(s, shapes[:, 3])], axis=1)  # [M, 1 + k]
-            gt = np.ascontiguousarray(g.T)  # a transposed operand made numpy's matmul ~20x slower here
-            gtl = gt @ lum  # [1 + k, N]
-            gtg = gt @ g
+            shapes = every[list(combo)]  # [k, 4]
+            cols = [0] + [1 + j for j in combo]
+            gtl = basis_lum[cols]  # [1 + k, N]
+            gtg = basis_sq[np.ix_(cols, cols)]
             coef = np.linalg.pinv(gtg, rcond=1e-10, hermitian=True) @ gtl  # least squares, [1 + k, N]
             coef[1:] = np.maximum(coef[1:], 0.0)
             # mean squared residual of the clipped coefficients, from the normal equations (exact)
@@ -333,6 +355,7 @@ class Lafortune(Model):
             # it: so k lobes never fit a texel worse than k - 1.
             sub, sub_stats = dataclasses.replace(self, lobes=k - 1).fit_chunk(lum, views, lights, options)
             null = np.tile(np.array(NULL_LOBE, np.float32), (n, 1))
+            null[:, 0] = RHO_FLOOR * np.abs(lum_m).mean(axis=0) + 1e-6
             x_sub = np.concatenate([sub["rho_d"], sub["lobes"].reshape(n, -1), null], axis=1)
             x0_all = np.concatenate([x0_all, x_sub[None]], axis=0)
         best_x, best_loss, conv, iters, fallback = self._solve_starts(x0_all, lum_m, q, weights, n_max, options,
@@ -363,29 +386,40 @@ class Lafortune(Model):
         loss on *all* samples is kept per texel, and LM finishes from it on all samples: the result is an LM
         solution of the full problem, at a fraction of the cost of running every start on all samples.
 
+        The solves run on the samples merged by :func:`merge_equal_samples` (an exact reduction of the same
+        objective: on the Bonn sampling, where views and lights are the same 81 directions, 3106 rows instead of
+        6561); the losses returned are those of all ``M`` samples.  The coarse stage runs at most
+        :data:`COARSE_MAX_ITER` iterations at tolerance :data:`COARSE_TOL`: it only picks the start.
+
         Returns ``(x [N, P], loss [N], converged [N], iterations [N] (coarse + full, of the winning start),
         fallback [N])``.
         """
         n_starts, n, n_params = x0_all.shape
-        m = q.shape[0]
-        w = np.ones(m) if weights is None else np.asarray(weights, np.float64)
-        lum_t = np.ascontiguousarray(lum_m.T, np.float32)  # [N, M]
-        rows = coarse_rows(m // n_lights, n_lights, COARSE_STRIDE) if m >= COARSE_MIN_SAMPLES else None
-        if rows is None:
-            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q, w, n_max, options)
+        m_all = q.shape[0]
+        w = np.ones(m_all) if weights is None else np.asarray(weights, np.float64)
+        coarse = coarse_rows(m_all // n_lights, n_lights, COARSE_STRIDE) if m_all >= COARSE_MIN_SAMPLES else None
+        lum_g, q_g, w_g = merge_equal_samples(lum_m, q, w)
+        lum_t = np.ascontiguousarray(lum_g.T, np.float32)  # [N, G + 1]
+        if coarse is None:
+            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, options)
             coarse_iters = np.zeros(n, np.int32)
         else:
-            xc, _, _, iters_c, _ = self._solve(x0_all, lum_t[:, rows], q[rows], w[rows], n_max, options)
+            # The coarse pattern is symmetric in (view, light), so it keeps or drops the samples of a group together.
+            lum_c, q_c, w_c = merge_equal_samples(lum_m[coarse], q[coarse], w[coarse])
+            coarse_lm = dataclasses.replace(options.lm, max_iter=min(int(options.lm.max_iter), COARSE_MAX_ITER),
+                                            tol=max(float(options.lm.tol), COARSE_TOL))
+            xc, _, _, iters_c, _ = self._solve(x0_all, np.ascontiguousarray(lum_c.T, np.float32), q_c, w_c, n_max,
+                                               dataclasses.replace(options, lm=coarse_lm))
             # Chosen on all samples, not on the coarse ones: on corduroy the coarse loss preferred narrow lobes
             # that fit the quarter and missed the rest (1.18x scipy's loss against 1.00x).
             candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
-            pick = np.argmin(_losses(candidates, lum_t, q, w), axis=0)
+            pick = np.argmin(_losses(candidates, lum_t, q_g, w_g), axis=0)
             cols = np.arange(n)
             coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
-            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q, w, n_max, options)
+            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q_g, w_g, n_max, options)
         win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
         cols = np.arange(n)
-        best_loss = loss[win, cols]
+        best_loss = loss[win, cols] * (len(q_g) / m_all)  # mean over the merged rows -> over all M samples
         best_x = np.where(np.isfinite(best_loss)[:, None], xs[win, cols], x0_all[0])
         return (best_x.astype(np.float32), best_loss, conv[win, cols], coarse_iters + iters[win, cols],
                 ~np.isfinite(best_loss))
@@ -400,7 +434,8 @@ class Lafortune(Model):
         jac = lafortune_jacobian if options.lm.jacobian == "analytic" else None
         lm = options.lm
         if lm.solver == "batched":
-            lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES))
+            lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES),
+                                     compact_every=min(int(lm.compact_every), COMPACT_EVERY))
         shared = (jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32))
         out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
                np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
@@ -412,7 +447,7 @@ class Lafortune(Model):
             data = np.tile(lum_t[b0:b1], (n_starts, 1))  # [S * width, M]
             res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
                                 lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
-                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK)
+                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS)
             xs = np.asarray(res.params).reshape(n_starts, width, n_params)
             loss = np.asarray(res.loss, np.float64).reshape(n_starts, width)  # mean squared residual
             fb = np.asarray(res.fallback).reshape(n_starts, width)
@@ -423,6 +458,34 @@ class Lafortune(Model):
             out[3][:, b0:b1] = np.asarray(res.iterations).reshape(n_starts, width)
             out[4][:, b0:b1] = ~finite
         return tuple(out)
+
+
+def merge_equal_samples(lum_m, q, weights):
+    """Samples with the same direction product merged into one row, an exact reduction of the least squares.
+
+    The model depends on a sample only through ``q = l * v`` (elementwise, so ``q(v, l) = q(l, v)``) and its
+    weight ``w``: the samples ``m`` of a group ``g`` of equal ``q`` contribute ``sum_m (w_m f - y_m)^2 =
+    (W f - Y)^2 + c`` with ``W = sqrt(sum w_m^2)``, ``Y = sum w_m y_m / W`` and ``c = sum y_m^2 - Y^2``, which does
+    not depend on the parameters.  On the Bonn sampling (views and lights the same 81 directions) 6561 samples
+    become 3105 groups.  The constants of all groups go into one more row (``q = 0``, ``W = 0``, ``Y =
+    -sqrt(sum c)``: residual ``sqrt(sum c)``, Jacobian 0), so that the LM's cost -- and its relative tests -- are
+    those of all samples.
+
+    ``lum_m [M, N]``, ``q [M, 3]``, ``weights [M]`` -> ``(lum [G + 1, N], q [G + 1, 3], W [G + 1])``: the sum of
+    squared residuals over the ``G + 1`` rows equals the one over the ``M`` samples.
+    """
+    lum_m = np.asarray(lum_m, np.float64)
+    w = np.asarray(weights, np.float64)
+    _, first, group = np.unique(np.asarray(q, np.float64), axis=0, return_index=True, return_inverse=True)
+    group = group.reshape(-1)
+    order = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[order], np.arange(len(first)))
+    weight = np.sqrt(np.add.reduceat(w[order] ** 2, starts))  # [G]
+    wy = np.add.reduceat(w[order, None] * lum_m[order], starts, axis=0)  # [G, N]
+    lum_g = wy / np.where(weight > 0, weight, 1.0)[:, None]
+    const = np.maximum(np.einsum("mn,mn->n", lum_m, lum_m) - np.einsum("gn,gn->n", lum_g, lum_g), 0.0)
+    return (np.concatenate([lum_g, -np.sqrt(const)[None]]), np.concatenate([np.asarray(q, np.float64)[first],
+            np.zeros((1, 3))]), np.concatenate([weight, [0.0]]))
 
 
 def coarse_rows(n_views: int, n_lights: int, stride: int = 4) -> np.ndarray:

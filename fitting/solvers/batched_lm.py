@@ -5,7 +5,9 @@ Jacobian ``[M, P, B]``, normal matrices ``[P, P, B]``), so every operation is el
 XLA vectorises it; the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
 residuals, and the damped ``P x P`` systems are solved by a Cholesky factorisation unrolled over ``P``
 (:func:`_cholesky_solve`).  Per-problem damping (Nielsen's update, as jaxopt), per-problem convergence masks and
-per-problem iteration caps.  Bounds are projected (clipped), coordinates whose bound is active are fixed.  With
+per-problem iteration caps.  Bounds are projected (clipped), coordinates whose bound is active are fixed (or,
+with the seam's ``bounds="transform"``, LM runs in the MINUIT coordinates of
+:mod:`btfbench.fitting.solvers.bounds`).  With
 ``broadcasting=True`` the model's residual and Jacobian are called once on the whole batch; otherwise they are
 vmapped.  Called outside ``jit`` the seam runs this LM in refilled lanes (:mod:`btfbench.fitting.solvers.lanes`);
 inside a caller's ``jit`` (or with ``compact_every=0``) as one while loop over the batch (:func:`solve`).
@@ -32,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from btfbench.fitting.solvers.bounds import _step_converged
+from btfbench.fitting.solvers.bounds import _step_converged, _to_x, _to_z
 from btfbench.fitting.solvers.lm import make_jacobian
 
 __all__ = ["solve", "UNROLLED_MAX_PARAMS"]
@@ -51,8 +53,12 @@ def _batch_fns(residual_fn, jacobian_fn, broadcasting):
     return res_b, over_last(jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn))
 
 
-def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared):
+def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=None):
     """``(cost [B] = 0.5 sum r^2, J^T J [P, P, B], J^T r [P, B])`` at ``x`` ``[P, B]``.
+
+    ``box = (lower, upper)`` (``[P, B]`` each): ``x`` holds the unbounded coordinates ``z`` of the MINUIT
+    reparametrisation (:func:`btfbench.fitting.solvers.bounds._to_x`), the functions are called at ``x(z)`` and
+    the sums are those of ``J_z = J diag(dx/dz)`` (``D J^T J D``, ``D J^T r``: scaled once, not per residual).
 
     Residual and Jacobian are traced into one computation (XLA shares their common subexpressions, e.g. the
     lobe values); the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
@@ -61,6 +67,10 @@ def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared):
     broadcasting with the sums accumulated over chunks of ``c`` residuals (data leaves ``[M, ..., B]``, shared
     leaves ``[M, ...]``): a ``lax.scan`` over the full chunks plus one pass over the remainder.
     """
+    if box is not None:
+        x, dxdz = _to_x(x, box[0], box[1])
+        cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared)
+        return cost, jtj * dxdz[:, None] * dxdz[None, :], grad * dxdz
     chunk = int(layout) if int(layout) >= 2 else 0
     n_res = jax.tree.leaves(data)[0].shape[0]
     if not chunk or chunk >= n_res:
@@ -192,9 +202,10 @@ def _diag_max(jtj):
     return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
 
 
-def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared) -> _LMState:
+def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None) -> _LMState:
+    """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``: see :func:`_normal_equations`)."""
     n_batch = x0.shape[-1]
-    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared)
+    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box)
     mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
     finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
     # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
@@ -204,7 +215,7 @@ def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared) 
 
 
 def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
-                upper):
+                upper, transform=False):
     """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
     jaxopt): solve ``(J^T J + mu D) h = -J^T r`` on the free coordinates (``D`` = I or Marquardt's diagonal,
     ``options.scaling``, :func:`_damping_scale`), ``x_new = clip(x + h)``, gain ratio
@@ -212,7 +223,12 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     ``mu *= max(1/3, 1 - (2 rho - 1)^3), nu = 2``, else ``mu *= nu, nu *= 2``.  A problem is done when a
     step passes the Madsen-Nielsen test, an accepted step passes MINPACK's ftol test (relative cost decrease
     <= tol), or when ``mu`` exceeds ``1e16 (1 + max diag J^T J)`` (no descent left at this precision:
-    converged).  All arrays batch last (:class:`_LMState`)."""
+    converged).  All arrays batch last (:class:`_LMState`).
+
+    ``transform``: the state holds the MINUIT coordinates ``z`` (``x = x(z)`` inside ``[lower, upper]``), every
+    coordinate is free and nothing is clipped, so a parameter can approach its bound and leave it again.  With
+    projection a step that overshoots a bound lands on it, and a coordinate pinned there with its gradient
+    pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``)."""
     n_params = state.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
@@ -226,15 +242,19 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         it, st = carry
         x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
         scale = _damping_scale(jtj, options.scaling)  # [P, B]
-        # Coordinates at a bound whose descent direction points outward are held fixed this step.
-        active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        free = (~active).astype(x.dtype)  # [P, B]
-        a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
+        if transform:
+            free = jnp.ones_like(x)
+            a = jtj + mu * eye * scale[None, :, :]
+        else:
+            # Coordinates at a bound whose descent direction points outward are held fixed this step.
+            active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+            free = (~active).astype(x.dtype)  # [P, B]
+            a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
         step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
-        x_new = jnp.clip(x + step, lower, upper)
+        x_new = x + step if transform else jnp.clip(x + step, lower, upper)
         h = x_new - x
         cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
-                                                        shared)
+                                                        shared, (lower, upper) if transform else None)
         jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
         predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
@@ -265,12 +285,15 @@ def _to_batch_last(tree):
     return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
 
 
-def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper):
+def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform=False):
     """The batched LM inside one jit: a single while loop over all problems (no compaction); inputs and
     outputs batch first, as :func:`btfbench.fitting.solvers.lm.solve_batched`: ``(x [B, P], iterations [B],
-    converged [B])``."""
+    converged [B])``.  ``transform``: bounds by reparametrisation, not projection (:func:`_lm_iterate`)."""
     data_t, lower_t, upper_t = _to_batch_last((data, lower, upper))
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0.T, data_t, shared)
+    box = (lower_t, upper_t) if transform else None
+    z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, data_t, shared, box)
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state, options.max_iter, data_t, shared,
-                        lower_t, upper_t)
-    return state.x.T, state.iters, state.converged
+                        lower_t, upper_t, transform)
+    x = _to_x(state.x, lower_t, upper_t)[0] if transform else state.x
+    return x.T, state.iters, state.converged

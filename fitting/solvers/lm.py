@@ -18,7 +18,7 @@ backend runs:
   lanes (:mod:`btfbench.fitting.solvers.lanes`).
 
 Box bounds: :mod:`btfbench.fitting.solvers.bounds` (MINUIT reparametrisation for jaxopt and optimistix; the
-batched backend projects).
+batched backend projects, or reparametrises too with ``bounds="transform"``).
 
 The seam takes *resolved* settings only: ``solver="auto"``, ``tol=None`` or ``damping=None`` (the model's
 preference) raise ``ValueError``.  LM settings are resolved in one place,
@@ -103,7 +103,7 @@ def _check_options(options: LMOptions) -> None:
 
 def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_fn: Callable | None = None,
                   lower=None, upper=None, shared=None, broadcasting: bool = False,
-                  residual_chunk: int | None = None) -> LMResult:
+                  residual_chunk: int | None = None, bounds: str = "project") -> LMResult:
     """Solve ``B`` independent non-linear least-squares problems by Levenberg-Marquardt.
 
     residual_fn(x ``[P]``, data_i, shared) -> r ``[M]`` (jax, pure); ``data_i`` is one problem's slice of
@@ -127,10 +127,17 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     ``data`` to have the residual axis right after the batch axis (``[B, M, ...]``) and every leaf of ``shared``
     to have it first (``[M, ...]``), so that rows of data and shared can be sliced together.  ``None``: one pass.
     The other backends ignore it.
+    bounds: how the batched backend keeps ``lower <= x <= upper``: ``"project"`` (clip each step and hold a
+    coordinate at its bound while its gradient points outward) or ``"transform"`` (LM in the MINUIT coordinates
+    of :mod:`btfbench.fitting.solvers.bounds`, as jaxopt and optimistix always do here: a coordinate can come
+    back from its bound).  The other backends ignore it.
 
     Returns :class:`LMResult`.  Never raises for a bad problem (see the module docstring for the fallback).
     """
     _check_options(options)
+    if bounds not in ("project", "transform"):
+        raise ValueError(f"bounds must be 'project' or 'transform', not {bounds!r}")
+    transform = bounds == "transform" and options.solver == "batched"
     x0 = jnp.asarray(x0)
     if x0.ndim != 2:
         raise ValueError(f"x0 must be [B, P], got shape {x0.shape}")
@@ -151,22 +158,24 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
         lanes = importlib.import_module(_LANES)
         return lanes._solve_lm_compacted(residual_fn, jac, layout, options, x0, data, shared, lower,
-                                         upper)
+                                         upper, transform)
     backend = importlib.import_module(_BACKENDS[options.solver])
-    return _solve_jit(backend.solve, residual_fn, jac, layout, options, x0, data, shared, lower, upper)
+    return _solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower, upper)
 
 
 def _traced(*trees) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _solve_jit(backend_solve, residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
+def _solve_jit(backend_solve, residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower,
                upper) -> LMResult:
-    """One jitted solve by ``backend_solve`` (a backend module's ``solve``) plus :func:`_finalise`."""
+    """One jitted solve by ``backend_solve`` (a backend module's ``solve``) plus :func:`_finalise`;
+    ``transform`` (the batched backend only) selects its reparametrised bounds."""
     x0 = jnp.clip(x0, lower, upper)
+    extra = {"transform": True} if transform else {}
     x, iterations, converged = backend_solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared,
-                                             lower, upper)
+                                             lower, upper, **extra)
     return _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper)
 
 
