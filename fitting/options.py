@@ -26,14 +26,15 @@ class LMOptions:
     calls :meth:`resolved`; the fit record stores the resolved values); the seam
     (:func:`btfbench.fitting.solvers.lm.solve_batched`) refuses unresolved options with ``ValueError``.
 
-    solver: ``"auto"`` (default: the model's preferred backend -- ``"batched"`` for ``klobe``, ``"jaxopt"``
-        for every other model, e.g. ``lafortune``), ``"jaxopt"`` (jaxopt.LevenbergMarquardt, the reference the
-        tests compare against; :mod:`btfbench.fitting.solvers.jaxopt_lm`), ``"batched"`` (the hand-written
-        batch-last LM with refilled lanes, :mod:`btfbench.fitting.solvers.batched_lm` and
-        :mod:`btfbench.fitting.solvers.lanes`: on klobe k = 2 several times faster than vmapped jaxopt at the
-        same loss, see benchmarks/bench_fit.py, but slower to converge than jaxopt on the ill-conditioned
-        Lafortune fits, hence not what ``lafortune`` resolves ``"auto"`` to) or ``"optimistix"`` (comparison,
-        :mod:`btfbench.fitting.solvers.optimistix_lm`); see :mod:`btfbench.fitting.solvers.lm`.
+    solver: ``"auto"`` (default: the model's preferred backend, ``Model.lm_defaults`` -- ``"batched"`` for
+        ``klobe`` and ``lafortune``, :data:`GENERIC_LM`'s ``"jaxopt"`` for the others), ``"jaxopt"``
+        (jaxopt.LevenbergMarquardt, the reference the tests compare against;
+        :mod:`btfbench.fitting.solvers.jaxopt_lm`), ``"batched"`` (the hand-written batch-last LM with refilled
+        lanes, :mod:`btfbench.fitting.solvers.batched_lm` and :mod:`btfbench.fitting.solvers.lanes`: on klobe
+        k = 2 several times faster than vmapped jaxopt at the same loss, see benchmarks/bench_fit.py; with
+        Marquardt's scaling and the MINUIT bound transform it also fits Lafortune at scipy's loss or lower) or
+        ``"optimistix"`` (comparison, :mod:`btfbench.fitting.solvers.optimistix_lm`); see
+        :mod:`btfbench.fitting.solvers.lm`.
     jacobian: ``"analytic"`` (the model's closed-form Jacobian) or ``"forward"`` (jax forward mode).
     linear_solver: solver of the damped normal equations (``"cholesky"``; jaxopt also offers ``"cg"``, ``"lu"``).
     max_iter, tol: iteration cap and convergence tolerance (xtol/gtol in the backend's sense; the batched

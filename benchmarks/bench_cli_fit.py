@@ -1,0 +1,107 @@
+"""``btfbench fit`` as a user runs it against the model's own rate on the same fields (prints numbers; no assertions).
+
+    python benchmarks/bench_cli_fit.py                      # corduroy 64^2 x 81 x 81, klobe k = 2
+    python benchmarks/bench_cli_fit.py --texels 32 --runs 3
+
+What is measured, all in this run on this machine:
+
+* **start-up**: a child process that imports what ``btfbench fit`` imports (the CLI, the driver, the model, jax)
+  and exits -- the part of a CLI run no fit rate can hide;
+* **CLI**: ``python -m btfbench.cli fit DATA --model klobe --lobes 2`` in a child process, ``--runs`` times (the
+  first run fills the persistent jax compile cache, later runs load from it, as a user's second fit does);
+  per run: process wall, the driver's ``fit_wall_s`` and ``compile_s`` from the fit record, and the rate
+  ``fields / (wall - start-up)`` ("after start-up");
+* **model**: the model's ``fit_chunk`` (what the driver calls) in this process on the same reflectance fields (all of
+  them, read into RAM first, warm: compiled by a first call on the same shapes) -- the benchmark rate the CLI
+  should match.
+
+The ratio CLI / model is the share of the model's rate that loading, validation, initialisation and writing
+leave.  The machine may be shared: the load average is printed with the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+IMPORTS = ("import btfbench.cli, btfbench.cli.fit, btfbench.fitting.driver, btfbench.models.klobe, "
+           "btfbench.data.io.native, jax, jax.numpy")
+
+
+def _child(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--texels", type=int, default=64)
+    ap.add_argument("--material", default="corduroy")
+    ap.add_argument("--lobes", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=2, help="CLI runs (the first one compiles)")
+    ap.add_argument("--workdir", default="/tmp/btfbench-cli-fit")
+    args = ap.parse_args()
+
+    from btfbench.data.synthetic import generate_to
+
+    work = Path(args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    data = work / f"{args.material}-{args.texels}.btfn"
+    if not data.exists():
+        generate_to(data, args.material, texels=args.texels, seed=0, progress=False)
+    out = work / "fit.btffit"
+    print(f"load average at start: {os.getloadavg()[0]:.2f}")
+
+    startup = min(_child([sys.executable, "-c", IMPORTS]) for _ in range(2))
+    print(f"start-up (imports of btfbench fit, fastest of 2): {startup:.2f} s")
+
+    cmd = [sys.executable, "-m", "btfbench.cli", "fit", str(data), "--model", "klobe", "--lobes", str(args.lobes),
+           "-o", str(out), "--force", "--quiet"]
+    cli_rates = []
+    for run in range(args.runs):
+        wall = _child(cmd)
+        record = json.loads((out / "fit.json").read_text())["record"]
+        v, _, h, w = record["data_shape"]
+        fields = v * h * w
+        rate = fields / max(wall - startup, 1e-9)
+        cli_rates.append(rate)
+        print(f"CLI run {run + 1}: {wall:.2f} s wall, driver {record['fit_wall_s']:.2f} s "
+              f"(compile {record.get('compile_s', float('nan')):.2f} s), {fields} fields -> "
+              f"{rate:,.0f} fields/s after start-up, {fields / record['fit_wall_s']:,.0f} fields/s in the driver "
+              f"(load {os.getloadavg()[0]:.2f})")
+
+    import numpy as np
+
+    from btfbench.data.chunks import iter_chunks
+    from btfbench.data.io.native import load_native
+    from btfbench.fitting.driver import resolved_fit_options
+    from btfbench.fitting.options import FitOptions
+    from btfbench.models import get_model
+
+    btf = load_native(data)
+    model = get_model("klobe", lobes=args.lobes)
+    options = resolved_fit_options(model, FitOptions())
+    views = np.asarray(btf.views, dtype=np.float32)
+    lights = np.asarray(btf.lights, dtype=np.float32)
+    chunks = [c.lum for c in iter_chunks(btf, None, options.chunk_texels)]  # [V, L, N] each, the CLI's chunks
+    fields = sum(c.shape[0] * c.shape[2] for c in chunks)
+    model.fit_chunk(chunks[0], views, lights, options)  # warm-up: compile on these shapes
+    t0 = time.perf_counter()
+    for lum in chunks:
+        model.fit_chunk(lum, views, lights, options)
+    model_s = time.perf_counter() - t0
+    model_rate = fields / model_s
+    print(f"model (klobe fit_chunk, fields in RAM, warm): {model_s:.2f} s, {model_rate:,.0f} fields/s "
+          f"(load {os.getloadavg()[0]:.2f})")
+    best = max(cli_rates[1:] or cli_rates)
+    print(f"CLI after start-up / model: {best / model_rate:.2f} (best warm-cache CLI run {best:,.0f} fields/s)")
+
+
+if __name__ == "__main__":
+    main()
