@@ -2,12 +2,20 @@
 
 The example plugin ``examples/hsh-plugin`` is registered here by its spec, before any test module is collected,
 so every test parametrized over the registry (the model contract) covers a model from outside btfbench.
+
+The persistent jax compilation cache the CLI enables (``btfbench.cli.jaxcache``) is the test session's own folder,
+shared with the CLI processes the tests start and removed afterwards, unless ``BTFBENCH_JAX_CACHE`` is set: a
+run of the suite never reads executables other processes wrote into the user's ``~/.cache/btfbench/jax`` (one
+such entry crashed a suite while jax loaded it).
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +26,10 @@ from btfbench.models.plugins import load_plugin
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("BTFBENCH_SHARED", REPO.parent / "shared"))
 EXAMPLE_PLUGIN = REPO / "examples" / "hsh-plugin"
+
+if "BTFBENCH_JAX_CACHE" not in os.environ:
+    os.environ["BTFBENCH_JAX_CACHE"] = tempfile.mkdtemp(prefix="btfbench-test-jax-")
+    atexit.register(shutil.rmtree, os.environ["BTFBENCH_JAX_CACHE"], ignore_errors=True)
 
 sys.path.insert(0, str(EXAMPLE_PLUGIN))
 load_plugin("btfbench_hsh:HSH")

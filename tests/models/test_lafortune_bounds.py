@@ -61,10 +61,16 @@ def _np_bracket(x, q):
     return y
 
 
+@pytest.mark.slow
 def test_lobe_driven_to_its_bound_comes_back(rng, monkeypatch):
     """Noise-free broad two-lobe texels from the standard starts: with the reparametrised bounds (the model's
     default) most texels are fitted to rounding and every lobe keeps rho_s > 0; with projection, lobes end at
-    rho_s = 0 and the loss is many times higher."""
+    rho_s = 0 and the loss is many times higher.
+
+    Slow-marked (``pytest -m slow`` runs it in its own, short process): late in the full default suite, XLA's
+    CPU compiler crashed (segmentation fault) compiling the projected-bounds solve here, twice, with a fresh
+    and with a warm compile cache, while the same test passed run alone and with tests/gpu, tests/fitting and
+    tests/models before it (jax/jaxlib 0.10.2)."""
     q, w, n_max = _bonn()
     truth = _broad_two_lobe_truth(rng, 8)
     lum = _values(truth, q, w)
