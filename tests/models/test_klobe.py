@@ -73,13 +73,16 @@ def test_evaluate_matches_pinned_formula(rng):
     assert np.all(np.isfinite(np.asarray(klobe_luminance(huge[:, None], LIGHTS[None]))))
 
 
+@pytest.mark.parametrize("kappa", [None, 0.05])
 @pytest.mark.parametrize("k", [1, 2, 3])
-def test_analytic_jacobian_matches_forward_mode(rng, k):
+def test_analytic_jacobian_matches_forward_mode(rng, k, kappa):
+    """Also with ``kappa`` (the half-spacing peak bound, ``shared = (lights, kappa)``)."""
     theta = np.concatenate([[rng.normal(0, 0.4), rng.normal(0, 0.4), np.log(rng.uniform(0.2, 0.8)),
                              rng.uniform(1, 30)] for _ in range(k)]).astype(np.float32)
     y = rng.uniform(0, 1, len(LIGHTS)).astype(np.float32)
-    analytic = lobe_jacobian(jnp.asarray(theta), y, LIGHTS)
-    forward = jax.jacfwd(lobe_residual)(jnp.asarray(theta), y, LIGHTS)
+    shared = LIGHTS if kappa is None else (jnp.asarray(LIGHTS), jnp.asarray(kappa, jnp.float32))
+    analytic = lobe_jacobian(jnp.asarray(theta), y, shared)
+    forward = jax.jacfwd(lobe_residual)(jnp.asarray(theta), y, shared)
     np.testing.assert_allclose(np.asarray(analytic), np.asarray(forward), atol=1e-5, rtol=1e-5)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -20,7 +19,7 @@ from btfbench.data.directions import Sampling, sph_to_vec, ubo2003
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit_fields, internal_to_pinned,
-                                   klobe_luminance, lobe_exponent_bound, lobe_jacobian, lobe_residual, lobes_used,
+                                   klobe_luminance, lobe_exponent_bound, lobe_residual, lobes_used,
                                    peak_kappa)
 from btfbench.models.lafortune import exponent_bound
 
@@ -71,17 +70,13 @@ def _heldout_rmse(fields, lights, held, k, **bounds):
 
 
 @pytest.mark.parametrize("k", [1, 3])
-def test_half_spacing_parametrisation_jacobian_and_pinned_form(rng, k):
-    """With ``kappa`` (the half-spacing peak bound) the analytic Jacobian still matches forward mode, and the
-    pinned lobes evaluate to the internal model: ``h = g - n kappa``."""
+def test_half_spacing_parametrisation_pinned_form(rng, k):
+    """With ``kappa`` (the half-spacing peak bound) the pinned lobes evaluate to the internal model:
+    ``h = g - n kappa`` (its Jacobian is checked in test_klobe.py's forward-mode test)."""
     lights = ubo2003().vectors.astype(np.float32)
     shared = (jnp.asarray(lights), jnp.asarray(0.05, jnp.float32))
     theta = np.concatenate([[rng.normal(0, 0.4), rng.normal(0, 0.4), np.log(rng.uniform(0.2, 0.8)),
                              rng.uniform(1, 30)] for _ in range(k)]).astype(np.float32)
-    y = rng.uniform(0, 1, len(lights)).astype(np.float32)
-    analytic = lobe_jacobian(jnp.asarray(theta), y, shared)
-    forward = jax.jacfwd(lobe_residual)(jnp.asarray(theta), y, shared)
-    np.testing.assert_allclose(np.asarray(analytic), np.asarray(forward), atol=1e-5, rtol=1e-5)
     internal = 2.0 * np.asarray(lobe_residual(jnp.asarray(theta), np.zeros(len(lights), np.float32), shared))
     pinned = np.asarray(internal_to_pinned(jnp.asarray(theta[None]), jnp.asarray([2.0]), 0.05))
     got = np.asarray(klobe_luminance(jnp.asarray(pinned)[:, None], jnp.asarray(lights)[None]))[0]
