@@ -47,8 +47,12 @@ def add_arguments(p) -> None:
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
     p.add_argument("--chunk-texels", type=int, default=None,
-                   help="texels per chunk, the unit of work of a fit and a tile of a distributed one (default 4096; "
-                        "the result depends on it, not on the worker count)")
+                   help="texels per chunk, the unit of work of a fit and a tile of a distributed one (default: 1024 "
+                        "for klobe, ptm and lafortune, 4096 for the streaming models pca, raw and neural; the result "
+                        "depends on it, not on the thread or worker count)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="tiles fitted at once in this process, one thread each (default 0: one per CPU core; "
+                        "independent-texel models only; never changes the result)")
     from btfbench.cli.dask_options import add_cluster_arguments
 
     add_cluster_arguments(p, what="fit the tiles", sees="DATA and the output folder")
@@ -181,8 +185,10 @@ def run(args) -> int:
     chunk = {} if args.chunk_texels is None else {"chunk_texels": args.chunk_texels}
     if args.chunk_texels is not None and args.chunk_texels < 1:
         raise ValueError(f"--chunk-texels must be >= 1, got {args.chunk_texels}")
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: one per CPU core), got {args.threads}")
     options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=light_mask, seed=args.seed, progress=not args.quiet,
-                         **chunk)
+                         threads=args.threads, **chunk)
     parts = None
     if args.workers is not None or args.scheduler is not None:
         fit, parts = _fit_on_cluster(args, model, btf, options, out)

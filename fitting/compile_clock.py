@@ -5,15 +5,19 @@ lowering and XLA's compile (seconds on CPU), every later fit of that shape does 
 compile inside compares a material fitted first with one fitted second (the issue that asked for it: klobe k = 1
 took 15.0 s on corduroy, fitted first, against 2.95 s on knitted_wool).  Counted events:
 :data:`COMPILE_EVENTS`; a compile served by the persistent compilation cache counts its (short) load only.
-Clocks are per thread and nest (each open clock on the thread counts the event).
+Clocks are per thread and nest (each open clock on the thread counts the event); a worker thread counts into
+the clocks open on the thread that started it through :func:`counting_into` (the driver's fit threads).  With
+several threads compiling at once, ``seconds`` is wall time: the length of the union of the compile intervals,
+not their sum (nor does a trace nested in another trace count twice).
 """
 
 from __future__ import annotations
 
 import contextlib
 import threading
+import time
 
-__all__ = ["CompileClock", "compile_clock", "COMPILE_EVENTS", "BACKEND_COMPILE_EVENT"]
+__all__ = ["CompileClock", "compile_clock", "counting_into", "open_clocks", "COMPILE_EVENTS", "BACKEND_COMPILE_EVENT"]
 
 #: The ``jax.monitoring`` duration events that make up a compilation (jax 0.4.30 - 0.10).
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
@@ -30,20 +34,38 @@ BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
 
 class CompileClock:
-    """Accumulated compile seconds (``seconds``) and the number of XLA backend compilations (``compiles``;
-    one served by the persistent cache counts too) of one :func:`compile_clock` block."""
+    """Compile seconds (``seconds``: the wall time covered by compile events, overlapping ones counted once) and
+    the number of XLA backend compilations (``compiles``; one served by the persistent cache counts too) of one
+    :func:`compile_clock` block, from every thread counting into it."""
 
     def __init__(self):
-        self.seconds = 0.0
         self.compiles = 0
+        self._intervals: list[tuple[float, float]] = []
+        self._lock = threading.Lock()
+
+    def _add(self, event: str, duration: float) -> None:
+        end = time.perf_counter()
+        with self._lock:
+            self._intervals.append((end - float(duration), end))
+            if event == BACKEND_COMPILE_EVENT:
+                self.compiles += 1
+
+    @property
+    def seconds(self) -> float:
+        with self._lock:
+            spans = sorted(self._intervals)
+        total, stop = 0.0, -float("inf")
+        for a, b in spans:
+            if b > stop:
+                total += b - max(a, stop)
+                stop = b
+        return total
 
 
 def _listener(event: str, duration: float, **_kwargs) -> None:
     if event in COMPILE_EVENTS:
         for clock in getattr(_local, "clocks", ()):
-            clock.seconds += float(duration)
-            if event == BACKEND_COMPILE_EVENT:
-                clock.compiles += 1
+            clock._add(event, duration)
 
 
 def _install() -> None:
@@ -70,3 +92,25 @@ def compile_clock():
         yield clock
     finally:
         stack.remove(clock)
+
+
+def open_clocks() -> tuple[CompileClock, ...]:
+    """The clocks open on this thread (hand them to :func:`counting_into` in a worker thread)."""
+    return tuple(getattr(_local, "clocks", ()))
+
+
+@contextlib.contextmanager
+def counting_into(clocks):
+    """In a worker thread: count this thread's compile events into ``clocks`` (from :func:`open_clocks` on the
+    thread that started the worker) as long as the block runs."""
+    _install()
+    stack = getattr(_local, "clocks", None)
+    if stack is None:
+        stack = _local.clocks = []
+    added = [c for c in clocks if c not in stack]
+    stack.extend(added)
+    try:
+        yield
+    finally:
+        for c in added:
+            stack.remove(c)

@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
+import queue
+import threading
 import time
 
 import numpy as np
@@ -28,11 +31,11 @@ import numpy as np
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices, prefetch, tile_bounds
 from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
-from btfbench.fitting.compile_clock import compile_clock
-from btfbench.fitting.options import FitOptions
+from btfbench.fitting.compile_clock import compile_clock, counting_into, open_clocks
+from btfbench.fitting.options import INDEPENDENT_CHUNK_TEXELS, MAX_FIT_THREADS, STREAM_CHUNK_TEXELS, FitOptions
 
 __all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
-           "make_record", "sanitize_params", "convergence_summary"]
+           "fit_threads", "make_record", "sanitize_params", "convergence_summary"]
 
 
 def fitted_lights(btf, options: FitOptions) -> np.ndarray:
@@ -42,13 +45,18 @@ def fitted_lights(btf, options: FitOptions) -> np.ndarray:
 
 def resolved_fit_options(model, options: FitOptions | None = None) -> FitOptions:
     """``options`` with the LM settings ``model`` really uses: ``"auto"`` / ``None`` fields of ``options.lm``
-    filled from ``model.lm_defaults``, then :data:`btfbench.fitting.options.GENERIC_LM`.
+    filled from ``model.lm_defaults``, then :data:`btfbench.fitting.options.GENERIC_LM`; an unset
+    ``chunk_texels`` filled by the model's kind (:data:`~btfbench.fitting.options.INDEPENDENT_CHUNK_TEXELS` or
+    :data:`~btfbench.fitting.options.STREAM_CHUNK_TEXELS`).
 
     The only place LM settings are resolved: the fit runs with this object, the record stores it and the
     experiment cache keys on it.
     """
     options = options or FitOptions()
-    return dataclasses.replace(options, lm=options.lm.resolved(**model.lm_defaults))
+    chunk = options.chunk_texels
+    if chunk is None:
+        chunk = STREAM_CHUNK_TEXELS if model.couples_texels else INDEPENDENT_CHUNK_TEXELS
+    return dataclasses.replace(options, lm=options.lm.resolved(**model.lm_defaults), chunk_texels=int(chunk))
 
 
 def sanitize_params(params: dict, fallback: np.ndarray, per_view: bool) -> int:
@@ -190,32 +198,104 @@ def empty_fit_arrays(model, btf, options: FitOptions):
     return _fit_layout(model, btf, options, btf.height)
 
 
+def fit_threads(options: FitOptions, n_tiles: int) -> int:
+    """Threads a fit of ``n_tiles`` tiles uses: ``options.threads``, or for 0 one per available core (at most
+    :data:`btfbench.fitting.options.MAX_FIT_THREADS`); never more than the tiles."""
+    wanted = int(options.threads)
+    if wanted <= 0:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+        wanted = min(cores, MAX_FIT_THREADS)
+    return max(1, min(wanted, int(n_tiles)))
+
+
 def _fit_chunks(model, btf, options: FitOptions):
     """Tile loop over independent texels (:func:`btfbench.data.chunks.tile_bounds`, one chunk per tile, the
-    tiling of a distributed fit): ``(params, stats, colour, nonfinite)`` as in :class:`Fit`.
+    tiling of a distributed fit): ``(params, stats, colour, nonfinite, threads)``, the arrays as in :class:`Fit`.
 
-    The next tile is read in a background thread while this one is fitted
-    (:func:`btfbench.data.chunks.prefetch`): two tiles' chunks are in memory at a time."""
+    One tile: fitted here while nothing else runs.  Several: ``threads`` (:func:`fit_threads`) worker threads
+    each take the next tile, fit it (:func:`fit_tile`) and place it; XLA runs a computation on the calling
+    thread and releases the GIL, so on a 2-core CPU two tiles side by side fitted klobe k = 2 1.44x faster than
+    one after the other (one XLA CPU computation of the batch-last LM keeps about one core busy).  The tiles are
+    read in order by one background thread (:func:`btfbench.data.chunks.prefetch`, one tile ahead), so a data
+    source is never read by two threads at once and at most ``threads + 1`` tiles are in memory.  Every tile is fitted by the same code on the same
+    chunks whatever the thread that takes it, so the result does not depend on ``threads`` (tested bit for bit).
+    An error in any tile stops the others after their current tile and is raised here; so is Ctrl-C."""
     target = empty_fit_arrays(model, btf, options)
-    nonfinite = 0
+    bounds = tile_bounds(btf.height, btf.width, options.chunk_texels)
+    threads = fit_threads(options, len(bounds))
     bar = None
     if options.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=btf.height * btf.width, unit="texel", desc=f"fit {model.label}", leave=False)
+    nonfinite = 0
+    lock = threading.Lock()
+
+    def fit_one(y0, y1, chunks):
+        nonlocal nonfinite
+        *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks)
+        with lock:
+            place_tile(model, target, part, y0, y1)
+            nonfinite += tile_nonfinite
+            if bar is not None:
+                bar.update((y1 - y0) * btf.width)
+
     try:
-        bounds = tile_bounds(btf.height, btf.width, options.chunk_texels)
-        with contextlib.closing(prefetch(list(_tile_chunks(btf, options, y0, y1)) for y0, y1 in bounds)) as tiles:
-            for (y0, y1), chunks in zip(bounds, tiles):
-                *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks)
-                place_tile(model, target, part, y0, y1)
-                nonfinite += tile_nonfinite
-                if bar is not None:
-                    bar.update((y1 - y0) * btf.width)
+        reads = (list(_tile_chunks(btf, options, y0, y1)) for y0, y1 in bounds)
+        with contextlib.closing(prefetch(reads, depth=1)) as tiles:
+            work = zip(bounds, tiles)
+            if threads == 1:
+                for (y0, y1), chunks in work:
+                    fit_one(y0, y1, chunks)
+            else:
+                _run_threads(fit_one, work, threads)
     finally:
         if bar is not None:
             bar.close()
-    return (*target, nonfinite)
+    return (*target, nonfinite, threads)
+
+
+def _run_threads(fit_one, work, threads: int) -> None:
+    """``fit_one(y0, y1, chunks)`` for every ``((y0, y1), chunks)`` of the iterator ``work`` on ``threads``
+    daemon threads that count their compiles into this thread's clocks; the first error (or Ctrl-C here) stops
+    the others after the tile they are fitting, and is raised."""
+    clocks = open_clocks()
+    take = threading.Lock()
+    stop = threading.Event()
+    errors: queue.Queue = queue.Queue()
+
+    def worker():
+        try:
+            with counting_into(clocks):
+                while not stop.is_set():
+                    with take:  # the prefetch generator is advanced by one thread at a time
+                        item = next(work, None)
+                    if item is None:
+                        return
+                    (y0, y1), chunks = item
+                    fit_one(y0, y1, chunks)
+                    del item, chunks
+        except BaseException as exc:  # raised in the calling thread
+            stop.set()
+            errors.put(exc)
+
+    pool = [threading.Thread(target=worker, name=f"btfbench-fit-{i}", daemon=True) for i in range(threads)]
+    for t in pool:
+        t.start()
+    try:
+        for t in pool:
+            while t.is_alive():
+                t.join(timeout=0.2)  # a bounded wait, so that Ctrl-C reaches this thread
+    except BaseException:
+        stop.set()
+        for t in pool:
+            t.join()
+        raise
+    if not errors.empty():
+        raise errors.get()
 
 
 def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
@@ -235,9 +315,11 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
             params, stats, colour, nonfinite = result[:4]
             extra = getattr(result, "record", None)
         else:
-            params, stats, colour, nonfinite = _fit_chunks(model, btf, options)
+            params, stats, colour, nonfinite, threads = _fit_chunks(model, btf, options)
+            extra = {"fit_threads": int(threads)}
     wall = time.perf_counter() - t0
-    # compile_s: jax compilation inside the fit (btfbench.fitting.compile_clock); fit_wall_s includes it.
+    # compile_s: wall seconds of jax compilation inside the fit, in any of its threads
+    # (btfbench.fitting.compile_clock); fit_wall_s includes it.
     extra = {**(extra or {}), "compile_s": float(clock.seconds)}
     return assemble_fit(model, btf, options, params, stats, colour, nonfinite, wall, extra)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-__all__ = ["LMOptions", "FitOptions", "GENERIC_LM"]
+__all__ = ["LMOptions", "FitOptions", "GENERIC_LM", "INDEPENDENT_CHUNK_TEXELS", "STREAM_CHUNK_TEXELS", "MAX_FIT_THREADS"]
 
 #: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
 #: (``btfbench.models.base.Model.lm_defaults``): the reference backend and tight tolerances.
@@ -80,22 +80,43 @@ class LMOptions:
         return dataclasses.asdict(self)
 
 
+#: Default chunk (= tile) of the independent-texel models (klobe, ptm, lafortune): small enough that a 64^2 texture
+#: is 4 tiles for the fit threads to share (``FitOptions.threads``), large enough that every klobe chunk fills
+#: its LM lanes (1024 texels x 81 views = 82,944 fields, 10 batches of 8192).
+INDEPENDENT_CHUNK_TEXELS = 1024
+#: Default chunk of the models that stream the BTF themselves (pca, raw, neural; neural trains a texture of one
+#: chunk in memory, so a smaller chunk changes its training).
+STREAM_CHUNK_TEXELS = 4096
+#: Most fit threads ``FitOptions.threads = 0`` picks (each holds a tile and its LM state).
+MAX_FIT_THREADS = 8
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Driver settings.
 
-    chunk_texels: texels fitted per chunk (bounds peak memory when streaming a large BTF).
+    chunk_texels: texels fitted per chunk (bounds peak memory when streaming a large BTF).  None: the model's
+    choice, filled in once by :func:`btfbench.fitting.driver.resolved_fit_options` (and stored resolved in the
+    record): :data:`INDEPENDENT_CHUNK_TEXELS` for models whose texels are fitted independently (their chunks
+    are the tiles the fit threads and a Dask cluster share out), :data:`STREAM_CHUNK_TEXELS` for models that
+    stream the BTF themselves (pca, raw, neural).
     light_mask: optional tuple of bools ``[L]``: fit only on lights marked True (held-out evaluation).
     seed: seed for anything random in initialisation.
+    threads: tiles fitted at once in this process (independent-texel models only), each in its own thread;
+    0: one per available CPU core (``os.sched_getaffinity``), at most :data:`MAX_FIT_THREADS` and at most the
+    number of tiles.  Never changes a result (every tile is fitted by the same code on the same chunks), so it
+    is not part of :meth:`to_json` or of any cache key; the record stores the count used (``fit_threads``).
     """
 
     lm: LMOptions = field(default_factory=LMOptions)
-    chunk_texels: int = 4096
+    chunk_texels: int | None = None
     light_mask: tuple[bool, ...] | None = None
     seed: int = 0
     progress: bool = False
+    threads: int = 0
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("progress")
+        d.pop("threads")
         return d

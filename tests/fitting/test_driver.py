@@ -60,7 +60,9 @@ def test_tiny_chunks_equal_one_chunk(rng, model_id):
         assert tiny.stats[name].shape == one.stats[name].shape
 
 
-def test_peak_memory_bounded_on_memmapped_btf(tmp_path, rng):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_peak_memory_bounded_on_memmapped_btf(tmp_path, rng, threads):
+    """Only chunks are held: the fitting threads' tiles and one read ahead (16 chunks of 1.3 MB here)."""
     s = ubo2003()
     data = rng.uniform(size=(81, 81, 16, 16, 3)).astype(np.float32)  # 20 MB
     save_native(BTF(data, s, s, name="big"), tmp_path / "big.btfn")
@@ -69,12 +71,13 @@ def test_peak_memory_bounded_on_memmapped_btf(tmp_path, rng):
     data_bytes = 81 * 81 * 16 * 16 * 3 * 4
     tracemalloc.start()
     try:
-        fit = fit_btf(get_model("ptm"), btf, FitOptions(chunk_texels=16))
+        fit = fit_btf(get_model("ptm"), btf, FitOptions(chunk_texels=16, threads=threads))
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     assert fit.params["coeffs"].shape == (81, 16, 16, 6)
-    assert peak < data_bytes / 4, f"peak {peak / 1e6:.1f} MB for {data_bytes / 1e6:.1f} MB of data"
+    assert fit.record["fit_threads"] == threads
+    assert peak < data_bytes * (threads + 1) / 7, f"peak {peak / 1e6:.1f} MB for {data_bytes / 1e6:.1f} MB of data"
 
 
 def test_colour_convention(rng):

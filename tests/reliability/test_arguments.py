@@ -116,6 +116,31 @@ def test_fit_holdout_must_leave_enough_lights(tmp_path, capsys, tiny_native, hol
     assert not (tmp_path / "f").exists()
 
 
+@pytest.mark.parametrize("flag, value, fragment", [("--threads", "-1", "--threads must be >= 0"),
+                                                    ("--chunk-texels", "0", "--chunk-texels must be >= 1")])
+def test_fit_refuses_bad_threads_and_chunks(tmp_path, capsys, tiny_native, flag, value, fragment):
+    code, _, err = run_cli(capsys, "fit", tiny_native, "--model", "ptm", flag, value, "-o", tmp_path / "f", "--quiet")
+    assert code == 2
+    assert_one_error(err, "fit", fragment)
+    assert not (tmp_path / "f").exists()
+
+
+def test_fit_threads_are_recorded_and_do_not_change_the_fit(tmp_path, capsys, tiny_native):
+    import numpy as np
+
+    from btfbench.data.fit import Fit
+
+    fits = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"f{threads}"
+        code, _, err = run_cli(capsys, "fit", tiny_native, "--model", "ptm", "--threads", threads, "--chunk-texels",
+                               "1", "-o", out, "--quiet")
+        assert code == 0, err
+        fits.append(Fit.load(out))
+    assert [f.record["fit_threads"] for f in fits] == [1, 2]
+    assert np.array_equal(fits[0].params["coeffs"], fits[1].params["coeffs"])
+
+
 def test_fit_holdout_rule_uses_the_models_parameter_count():
     from btfbench.cli.fit import min_lights
     from btfbench.models import get_model
