@@ -7,8 +7,10 @@
 
 Data: ``btfbench generate corduroy --texels 64`` (written to a temporary folder unless ``--data``).  Every run fits
 the same tiles (``--chunk-texels`` texels each, :func:`btfbench.data.chunks.tile_bounds`); the one-process run is
-:func:`btfbench.fitting.driver.fit_btf` with the same options and is the baseline of the speed-up; every cluster fit
-is checked to be bit for bit the same as it.
+:func:`btfbench.fitting.driver.fit_btf` with the same options and one fit thread (``FitOptions.threads = 1``), the
+baseline of the speed-up; the next row is the same process with its fit threads (one per core, the default of
+``btfbench fit``), what a cluster of this machine's workers competes with.  Every cluster fit is checked to be bit
+for bit the same as the baseline.
 
 Timing: the persistent jax compilation cache is on (``btfbench.cli.jaxcache``, in the workers through their setup
 plugin) and warmed by one tile in this process first, so a worker loads its executables rather than compiling them;
@@ -27,6 +29,7 @@ machine may be shared: the numbers move with its load (1/5/15-minute load averag
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import tempfile
@@ -65,7 +68,7 @@ from btfbench.fitting.options import FitOptions
 from btfbench.models import get_model
 data, lobes, chunk, y0, y1 = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 btf = open_btf(data).subset(y=slice(y0, y1))
-model, options = get_model("klobe", lobes=lobes), FitOptions(chunk_texels=chunk, progress=False)
+model, options = get_model("klobe", lobes=lobes), FitOptions(chunk_texels=chunk, progress=False, threads=1)
 fit_tile(model, btf, resolved_fit_options(model, options), 0, chunk // btf.width)  # jax tracing, executables loaded
 print("ready", flush=True)
 sys.stdin.readline()
@@ -143,16 +146,26 @@ def main() -> None:
           f"fields; {model.label}; cores {os.cpu_count()}, load {_load()}")
     rows = []
     for chunk in [int(c) for c in str(args.chunk_texels).split(",")]:
-        options = FitOptions(chunk_texels=chunk)
+        options = FitOptions(chunk_texels=chunk, threads=1)
         tiles = tile_bounds(btf.height, btf.width, chunk)
         fit_tile(model, btf, resolved_fit_options(model, options), *tiles[0])  # compile once, into the disk cache
         cpu0, t0 = _cpu_s(), time.perf_counter()
         ref = fit_btf(model, btf, options)
         one_s, one_cpu = time.perf_counter() - t0, _cpu_s() - cpu0
-        rows.append(("1 process", chunk, len(tiles), "-", one_s, fields / one_s, 1.0, "-", "-", one_cpu,
+        rows.append(("1 process, 1 thread", chunk, len(tiles), "-", one_s, fields / one_s, 1.0, "-", "-", one_cpu,
                      f"{_peak_rss_mb():.0f}", True, _load()))
-        print(f"chunk {chunk} ({len(tiles)} tiles), 1 process: {one_s:.1f} s, {fields / one_s:.0f} fields/s, "
-              f"CPU {one_cpu:.1f} s, peak RSS {_peak_rss_mb():.0f} MB, load {_load()}")
+        print(f"chunk {chunk} ({len(tiles)} tiles), 1 process, 1 thread: {one_s:.1f} s, {fields / one_s:.0f} "
+              f"fields/s, CPU {one_cpu:.1f} s, peak RSS {_peak_rss_mb():.0f} MB, load {_load()}")
+        # The same process with its fit threads (FitOptions.threads = 0: one per core), the default of btfbench fit.
+        threaded = dataclasses.replace(options, threads=0)
+        cpu0, t0 = _cpu_s(), time.perf_counter()
+        fit = fit_btf(model, btf, threaded)
+        th_s, th_cpu = time.perf_counter() - t0, _cpu_s() - cpu0
+        n_threads = fit.record["fit_threads"]
+        rows.append((f"1 process, {n_threads} fit threads", chunk, len(tiles), "-", th_s, fields / th_s, one_s / th_s,
+                     "-", "-", th_cpu, f"{_peak_rss_mb():.0f}", _same_bits(ref, fit), _load()))
+        print(f"chunk {chunk}, 1 process, {n_threads} fit threads: {th_s:.1f} s, {fields / th_s:.0f} fields/s, "
+              f"x{one_s / th_s:.2f}, same bits {_same_bits(ref, fit)}, load {_load()}")
         if args.plain:
             plain_s = _plain_processes(data, args.lobes, chunk, args.plain)
             rows.append((f"{args.plain} plain processes (no Dask)", chunk, len(tiles), "-", plain_s, fields / plain_s,

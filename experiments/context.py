@@ -41,6 +41,9 @@ class RunContext:
     results: RunResults = field(default_factory=RunResults)
     figures: dict[str, list[str]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    #: Cache keys (JSON) of the fits :func:`btfbench.experiments.services.prefit` made in this run: loaded by
+    #: ``fit_model`` like cached ones, but recorded as fitted here.
+    prefitted: set[str] = field(default_factory=set)
 
     def entry(self, material: str, label: str) -> FitEntry | None:
         for e in self.entries:

@@ -6,6 +6,7 @@ scores a fit (a cached JSON step keyed by the fit key and the scored lights).
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -16,7 +17,11 @@ from btfbench.experiments.context import RunContext
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 
-__all__ = ["fit_options", "fit_key", "fit_model", "cached_fit", "bytes_per_texel", "score_fit"]
+__all__ = ["fit_options", "fit_key", "fit_model", "prefit", "cached_fit", "bytes_per_texel", "score_fit",
+           "PREFIT_THREADS"]
+
+#: Fits :func:`prefit` runs side by side (each in its own thread; jax compiles and runs in the calling thread).
+PREFIT_THREADS = 2
 
 #: ``[fit]`` keys that belong to the LM solver (the rest are :class:`FitOptions` fields).
 LM_KEYS = frozenset({"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping"})
@@ -53,9 +58,11 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
         seconds, cached = time.perf_counter() - t0, False
     else:
         path = ctx.store.fit_path(key)
-        cached = Fit.is_fit(path) and not ctx.store.force
+        prefitted = json.dumps(key, sort_keys=True) in ctx.prefitted
+        cached = (Fit.is_fit(path) and not ctx.store.force) or prefitted
         if cached:
             fit = load_fit(path)
+            cached = not prefitted
         else:
             fit = fit_btf(model, btf, options)
             fit.save(path, overwrite=True)
@@ -73,6 +80,44 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
             "convergence": stats,
         })
     return fit, key, seconds, cached
+
+
+def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
+    """Fit ``jobs`` (``(btf, spec, light_mask, tag)`` each) into the fit cache, ``threads`` (default
+    :data:`PREFIT_THREADS`) at a time, so that the
+    ``fit_model`` calls of a study that follow load them: two small fits side by side keep both cores busy, and
+    one's jax compilation overlaps the other's.  Only for studies that report no fit time (a fit's wall time
+    with another beside it is not its own).  Fits already cached, and ``raw``, are skipped; an error is raised
+    here as ``fit_model`` would raise it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from btfbench.models import get_model  # lazy: the models import jax
+
+    threads = PREFIT_THREADS if threads is None else int(threads)
+    todo = []
+    for btf, spec, light_mask, tag in jobs:
+        if spec.id == "raw":
+            continue
+        model = get_model(spec.id, **spec.options)
+        options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask),
+                              progress=False)
+        key = fit_key(btf, spec, model, options, tag)
+        path = ctx.store.fit_path(key)
+        if Fit.is_fit(path) and not ctx.store.force:
+            continue
+        todo.append((btf, model, options, key, path))
+
+    def one(job):
+        btf, model, options, key, path = job
+        fit_btf(model, btf, options).save(path, overwrite=True)
+        return json.dumps(key, sort_keys=True)
+
+    if len(todo) < 2 or threads < 2:
+        done = [one(job) for job in todo]
+    else:
+        with ThreadPoolExecutor(max_workers=int(threads), thread_name_prefix="btfbench-prefit") as pool:
+            done = list(pool.map(one, todo))
+    ctx.prefitted.update(done)
 
 
 def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):

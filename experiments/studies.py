@@ -19,7 +19,7 @@ from btfbench.data.quality import photometric_outliers
 from btfbench.experiments import rendering, synthesis_study
 from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
-from btfbench.experiments.services import fit_model, score_fit
+from btfbench.experiments.services import fit_model, prefit, score_fit
 from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
 
@@ -78,8 +78,16 @@ def stability(ctx: RunContext) -> StabilityResult:
     renders = ctx.results.renders.all if ctx.results.renders is not None else None
     scenes = list(dict.fromkeys(renders["scene"])) if renders is not None and len(renders) else []
     conv_rows, crop_rows = [], []
+    crops = {mname: crop(full, texels) for mname, full in ctx.materials.items()}
+    noisy = {(mname, sigma): _noisy(btf, sigma, seed=1) if sigma > 0 else btf
+             for mname, btf in crops.items() for sigma in noise_levels}
+    masks = {mname: _sparse_mask(btf.n_lights, sparse, seed=2) for mname, btf in crops.items()}
+    # No fit time is reported here, so the study's fits are made two at a time first (services.prefit).
+    prefit(ctx, [job for mname, btf in crops.items() for spec in models for job in
+                 [(noisy[mname, sigma], spec, None, f"stability-noise-{sigma}") for sigma in noise_levels]
+                 + [(btf, spec, masks[mname], f"stability-sparse-{sparse}")]])
     for mname, full in ctx.materials.items():
-        btf = crop(full, texels)
+        btf = crops[mname]
         for spec in models:
             entry = ctx.entry(mname, spec.label)
             stats = entry.fit.stats if entry is not None else {}
@@ -101,8 +109,7 @@ def stability(ctx: RunContext) -> StabilityResult:
 
             row = {"material": mname, "model": spec.label, "texels": f"{btf.height}x{btf.width}"}
             for sigma in noise_levels:
-                noisy = _noisy(btf, sigma, seed=1) if sigma > 0 else btf
-                fit, key, _, _ = fit_model(ctx, mname, noisy, spec, tag=f"stability-noise-{sigma}")
+                fit, key, _, _ = fit_model(ctx, mname, noisy[mname, sigma], spec, tag=f"stability-noise-{sigma}")
                 sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-noise-{sigma}")
                 row[f"error_noise_{sigma:g}"] = sc["mean_abs_luminance_error"]
                 row[f"p99_noise_{sigma:g}"] = sc["p99_abs_luminance_error"]
@@ -111,7 +118,7 @@ def stability(ctx: RunContext) -> StabilityResult:
                     row["error_view_theta75"] = _ring_error(sc, "view", 75.0)
                     row["error_light_theta0"] = _ring_error(sc, "light", 0.0)
                     row["error_light_theta75"] = _ring_error(sc, "light", 75.0)
-            mask = _sparse_mask(btf.n_lights, sparse, seed=2)
+            mask = masks[mname]
             fit, key, _, _ = fit_model(ctx, mname, btf, spec, light_mask=mask, tag=f"stability-sparse-{sparse}")
             sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-sparse-{sparse}")
             row[f"error_sparse_{sparse}_lights"] = sc["mean_abs_luminance_error"]
