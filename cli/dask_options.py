@@ -57,7 +57,7 @@ def task_bar(desc: str, unit: str, quiet: bool = False):
         if bar is None:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, unit=unit, desc=desc, leave=False)
+            bar = tqdm(total=total, unit=unit, desc=desc, leave=False, disable=None)
         bar.update(done - bar.n)
         if done == total:  # what is printed next goes below the bar, not through it
             bar.close()

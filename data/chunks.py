@@ -92,7 +92,7 @@ def iter_chunks(btf, lights=None, chunk_texels: int = 4096, progress: bool = Fal
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=(stop - int(y0)) * btf.width, unit="texel", desc=desc, leave=False)
+        bar = tqdm(total=(stop - int(y0)) * btf.width, unit="texel", desc=desc, leave=False, disable=None)
     try:
         for y0 in starts:
             y1 = min(stop, y0 + rows)

@@ -230,7 +230,8 @@ def _fit_chunks(model, btf, options: FitOptions):
     if options.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=btf.height * btf.width, unit="texel", desc=f"fit {model.label}", leave=False)
+        bar = tqdm(total=btf.height * btf.width, unit="texel", desc=f"fit {model.label}", leave=False,
+                   disable=None)  # None: no bar when stderr is not a terminal (a log file)
     nonfinite = 0
     lock = threading.Lock()
 

@@ -426,7 +426,7 @@ def _bar(options, total: int, label: str):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="chunk", desc=f"fit {label}", leave=False)
+    return tqdm(total=total, unit="chunk", desc=f"fit {label}", leave=False, disable=None)
 
 
 def _draw(rng: np.random.Generator, chunk, views, lights, batch: int):

@@ -205,7 +205,7 @@ def _progress(it, total, enabled, desc):
         return it
     from tqdm import tqdm
 
-    return tqdm(it, total=total, desc=desc, unit="view")
+    return tqdm(it, total=total, desc=desc, unit="view", disable=None)
 
 
 def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
