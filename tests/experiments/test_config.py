@@ -4,9 +4,12 @@ from btfbench.data.errors import BTFFormatError
 from btfbench.experiments.config import load_config
 
 
-@pytest.mark.parametrize("name", ["quick", "table1"])
+@pytest.mark.parametrize("name", ["quick", "table1", "paper"])
 def test_shipped_configs_load(name):
     cfg = load_config(name)
+    if name == "paper":  # the paper's size, otherwise table1
+        assert {m.texels for m in cfg.materials} == {256}
+        assert [m.label for m in cfg.models] == [m.label for m in load_config("table1").models]
     clean = {"corduroy", "knitted_wool", "proposte"}
     assert {m.name for m in cfg.materials if not m.measured} == clean
     measured = {m.name: m for m in cfg.materials if m.measured}
