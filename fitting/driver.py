@@ -34,8 +34,8 @@ from btfbench.data.provenance import code_version
 from btfbench.fitting.compile_clock import compile_clock, counting_into, open_clocks
 from btfbench.fitting.options import INDEPENDENT_CHUNK_TEXELS, MAX_FIT_THREADS, STREAM_CHUNK_TEXELS, FitOptions
 
-__all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights", "resolved_fit_options",
-           "fit_threads", "make_record", "sanitize_params", "convergence_summary"]
+__all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights",
+           "resolved_fit_options", "fit_threads", "make_record", "sanitize_params", "convergence_summary"]
 
 
 def fitted_lights(btf, options: FitOptions) -> np.ndarray:
@@ -220,9 +220,10 @@ def _fit_chunks(model, btf, options: FitOptions):
     thread and releases the GIL, so on a 2-core CPU two tiles side by side fitted klobe k = 2 1.44x faster than
     one after the other (one XLA CPU computation of the batch-last LM keeps about one core busy).  The tiles are
     read in order by one background thread (:func:`btfbench.data.chunks.prefetch`, one tile ahead), so a data
-    source is never read by two threads at once and at most ``threads + 1`` tiles are in memory.  Every tile is fitted by the same code on the same
-    chunks whatever the thread that takes it, so the result does not depend on ``threads`` (tested bit for bit).
-    An error in any tile stops the others after their current tile and is raised here; so is Ctrl-C."""
+    source is never read by two threads at once and at most ``threads + 1`` tiles are in memory.  Every tile is
+    fitted by the same code on the same chunks whatever the thread that takes it, so the result does not depend
+    on ``threads`` (tested bit for bit).  An error in any tile stops the others after their current tile and is
+    raised here; so is Ctrl-C."""
     target = empty_fit_arrays(model, btf, options)
     bounds = tile_bounds(btf.height, btf.width, options.chunk_texels)
     threads = fit_threads(options, len(bounds))

@@ -10,7 +10,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-__all__ = ["LMOptions", "FitOptions", "GENERIC_LM", "INDEPENDENT_CHUNK_TEXELS", "STREAM_CHUNK_TEXELS", "MAX_FIT_THREADS"]
+__all__ = ["LMOptions", "FitOptions", "GENERIC_LM", "INDEPENDENT_CHUNK_TEXELS", "STREAM_CHUNK_TEXELS",
+           "MAX_FIT_THREADS"]
 
 #: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
 #: (``btfbench.models.base.Model.lm_defaults``): the reference backend and tight tolerances.
