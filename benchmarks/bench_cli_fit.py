@@ -8,7 +8,8 @@ What is measured, all in this run on this machine:
 * **start-up**: a child process that imports what ``btfbench fit`` imports (the CLI, the driver, the model, jax)
   and exits -- the part of a CLI run no fit rate can hide;
 * **CLI**: ``python -m btfbench.cli fit DATA --model klobe --lobes 2`` in a child process, ``--runs`` times (the
-  first run fills the persistent jax compile cache, later runs load from it, as a user's second fit does);
+  first run fills the persistent jax compile cache, later runs load from it, as a user's second fit does), with
+  its default fit threads (one per core), then once more with ``--threads 1``;
   per run: process wall, the driver's ``fit_wall_s`` and ``compile_s`` from the fit record, and the rate
   ``fields / (wall - start-up)`` ("after start-up");
 * **model**: the model's ``fit_chunk`` (what the driver calls) in this process on the same reflectance fields (all of
@@ -64,14 +65,17 @@ def main() -> None:
     cmd = [sys.executable, "-m", "btfbench.cli", "fit", str(data), "--model", "klobe", "--lobes", str(args.lobes),
            "-o", str(out), "--force", "--quiet"]
     cli_rates = []
-    for run in range(args.runs):
-        wall = _child(cmd)
+    for run in range(args.runs + 1):
+        single = run == args.runs  # the last run: one fit thread, for the threads' gain in the same run
+        wall = _child(cmd + (["--threads", "1"] if single else []))
         record = json.loads((out / "fit.json").read_text())["record"]
         v, _, h, w = record["data_shape"]
         fields = v * h * w
         rate = fields / max(wall - startup, 1e-9)
-        cli_rates.append(rate)
-        print(f"CLI run {run + 1}: {wall:.2f} s wall, driver {record['fit_wall_s']:.2f} s "
+        if not single:
+            cli_rates.append(rate)
+        print(f"CLI run {run + 1} ({record.get('fit_threads', 1)} fit thread(s)): {wall:.2f} s wall, "
+              f"driver {record['fit_wall_s']:.2f} s "
               f"(compile {record.get('compile_s', float('nan')):.2f} s), {fields} fields -> "
               f"{rate:,.0f} fields/s after start-up, {fields / record['fit_wall_s']:,.0f} fields/s in the driver "
               f"(load {os.getloadavg()[0]:.2f})")
