@@ -34,6 +34,7 @@ them).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -143,13 +144,18 @@ def lafortune_main(args) -> None:
     * **same starts**: btfbench's LM (``Lafortune._solve_starts``: batched backend, coarse-to-fine) from exactly
       those two starts, on every texel;
     * **btfbench fit**: what ``btfbench fit --model lafortune --lobes 2`` runs per chunk (``fit_chunk``: the
-      starts, the nested 1-lobe start, the solve), on every texel.
+      starts, the nested 1-lobe start, the solve), on every texel, as one chunk on one thread;
+    * **fit, N threads**: the same through the driver (``fit_btf``) with the texels cut into one tile per core
+      (``chunk_texels = N / cores``), the tiles fitted side by side (``FitOptions.threads``), as a texture of
+      several default 1024-texel tiles is fitted by ``btfbench fit``.
 
     Each rate is the faster of two warm runs; the compile time (first run minus warm run) is printed apart.
     Errors: mean squared residual per texel over the scipy subset, as a ratio to the bounded scipy loop's
     (``loss/scipy``, <= 1: equal or lower) and to the unbounded one's (``loss/unb``).
     """
     from btfbench.data import synthetic
+    from btfbench.data.container import BTF
+    from btfbench.fitting.driver import fit_btf, fit_threads
     from btfbench.models.lafortune import Lafortune, cosine_weights, direction_products, exponent_bound
 
     model = Lafortune(lobes=2)
@@ -190,7 +196,17 @@ def lafortune_main(args) -> None:
         def pipeline():
             return model.fit_chunk(lum, views, lights, options)[1]["loss"]
 
-        for name, fn in (("same starts", same_starts), ("btfbench fit", pipeline)):
+        # The noisy luminance as a grey BTF (Y of R = G = B = lum is lum: the weights sum to 1) for the driver.
+        grey = BTF(np.repeat(lum.reshape(btf.n_views, btf.n_lights, btf.height, btf.width, 1), 3, axis=-1)
+                   .astype(np.float32), btf.view_sampling, btf.light_sampling, name=f"{material}-noisy")
+        cores = fit_threads(FitOptions(), n)
+        tiled = dataclasses.replace(options, chunk_texels=max(1, -(-n // cores)), threads=cores)
+
+        def threaded():
+            return fit_btf(model, grey, tiled).stats["loss"].reshape(-1)
+
+        for name, fn in (("same starts", same_starts), ("btfbench fit", pipeline),
+                         (f"fit, {fit_threads(tiled, cores)} threads", threaded)):
             t0 = time.perf_counter()
             fn()
             first = time.perf_counter() - t0
