@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import os
 import queue
+import sys
 import threading
 import time
 
@@ -198,10 +199,26 @@ def empty_fit_arrays(model, btf, options: FitOptions):
     return _fit_layout(model, btf, options, btf.height)
 
 
+def _in_dask_task() -> bool:
+    """Whether this code runs as a task on a Dask worker (whose worker threads are its unit of parallelism)."""
+    distributed = sys.modules.get("distributed")
+    if distributed is None:
+        return False
+    try:
+        distributed.get_worker()
+    except (ValueError, AttributeError):
+        return False
+    return True
+
+
 def fit_threads(options: FitOptions, n_tiles: int) -> int:
     """Threads a fit of ``n_tiles`` tiles uses: ``options.threads``, or for 0 one per available core (at most
-    :data:`btfbench.fitting.options.MAX_FIT_THREADS`); never more than the tiles."""
+    :data:`btfbench.fitting.options.MAX_FIT_THREADS`), and 1 in a task on a Dask worker (a cluster gets its
+    parallelism from its workers: ``btfbench run --workers N`` starts one single-threaded worker per core);
+    never more than the tiles."""
     wanted = int(options.threads)
+    if wanted <= 0 and _in_dask_task():
+        wanted = 1
     if wanted <= 0:
         try:
             cores = len(os.sched_getaffinity(0))

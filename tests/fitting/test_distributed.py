@@ -20,7 +20,7 @@ pytest.importorskip("distributed")
 from btfbench.data import synthetic  # noqa: E402
 from btfbench.data.io import load_native, save_native  # noqa: E402
 from btfbench.fitting import distributed as dist  # noqa: E402
-from btfbench.fitting.driver import fit_btf  # noqa: E402
+from btfbench.fitting.driver import fit_btf, fit_threads  # noqa: E402
 from btfbench.fitting.options import FitOptions  # noqa: E402
 from btfbench.models import get_model  # noqa: E402
 
@@ -97,6 +97,18 @@ def test_two_workers_give_the_bits_of_one_process(store, client, reference, tmp_
     assert_same_bits(reference[model_id], fit)
     assert fit.record["tiles"] == {"count": 8, "resumed": 0, "fitted": 8, "workers": 2}
     assert len(list((tmp_path / "parts").glob("tile-*.npz"))) == 8
+
+
+def test_a_fit_inside_a_worker_task_uses_one_thread(store, client, reference):
+    """A cluster's parallelism is its workers: a fit run as a task (``btfbench run --workers``) does not start fit
+    threads of its own, while the same fit in this process does (8 tiles here)."""
+    def threads_in_task(path):
+        from btfbench.data.io import load_native as load
+
+        return fit_btf(get_model("ptm"), load(path), OPTIONS).record["fit_threads"]
+
+    assert reference["ptm"].record["fit_threads"] == fit_threads(OPTIONS, 8)
+    assert client.submit(threads_in_task, str(store), pure=False).result(timeout=120) == 1
 
 
 def test_in_process_tiles_give_the_bits_of_fit_btf(store, reference, tmp_path):
