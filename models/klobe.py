@@ -79,7 +79,8 @@ solve is compiled per (parameter count, light count, batch), so
 * fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
   start on null lobes, where they are stationary, so the LM is done with them before its first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
-  refilled lanes (an initialisation, one compile per lane width, a finalisation): the same iterations per field,
+  refilled lanes (an initialisation, one compile per lane width (two widths, shared by every batch size), a
+  gather and a scatter per lane width and batch size, a finalisation): the same iterations per field,
   so the same result, and its few fields cost little even when they all run until the slowest one stops;
 * the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions, a few
   compiles instead of about a hundred small op-by-op ones per shape.
@@ -153,7 +154,9 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: A :func:`fit_fields` call of at most this many fields solves each batch in one LM while loop
 #: (``LMOptions.compact_every = 0``) instead of refilled lanes (module docstring, "Compiled shapes").  Not more:
 #: on 16^2 texels x 81 views (20,736 fields, k = 2, 2-core CPU at load 7-10) one loop compiled in 33 s instead of
-#: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.
+#: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.  (The lanes have
+#: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
+#: :mod:`btfbench.fitting.solvers.lanes`.)
 ONE_LOOP_FIELDS = 4096
 #: Light bucket of a small fit with at most this many lights (:func:`light_bucket`).
 SMALL_LIGHT_BUCKET = 64

@@ -4,8 +4,30 @@ Called outside ``jit`` with ``LMOptions.compact_every > 0``, the seam runs the b
 (:mod:`btfbench.fitting.solvers.batched_lm`) in a fixed number of *lanes* (``LMOptions.lanes``) that are refilled
 every ``LMOptions.compact_every`` iterations: finished problems leave, waiting ones enter
 (:func:`_solve_lm_compacted`), so the iterations computed are close to the iterations the problems need,
-whatever their spread (vmapped jaxopt's while loop runs every problem until the slowest one stops).  The LM state
-of all problems is stored batch first between rounds (rows contiguous, gathered into batch-last lanes per round).
+whatever their spread (vmapped jaxopt's while loop runs every problem until the slowest one stops).
+
+Compiled shapes: the LM state of all ``B`` problems is stored batch first between rounds; each round gathers
+its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterations on them (:func:`_lm_lanes`)
+and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
+expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
+fit of another texel count (another ``B``) reuses it.  The tail runs at two widths at most (:func:`_bucket`).
+The initialisation (:func:`_lm_init_batch_first`) and the finalisation are compiled per ``B``.
+
+Measured (2-core CPU, no persistent cache), against the rounds that gathered and scattered inside their jit with
+a tail shrinking by 4 down to 16 lanes: klobe k = 1..4 on 16^2 texels in one process compiled 23 s instead of
+47 s (load 0.8-1.7; 8 rounds, 0.7 s at P = 4 to 3.5 s at P = 16, plus 16 gathers and scatters of about 0.15 s,
+instead of 16 rounds); Lafortune k = 2 on 16^2 texels then 8^2 compiled 30 s instead of 81 s (load 2.6-3.3),
+no round for 8^2.  The price is run time: the gathers and scatters run apart from the iterations and the tail
+runs wider; klobe k = 2 on 32^2 texels, warm, fitted in 4.57 s instead of 4.37 s (medians of 4 interleaved
+fits, load 2.1-2.9).
+
+Each problem's result depends on the batch width and the fusion it was computed in, in the last bits (XLA's code
+rounds differently: on klobe k = 1, initialised in blocks of 1024 instead of all 16384 problems at once, 26 % of
+the costs differed in the last bits).  So the initialisation is not blocked, and ``x(z)`` of the MINUIT
+transform stays a jit of its own (:func:`_to_x_jit`).  At the same widths the rounds give bit for bit the result
+of rounds that gather and scatter inside their own jit (tests/fitting/test_lanes.py); with the earlier tail
+(shrinking by 4 down to 16 lanes) the fits were bit for bit those of that earlier scheduler (klobe k = 1..4,
+Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits (:data:`SHRINK`).
 """
 
 from __future__ import annotations
@@ -22,44 +44,111 @@ from btfbench.fitting.solvers.lm import LMResult, _finalise
 
 __all__: list[str] = []
 
-
-_finalise_jit = jax.jit(_finalise, static_argnums=(0,))
-
-
-def _lm_round(residual_fn, jacobian_fn, broadcasting, options, transform, full, index, data, shared, lower, upper):
-    """One round of :func:`_solve_lm_compacted`: gather problems ``index`` ``[W]`` of ``full`` (a
-    :class:`btfbench.fitting.solvers.batched_lm._LMState` stored batch first, rows contiguous) into batch-last
-    lanes, run ``options.compact_every`` iterations, scatter the lanes back.  Returns ``(full, done [W])``.
-    ``transform``: bounds by reparametrisation (``full.x`` holds ``z``), as in ``_lm_iterate``."""
-    def lanes(a):
-        return jnp.moveaxis(a[index], 0, -1)
-
-    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, jax.tree.map(lanes, full),
-                        options.compact_every, jax.tree.map(lanes, data), shared, lanes(lower), lanes(upper),
-                        transform)
-    full = jax.tree.map(lambda f, part: f.at[index].set(jnp.moveaxis(part, -1, 0)), full, state)
-    return full, state.done
-
-
-_lm_round_jit = jax.jit(_lm_round, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
+#: Fewest lanes run side by side (a smaller ``LMOptions.lanes`` is raised to it).
+MIN_LANES = 16
+#: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width,
+#: if it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 1024 lanes at 1024 and 256,
+#: Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail (shrinking by 4 down to 16:
+#: 1024, 256, 64, 16) this halved klobe's compiled rounds (k = 1..4 at 16^2 texels: 8 instead of 16) and
+#: Lafortune's (k = 2 at 16^2: 16.0 s of compile time instead of 32.6 s, load 2.2-2.4, for 1.60 s instead of
+#: 1.49 s per fit, warm).  The narrow widths had run few, cheap rounds (klobe k = 2 at 32^2 texels, P = 8: 43
+#: rounds at 16 lanes and 23 at 64, 0.04 s each in all; a tail at 1024 and 64 instead fitted in 4.70 s, this
+#: one in 4.57 s, warm medians).  Widths change results in the last bits (module docstring): on klobe k = 1..4 at 16^2 texels
+#: 0-0.5 % of the fields' losses changed, the mean loss by less than 1e-6 relative (one field of 20,736 by 3 %).
+SHRINK = 4
+TAIL_MIN_LANES = 64
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower, upper):
-    """The LM state of all problems, batch first; with ``transform`` its ``x`` holds the MINUIT ``z`` of ``x0``."""
+    """``(x0 clipped into the bounds, the LM state of all problems)`` (:class:`btfbench.fitting.solvers.batched_lm.
+    _LMState`), batch first in and out (``x0``, ``lower``, ``upper`` ``[B, P]``, data leaves ``[B, ...]``); with
+    ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``."""
+    x0 = jnp.clip(x0, lower, upper)
     lower_t, upper_t = lower.T, upper.T
     box = (lower_t, upper_t) if transform else None
     z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
     state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box)
-    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), state)
+    return x0, _to_batch_first(state)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
+def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper):
+    """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
+    ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
+    ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``."""
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
+                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform)
+    return _to_batch_first(state)
+
+
+def _to_batch_first(tree):
+    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _finish(residual_fn, n_res, x0, x, iters, converged, data, shared, lower, upper, cost, cost0):
+    """:func:`btfbench.fitting.solvers.lm._finalise` of the final batch-first state (``cost`` / ``cost0`` = 0.5
+    sum r^2 at the end / at ``x0``, ``n_res`` residuals each)."""
+    scale = 2.0 / n_res  # cost = 0.5 sum r^2 -> mean r^2
+    return _finalise(residual_fn, x0, x, iters, converged, data, shared, lower, upper, cost * scale,
+                     cost0 * scale)
+
+
+@jax.jit
+def _to_x_jit(z, lower, upper):
+    """``x(z)`` of the MINUIT transform, in a jit of its own: fused into :func:`_finish`, XLA's code for it rounds
+    differently in the last bits."""
+    return _to_x(z, lower, upper)[0]
 
 
 def _bucket(count, full):
-    """Lane count for ``count`` remaining problems: ``full / 4^j`` (>= 16), so that few shapes are compiled."""
-    size = full
-    while size // 4 >= max(count, 16):
-        size //= 4
-    return size
+    """Lane count for the tail of ``count`` remaining problems in ``full`` lanes: ``full / SHRINK`` when they fit
+    and that is at least :data:`TAIL_MIN_LANES`, else ``full``; two compiled widths at most."""
+    narrow = full // SHRINK
+    return narrow if count <= narrow and narrow >= TAIL_MIN_LANES else full
+
+
+@jax.jit
+def _gather(full, data, lower, upper, index):
+    """The rows ``index [W]`` of the batch-first state ``full``, ``data``, ``lower`` and ``upper`` of all
+    problems: ``(state, data, lower, upper)`` of the lanes (a small jit, compiled per ``B`` and ``W``)."""
+    return jax.tree.map(lambda a: a[index], (full, data, lower, upper))
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _scatter(full, index, part):
+    """``full`` with the lanes ``part`` written back into its rows ``index`` (in place: ``full`` is donated; a
+    repeated index is written with the same values twice)."""
+    return jax.tree.map(lambda f, lane: f.at[index].set(lane), full, part)
+
+
+def _refill(done, width, run_round):
+    """Run every problem not ``done [B]`` (bool, host) through rounds of ``width`` lanes, refilled as they
+    finish: ``run_round(index [W])`` runs one round of the problems ``index`` and returns their ``done [W]``.
+
+    Spare lanes hold a finished problem (frozen: rerunning it changes nothing); until one exists, a copy of a
+    running one (the same computation, written back twice).  Once no problem waits, the lanes shrink
+    (:func:`_bucket`)."""
+    full_width = width
+    waiting = np.flatnonzero(~done)
+    finished = int(np.flatnonzero(done)[0]) if done.any() else None
+    running = np.empty(0, np.int64)
+    pos = 0
+    while True:
+        new = waiting[pos:pos + width - running.size]
+        pos += new.size
+        current = np.concatenate([running, new])
+        if current.size == 0:
+            return
+        if pos >= waiting.size:
+            width = _bucket(current.size, full_width)
+        spare = current[-1] if finished is None else finished
+        lane_done = np.asarray(run_round(np.concatenate([current, np.full(width - current.size, spare)])))
+        lane_done = lane_done[:current.size]
+        if finished is None and lane_done.any():
+            finished = int(current[np.argmax(lane_done)])
+        running = current[~lane_done]
 
 
 def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
@@ -68,47 +157,34 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
 
     All ``B`` problems are initialised at once; then ``min(B, options.lanes)`` of them run in the lanes for
     ``options.compact_every`` iterations at a time, after which every finished lane is written back and refilled
-    with the next waiting problem.  So the iterations computed are the iterations the problems need (plus at most
-    ``compact_every - 1`` idle ones per problem), whatever their spread, with one compiled lane shape; once no
-    problem waits, the lanes shrink by factors of 4 as the last ones finish.  Each problem carries its own LM
-    state and iteration count across rounds, so the result is the one of a single while loop over the batch.
-    ``transform``: bounds by reparametrisation instead of projection (``batched_lm._lm_iterate``).
+    with the next waiting problem (:func:`_refill`).  So the iterations computed are the iterations the problems
+    need (plus at most ``compact_every - 1`` idle ones per problem), whatever their spread, with one compiled lane
+    shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
+    carries its own LM state and iteration count across rounds, so the result is the one of a single while loop
+    over the batch.  ``transform``: bounds by reparametrisation instead of projection
+    (``batched_lm._lm_iterate``).
     """
-    x0 = jnp.clip(x0, lower, upper)
-    full = _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared,
-                                lower, upper)
-    n_res = jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
+    statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
+    # Initialised at the width B, not in blocks of lanes (module docstring: blocks would change the last bits).
+    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper)
     cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
-    done0 = np.asarray(full.done)
-    waiting = np.flatnonzero(~done0)
-    # Spare lanes hold a finished problem (frozen: rewriting it changes nothing); until one exists, a copy of a
-    # running one (the same computation, written back twice).
-    finished = int(np.flatnonzero(done0)[0]) if done0.any() else None
-    width = min(x0.shape[0], max(int(options.lanes), 16))
-    running = np.empty(0, np.int64)
-    pos = 0
-    while True:
-        new = waiting[pos:pos + width - running.size]
-        pos += new.size
-        current = np.concatenate([running, new])
-        if current.size == 0:
-            break
-        if pos >= waiting.size:
-            width = _bucket(current.size, width)
-        spare = current[-1] if finished is None else finished
-        index = np.concatenate([current, np.full(width - current.size, spare)])
-        full, done = _lm_round_jit(residual_fn, jacobian_fn, broadcasting, options, transform, full,
-                                   jnp.asarray(index), data, shared, lower, upper)
-        done = np.asarray(done)[:current.size]
-        if finished is None and done.any():
-            finished = int(current[np.argmax(done)])
-        running = current[~done]
-    scale = 2.0 / n_res  # cost = 0.5 sum r^2 -> mean r^2
+    done = np.array(full.done)
+    state = {"full": full}
+
+    def run_round(index):
+        index = jnp.asarray(index)
+        lane_state, lane_data, lane_lower, lane_upper = _gather(state["full"], data, lower, upper, index)
+        lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper)
+        state["full"] = _scatter(state["full"], index, lanes)
+        return lanes.done
+
+    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round)
+    full = state["full"]
     x = _to_x_jit(full.x, lower, upper) if transform else full.x
-    return _finalise_jit(residual_fn, x0, x, full.iters, full.converged, data, shared, lower, upper,
-                         full.cost * scale, cost0 * scale)
+    return _finish(residual_fn, _residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,
+                   data, shared, lower, upper, full.cost, cost0)
 
 
-@jax.jit
-def _to_x_jit(z, lower, upper):
-    return _to_x(z, lower, upper)[0]
+def _residual_count(residual_fn, x0, data, shared) -> int:
+    """Residuals per problem, from the shapes of the first problem (traced, not run)."""
+    return jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]

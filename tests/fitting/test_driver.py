@@ -149,6 +149,16 @@ def test_nonfinite_params_replaced_and_counted(rng):
     assert fit.record["nonfinite_samples"] == 1
 
 
-def test_progress_bar_runs(rng, capsys):
-    fit_btf(get_model("ptm"), _btf(rng), FitOptions(progress=True, chunk_texels=4))
-    assert "texel" in capsys.readouterr().err
+def test_progress_bar_on_a_terminal_only(rng, monkeypatch):
+    """A bar on a terminal; none in a log file (stderr not a TTY), which would fill with its redraws."""
+    import io
+    import sys
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    for stream, shown in ((Terminal(), True), (io.StringIO(), False)):
+        monkeypatch.setattr(sys, "stderr", stream)
+        fit_btf(get_model("ptm"), _btf(rng), FitOptions(progress=True, chunk_texels=4))
+        assert ("texel" in stream.getvalue()) == shown, stream.getvalue()

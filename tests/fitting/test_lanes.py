@@ -1,0 +1,138 @@
+"""The refilled lanes of the batched LM (``btfbench.fitting.solvers.lanes``): rounds whose lanes are gathered and
+written back by small jits of their own give bit for bit the result of rounds that gather and scatter the
+batch-first state of all problems inside their one jit (the scheduler before the rounds were made independent of
+the batch size), the tail runs at two widths, and a solve of another batch size reuses the compiled rounds."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from btfbench.fitting.options import LMOptions
+from btfbench.fitting.solvers import lanes
+from btfbench.fitting.solvers.batched_lm import _lm_iterate
+from btfbench.fitting.solvers.lm import solve_batched
+from btfbench.models.klobe import LM_DEFAULTS, bounds, lobe_jacobian, lobe_residual
+
+T = jnp.linspace(0.0, 2.0, 24, dtype=jnp.float32)
+
+
+def decay_residual(x, y, t):
+    """``x0 exp(-x1 t) + x2 - y``, one problem."""
+    return x[0] * jnp.exp(-x[1] * t) + x[2] - y
+
+
+def _decay(rng, n):
+    """``n`` noisy decay problems ``(x0 [n, 3], y [n, 24])`` from perturbed starts, bounded by ``[0, 5]``."""
+    truth = np.stack([rng.uniform(1, 2, n), rng.uniform(0.5, 2, n), rng.uniform(0, 1, n)], axis=1)
+    y = truth[:, :1] * np.exp(-truth[:, 1:2] * np.asarray(T)) + truth[:, 2:3] + rng.normal(0, 0.01, (n, 24))
+    x0 = np.tile([1.0, 1.0, 0.0], (n, 1)) + rng.normal(0, 0.3, (n, 3))
+    return x0.astype(np.float32), y.astype(np.float32)
+
+
+def _klobe(rng, n, k=2, n_lights=40):
+    """``n`` two-lobe klobe problems on normalised fields: ``(x0 [n, 4k], fields [n, L], shared, lower, upper)``."""
+    lights = rng.normal(size=(n_lights, 3))
+    lights[:, 2] = np.abs(lights[:, 2]) + 0.3
+    lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+    shared = (jnp.asarray(lights, jnp.float32), jnp.asarray(0.0, jnp.float32))
+    truth = np.tile(np.array([0.0, 0.0, -0.5, 4.0], np.float32), (n, k)) + rng.normal(0, 0.2, (n, 4 * k))
+    fields = np.asarray(lobe_residual(jnp.asarray(truth.T, jnp.float32), jnp.zeros((n_lights, n)), shared)).T
+    fields = fields + rng.normal(0, 0.01, fields.shape)
+    x0 = np.tile(np.array([0.0, 0.0, -1.0, 2.0], np.float32), (n, k)) + rng.normal(0, 0.1, (n, 4 * k))
+    lower, upper = bounds(k, 10.0, 100.0)
+    return x0.astype(np.float32), fields.astype(np.float32), shared, lower, upper
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
+def _round_in_jit(residual_fn, jacobian_fn, broadcasting, options, transform, full, index, data, shared, lower,
+                  upper):
+    """The reference round: gather problems ``index`` of the batch-first ``full`` state of all problems into
+    batch-last lanes, iterate, scatter them back, all in one jit (compiled per batch size)."""
+    def to_lanes(a):
+        return jnp.moveaxis(a[index], 0, -1)
+
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, jax.tree.map(to_lanes, full),
+                        options.compact_every, jax.tree.map(to_lanes, data), shared, to_lanes(lower),
+                        to_lanes(upper), transform)
+    full = jax.tree.map(lambda f, part: f.at[index].set(jnp.moveaxis(part, -1, 0)), full, state)
+    return full, state.done
+
+
+def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform):
+    """:func:`lanes._solve_lm_compacted` with the rounds of :func:`_round_in_jit` (same schedule)."""
+    statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
+    x0, full = lanes._lm_init_batch_first(*statics, x0, data, shared, lower, upper)
+    cost0 = jnp.array(full.cost, copy=True)  # the rounds donate the state
+    state = {"full": full}
+
+    def run_round(index):
+        state["full"], done = _round_in_jit(*statics, state["full"], jnp.asarray(index), data, shared, lower,
+                                            upper)
+        return done
+
+    lanes._refill(np.array(full.done), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)), run_round)
+    full = state["full"]
+    x = lanes._to_x_jit(full.x, lower, upper) if transform else full.x
+    return lanes._finish(residual_fn, lanes._residual_count(residual_fn, x0, data, shared), x0, x, full.iters,
+                         full.converged, data, shared, lower, upper, full.cost, cost0)
+
+
+def _assert_identical(a, b):
+    for name in a._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), err_msg=name)
+
+
+@pytest.mark.parametrize("transform", [False, True])
+@pytest.mark.parametrize("n_lanes, every", [(16, 2), (256, 3)])
+def test_rounds_equal_rounds_inside_one_jit_vmapped(rng, n_lanes, every, transform):
+    """One-problem (vmapped) functions, projected and transformed bounds, refills (and with 256 lanes the tail at
+    64): bit for bit the reference."""
+    x0, y = _decay(rng, 300)
+    options = LMOptions(solver="batched", max_iter=40, compact_every=every, lanes=n_lanes).resolved()
+    lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
+    upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
+    args = (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, transform)
+    result = lanes._solve_lm_compacted(*args)
+    assert np.ptp(np.asarray(result.iterations)) > every  # problems finish in different rounds
+    _assert_identical(result, _reference(*args))
+
+
+def test_rounds_equal_rounds_inside_one_jit_klobe(rng):
+    """klobe's broadcasting residual and Jacobian (k = 2, P = 8), refills and the shrinking tail: bit for bit the
+    reference, and the same result through the seam."""
+    x0, fields, shared, lower, upper = _klobe(rng, 600)
+    options = LMOptions(max_iter=50, compact_every=4, lanes=256).resolved(**LM_DEFAULTS)
+    lower_b, upper_b = jnp.broadcast_to(lower, x0.shape), jnp.broadcast_to(upper, x0.shape)
+    args = (lobe_residual, lobe_jacobian, 1, options, jnp.asarray(x0), jnp.asarray(fields), shared, lower_b,
+            upper_b, False)
+    result = lanes._solve_lm_compacted(*args)
+    assert np.ptp(np.asarray(result.iterations)) > 4
+    _assert_identical(result, _reference(*args))
+    seam = solve_batched(lobe_residual, x0, fields, options, jacobian_fn=lobe_jacobian, lower=lower, upper=upper,
+                         shared=shared, broadcasting=True)
+    _assert_identical(result, seam)
+
+
+def test_tail_widths():
+    """The tail runs at the full width and at a quarter of it when that has at least 64 lanes: two compiled widths
+    at most (klobe's 1024 and 256, Lafortune's 64)."""
+    assert [lanes._bucket(n, 1024) for n in (1024, 257, 256, 10)] == [1024, 1024, 256, 256]
+    assert [lanes._bucket(n, 64) for n in (64, 10)] == [64, 64]
+    assert lanes._bucket(10, 256) == 64
+
+
+def test_rounds_compile_once_per_lane_width_whatever_the_batch(rng):
+    """A second solve of another batch size (same parameters and data shape per problem) compiles no round: the
+    rounds are compiled per lane width, not per batch size."""
+    options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64).resolved()
+    for n in (200, 300):
+        x0, y = _decay(rng, n)
+        solve_batched(decay_residual, x0, y, options, shared=T)
+        if n == 200:
+            compiled = lanes._lm_lanes._cache_size()
+    assert lanes._lm_lanes._cache_size() == compiled
