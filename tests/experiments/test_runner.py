@@ -68,16 +68,22 @@ def test_second_run_hits_the_cache(runs):
     pd.testing.assert_series_equal(t1, t2)
 
 
-def test_stability_fits_made_two_at_a_time_are_the_sequential_fits(runs, tmp_path, monkeypatch):
-    """The stability study's fits go through services.prefit (two threads): recorded as fitted in this run, and
-    the study's table is the one of a run that fits them one after the other."""
-    from btfbench.experiments import services
-    from tests.experiments.conftest import MODELS, OVERRIDES
-
+def test_stability_fits_are_made_two_at_a_time_and_recorded_as_fitted(runs):
+    """The stability study's fits go through services.prefit (two threads) and are recorded as fitted in this
+    run, not as cache hits."""
     _, first, rec1, _, _ = runs
     stab = [r for r in rec1 if r["kind"] == "fit" and r.get("tag", "").startswith("stability-")]
     assert stab and not any(r["cached"] for r in stab)
     assert first.prefitted, "the stability fits were not made by prefit"
+
+
+@pytest.mark.slow
+def test_stability_fits_made_two_at_a_time_are_the_sequential_fits(runs, tmp_path, monkeypatch):
+    """The study's table is the one of a run that fits them one after the other (services.PREFIT_THREADS = 1)."""
+    from btfbench.experiments import services
+    from tests.experiments.conftest import MODELS, OVERRIDES
+
+    first = runs[1]
     monkeypatch.setattr(services, "PREFIT_THREADS", 1)
     seq = run("quick", out=tmp_path / "seq", materials_override={"texels": 8}, overrides=OVERRIDES,
               models_filter=MODELS, sections=("renders", "stability"))
