@@ -34,7 +34,7 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]] | None] = {
             "linear_solver": ("str", ("cholesky", "lu", "qr", "cg")),
             "max_iter": ("int", (1, None)), "tol": ("float", (0.0, None)), "damping": ("float", (0.0, None)),
             "compact_every": ("int", (1, None)), "lanes": ("int", (1, None)), "chunk_texels": ("int", (1, None)),
-            "seed": ("int", None)},
+            "seed": ("int", None), "threads": ("int", (0, None))},
     "renders": {"scenes": ("strs", _SCENES), "size": ("int", _SIZE), "view": ("direction", None),
                 "light": ("light", None), "frames": ("int", (1, 10000)), "choice_scene": ("str", _SCENES),
                 "choice_size": ("int", _SIZE)},

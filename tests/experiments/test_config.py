@@ -1,7 +1,7 @@
 import pytest
 
 from btfbench.data.errors import BTFFormatError
-from btfbench.experiments.config import load_config
+from btfbench.experiments.config import CONFIG_DIR, load_config
 
 
 @pytest.mark.parametrize("name", ["quick", "table1", "paper"])
@@ -94,3 +94,19 @@ def test_measured_material_needs_a_synthetic_source_and_keys_its_cache(tmp_path)
     assert a.measured_settings().jpeg_quality == 90 and b.measured_settings().jpeg_quality == 75
     assert c.measured_settings() is None and c.key() == d.key() and "measured" not in d.key()
     assert len({str(a.key()), str(b.key()), str(d.key())}) == 3  # each capture has its own cache entry
+
+
+def test_fit_section_reaches_the_lm_and_driver_options(tmp_path):
+    """``[fit]`` keys of the LM lanes and the fit threads end up where they belong (they used to reach
+    ``FitOptions`` as unknown keyword arguments)."""
+    from btfbench.experiments.context import RunContext
+    from btfbench.experiments.services import fit_options
+
+    text = (CONFIG_DIR / "quick.toml").read_text().replace(
+        "[fit]\nmax_iter = 50", "[fit]\nmax_iter = 50\nlanes = 256\ncompact_every = 2\nthreads = 1")
+    (tmp_path / "c.toml").write_text(text)
+    options = fit_options(RunContext(config=load_config(tmp_path / "c.toml"), store=None, out=tmp_path, quick=True))
+    assert (options.threads, options.lm.lanes, options.lm.compact_every, options.lm.max_iter) == (1, 256, 2, 50)
+    (tmp_path / "bad.toml").write_text(text.replace("threads = 1", "threads = -1"))
+    with pytest.raises(BTFFormatError, match="threads"):
+        load_config(tmp_path / "bad.toml")
