@@ -53,6 +53,7 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
     options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
     key = fit_key(btf, spec, model, options, tag)
     t0 = time.perf_counter()
+    prefitted = False
     if spec.id == "raw":
         fit = fit_btf(model, btf, options)
         seconds, cached = time.perf_counter() - t0, False
@@ -77,16 +78,16 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
             "seconds": seconds, "compile_seconds": float(fit.record.get("compile_s", 0.0)),
             "wall_seconds": float(fit.record.get("fit_wall_s", seconds)), "cached": cached, "error": None,
             "memory_bytes": model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights),
-            "convergence": stats,
+            "convergence": stats, "side_by_side": prefitted,
         })
     return fit, key, seconds, cached
 
 
 def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
     """Fit ``jobs`` (``(btf, spec, light_mask, tag)`` each) into the fit cache, ``threads`` (default
-    :data:`PREFIT_THREADS`) at a time, so that the
-    ``fit_model`` calls of a study that follow load them: two small fits side by side keep both cores busy, and
-    one's jax compilation overlaps the other's.  Only for studies that report no fit time (a fit's wall time
+    :data:`PREFIT_THREADS`) at a time, so that the ``fit_model`` calls of a study that follow load them: two
+    small fits side by side keep both cores busy, and one's jax compilation overlaps the other's.  Their
+    records say ``"side_by_side": true`` (their times are not their own).  Only for studies that report no fit time (a fit's wall time
     with another beside it is not its own).  Fits already cached, and ``raw``, are skipped; an error is raised
     here as ``fit_model`` would raise it."""
     from concurrent.futures import ThreadPoolExecutor

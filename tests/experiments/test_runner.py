@@ -74,6 +74,8 @@ def test_stability_fits_are_made_two_at_a_time_and_recorded_as_fitted(runs):
     _, first, rec1, _, _ = runs
     stab = [r for r in rec1 if r["kind"] == "fit" and r.get("tag", "").startswith("stability-")]
     assert stab and not any(r["cached"] for r in stab)
+    assert all(r["side_by_side"] for r in stab)  # their fit times are not their own
+    assert not any(r["side_by_side"] for r in rec1 if r["kind"] == "fit" and r.get("tag") == "")
     assert first.prefitted, "the stability fits were not made by prefit"
 
 
