@@ -206,7 +206,7 @@ def lafortune_main(args) -> None:
             return fit_btf(model, grey, tiled).stats["loss"].reshape(-1)
 
         for name, fn in (("same starts", same_starts), ("btfbench fit", pipeline),
-                         (f"fit, {fit_threads(tiled, cores)} threads", threaded)):
+                         (f"fit, {cores} threads", threaded)):
             t0 = time.perf_counter()
             fn()
             first = time.perf_counter() - t0

@@ -59,11 +59,10 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
         seconds, cached = time.perf_counter() - t0, False
     else:
         path = ctx.store.fit_path(key)
-        prefitted = json.dumps(key, sort_keys=True) in ctx.prefitted
-        cached = (Fit.is_fit(path) and not ctx.store.force) or prefitted
-        if cached:
+        prefitted = json.dumps(key, sort_keys=True) in ctx.prefitted  # fitted by prefit in this run
+        cached = Fit.is_fit(path) and not ctx.store.force and not prefitted
+        if cached or prefitted:
             fit = load_fit(path)
-            cached = not prefitted
         else:
             fit = fit_btf(model, btf, options)
             fit.save(path, overwrite=True)
