@@ -71,11 +71,14 @@ loss 0; fields with non-finite samples get null lobes with ``fallback = True`` a
 Compiled shapes (a compile of one LM solve costs seconds on a 2-core CPU, more than a small fit itself): each
 solve is compiled per (parameter count, light count, batch), so
 
-* the LM solves of a small fit (at most :data:`ONE_LOOP_FIELDS` fields: an RTI capture at 16 px) with at most
-  :data:`SMALL_LIGHT_BUCKET` lights see the light axis padded to that many (:func:`light_bucket`) with
+* the LM solves of a small fit (at most :data:`ONE_LOOP_FIELDS` fields: an RTI capture at 16 px) see the light
+  axis padded to the next power of two, at least :data:`SMALL_LIGHT_BUCKET` (:func:`light_bucket`), with
   :data:`PAD_LIGHT` lights, below the horizon of every lobe axis, and data 0: every lobe is exactly 0 there, so
   the padded residual and Jacobian rows are exactly 0 and the fit equals the unpadded one up to float round-off
   (the RTI captures of ../shared/data, 38, 58 and 192 fitted lights, then need 2 light shapes instead of 3);
+* a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some of the BTF's lights (held-out or sparse
+  lights) is padded the same way to the bucket of all its lights, and the CV folds of ``select="cv"`` to the
+  bucket of the fit's lights, so they run the programs compiled for the full fit instead of their own;
 * fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
   start on null lobes, where they are stationary, so the LM is done with them before its first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
@@ -113,7 +116,7 @@ from btfbench.models.registry import register
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
            "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
-           "SMALL_LIGHT_BUCKET", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
+           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
@@ -158,8 +161,14 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
 #: :mod:`btfbench.fitting.solvers.lanes`.)
 ONE_LOOP_FIELDS = 4096
-#: Light bucket of a small fit with at most this many lights (:func:`light_bucket`).
+#: Smallest light bucket of a small fit (:func:`light_bucket`).
 SMALL_LIGHT_BUCKET = 64
+#: A chunk of at most this many fields fitted on some of a BTF's lights (``FitOptions.light_mask``: held-out
+#: lights, sparse-light studies), or a CV fold of such a fit, is solved with its light axis padded to the
+#: bucket of all the BTF's lights, so it runs the programs compiled for the full-light fit (a 16^2 x 81 fit
+#: on 27 of the 81 Bonn lights: 81, not 27).  The padding costs compute in every iteration (3x at 27 of 81), so
+#: a larger chunk (a default chunk of 1024 texels x 81 views has 82,944 fields) keeps its own shapes.
+SHARED_SHAPE_FIELDS = 65536
 
 
 def klobe_luminance(lobes, light):
@@ -261,7 +270,8 @@ class KLobe(Model):
         fields = lum.transpose(0, 2, 1).reshape(n_views * n, n_lights)
         lobes, stats = fit_fields(fields, lights, int(self.lobes), options.lm, peak_max=self.peak_max,
                                   exponent_max=self.exponent_max, select=self.select, folds=self.folds,
-                                  seed=options.seed, peak_reference=self.peak_reference)
+                                  seed=options.seed, peak_reference=self.peak_reference,
+                                  all_lights=None if options.light_mask is None else len(options.light_mask))
         params = {"lobes": lobes.reshape(n_views, n, int(self.lobes), 4)}
         return params, {k: v.reshape(n_views, n) for k, v in stats.items()}
 
@@ -409,11 +419,12 @@ def bounds(k: int, peak_max: float = PEAK_MAX, n_max: float = N_MAX):
 
 
 def light_bucket(n_lights: int, small: bool = False) -> int:
-    """Light count the LM solves are compiled for: :data:`SMALL_LIGHT_BUCKET` for a ``small`` fit (at most
-    :data:`ONE_LOOP_FIELDS` fields) of at most that many lights, else ``n_lights`` (a large fit amortises its
-    compiles, and padding would cost it compute in every iteration; module docstring, "Compiled shapes")."""
-    if small and int(n_lights) <= SMALL_LIGHT_BUCKET:
-        return SMALL_LIGHT_BUCKET
+    """Light count the LM solves are compiled for: for a ``small`` fit (at most :data:`ONE_LOOP_FIELDS`
+    fields) the next power of two, at least :data:`SMALL_LIGHT_BUCKET`; else ``n_lights`` (a large fit
+    amortises its compiles, and padding would cost it compute in every iteration; module docstring, "Compiled
+    shapes")."""
+    if small:
+        return max(SMALL_LIGHT_BUCKET, 1 << (int(n_lights) - 1).bit_length())
     return int(n_lights)
 
 
@@ -518,9 +529,9 @@ def _keep_better(stage: LMResult, theta, loss, converged, iterations, fallback):
             fallback | stage.fallback)
 
 
-def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, small=False):
+def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_padded):
     """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]`` (``dark [B]``: all-zero or dark
-    fields, started on null lobes) at ``lights [L, 3]``; ``small``: the light bucket of a small fit
+    fields, started on null lobes) at ``lights [L, 3]``, the light axis of the solves padded to ``n_padded >= L``
     (:func:`light_bucket`).
 
     Returns ``(stages, iterations [B], fallback [B])``: ``stages`` lists ``(theta [B, 4j], converged [B])`` for
@@ -528,7 +539,6 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, sma
     """
     b = fields.shape[0]
     lights_host = np.asarray(lights, np.float32)
-    n_padded = light_bucket(lights_host.shape[0], small)
     lights_padded = jnp.asarray(_pad_lights(lights_host, n_padded))
     lights = jnp.asarray(lights_host)
     lowpass = jnp.asarray(lowpass)
@@ -592,7 +602,7 @@ def cv_folds(n_lights: int, folds: int, seed: int = 0) -> np.ndarray:
 
 def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principal", peak_max: float = PEAK_MAX,
                exponent_max: float | None = None, select: str = "fixed", folds: int = CV_FOLDS, seed: int = 0,
-               peak_reference: str = "half_spacing"):
+               peak_reference: str = "half_spacing", all_lights: int | None = None):
     """Fit k lobes to reflectance fields ``fields`` ``[B, L]`` (luminance) at ``lights`` ``[L, 3]`` (unit, tangent
     frame, z = normal; the fitted lights).
 
@@ -602,7 +612,9 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     relative to the field's maximum (module docstring); ``exponent_max``: largest exponent (``None``:
     :func:`lobe_exponent_bound` of ``lights``; capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or
     ``"cv"`` (per field the k' <= k chosen by cross-validation on ``folds`` folds of ``lights``, seeded by
-    ``seed``; needs ``init="principal"``; module docstring).
+    ``seed``; needs ``init="principal"``; module docstring).  ``all_lights``: the light count of the BTF that
+    ``lights`` were taken from (``None``: these are all): a fit of at most :data:`SHARED_SHAPE_FIELDS` fields
+    runs the solves compiled for that count (the padding changes the fit by float round-off only).
 
     Returns ``(lobes [B, k, 4] float32 pinned (a, b, c, n), stats)`` with stats ``converged``, ``iterations``
     (every LM iteration spent on the field, CV folds included), ``loss`` (mean squared luminance residual of the
@@ -629,6 +641,13 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
     batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     small = n_fields <= ONE_LOOP_FIELDS
+    # The light count whose shapes the solves share (SHARED_SHAPE_FIELDS): the BTF's when a chunk this small
+    # is fitted on some of its lights or on a CV fold, else the lights of the solve.
+    shared_count = max(len(lights), int(all_lights or 0)) if n_fields <= SHARED_SHAPE_FIELDS else 0
+
+    def n_padded(count: int) -> int:
+        return light_bucket(max(int(count), shared_count), small)
+
     if small and options.compact_every > 0:
         options = dataclasses.replace(options, compact_every=0)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
@@ -640,7 +659,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
         lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv,
-                                  small)
+                                  n_padded)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
             out[name][start:start + m] = np.asarray(value)[:m]
@@ -660,7 +679,7 @@ def _normalise(fields):
     return clean, clean / scale[:, None], scale, dark, bad
 
 
-def _cv_choice(clean, dark, lights, k, options, limits, cv, small=False):
+def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
     """Per field the index ``j - 1`` ``[B]`` of the chosen stage j in 1..k, by the one-standard-error rule on
     the folds ``cv`` (``[(train mask [L], lowpass of the training lights)]``): the smallest j whose validation
     squared error, summed over all fitted lights, is at most the smallest one plus its standard error
@@ -676,7 +695,7 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, small=False):
         train_lights, test_lights = jnp.asarray(lights[train]), jnp.asarray(lights[~train])
         normalised = clean[:, train] / scale[:, None]
         stages, its, _ = _fit_normalised(normalised, dark, train_lights, k, options, lowpass, "principal", limits,
-                                         small)
+                                         n_padded(int(train.sum())))
         iterations = iterations + its
         truth = clean[:, ~train]
         for j, (theta, _) in enumerate(stages):
@@ -706,16 +725,17 @@ def _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, lig
     return lobes, stats
 
 
-def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, small=False):
+def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, n_padded):
+    """``n_padded(L) ->`` the light bucket of the solves of a fit on ``L`` of the lights (:func:`fit_fields`)."""
     # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
     # active set between rounds (it needs concrete convergence flags).
     clean, normalised, scale, dark, bad = _normalise(fields)
     stages, iterations, fallback = _fit_normalised(normalised, dark, lights, k, options, lowpass, init, limits,
-                                                   small)
+                                                   n_padded(len(lights)))
     if cv is None:
         theta, converged = stages[-1]
     else:
-        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, small)
+        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded)
         iterations = iterations + cv_iterations
         every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
         theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]

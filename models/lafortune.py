@@ -56,7 +56,7 @@ from btfbench.models.registry import register
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "direction_products",
            "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK",
-           "merge_equal_samples", "coarse_rows", "BOUNDS"]
+           "merge_equal_samples", "coarse_rows", "row_bucket", "pad_rows", "BOUNDS"]
 
 #: Upper bound of the lobe exponents whatever the sampling (:func:`exponent_bound` is usually lower).
 N_MAX = 512.0
@@ -66,6 +66,9 @@ RHO_FLOOR = 1e-2
 #: Samples per chunk of the normal equations (3 Bonn views x 81 lights); 1.9x faster per LM iteration than one
 #: pass over all 6561 samples (2-core CPU, 128-512 texels per batch).
 RESIDUAL_CHUNK = 243
+#: Fewest residual chunks a solve is compiled for (:func:`row_bucket`): 16 x 243 = 3,888 rows, more than the
+#: 3,107 merged rows of the 81 x 81 Bonn sampling, so a fit on any subset of it shares the full fit's programs.
+MIN_ROW_CHUNKS = 16
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
@@ -399,34 +402,40 @@ class Lafortune(Model):
         w = np.ones(m_all) if weights is None else np.asarray(weights, np.float64)
         coarse = coarse_rows(m_all // n_lights, n_lights, COARSE_STRIDE) if m_all >= COARSE_MIN_SAMPLES else None
         lum_g, q_g, w_g = merge_equal_samples(lum_m, q, w)
-        lum_t = np.ascontiguousarray(lum_g.T, np.float32)  # [N, G + 1]
+        rows = len(q_g)
+        lum_t, q_g, w_g = pad_rows(lum_g, q_g, w_g)  # [N, R] (R >= G + 1 rows, the padding of weight 0)
         if coarse is None:
-            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, options)
+            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, options, rows)
             coarse_iters = np.zeros(n, np.int32)
         else:
             # The coarse pattern is symmetric in (view, light), so it keeps or drops the samples of a group together.
             lum_c, q_c, w_c = merge_equal_samples(lum_m[coarse], q[coarse], w[coarse])
+            rows_c = len(q_c)
+            lum_c, q_c, w_c = pad_rows(lum_c, q_c, w_c)
             coarse_lm = dataclasses.replace(options.lm, max_iter=min(int(options.lm.max_iter), COARSE_MAX_ITER),
                                             tol=max(float(options.lm.tol), COARSE_TOL))
-            xc, _, _, iters_c, _ = self._solve(x0_all, np.ascontiguousarray(lum_c.T, np.float32), q_c, w_c, n_max,
-                                               dataclasses.replace(options, lm=coarse_lm))
+            xc, _, _, iters_c, _ = self._solve(x0_all, lum_c, q_c, w_c, n_max,
+                                               dataclasses.replace(options, lm=coarse_lm), rows_c)
             # Chosen on all samples, not on the coarse ones: on corduroy the coarse loss preferred narrow lobes
             # that fit the quarter and missed the rest (1.18x scipy's loss against 1.00x).
             candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
-            pick = np.argmin(_losses(candidates, lum_t, q_g, w_g), axis=0)
+            pick = np.argmin(_losses(candidates, lum_t, q_g, w_g), axis=0)  # the same padding for all: argmin
             cols = np.arange(n)
             coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
-            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q_g, w_g, n_max, options)
+            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q_g, w_g, n_max, options,
+                                                     rows)
         win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
         cols = np.arange(n)
-        best_loss = loss[win, cols] * (len(q_g) / m_all)  # mean over the merged rows -> over all M samples
+        best_loss = loss[win, cols] * (rows / m_all)  # mean over the merged rows -> over all M samples
         best_x = np.where(np.isfinite(best_loss)[:, None], xs[win, cols], x0_all[0])
         return (best_x.astype(np.float32), best_loss, conv[win, cols], coarse_iters + iters[win, cols],
                 ~np.isfinite(best_loss))
 
-    def _solve(self, x0_all, lum_t, q, w, n_max, options):
+    def _solve(self, x0_all, lum_t, q, w, n_max, options, rows=None):
         """One batched LM solve of every start: ``x0_all [S, N, P]``, ``lum_t [N, M]``, ``q [M, 3]``,
-        ``w [M]`` -> ``(x [S, N, P], loss [S, N] (inf where not finite), converged, iterations, fallback)``."""
+        ``w [M]`` (of which the first ``rows`` are real, the rest padding of weight 0: :func:`pad_rows`) ->
+        ``(x [S, N, P], loss [S, N] (mean over the real rows, inf where not finite), converged, iterations,
+        fallback)``."""
         from btfbench.fitting.solvers.lm import solve_batched
 
         n_starts, n, n_params = x0_all.shape
@@ -447,7 +456,8 @@ class Lafortune(Model):
             data = np.tile(lum_t[b0:b1], (n_starts, 1))  # [S * width, M]
             res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
                                 lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
-                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS)
+                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS,
+                                residual_rows=rows)
             xs = np.asarray(res.params).reshape(n_starts, width, n_params)
             loss = np.asarray(res.loss, np.float64).reshape(n_starts, width)  # mean squared residual
             fb = np.asarray(res.fallback).reshape(n_starts, width)
@@ -486,6 +496,28 @@ def merge_equal_samples(lum_m, q, weights):
     const = np.maximum(np.einsum("mn,mn->n", lum_m, lum_m) - np.einsum("gn,gn->n", lum_g, lum_g), 0.0)
     return (np.concatenate([lum_g, -np.sqrt(const)[None]]), np.concatenate([np.asarray(q, np.float64)[first],
             np.zeros((1, 3))]), np.concatenate([weight, [0.0]]))
+
+
+def row_bucket(rows: int, chunk: int = RESIDUAL_CHUNK) -> int:
+    """Rows the solves are compiled for, ``rows`` padded: ``chunk`` times the next power of two of the chunks
+    ``ceil(rows / chunk)``, at least :data:`MIN_ROW_CHUNKS`.  The batched LM skips the chunks of padding
+    (``solve_batched``'s ``residual_rows``, a traced count), so every row count of one bucket runs one compiled
+    program: the Bonn sampling's 3,107 merged rows (13 chunks), a fit on half its views or a third of its lights
+    (7-11 chunks) and the coarse stages of all of them (3-4 chunks) have the same shape, where each subset had
+    compiled programs of its own."""
+    chunks = max(MIN_ROW_CHUNKS, -(-int(rows) // int(chunk)))
+    return int(chunk) * (1 << (chunks - 1).bit_length())
+
+
+def pad_rows(lum_g, q_g, w_g, chunk: int = RESIDUAL_CHUNK):
+    """Merged rows (:func:`merge_equal_samples`: ``lum [G, N]``, ``q [G, 3]``, ``w [G]``) padded to
+    :func:`row_bucket` with rows of weight 0 and value 0 (residual and Jacobian exactly 0):
+    ``(lum_t [N, R] float32 (texel-major), q [R, 3], w [R])``."""
+    extra = row_bucket(len(q_g), chunk) - len(q_g)
+    lum_t = np.zeros((lum_g.shape[1], len(q_g) + extra), np.float32)
+    lum_t[:, :len(q_g)] = np.asarray(lum_g, np.float64).T
+    return (lum_t, np.concatenate([np.asarray(q_g, np.float64), np.zeros((extra, 3))]),
+            np.concatenate([np.asarray(w_g, np.float64), np.zeros(extra)]))
 
 
 def coarse_rows(n_views: int, n_lights: int, stride: int = 4) -> np.ndarray:

@@ -53,7 +53,7 @@ def _batch_fns(residual_fn, jacobian_fn, broadcasting):
     return res_b, over_last(jacobian_fn if jacobian_fn is not None else make_jacobian(residual_fn))
 
 
-def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=None):
+def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=None, row_chunks=None):
     """``(cost [B] = 0.5 sum r^2, J^T J [P, P, B], J^T r [P, B])`` at ``x`` ``[P, B]``.
 
     ``box = (lower, upper)`` (``[P, B]`` each): ``x`` holds the unbounded coordinates ``z`` of the MINUIT
@@ -65,11 +65,14 @@ def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=Non
     residual axis, each vectorised across the batch (faster on CPU than any batched contraction tried).
     ``layout`` (see :func:`btfbench.fitting.solvers.lm.solve_batched`): 0 vmapped, 1 broadcasting, ``c >= 2``
     broadcasting with the sums accumulated over chunks of ``c`` residuals (data leaves ``[M, ..., B]``, shared
-    leaves ``[M, ...]``): a ``lax.scan`` over the full chunks plus one pass over the remainder.
+    leaves ``[M, ...]``): a loop over the full chunks plus one pass over the remainder.  ``row_chunks`` (int32
+    scalar, traced; chunked layouts only): the loop runs over the first ``row_chunks`` chunks only, the rows after
+    them being padding whose residual and Jacobian are 0 (:func:`btfbench.fitting.solvers.lm.solve_batched`'s
+    ``residual_rows``), so one compiled program serves every row count up to ``M``.
     """
     if box is not None:
         x, dxdz = _to_x(x, box[0], box[1])
-        cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared)
+        cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, row_chunks=row_chunks)
         return cost, jtj * dxdz[:, None] * dxdz[None, :], grad * dxdz
     chunk = int(layout) if int(layout) >= 2 else 0
     n_res = jax.tree.leaves(data)[0].shape[0]
@@ -84,14 +87,18 @@ def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=Non
     def split(tree):
         return jax.tree.map(lambda a: a[:head].reshape((n_chunks, chunk) + a.shape[1:]), tree)
 
-    def body(acc, part):
+    parts = (split(data), split(shared))
+
+    def body(i, acc):
+        part = jax.tree.map(lambda a: a[i], parts)
         terms = _normal_terms(residual_fn, jacobian_fn, layout, x, part[0], part[1])
-        return jax.tree.map(jnp.add, acc, terms), None
+        return jax.tree.map(jnp.add, acc, terms)
 
     n_params, n_batch = x.shape
     zeros = (jnp.zeros((n_batch,), x.dtype), jnp.zeros((n_params, n_params, n_batch), x.dtype),
              jnp.zeros((n_params, n_batch), x.dtype))
-    total, _ = jax.lax.scan(body, zeros, (split(data), split(shared)))
+    count = n_chunks if row_chunks is None else jnp.minimum(row_chunks, n_chunks)
+    total = jax.lax.fori_loop(0, count, body, zeros)
     if rest:
         tail = _normal_terms(residual_fn, jacobian_fn, layout, x, rows(data, head, n_res),
                              rows(shared, head, n_res))
@@ -202,10 +209,10 @@ def _diag_max(jtj):
     return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
 
 
-def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None) -> _LMState:
-    """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``: see :func:`_normal_equations`)."""
+def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None, row_chunks=None) -> _LMState:
+    """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``; ``row_chunks``: see :func:`_normal_equations`)."""
     n_batch = x0.shape[-1]
-    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box)
+    cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box, row_chunks)
     mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
     finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
     # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
@@ -215,7 +222,7 @@ def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, 
 
 
 def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
-                upper, transform=False):
+                upper, transform=False, row_chunks=None):
     """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
     jaxopt): solve ``(J^T J + mu D) h = -J^T r`` on the free coordinates (``D`` = I or Marquardt's diagonal,
     ``options.scaling``, :func:`_damping_scale`), ``x_new = clip(x + h)``, gain ratio
@@ -228,7 +235,8 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     ``transform``: the state holds the MINUIT coordinates ``z`` (``x = x(z)`` inside ``[lower, upper]``), every
     coordinate is free and nothing is clipped, so a parameter can approach its bound and leave it again.  With
     projection a step that overshoots a bound lands on it, and a coordinate pinned there with its gradient
-    pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``)."""
+    pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``).  ``row_chunks``: the
+    residual chunks to sum (:func:`_normal_equations`)."""
     n_params = state.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
@@ -254,7 +262,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         x_new = x + step if transform else jnp.clip(x + step, lower, upper)
         h = x_new - x
         cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
-                                                        shared, (lower, upper) if transform else None)
+                                                        shared, (lower, upper) if transform else None, row_chunks)
         jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
         predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
@@ -285,15 +293,17 @@ def _to_batch_last(tree):
     return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
 
 
-def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform=False):
+def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform=False,
+          row_chunks=None):
     """The batched LM inside one jit: a single while loop over all problems (no compaction); inputs and
     outputs batch first, as :func:`btfbench.fitting.solvers.lm.solve_batched`: ``(x [B, P], iterations [B],
-    converged [B])``.  ``transform``: bounds by reparametrisation, not projection (:func:`_lm_iterate`)."""
+    converged [B])``.  ``transform``: bounds by reparametrisation, not projection (:func:`_lm_iterate`);
+    ``row_chunks``: the residual chunks to sum (:func:`_normal_equations`)."""
     data_t, lower_t, upper_t = _to_batch_last((data, lower, upper))
     box = (lower_t, upper_t) if transform else None
     z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, data_t, shared, box)
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, data_t, shared, box, row_chunks)
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state, options.max_iter, data_t, shared,
-                        lower_t, upper_t, transform)
+                        lower_t, upper_t, transform, row_chunks)
     x = _to_x(state.x, lower_t, upper_t)[0] if transform else state.x
     return x.T, state.iters, state.converged

@@ -60,7 +60,8 @@ TAIL_MIN_LANES = 64
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower, upper):
+def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower, upper,
+                         row_chunks=None):
     """``(x0 clipped into the bounds, the LM state of all problems)`` (:class:`btfbench.fitting.solvers.batched_lm.
     _LMState`), batch first in and out (``x0``, ``lower``, ``upper`` ``[B, P]``, data leaves ``[B, ...]``); with
     ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``."""
@@ -68,17 +69,19 @@ def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transf
     lower_t, upper_t = lower.T, upper.T
     box = (lower_t, upper_t) if transform else None
     z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box)
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box, row_chunks)
     return x0, _to_batch_first(state)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
-def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper):
+def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper,
+              row_chunks=None):
     """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
     ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
-    ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``."""
+    ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``; ``row_chunks``: the
+    residual chunks summed (``batched_lm._normal_equations``)."""
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
-                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform)
+                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks)
     return _to_batch_first(state)
 
 
@@ -152,7 +155,7 @@ def _refill(done, width, run_round):
 
 
 def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
-                        upper, transform=False) -> LMResult:
+                        upper, transform=False, row_chunks=None) -> LMResult:
     """The batched LM over a fixed number of lanes, refilled as problems finish (concrete inputs only).
 
     All ``B`` problems are initialised at once; then ``min(B, options.lanes)`` of them run in the lanes for
@@ -162,11 +165,11 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
     carries its own LM state and iteration count across rounds, so the result is the one of a single while loop
     over the batch.  ``transform``: bounds by reparametrisation instead of projection
-    (``batched_lm._lm_iterate``).
+    (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
     statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
     # Initialised at the width B, not in blocks of lanes (module docstring: blocks would change the last bits).
-    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper)
+    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper, row_chunks)
     cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
     done = np.array(full.done)
     state = {"full": full}
@@ -174,7 +177,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     def run_round(index):
         index = jnp.asarray(index)
         lane_state, lane_data, lane_lower, lane_upper = _gather(state["full"], data, lower, upper, index)
-        lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper)
+        lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper, row_chunks)
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 

@@ -103,7 +103,8 @@ def _check_options(options: LMOptions) -> None:
 
 def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_fn: Callable | None = None,
                   lower=None, upper=None, shared=None, broadcasting: bool = False,
-                  residual_chunk: int | None = None, bounds: str = "project") -> LMResult:
+                  residual_chunk: int | None = None, bounds: str = "project",
+                  residual_rows: int | None = None) -> LMResult:
     """Solve ``B`` independent non-linear least-squares problems by Levenberg-Marquardt.
 
     residual_fn(x ``[P]``, data_i, shared) -> r ``[M]`` (jax, pure); ``data_i`` is one problem's slice of
@@ -131,6 +132,12 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     coordinate at its bound while its gradient points outward) or ``"transform"`` (LM in the MINUIT coordinates
     of :mod:`btfbench.fitting.solvers.bounds`, as jaxopt and optimistix always do here: a coordinate can come
     back from its bound).  The other backends ignore it.
+    residual_rows: with ``residual_chunk``, only the first ``residual_rows`` of the ``M`` residual rows are
+    real; the rest are padding whose residual and Jacobian the caller guarantees to be exactly 0 (e.g. rows of
+    weight 0).  The batched backend then skips the full chunks after the last real row, with the row count a
+    traced value, so one compiled program serves every row count padded to the same ``M`` (Lafortune pads its
+    merged rows to a bucket: light and view subsets reuse the full set's programs).  The other backends sum
+    the zero rows.  The loss is the mean over the ``residual_rows`` real rows.  ``None``: all ``M`` are real.
 
     Returns :class:`LMResult`.  Never raises for a bad problem (see the module docstring for the fallback).
     """
@@ -155,12 +162,33 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     if residual_chunk is not None and int(residual_chunk) < 2:
         raise ValueError(f"residual_chunk must be >= 2 (or None), got {residual_chunk!r}")
     layout = 0 if not broadcasting else (int(residual_chunk) if residual_chunk else 1)
+    row_chunks, n_res = None, None
+    if residual_rows is not None:
+        if layout < 2:
+            raise ValueError("residual_rows needs broadcasting functions and a residual_chunk")
+        n_res = int(jax.tree.leaves(data)[0].shape[1])
+        if not 1 <= int(residual_rows) <= n_res:
+            raise ValueError(f"residual_rows must lie in 1..{n_res} (the rows of data), got {residual_rows!r}")
+        if options.solver == "batched":
+            row_chunks = jnp.asarray(-(-int(residual_rows) // layout), jnp.int32)
     if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
         lanes = importlib.import_module(_LANES)
-        return lanes._solve_lm_compacted(residual_fn, jac, layout, options, x0, data, shared, lower,
-                                         upper, transform)
-    backend = importlib.import_module(_BACKENDS[options.solver])
-    return _solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower, upper)
+        result = lanes._solve_lm_compacted(residual_fn, jac, layout, options, x0, data, shared, lower,
+                                           upper, transform, row_chunks)
+    else:
+        backend = importlib.import_module(_BACKENDS[options.solver])
+        result = _solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower,
+                            upper, row_chunks)
+    if n_res is None or int(residual_rows) == n_res:
+        return result
+    # The losses are means over all n_res rows, the zero padding included: rescaled to the real rows.
+    return result._replace(loss=_rescale_loss(result.loss, jnp.asarray(n_res / int(residual_rows), jnp.float32)))
+
+
+@jax.jit
+def _rescale_loss(loss, factor):
+    """``loss * factor``, except :data:`LOSS_NONFINITE` (kept as it is)."""
+    return jnp.where(loss == LOSS_NONFINITE, loss, loss * factor.astype(loss.dtype))
 
 
 def _traced(*trees) -> bool:
@@ -169,11 +197,14 @@ def _traced(*trees) -> bool:
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
 def _solve_jit(backend_solve, residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower,
-               upper) -> LMResult:
+               upper, row_chunks=None) -> LMResult:
     """One jitted solve by ``backend_solve`` (a backend module's ``solve``) plus :func:`_finalise`;
-    ``transform`` (the batched backend only) selects its reparametrised bounds."""
+    ``transform`` (the batched backend only) selects its reparametrised bounds, ``row_chunks`` (the batched backend
+    only) its residual chunks."""
     x0 = jnp.clip(x0, lower, upper)
     extra = {"transform": True} if transform else {}
+    if row_chunks is not None:
+        extra["row_chunks"] = row_chunks
     x, iterations, converged = backend_solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared,
                                              lower, upper, **extra)
     return _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper)

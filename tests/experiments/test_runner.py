@@ -1,17 +1,23 @@
 """The quick config end to end (small sizes): every output file, parseable tables, valid PNGs, cache hits."""
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
 
+from btfbench.experiments import studies
 from btfbench.experiments.runner import run
 
 # The run itself is the session fixture ``runs`` in conftest.py (smallest sizes, a model subset).
 
+# The real-data study reads the RTI captures under ../shared/data (the runner's default root) and writes no table
+# in a checkout without them.
+REAL_DATA = Path(studies.__file__).resolve().parents[2] / "shared" / "data"
 EXPECTED = ["table1.csv", "table1.md", "table1.tex", "records.jsonl", "REPORT.md", "asymmetry.csv",
             "stability_convergence.csv", "stability_crop.csv", "budget_choice.csv", "synthesis_memory.csv",
-            "synthesis_quality.csv", "real_data.csv"]
+            "synthesis_quality.csv"] + (["real_data.csv"] if any(REAL_DATA.glob("**/dirs.lp")) else [])
 FIGURES = ["figure3_rf_vs_lf.png"] + [f"{kind}_{m}.png" for kind in ("figure3", "figure4", "figure5", "renders",
                                                                       "pareto", "figure6")
                                        for m in ("corduroy", "knitted_wool", "proposte")]

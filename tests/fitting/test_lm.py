@@ -287,3 +287,68 @@ def test_backends_are_imported_only_when_they_run():
     assert seen["import"] == []
     assert "jaxopt" not in seen["batched"] and "optimistix" not in seen["batched"], seen
     assert "jaxopt" in seen["jaxopt"] and "optimistix" not in seen["jaxopt"], seen
+
+
+def _wdecay_b(x, y, shared):
+    """Batch-last decay residual with row weights ``w`` (``shared = (t, w)``, ``[M]`` each): rows of weight 0 and
+    data 0 have residual and Jacobian exactly 0 (``residual_rows`` padding)."""
+    t, w = (a.reshape(a.shape + (1,) * (x.ndim - 1)) for a in shared)  # [M, 1] batch last, [M] for one problem
+    return w * (x[0] * jnp.exp(-x[1] * t) + x[2]) - y
+
+
+def _wdecay_jac_b(x, y, shared):
+    t, w = (a.reshape(a.shape + (1,) * (x.ndim - 1)) for a in shared)
+    e = jnp.exp(-x[1] * t)
+    return jnp.stack([w * e, -w * x[0] * t * e, w * jnp.ones_like(e)], axis=1)
+
+
+def _padded(y, rows: int):
+    """``(y [B, rows], (t, w))`` of the first ``rows`` samples, then zero rows up to 40 (10 chunks of 4)."""
+    t = np.zeros(40, np.float32)
+    w = np.zeros(40, np.float32)
+    t[:rows], w[:rows] = np.asarray(T)[:rows], 1.0
+    yp = np.zeros((y.shape[0], 40), np.float32)
+    yp[:, :rows] = y[:, :rows]
+    return yp, (jnp.asarray(t), jnp.asarray(w))
+
+
+@pytest.mark.parametrize("solver,every", [("batched", 0), ("batched", 2), ("jaxopt", 0)])
+def test_residual_rows_padding_equals_the_unpadded_solve(rng, solver, every):
+    """Rows after ``residual_rows`` (weight 0, data 0) change nothing: the same parameters and loss (the mean over
+    the real rows) as the solve of the real rows alone, on the one-loop, lanes and jaxopt paths."""
+    _, y, x0 = _problems(rng, 12)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    options = LMOptions(solver=solver, max_iter=100, compact_every=every, lanes=16).resolved()
+    kw = dict(jacobian_fn=_wdecay_jac_b, broadcasting=True, residual_chunk=4)
+    plain = solve_batched(_wdecay_b, x0, y, options, shared=(T, jnp.ones_like(T)), **kw)
+    yp, shared = _padded(y, 24)
+    padded = solve_batched(_wdecay_b, x0, yp, options, shared=shared, residual_rows=24, **kw)
+    np.testing.assert_allclose(np.asarray(padded.params), np.asarray(plain.params), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(np.asarray(padded.loss), np.asarray(plain.loss), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(padded.converged), np.asarray(plain.converged))
+
+
+def test_residual_rows_share_one_compiled_program(rng):
+    """Another row count padded to the same shape compiles nothing (the count of real chunks is traced)."""
+    from btfbench.fitting.compile_clock import compile_clock
+
+    _, y, x0 = _problems(rng, 12)
+    options = LMOptions(solver="batched", max_iter=100, compact_every=2, lanes=16).resolved()
+    kw = dict(jacobian_fn=_wdecay_jac_b, broadcasting=True, residual_chunk=4)
+    yp, shared = _padded(y, 24)
+    solve_batched(_wdecay_b, x0, yp, options, shared=shared, residual_rows=24, **kw)
+    yp, shared = _padded(y, 17)
+    with compile_clock() as clock:
+        res = solve_batched(_wdecay_b, x0, yp, options, shared=shared, residual_rows=17, **kw)
+    assert clock.compiles == 0
+    assert np.all(np.isfinite(np.asarray(res.loss)))
+
+
+@pytest.mark.parametrize("kw", [dict(residual_rows=0), dict(residual_rows=41), dict(residual_rows=24, residual_chunk=None)])
+def test_residual_rows_refused_out_of_range_or_without_chunks(rng, kw):
+    _, y, x0 = _problems(rng, 4)
+    yp, shared = _padded(y, 24)
+    options = LMOptions(solver="batched", max_iter=10).resolved()
+    with pytest.raises(ValueError, match="residual_rows"):
+        solve_batched(_wdecay_b, x0, yp, options, shared=shared, jacobian_fn=_wdecay_jac_b, broadcasting=True,
+                      **{"residual_chunk": 4, **kw})

@@ -57,8 +57,9 @@ def test_padded_lights_give_exactly_zero_residual_and_jacobian_rows(rng):
 
 def test_light_bucket():
     assert light_bucket(38, small=True) == light_bucket(58, small=True) == SMALL_LIGHT_BUCKET == 64
-    assert light_bucket(192, small=True) == 192 and light_bucket(81, small=True) == light_bucket(81) == 81
-    assert light_bucket(38) == 38
+    assert light_bucket(144, small=True) == light_bucket(192, small=True) == 256
+    assert light_bucket(81, small=True) == 128 and light_bucket(64, small=True) == 64
+    assert light_bucket(81) == 81 and light_bucket(38) == 38
 
 
 def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
@@ -114,3 +115,32 @@ def test_one_loop_small_fit_equals_lanes(rng, monkeypatch, k):
     np.testing.assert_allclose(y_one / fields[2:].max(axis=1, keepdims=True),
                                y_lanes / fields[2:].max(axis=1, keepdims=True), rtol=0, atol=1e-4)
     np.testing.assert_array_equal(one_stats["fallback"], lane_stats["fallback"])
+
+
+def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
+    """A chunk of at most SHARED_SHAPE_FIELDS fields fitted on 27 of a BTF's 81 lights pads its light axis to
+    81: after the full fit it compiles only the per-light-count steps, not the LM solves (an initialisation and
+    rounds at two lane widths); with the sharing off, 29 lights compile those again.  The masked fit itself is
+    the one of the 27 lights alone up to float round-off (losses within 1e-3 relative)."""
+    from btfbench.data.synthetic import generate
+    from btfbench.fitting.driver import fit_btf
+    from btfbench.fitting.options import FitOptions
+
+    btf = generate("klobe", texels=8, seed=0)
+    assert btf.height * btf.width * btf.n_views <= klobe.SHARED_SHAPE_FIELDS
+    model = klobe.KLobe(lobes=1)
+    lm = LMOptions(max_iter=30)
+
+    def mask(n):
+        return tuple(bool(b) for b in np.isin(np.arange(btf.n_lights), np.linspace(0, btf.n_lights - 1, n).astype(int)))
+
+    fit_btf(model, btf, FitOptions(lm=lm, threads=1))
+    with compile_clock() as shared:
+        masked = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
+    with monkeypatch.context() as m:
+        m.setattr(klobe, "SHARED_SHAPE_FIELDS", 0)
+        with compile_clock() as own:
+            fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(29)))
+        alone = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
+    assert shared.compiles + 4 <= own.compiles, (shared.compiles, own.compiles)
+    np.testing.assert_allclose(masked.stats["loss"], alone.stats["loss"], rtol=1e-3, atol=1e-9)

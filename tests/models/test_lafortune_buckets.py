@@ -1,0 +1,65 @@
+"""Lafortune pads its merged sample rows to a bucket (``btfbench.models.lafortune.row_bucket``): the solves of
+fits on a subset of the lights or views run the programs compiled for the full 81 x 81 fit, and the padding (rows
+of weight 0, skipped by the LM's traced chunk count) does not change the fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btfbench.data.synthetic import generate
+from btfbench.fitting.compile_clock import compile_clock
+from btfbench.fitting.driver import fit_btf
+from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.models import get_model, lafortune
+from btfbench.models.lafortune import MIN_ROW_CHUNKS, RESIDUAL_CHUNK, row_bucket
+
+OPTIONS = FitOptions(lm=LMOptions(max_iter=30), threads=1)
+
+
+def _mask(n: int) -> tuple[bool, ...]:
+    """``n`` of the 81 lights, spread over the list."""
+    return tuple(bool(b) for b in np.isin(np.arange(81), np.linspace(0, 80, n).astype(int)))
+
+
+def _exact(rows: int, chunk: int = RESIDUAL_CHUNK) -> int:
+    return rows
+
+
+def test_row_bucket():
+    full = MIN_ROW_CHUNKS * RESIDUAL_CHUNK
+    assert row_bucket(3107) == row_bucket(1) == row_bucket(780) == full == 3888
+    assert row_bucket(full + 1) == 2 * full and row_bucket(11_500) == 64 * RESIDUAL_CHUNK
+
+
+@pytest.fixture(scope="module")
+def btf():
+    return generate("corduroy", texels=8).subset(y=slice(0, 4), x=slice(0, 4))
+
+
+def test_padded_rows_fit_equals_unpadded_fit(btf, monkeypatch):
+    """The padded fit is the unpadded one up to float round-off, which can move an ill-conditioned Lafortune
+    fit to a neighbouring point of the same loss: the mean loss within 1e-3 relative, each texel's within 1e-2
+    (measured: 15 of 16 texels within 1e-3, one at 1.3e-3)."""
+    model = get_model("lafortune", lobes=1)
+    padded = fit_btf(model, btf, OPTIONS)
+    with monkeypatch.context() as m:
+        m.setattr(lafortune, "row_bucket", _exact)
+        plain = fit_btf(model, btf, OPTIONS)
+    np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
+    np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
+    np.testing.assert_array_equal(padded.stats["fallback"], plain.stats["fallback"])
+
+
+def test_light_and_view_subsets_reuse_the_full_fits_programs(btf, monkeypatch):
+    """After the full fit, a fit on 27 of the lights compiles only per-shape helpers, not its LM solves; without
+    the buckets it compiles them again (LM rounds and initialisations: at least 4 more compiles)."""
+    model = get_model("lafortune", lobes=1)
+    fit_btf(model, btf, OPTIONS)
+    with compile_clock() as bucketed:
+        fit_btf(model, btf, FitOptions(lm=OPTIONS.lm, threads=1, light_mask=_mask(27)))
+    with monkeypatch.context() as m:
+        m.setattr(lafortune, "row_bucket", _exact)
+        with compile_clock() as exact:
+            fit_btf(model, btf, FitOptions(lm=OPTIONS.lm, threads=1, light_mask=_mask(29)))
+    assert bucketed.compiles + 4 <= exact.compiles, (bucketed.compiles, exact.compiles)
