@@ -76,9 +76,10 @@ solve is compiled per (parameter count, light count, batch), so
   :data:`PAD_LIGHT` lights, below the horizon of every lobe axis, and data 0: every lobe is exactly 0 there, so
   the padded residual and Jacobian rows are exactly 0 and the fit equals the unpadded one up to float round-off
   (the RTI captures of ../shared/data, 38, 58 and 192 fitted lights, then need 2 light shapes instead of 3);
-* a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some of the BTF's lights (held-out or sparse
-  lights) is padded the same way to the bucket of all its lights, and the CV folds of ``select="cv"`` to the
-  bucket of the fit's lights, so they run the programs compiled for the full fit instead of their own;
+* a chunk of more than :data:`ONE_LOOP_FIELDS` and at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some
+  of the BTF's lights (held-out or sparse lights) is padded the same way to all its lights, and the CV folds of
+  ``select="cv"`` of a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields to the fit's light bucket, so they
+  run the programs compiled for the full fit instead of their own;
 * fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
   start on null lobes, where they are stationary, so the LM is done with them before its first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
@@ -163,11 +164,12 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 ONE_LOOP_FIELDS = 4096
 #: Smallest light bucket of a small fit (:func:`light_bucket`).
 SMALL_LIGHT_BUCKET = 64
-#: A chunk of at most this many fields fitted on some of a BTF's lights (``FitOptions.light_mask``: held-out
-#: lights, sparse-light studies), or a CV fold of such a fit, is solved with its light axis padded to the
-#: bucket of all the BTF's lights, so it runs the programs compiled for the full-light fit (a 16^2 x 81 fit
-#: on 27 of the 81 Bonn lights: 81, not 27).  The padding costs compute in every iteration (3x at 27 of 81), so
-#: a larger chunk (a default chunk of 1024 texels x 81 views has 82,944 fields) keeps its own shapes.
+#: A chunk of at most this many fields (and more than ONE_LOOP_FIELDS) fitted on some of a BTF's lights
+#: (``FitOptions.light_mask``: held-out lights, sparse-light studies) is solved with its light axis padded to
+#: the bucket of all the BTF's lights (a CV fold of a chunk this small: to the fit's), so it runs the programs
+#: compiled for the full-light fit (a 16^2 x 81 fit on 27 of the 81 Bonn lights: 81, not 27).  The padding
+#: costs compute in every iteration (3x at 27 of 81), so a larger chunk (a default chunk of 1024 texels x 81
+#: views has 82,944 fields) keeps its own shapes.
 SHARED_SHAPE_FIELDS = 65536
 
 
@@ -642,8 +644,12 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     small = n_fields <= ONE_LOOP_FIELDS
     # The light count whose shapes the solves share (SHARED_SHAPE_FIELDS): the BTF's when a chunk this small
-    # is fitted on some of its lights or on a CV fold, else the lights of the solve.
-    shared_count = max(len(lights), int(all_lights or 0)) if n_fields <= SHARED_SHAPE_FIELDS else 0
+    # (but not small: a small fit's buckets are shared by light counts anyway, and an RTI capture is fitted on
+    # some of its lights only) is fitted on some of them, the fitted lights' for a CV fold, else the lights of
+    # the solve.
+    shared_count = 0
+    if n_fields <= SHARED_SHAPE_FIELDS:
+        shared_count = len(lights) if small else max(len(lights), int(all_lights or 0))
 
     def n_padded(count: int) -> int:
         return light_bucket(max(int(count), shared_count), small)
@@ -691,22 +697,48 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
     # then the same for the fold fits as for the fit they choose for (with the training maximum instead, a held-
     # out brightest sample tightened the bound and k = 1 lost to stacked lobes on one-lobe fields).
     _, _, scale, _, _ = _normalise(clean)
+    kappa = jnp.asarray(limits.kappa, jnp.float32)
     for train, lowpass in cv:
-        train_lights, test_lights = jnp.asarray(lights[train]), jnp.asarray(lights[~train])
-        normalised = clean[:, train] / scale[:, None]
-        stages, its, _ = _fit_normalised(normalised, dark, train_lights, k, options, lowpass, "principal", limits,
-                                         n_padded(int(train.sum())))
+        train_idx, test_idx = jnp.asarray(np.flatnonzero(train)), jnp.asarray(np.flatnonzero(~train))
+        normalised, truth = _fold_split(clean, scale, train_idx, test_idx)
+        stages, its, _ = _fit_normalised(normalised, dark, jnp.asarray(lights[train]), k, options, lowpass,
+                                         "principal", limits, n_padded(int(train.sum())))
         iterations = iterations + its
-        truth = clean[:, ~train]
-        for j, (theta, _) in enumerate(stages):
-            squared = jnp.square(scale[:, None] * _model(theta, test_lights, limits.kappa) - truth)
-            sse = sse.at[j].add(jnp.sum(squared, axis=-1))
-            sq_sq = sq_sq.at[j].add(jnp.sum(squared * squared, axis=-1))
-    n = float(len(lights))
+        fold_sse, fold_sq_sq = _fold_errors(tuple(theta for theta, _ in stages), scale, jnp.asarray(lights[~train]),
+                                            truth, kappa)
+        sse, sq_sq = sse + fold_sse, sq_sq + fold_sq_sq
+    return _one_se_choice(sse, sq_sq, jnp.asarray(float(len(lights)), jnp.float32)), iterations
+
+
+# The CV steps around the fold fits are jitted (compiled per fold shape) rather than run op by op (about a
+# hundred small compiles per capture, 4-6 s on a 2-core CPU).
+
+
+@jax.jit
+def _fold_split(clean, scale, train_idx, test_idx):
+    """``(training fields normalised by scale [B, L_train], held-out fields [B, L_test])`` of ``clean [B, L]``."""
+    return clean[:, train_idx] / scale[:, None], clean[:, test_idx]
+
+
+@jax.jit
+def _fold_errors(thetas, scale, test_lights, truth, kappa):
+    """Per stage j the held-out squared error summed over the fold's lights, and the sum of its squares:
+    ``(sse [k, B], sq_sq [k, B])`` for the stage solutions ``thetas`` (``[B, 4j]`` each)."""
+    sse, sq_sq = [], []
+    for theta in thetas:
+        squared = jnp.square(scale[:, None] * _model(theta, test_lights, kappa) - truth)
+        sse.append(jnp.sum(squared, axis=-1))
+        sq_sq.append(jnp.sum(squared * squared, axis=-1))
+    return jnp.stack(sse), jnp.stack(sq_sq)
+
+
+@jax.jit
+def _one_se_choice(sse, sq_sq, n):
+    """Index ``[B]`` of the smallest stage whose ``sse [k, B]`` is within one standard error of the smallest."""
     se = jnp.sqrt(jnp.maximum(sq_sq / n - jnp.square(sse / n), 0.0) * n)
     best = jnp.argmin(sse, axis=0)
     limit = jnp.take_along_axis(sse + se, best[None], axis=0)
-    return jnp.argmax(sse <= limit, axis=0), iterations
+    return jnp.argmax(sse <= limit, axis=0)
 
 
 @jax.jit
