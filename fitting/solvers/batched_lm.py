@@ -210,7 +210,8 @@ def _diag_max(jtj):
 
 
 def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None, row_chunks=None) -> _LMState:
-    """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``; ``row_chunks``: see :func:`_normal_equations`)."""
+    """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``; ``row_chunks``: see
+    :func:`_normal_equations`)."""
     n_batch = x0.shape[-1]
     cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box, row_chunks)
     mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)

@@ -38,7 +38,8 @@ def _lafortune_btf():
                                                                     x=slice(0, 4))
 
 
-@pytest.mark.parametrize("model_id", ["ptm", "lafortune"])
+# lafortune (14 s) is slow: `pytest -m slow` and CI; tests/fitting/test_fit_threads.py compares its tiles bit for bit.
+@pytest.mark.parametrize("model_id", ["ptm", pytest.param("lafortune", marks=pytest.mark.slow)])
 def test_tiny_chunks_equal_one_chunk(rng, model_id):
     """Same fit whatever the chunking.  Lafortune: chunk luminance can differ in the last float32 bit (numpy's
     matmul kernel depends on the chunk shape) and its parameters are not identifiable (rho_s |C|^n trade off),

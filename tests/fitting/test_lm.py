@@ -344,7 +344,8 @@ def test_residual_rows_share_one_compiled_program(rng):
     assert np.all(np.isfinite(np.asarray(res.loss)))
 
 
-@pytest.mark.parametrize("kw", [dict(residual_rows=0), dict(residual_rows=41), dict(residual_rows=24, residual_chunk=None)])
+@pytest.mark.parametrize("kw", [dict(residual_rows=0), dict(residual_rows=41),
+                                dict(residual_rows=24, residual_chunk=None)])
 def test_residual_rows_refused_out_of_range_or_without_chunks(rng, kw):
     _, y, x0 = _problems(rng, 4)
     yp, shared = _padded(y, 24)

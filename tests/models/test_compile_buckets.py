@@ -99,6 +99,7 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     assert bucketed.compiles + 2 <= unbucketed.compiles, (bucketed.compiles, unbucketed.compiles)
 
 
+@pytest.mark.slow  # 12 s: `pytest -m slow` and CI
 @pytest.mark.parametrize("k", [2])
 def test_one_loop_small_fit_equals_lanes(rng, monkeypatch, k):
     """A small fit solves each batch in one while loop; the refilled lanes give the same fit (float round-off:

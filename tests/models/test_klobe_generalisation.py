@@ -105,6 +105,7 @@ def test_exponent_bound_is_lafortunes_and_the_fit_keeps_both_bounds():
     np.testing.assert_array_equal(stats["lobes_used"], lobes_used(lobes))
 
 
+@pytest.mark.slow  # 14 s: `pytest -m slow` and CI; the real sparse captures below check the same bound by default
 def test_sparse_lights_k3_stays_within_bound_of_k1_and_old_bounds_do_not():
     """Synthetic sparse-light capture (48-light dome, 10 lights held out, a broad and a glossy lobe per field):
     k = 3's held-out RMSE stays within HELDOUT_RATIO x k = 1's; with the old bounds it does not."""

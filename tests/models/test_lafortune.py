@@ -121,6 +121,7 @@ def test_recovers_known_cosine_weighted_lobes(rng, solver):
     assert fit.stats["converged"].mean() >= 0.75
 
 
+@pytest.mark.slow  # 22 s: `pytest -m slow` and CI; test_lafortune_buckets.py runs this path by default
 def test_recovers_through_the_coarse_path(rng):
     """27 views x 81 lights = 2187 samples per texel: the coarse (quarter of the samples) then full LM path."""
     btf, truth = _known_btf(rng, n_texels=3, views=list(range(0, 81, 3)))
@@ -129,6 +130,7 @@ def test_recovers_through_the_coarse_path(rng):
     _check_recovered(fit, btf, truth)
 
 
+@pytest.mark.slow  # 12 s: the legacy cosine-free option; run by `pytest -m slow` and in CI
 def test_without_cosine_option_fits_cosine_free_data(rng):
     """``cosine=False`` is the bracket alone: it recovers data written without the cosine, and the default
     model (with the cosine) does not fit that data to the same error."""

@@ -89,7 +89,8 @@ def test_lobe_driven_to_its_bound_comes_back(rng, monkeypatch):
     assert relative.mean() < 0.1 * (loss_projected / scale).mean(), (relative, loss_projected / scale)
 
 
-@pytest.mark.parametrize("every", [0, 1])
+# every=0 (the one-loop solve, 19 s) is slow: `pytest -m slow` and CI run it; every=1 stays in the default suite.
+@pytest.mark.parametrize("every", [pytest.param(0, marks=pytest.mark.slow), 1])
 def test_transformed_bounds_hold_and_lanes_match_one_loop(rng, every):
     """``bounds="transform"`` on the batched backend: results inside the bounds, and the refilled lanes give
     the single while loop's result."""
