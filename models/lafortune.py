@@ -27,7 +27,7 @@ backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian
 broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
 :data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
 Jacobian in cache.  Samples with equal ``l * v`` (on the Bonn sampling, ``(v, l)`` and ``(l, v)``) are merged
-into one row first (:func:`merge_equal_samples`, exact: 6561 samples -> 3106 rows).  Bounds ``rho_s >= 0``,
+into one row first (:func:`merge_equal_samples`, exact: 6561 samples -> 1529 rows).  Bounds ``rho_s >= 0``,
 ``0 <= n <= exponent_bound``, kept by the MINUIT reparametrisation (the seam's ``bounds="transform"``, see
 :data:`BOUNDS`), so a lobe can leave ``rho_s = 0`` again.  Initialisation is data-driven: for each
 combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``, retro-reflection ``Cx = Cy > 0``,
@@ -66,9 +66,14 @@ RHO_FLOOR = 1e-2
 #: Samples per chunk of the normal equations (3 Bonn views x 81 lights); 1.9x faster per LM iteration than one
 #: pass over all 6561 samples (2-core CPU, 128-512 texels per batch).
 RESIDUAL_CHUNK = 243
-#: Fewest residual chunks a solve is compiled for (:func:`row_bucket`): 16 x 243 = 3,888 rows, more than the
-#: 3,107 merged rows of the 81 x 81 Bonn sampling, so a fit on any subset of it shares the full fit's programs.
-MIN_ROW_CHUNKS = 16
+#: Fewest residual chunks a solve is compiled for (:func:`row_bucket`): 8 x 243 = 1,944 rows, more than the
+#: 1,529 merged rows of the 81 x 81 Bonn sampling (:func:`merge_equal_samples`), so a fit on any subset of it
+#: shares the full fit's programs.  Not more: the rows are copied into the LM lanes
+#: every iteration, and at 16 chunks (3,888 rows) two fit threads fitted 194-213 Lafortune texels/s on 16^2
+#: corduroy instead of 276-285 (benchmarks/bench_fit.py --model lafortune).
+MIN_ROW_CHUNKS = 8
+#: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks).
+COARSE_MIN_ROW_CHUNKS = 4
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
@@ -77,7 +82,7 @@ COARSE_MIN_SAMPLES = 2048
 #: One sample in this many takes part in the coarse stage.
 COARSE_STRIDE = 4
 #: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``), refilled
-#: every :data:`COMPACT_EVERY` iterations.  An iteration over 3106 rows costs so much more than a refill that
+#: every :data:`COMPACT_EVERY` iterations.  An iteration over 1529 rows costs so much more than a refill that
 #: narrow lanes refilled after every iteration lose the least to finished problems: 64 lanes refilled every
 #: iteration fitted 1.2-1.3x more texels/s than 256 refilled every 4 (the lanes had been 51-82 % busy).
 LANES = 64
@@ -390,7 +395,7 @@ class Lafortune(Model):
         solution of the full problem, at a fraction of the cost of running every start on all samples.
 
         The solves run on the samples merged by :func:`merge_equal_samples` (an exact reduction of the same
-        objective: on the Bonn sampling, where views and lights are the same 81 directions, 3106 rows instead of
+        objective: on the Bonn sampling, where views and lights are the same 81 directions, 1529 rows instead of
         6561); the losses returned are those of all ``M`` samples.  The coarse stage runs at most
         :data:`COARSE_MAX_ITER` iterations at tolerance :data:`COARSE_TOL`: it only picks the start.
 
@@ -403,7 +408,7 @@ class Lafortune(Model):
         coarse = coarse_rows(m_all // n_lights, n_lights, COARSE_STRIDE) if m_all >= COARSE_MIN_SAMPLES else None
         lum_g, q_g, w_g = merge_equal_samples(lum_m, q, w)
         rows = len(q_g)
-        lum_t, q_g, w_g = pad_rows(lum_g, q_g, w_g)  # [N, R] (R >= G + 1 rows, the padding of weight 0)
+        lum_t, q_g, w_g = pad_rows(lum_g, q_g, w_g, MIN_ROW_CHUNKS)  # [N, R]: R >= G + 1 rows, padding of weight 0
         if coarse is None:
             xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, options, rows)
             coarse_iters = np.zeros(n, np.int32)
@@ -411,7 +416,7 @@ class Lafortune(Model):
             # The coarse pattern is symmetric in (view, light), so it keeps or drops the samples of a group together.
             lum_c, q_c, w_c = merge_equal_samples(lum_m[coarse], q[coarse], w[coarse])
             rows_c = len(q_c)
-            lum_c, q_c, w_c = pad_rows(lum_c, q_c, w_c)
+            lum_c, q_c, w_c = pad_rows(lum_c, q_c, w_c, COARSE_MIN_ROW_CHUNKS)
             coarse_lm = dataclasses.replace(options.lm, max_iter=min(int(options.lm.max_iter), COARSE_MAX_ITER),
                                             tol=max(float(options.lm.tol), COARSE_TOL))
             xc, _, _, iters_c, _ = self._solve(x0_all, lum_c, q_c, w_c, n_max,
@@ -476,8 +481,12 @@ def merge_equal_samples(lum_m, q, weights):
     The model depends on a sample only through ``q = l * v`` (elementwise, so ``q(v, l) = q(l, v)``) and its
     weight ``w``: the samples ``m`` of a group ``g`` of equal ``q`` contribute ``sum_m (w_m f - y_m)^2 =
     (W f - Y)^2 + c`` with ``W = sqrt(sum w_m^2)``, ``Y = sum w_m y_m / W`` and ``c = sum y_m^2 - Y^2``, which does
-    not depend on the parameters.  On the Bonn sampling (views and lights the same 81 directions) 6561 samples
-    become 3105 groups.  The constants of all groups go into one more row (``q = 0``, ``W = 0``, ``Y =
+    not depend on the parameters.  ``q`` is grouped by its float32 value, the value the LM evaluates the model
+    at, so the merge is exact in the solver's arithmetic: on the Bonn sampling (views and lights the same 81
+    directions) the 6561 samples become 1528 groups for the synthetic materials' float32 directions and 1463 for
+    the float64 ones of ``btfbench.data.directions.ubo2003()``, since ``(v, l)``, ``(l, v)`` and their mirror
+    images in the tangent plane have the same product (grouped by float64 values, the mirror images differed in
+    the last bits: 3105 groups, twice the rows to solve).  The constants of all groups go into one more row (``q = 0``, ``W = 0``, ``Y =
     -sqrt(sum c)``: residual ``sqrt(sum c)``, Jacobian 0), so that the LM's cost -- and its relative tests -- are
     those of all samples.
 
@@ -486,7 +495,7 @@ def merge_equal_samples(lum_m, q, weights):
     """
     lum_m = np.asarray(lum_m, np.float64)
     w = np.asarray(weights, np.float64)
-    _, first, group = np.unique(np.asarray(q, np.float64), axis=0, return_index=True, return_inverse=True)
+    _, first, group = np.unique(np.asarray(q, np.float32), axis=0, return_index=True, return_inverse=True)
     group = group.reshape(-1)
     order = np.argsort(group, kind="stable")
     starts = np.searchsorted(group[order], np.arange(len(first)))
@@ -498,22 +507,22 @@ def merge_equal_samples(lum_m, q, weights):
             np.zeros((1, 3))]), np.concatenate([weight, [0.0]]))
 
 
-def row_bucket(rows: int, chunk: int = RESIDUAL_CHUNK) -> int:
+def row_bucket(rows: int, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK) -> int:
     """Rows the solves are compiled for, ``rows`` padded: ``chunk`` times the next power of two of the chunks
-    ``ceil(rows / chunk)``, at least :data:`MIN_ROW_CHUNKS`.  The batched LM skips the chunks of padding
+    ``ceil(rows / chunk)``, at least ``min_chunks``.  The batched LM skips the chunks of padding
     (``solve_batched``'s ``residual_rows``, a traced count), so every row count of one bucket runs one compiled
-    program: the Bonn sampling's 3,107 merged rows (13 chunks), a fit on half its views or a third of its lights
-    (7-11 chunks) and the coarse stages of all of them (3-4 chunks) have the same shape, where each subset had
-    compiled programs of its own."""
-    chunks = max(MIN_ROW_CHUNKS, -(-int(rows) // int(chunk)))
+    program: the Bonn sampling's 1,529 merged rows (7 chunks) and a fit on half its views or a third of its
+    lights have one shape (:data:`MIN_ROW_CHUNKS`), the coarse stages of all of them (3-4 chunks)
+    another (:data:`COARSE_MIN_ROW_CHUNKS`), where each subset had compiled programs of its own."""
+    chunks = max(int(min_chunks), -(-int(rows) // int(chunk)))
     return int(chunk) * (1 << (chunks - 1).bit_length())
 
 
-def pad_rows(lum_g, q_g, w_g, chunk: int = RESIDUAL_CHUNK):
+def pad_rows(lum_g, q_g, w_g, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK):
     """Merged rows (:func:`merge_equal_samples`: ``lum [G, N]``, ``q [G, 3]``, ``w [G]``) padded to
     :func:`row_bucket` with rows of weight 0 and value 0 (residual and Jacobian exactly 0):
     ``(lum_t [N, R] float32 (texel-major), q [R, 3], w [R])``."""
-    extra = row_bucket(len(q_g), chunk) - len(q_g)
+    extra = row_bucket(len(q_g), min_chunks, chunk) - len(q_g)
     lum_t = np.zeros((lum_g.shape[1], len(q_g) + extra), np.float32)
     lum_t[:, :len(q_g)] = np.asarray(lum_g, np.float64).T
     return (lum_t, np.concatenate([np.asarray(q_g, np.float64), np.zeros((extra, 3))]),

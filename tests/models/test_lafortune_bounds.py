@@ -37,12 +37,14 @@ def _values(truth, q, w):
 
 
 def test_merged_samples_have_the_same_sum_of_squares(rng):
-    """Every parameter vector has the same sum of squared residuals on the merged rows as on all samples, and
-    the Bonn sampling merges 6561 samples into 3105 groups (plus the row of the constants)."""
+    """Every parameter vector has the same sum of squared residuals on the merged rows as on all samples, with
+    the direction products at the float32 values the LM evaluates the model at, and the Bonn sampling merges
+    6561 samples into 1463 groups (plus the row of the constants; mirror images share their products)."""
     q, w, _ = _bonn()
     lum = rng.uniform(0.0, 1.0, (len(q), 3))
     lum_g, q_g, w_g = merge_equal_samples(lum, q, w)
-    assert lum_g.shape == (3106, 3) and q_g.shape == (3106, 3) and w_g.shape == (3106,)
+    assert lum_g.shape == (1464, 3) and q_g.shape == (1464, 3) and w_g.shape == (1464,)
+    q, q_g = (np.asarray(np.asarray(a, np.float32), np.float64) for a in (q, q_g))  # what the solver sees
     x = np.asarray([[0.1, 0.3, -1.0, -1.0, 1.0, 8.0, 0.05, 1.0, 1.0, 0.9, 2.0],
                     [0.2, 0.1, 3.0, -0.5, 0.5, 1.0, 0.2, 3.0, 0.1, 0.2, 0.6],
                     [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.5, -1.1, -1.0, 1.0, 30.0]])

@@ -12,7 +12,7 @@ from btfbench.fitting.compile_clock import compile_clock
 from btfbench.fitting.driver import fit_btf
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models import get_model, lafortune
-from btfbench.models.lafortune import MIN_ROW_CHUNKS, RESIDUAL_CHUNK, row_bucket
+from btfbench.models.lafortune import COARSE_MIN_ROW_CHUNKS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK, row_bucket
 
 OPTIONS = FitOptions(lm=LMOptions(max_iter=30), threads=1)
 
@@ -22,14 +22,16 @@ def _mask(n: int) -> tuple[bool, ...]:
     return tuple(bool(b) for b in np.isin(np.arange(81), np.linspace(0, 80, n).astype(int)))
 
 
-def _exact(rows: int, chunk: int = RESIDUAL_CHUNK) -> int:
+def _exact(rows: int, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK) -> int:
     return rows
 
 
 def test_row_bucket():
     full = MIN_ROW_CHUNKS * RESIDUAL_CHUNK
-    assert row_bucket(3107) == row_bucket(1) == row_bucket(780) == full == 3888
+    assert row_bucket(1529) == row_bucket(1) == row_bucket(1000) == full == 1944
     assert row_bucket(full + 1) == 2 * full and row_bucket(11_500) == 64 * RESIDUAL_CHUNK
+    coarse = COARSE_MIN_ROW_CHUNKS * RESIDUAL_CHUNK
+    assert row_bucket(780, COARSE_MIN_ROW_CHUNKS) == row_bucket(550, COARSE_MIN_ROW_CHUNKS) == coarse == 972
 
 
 @pytest.fixture(scope="module")
