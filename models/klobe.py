@@ -117,8 +117,7 @@ from btfbench.models.registry import register
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
            "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
-           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "NARROW_TAIL_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS",
-           "MAX_BATCH"]
+           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "NARROW_TAIL_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
