@@ -117,7 +117,7 @@ from btfbench.models.registry import register
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
            "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
-           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "NARROW_TAIL_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
+           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
@@ -171,13 +171,6 @@ SMALL_LIGHT_BUCKET = 64
 #: costs compute in every iteration (3x at 27 of 81), so a larger chunk (a default chunk of 1024 texels x 81
 #: views has 82,944 fields) keeps its own shapes.
 SHARED_SHAPE_FIELDS = 65536
-#: A chunk of at most this many fields runs the tail of its refilled LM lanes at the full width
-#: (``solve_batched(..., narrow_tail=False)``): one compiled round per parameter count instead of two.  On 16^2
-#: corduroy x 81 views (20,736 fields; no persistent cache, k = 1..4 in one process) that compiled 16.5 s
-#: instead of 27.9 s and fitted 5-15 % slower warm (k = 2: 1.45 s instead of 1.26 s; k = 4: 7.61 s instead of
-#: 7.23 s), so a chunk this small comes out ahead unless it is fitted many times in one process; larger chunks
-#: (a default chunk of 1024 texels x 81 views has 82,944 fields) keep the narrow tail.
-NARROW_TAIL_FIELDS = SHARED_SHAPE_FIELDS
 
 
 def klobe_luminance(lobes, light):
@@ -449,15 +442,15 @@ def _pad_axis(fields, n_padded: int):
     return jnp.pad(fields, ((0, 0), (0, n_padded - fields.shape[1])))
 
 
-def _solve(theta0, target, lights_padded, options, limits: _Limits, narrow_tail: bool = True):
+def _solve(theta0, target, lights_padded, options, limits: _Limits):
     """One LM solve of internal ``theta0 [B, 4k]`` (``(p, q, h, n)``) on normalised fields ``target [B, Lp]`` at
     ``lights_padded [Lp, 3]``, padded on the light axis to :func:`light_bucket` (module docstring: the padded
     residual and Jacobian rows are exactly 0; the returned loss is the mean over all ``Lp`` rows, which only the
-    comparisons between solves of the same fields read).  ``narrow_tail``: :func:`solve_batched`'s."""
+    comparisons between solves of the same fields read)."""
     lower, upper = bounds(theta0.shape[1] // 4, limits.peak_max, limits.n_max)
     shared = (lights_padded, jnp.asarray(limits.kappa, jnp.float32))
     return solve_batched(lobe_residual, theta0, target, options, jacobian_fn=lobe_jacobian, lower=lower,
-                         upper=upper, shared=shared, broadcasting=True, narrow_tail=narrow_tail)
+                         upper=upper, shared=shared, broadcasting=True)
 
 
 def _model(theta, lights, kappa=0.0):
@@ -538,10 +531,10 @@ def _keep_better(stage: LMResult, theta, loss, converged, iterations, fallback):
             fallback | stage.fallback)
 
 
-def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_padded, narrow_tail=True):
+def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_padded):
     """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]`` (``dark [B]``: all-zero or dark
     fields, started on null lobes) at ``lights [L, 3]``, the light axis of the solves padded to ``n_padded >= L``
-    (:func:`light_bucket`); ``narrow_tail``: :func:`solve_batched`'s.
+    (:func:`light_bucket`).
 
     Returns ``(stages, iterations [B], fallback [B])``: ``stages`` lists ``(theta [B, 4j], converged [B])`` for
     j = 1..k (the stage-j solution; ``init="fixed"``: one entry, j = k); ``iterations`` is the sum over stages.
@@ -557,16 +550,16 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
         # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
         guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
         start = _null_where(_inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), kappa, h_cap), dark)
-        result = _solve(start, _pad_axis(fields, n_padded), lights_padded, options, limits, narrow_tail)
+        result = _solve(start, _pad_axis(fields, n_padded), lights_padded, options, limits)
         return [(result.params, result.converged)], result.iterations, result.fallback
     starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
     theta, loss, converged, iterations, fallback = _better_candidate(
-        _solve(starts, target2, lights_padded, options, limits, narrow_tail))
+        _solve(starts, target2, lights_padded, options, limits))
     target = target2[:b]
     stages = [(theta, converged)]
     for _ in range(2, k + 1):
         start = _next_start(theta, fields, dark, lights, lowpass, kappa, h_cap)
-        stage = _solve(start, target, lights_padded, options, limits, narrow_tail)
+        stage = _solve(start, target, lights_padded, options, limits)
         theta, loss, converged, iterations, fallback = _keep_better(stage, theta, loss, converged, iterations,
                                                                     fallback)
         stages.append((theta, converged))
@@ -661,9 +654,6 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     def n_padded(count: int) -> int:
         return light_bucket(max(int(count), shared_count), small)
 
-    # A chunk this small runs its lanes' tail at the full width (NARROW_TAIL_FIELDS).
-    narrow_tail = n_fields > NARROW_TAIL_FIELDS
-
     if small and options.compact_every > 0:
         options = dataclasses.replace(options, compact_every=0)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
@@ -675,7 +665,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
         lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv,
-                                  n_padded, narrow_tail)
+                                  n_padded)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
             out[name][start:start + m] = np.asarray(value)[:m]
@@ -695,7 +685,7 @@ def _normalise(fields):
     return clean, clean / scale[:, None], scale, dark, bad
 
 
-def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded, narrow_tail=True):
+def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
     """Per field the index ``j - 1`` ``[B]`` of the chosen stage j in 1..k, by the one-standard-error rule on
     the folds ``cv`` (``[(train mask [L], lowpass of the training lights)]``): the smallest j whose validation
     squared error, summed over all fitted lights, is at most the smallest one plus its standard error
@@ -712,7 +702,7 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded, narrow_tai
         train_idx, test_idx = jnp.asarray(np.flatnonzero(train)), jnp.asarray(np.flatnonzero(~train))
         normalised, truth = _fold_split(clean, scale, train_idx, test_idx)
         stages, its, _ = _fit_normalised(normalised, dark, jnp.asarray(lights[train]), k, options, lowpass,
-                                         "principal", limits, n_padded(int(train.sum())), narrow_tail)
+                                         "principal", limits, n_padded(int(train.sum())))
         iterations = iterations + its
         fold_sse, fold_sq_sq = _fold_errors(tuple(theta for theta, _ in stages), scale, jnp.asarray(lights[~train]),
                                             truth, kappa)
@@ -767,18 +757,17 @@ def _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, lig
     return lobes, stats
 
 
-def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, n_padded, narrow_tail=True):
-    """``n_padded(L) ->`` the light bucket of the solves of a fit on ``L`` of the lights (:func:`fit_fields`);
-    ``narrow_tail``: :func:`solve_batched`'s."""
+def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, n_padded):
+    """``n_padded(L) ->`` the light bucket of the solves of a fit on ``L`` of the lights (:func:`fit_fields`)."""
     # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
     # active set between rounds (it needs concrete convergence flags).
     clean, normalised, scale, dark, bad = _normalise(fields)
     stages, iterations, fallback = _fit_normalised(normalised, dark, lights, k, options, lowpass, init, limits,
-                                                   n_padded(len(lights)), narrow_tail)
+                                                   n_padded(len(lights)))
     if cv is None:
         theta, converged = stages[-1]
     else:
-        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded, narrow_tail)
+        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded)
         iterations = iterations + cv_iterations
         every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
         theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]

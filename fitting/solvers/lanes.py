@@ -105,12 +105,11 @@ def _to_x_jit(z, lower, upper):
     return _to_x(z, lower, upper)[0]
 
 
-def _bucket(count, full, narrow_tail=True):
+def _bucket(count, full):
     """Lane count for the tail of ``count`` remaining problems in ``full`` lanes: ``full / SHRINK`` when they fit
-    and that is at least :data:`TAIL_MIN_LANES` (and ``narrow_tail``), else ``full``; two compiled widths at
-    most."""
+    and that is at least :data:`TAIL_MIN_LANES`, else ``full``; two compiled widths at most."""
     narrow = full // SHRINK
-    return narrow if narrow_tail and count <= narrow and narrow >= TAIL_MIN_LANES else full
+    return narrow if count <= narrow and narrow >= TAIL_MIN_LANES else full
 
 
 @jax.jit
@@ -127,13 +126,13 @@ def _scatter(full, index, part):
     return jax.tree.map(lambda f, lane: f.at[index].set(lane), full, part)
 
 
-def _refill(done, width, run_round, narrow_tail=True):
+def _refill(done, width, run_round):
     """Run every problem not ``done [B]`` (bool, host) through rounds of ``width`` lanes, refilled as they
     finish: ``run_round(index [W])`` runs one round of the problems ``index`` and returns their ``done [W]``.
 
     Spare lanes hold a finished problem (frozen: rerunning it changes nothing); until one exists, a copy of a
     running one (the same computation, written back twice).  Once no problem waits, the lanes shrink
-    (:func:`_bucket`; not with ``narrow_tail=False``)."""
+    (:func:`_bucket`)."""
     full_width = width
     waiting = np.flatnonzero(~done)
     finished = int(np.flatnonzero(done)[0]) if done.any() else None
@@ -146,7 +145,7 @@ def _refill(done, width, run_round, narrow_tail=True):
         if current.size == 0:
             return
         if pos >= waiting.size:
-            width = _bucket(current.size, full_width, narrow_tail)
+            width = _bucket(current.size, full_width)
         spare = current[-1] if finished is None else finished
         lane_done = np.asarray(run_round(np.concatenate([current, np.full(width - current.size, spare)])))
         lane_done = lane_done[:current.size]
@@ -156,7 +155,7 @@ def _refill(done, width, run_round, narrow_tail=True):
 
 
 def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
-                        upper, transform=False, row_chunks=None, narrow_tail=True) -> LMResult:
+                        upper, transform=False, row_chunks=None) -> LMResult:
     """The batched LM over a fixed number of lanes, refilled as problems finish (concrete inputs only).
 
     All ``B`` problems are initialised at once; then ``min(B, options.lanes)`` of them run in the lanes for
@@ -166,8 +165,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
     carries its own LM state and iteration count across rounds, so the result is the one of a single while loop
     over the batch.  ``transform``: bounds by reparametrisation instead of projection
-    (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``);
-    ``narrow_tail=False``: the tail keeps the full width (one compiled round instead of two).
+    (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
     statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
     # Initialised at the width B, not in blocks of lanes (module docstring: blocks would change the last bits).
@@ -183,7 +181,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 
-    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round, narrow_tail)
+    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round)
     full = state["full"]
     x = _to_x_jit(full.x, lower, upper) if transform else full.x
     return _finish(residual_fn, _residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,

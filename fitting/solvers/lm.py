@@ -104,7 +104,7 @@ def _check_options(options: LMOptions) -> None:
 def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_fn: Callable | None = None,
                   lower=None, upper=None, shared=None, broadcasting: bool = False,
                   residual_chunk: int | None = None, bounds: str = "project",
-                  residual_rows: int | None = None, narrow_tail: bool = True) -> LMResult:
+                  residual_rows: int | None = None) -> LMResult:
     """Solve ``B`` independent non-linear least-squares problems by Levenberg-Marquardt.
 
     residual_fn(x ``[P]``, data_i, shared) -> r ``[M]`` (jax, pure); ``data_i`` is one problem's slice of
@@ -138,10 +138,6 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     traced value, so one compiled program serves every row count padded to the same ``M`` (Lafortune pads its
     merged rows to a bucket: light and view subsets reuse the full set's programs).  The other backends sum
     the zero rows.  The loss is the mean over the ``residual_rows`` real rows.  ``None``: all ``M`` are real.
-    narrow_tail: the refilled lanes of the batched backend (``compact_every > 0``) run their tail at a quarter of
-    the width (:mod:`btfbench.fitting.solvers.lanes`); ``False`` keeps the full width, which compiles one round
-    program instead of two, for fits too small to amortise the second compile.  It changes results in the last
-    bits only, and is not part of the compiled programs.
 
     Returns :class:`LMResult`.  Never raises for a bad problem (see the module docstring for the fallback).
     """
@@ -178,7 +174,7 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
         lanes = importlib.import_module(_LANES)
         result = lanes._solve_lm_compacted(residual_fn, jac, layout, options, x0, data, shared, lower,
-                                           upper, transform, row_chunks, narrow_tail)
+                                           upper, transform, row_chunks)
     else:
         backend = importlib.import_module(_BACKENDS[options.solver])
         result = _solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower,

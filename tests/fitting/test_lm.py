@@ -353,32 +353,3 @@ def test_residual_rows_refused_out_of_range_or_without_chunks(rng, kw):
     with pytest.raises(ValueError, match="residual_rows"):
         solve_batched(_wdecay_b, x0, yp, options, shared=shared, jacobian_fn=_wdecay_jac_b, broadcasting=True,
                       **{"residual_chunk": 4, **kw})
-
-
-def _tail_decay_b(x, y, t):
-    """Batch-last decay residual used by the narrow-tail test only (its own compiled programs)."""
-    return x[0] * jnp.exp(-x[1] * t[:, None]) + x[2] - y
-
-
-def _tail_decay_jac_b(x, y, t):
-    e = jnp.exp(-x[1] * t[:, None])
-    return jnp.stack([e, -x[0] * t[:, None] * e, jnp.ones_like(e)], axis=1)
-
-
-def test_full_width_tail_compiles_one_round_and_gives_the_same_fit(rng):
-    """``narrow_tail=False`` runs the lanes' tail at the full width: no round at a quarter width is compiled (the
-    narrow tail then compiles it), and the fit agrees to float round-off."""
-    from btfbench.fitting.compile_clock import compile_clock
-
-    _, y, x0 = _problems(rng, 600)
-    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
-    options = LMOptions(solver="batched", max_iter=100, compact_every=2, lanes=256).resolved()
-    kw = dict(jacobian_fn=_tail_decay_jac_b, shared=T, broadcasting=True)
-    with compile_clock() as full:
-        wide = solve_batched(_tail_decay_b, x0, y, options, narrow_tail=False, **kw)
-    with compile_clock() as narrow:
-        tail = solve_batched(_tail_decay_b, x0, y, options, **kw)
-    assert narrow.compiles >= 1, "the quarter-width round was not compiled by the narrow tail"
-    np.testing.assert_allclose(np.asarray(wide.params), np.asarray(tail.params), atol=5e-4, rtol=0)
-    np.testing.assert_allclose(np.asarray(wide.loss), np.asarray(tail.loss), rtol=1e-4)
-    assert full.compiles > narrow.compiles
