@@ -102,6 +102,7 @@ def test_rounds_equal_rounds_inside_one_jit_vmapped(rng, n_lanes, every, transfo
     _assert_identical(result, _reference(*args))
 
 
+@pytest.mark.slow  # 11-15 s: `pytest -m slow` and CI; the vmapped cases above check the same rounds by default
 def test_rounds_equal_rounds_inside_one_jit_klobe(rng):
     """klobe's broadcasting residual and Jacobian (k = 2, P = 8), refills and the shrinking tail: bit for bit the
     reference, and the same result through the seam."""
