@@ -26,8 +26,9 @@ Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batche
 backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian`); residual and Jacobian
 broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
 :data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
-Jacobian in cache.  Samples with equal ``l * v`` (on the Bonn sampling, ``(v, l)`` and ``(l, v)``) are merged
-into one row first (:func:`merge_equal_samples`, exact: 6561 samples -> 1529 rows).  Bounds ``rho_s >= 0``,
+Jacobian in cache.  Samples with equal ``l * v`` in float32 (on the Bonn sampling, ``(v, l)``, ``(l, v)`` and
+their mirror images) are merged into one row first (:func:`merge_equal_samples`, exact in the solver's float32:
+6561 samples -> 1464-1529 rows), padded with rows of weight 0 to a bucket (:func:`row_bucket`).  Bounds ``rho_s >= 0``,
 ``0 <= n <= exponent_bound``, kept by the MINUIT reparametrisation (the seam's ``bounds="transform"``, see
 :data:`BOUNDS`), so a lobe can leave ``rho_s = 0`` again.  Initialisation is data-driven: for each
 combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``, retro-reflection ``Cx = Cy > 0``,
