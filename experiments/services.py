@@ -85,10 +85,10 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
 def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
     """Fit ``jobs`` (``(btf, spec, light_mask, tag)`` each) into the fit cache, ``threads`` (default
     :data:`PREFIT_THREADS`) at a time, so that the ``fit_model`` calls of a study that follow load them: two
-    small fits side by side keep both cores busy, and one's jax compilation overlaps the other's.  Their
-    records say ``"side_by_side": true`` (their times are not their own).  Only for studies that report no fit time (a fit's wall time
-    with another beside it is not its own).  Fits already cached, and ``raw``, are skipped; an error is raised
-    here as ``fit_model`` would raise it."""
+    small fits side by side keep both cores busy, and one's jax compilation overlaps the other's.  Only for
+    studies that report no fit time: a fit's wall time with another beside it is not its own, and its record
+    says so (``"side_by_side": true``).  Fits already cached, and ``raw``, are skipped; an error is raised here
+    as ``fit_model`` would raise it."""
     from concurrent.futures import ThreadPoolExecutor
 
     from btfbench.models import get_model  # lazy: the models import jax

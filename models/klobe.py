@@ -615,8 +615,9 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     :func:`lobe_exponent_bound` of ``lights``; capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or
     ``"cv"`` (per field the k' <= k chosen by cross-validation on ``folds`` folds of ``lights``, seeded by
     ``seed``; needs ``init="principal"``; module docstring).  ``all_lights``: the light count of the BTF that
-    ``lights`` were taken from (``None``: these are all): a fit of at most :data:`SHARED_SHAPE_FIELDS` fields
-    runs the solves compiled for that count (the padding changes the fit by float round-off only).
+    ``lights`` were taken from (``None``: these are all): a fit of more than :data:`ONE_LOOP_FIELDS` and at most
+    :data:`SHARED_SHAPE_FIELDS` fields runs the solves compiled for that count (the padding changes the fit by
+    float round-off only).
 
     Returns ``(lobes [B, k, 4] float32 pinned (a, b, c, n), stats)`` with stats ``converged``, ``iterations``
     (every LM iteration spent on the field, CV folds included), ``loss`` (mean squared luminance residual of the
@@ -643,13 +644,12 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
     batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     small = n_fields <= ONE_LOOP_FIELDS
-    # The light count whose shapes the solves share (SHARED_SHAPE_FIELDS): the BTF's when a chunk this small
-    # (but not small: a small fit's buckets are shared by light counts anyway, and an RTI capture is fitted on
-    # some of its lights only) is fitted on some of them, the fitted lights' for a CV fold, else the lights of
-    # the solve.
-    shared_count = 0
-    if n_fields <= SHARED_SHAPE_FIELDS:
-        shared_count = len(lights) if small else max(len(lights), int(all_lights or 0))
+    # The light count whose shapes the solves of a chunk of at most SHARED_SHAPE_FIELDS fields share (module
+    # docstring, "Compiled shapes"): the fit's for its CV folds, and the BTF's unless the fit is small (a small
+    # fit's power-of-two buckets are shared across light counts anyway; an RTI capture is fitted on some of its
+    # lights only).  0: every solve keeps its own light count.
+    full_count = len(lights) if small or all_lights is None else max(len(lights), int(all_lights))
+    shared_count = full_count if n_fields <= SHARED_SHAPE_FIELDS else 0
 
     def n_padded(count: int) -> int:
         return light_bucket(max(int(count), shared_count), small)
