@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.data.colour import delta_e2000, luminance
+from btfbench.data.colour import delta_e2000_sum, luminance
 from btfbench.data.directions import Sampling
 from btfbench.models import model_of
 from btfbench.models.base import Model
@@ -42,8 +42,8 @@ PSNR_PEAK = 1.0
 #: Texels per jitted evaluation call (bounds the memory of one call).
 EVAL_TEXELS = 4096
 #: At most this many (light, texel) samples per view enter the Delta E 2000 mean (a regular stride over the
-#: view's samples; all of them for small BTFs).  colour-science's CIEDE2000 runs ~1e5 samples/s here, so the
-#: full 81 x 81 x 256^2 would take about an hour.
+#: view's samples; all of them for small BTFs).  :func:`btfbench.data.colour.delta_e2000_sum` runs about
+#: 4-7e6 samples/s on this 2-core CPU, so the full 81 x 81 x 256^2 (4.3e8 samples) would add minutes to a score.
 DELTA_E_SAMPLES = 1 << 16
 #: |dY| above this (linear luminance; 1.0 = white) counts into ``frac_abs_luminance_error_over_0.1``: about 60 %
 #: of the synthetic materials' mean luminance (0.16) and 10x the klobe k = 2 mean error on them.
@@ -300,7 +300,9 @@ def score(btf, fit, lights=None) -> dict:
         over += int((err > TAIL_THRESHOLD).sum())
         flat_data, flat_pred = data.reshape(-1, 3), rgb_pred.reshape(-1, 3)
         step = -(-flat_data.shape[0] // DELTA_E_SAMPLES)
-        de_sum += float(np.mean(delta_e2000(flat_data[::step], flat_pred[::step])))
+        sub = flat_data[::step]
+        # Dispatched asynchronously: the next view's prediction overlaps this view's Delta E.
+        de_sum = de_sum + delta_e2000_sum(sub, flat_pred[::step]) / sub.shape[0]
         ring = float(view_ring[v])
         vr_sum[ring] = vr_sum.get(ring, 0.0) + float(err.sum())
         vr_cnt[ring] = vr_cnt.get(ring, 0) + err.size
@@ -329,7 +331,7 @@ def score(btf, fit, lights=None) -> dict:
         "frac_abs_luminance_error_over_0.1": over / count,
         "view_theta_error": _ring_table(vr_sum, vr_cnt),
         "light_theta_error": _ring_table(lr_sum, lr_cnt),
-        "delta_e2000": de_sum / btf.n_views,
+        "delta_e2000": float(de_sum) / btf.n_views,
         "nan_count": nan_count,
         "memory_bytes": memory,
         "memory_bytes_per_texel": memory / (fit.height * fit.width),

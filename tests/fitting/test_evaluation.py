@@ -36,9 +36,11 @@ def _constant_ptm_fit(btf, value):
 def test_raw_scores_zero(rng):
     btf = _btf(rng)
     result = score(btf, fit_btf(get_model("raw"), btf))
-    # Luminance of the same RGB in differently shaped arrays may differ in the last float32 bit.
+    # Luminance of the same RGB in differently shaped arrays may differ in the last float32 bit, or not (it
+    # depends on the CPU's vector width): the PSNR is then None, the documented value for an exact fit.
     assert result["mean_abs_luminance_error"] < 1e-7 and result["rmse"] < 1e-7
-    assert result["psnr"] > 130 and result["nan_count"] == 0 and result["delta_e2000"] == pytest.approx(0, abs=1e-4)
+    assert (result["psnr"] is None if result["rmse"] == 0 else result["psnr"] > 130)
+    assert result["nan_count"] == 0 and result["delta_e2000"] == pytest.approx(0, abs=1e-4)
     assert result["model"] == "raw"
     assert result["memory_bytes_per_texel"] == pytest.approx(81 * 3 * 4 * 4 + 4 * 81 * 3 * 4 / 6)
 
