@@ -81,9 +81,12 @@ def test_loop_equals_vmap(rng, solver):
     y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
     x0 = x0 + rng.normal(0, 0.2, x0.shape).astype(np.float32)
     batch = _solve(x0, y, solver=solver)
+    # jaxopt's vmapped solve rounds differently at batch width 4 and 1 on some CPUs (7e-6 in the parameters on an
+    # AMD EPYC host, within its stopping tolerance); the batched backend is elementwise across problems.
+    atol = 3e-5 if solver == "jaxopt" else 1e-6
     for i in range(4):
         one = _solve(x0[i:i + 1], y[i:i + 1], solver=solver)
-        np.testing.assert_allclose(np.asarray(one.params)[0], np.asarray(batch.params)[i], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(one.params)[0], np.asarray(batch.params)[i], atol=atol, rtol=0)
         np.testing.assert_allclose(np.asarray(one.loss)[0], np.asarray(batch.loss)[i], atol=1e-6, rtol=0)
 
 

@@ -64,7 +64,8 @@ def test_light_bucket():
 
 def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     """Padding 37 fitted lights to 64 changes the fit by float round-off only (lobes' luminance within 1e-4 of
-    the field maximum, losses within 1e-3 relative + 1e-9); a second capture with 35 lights then reuses the
+    the field maximum and losses within 1e-3 relative + 1e-9 on at least 98 % of the fields; round-off may move
+    where the LM stops on the others, every loss within 5e-3); a second capture with 35 lights then reuses the
     compiled solves (one per stage), while without buckets 33 lights compile them again."""
     assert N_FIELDS <= ONE_LOOP_FIELDS
     all_lights = _hemisphere(rng, 37)
@@ -78,8 +79,13 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     y_plain = np.asarray(klobe_luminance(plain_lobes[:, None], all_lights[None]))
     scale = np.nanmax(np.where(np.isfinite(fields), fields, np.nan), axis=1, keepdims=True)
     good = slice(2, None)
-    np.testing.assert_allclose(y_padded[good] / scale[good], y_plain[good] / scale[good], rtol=0, atol=1e-4)
-    np.testing.assert_allclose(padded["loss"][good], plain["loss"][good], rtol=1e-3, atol=1e-9)
+    # Round-off can move where the LM stops (its relative tolerance is 1e-4): on an AMD EPYC host one field of
+    # 198 stopped 5 iterations later, at a 0.13 % lower loss, its lobes' luminance up to 4.4e-3 apart.  Every
+    # other field agrees to round-off.
+    close = np.all(np.abs(y_padded[good] - y_plain[good]) / scale[good] <= 1e-4, axis=1)
+    assert close.mean() >= 0.98, np.flatnonzero(~close)
+    np.testing.assert_allclose(padded["loss"][good][close], plain["loss"][good][close], rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(padded["loss"][good], plain["loss"][good], rtol=5e-3, atol=1e-9)
     for name in ("converged", "fallback"):
         np.testing.assert_array_equal(padded[name], plain[name])
     # The dark field gets null lobes, the NaN field null lobes and the fallback flag, padded or not.
