@@ -4,6 +4,12 @@ Compiling a batched Levenberg-Marquardt solve costs seconds on a 2-core CPU, oft
 small BTF itself; jax can keep compiled executables on disk.  Location: ``$BTFBENCH_JAX_CACHE`` or
 ``~/.cache/btfbench/jax``; set ``BTFBENCH_JAX_CACHE=off`` to disable.  A folder that cannot be created or
 written (read-only HOME) disables the cache silently.
+
+Every program is kept, however quick its compile: a klobe fit's gathers, scatters and jitted steps each compile
+in 0.1-0.5 s, and with jax's default floor (only compiles over 1 s are kept; 0.5 s here before) a warm
+``btfbench fit`` of klobe k = 2 on 64^2 x 81 x 81 still spent 6.6 s compiling them (one fit thread), against
+2.1 s with every program kept (the rest is tracing and lowering, which jax repeats in each process to find the
+cache key; benchmarks/bench_cli_fit.py).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ def enable_compilation_cache(path=None) -> str | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(setting))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _enabled = str(setting)
     return _enabled
