@@ -73,8 +73,12 @@ RESIDUAL_CHUNK = 243
 #: every iteration, and at 16 chunks (3,888 rows) two fit threads fitted 194-213 Lafortune texels/s on 16^2
 #: corduroy instead of 276-285 (benchmarks/bench_fit.py --model lafortune).
 MIN_ROW_CHUNKS = 8
-#: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks).
-COARSE_MIN_ROW_CHUNKS = 4
+#: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks): the full
+#: stage's bucket, so that the coarse and the full solves of one parameter count run one compiled LM round (the
+#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`).  16^2 corduroy,
+#: k = 2, no persistent cache: 9.9 s of compile instead of 14.3-14.9 s at 4 chunks, warm fits 1.01-1.10 s
+#: against 1.00-1.20 s.
+COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
@@ -513,8 +517,8 @@ def row_bucket(rows: int, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUA
     ``ceil(rows / chunk)``, at least ``min_chunks``.  The batched LM skips the chunks of padding
     (``solve_batched``'s ``residual_rows``, a traced count), so every row count of one bucket runs one compiled
     program: the Bonn sampling's 1,529 merged rows (7 chunks) and a fit on half its views or a third of its
-    lights have one shape (:data:`MIN_ROW_CHUNKS`), the coarse stages of all of them (3-4 chunks)
-    another (:data:`COARSE_MIN_ROW_CHUNKS`), where each subset had compiled programs of its own."""
+    lights have one shape (:data:`MIN_ROW_CHUNKS`), and so do the coarse stages of all of them (3-4 chunks,
+    :data:`COARSE_MIN_ROW_CHUNKS`), where each subset had compiled programs of its own."""
     chunks = max(int(min_chunks), -(-int(rows) // int(chunk)))
     return int(chunk) * (1 << (chunks - 1).bit_length())
 

@@ -209,21 +209,22 @@ def _diag_max(jtj):
     return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
 
 
-def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None, row_chunks=None) -> _LMState:
+def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None, row_chunks=None,
+             tol=None) -> _LMState:
     """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``; ``row_chunks``: see
-    :func:`_normal_equations`)."""
+    :func:`_normal_equations`; ``tol``: a traced tolerance in place of ``options.tol``)."""
     n_batch = x0.shape[-1]
     cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box, row_chunks)
     mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
     finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
     # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
-    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= options.tol)
+    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= (options.tol if tol is None else tol))
     return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
                     done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32))
 
 
 def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
-                upper, transform=False, row_chunks=None):
+                upper, transform=False, row_chunks=None, tol=None, max_iter=None):
     """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
     jaxopt): solve ``(J^T J + mu D) h = -J^T r`` on the free coordinates (``D`` = I or Marquardt's diagonal,
     ``options.scaling``, :func:`_damping_scale`), ``x_new = clip(x + h)``, gain ratio
@@ -237,11 +238,14 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     coordinate is free and nothing is clipped, so a parameter can approach its bound and leave it again.  With
     projection a step that overshoots a bound lands on it, and a coordinate pinned there with its gradient
     pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``).  ``row_chunks``: the
-    residual chunks to sum (:func:`_normal_equations`)."""
+    residual chunks to sum (:func:`_normal_equations`).  ``tol``, ``max_iter``: traced values in place of
+    ``options.tol`` and ``options.max_iter`` (the lanes pass them so that one compiled round serves fits that
+    differ only in them)."""
     n_params = state.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
-    tol = options.tol
+    tol = options.tol if tol is None else tol
+    max_iter = options.max_iter if max_iter is None else max_iter
 
     def cond(carry):
         it, st = carry
@@ -282,7 +286,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         small = ~done & (_step_converged(h, x, grad * free, tol, axis=0) | (accept & small_cost))
         stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
         iters = st.iters + (~done).astype(jnp.int32)
-        capped = iters >= options.max_iter  # each problem's own cap: lanes run problems of different ages
+        capped = iters >= max_iter  # each problem's own cap: lanes run problems of different ages
         return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu,
                                 done=done | small | stalled | capped, converged=st.converged | small | stalled,
                                 iters=iters)

@@ -32,6 +32,7 @@ Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -59,9 +60,17 @@ SHRINK = 4
 TAIL_MIN_LANES = 64
 
 
+def _static_options(options):
+    """``(options without tol and max_iter, (tol, max_iter) as arrays)``: the jits below take the two as traced
+    values, so fits that differ only in them (Lafortune's coarse and full stages) share their programs.  The
+    tolerance is the float32 the state is compared in either way."""
+    static = dataclasses.replace(options, tol=0.0, max_iter=0)
+    return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32))
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower, upper,
-                         row_chunks=None):
+                         row_chunks=None, limits=None):
     """``(x0 clipped into the bounds, the LM state of all problems)`` (:class:`btfbench.fitting.solvers.batched_lm.
     _LMState`), batch first in and out (``x0``, ``lower``, ``upper`` ``[B, P]``, data leaves ``[B, ...]``); with
     ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``."""
@@ -69,19 +78,23 @@ def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transf
     lower_t, upper_t = lower.T, upper.T
     box = (lower_t, upper_t) if transform else None
     z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box, row_chunks)
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box, row_chunks,
+                     tol=None if limits is None else limits[0])
     return x0, _to_batch_first(state)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
 def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper,
-              row_chunks=None):
+              row_chunks=None, limits=None):
     """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
     ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
     ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``; ``row_chunks``: the
-    residual chunks summed (``batched_lm._normal_equations``)."""
+    residual chunks summed (``batched_lm._normal_equations``); ``limits``: ``(tol, max_iter)`` traced
+    (:func:`_static_options`)."""
+    tol, max_iter = (None, None) if limits is None else limits
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
-                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks)
+                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks,
+                        tol=tol, max_iter=max_iter)
     return _to_batch_first(state)
 
 
@@ -167,9 +180,10 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     over the batch.  ``transform``: bounds by reparametrisation instead of projection
     (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
-    statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
+    static_options, limits = _static_options(options)
+    statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform)
     # Initialised at the width B, not in blocks of lanes (module docstring: blocks would change the last bits).
-    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper, row_chunks)
+    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper, row_chunks, limits)
     cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
     done = np.array(full.done)
     state = {"full": full}
@@ -177,7 +191,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     def run_round(index):
         index = jnp.asarray(index)
         lane_state, lane_data, lane_lower, lane_upper = _gather(state["full"], data, lower, upper, index)
-        lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper, row_chunks)
+        lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper, row_chunks, limits)
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 

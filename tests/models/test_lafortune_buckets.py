@@ -30,8 +30,8 @@ def test_row_bucket():
     full = MIN_ROW_CHUNKS * RESIDUAL_CHUNK
     assert row_bucket(1529) == row_bucket(1) == row_bucket(1000) == full == 1944
     assert row_bucket(full + 1) == 2 * full and row_bucket(11_500) == 64 * RESIDUAL_CHUNK
-    coarse = COARSE_MIN_ROW_CHUNKS * RESIDUAL_CHUNK
-    assert row_bucket(780, COARSE_MIN_ROW_CHUNKS) == row_bucket(550, COARSE_MIN_ROW_CHUNKS) == coarse == 972
+    # The coarse stage shares the full stage's bucket, so both run one compiled LM round per parameter count.
+    assert row_bucket(780, COARSE_MIN_ROW_CHUNKS) == row_bucket(550, COARSE_MIN_ROW_CHUNKS) == full
 
 
 @pytest.fixture(scope="module")
