@@ -62,6 +62,7 @@ def test_light_bucket():
     assert light_bucket(81) == 81 and light_bucket(38) == 38
 
 
+@pytest.mark.slow  # 27 s: `pytest -m slow` and CI; the masked-light fit below checks the padding by default
 def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     """Padding 37 fitted lights to 64 changes the fit by float round-off only (lobes' luminance within 1e-4 of
     the field maximum and losses within 1e-3 relative + 1e-9 on at least 98 % of the fields; round-off may move

@@ -53,6 +53,7 @@ def test_padded_rows_fit_equals_unpadded_fit(btf, monkeypatch):
     np.testing.assert_array_equal(padded.stats["fallback"], plain.stats["fallback"])
 
 
+@pytest.mark.slow  # 10 s: `pytest -m slow` and CI; the padded-rows fit above checks the buckets by default
 def test_light_and_view_subsets_reuse_the_full_fits_programs(btf, monkeypatch):
     """After the full fit, a fit on 27 of the lights compiles only per-shape helpers, not its LM solves; without
     the buckets it compiles them again (LM rounds and initialisations: at least 4 more compiles)."""
