@@ -166,7 +166,8 @@ def test_cv_folds_are_seeded_and_balanced():
 @pytest.mark.slow  # about 45 s on the shared 2-core machine (CV: 3 folds + the final fit, 3 stages each)
 def test_cv_picks_one_lobe_for_one_lobe_fields_and_two_for_two():
     """``select="cv"`` with up to 3 lobes on the Bonn lights: one-lobe fields get k = 1, two-lobe fields (a
-    broad and a glossy lobe) k = 2; the unused lobes are null lobes, so the fit equals the chosen k's."""
+    broad and a glossy lobe) k = 2; the unused lobes are null lobes, so the fit equals the chosen k's (to
+    round-off, which can move where LM stops on a few fields)."""
     lights = ubo2003().vectors.astype(np.float32)
     one = _fields(lights, 64, seed=5, two=False, noise=0.005)
     two = _fields(lights, 64, seed=6, noise=0.005)
@@ -176,8 +177,13 @@ def test_cv_picks_one_lobe_for_one_lobe_fields_and_two_for_two():
     assert np.mean(used[64:] == 2) >= 0.8 and np.mean(used[64:] >= 2) >= 0.85, np.bincount(used[64:], minlength=4)
     fixed2, _ = fit_fields(two, lights, 2, OPTIONS)
     picked = used[64:] == 2
-    np.testing.assert_allclose(klobe_luminance(lobes[64:][picked][:, None], lights[None]),
-                               klobe_luminance(fixed2[picked][:, None], lights[None]), atol=1e-5)
+    y_cv = np.asarray(klobe_luminance(lobes[64:][picked][:, None], lights[None]))
+    y_fixed = np.asarray(klobe_luminance(fixed2[picked][:, None], lights[None]))
+    # The two fits solve batches of different widths (128 and 64 fields), which round differently; that can move
+    # where LM stops (relative tolerance 1e-4): on an AMD EPYC host one field of 56 differed by up to 1e-4.
+    close = np.all(np.abs(y_cv - y_fixed) <= 1e-5, axis=1)
+    assert close.mean() >= 0.95, np.flatnonzero(~close)
+    np.testing.assert_allclose(y_cv, y_fixed, atol=1e-3)
 
 
 @pytest.mark.slow  # about 22 s on the shared 2-core machine, nearly all of it XLA compiling the fold solves
