@@ -91,7 +91,8 @@ def _cli(args, pythonpath, cwd):
                           env=env, cwd=cwd, timeout=300)
 
 
-@pytest.mark.slow  # 11 s (pip-installs the example): `pytest -m slow` and CI; the --plugin test below runs the CLI by default
+# 11 s (pip-installs the example): `pytest -m slow` and CI; the --plugin test below runs the CLI by default
+@pytest.mark.slow
 def test_installed_entry_point_is_found_by_the_cli(installed_plugin, tmp_path, rng):
     btf, coeffs = _hsh_btf(rng, order=2, views=(0, 12), texels=2)
     save_native(btf, tmp_path / "data.btfn")
