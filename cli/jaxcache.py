@@ -6,10 +6,10 @@ small BTF itself; jax can keep compiled executables on disk.  Location: ``$BTFBE
 written (read-only HOME) disables the cache silently.
 
 Every program is kept, however quick its compile: a klobe fit's gathers, scatters and jitted steps each compile
-in 0.1-0.5 s, and with jax's default floor (only compiles over 1 s are kept; 0.5 s here before) a warm
-``btfbench fit`` of klobe k = 2 on 64^2 x 81 x 81 still spent 6.6 s compiling them (one fit thread), against
-2.1 s with every program kept (the rest is tracing and lowering, which jax repeats in each process to find the
-cache key; benchmarks/bench_cli_fit.py).
+in 0.1-0.5 s, and with a floor (jax's default keeps only compiles over 1 s; 0.5 s here before) a warm
+``btfbench fit`` of klobe k = 2 on 64^2 x 81 x 81 compiled them again in every process: 4.46 s of compile
+against 2.21-2.65 s with every program kept (benchmarks/bench_cli_fit.py, two fit threads; the rest is tracing
+and lowering, which jax repeats in each process to find the cache key).
 """
 
 from __future__ import annotations
