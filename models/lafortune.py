@@ -75,9 +75,9 @@ RESIDUAL_CHUNK = 243
 MIN_ROW_CHUNKS = 8
 #: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks): the full
 #: stage's bucket, so that the coarse and the full solves of one parameter count run one compiled LM round (the
-#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`).  16^2 corduroy,
-#: k = 2, no persistent cache: 9.9 s of compile instead of 14.3-14.9 s at 4 chunks, warm fits 1.01-1.10 s
-#: against 1.00-1.20 s.
+#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`).  A scratch
+#: timing, 16^2 corduroy, k = 2, no persistent cache: 9.9 s of compile instead of 14.3-14.9 s at 4 chunks, warm
+#: fits 1.01-1.10 s against 1.00-1.20 s.
 COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
