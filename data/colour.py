@@ -10,6 +10,7 @@ All BTF values in btfbench are linear RGB with Rec.709/sRGB primaries and a D65 
 from __future__ import annotations
 
 import functools
+from typing import Callable, NamedTuple
 
 import colour
 import numpy as np
@@ -73,10 +74,18 @@ def delta_e2000_reference(rgb_a, rgb_b) -> np.ndarray:
     return np.asarray(colour.delta_E(lab_reference(rgb_a), lab_reference(rgb_b), method="CIE 2000"))
 
 
+class _Kernels(NamedTuple):
+    """The jitted Delta E 2000 functions, on float32 channel-major ``[3, n]`` pairs."""
+
+    rgb: Callable      # (rgb_a, rgb_b) -> [n]
+    rgb_sum: Callable  # (rgb_a, rgb_b, count) -> sum over the first ``count`` pairs
+    lab: Callable      # (lab_a, lab_b) -> [n]
+
+
 @functools.lru_cache(maxsize=1)
-def _delta_e2000_kernel():
+def _delta_e2000_kernel() -> _Kernels:
     """jits of Delta E 2000 (Sharma, Wu & Dalal 2005, k_L = k_C = k_H = 1) on float32 channel-major ``[3, n]``
-    pairs: ``(of RGB pairs, the masked sum over the first n of them, of Lab pairs)``.
+    pairs (:class:`_Kernels`).
 
     The same steps as ``colour.difference.delta_E_CIE2000`` after the same RGB -> XYZ -> Lab conversion
     (colour-science's matrix and D65 white; CIE 1976 lightness function with its linear part below
@@ -136,7 +145,7 @@ def _delta_e2000_kernel():
         de = kernel(rgb_a, rgb_b)
         return jnp.sum(jnp.where(jnp.arange(de.shape[0]) < n, de, 0.0))
 
-    return jax.jit(kernel), jax.jit(total), jax.jit(lambda x, y: from_lab(*x, *y))
+    return _Kernels(rgb=jax.jit(kernel), rgb_sum=jax.jit(total), lab=jax.jit(lambda x, y: from_lab(*x, *y)))
 
 
 def _padded_pairs(a: np.ndarray, b: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +180,7 @@ def delta_e2000(rgb_a, rgb_b) -> np.ndarray:
     Negative RGB counts as 0.  Evaluated in blocks of :data:`DELTA_E_BLOCK` samples.
     """
     a, b, shape = _as_pairs(rgb_a, rgb_b)
-    kernel = _delta_e2000_kernel()[0]
+    kernel = _delta_e2000_kernel().rgb
     parts = [np.asarray(kernel(pa, pb))[:n] for n, pa, pb in _blocks(a, b)]
     return (np.concatenate(parts) if parts else np.empty(0, np.float32)).reshape(shape)
 
@@ -179,7 +188,7 @@ def delta_e2000(rgb_a, rgb_b) -> np.ndarray:
 def delta_e2000_lab(lab_a, lab_b) -> np.ndarray:
     """The kernel's CIE Delta E 2000 ``[n]`` of two CIE L*a*b* arrays ``[n, 3]`` (float32), for tests against
     colour-science and Sharma et al.'s published pairs."""
-    fn = _delta_e2000_kernel()[2]
+    fn = _delta_e2000_kernel().lab
     return np.asarray(fn(np.asarray(lab_a, np.float32).T, np.asarray(lab_b, np.float32).T))
 
 
@@ -190,6 +199,6 @@ def delta_e2000_sum(rgb_a, rgb_b):
     it with ``float()`` at the end.  The padding of the last block is masked out of the sum.
     """
     a, b, _ = _as_pairs(rgb_a, rgb_b)
-    total_fn = _delta_e2000_kernel()[1]
+    total_fn = _delta_e2000_kernel().rgb_sum
     parts = [total_fn(pa, pb, n) for n, pa, pb in _blocks(a, b)]
     return sum(parts[1:], parts[0]) if parts else 0.0
