@@ -52,6 +52,10 @@ class LMOptions:
         ``solve_batched`` is called inside a caller's ``jit``).
     lanes: ``"batched"`` with ``compact_every > 0`` only: problems iterated side by side (the compiled batch
         width; 1024 was the fastest of 512-4096 on klobe k = 2 on a 2-core CPU).
+    narrow_tail: ``"batched"`` with ``compact_every > 0`` only: once no problem waits, the last ones run in a
+        quarter of the lanes (a second compiled width; :func:`btfbench.fitting.solvers.lanes._bucket`).  False:
+        the tail stays at ``lanes``, one compiled width (klobe's small chunks, where the second compile costs
+        more than the narrow tail saves: :data:`btfbench.models.klobe.ONE_WIDTH_FIELDS`).
     """
 
     solver: str = "auto"
@@ -63,6 +67,7 @@ class LMOptions:
     scaling: str = "auto"
     compact_every: int = 4
     lanes: int = 1024
+    narrow_tail: bool = True
 
     def resolved(self, solver: str | None = None, tol: float | None = None,
                  damping: float | None = None, scaling: str | None = None) -> "LMOptions":

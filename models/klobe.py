@@ -80,12 +80,15 @@ solve is compiled per (parameter count, light count, batch), so
   of the BTF's lights (held-out or sparse lights) is padded the same way to all its lights, and the CV folds of
   ``select="cv"`` of a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields to the fit's light bucket, so they
   run the programs compiled for the full fit instead of their own;
-* fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
-  start on null lobes, where they are stationary, so the LM is done with them before its first step;
+* fields are solved in batches padded to a power of two (small fits) or to :data:`MAX_BATCH` (the others); padded
+  rows and dark fields start on null lobes, where they are stationary, so the LM is done with them before its
+  first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
   refilled lanes (an initialisation, one compile per lane width (two widths, shared by every batch size), a
   gather and a scatter per lane width and batch size, a finalisation): the same iterations per field,
   so the same result, and its few fields cost little even when they all run until the slowest one stops;
+* a fit of at most :data:`ONE_WIDTH_FIELDS` fields runs its lanes at one width (its tails stay at the full
+  width), one compiled round per parameter count instead of two;
 * the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions, a few
   compiles instead of about a hundred small op-by-op ones per shape.
 
@@ -117,7 +120,7 @@ from btfbench.models.registry import register
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
            "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
-           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "MAX_BATCH"]
+           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "ONE_WIDTH_FIELDS", "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
@@ -150,8 +153,8 @@ _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
 #: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.
 LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
-#: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
-#: shapes are ever compiled.
+#: Largest batch handed to one solve_batched call: a chunk solved in lanes is padded to it, a small one
+#: (:data:`ONE_LOOP_FIELDS`) to a power of two, so only a few shapes are ever compiled.
 MAX_BATCH = 8192
 #: A padded light: below the horizon of every lobe axis (which has z > 0), so every lobe is 0 there.
 PAD_LIGHT = (0.0, 0.0, -1.0)
@@ -160,8 +163,18 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: on 16^2 texels x 81 views (20,736 fields, k = 2, 2-core CPU at load 7-10) one loop compiled in 33 s instead of
 #: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.  (The lanes have
 #: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
-#: :mod:`btfbench.fitting.solvers.lanes`.)
-ONE_LOOP_FIELDS = 4096
+#: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call's batches are padded to
+#: :data:`MAX_BATCH` and run the lanes compiled for the full-size fits (same parameter count and light count),
+#: so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81 Bonn views = 2,624 fields) compile none
+#: of their own (their one loop had compiled 3.6 s per lobe count).
+ONE_LOOP_FIELDS = 2048
+#: A :func:`fit_fields` call of more than :data:`ONE_LOOP_FIELDS` and at most this many fields runs its LM lanes
+#: at one width (``LMOptions.narrow_tail = False``: the tail stays at the full width), one compiled round per
+#: parameter count instead of two.  Measured (scratch, 2-core CPU, no persistent cache, klobe k = 1..4 on 16^2
+#: texels = 20,736 fields in one process, two runs each): 19.2-21.2 s of compile instead of 30.4-33.8 s, for
+#: 8.8-10.8 s of warm fits instead of 8.3-9.4 s.  A default chunk (1024 texels x 81 views = 82,944 fields) keeps
+#: the narrow tail: a larger fit runs many tails on the same two programs.
+ONE_WIDTH_FIELDS = 65536
 #: Smallest light bucket of a small fit (:func:`light_bucket`).
 SMALL_LIGHT_BUCKET = 64
 #: A chunk of at most this many fields (and more than ONE_LOOP_FIELDS) fitted on some of a BTF's lights
@@ -642,8 +655,10 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     if select == "cv" and k > 1:
         fold_of = cv_folds(len(lights), int(folds), seed)
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
-    batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     small = n_fields <= ONE_LOOP_FIELDS
+    # A small call's one loop is compiled per batch anyway; the lanes' batches are all MAX_BATCH (padded rows
+    # start on null lobes, done before the first round), so every lane program is shared across chunk sizes.
+    batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1)))))) if small else MAX_BATCH
     # The light count whose shapes the solves of a chunk of at most SHARED_SHAPE_FIELDS fields share (module
     # docstring, "Compiled shapes"): the fit's for its CV folds, and the BTF's unless the fit is small (a small
     # fit's power-of-two buckets are shared across light counts anyway; an RTI capture is fitted on some of its
@@ -656,6 +671,8 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
 
     if small and options.compact_every > 0:
         options = dataclasses.replace(options, compact_every=0)
+    elif n_fields <= ONE_WIDTH_FIELDS and options.narrow_tail:
+        options = dataclasses.replace(options, narrow_tail=False)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),
            "loss": np.empty(n_fields, np.float32), "fallback": np.empty(n_fields, bool)}

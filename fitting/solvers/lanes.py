@@ -63,8 +63,9 @@ TAIL_MIN_LANES = 64
 def _static_options(options):
     """``(options without tol and max_iter, (tol, max_iter) as arrays)``: the jits below take the two as traced
     values, so fits that differ only in them (Lafortune's coarse and full stages) share their programs.  The
-    tolerance is the float32 the state is compared in either way."""
-    static = dataclasses.replace(options, tol=0.0, max_iter=0)
+    tolerance is the float32 the state is compared in either way.  ``narrow_tail`` is the host's schedule
+    (:func:`_refill`), not part of any program, so it is dropped too."""
+    static = dataclasses.replace(options, tol=0.0, max_iter=0, narrow_tail=True)
     return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32))
 
 
@@ -118,11 +119,12 @@ def _to_x_jit(z, lower, upper):
     return _to_x(z, lower, upper)[0]
 
 
-def _bucket(count, full):
+def _bucket(count, full, narrow_tail=True):
     """Lane count for the tail of ``count`` remaining problems in ``full`` lanes: ``full / SHRINK`` when they fit
-    and that is at least :data:`TAIL_MIN_LANES`, else ``full``; two compiled widths at most."""
+    and that is at least :data:`TAIL_MIN_LANES`, else ``full``; two compiled widths at most (one without
+    ``narrow_tail``: always ``full``)."""
     narrow = full // SHRINK
-    return narrow if count <= narrow and narrow >= TAIL_MIN_LANES else full
+    return narrow if narrow_tail and count <= narrow and narrow >= TAIL_MIN_LANES else full
 
 
 @jax.jit
@@ -139,13 +141,13 @@ def _scatter(full, index, part):
     return jax.tree.map(lambda f, lane: f.at[index].set(lane), full, part)
 
 
-def _refill(done, width, run_round):
+def _refill(done, width, run_round, narrow_tail=True):
     """Run every problem not ``done [B]`` (bool, host) through rounds of ``width`` lanes, refilled as they
     finish: ``run_round(index [W])`` runs one round of the problems ``index`` and returns their ``done [W]``.
 
     Spare lanes hold a finished problem (frozen: rerunning it changes nothing); until one exists, a copy of a
     running one (the same computation, written back twice).  Once no problem waits, the lanes shrink
-    (:func:`_bucket`)."""
+    (:func:`_bucket`; not without ``narrow_tail``)."""
     full_width = width
     waiting = np.flatnonzero(~done)
     finished = int(np.flatnonzero(done)[0]) if done.any() else None
@@ -158,7 +160,7 @@ def _refill(done, width, run_round):
         if current.size == 0:
             return
         if pos >= waiting.size:
-            width = _bucket(current.size, full_width)
+            width = _bucket(current.size, full_width, narrow_tail)
         spare = current[-1] if finished is None else finished
         lane_done = np.asarray(run_round(np.concatenate([current, np.full(width - current.size, spare)])))
         lane_done = lane_done[:current.size]
@@ -195,7 +197,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 
-    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round)
+    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round, bool(options.narrow_tail))
     full = state["full"]
     x = _to_x_jit(full.x, lower, upper) if transform else full.x
     return _finish(residual_fn, _residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,

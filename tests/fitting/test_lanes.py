@@ -76,7 +76,8 @@ def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared
                                             upper)
         return done
 
-    lanes._refill(np.array(full.done), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)), run_round)
+    lanes._refill(np.array(full.done), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)), run_round,
+                  bool(options.narrow_tail))
     full = state["full"]
     x = lanes._to_x_jit(full.x, lower, upper) if transform else full.x
     return lanes._finish(residual_fn, lanes._residual_count(residual_fn, x0, data, shared), x0, x, full.iters,
@@ -126,6 +127,42 @@ def test_tail_widths():
     assert [lanes._bucket(n, 1024) for n in (1024, 257, 256, 10)] == [1024, 1024, 256, 256]
     assert [lanes._bucket(n, 64) for n in (64, 10)] == [64, 64]
     assert lanes._bucket(10, 256) == 64
+    assert [lanes._bucket(n, 1024, narrow_tail=False) for n in (1024, 10)] == [1024, 1024]
+
+
+def test_without_narrow_tail_one_width_runs_and_no_program_is_added(rng, monkeypatch):
+    """``narrow_tail=False`` keeps the tail at the full width (one compiled width instead of two), gives bit for
+    bit the reference on the same schedule, and shares the programs of ``narrow_tail=True`` (the flag is host
+    scheduling only, not part of any program's key)."""
+    x0, y = _decay(rng, 700)
+    lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
+    upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
+    base = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=256).resolved()
+    widths = []
+    real = lanes._lm_lanes
+
+    def recording(*args):
+        widths.append(args[5].x.shape[0])  # the lanes' batch-first state
+        return real(*args)
+
+    monkeypatch.setattr(lanes, "_lm_lanes", recording)
+    results = {}
+    for narrow in (True, False):
+        options = dataclasses.replace(base, narrow_tail=narrow)
+        args = (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, False)
+        widths.clear()
+        results[narrow] = lanes._solve_lm_compacted(*args)
+        assert sorted(set(widths)) == ([64, 256] if narrow else [256])
+        if narrow:
+            compiled = real._cache_size()
+        assert real._cache_size() == compiled
+        _assert_identical(results[narrow], _reference(*args))
+    # The widths change only the last bits (which can move where a problem stops: compare the costs).
+    # Measured: 4 of 700 problems stopped at another iteration, parameters within 1.1e-5, losses within 2e-10.
+    same = np.asarray(results[True].iterations) == np.asarray(results[False].iterations)
+    assert same.mean() >= 0.98
+    np.testing.assert_allclose(np.asarray(results[True].params), np.asarray(results[False].params), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(results[True].loss), np.asarray(results[False].loss), rtol=1e-3, atol=1e-8)
 
 
 def test_rounds_compile_once_per_lane_width_whatever_the_batch(rng):
