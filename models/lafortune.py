@@ -57,7 +57,7 @@ from btfbench.models.registry import register
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "direction_products",
            "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK",
-           "merge_equal_samples", "coarse_rows", "row_bucket", "pad_rows", "BOUNDS"]
+           "merge_equal_samples", "coarse_rows", "row_bucket", "pad_rows", "problem_bucket", "BOUNDS", "MIN_PROBLEMS"]
 
 #: Upper bound of the lobe exponents whatever the sampling (:func:`exponent_bound` is usually lower).
 N_MAX = 512.0
@@ -81,6 +81,12 @@ MIN_ROW_CHUNKS = 8
 COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
+#: The problems of one call are padded to a power of two, at least this many (:func:`problem_bucket`), with
+#: problems that are done before their first step (:meth:`Lafortune._solve`): the initialisation, finalisation,
+#: gathers and scatters of the batched LM are compiled per problem count, and the counts of a fit are S x N for
+#: its start counts S (1, 2 and 3 for k = 2) and N texels.  So the fits of an 8^2 crop (the stability and
+#: held-out-view studies) run the programs of a 16^2 fit (counts 256, 512, 1024) instead of compiling their own.
+MIN_PROBLEMS = 256
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
 #: (:func:`coarse_rows`, see ``Lafortune._solve_starts``).
 COARSE_MIN_SAMPLES = 2048
@@ -462,20 +468,29 @@ class Lafortune(Model):
         for b0 in range(0, n, block):
             b1 = min(n, b0 + block)
             width = b1 - b0
+            count = n_starts * width
             x0 = x0_all[:, b0:b1].reshape(-1, n_params)  # [S * width, P], start-major
             data = np.tile(lum_t[b0:b1], (n_starts, 1))  # [S * width, M]
+            size = problem_bucket(count)
+            if size > count:
+                # Padding problems (MIN_PROBLEMS): data 0 and every term 0 (rho_d = rho_s = 0), so the residual
+                # and the gradient are exactly 0 and the LM is done with them before its first step.
+                pad = np.zeros(n_params, np.float32)
+                pad[1:] = np.tile(np.asarray(NULL_LOBE, np.float32), int(self.lobes))
+                x0 = np.concatenate([x0, np.broadcast_to(pad, (size - count, n_params))], axis=0)
+                data = np.concatenate([data, np.zeros((size - count, data.shape[1]), data.dtype)], axis=0)
             res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
                                 lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
                                 broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS,
                                 residual_rows=rows)
-            xs = np.asarray(res.params).reshape(n_starts, width, n_params)
-            loss = np.asarray(res.loss, np.float64).reshape(n_starts, width)  # mean squared residual
-            fb = np.asarray(res.fallback).reshape(n_starts, width)
+            xs = np.asarray(res.params)[:count].reshape(n_starts, width, n_params)
+            loss = np.asarray(res.loss, np.float64)[:count].reshape(n_starts, width)  # mean squared residual
+            fb = np.asarray(res.fallback)[:count].reshape(n_starts, width)
             finite = np.isfinite(xs).all(axis=2) & np.isfinite(loss) & ~fb
             out[0][:, b0:b1] = xs
             out[1][:, b0:b1] = np.where(finite, loss, np.inf)
-            out[2][:, b0:b1] = np.asarray(res.converged).reshape(n_starts, width)
-            out[3][:, b0:b1] = np.asarray(res.iterations).reshape(n_starts, width)
+            out[2][:, b0:b1] = np.asarray(res.converged)[:count].reshape(n_starts, width)
+            out[3][:, b0:b1] = np.asarray(res.iterations)[:count].reshape(n_starts, width)
             out[4][:, b0:b1] = ~finite
         return tuple(out)
 
@@ -510,6 +525,12 @@ def merge_equal_samples(lum_m, q, weights):
     const = np.maximum(np.einsum("mn,mn->n", lum_m, lum_m) - np.einsum("gn,gn->n", lum_g, lum_g), 0.0)
     return (np.concatenate([lum_g, -np.sqrt(const)[None]]), np.concatenate([np.asarray(q, np.float64)[first],
             np.zeros((1, 3))]), np.concatenate([weight, [0.0]]))
+
+
+def problem_bucket(count: int) -> int:
+    """Problems of one LM call after padding: the next power of two, at least :data:`MIN_PROBLEMS` (a count of
+    at most :data:`BATCH_PROBLEMS`, a power of two, stays within it)."""
+    return max(MIN_PROBLEMS, 1 << int(np.ceil(np.log2(max(int(count), 1)))))
 
 
 def row_bucket(rows: int, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK) -> int:

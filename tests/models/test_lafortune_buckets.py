@@ -1,6 +1,8 @@
 """Lafortune pads its merged sample rows to a bucket (``btfbench.models.lafortune.row_bucket``): the solves of
 fits on a subset of the lights or views run the programs compiled for the full 81 x 81 fit, and the padding (rows
-of weight 0, skipped by the LM's traced chunk count) does not change the fit."""
+of weight 0, skipped by the LM's traced chunk count) does not change the fit.  It pads the problems of each LM
+call to a bucket too (``problem_bucket``): fits of other texel counts run the same programs, and the padding
+problems (done before their first step) do not change the fit."""
 
 from __future__ import annotations
 
@@ -12,7 +14,9 @@ from btfbench.fitting.compile_clock import compile_clock
 from btfbench.fitting.driver import fit_btf
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models import get_model, lafortune
-from btfbench.models.lafortune import COARSE_MIN_ROW_CHUNKS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK, row_bucket
+from btfbench.fitting.solvers import lanes
+from btfbench.models.lafortune import (COARSE_MIN_ROW_CHUNKS, MIN_PROBLEMS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK,
+                                       problem_bucket, row_bucket)
 
 OPTIONS = FitOptions(lm=LMOptions(max_iter=30), threads=1)
 
@@ -51,6 +55,28 @@ def test_padded_rows_fit_equals_unpadded_fit(btf, monkeypatch):
     np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
     np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
     np.testing.assert_array_equal(padded.stats["fallback"], plain.stats["fallback"])
+
+
+def test_problem_bucket():
+    assert MIN_PROBLEMS == 256
+    assert problem_bucket(1) == problem_bucket(48) == problem_bucket(256) == 256
+    assert problem_bucket(257) == 512 and problem_bucket(768) == 1024 and problem_bucket(8190) == 8192
+
+
+def test_padded_problems_fit_equals_unpadded_fit_and_other_sizes_share_its_programs(btf, monkeypatch):
+    """Padded to 256 problems per call, the fit is the unpadded one up to float round-off (the tolerances of the
+    padded rows above); a fit of another texel count then compiles no LM initialisation and no LM round."""
+    model = get_model("lafortune", lobes=1)
+    padded = fit_btf(model, btf, OPTIONS)
+    with monkeypatch.context() as m:
+        m.setattr(lafortune, "MIN_PROBLEMS", 1)
+        plain = fit_btf(model, btf, OPTIONS)
+    np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
+    np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
+    np.testing.assert_array_equal(padded.stats["fallback"], plain.stats["fallback"])
+    compiled = (lanes._lm_init_batch_first._cache_size(), lanes._lm_lanes._cache_size())
+    fit_btf(model, btf.subset(y=slice(0, 2), x=slice(0, 3)), OPTIONS)  # 6 texels instead of 16
+    assert (lanes._lm_init_batch_first._cache_size(), lanes._lm_lanes._cache_size()) == compiled
 
 
 @pytest.mark.slow  # 10 s: `pytest -m slow` and CI; the padded-rows fit above checks the buckets by default
