@@ -95,9 +95,13 @@ COARSE_STRIDE = 4
 #: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``), refilled
 #: every :data:`COMPACT_EVERY` iterations.  An iteration over 1529 rows costs so much more than a refill that
 #: narrow lanes refilled after every iteration lose the least to finished problems: 64 lanes refilled every
-#: iteration fitted 1.2-1.3x more texels/s than 256 refilled every 4 (the lanes had been 51-82 % busy).
+#: iteration fitted 1.2-1.3x more texels/s than 256 refilled every 4 (the lanes had been 51-82 % busy).  Since the
+#: rounds gather and scatter in jits of their own, every 2 iterations is faster than every one (scratch, warm
+#: k = 2 corduroy fits, medians of 3 interleaved: 0.36 s against 0.42 s at 8^2 texels, 0.90 against 1.01 at 16^2,
+#: 3.91 against 4.52 at 32^2; every 3 at 32^2: 4.26).  The result is the same bit for bit: each problem's iterations
+#: are its own whichever lanes share its round, and the lanes take ``compact_every`` as a traced value.
 LANES = 64
-COMPACT_EVERY = 1
+COMPACT_EVERY = 2
 #: Iteration cap and tolerance of the coarse stage (``_solve_starts``), which only chooses the start: against 50 and
 #: 1e-6, 1.3-1.4x the texels/s at 0.995x (corduroy) and 1.000x (lafortune) the bounded scipy loop's loss
 #: (benchmarks/bench_fit.py --model lafortune).

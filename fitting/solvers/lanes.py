@@ -61,12 +61,14 @@ TAIL_MIN_LANES = 64
 
 
 def _static_options(options):
-    """``(options without tol and max_iter, (tol, max_iter) as arrays)``: the jits below take the two as traced
-    values, so fits that differ only in them (Lafortune's coarse and full stages) share their programs.  The
-    tolerance is the float32 the state is compared in either way.  ``narrow_tail`` is the host's schedule
-    (:func:`_refill`), not part of any program, so it is dropped too."""
-    static = dataclasses.replace(options, tol=0.0, max_iter=0, narrow_tail=True)
-    return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32))
+    """``(options without tol, max_iter and compact_every, (tol, max_iter, compact_every) as arrays)``: the jits
+    below take the three as traced values, so fits that differ only in them (Lafortune's coarse and full stages,
+    its small and large calls) share their programs.  The tolerance is the float32 the state is compared in
+    either way.  ``narrow_tail`` is the host's schedule (:func:`_refill`), not part of any program, so it is
+    dropped too."""
+    static = dataclasses.replace(options, tol=0.0, max_iter=0, compact_every=1, narrow_tail=True)
+    return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32),
+                    jnp.asarray(options.compact_every, jnp.int32))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
@@ -90,11 +92,11 @@ def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state,
     """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
     ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
     ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``; ``row_chunks``: the
-    residual chunks summed (``batched_lm._normal_equations``); ``limits``: ``(tol, max_iter)`` traced
-    (:func:`_static_options`)."""
-    tol, max_iter = (None, None) if limits is None else limits
+    residual chunks summed (``batched_lm._normal_equations``); ``limits``: ``(tol, max_iter, compact_every)``
+    traced (:func:`_static_options`)."""
+    tol, max_iter, n_iter = (None, None, options.compact_every) if limits is None else limits
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
-                        options.compact_every, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks,
+                        n_iter, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks,
                         tol=tol, max_iter=max_iter)
     return _to_batch_first(state)
 

@@ -177,16 +177,17 @@ def test_rounds_compile_once_per_lane_width_whatever_the_batch(rng):
     assert lanes._lm_lanes._cache_size() == compiled
 
 
-def test_rounds_take_tol_and_max_iter_as_traced_values(rng):
-    """Solves that differ only in ``tol`` and ``max_iter`` (Lafortune's coarse and full stages) run one compiled
-    round, and each gives bit for bit the reference, whose rounds have the two compiled in as constants."""
+def test_rounds_take_tol_max_iter_and_compact_every_as_traced_values(rng):
+    """Solves that differ only in ``tol``, ``max_iter`` and ``compact_every`` (Lafortune's coarse and full stages,
+    its small and large calls) run one compiled round, and each gives bit for bit the reference, whose rounds
+    have the three compiled in as constants."""
     x0, y = _decay(rng, 300)
     lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
     upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
     base = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64).resolved()
     runs = []
-    for i, (max_iter, tol) in enumerate([(40, 1e-6), (7, 1e-3), (25, 1e-4)]):
-        options = dataclasses.replace(base, max_iter=max_iter, tol=tol)
+    for i, (max_iter, tol, every) in enumerate([(40, 1e-6, 2), (7, 1e-3, 3), (25, 1e-4, 1), (40, 1e-6, 5)]):
+        options = dataclasses.replace(base, max_iter=max_iter, tol=tol, compact_every=every)
         args = (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, True)
         result = lanes._solve_lm_compacted(*args)
         if i == 0:
@@ -197,6 +198,8 @@ def test_rounds_take_tol_and_max_iter_as_traced_values(rng):
     for args, result in runs:  # the reference compiles its own init per tol, so it runs after the counts
         _assert_identical(result, _reference(*args))
     results = [result for _, result in runs]
-    # The values do reach the solve: the cap and the tolerance change the result.
+    # The values do reach the solve: the cap and the tolerance change the result; the rounds' length does not
+    # (each problem's iterations are its own, whichever lanes it shares a round with).
     assert int(np.max(np.asarray(results[1].iterations))) == 7
     assert not np.array_equal(np.asarray(results[0].params), np.asarray(results[2].params))
+    _assert_identical(results[0], results[3])
