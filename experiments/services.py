@@ -18,7 +18,7 @@ from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 
 __all__ = ["fit_options", "fit_key", "fit_model", "prefit", "cached_fit", "bytes_per_texel", "score_fit",
-           "PREFIT_THREADS"]
+           "PREFIT_THREADS", "side_by_side"]
 
 #: Fits :func:`prefit` runs side by side (each in its own thread; jax compiles and runs in the calling thread).
 PREFIT_THREADS = 2
@@ -118,6 +118,26 @@ def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
         with ThreadPoolExecutor(max_workers=int(threads), thread_name_prefix="btfbench-prefit") as pool:
             done = list(pool.map(one, todo))
     ctx.prefitted.update(done)
+
+
+def side_by_side(ctx: RunContext, fn, jobs, threads: int | None = None) -> list:
+    """``[(fn(job), records), ...]`` in the order of ``jobs``, ``threads`` (default :data:`PREFIT_THREADS`) jobs
+    at a time; ``records`` are the store records each job made (``Store.buffered_records``), for the caller to
+    add in that order.  Only for steps whose time no table reports (a score beside another is slower than
+    alone); the first error is raised, as a loop would raise it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(job):
+        with ctx.store.buffered_records() as records:
+            result = fn(job)
+        return result, records
+
+    jobs = list(jobs)
+    threads = PREFIT_THREADS if threads is None else int(threads)
+    if len(jobs) < 2 or threads < 2:
+        return [one(job) for job in jobs]
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="btfbench-side") as pool:
+        return list(pool.map(one, jobs))
 
 
 def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):

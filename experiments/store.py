@@ -12,8 +12,10 @@ Each step also yields a record (kind, material, model, options, data hash, times
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -43,8 +45,27 @@ class Store:
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.force = force
-        self.records: list[dict] = []
+        self._records: list[dict] = []
+        self._local = threading.local()
         self.version = code_version() if version is None else version
+
+    @property
+    def records(self) -> list[dict]:
+        """The run's records, in the order they were made; inside :meth:`buffered_records`, that thread's
+        buffer."""
+        buffer = getattr(self._local, "buffer", None)
+        return self._records if buffer is None else buffer
+
+    @contextlib.contextmanager
+    def buffered_records(self):
+        """Records made in this thread inside the block go to a list of their own (yielded), not to the run's:
+        steps run side by side in threads, and the caller adds their lists in a fixed order, so that
+        ``records.jsonl`` does not depend on which thread finished first."""
+        self._local.buffer = []
+        try:
+            yield self._local.buffer
+        finally:
+            self._local.buffer = None
 
     # --- JSON steps --------------------------------------------------------------------------------
     def step(self, kind: str, key: dict, compute: Callable[[], dict], labels: dict | None = None,
@@ -86,5 +107,5 @@ class Store:
 
     def write_records(self, path: Path | None = None) -> Path:
         path = path or (self.out / "records.jsonl")
-        lines = "".join(to_json(r, sort_keys=True) + "\n" for r in self.records)
+        lines = "".join(to_json(r, sort_keys=True) + "\n" for r in self._records)
         return atomic_write_text(path, lines)

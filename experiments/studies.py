@@ -19,7 +19,7 @@ from btfbench.data.quality import photometric_outliers
 from btfbench.experiments import rendering, synthesis_study
 from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
-from btfbench.experiments.services import fit_model, prefit, score_fit
+from btfbench.experiments.services import fit_model, prefit, score_fit, side_by_side
 from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
 
@@ -87,7 +87,6 @@ def stability(ctx: RunContext) -> StabilityResult:
                  [(noisy[mname, sigma], spec, None, f"stability-noise-{sigma}") for sigma in noise_levels]
                  + [(btf, spec, masks[mname], f"stability-sparse-{sparse}")]])
     for mname, full in ctx.materials.items():
-        btf = crops[mname]
         for spec in models:
             entry = ctx.entry(mname, spec.label)
             stats = entry.fit.stats if entry is not None else {}
@@ -107,24 +106,35 @@ def stability(ctx: RunContext) -> StabilityResult:
             row["nan_in_reconstruction"] = sc.get("nan_count", np.nan)
             conv_rows.append(row)
 
-            row = {"material": mname, "model": spec.label, "texels": f"{btf.height}x{btf.width}"}
-            for sigma in noise_levels:
-                fit, key, _, _ = fit_model(ctx, mname, noisy[mname, sigma], spec, tag=f"stability-noise-{sigma}")
-                sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-noise-{sigma}")
-                row[f"error_noise_{sigma:g}"] = sc["mean_abs_luminance_error"]
-                row[f"p99_noise_{sigma:g}"] = sc["p99_abs_luminance_error"]
-                if sigma == 0:
-                    row["error_view_theta0"] = _ring_error(sc, "view", 0.0)
-                    row["error_view_theta75"] = _ring_error(sc, "view", 75.0)
-                    row["error_light_theta0"] = _ring_error(sc, "light", 0.0)
-                    row["error_light_theta75"] = _ring_error(sc, "light", 75.0)
-            mask = masks[mname]
-            fit, key, _, _ = fit_model(ctx, mname, btf, spec, light_mask=mask, tag=f"stability-sparse-{sparse}")
-            sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-sparse-{sparse}")
-            row[f"error_sparse_{sparse}_lights"] = sc["mean_abs_luminance_error"]
-            row[f"p99_sparse_{sparse}_lights"] = sc["p99_abs_luminance_error"]
-            row["nan_in_reconstruction"] = sc.get("nan_count", 0)
-            crop_rows.append(row)
+    def crop_row(job):
+        """The crop table's row of one (material, model): its prefitted fits loaded and scored."""
+        mname, spec = job
+        btf = crops[mname]
+        row = {"material": mname, "model": spec.label, "texels": f"{btf.height}x{btf.width}"}
+        for sigma in noise_levels:
+            fit, key, _, _ = fit_model(ctx, mname, noisy[mname, sigma], spec, tag=f"stability-noise-{sigma}")
+            sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-noise-{sigma}")
+            row[f"error_noise_{sigma:g}"] = sc["mean_abs_luminance_error"]
+            row[f"p99_noise_{sigma:g}"] = sc["p99_abs_luminance_error"]
+            if sigma == 0:
+                row["error_view_theta0"] = _ring_error(sc, "view", 0.0)
+                row["error_view_theta75"] = _ring_error(sc, "view", 75.0)
+                row["error_light_theta0"] = _ring_error(sc, "light", 0.0)
+                row["error_light_theta75"] = _ring_error(sc, "light", 75.0)
+        mask = masks[mname]
+        fit, key, _, _ = fit_model(ctx, mname, btf, spec, light_mask=mask, tag=f"stability-sparse-{sparse}")
+        sc = score_fit(ctx, mname, btf, fit, key, spec.label, tag=f"stability-sparse-{sparse}")
+        row[f"error_sparse_{sparse}_lights"] = sc["mean_abs_luminance_error"]
+        row[f"p99_sparse_{sparse}_lights"] = sc["p99_abs_luminance_error"]
+        row["nan_in_reconstruction"] = sc.get("nan_count", 0)
+        return row
+
+    # The scores report no time either: the rows are made two at a time, each thread's records kept apart and
+    # added in the rows' order, so records.jsonl is the same whichever row finishes first.
+    crop_rows = []
+    for row, records in side_by_side(ctx, crop_row, [(m, spec) for m in ctx.materials for spec in models]):
+        crop_rows.append(row)
+        ctx.store.records.extend(records)
     conv_df, crop_df = pd.DataFrame(conv_rows), pd.DataFrame(crop_rows)
     write_table(conv_df, ctx.out, "stability_convergence", floatfmt=".4g", latex=False)
     write_table(crop_df, ctx.out, "stability_crop", floatfmt=".4g", latex=False)
