@@ -166,7 +166,9 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call's batches are padded to
 #: :data:`MAX_BATCH` and run the lanes compiled for the full-size fits (same parameter count and light count),
 #: so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81 Bonn views = 2,624 fields) compile none
-#: of their own (their one loop had compiled 3.6 s per lobe count).
+#: of their own (their one loop had compiled 3.6 s per lobe count).  The price: an RTI capture of 2,049-4,096
+#: pixels now runs lanes compiled for its exact light count (about the one loop's compile time for a capture on
+#: its own, but not shared with captures of other light counts, as the one loop's light buckets were).
 ONE_LOOP_FIELDS = 2048
 #: A :func:`fit_fields` call of more than :data:`ONE_LOOP_FIELDS` and at most this many fields runs its LM lanes
 #: at one width (``LMOptions.narrow_tail = False``: the tail stays at the full width), one compiled round per
