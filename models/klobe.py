@@ -80,9 +80,8 @@ solve is compiled per (parameter count, light count, batch), so
   of the BTF's lights (held-out or sparse lights) is padded the same way to all its lights, and the CV folds of
   ``select="cv"`` of a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields to the fit's light bucket, so they
   run the programs compiled for the full fit instead of their own;
-* fields are solved in batches padded to a power of two (small fits) or to :data:`MAX_BATCH` (the others); padded
-  rows and dark fields start on null lobes, where they are stationary, so the LM is done with them before its
-  first step;
+* fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
+  start on null lobes, where they are stationary, so the LM is done with them before its first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
   refilled lanes (an initialisation, one compile per lane width (two widths, shared by every batch size), a
   gather and a scatter per lane width and batch size, a finalisation): the same iterations per field,
@@ -153,8 +152,8 @@ _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
 #: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.
 LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
-#: Largest batch handed to one solve_batched call: a chunk solved in lanes is padded to it, a small one
-#: (:data:`ONE_LOOP_FIELDS`) to a power of two, so only a few shapes are ever compiled.
+#: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
+#: shapes are ever compiled.
 MAX_BATCH = 8192
 #: A padded light: below the horizon of every lobe axis (which has z > 0), so every lobe is 0 there.
 PAD_LIGHT = (0.0, 0.0, -1.0)
@@ -163,10 +162,13 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: on 16^2 texels x 81 views (20,736 fields, k = 2, 2-core CPU at load 7-10) one loop compiled in 33 s instead of
 #: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.  (The lanes have
 #: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
-#: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call's batches are padded to
-#: :data:`MAX_BATCH` and run the lanes compiled for the full-size fits (same parameter count and light count),
-#: so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81 Bonn views = 2,624 fields) compile none
-#: of their own (their one loop had compiled 3.6 s per lobe count).  The price: an RTI capture of 2,049-4,096
+#: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call runs the LM rounds compiled for the
+#: full-size fits (same parameter count, light count and lane width; only its initialisation, gathers and
+#: scatters are compiled for its batch size), so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81
+#: Bonn views = 2,624 fields) compile no LM round of their own (their one loop had compiled 3.6 s per lobe
+#: count).  (Padding such a call's batch to MAX_BATCH would share those small programs too, but moved 10 of 200
+#: fields of tests/models/test_compile_buckets.py's small fit by more than 1e-4 of their maximum: the LM stops
+#: where the last bits of a wider batch take it.)  The price: an RTI capture of 2,049-4,096
 #: pixels now runs lanes compiled for its exact light count (about the one loop's compile time for a capture on
 #: its own, but not shared with captures of other light counts, as the one loop's light buckets were).
 ONE_LOOP_FIELDS = 2048
@@ -657,10 +659,8 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     if select == "cv" and k > 1:
         fold_of = cv_folds(len(lights), int(folds), seed)
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
+    batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     small = n_fields <= ONE_LOOP_FIELDS
-    # A small call's one loop is compiled per batch anyway; the lanes' batches are all MAX_BATCH (padded rows
-    # start on null lobes, done before the first round), so every lane program is shared across chunk sizes.
-    batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1)))))) if small else MAX_BATCH
     # The light count whose shapes the solves of a chunk of at most SHARED_SHAPE_FIELDS fields share (module
     # docstring, "Compiled shapes"): the fit's for its CV folds, and the BTF's unless the fit is small (a small
     # fit's power-of-two buckets are shared across light counts anyway; an RTI capture is fitted on some of its
