@@ -89,8 +89,6 @@ def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
     studies that report no fit time: a fit's wall time with another beside it is not its own, and its record
     says so (``"side_by_side": true``).  Fits already cached, and ``raw``, are skipped; an error is raised here
     as ``fit_model`` would raise it."""
-    from concurrent.futures import ThreadPoolExecutor
-
     from btfbench.models import get_model  # lazy: the models import jax
 
     threads = PREFIT_THREADS if threads is None else int(threads)
@@ -112,12 +110,7 @@ def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
         fit_btf(model, btf, options).save(path, overwrite=True)
         return json.dumps(key, sort_keys=True)
 
-    if len(todo) < 2 or threads < 2:
-        done = [one(job) for job in todo]
-    else:
-        with ThreadPoolExecutor(max_workers=int(threads), thread_name_prefix="btfbench-prefit") as pool:
-            done = list(pool.map(one, todo))
-    ctx.prefitted.update(done)
+    ctx.prefitted.update(key for key, _ in side_by_side(ctx, one, todo, threads))
 
 
 def side_by_side(ctx: RunContext, fn, jobs, threads: int | None = None) -> list:

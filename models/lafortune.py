@@ -469,20 +469,20 @@ class Lafortune(Model):
         out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
                np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
         block = max(1, BATCH_PROBLEMS // n_starts)  # texels per call; all their starts together
+        pad = np.zeros(n_params, np.float32)
+        pad[1:] = np.tile(np.asarray(NULL_LOBE, np.float32), int(self.lobes))
         for b0 in range(0, n, block):
             b1 = min(n, b0 + block)
             width = b1 - b0
             count = n_starts * width
-            x0 = x0_all[:, b0:b1].reshape(-1, n_params)  # [S * width, P], start-major
-            data = np.tile(lum_t[b0:b1], (n_starts, 1))  # [S * width, M]
             size = problem_bucket(count)
-            if size > count:
-                # Padding problems (MIN_PROBLEMS): data 0 and every term 0 (rho_d = rho_s = 0), so the residual
-                # and the gradient are exactly 0 and the LM is done with them before its first step.
-                pad = np.zeros(n_params, np.float32)
-                pad[1:] = np.tile(np.asarray(NULL_LOBE, np.float32), int(self.lobes))
-                x0 = np.concatenate([x0, np.broadcast_to(pad, (size - count, n_params))], axis=0)
-                data = np.concatenate([data, np.zeros((size - count, data.shape[1]), data.dtype)], axis=0)
+            # Padding problems (MIN_PROBLEMS) after the real ones: data 0 and every term 0 (rho_d = rho_s = 0), so
+            # the residual and the gradient are exactly 0 and the LM is done with them before its first step.
+            x0 = np.empty((size, n_params), np.float32)
+            x0[:count] = x0_all[:, b0:b1].reshape(-1, n_params)  # [S * width, P], start-major
+            x0[count:] = pad
+            data = np.zeros((size, lum_t.shape[1]), lum_t.dtype)
+            data[:count].reshape(n_starts, width, -1)[:] = lum_t[b0:b1]  # each start's copy of the texels' rows
             res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
                                 lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
                                 broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS,
