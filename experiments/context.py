@@ -9,6 +9,7 @@ from typing import Any
 from btfbench.experiments.config import Config, ModelSpec
 from btfbench.experiments.step_results import RunResults
 from btfbench.experiments.store import Store
+from btfbench.fitting.memo import StageMemo
 
 __all__ = ["FitEntry", "RunContext"]
 
@@ -44,6 +45,9 @@ class RunContext:
     #: Cache keys (JSON) of the fits :func:`btfbench.experiments.services.prefit` made in this run: loaded by
     #: ``fit_model`` like cached ones, but recorded as fitted here.
     prefitted: set[str] = field(default_factory=set)
+    #: Intermediate fit states shared by this run's fits (:mod:`btfbench.fitting.memo`: klobe's k = 1..4 fits on
+    #: one BTF solve each stage once).
+    stage_memo: StageMemo = field(default_factory=StageMemo)
 
     def entry(self, material: str, label: str) -> FitEntry | None:
         for e in self.entries:

@@ -64,7 +64,7 @@ def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=N
         if cached or prefitted:
             fit = load_fit(path)
         else:
-            fit = fit_btf(model, btf, options)
+            fit = fit_btf(model, btf, options, memo=ctx.stage_memo)
             fit.save(path, overwrite=True)
         # Fit time without jax compilation (btfbench.fitting.compile_clock): the first fit of a shape in a
         # process would otherwise carry the compile of every later one.
@@ -107,7 +107,7 @@ def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
 
     def one(job):
         btf, model, options, key, path = job
-        fit_btf(model, btf, options).save(path, overwrite=True)
+        fit_btf(model, btf, options, memo=ctx.stage_memo).save(path, overwrite=True)
         return json.dumps(key, sort_keys=True)
 
     ctx.prefitted.update(key for key, _ in side_by_side(ctx, one, todo, threads))

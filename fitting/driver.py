@@ -33,6 +33,7 @@ from btfbench.data.chunks import field_colour, iter_chunks, light_indices, prefe
 from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
 from btfbench.fitting.compile_clock import compile_clock, counting_into, open_clocks
+from btfbench.fitting.memo import StageMemo, using
 from btfbench.fitting.options import INDEPENDENT_CHUNK_TEXELS, MAX_FIT_THREADS, STREAM_CHUNK_TEXELS, FitOptions
 
 __all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights",
@@ -148,7 +149,7 @@ def _tile_chunks(btf, options: FitOptions, y0: int, y1: int):
     return iter_chunks(btf, fitted_lights(btf, options), options.chunk_texels, y0=y0, y1=y1)
 
 
-def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None):
+def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None, session=None):
     """Fit the texel rows ``y0:y1`` (a tile of :func:`btfbench.data.chunks.tile_bounds`) of an independent-texel
     model; returns ``(params, stats, colour, nonfinite)`` for those rows only (``[V, y1 - y0, W, ...]`` or
     ``[y1 - y0, W, ...]``).
@@ -157,6 +158,8 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None):
     :func:`btfbench.data.chunks.iter_chunks` over all rows, so a fit assembled from tiles -- in one process
     (:func:`fit_btf`) or on a cluster (:mod:`btfbench.fitting.distributed`) -- is bit for bit the same.
     ``chunks``: those chunks already read (:func:`fit_btf` reads the next tile while this one is fitted).
+    ``session``: the fit's :class:`btfbench.fitting.memo.MemoSession`, active on this thread while the model
+    fits the chunks (``None``: no memo).
     """
     lights = fitted_lights(btf, options)
     views = np.asarray(btf.views, dtype=np.float32)
@@ -168,7 +171,8 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None):
         n = chunk.lum.shape[-1]
         rows = chunk.y1 - chunk.y0
         r0, r1 = chunk.y0 - y0, chunk.y1 - y0
-        p, s = model.fit_chunk(chunk.lum, views, light_vecs, options)
+        with using(session):
+            p, s = model.fit_chunk(chunk.lum, views, light_vecs, options)
         p = {k: np.array(v, dtype=np.float32) for k, v in p.items()}
         s = {k: np.asarray(v) for k, v in s.items()}
         fb = np.array(s.get("fallback", np.zeros(p[next(iter(p))].shape[:2 if model.per_view else 1], bool)),
@@ -228,7 +232,7 @@ def fit_threads(options: FitOptions, n_tiles: int) -> int:
     return max(1, min(wanted, int(n_tiles)))
 
 
-def _fit_chunks(model, btf, options: FitOptions):
+def _fit_chunks(model, btf, options: FitOptions, session=None):
     """Tile loop over independent texels (:func:`btfbench.data.chunks.tile_bounds`, one chunk per tile, the
     tiling of a distributed fit): ``(params, stats, colour, nonfinite, threads)``, the arrays as in :class:`Fit`.
 
@@ -255,7 +259,7 @@ def _fit_chunks(model, btf, options: FitOptions):
 
     def fit_one(y0, y1, chunks):
         nonlocal nonfinite
-        *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks)
+        *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks, session=session)
         with lock:
             place_tile(model, target, part, y0, y1)
             nonfinite += tile_nonfinite
@@ -317,15 +321,20 @@ def _run_threads(fit_one, work, threads: int) -> None:
         raise errors.get()
 
 
-def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
+def fit_btf(model, btf, options: FitOptions | None = None, memo: StageMemo | None = None) -> Fit:
     """Fit ``model`` to ``btf``; returns a :class:`btfbench.data.fit.Fit`.  Never raises for a bad texel.
 
     Parameter arrays: ``[V, H, W, *shape]`` (per-view models) or ``[H, W, *shape]``; stats ``converged``,
     ``iterations``, ``loss``, ``fallback``: ``[V, H, W]`` or ``[H, W]``; colour ``[V, H, W, 3]`` or ``[H, W, 3]``.
     ``options.light_mask`` restricts the fit to some lights (held out ones are listed in the record).
+
+    ``memo``: intermediate states shared with the other fits made with it (:mod:`btfbench.fitting.memo`; klobe's
+    stages).  Where this fit continued from another's states, ``fit_wall_s`` and ``compile_s`` add that fit's
+    to this one's own (``own_wall_s``, ``own_compile_s``), and ``continued_from`` names it.
     """
     options = resolved_fit_options(model, options)
     fitted_lights(btf, options)  # validate the light mask before any work
+    session = None if memo is None or model.couples_texels else memo.session(model.label)
     t0 = time.perf_counter()
     extra = None
     with compile_clock() as clock:
@@ -334,12 +343,20 @@ def fit_btf(model, btf, options: FitOptions | None = None) -> Fit:
             params, stats, colour, nonfinite = result[:4]
             extra = getattr(result, "record", None)
         else:
-            params, stats, colour, nonfinite, threads = _fit_chunks(model, btf, options)
+            params, stats, colour, nonfinite, threads = _fit_chunks(model, btf, options, session)
             extra = {"fit_threads": int(threads)}
     wall = time.perf_counter() - t0
     # compile_s: wall seconds of jax compilation inside the fit, in any of its threads
     # (btfbench.fitting.compile_clock); fit_wall_s includes it.
-    extra = {**(extra or {}), "compile_s": float(clock.seconds)}
+    compile_s = float(clock.seconds)
+    extra = {**(extra or {}), "compile_s": compile_s}
+    if session is not None:
+        sources = session.continued_from()
+        if sources:
+            extra.update(own_wall_s=wall, own_compile_s=compile_s, continued_from=sources,
+                         compile_s=compile_s + sum(s["compile_s"] for s in sources))
+            wall += sum(s["fit_wall_s"] for s in sources)
+        session.finish(wall, extra["compile_s"])
     return assemble_fit(model, btf, options, params, stats, colour, nonfinite, wall, extra)
 
 

@@ -64,7 +64,11 @@ Initialisation and the "more lobes never fit worse" guarantee (:func:`fit_fields
    (peak value ``e^-30`` of the field maximum) is kept.
 
 So the loss of k+1 lobes is never above the loss of k lobes on the same field (up to the null lobe, < 1e-12
-relative).  Dark fields (max <= :data:`btfbench.data.chunks.DARK_LUMINANCE`) get null lobes ``(0, 0, 0, 1)`` and
+relative).  Stage j of a k-lobe fit is the whole j-lobe fit, so fits of several k on the same fields share their
+stages through the fit driver's :class:`btfbench.fitting.memo.StageMemo` (the experiment runner's fits of
+k = 1..4, the main stages and CV folds of ``select="cv"``): a fit continues from the deepest stage stored for
+exactly its fields, lights and settings, with the same result bit for bit; the memo module says how its fit time
+is accounted.  Dark fields (max <= :data:`btfbench.data.chunks.DARK_LUMINANCE`) get null lobes ``(0, 0, 0, 1)`` and
 loss 0; fields with non-finite samples get null lobes with ``fallback = True`` and loss
 :data:`btfbench.fitting.solvers.lm.LOSS_NONFINITE`; neither disturbs the others.
 
@@ -108,6 +112,7 @@ import numpy as np
 
 from btfbench.data.chunks import DARK_LUMINANCE
 from btfbench.fitting import init as pinit
+from btfbench.fitting import memo
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
 from btfbench.fitting.options import LMOptions
 
@@ -569,17 +574,32 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
         start = _null_where(_inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), kappa, h_cap), dark)
         result = _solve(start, _pad_axis(fields, n_padded), lights_padded, options, limits)
         return [(result.params, result.converged)], result.iterations, result.fallback
-    starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
-    theta, loss, converged, iterations, fallback = _better_candidate(
-        _solve(starts, target2, lights_padded, options, limits))
-    target = target2[:b]
-    stages = [(theta, converged)]
-    for _ in range(2, k + 1):
+    session = memo.active()
+    key = None
+    if session is not None:
+        key = memo.content_key("klobe-stages", np.asarray(fields), np.asarray(dark), lights_host, np.asarray(lowpass),
+                               n_padded, options, limits)
+    stored = [] if key is None else session.stages(key, k)
+    if stored:  # stages 1..J of an earlier fit on exactly these fields and settings (fitting/memo.py)
+        theta, loss, converged, iterations, fallback = (jnp.asarray(x) for x in stored[-1])
+        stages = [(jnp.asarray(s[0]), jnp.asarray(s[2])) for s in stored]
+        target = _pad_axis(fields, n_padded)  # the values of the first stage's target2[:b]
+    else:
+        starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
+        theta, loss, converged, iterations, fallback = _better_candidate(
+            _solve(starts, target2, lights_padded, options, limits))
+        target = target2[:b]
+        stages = [(theta, converged)]
+        if key is not None:
+            session.put(key, 1, (theta, loss, converged, iterations, fallback))
+    for j in range(len(stages) + 1, k + 1):
         start = _next_start(theta, fields, dark, lights, lowpass, kappa, h_cap)
         stage = _solve(start, target, lights_padded, options, limits)
         theta, loss, converged, iterations, fallback = _keep_better(stage, theta, loss, converged, iterations,
                                                                     fallback)
         stages.append((theta, converged))
+        if key is not None:
+            session.put(key, j, (theta, loss, converged, iterations, fallback))
     return stages, iterations, fallback
 
 
