@@ -156,6 +156,9 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
             yield field_prediction(fit, model, None, view_vec, light_vecs)
             continue
         ids, weights = light_weights_host(fit.view_sampling, view_vec)  # 4-nearest views, snapped if measured
+        if weights[0] == 1.0 and not weights[1:].any():  # a measured view: its own field (1 x y is y)
+            yield field_prediction(fit, model, int(ids[0]), view_vec, light_vecs)
+            continue
         lum = rgb = None
         for fid, wt in zip(ids.tolist(), weights.tolist()):
             if wt <= 0:
@@ -283,34 +286,47 @@ def score(btf, fit, lights=None) -> dict:
     max_err = 0.0
     over = 0
     light_vecs = btf.lights[li]
+    all_lights = np.array_equal(li, np.arange(btf.n_lights))
+    rings = [(float(r), light_ring == r) for r in np.unique(light_ring)]
+    n_samples = len(li) * btf.height * btf.width
+    # The Delta E subsample: every step-th of a view's samples in (light, y, x) order.
+    sub_l, sub_rest = np.divmod(np.arange(0, n_samples, -(-n_samples // DELTA_E_SAMPLES)), btf.height * btf.width)
+    sub_y, sub_x = np.divmod(sub_rest, btf.width)
+    # The loop skips copies that change nothing (all lights: no light gather; no non-finite value: no
+    # replacement): the values, and every sum's order, are those of the plain formulas.
     for v, (y_pred, rgb_pred) in enumerate(iter_reconstruction(fit, btf.views, light_vecs)):
-        data = np.asarray(btf.data[v], np.float32)[li]  # [L', H, W, 3]
-        data = np.where(np.isfinite(data), data, np.float32(0))
+        data = np.asarray(btf.data[v], np.float32)  # [L', H, W, 3]
+        if not all_lights:
+            data = data[li]
+        finite = np.isfinite(data)
+        if not finite.all():
+            data = np.where(finite, data, np.float32(0))
         y_data = luminance(data)
-        bad = ~np.isfinite(y_pred) | ~np.isfinite(rgb_pred).all(axis=-1)
-        nan_count += int(bad.sum())
-        y_pred = np.where(bad, 0.0, y_pred)
-        rgb_pred = np.where(bad[..., None], 0.0, rgb_pred)
+        rgb_finite = np.isfinite(rgb_pred)
+        bad = ~np.isfinite(y_pred) | ~(rgb_finite[..., 0] & rgb_finite[..., 1] & rgb_finite[..., 2])
+        n_bad = int(np.count_nonzero(bad))
+        nan_count += n_bad
+        if n_bad:
+            y_pred = np.where(bad, 0.0, y_pred)
+            rgb_pred = np.where(bad[..., None], 0.0, rgb_pred)
         err = np.abs(y_pred.astype(np.float64) - y_data)
-        abs_sum += float(err.sum())
+        err_sum = float(err.sum())
+        abs_sum += err_sum
         sq_sum += float((err * err).sum())
         count += err.size
         tail.add(err)
         max_err = max(max_err, float(err.max()))
-        over += int((err > TAIL_THRESHOLD).sum())
-        flat_data, flat_pred = data.reshape(-1, 3), rgb_pred.reshape(-1, 3)
-        step = -(-flat_data.shape[0] // DELTA_E_SAMPLES)
-        sub = flat_data[::step]
+        over += int(np.count_nonzero(err > TAIL_THRESHOLD))
+        sub = data[sub_l, sub_y, sub_x]
         # Dispatched asynchronously: the next view's prediction overlaps this view's Delta E.
-        de_sum = de_sum + delta_e2000_sum(sub, flat_pred[::step]) / sub.shape[0]
+        de_sum = de_sum + delta_e2000_sum(sub, rgb_pred[sub_l, sub_y, sub_x]) / sub.shape[0]
         ring = float(view_ring[v])
-        vr_sum[ring] = vr_sum.get(ring, 0.0) + float(err.sum())
+        vr_sum[ring] = vr_sum.get(ring, 0.0) + err_sum
         vr_cnt[ring] = vr_cnt.get(ring, 0) + err.size
         per_light = err.reshape(err.shape[0], -1).sum(axis=1)
-        for r in np.unique(light_ring):
-            sel = light_ring == r
-            lr_sum[float(r)] = lr_sum.get(float(r), 0.0) + float(per_light[sel].sum())
-            lr_cnt[float(r)] = lr_cnt.get(float(r), 0) + int(sel.sum()) * btf.height * btf.width
+        for r, sel in rings:
+            lr_sum[r] = lr_sum.get(r, 0.0) + float(per_light[sel].sum())
+            lr_cnt[r] = lr_cnt.get(r, 0) + int(sel.sum()) * btf.height * btf.width
     rmse = float(np.sqrt(sq_sum / count))
     n_fit_lights = len(fit.record.get("fitted_lights", range(len(fit.light_sampling))))
     memory = int(model.memory_bytes(fit.height, fit.width, len(fit.view_sampling), n_fit_lights))
