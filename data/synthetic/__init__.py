@@ -87,6 +87,7 @@ into :class:`btfbench.data.io.native.NativeWriter` (any size, 256^2 is 5 GB); :f
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -227,11 +228,45 @@ def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo200
                     view_sampling=view_sampling, lobes=lobes, settings=settings)
     data = np.empty(scene.shape, dtype=np.float32)
     capture = _Capture(measured, seed)
-    for i in _progress(range(scene.shape[0]), scene.shape[0], progress, material):
-        data[i] = capture(scene.render_view(i), i)
+    with contextlib.closing(_captured_views(scene, capture, progress, material)) as views:
+        for i, rf in enumerate(views):
+            data[i] = rf
     return BTF(data=data, view_sampling=scene.view_sampling, light_sampling=scene.light_sampling,
                name=capture.name(material), meta=capture.meta(scene.meta, data.size),
                truth=capture.truth(scene.truth))
+
+
+#: Views rendered (and captured) side by side by :func:`generate` and :func:`generate_to`: the renderer's
+#: einsum / exp / log and the capture's noise and JPEG release the GIL.
+RENDER_THREADS = 2
+
+
+def _captured_views(scene, capture, progress: bool, desc: str):
+    """Each view's captured reflectance field ``[L, N, N, 3]``, in view order, with up to
+    :data:`RENDER_THREADS` views rendered and captured at once (at most that many views ahead in memory).  The
+    values do not depend on the threads: a view is rendered from the scene alone and captured from its own
+    seeded stream (:func:`btfbench.data.synthetic.measured.measure_view`); its capture info is recorded in view
+    order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = scene.shape[0]
+
+    def one(i):
+        return capture.process(scene.render_view(i), i)
+
+    views = iter(_progress(range(n), n, progress, desc))
+    threads = max(1, min(RENDER_THREADS, n))
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="btfbench-render")
+    try:
+        pending = [pool.submit(one, i) for i in range(threads)]
+        for i in views:
+            rf, info = pending.pop(0).result()
+            if i + threads < n:
+                pending.append(pool.submit(one, i + threads))
+            capture.record(info)
+            yield rf
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # on an error or Ctrl-C: no render left running
 
 
 class _Capture:
@@ -243,15 +278,19 @@ class _Capture:
         self.shifts: list[np.ndarray] = []
         self.clipped = 0
 
-    def __call__(self, rf: np.ndarray, view: int) -> np.ndarray:
+    def process(self, rf: np.ndarray, view: int):
+        """``(captured rf, info)`` of view ``view`` (thread-safe: reads only the settings and the seed)."""
         if self.settings is None:
-            return rf
+            return rf, None
         from btfbench.data.synthetic.measured import measure_view
 
-        out, info = measure_view(rf, view, self.settings, self.seed)
-        self.shifts.append(info["shift_px"])
-        self.clipped += info["clipped"]
-        return out
+        return measure_view(rf, view, self.settings, self.seed)
+
+    def record(self, info) -> None:
+        """Add one view's capture info (call in view order)."""
+        if info is not None:
+            self.shifts.append(info["shift_px"])
+            self.clipped += info["clipped"]
 
     def name(self, material: str) -> str:
         return material if self.settings is None else f"{material}-measured"
@@ -286,8 +325,9 @@ def generate_to(path, material: str, texels: int = 64, sampling: str | Sampling 
     with NativeWriter(path, scene.shape, scene.view_sampling, scene.light_sampling, capture.name(material),
                       dtype=dtype, source=capture.meta(scene.meta, 0).get("source", ""), meta=scene.meta,
                       truth=scene.truth, overwrite=overwrite) as w:
-        for i in _progress(range(scene.shape[0]), scene.shape[0], progress, material):
-            w.data[i] = capture(scene.render_view(i), i).astype(dtype)
+        with contextlib.closing(_captured_views(scene, capture, progress, material)) as views:
+            for i, rf in enumerate(views):
+                w.data[i] = rf.astype(dtype)
         # The writer reads meta and truth when it closes: the capture's shifts and clipped count are known now.
         w.meta = capture.meta(scene.meta, int(np.prod(scene.shape)))
         w.truth = capture.truth(scene.truth)

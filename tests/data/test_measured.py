@@ -159,3 +159,38 @@ def test_settings_are_checked():
                               ("yes", "expected true/false")]:
         with pytest.raises(ValueError, match=fragment.replace("[", r"\[").replace("]", r"\]")):
             measured_settings(options)
+
+
+@pytest.mark.parametrize("material", ["knitted_wool", "lafortune"])
+def test_views_rendered_side_by_side_equal_one_at_a_time(monkeypatch, material):
+    """generate renders RENDER_THREADS views at once; the values, the capture's per-view shifts (in view order)
+    and its clipped count do not depend on it."""
+    import btfbench.data.synthetic as synthetic
+
+    st = MeasuredSettings(registration_per="image")
+    monkeypatch.setattr(synthetic, "RENDER_THREADS", 1)
+    one = generate(material, texels=8, sampling=SMALL, seed=3, measured=st)
+    monkeypatch.setattr(synthetic, "RENDER_THREADS", 3)
+    three = generate(material, texels=8, sampling=SMALL, seed=3, measured=st)
+    np.testing.assert_array_equal(three.data, one.data)
+    np.testing.assert_array_equal(three.truth["registration_shift_px"], one.truth["registration_shift_px"])
+    assert three.meta == one.meta
+
+
+def test_an_error_in_a_rendered_view_stops_generate_to_and_leaves_nothing(tmp_path, monkeypatch):
+    import btfbench.data.synthetic.render as render
+
+    calls = []
+    original = render.HeightfieldRenderer.render_view
+
+    def failing(self, view):
+        calls.append(1)
+        if len(calls) == 4:
+            raise RuntimeError("render failed")
+        return original(self, view)
+
+    monkeypatch.setattr(render.HeightfieldRenderer, "render_view", failing)
+    with pytest.raises(RuntimeError, match="render failed"):
+        generate_to(tmp_path / "x.btfn", "corduroy", texels=8, sampling=SMALL, seed=1)
+    assert not (tmp_path / "x.btfn").exists() and list(tmp_path.iterdir()) == []
+    assert len(calls) <= 4 + 2  # the views already submitted finish; no later one starts
