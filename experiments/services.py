@@ -117,11 +117,16 @@ def side_by_side(ctx: RunContext, fn, jobs, threads: int | None = None) -> list:
     """``[(fn(job), records), ...]`` in the order of ``jobs``, ``threads`` (default :data:`PREFIT_THREADS`) jobs
     at a time; ``records`` are the store records each job made (``Store.buffered_records``), for the caller to
     add in that order.  Only for steps whose time no table reports (a score beside another is slower than
-    alone); the first error is raised, as a loop would raise it."""
+    alone); the first error is raised, as a loop would raise it.  Each job's fits use at most its share of the
+    cores (:func:`btfbench.fitting.threads.capped`)."""
+    import contextlib
     from concurrent.futures import ThreadPoolExecutor
 
-    def one(job):
-        with ctx.store.buffered_records() as records:
+    from btfbench.fitting.threads import available_cores, capped
+
+    def one(job, cores=None):
+        with ctx.store.buffered_records() as records, (contextlib.nullcontext() if cores is None
+                                                       else capped(cores)):
             result = fn(job)
         return result, records
 
@@ -129,8 +134,10 @@ def side_by_side(ctx: RunContext, fn, jobs, threads: int | None = None) -> list:
     threads = PREFIT_THREADS if threads is None else int(threads)
     if len(jobs) < 2 or threads < 2:
         return [one(job) for job in jobs]
+    # Each job's fits get their share of the cores (btfbench.fitting.threads), not all of them each.
+    share = max(1, available_cores() // threads)
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="btfbench-side") as pool:
-        return list(pool.map(one, jobs))
+        return list(pool.map(lambda job: one(job, share), jobs))
 
 
 def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):

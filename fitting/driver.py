@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 import queue
 import sys
 import threading
@@ -34,6 +33,7 @@ from btfbench.data.fit import STAT_NAMES, Fit
 from btfbench.data.provenance import code_version
 from btfbench.fitting.compile_clock import compile_clock, counting_into, open_clocks
 from btfbench.fitting.memo import StageMemo, using
+from btfbench.fitting.threads import available_cores, lending
 from btfbench.fitting.options import INDEPENDENT_CHUNK_TEXELS, MAX_FIT_THREADS, STREAM_CHUNK_TEXELS, FitOptions
 
 __all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights",
@@ -149,7 +149,7 @@ def _tile_chunks(btf, options: FitOptions, y0: int, y1: int):
     return iter_chunks(btf, fitted_lights(btf, options), options.chunk_texels, y0=y0, y1=y1)
 
 
-def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None, session=None):
+def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None, session=None, lend: int = 1):
     """Fit the texel rows ``y0:y1`` (a tile of :func:`btfbench.data.chunks.tile_bounds`) of an independent-texel
     model; returns ``(params, stats, colour, nonfinite)`` for those rows only (``[V, y1 - y0, W, ...]`` or
     ``[y1 - y0, W, ...]``).
@@ -159,7 +159,7 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None, ses
     (:func:`fit_btf`) or on a cluster (:mod:`btfbench.fitting.distributed`) -- is bit for bit the same.
     ``chunks``: those chunks already read (:func:`fit_btf` reads the next tile while this one is fitted).
     ``session``: the fit's :class:`btfbench.fitting.memo.MemoSession`, active on this thread while the model
-    fits the chunks (``None``: no memo).
+    fits the chunks (``None``: no memo); ``lend``: threads lent to the model (:mod:`btfbench.fitting.threads`).
     """
     lights = fitted_lights(btf, options)
     views = np.asarray(btf.views, dtype=np.float32)
@@ -171,7 +171,7 @@ def fit_tile(model, btf, options: FitOptions, y0: int, y1: int, chunks=None, ses
         n = chunk.lum.shape[-1]
         rows = chunk.y1 - chunk.y0
         r0, r1 = chunk.y0 - y0, chunk.y1 - y0
-        with using(session):
+        with using(session), lending(lend):
             p, s = model.fit_chunk(chunk.lum, views, light_vecs, options)
         p = {k: np.array(v, dtype=np.float32) for k, v in p.items()}
         s = {k: np.asarray(v) for k, v in s.items()}
@@ -216,28 +216,26 @@ def _in_dask_task() -> bool:
 
 
 def fit_threads(options: FitOptions, n_tiles: int) -> int:
-    """Threads a fit of ``n_tiles`` tiles uses: ``options.threads``, or for 0 one per available core (at most
-    :data:`btfbench.fitting.options.MAX_FIT_THREADS`), and 1 in a task on a Dask worker (a cluster gets its
-    parallelism from its workers: ``btfbench run --workers N`` starts one single-threaded worker per core);
-    never more than the tiles."""
+    """Threads a fit of ``n_tiles`` tiles uses: ``options.threads``, or for 0 one per available core
+    (:func:`btfbench.fitting.threads.available_cores`, at most :data:`btfbench.fitting.options.MAX_FIT_THREADS`),
+    and 1 in a task on a Dask worker (a cluster gets its parallelism from its workers: ``btfbench run --workers
+    N`` starts one single-threaded worker per core); never more than the tiles."""
     wanted = int(options.threads)
     if wanted <= 0 and _in_dask_task():
         wanted = 1
     if wanted <= 0:
-        try:
-            cores = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            cores = os.cpu_count() or 1
-        wanted = min(cores, MAX_FIT_THREADS)
+        wanted = min(available_cores(), MAX_FIT_THREADS)
     return max(1, min(wanted, int(n_tiles)))
 
 
 def _fit_chunks(model, btf, options: FitOptions, session=None):
     """Tile loop over independent texels (:func:`btfbench.data.chunks.tile_bounds`, one chunk per tile, the
-    tiling of a distributed fit): ``(params, stats, colour, nonfinite, threads)``, the arrays as in :class:`Fit`.
+    tiling of a distributed fit): ``(params, stats, colour, nonfinite, threads, lent)``, the arrays as in
+    :class:`Fit`.
 
-    One tile: fitted here while nothing else runs.  Several: ``threads`` (:func:`fit_threads`) worker threads
-    each take the next tile, fit it (:func:`fit_tile`) and place it; XLA runs a computation on the calling
+    One tile: fitted here while nothing else runs, the fit threads lent to the model (``lent``,
+    :mod:`btfbench.fitting.threads`: klobe solves its batches side by side).  Several: ``threads``
+    (:func:`fit_threads`) worker threads each take the next tile, fit it (:func:`fit_tile`) and place it; XLA runs a computation on the calling
     thread and releases the GIL, so on a 2-core CPU two tiles side by side fitted klobe k = 2 1.44x faster than
     one after the other (one XLA CPU computation of the batch-last LM keeps about one core busy).  The tiles are
     read in order by one background thread (:func:`btfbench.data.chunks.prefetch`, one tile ahead), so a data
@@ -248,6 +246,8 @@ def _fit_chunks(model, btf, options: FitOptions, session=None):
     target = empty_fit_arrays(model, btf, options)
     bounds = tile_bounds(btf.height, btf.width, options.chunk_texels)
     threads = fit_threads(options, len(bounds))
+    # One tile: the fit threads it leaves idle are lent to the model (btfbench.fitting.threads).
+    lend = fit_threads(options, MAX_FIT_THREADS) if len(bounds) == 1 else 1
     bar = None
     if options.progress:
         from tqdm import tqdm
@@ -259,7 +259,7 @@ def _fit_chunks(model, btf, options: FitOptions, session=None):
 
     def fit_one(y0, y1, chunks):
         nonlocal nonfinite
-        *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks, session=session)
+        *part, tile_nonfinite = fit_tile(model, btf, options, y0, y1, chunks=chunks, session=session, lend=lend)
         with lock:
             place_tile(model, target, part, y0, y1)
             nonfinite += tile_nonfinite
@@ -278,7 +278,7 @@ def _fit_chunks(model, btf, options: FitOptions, session=None):
     finally:
         if bar is not None:
             bar.close()
-    return (*target, nonfinite, threads)
+    return (*target, nonfinite, threads, lend)
 
 
 def _run_threads(fit_one, work, threads: int) -> None:
@@ -343,8 +343,8 @@ def fit_btf(model, btf, options: FitOptions | None = None, memo: StageMemo | Non
             params, stats, colour, nonfinite = result[:4]
             extra = getattr(result, "record", None)
         else:
-            params, stats, colour, nonfinite, threads = _fit_chunks(model, btf, options, session)
-            extra = {"fit_threads": int(threads)}
+            params, stats, colour, nonfinite, threads, lend = _fit_chunks(model, btf, options, session)
+            extra = {"fit_threads": int(threads), "lent_threads": int(lend)}
     wall = time.perf_counter() - t0
     # compile_s: wall seconds of jax compilation inside the fit, in any of its threads
     # (btfbench.fitting.compile_clock); fit_wall_s includes it.

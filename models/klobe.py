@@ -113,6 +113,7 @@ import numpy as np
 from btfbench.data.chunks import DARK_LUMINANCE
 from btfbench.fitting import init as pinit
 from btfbench.fitting import memo
+from btfbench.fitting import threads as fit_threads
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
 from btfbench.fitting.options import LMOptions
 
@@ -698,7 +699,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),
            "loss": np.empty(n_fields, np.float32), "fallback": np.empty(n_fields, bool)}
-    for start in range(0, n_fields, batch):
+    def one(start):
         part = fields[start:start + batch]
         m = part.shape[0]
         if m < batch:
@@ -708,6 +709,10 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
             out[name][start:start + m] = np.asarray(value)[:m]
+
+    # The batches are independent: solved side by side on the threads the fit driver lends a one-tile fit
+    # (btfbench.fitting.threads), each by the same programs on the same inputs whichever thread takes it.
+    fit_threads.map_ordered(one, range(0, n_fields, batch), fit_threads.lent())
     out["lobes_used"] = lobes_used(out_lobes)
     return out_lobes, out
 

@@ -103,3 +103,56 @@ def test_unset_chunk_follows_the_kind_of_model():
     assert resolved_fit_options(get_model("pca")).chunk_texels == STREAM_CHUNK_TEXELS
     assert resolved_fit_options(get_model("ptm"), FitOptions(chunk_texels=77)).chunk_texels == 77
     assert "threads" not in FitOptions(threads=4).to_json()
+
+
+def test_a_one_tile_klobe_fit_solves_its_batches_on_the_lent_threads(material, monkeypatch):
+    """One tile (the default chunk holds all 64 texels): the driver lends its fit threads to klobe, which solves
+    its batches (3 of 128 fields here) side by side, with the fit memo session of the calling thread; the fit is
+    the one of one thread bit for bit."""
+    import btfbench.models.klobe as klobe
+    from btfbench.fitting.memo import StageMemo
+
+    monkeypatch.setattr(klobe, "MAX_BATCH", 128)  # 384 fields: batches of 128
+    seen = set()
+    original = klobe._fit_batch
+
+    def spy(*args, **kwargs):
+        seen.add(threading.current_thread().name)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(klobe, "_fit_batch", spy)
+    lm = LMOptions(max_iter=30)
+    one = fit_btf(get_model("klobe", lobes=2), material, FitOptions(lm=lm, threads=1))
+    assert one.record["fit_threads"] == 1 and one.record["lent_threads"] == 1
+    assert seen == {threading.current_thread().name}
+    seen.clear()
+    memo = StageMemo()
+    fit_btf(get_model("klobe", lobes=1), material, FitOptions(lm=lm, threads=2), memo=memo)
+    two = fit_btf(get_model("klobe", lobes=2), material, FitOptions(lm=lm, threads=2), memo=memo)
+    assert two.record["fit_threads"] == 1 and two.record["lent_threads"] == 2
+    assert len(seen) == 2 and all(name.startswith("btfbench-batch") for name in seen)
+    assert [s["label"] for s in two.record["continued_from"]] == ["klobe(lobes=1)"]  # the session reached them
+    for name in one.params:
+        assert np.array_equal(one.params[name], two.params[name]), name
+    for name in one.stats:
+        assert np.array_equal(one.stats[name], two.stats[name]), name
+
+
+def test_fits_side_by_side_share_the_cores(monkeypatch):
+    """services.side_by_side caps each job's fits at its share of the cores: two jobs on two cores fit one tile
+    thread each and lend none."""
+    import btfbench.fitting.threads as fthreads
+    from btfbench.experiments.services import side_by_side
+
+    monkeypatch.setattr(fthreads.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    ctx = type("Ctx", (), {"store": type("Store", (), {"buffered_records": staticmethod(_no_records)})()})()
+    options = FitOptions(threads=0)
+    alone = side_by_side(ctx, lambda job: fit_threads(options, 8), [1])
+    together = side_by_side(ctx, lambda job: fit_threads(options, 8), [1, 2], threads=2)
+    assert [r for r, _ in alone] == [2] and [r for r, _ in together] == [1, 1]
+
+
+def _no_records():
+    import contextlib
+
+    return contextlib.nullcontext([])
