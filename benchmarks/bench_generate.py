@@ -5,8 +5,9 @@
     python benchmarks/bench_generate.py --stream /tmp/cord256 --texels 256 --materials corduroy
 
 The split "prepare" (light-only work: shadow maps, diffuse/bounce maps) vs "views" (visible points and
-shading, once per view) shows where the time goes.  ``--stream`` writes through NativeWriter instead of
-holding the BTF in memory.
+shading, once per view, one after the other) shows where the time goes; then ``generate()`` itself, which renders
+``RENDER_THREADS`` views side by side, is timed against that serial total.  ``--stream`` writes through
+NativeWriter instead of holding the BTF in memory.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import time
 import numpy as np
 
 from btfbench.data.colour import luminance
-from btfbench.data.synthetic import MATERIALS, generate_to, prepare
+from btfbench.data.synthetic import MATERIALS, RENDER_THREADS, generate, generate_to, prepare
 
 
 def main() -> None:
@@ -45,6 +46,12 @@ def main() -> None:
         print(f"{material:13s} {args.texels}^2 {args.sampling} {scene.shape[0]}x{scene.shape[1]}: "
               f"prepare {t1 - t0:6.1f} s  views {t2 - t1:6.1f} s  total {t2 - t0:6.1f} s  "
               f"mean Y {y_sum / n:.3f}  max Y {y_max:.3f}", flush=True)
+        if args.texels <= 128:  # generate() holds the BTF in memory
+            t3 = time.perf_counter()
+            generate(material, args.texels, args.sampling, args.seed)
+            t4 = time.perf_counter() - t3
+            print(f"{'':13s} generate() with {RENDER_THREADS} render threads: {t4:6.1f} s "
+                  f"({(t2 - t0) / t4:.2f}x the serial total)", flush=True)
 
 
 if __name__ == "__main__":

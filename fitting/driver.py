@@ -235,9 +235,9 @@ def _fit_chunks(model, btf, options: FitOptions, session=None):
 
     One tile: fitted here while nothing else runs, the fit threads lent to the model (``lent``,
     :mod:`btfbench.fitting.threads`: klobe solves its batches side by side).  Several: ``threads``
-    (:func:`fit_threads`) worker threads each take the next tile, fit it (:func:`fit_tile`) and place it; XLA runs a computation on the calling
-    thread and releases the GIL, so on a 2-core CPU two tiles side by side fitted klobe k = 2 1.44x faster than
-    one after the other (one XLA CPU computation of the batch-last LM keeps about one core busy).  The tiles are
+    (:func:`fit_threads`) worker threads each take the next tile, fit it (:func:`fit_tile`) and place it; XLA
+    runs a computation on the calling thread and releases the GIL, so on a 2-core CPU two tiles side by side
+    fitted klobe k = 2 1.44x faster than one after the other (one XLA CPU computation of the batch-last LM keeps about one core busy).  The tiles are
     read in order by one background thread (:func:`btfbench.data.chunks.prefetch`, one tile ahead), so a data
     source is never read by two threads at once and at most ``threads + 1`` tiles are in memory.  Every tile is
     fitted by the same code on the same chunks whatever the thread that takes it, so the result does not depend
