@@ -110,10 +110,8 @@ def test_bad_input_is_one_clear_line(tmp_path, fit_factory, capsys, monkeypatch)
 
 def test_serves_the_page_on_localhost_until_ctrl_c(tmp_path, fit_factory):
     fit_factory("pca").save(tmp_path / "fit")
-    from tests.reliability.conftest import default_sigint
-
     proc = subprocess.Popen([sys.executable, "-m", "btfbench.cli", "view", str(tmp_path / "fit"), "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline, line = time.monotonic() + 120, ""
         while time.monotonic() < deadline and "serving" not in line:

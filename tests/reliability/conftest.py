@@ -10,7 +10,6 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -69,19 +68,10 @@ def child_env(**extra) -> dict:
     return env
 
 
-def default_sigint() -> None:
-    """``preexec_fn`` of a child that a test interrupts: SIGINT delivered and handled by default, as a terminal's
-    Ctrl-C reaches a foreground process, whatever disposition or mask this test process has for it (a child
-    inherits both; a clean-clone suite run once saw its children ignore SIGINT)."""
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def spawn(*argv, **popen) -> subprocess.Popen:
     """A real ``python -m btfbench.cli ARGV`` child process."""
     return subprocess.Popen([sys.executable, "-m", "btfbench.cli", *map(str, argv)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=popen.pop("env", child_env()),
-                            preexec_fn=popen.pop("preexec_fn", default_sigint), **popen)
+                            stderr=subprocess.PIPE, text=True, env=popen.pop("env", child_env()), **popen)
 
 
 @pytest.fixture
