@@ -5,7 +5,7 @@ difference of luminance Y (:func:`btfbench.data.colour.luminance`) between data 
 (scored) lights.  :func:`score` also reports RMSE and PSNR of luminance (peak 1.0, i.e. linear luminance
 1 = white), errors per view theta ring and per light theta ring (grazing angles are the hard cases), the mean
 CIE Delta E 2000 of the RGB reconstruction (on a regular subsample of at most :data:`DELTA_E_SAMPLES` samples
-per view), and the number of non-finite predictions (``nan_count``; such
+per view, :func:`delta_e_subsample`), and the number of non-finite predictions (``nan_count``; such
 predictions count as 0, a black texel, in every error, as the renderer would show them).
 
 Tail errors, over exactly the samples of the mean (all texels, views and scored lights; the held-out lights
@@ -35,16 +35,20 @@ from btfbench.models.base import Model
 from btfbench.models.raw import light_weights_host
 
 __all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS",
-           "DELTA_E_SAMPLES", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS", "EVAL_LIGHT_BUCKET"]
+           "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS", "EVAL_LIGHT_BUCKET"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
 #: Texels per jitted evaluation call (bounds the memory of one call).
 EVAL_TEXELS = 4096
-#: At most this many (light, texel) samples per view enter the Delta E 2000 mean (a regular stride over the
-#: view's samples; all of them for small BTFs).  :func:`btfbench.data.colour.delta_e2000_sum` runs about
-#: 4-7e6 samples/s on this 2-core CPU, so the full 81 x 81 x 256^2 (4.3e8 samples) would add minutes to a score.
-DELTA_E_SAMPLES = 1 << 16
+#: At most this many (light, texel) samples per view enter the Delta E 2000 mean (:func:`delta_e_subsample`: a
+#: regular stride over the view's samples, shifted from view to view; all of them for BTFs of at most 101 texels
+#: at 81 lights).  :func:`btfbench.data.colour.delta_e2000_sum` runs about 4-7e6 samples/s on this 2-core CPU, so
+#: the full 81 x 81 x 256^2 (4.3e8 samples) would add minutes to a score.  It was 65,536 (2^16) until the Delta E
+#: of a 16^2 x 81 x 81 score (all its 1.7e6 samples) took about 0.24 s of its 0.32-0.37 s; at 8,192 the Delta E
+#: of nine klobe, Lafortune, pca and neural fits of the quick run (16^2) moved by 0.00-0.05 % from the full mean,
+#: and their scores took 0.4-0.7x the time (scratch measurements).
+DELTA_E_SAMPLES = 1 << 13
 #: |dY| above this (linear luminance; 1.0 = white) counts into ``frac_abs_luminance_error_over_0.1``: about 60 %
 #: of the synthetic materials' mean luminance (0.16) and 10x the klobe k = 2 mean error on them.
 TAIL_THRESHOLD = 0.1
@@ -78,8 +82,9 @@ def _luminance_times_colour(model) -> bool:
 
 @functools.lru_cache(maxsize=256)
 def _evaluator(model):
-    """jit(vmap over texels) of the model: (texel params, shared, colour, lights, view) ->
-    ``(rgb [n, L, 3] or None, luminance [n, L] or None)``.
+    """jit(vmap over rows) of the model: (row params, shared, colour, lights, row views) ->
+    ``(rgb [n, L, 3] or None, luminance [n, L] or None)``; a row is one texel of one field (per-view models) or
+    one texel at one view (per-texel models), ``views [n, 3]``.
 
     A luminance-times-colour model (:func:`_luminance_times_colour`) returns only its luminance; the caller forms
     RGB = Y x colour on the host, which is the definition of :meth:`btfbench.models.base.Model.evaluate_rgb`.
@@ -97,7 +102,7 @@ def _evaluator(model):
         rgb = model.evaluate_rgb(params, colour, lights, view)
         return rgb, None if model.rgb_native else model.evaluate(params, lights, view)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, 0)))
 
 
 def _padded(array: np.ndarray, size: int) -> np.ndarray:
@@ -107,66 +112,144 @@ def _padded(array: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([array, np.repeat(array[-1:], size - array.shape[0], axis=0)], axis=0)
 
 
-def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
-    """Luminance ``[L, H, W]`` and RGB ``[L, H, W, 3]`` of one stored field (``field`` None: per-texel model)."""
+def _stacks_fields(model, n_lights: int) -> bool:
+    """True when several fields (or views) of a fit can be evaluated in one call: a per-view model without
+    per-field shared arrays, or a per-texel model (its shared arrays, e.g. the ``neural`` decoder, are the same
+    for every view).  ``pca`` and ``raw`` share per-field arrays, so they are evaluated field by field."""
+    return not model.per_view or not model.shared_shapes(n_lights)
+
+
+def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance ``[F, L, H, W]`` and RGB ``[F, L, H, W, 3]`` of ``F`` stored fields at once.
+
+    ``fields``: ``F`` field indices of a per-view fit (``view_vecs`` then only sets ``F``: per-view models
+    ignore the view), or ``None`` for a per-texel fit, evaluated at each of the ``F`` views ``view_vecs``
+    ``[F, 3]``.  Several fields in one call need :func:`_stacks_fields` (else ``F`` must be 1).  The ``F x H x W``
+    rows are evaluated in calls of at most :data:`EVAL_TEXELS` rows, padded to a power of two by copies of the
+    last row (sliced off); every row is evaluated on its own.
+    """
     n_l = len(fit.light_sampling)
+    view_vecs = np.asarray(view_vecs, np.float32).reshape(-1, 3)
+    n_f = view_vecs.shape[0]
+    if fields is not None and len(fields) != n_f:
+        raise ValueError(f"{len(fields)} fields but {n_f} view vectors")
+    if n_f > 1 and not _stacks_fields(model, n_l):
+        raise ValueError(f"{model.id} shares per-field arrays: evaluate its fields one at a time")
     shared_names = set(model.shared_shapes(n_l))
-    params = fit.field_params(field) if field is not None else dict(fit.params)
-    texel = {k: v for k, v in params.items() if k not in shared_names}
-    shared = {k: jnp.asarray(v) for k, v in params.items() if k in shared_names}
     h, w = fit.height, fit.width
     n = h * w
-    flat = {k: np.asarray(v).reshape((n,) + v.shape[2:]) for k, v in texel.items()}
-    if fit.colour is None:
-        colour = np.ones((n, 3), np.float32)
+    if fields is None:
+        params = dict(fit.params)
+        shared = {k: jnp.asarray(v) for k, v in params.items() if k in shared_names}
+        # One row per (view, texel), view-major: the texel arrays repeated for each view.
+        flat = {k: np.tile(np.asarray(v).reshape((n,) + v.shape[2:]), (n_f,) + (1,) * (v.ndim - 2))
+                for k, v in params.items() if k not in shared_names}
+        colour = np.ones((n, 3), np.float32) if fit.colour is None else np.asarray(fit.colour, np.float32).reshape(n, 3)
+        colour = np.tile(colour, (n_f, 1))
     else:
-        col = fit.colour[field] if field is not None and fit.colour.ndim == 4 else fit.colour
-        colour = np.asarray(col, np.float32).reshape(n, 3)
+        fields = [int(f) for f in fields]
+        shared = {k: jnp.asarray(v[fields[0]]) for k, v in fit.params.items() if k in shared_names}
+        flat = {k: np.asarray(v[fields]).reshape((n_f * n,) + v.shape[3:])
+                for k, v in fit.params.items() if k not in shared_names}
+        if fit.colour is None:
+            colour = np.ones((n_f * n, 3), np.float32)
+        elif fit.colour.ndim == 4:
+            colour = np.asarray(fit.colour[fields], np.float32).reshape(n_f * n, 3)
+        else:
+            colour = np.tile(np.asarray(fit.colour, np.float32).reshape(n, 3), (n_f, 1))
+    views = np.repeat(view_vecs, n, axis=0)  # [F n, 3]
     light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
     n_lights = light_vecs.shape[0]
     lights = jnp.asarray(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
-    view = jnp.asarray(view_vec, jnp.float32)
     evaluate = _evaluator(model)
-    rgb = np.empty((n, n_lights, 3), np.float32)
-    lum = None if model.rgb_native else np.empty((n, n_lights), np.float32)
-    for t0 in range(0, n, EVAL_TEXELS):
-        t1 = min(n, t0 + EVAL_TEXELS)
+    rows = n_f * n
+    rgb = np.empty((rows, n_lights, 3), np.float32)
+    lum = None if model.rgb_native else np.empty((rows, n_lights), np.float32)
+    for t0 in range(0, rows, EVAL_TEXELS):
+        t1 = min(rows, t0 + EVAL_TEXELS)
         size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
         chunk = {k: jnp.asarray(_padded(v[t0:t1], size)) for k, v in flat.items()}
-        rgb_part, lum_part = evaluate(chunk, shared, jnp.asarray(_padded(colour[t0:t1], size)), lights, view)
+        rgb_part, lum_part = evaluate(chunk, shared, jnp.asarray(_padded(colour[t0:t1], size)), lights,
+                                      jnp.asarray(_padded(views[t0:t1], size)))
         if lum is not None:
             lum[t0:t1] = np.asarray(lum_part)[:t1 - t0, :n_lights]
         if rgb_part is None:  # RGB = Y x colour (see _evaluator)
             rgb[t0:t1] = lum[t0:t1, :, None] * colour[t0:t1, None, :]
         else:
             rgb[t0:t1] = np.asarray(rgb_part)[:t1 - t0, :n_lights]
-    rgb = rgb.reshape(h, w, -1, 3).transpose(2, 0, 1, 3)
+    rgb = rgb.reshape(n_f, h, w, -1, 3).transpose(0, 3, 1, 2, 4)
     if model.rgb_native:
         return luminance(rgb), rgb
     # The luminance error is the model's own luminance, never one recovered from RGB.
-    return lum.reshape(h, w, -1).transpose(2, 0, 1), rgb
+    return lum.reshape(n_f, h, w, -1).transpose(0, 3, 1, 2), rgb
+
+
+def field_prediction(fit, model, field: int | None, view_vec, light_vecs) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance ``[L, H, W]`` and RGB ``[L, H, W, 3]`` of one stored field (``field`` None: per-texel model)."""
+    lum, rgb = fields_prediction(fit, model, None if field is None else [field], view_vec, light_vecs)
+    return lum[0], rgb[0]
+
+
+def _blend(parts, weights):
+    """``sum_i w_i y_i`` in the order of the fields (the paper's eq. 3 for the 4 nearest views)."""
+    out = None
+    for y, wt in zip(parts, weights):
+        out = wt * y if out is None else out + wt * y
+    return out
 
 
 def iter_reconstruction(fit, view_vecs, light_vecs):
-    """Yield ``(lum [L, H, W], rgb [L, H, W, 3])`` for each view vector ``[V', 3]`` at lights ``[L', 3]``."""
+    """Yield ``(lum [L, H, W], rgb [L, H, W, 3])`` for each view vector ``[V', 3]`` at lights ``[L', 3]``.
 
+    Where the model allows it (:func:`_stacks_fields`), the fields of consecutive views are evaluated together,
+    up to :data:`EVAL_TEXELS` rows per call (a 16^2 fit: 16 views per call instead of one), the last group
+    padded to the same count with copies of its last view (so every group runs one compiled evaluator); the
+    values are those of one view at a time.
+    """
     model = model_of(fit)
-    for view_vec in np.asarray(view_vecs, np.float64).reshape(-1, 3):
-        if not model.per_view:
-            yield field_prediction(fit, model, None, view_vec, light_vecs)
+    view_vecs = np.asarray(view_vecs, np.float64).reshape(-1, 3)
+    n_texels = fit.height * fit.width
+    group = max(1, EVAL_TEXELS // n_texels) if _stacks_fields(model, len(fit.light_sampling)) else 1
+    if not model.per_view:
+        for g0 in range(0, len(view_vecs), group):
+            part = view_vecs[g0:g0 + group]
+            count = len(part)
+            part = _padded(part, group) if len(view_vecs) > group else part
+            lum, rgb = fields_prediction(fit, model, None, part, light_vecs)
+            for i in range(count):
+                yield lum[i], rgb[i]
+        return
+    plans = [light_weights_host(fit.view_sampling, v) for v in view_vecs]  # 4-nearest views, snapped if measured
+    measured = [int(ids[0]) if wts[0] == 1.0 and not wts[1:].any() else None for ids, wts in plans]
+    pending: list = []  # the predictions of the measured views evaluated ahead
+    for v, (ids, wts) in enumerate(plans):
+        if measured[v] is not None:  # a measured view: its own field (1 x y is y)
+            if not pending:
+                run = []
+                for m in measured[v:]:
+                    if m is None or len(run) == group:
+                        break
+                    run.append(m)
+                fields = _pad_list(run, group) if len(view_vecs) > group else run
+                lum, rgb = fields_prediction(fit, model, fields, np.repeat(view_vecs[v:v + 1], len(fields), axis=0),
+                                             light_vecs)
+                pending = [(lum[i], rgb[i]) for i in range(len(run))]
+            yield pending.pop(0)
             continue
-        ids, weights = light_weights_host(fit.view_sampling, view_vec)  # 4-nearest views, snapped if measured
-        if weights[0] == 1.0 and not weights[1:].any():  # a measured view: its own field (1 x y is y)
-            yield field_prediction(fit, model, int(ids[0]), view_vec, light_vecs)
-            continue
-        lum = rgb = None
-        for fid, wt in zip(ids.tolist(), weights.tolist()):
-            if wt <= 0:
-                continue
-            y, c = field_prediction(fit, model, int(fid), view_vec, light_vecs)
-            lum = wt * y if lum is None else lum + wt * y
-            rgb = wt * c if rgb is None else rgb + wt * c
-        yield lum, rgb
+        used = [(int(f), float(wt)) for f, wt in zip(ids.tolist(), wts.tolist()) if wt > 0]
+        if group > 1:
+            lum, rgb = fields_prediction(fit, model, [f for f, _ in used], np.repeat(view_vecs[v:v + 1], len(used), axis=0),
+                                         light_vecs)
+            parts = [(lum[i], rgb[i]) for i in range(len(used))]
+        else:
+            parts = [field_prediction(fit, model, f, view_vecs[v], light_vecs) for f, _ in used]
+        weights = [wt for _, wt in used]
+        yield _blend([p[0] for p in parts], weights), _blend([p[1] for p in parts], weights)
+
+
+def _pad_list(items: list, size: int) -> list:
+    """``items`` extended to ``size`` entries by copies of its last one."""
+    return items + [items[-1]] * (size - len(items))
 
 
 def reconstruct(fit, btf_or_samplings, views=None, lights=None, kind: str = "luminance") -> np.ndarray:
@@ -257,6 +340,27 @@ class _UpperTail:
         return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
 
 
+def delta_e_subsample(n_lights: int, height: int, width: int, view: int = 0) -> tuple[np.ndarray, ...]:
+    """The (light, y, x) indices ``([S], [S], [S])`` of view ``view``'s samples that enter the Delta E 2000 mean.
+
+    Every ``step``-th of the view's ``n = n_lights x height x width`` samples in (light, y, x) order, from offset
+    ``view mod step``, with ``step`` the smallest integer ``>= ceil(n / DELTA_E_SAMPLES)`` that shares no factor
+    with ``height x width``: so the texel index runs through every residue, every texel is sampled equally often
+    (to within one), and a stride cannot lock onto one column of a periodic texture; the shifted offset samples
+    other (light, texel) pairs in the next view.  ``step = 1`` (all samples) when ``n <= DELTA_E_SAMPLES``.
+    """
+    texels = height * width
+    n = n_lights * texels
+    step = -(-n // DELTA_E_SAMPLES)
+    if step > 1:
+        while np.gcd(step, texels) != 1:
+            step += 1
+    index = np.arange(view % step, n, step)
+    sub_l, rest = np.divmod(index, texels)
+    sub_y, sub_x = np.divmod(rest, width)
+    return sub_l, sub_y, sub_x
+
+
 def _ring_table(sum_abs: dict, count: dict) -> dict:
     return {f"{k:g}": float(sum_abs[k] / count[k]) for k in sorted(sum_abs)}
 
@@ -288,10 +392,6 @@ def score(btf, fit, lights=None) -> dict:
     light_vecs = btf.lights[li]
     all_lights = np.array_equal(li, np.arange(btf.n_lights))
     rings = [(float(r), light_ring == r) for r in np.unique(light_ring)]
-    n_samples = len(li) * btf.height * btf.width
-    # The Delta E subsample: every step-th of a view's samples in (light, y, x) order.
-    sub_l, sub_rest = np.divmod(np.arange(0, n_samples, -(-n_samples // DELTA_E_SAMPLES)), btf.height * btf.width)
-    sub_y, sub_x = np.divmod(sub_rest, btf.width)
     # The loop skips copies that change nothing (all lights: no light gather; no non-finite value: no
     # replacement): the values, and every sum's order, are those of the plain formulas.
     for v, (y_pred, rgb_pred) in enumerate(iter_reconstruction(fit, btf.views, light_vecs)):
@@ -317,9 +417,10 @@ def score(btf, fit, lights=None) -> dict:
         tail.add(err)
         max_err = max(max_err, float(err.max()))
         over += int(np.count_nonzero(err > TAIL_THRESHOLD))
-        sub = data[sub_l, sub_y, sub_x]
+        sub_index = delta_e_subsample(len(li), btf.height, btf.width, v)
+        sub = data[sub_index]
         # Dispatched asynchronously: the next view's prediction overlaps this view's Delta E.
-        de_sum = de_sum + delta_e2000_sum(sub, rgb_pred[sub_l, sub_y, sub_x]) / sub.shape[0]
+        de_sum = de_sum + delta_e2000_sum(sub, rgb_pred[sub_index]) / sub.shape[0]
         ring = float(view_ring[v])
         vr_sum[ring] = vr_sum.get(ring, 0.0) + err_sum
         vr_cnt[ring] = vr_cnt.get(ring, 0) + err.size

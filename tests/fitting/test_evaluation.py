@@ -125,6 +125,42 @@ def test_delta_e_subsample_close_to_full(rng, monkeypatch):
     assert sub == pytest.approx(full, rel=0.1)
 
 
+@pytest.mark.parametrize("n_lights, h, w, cap", [(81, 16, 16, 8192), (81, 4, 6, 100), (9, 64, 64, 4096),
+                                                  (81, 3, 3, 1 << 13)])
+def test_delta_e_subsample_strides_over_every_texel(n_lights, h, w, cap, monkeypatch):
+    import btfbench.fitting.evaluation as metrics
+
+    monkeypatch.setattr(metrics, "DELTA_E_SAMPLES", cap)
+    n = n_lights * h * w
+    seen = []
+    for view in range(4):
+        sub_l, sub_y, sub_x = metrics.delta_e_subsample(n_lights, h, w, view)
+        flat = (sub_l * h + sub_y) * w + sub_x
+        step = int(np.diff(flat)[0]) if flat.size > 1 else 1
+        assert np.all(np.diff(flat) == step) and flat[0] == view % step and flat[-1] + step >= n
+        assert flat.size <= cap and np.gcd(step, h * w) == 1 and step >= -(-n // cap)
+        counts = np.bincount(sub_y * w + sub_x, minlength=h * w)
+        assert counts.max() - counts.min() <= 1  # every texel equally often
+        seen.append(set(flat.tolist()))
+    if n <= cap:
+        assert all(len(s) == n for s in seen)  # everything, every view
+    else:
+        assert seen[0] != seen[1]  # the next view samples other pairs
+
+
+def test_delta_e_is_the_mean_over_views_of_the_subsample_mean(rng, monkeypatch):
+    import btfbench.fitting.evaluation as metrics
+    from btfbench.data.colour import delta_e2000
+
+    btf = _btf(rng, h=4, w=4)
+    fit = fit_btf(get_model("ptm"), btf)
+    monkeypatch.setattr(metrics, "DELTA_E_SAMPLES", 300)  # step 5 (coprime with 16 texels)
+    rgb = reconstruct(fit, btf, kind="rgb")  # [V, L, H, W, 3]
+    per_view = [delta_e2000(np.asarray(btf.data[v])[idx], rgb[v][idx]).mean()
+                for v in range(btf.n_views) for idx in [metrics.delta_e_subsample(btf.n_lights, 4, 4, v)]]
+    assert score(btf, fit)["delta_e2000"] == pytest.approx(np.mean(per_view), rel=1e-5)
+
+
 @pytest.mark.parametrize("n, parts", [(1, 1), (2, 2), (101, 3), (1000, 7), (4321, 5)])
 def test_streamed_percentile_equals_numpy(n, parts):
     from btfbench.fitting.evaluation import _UpperTail
@@ -176,3 +212,44 @@ def test_rgb_is_luminance_times_colour_for_pca_at_full_size():
         lum, rgb = field_prediction(fit, model, view, btf.views[view], btf.lights)
         np.testing.assert_allclose(lum_of(rgb), lum, atol=1e-5)
         np.testing.assert_allclose(rgb, lum[..., None] * fit.colour[view][None], rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("model_id, opts, shape", [("klobe", {"lobes": 2}, (16, 16)), ("ptm", {}, (7, 9)),
+                                                   ("lafortune", {"lobes": 1}, (16, 16)),
+                                                   ("neural", {}, (9, 9))])
+def test_fields_evaluated_together_equal_one_at_a_time(rng, model_id, opts, shape):
+    """iter_reconstruction evaluates the fields (per-texel models: the views) of consecutive measured views in
+    one call, padded to a full group; each view's values are those of its own call, measured or interpolated."""
+    from btfbench.data.directions import Sampling
+    from btfbench.fitting import evaluation
+    from btfbench.models import model_of
+    from btfbench.models.testing import random_fit
+
+    sampling = ubo2003()
+    fit = random_fit(model_id, sampling, *shape, rng, **opts)
+    model = model_of(fit)
+    n = shape[0] * shape[1]
+    group = evaluation.EVAL_TEXELS // n
+    assert evaluation._stacks_fields(model, 81) and 1 < group < 81  # several groups, the last one padded
+    between = Sampling(name="between", theta=np.array([22.0, 50.0]), phi=np.array([10.0, 200.0]))
+    # Measured views, two interpolated ones in the middle, then measured again.
+    views = np.concatenate([sampling.vectors[:group + 3], between.vectors, sampling.vectors[40:]])
+    lights = sampling.vectors[::7]
+    got = list(evaluation.iter_reconstruction(fit, views, lights))
+    assert len(got) == len(views)
+    for i in [0, group - 1, group, group + 2, group + 3, group + 4, len(views) - 1]:
+        view = views[i]
+        if i in (group + 3, group + 4):  # interpolated: the blend of the 4 nearest fields, one at a time
+            ids, wts = evaluation.light_weights_host(sampling, view)
+            ref = [evaluation.field_prediction(fit, model, int(f) if model.per_view else None, view, lights)
+                   for f, wt in zip(ids, wts) if wt > 0]
+            ref_w = [float(wt) for wt in wts if wt > 0]
+            want_y = evaluation._blend([r[0] for r in ref], ref_w)
+            want_c = evaluation._blend([r[1] for r in ref], ref_w)
+            if not model.per_view:
+                want_y, want_c = evaluation.field_prediction(fit, model, None, view, lights)
+        else:
+            field = int(np.argmax(sampling.vectors @ view)) if model.per_view else None
+            want_y, want_c = evaluation.field_prediction(fit, model, field, view, lights)
+        np.testing.assert_allclose(got[i][0], want_y, rtol=2e-6, atol=1e-7)
+        np.testing.assert_allclose(got[i][1], want_c, rtol=2e-6, atol=1e-7)
