@@ -87,7 +87,7 @@ solve is compiled per (parameter count, light count, batch), so
 * fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
   start on null lobes, where they are stationary, so the LM is done with them before its first step;
 * a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
-  refilled lanes (an initialisation, one compile per lane width (two widths, shared by every batch size), a
+  refilled lanes (one compile per lane width (two widths, shared by every batch size), a preparation, a
   gather and a scatter per lane width and batch size, a finalisation): the same iterations per field,
   so the same result, and its few fields cost little even when they all run until the slowest one stops;
 * a fit of at most :data:`ONE_WIDTH_FIELDS` fields runs its lanes at one width (its tails stay at the full
@@ -169,8 +169,8 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.  (The lanes have
 #: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
 #: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call runs the LM rounds compiled for the
-#: full-size fits (same parameter count, light count and lane width; only its initialisation, gathers and
-#: scatters are compiled for its batch size), so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81
+#: full-size fits (same parameter count, light count and lane width; only its preparation, gathers,
+#: scatters and finalisation are compiled for its batch size), so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81
 #: Bonn views = 2,624 fields) compile no LM round of their own (their one loop had compiled 3.6 s per lobe
 #: count).  (Padding such a call's batch to MAX_BATCH would share those small programs too, but moved 10 of 200
 #: fields of tests/models/test_compile_buckets.py's small fit by more than 1e-4 of their maximum: the LM stops

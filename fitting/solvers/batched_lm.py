@@ -190,6 +190,9 @@ class _LMState(NamedTuple):
     done: jax.Array       # [B]  bool: frozen (converged, stalled or non-finite)
     converged: jax.Array  # [B]  bool
     iters: jax.Array      # [B]  int32: iterations run
+    fresh: jax.Array      # [B]  bool: not evaluated yet (the refilled lanes evaluate x0 in a problem's first
+    #                              iteration, :func:`_lm_prepare`); the other fields but ``x`` are then unset
+    cost0: jax.Array      # [B]  the cost at x0
 
 
 def _damping_scale(jtj, scaling):
@@ -220,7 +223,20 @@ def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, 
     # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
     stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= (options.tol if tol is None else tol))
     return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
-                    done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32))
+                    done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32),
+                    fresh=jnp.zeros((n_batch,), bool), cost0=cost)
+
+
+def _lm_prepare(x0) -> _LMState:
+    """The state of problems not evaluated yet at ``x0 [P, B]`` (``fresh``): :func:`_lm_iterate` evaluates the
+    normal equations at ``x0`` in their first iteration, which sets what :func:`_lm_init` would (an elementwise
+    program, so that no initialisation of the whole batch is compiled per batch size)."""
+    n_params, n_batch = x0.shape
+    zeros = jnp.zeros((n_batch,), x0.dtype)
+    return _LMState(x=x0, cost=zeros, jtj=jnp.zeros((n_params, n_params, n_batch), x0.dtype),
+                    grad=jnp.zeros_like(x0), mu=zeros, nu=jnp.full((n_batch,), 2.0, x0.dtype),
+                    done=jnp.zeros((n_batch,), bool), converged=jnp.zeros((n_batch,), bool),
+                    iters=jnp.zeros((n_batch,), jnp.int32), fresh=jnp.ones((n_batch,), bool), cost0=zeros)
 
 
 def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
@@ -240,7 +256,11 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``).  ``row_chunks``: the
     residual chunks to sum (:func:`_normal_equations`).  ``tol``, ``max_iter``: traced values in place of
     ``options.tol`` and ``options.max_iter`` (the lanes pass them so that one compiled round serves fits that
-    differ only in them)."""
+    differ only in them).
+
+    A ``fresh`` problem (:func:`_lm_prepare`) spends its first iteration on the evaluation at its start: the step
+    is 0, and cost, ``J^T J``, ``J^T r``, ``mu``, ``done`` and ``converged`` are set as :func:`_lm_init` sets them;
+    its iteration count stays 0."""
     n_params = state.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
@@ -265,6 +285,8 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
             a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
         step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
         x_new = x + step if transform else jnp.clip(x + step, lower, upper)
+        fresh = st.fresh
+        x_new = jnp.where(fresh, x, x_new)  # a fresh problem is evaluated at its start
         h = x_new - x
         cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
                                                         shared, (lower, upper) if transform else None, row_chunks)
@@ -287,9 +309,18 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
         iters = st.iters + (~done).astype(jnp.int32)
         capped = iters >= max_iter  # each problem's own cap: lanes run problems of different ages
-        return it + 1, _LMState(x=x, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=nu,
-                                done=done | small | stalled | capped, converged=st.converged | small | stalled,
-                                iters=iters)
+        done = done | small | stalled | capped
+        converged = st.converged | small | stalled
+        # A fresh problem takes what _lm_init computes at x0 (x_new = x for it).
+        finite0 = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0)
+        stationary0 = finite0 & (jnp.max(jnp.abs(grad_new), axis=0) <= tol)
+        mu0 = options.damping * jnp.maximum(_diag_max(jtj_new), jnp.finfo(x.dtype).tiny)
+        return it + 1, _LMState(x=x, cost=jnp.where(fresh, cost_new, cost), jtj=jnp.where(fresh, jtj_new, jtj),
+                                grad=jnp.where(fresh, grad_new, grad), mu=jnp.where(fresh, mu0, mu),
+                                nu=jnp.where(fresh, 2.0, nu), done=jnp.where(fresh, ~finite0 | stationary0, done),
+                                converged=jnp.where(fresh, stationary0, converged),
+                                iters=jnp.where(fresh, st.iters, iters), fresh=jnp.zeros_like(fresh),
+                                cost0=jnp.where(fresh, cost_new, st.cost0))
 
     return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
 

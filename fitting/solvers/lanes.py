@@ -11,7 +11,12 @@ its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterati
 and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
 expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
 fit of another texel count (another ``B``) reuses it.  The tail runs at two widths at most (:func:`_bucket`).
-The initialisation (:func:`_lm_init_batch_first`) and the finalisation are compiled per ``B``.
+The problems start *fresh* (:func:`_lm_prepare_batch_first`, elementwise): a problem's first iteration in the lanes
+evaluates the normal equations at its start (``batched_lm._lm_iterate``), so no initialisation that evaluates the
+model is compiled per ``B`` (it was, until a 16^2 Lafortune k = 2 fit compiled its four, one per parameter count
+and problem count, in 3.2 s of its 8.4 s of compile time and klobe k = 1..4 its four in 1.9 s of 16.5 s; with the
+evaluation in the lanes: 5.8 s and 15.1 s, the rounds' own compile time +5 %, warm fit times unchanged, scratch
+measurements).  The finalisation and the small gathers and scatters are compiled per ``B``.
 
 Measured (2-core CPU, no persistent cache), against the rounds that gathered and scattered inside their jit with
 a tail shrinking by 4 down to 16 lanes: klobe k = 1..4 on 16^2 texels in one process compiled 23 s instead of
@@ -23,8 +28,9 @@ fits, load 2.1-2.9).
 
 Each problem's result depends on the batch width and the fusion it was computed in, in the last bits (XLA's code
 rounds differently: on klobe k = 1, initialised in blocks of 1024 instead of all 16384 problems at once, 26 % of
-the costs differed in the last bits).  So the initialisation is not blocked, and ``x(z)`` of the MINUIT
-transform stays a jit of its own (:func:`_to_x_jit`).  At the same widths the rounds give bit for bit the result
+the costs differed in the last bits; the evaluation of the starts in the lanes moved klobe's and Lafortune's mean
+losses on 16^2 and 32^2 corduroy by at most 0.04 %).  ``x(z)`` of the MINUIT transform stays a jit of its own
+(:func:`_to_x_jit`).  At the same widths the rounds give bit for bit the result
 of rounds that gather and scatter inside their own jit (tests/fitting/test_lanes.py); with the earlier tail
 (shrinking by 4 down to 16 lanes) the fits were bit for bit those of that earlier scheduler (klobe k = 1..4,
 Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits (:data:`SHRINK`).
@@ -39,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.fitting.solvers.batched_lm import _lm_init, _lm_iterate, _to_batch_last
+from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_prepare, _to_batch_last
 from btfbench.fitting.solvers.bounds import _to_x, _to_z
 from btfbench.fitting.solvers.lm import LMResult, _finalise
 
@@ -71,19 +77,16 @@ def _static_options(options):
                     jnp.asarray(options.compact_every, jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _lm_init_batch_first(residual_fn, jacobian_fn, broadcasting, options, transform, x0, data, shared, lower, upper,
-                         row_chunks=None, limits=None):
-    """``(x0 clipped into the bounds, the LM state of all problems)`` (:class:`btfbench.fitting.solvers.batched_lm.
-    _LMState`), batch first in and out (``x0``, ``lower``, ``upper`` ``[B, P]``, data leaves ``[B, ...]``); with
-    ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``."""
+@functools.partial(jax.jit, static_argnums=(0,))
+def _lm_prepare_batch_first(transform, x0, lower, upper):
+    """``(x0 clipped into the bounds, the state of all problems, fresh)``
+    (:func:`btfbench.fitting.solvers.batched_lm._lm_prepare`), batch first (``x0``, ``lower``, ``upper``
+    ``[B, P]``); with ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``.  Elementwise only: the
+    evaluation at ``x0`` happens in the lanes (a problem's first iteration), so nothing that evaluates the model is
+    compiled per ``B``."""
     x0 = jnp.clip(x0, lower, upper)
-    lower_t, upper_t = lower.T, upper.T
-    box = (lower_t, upper_t) if transform else None
-    z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, _to_batch_last(data), shared, box, row_chunks,
-                     tol=None if limits is None else limits[0])
-    return x0, _to_batch_first(state)
+    z0 = _to_z(x0.T, lower.T, upper.T) if transform else x0.T
+    return x0, _to_batch_first(_lm_prepare(z0))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
@@ -175,21 +178,20 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
                         upper, transform=False, row_chunks=None) -> LMResult:
     """The batched LM over a fixed number of lanes, refilled as problems finish (concrete inputs only).
 
-    All ``B`` problems are initialised at once; then ``min(B, options.lanes)`` of them run in the lanes for
-    ``options.compact_every`` iterations at a time, after which every finished lane is written back and refilled
-    with the next waiting problem (:func:`_refill`).  So the iterations computed are the iterations the problems
-    need (plus at most ``compact_every - 1`` idle ones per problem), whatever their spread, with one compiled lane
-    shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
+    All ``B`` problems start fresh (evaluated at ``x0`` in their first lane iteration); ``min(B, options.lanes)``
+    of them run in the lanes for ``options.compact_every`` iterations at a time, after which every finished lane
+    is written back and refilled with the next waiting problem (:func:`_refill`).  So the iterations computed are
+    the iterations the problems need (plus at most ``compact_every - 1`` idle ones per problem), whatever their
+    spread, with one compiled lane shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
     carries its own LM state and iteration count across rounds, so the result is the one of a single while loop
     over the batch.  ``transform``: bounds by reparametrisation instead of projection
     (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
     static_options, limits = _static_options(options)
     statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform)
-    # Initialised at the width B, not in blocks of lanes (module docstring: blocks would change the last bits).
-    x0, full = _lm_init_batch_first(*statics, x0, data, shared, lower, upper, row_chunks, limits)
-    cost0 = jnp.array(full.cost, copy=True)  # the rounds donate (overwrite) the state buffers
-    done = np.array(full.done)
+    # Every problem starts fresh: its first lane iteration evaluates it at x0 (module docstring).
+    x0, full = _lm_prepare_batch_first(transform, x0, lower, upper)
+    done = np.zeros(x0.shape[0], bool)
     state = {"full": full}
 
     def run_round(index):
@@ -203,7 +205,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     full = state["full"]
     x = _to_x_jit(full.x, lower, upper) if transform else full.x
     return _finish(residual_fn, _residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,
-                   data, shared, lower, upper, full.cost, cost0)
+                   data, shared, lower, upper, full.cost, full.cost0)
 
 
 def _residual_count(residual_fn, x0, data, shared) -> int:

@@ -67,8 +67,7 @@ def _round_in_jit(residual_fn, jacobian_fn, broadcasting, options, transform, fu
 def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform):
     """:func:`lanes._solve_lm_compacted` with the rounds of :func:`_round_in_jit` (same schedule)."""
     statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
-    x0, full = lanes._lm_init_batch_first(*statics, x0, data, shared, lower, upper)
-    cost0 = jnp.array(full.cost, copy=True)  # the rounds donate the state
+    x0, full = lanes._lm_prepare_batch_first(transform, x0, lower, upper)
     state = {"full": full}
 
     def run_round(index):
@@ -76,12 +75,12 @@ def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared
                                             upper)
         return done
 
-    lanes._refill(np.array(full.done), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)), run_round,
-                  bool(options.narrow_tail))
+    lanes._refill(np.zeros(x0.shape[0], bool), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)),
+                  run_round, bool(options.narrow_tail))
     full = state["full"]
     x = lanes._to_x_jit(full.x, lower, upper) if transform else full.x
     return lanes._finish(residual_fn, lanes._residual_count(residual_fn, x0, data, shared), x0, x, full.iters,
-                         full.converged, data, shared, lower, upper, full.cost, cost0)
+                         full.converged, data, shared, lower, upper, full.cost, full.cost0)
 
 
 def _assert_identical(a, b):
@@ -191,11 +190,11 @@ def test_rounds_take_tol_max_iter_and_compact_every_as_traced_values(rng):
         args = (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, True)
         result = lanes._solve_lm_compacted(*args)
         if i == 0:
-            compiled = (lanes._lm_lanes._cache_size(), lanes._lm_init_batch_first._cache_size())
-        assert (lanes._lm_lanes._cache_size(), lanes._lm_init_batch_first._cache_size()) == compiled
+            compiled = lanes._lm_lanes._cache_size()
+        assert lanes._lm_lanes._cache_size() == compiled
         assert int(np.max(np.asarray(result.iterations))) <= max_iter
         runs.append((args, result))
-    for args, result in runs:  # the reference compiles its own init per tol, so it runs after the counts
+    for args, result in runs:  # the reference compiles its own rounds per tol, so it runs after the counts
         _assert_identical(result, _reference(*args))
     results = [result for _, result in runs]
     # The values do reach the solve: the cap and the tolerance change the result; the rounds' length does not

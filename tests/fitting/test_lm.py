@@ -107,6 +107,29 @@ def test_lanes_match_single_loop(rng, lanes, every):
     assert np.asarray(plain.iterations).max() <= 30
 
 
+def test_lanes_evaluate_starts_like_the_single_loop(rng):
+    """The lanes evaluate each problem at its start in its first lane iteration (no initialisation of the whole
+    batch): a start that is already stationary stops with 0 iterations and converged, a NaN problem with 0
+    iterations and the fallback, the others as in the single while loop (which initialises all at once)."""
+    truth, y, x0 = _problems(rng, 40)
+    y = y + rng.normal(0, 0.01, y.shape).astype(np.float32)
+    x0 = x0 + rng.normal(0, 0.3, x0.shape).astype(np.float32)
+    exact = np.asarray(decay_residual(jnp.asarray(truth[3]), jnp.zeros(24), T))  # residual 0 at truth[3]
+    y[3], x0[3] = exact, truth[3]
+    y[11, 5] = np.nan
+    plain = _solve(x0, y, solver="batched", compact_every=0, max_iter=30)
+    laned = _solve(x0, y, solver="batched", compact_every=3, lanes=16, max_iter=30)
+    for result in (plain, laned):
+        iters, conv, fb = (np.asarray(result.iterations), np.asarray(result.converged), np.asarray(result.fallback))
+        assert iters[3] == 0 and conv[3] and not fb[3]
+        assert iters[11] == 0 and fb[11] and not conv[11]
+        assert iters[~np.isin(np.arange(40), [3, 11])].min() > 0
+    for name in ("iterations", "converged", "fallback"):
+        np.testing.assert_array_equal(np.asarray(getattr(laned, name)), np.asarray(getattr(plain, name)), err_msg=name)
+    np.testing.assert_allclose(np.asarray(laned.params), np.asarray(plain.params), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(np.asarray(laned.loss), np.asarray(plain.loss), rtol=1e-5, atol=1e-9)
+
+
 def decay_residual_b(x, y, t):
     """:func:`decay_residual` broadcasting over a trailing batch dimension (``x [3, B]``, ``y [24, B]``)."""
     tt = t.reshape(t.shape + (1,) * (x.ndim - 1))
