@@ -75,21 +75,21 @@ loss 0; fields with non-finite samples get null lobes with ``fallback = True`` a
 Compiled shapes (a compile of one LM solve costs seconds on a 2-core CPU, more than a small fit itself): each
 solve is compiled per (parameter count, light count, batch), so
 
-* the LM solves of a small fit (at most :data:`ONE_LOOP_FIELDS` fields: an RTI capture at 16 px) see the light
+* the LM solves of a small fit (at most :data:`SMALL_FIELDS` fields: an RTI capture at 32 px) see the light
   axis padded to the next power of two, at least :data:`SMALL_LIGHT_BUCKET` (:func:`light_bucket`), with
   :data:`PAD_LIGHT` lights, below the horizon of every lobe axis, and data 0: every lobe is exactly 0 there, so
   the padded residual and Jacobian rows are exactly 0 and the fit equals the unpadded one up to float round-off
   (the RTI captures of ../shared/data, 38, 58 and 192 fitted lights, then need 2 light shapes instead of 3);
-* a chunk of more than :data:`ONE_LOOP_FIELDS` and at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some
+* a chunk of more than :data:`SMALL_FIELDS` and at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some
   of the BTF's lights (held-out or sparse lights) is padded the same way to all its lights, and the CV folds of
   ``select="cv"`` of a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields to the fit's light bucket, so they
   run the programs compiled for the full fit instead of their own;
-* fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`); padded rows and dark fields
-  start on null lobes, where they are stationary, so the LM is done with them before its first step;
-* a small fit is solved in one LM while loop per batch (``LMOptions.compact_every = 0``, one compile) instead of
-  refilled lanes (one compile per lane width (two widths, shared by every batch size), a preparation, a
-  gather and a scatter per lane width and batch size, a finalisation): the same iterations per field,
-  so the same result, and its few fields cost little even when they all run until the slowest one stops;
+* fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`; a small fit's to at least
+  :data:`SMALL_BATCH`, the lane width); padded rows and dark fields start on null lobes, where they are
+  stationary, so the LM is done with them after evaluating their start;
+* the LM rounds of the refilled lanes are compiled per parameter count, light count and lane width, not per
+  batch (:mod:`btfbench.fitting.solvers.lanes`), so small fits of any pixel count share them (they ran one LM
+  while loop per batch before, compiled per batch size: :data:`SMALL_FIELDS`);
 * a fit of at most :data:`ONE_WIDTH_FIELDS` fields runs its lanes at one width (its tails stay at the full
   width), one compiled round per parameter count instead of two;
 * the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions, a few
@@ -125,7 +125,8 @@ from btfbench.models.registry import register
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
            "N_MIN", "N_MAX", "MAX_LOG", "PEAK_MAX", "PEAK_REFERENCES", "LEGACY_BOUNDS", "CV_FOLDS", "SELECTIONS",
-           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "ONE_LOOP_FIELDS", "ONE_WIDTH_FIELDS", "MAX_BATCH"]
+           "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "SMALL_FIELDS", "SMALL_BATCH", "ONE_WIDTH_FIELDS",
+           "MAX_BATCH"]
 
 N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
@@ -163,22 +164,21 @@ LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
 MAX_BATCH = 8192
 #: A padded light: below the horizon of every lobe axis (which has z > 0), so every lobe is 0 there.
 PAD_LIGHT = (0.0, 0.0, -1.0)
-#: A :func:`fit_fields` call of at most this many fields solves each batch in one LM while loop
-#: (``LMOptions.compact_every = 0``) instead of refilled lanes (module docstring, "Compiled shapes").  Not more:
-#: on 16^2 texels x 81 views (20,736 fields, k = 2, 2-core CPU at load 7-10) one loop compiled in 33 s instead of
-#: 78 s but fitted in 21.5 s instead of 2.5 s, and the quick run fits that shape three times.  (The lanes have
-#: since compiled less: k = 1 then k = 2 on that shape in one process, 9.3 s instead of 14.4 s at load 0.8-1.6;
-#: :mod:`btfbench.fitting.solvers.lanes`.)  Not 4096 either: a larger call runs the LM rounds compiled for the
-#: full-size fits (same parameter count, light count and lane width; only its preparation, gathers,
-#: scatters and finalisation are compiled for its batch size), so the held-out-view fits of an 8^2 crop (64 texels x 41 of the 81
-#: Bonn views = 2,624 fields) compile no LM round of their own (their one loop had compiled 3.6 s per lobe
-#: count).  (Padding such a call's batch to MAX_BATCH would share those small programs too, but moved 10 of 200
-#: fields of tests/models/test_compile_buckets.py's small fit by more than 1e-4 of their maximum: the LM stops
-#: where the last bits of a wider batch take it.)  The price: an RTI capture of 2,049-4,096
-#: pixels now runs lanes compiled for its exact light count (about the one loop's compile time for a capture on
-#: its own, but not shared with captures of other light counts, as the one loop's light buckets were).
-ONE_LOOP_FIELDS = 2048
-#: A :func:`fit_fields` call of more than :data:`ONE_LOOP_FIELDS` and at most this many fields runs its LM lanes
+#: A :func:`fit_fields` call of at most this many fields is *small* (an RTI capture of up to 32 x 32 pixels, a
+#: single-view crop): its light axis is padded to a power of two, at least :data:`SMALL_LIGHT_BUCKET`
+#: (:func:`light_bucket`), and its batch to at least :data:`SMALL_BATCH`, so that small fits of other pixel and
+#: light counts share their compiled programs.  They ran one LM while loop per batch (``compact_every = 0``)
+#: until the lanes evaluated the starts themselves (:mod:`btfbench.fitting.solvers.lanes`): that loop was compiled
+#: per batch size and light bucket, and the real-data study of experiments/table1.toml (six RTI captures at
+#: 32 px, klobe k = 1, 2, 3 and cv 2, 3) spent 178 s of its 213 s of klobe fitting compiling it.  The lanes'
+#: rounds are compiled per parameter count, light bucket and lane width only.
+SMALL_FIELDS = 2048
+#: Smallest batch of a small fit (:data:`SMALL_FIELDS`): the default lane width (``LMOptions.lanes``), so that every
+#: small fit runs its lanes at that one width and all small fits of up to 1024 fields share one batch size (the
+#: preparation, gathers, scatters and finalisation are compiled per batch size).  The padding fields are dark:
+#: the lanes are done with them after evaluating their start.
+SMALL_BATCH = 1024
+#: A :func:`fit_fields` call of at most this many fields runs its LM lanes
 #: at one width (``LMOptions.narrow_tail = False``: the tail stays at the full width), one compiled round per
 #: parameter count instead of two.  Measured (scratch, 2-core CPU, no persistent cache, klobe k = 1..4 on 16^2
 #: texels = 20,736 fields in one process, two runs each): 19.2-21.2 s of compile instead of 30.4-33.8 s, for
@@ -187,7 +187,7 @@ ONE_LOOP_FIELDS = 2048
 ONE_WIDTH_FIELDS = 65536
 #: Smallest light bucket of a small fit (:func:`light_bucket`).
 SMALL_LIGHT_BUCKET = 64
-#: A chunk of at most this many fields (and more than ONE_LOOP_FIELDS) fitted on some of a BTF's lights
+#: A chunk of at most this many fields (and more than SMALL_FIELDS) fitted on some of a BTF's lights
 #: (``FitOptions.light_mask``: held-out lights, sparse-light studies) is solved with its light axis padded to
 #: the bucket of all the BTF's lights (a CV fold of a chunk this small: to the fit's), so it runs the programs
 #: compiled for the full-light fit (a 16^2 x 81 fit on 27 of the 81 Bonn lights: 81, not 27).  The padding
@@ -444,7 +444,7 @@ def bounds(k: int, peak_max: float = PEAK_MAX, n_max: float = N_MAX):
 
 
 def light_bucket(n_lights: int, small: bool = False) -> int:
-    """Light count the LM solves are compiled for: for a ``small`` fit (at most :data:`ONE_LOOP_FIELDS`
+    """Light count the LM solves are compiled for: for a ``small`` fit (at most :data:`SMALL_FIELDS`
     fields) the next power of two, at least :data:`SMALL_LIGHT_BUCKET`; else ``n_lights`` (a large fit
     amortises its compiles, and padding would cost it compute in every iteration; module docstring, "Compiled
     shapes")."""
@@ -653,7 +653,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     :func:`lobe_exponent_bound` of ``lights``; capped at :data:`N_MAX`); ``select``: ``"fixed"`` (k lobes) or
     ``"cv"`` (per field the k' <= k chosen by cross-validation on ``folds`` folds of ``lights``, seeded by
     ``seed``; needs ``init="principal"``; module docstring).  ``all_lights``: the light count of the BTF that
-    ``lights`` were taken from (``None``: these are all): a fit of more than :data:`ONE_LOOP_FIELDS` and at most
+    ``lights`` were taken from (``None``: these are all): a fit of more than :data:`SMALL_FIELDS` and at most
     :data:`SHARED_SHAPE_FIELDS` fields runs the solves compiled for that count (the padding changes the fit by
     float round-off only).
 
@@ -680,8 +680,8 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     if select == "cv" and k > 1:
         fold_of = cv_folds(len(lights), int(folds), seed)
         cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
-    batch = min(MAX_BATCH, max(64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
-    small = n_fields <= ONE_LOOP_FIELDS
+    small = n_fields <= SMALL_FIELDS
+    batch = min(MAX_BATCH, max(SMALL_BATCH if small else 64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     # The light count whose shapes the solves of a chunk of at most SHARED_SHAPE_FIELDS fields share (module
     # docstring, "Compiled shapes"): the fit's for its CV folds, and the BTF's unless the fit is small (a small
     # fit's power-of-two buckets are shared across light counts anyway; an RTI capture is fitted on some of its
@@ -692,9 +692,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     def n_padded(count: int) -> int:
         return light_bucket(max(int(count), shared_count), small)
 
-    if small and options.compact_every > 0:
-        options = dataclasses.replace(options, compact_every=0)
-    elif n_fields <= ONE_WIDTH_FIELDS and options.narrow_tail:
+    if n_fields <= ONE_WIDTH_FIELDS and options.narrow_tail:
         options = dataclasses.replace(options, narrow_tail=False)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),

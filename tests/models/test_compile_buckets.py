@@ -9,12 +9,12 @@ import pytest
 
 from btfbench.fitting.compile_clock import compile_clock
 from btfbench.models import klobe
-from btfbench.models.klobe import (LM_DEFAULTS, ONE_LOOP_FIELDS, PAD_LIGHT, SMALL_LIGHT_BUCKET, fit_fields,
+from btfbench.models.klobe import (LM_DEFAULTS, SMALL_FIELDS, PAD_LIGHT, SMALL_LIGHT_BUCKET, fit_fields,
                                    klobe_luminance, light_bucket, lobe_jacobian, lobe_residual)
 from btfbench.fitting.options import LMOptions
 
 OPTIONS = LMOptions(max_iter=50).resolved(**LM_DEFAULTS)
-#: Fields of the small fits below (an RTI capture at 16 px has 256): under ONE_LOOP_FIELDS, batch 256.
+#: Fields of the small fits below (an RTI capture at 16 px has 256): under SMALL_FIELDS, batch SMALL_BATCH.
 N_FIELDS = 200
 
 
@@ -68,7 +68,7 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     the field maximum and losses within 1e-3 relative + 1e-9 on at least 98 % of the fields; round-off may move
     where the LM stops on the others, every loss within 5e-3); a second capture with 35 lights then reuses the
     compiled solves (one per stage), while without buckets 33 lights compile them again."""
-    assert N_FIELDS <= ONE_LOOP_FIELDS
+    assert N_FIELDS <= SMALL_FIELDS
     all_lights = _hemisphere(rng, 37)
     fields = _fields(rng, all_lights)
 
@@ -108,21 +108,41 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
 
 @pytest.mark.slow  # 12 s: `pytest -m slow` and CI
 @pytest.mark.parametrize("k", [2])
-def test_one_loop_small_fit_equals_lanes(rng, monkeypatch, k):
-    """A small fit solves each batch in one while loop; the refilled lanes give the same fit (float round-off:
-    luminance within 1e-4 of the field maximum)."""
+def test_small_fit_in_lanes_equals_one_loop(rng, k):
+    """A small fit runs the refilled lanes (its batch padded to SMALL_BATCH); one while loop over the batch
+    (``compact_every = 0``) gives the same fit (float round-off: luminance within 1e-4 of the field maximum)."""
+    import dataclasses
+
     lights = _hemisphere(rng, 30)
     fields = _fields(rng, lights)
-    one_loop, one_stats = fit_fields(fields, lights, k, OPTIONS)
-    with monkeypatch.context() as m:
-        m.setattr(klobe, "ONE_LOOP_FIELDS", 0)
-        m.setattr(klobe, "light_bucket", lambda n_lights, small=False: light_bucket(n_lights, small=True))
-        lanes, lane_stats = fit_fields(fields, lights, k, OPTIONS)
+    lanes, lane_stats = fit_fields(fields, lights, k, OPTIONS)
+    one_loop, one_stats = fit_fields(fields, lights, k, dataclasses.replace(OPTIONS, compact_every=0))
     y_one = np.asarray(klobe_luminance(one_loop[2:, None], lights[None]))
     y_lanes = np.asarray(klobe_luminance(lanes[2:, None], lights[None]))
     np.testing.assert_allclose(y_one / fields[2:].max(axis=1, keepdims=True),
                                y_lanes / fields[2:].max(axis=1, keepdims=True), rtol=0, atol=1e-4)
     np.testing.assert_array_equal(one_stats["fallback"], lane_stats["fallback"])
+
+
+def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
+    """Small fits of other field and light counts in one light bucket (RTI captures of other sizes) run the LM
+    programs the first compiled: its batch is padded to SMALL_BATCH, the lanes' rounds do not depend on the
+    batch, so the second compiles only the steps between the solves for its light count."""
+    from btfbench.fitting.solvers import lanes
+
+    assert klobe.SMALL_BATCH == LMOptions().lanes
+    widths = []
+    solve = lanes._solve_lm_compacted
+    monkeypatch.setattr(lanes, "_solve_lm_compacted", lambda *a, **kw: widths.append(a[4].shape) or solve(*a, **kw))
+    lights_40 = _hemisphere(rng, 40)
+    fit_fields(_fields(rng, lights_40)[:150], lights_40, 1, OPTIONS)
+    assert widths and all(shape[0] >= klobe.SMALL_BATCH for shape in widths)  # the lanes, on the padded batch
+    compiled = {name: getattr(lanes, name)._cache_size()
+                for name in ("_lm_lanes", "_lm_prepare_batch_first", "_gather", "_scatter", "_finish")}
+    lights_45 = _hemisphere(rng, 45)
+    lobes, stats = fit_fields(_fields(rng, lights_45)[:90], lights_45, 1, OPTIONS)
+    assert {name: getattr(lanes, name)._cache_size() for name in compiled} == compiled
+    assert lobes.shape == (90, 1, 4) and stats["iterations"][2:].min() > 0 and stats["converged"][2:].mean() > 0.9
 
 
 def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
