@@ -34,8 +34,9 @@ from btfbench.models import model_of
 from btfbench.models.base import Model
 from btfbench.models.raw import light_weights_host
 
-__all__ = ["reconstruct", "iter_reconstruction", "score", "select_lights", "PSNR_PEAK", "EVAL_TEXELS",
-           "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS", "EVAL_LIGHT_BUCKET"]
+__all__ = ["reconstruct", "iter_reconstruction", "fields_prediction", "score", "select_lights", "PSNR_PEAK",
+           "EVAL_TEXELS", "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS",
+           "EVAL_LIGHT_BUCKET"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
@@ -238,8 +239,8 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
             continue
         used = [(int(f), float(wt)) for f, wt in zip(ids.tolist(), wts.tolist()) if wt > 0]
         if group > 1:
-            lum, rgb = fields_prediction(fit, model, [f for f, _ in used], np.repeat(view_vecs[v:v + 1], len(used), axis=0),
-                                         light_vecs)
+            lum, rgb = fields_prediction(fit, model, [f for f, _ in used],
+                                         np.repeat(view_vecs[v:v + 1], len(used), axis=0), light_vecs)
             parts = [(lum[i], rgb[i]) for i in range(len(used))]
         else:
             parts = [field_prediction(fit, model, f, view_vecs[v], light_vecs) for f, _ in used]

@@ -182,9 +182,9 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     of them run in the lanes for ``options.compact_every`` iterations at a time, after which every finished lane
     is written back and refilled with the next waiting problem (:func:`_refill`).  So the iterations computed are
     the iterations the problems need (plus at most ``compact_every - 1`` idle ones per problem), whatever their
-    spread, with one compiled lane shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last ones finish.  Each problem
-    carries its own LM state and iteration count across rounds, so the result is the one of a single while loop
-    over the batch.  ``transform``: bounds by reparametrisation instead of projection
+    spread, with one compiled lane shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last
+    ones finish.  Each problem carries its own LM state and iteration count across rounds, so the result is the
+    one of a single while loop over the batch.  ``transform``: bounds by reparametrisation instead of projection
     (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
     static_options, limits = _static_options(options)
