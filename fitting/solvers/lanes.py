@@ -15,8 +15,10 @@ The problems start *fresh* (:func:`_lm_prepare_batch_first`, elementwise): a pro
 evaluates the normal equations at its start (``batched_lm._lm_iterate``), so no initialisation that evaluates the
 model is compiled per ``B`` (it was, until a 16^2 Lafortune k = 2 fit compiled its four, one per parameter count
 and problem count, in 3.2 s of its 8.4 s of compile time and klobe k = 1..4 its four in 1.9 s of 16.5 s; with the
-evaluation in the lanes: 5.8 s and 15.1 s, the rounds' own compile time +5 %, warm fit times unchanged, scratch
-measurements).  The finalisation and the small gathers and scatters are compiled per ``B``.
+evaluation in the lanes: 5.8 s and 15.1 s, the rounds' own compile time +5 %, scratch measurements).  Warm fits
+took about as long (scratch: Lafortune at 16^2 0.89 s either way, klobe k = 2 at 32^2 2.73 s instead of 2.92 s)
+to 2-7 % longer (``benchmarks/bench_fit.py --model lafortune``, corduroy; probably because a problem's first
+round spends one of its iterations on the start).  The finalisation and the small gathers and scatters are compiled per ``B``.
 
 Measured (2-core CPU, no persistent cache), against the rounds that gathered and scattered inside their jit with
 a tail shrinking by 4 down to 16 lanes: klobe k = 1..4 on 16^2 texels in one process compiled 23 s instead of
