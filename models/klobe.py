@@ -175,7 +175,7 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 SMALL_FIELDS = 2048
 #: Smallest batch of a small fit (:data:`SMALL_FIELDS`): the default lane width (``LMOptions.lanes``), so that every
 #: small fit runs its lanes at that one width and all small fits of up to 1024 fields share one batch size (the
-#: preparation, gathers, scatters and finalisation are compiled per batch size).  The padding fields are dark:
+#: gathers and scatters are compiled per batch size).  The padding fields are dark:
 #: the lanes are done with them after evaluating their start.
 SMALL_BATCH = 1024
 #: A :func:`fit_fields` call of at most this many fields runs its LM lanes

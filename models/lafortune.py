@@ -82,9 +82,9 @@ COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
 #: The problems of one call are padded to a power of two, at least this many (:func:`problem_bucket`), with
-#: problems that are done before their first step (:meth:`Lafortune._solve`): the preparation, finalisation,
-#: gathers and scatters of the batched LM are compiled per problem count, and the counts of a fit are S x N for
-#: its start counts S (1, 2 and 3 for k = 2) and N texels.  So the fits of an 8^2 crop (the stability and
+#: problems that are done after evaluating their start (:meth:`Lafortune._solve`): the gathers and scatters of
+#: the batched LM are compiled per problem count, and the counts of a fit are S x N for its start counts S (1, 2
+#: and 3 for k = 2) and N texels.  So the fits of an 8^2 crop (the stability and
 #: held-out-view studies) run the programs of a 16^2 fit (counts 256, 512, 1024) instead of compiling their own.
 MIN_PROBLEMS = 256
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter

@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from btfbench.fitting.solvers.bounds import _step_converged, _to_x, _to_z
 from btfbench.fitting.solvers.lm import make_jacobian
@@ -191,7 +192,7 @@ class _LMState(NamedTuple):
     converged: jax.Array  # [B]  bool
     iters: jax.Array      # [B]  int32: iterations run
     fresh: jax.Array      # [B]  bool: not evaluated yet (the refilled lanes evaluate x0 in a problem's first
-    #                              iteration, :func:`_lm_prepare`); the other fields but ``x`` are then unset
+    #                              iteration, :func:`fresh_state_host`); the other fields but ``x`` are unset
     cost0: jax.Array      # [B]  the cost at x0
 
 
@@ -227,16 +228,21 @@ def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, 
                     fresh=jnp.zeros((n_batch,), bool), cost0=cost)
 
 
-def _lm_prepare(x0) -> _LMState:
-    """The state of problems not evaluated yet at ``x0 [P, B]`` (``fresh``): :func:`_lm_iterate` evaluates the
-    normal equations at ``x0`` in their first iteration, which sets what :func:`_lm_init` would (an elementwise
-    program, so that no initialisation of the whole batch is compiled per batch size)."""
-    n_params, n_batch = x0.shape
-    zeros = jnp.zeros((n_batch,), x0.dtype)
-    return _LMState(x=x0, cost=zeros, jtj=jnp.zeros((n_params, n_params, n_batch), x0.dtype),
-                    grad=jnp.zeros_like(x0), mu=zeros, nu=jnp.full((n_batch,), 2.0, x0.dtype),
-                    done=jnp.zeros((n_batch,), bool), converged=jnp.zeros((n_batch,), bool),
-                    iters=jnp.zeros((n_batch,), jnp.int32), fresh=jnp.ones((n_batch,), bool), cost0=zeros)
+def fresh_state_host(x0: np.ndarray) -> _LMState:
+    """The state of problems not evaluated yet, *batch first* numpy arrays (``x0 [B, P]``, already inside the
+    bounds; its MINUIT ``z`` is taken in the problem's first iteration): :func:`_lm_iterate` evaluates the normal
+    equations at ``x0`` then, which sets what :func:`_lm_init` would.  Built on the host, so that nothing is
+    compiled per batch size."""
+    n_batch, n_params = x0.shape
+    dtype = x0.dtype
+
+    def zeros(*shape, kind=None):
+        return np.zeros((n_batch,) + shape, kind or dtype)
+
+    return _LMState(x=np.array(x0, dtype, copy=True), cost=zeros(), jtj=zeros(n_params, n_params),
+                    grad=zeros(n_params), mu=zeros(), nu=np.full((n_batch,), 2.0, dtype), done=zeros(kind=bool),
+                    converged=zeros(kind=bool), iters=zeros(kind=np.int32), fresh=np.ones((n_batch,), bool),
+                    cost0=zeros())
 
 
 def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
@@ -258,9 +264,11 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     ``options.tol`` and ``options.max_iter`` (the lanes pass them so that one compiled round serves fits that
     differ only in them).
 
-    A ``fresh`` problem (:func:`_lm_prepare`) spends its first iteration on the evaluation at its start: the step
-    is 0, and cost, ``J^T J``, ``J^T r``, ``mu``, ``done`` and ``converged`` are set as :func:`_lm_init` sets them;
-    its iteration count stays 0."""
+    A ``fresh`` problem (:func:`fresh_state_host`) spends its first iteration on the evaluation at its start: its
+    ``x`` (the start itself; with ``transform`` mapped to its ``z`` here first), a step of 0, and cost, ``J^T J``,
+    ``J^T r``, ``mu``, ``done`` and ``converged`` set as :func:`_lm_init` sets them; its iteration count stays 0."""
+    if transform:  # a fresh problem holds its start x0; the iterations run in its z
+        state = state._replace(x=jnp.where(state.fresh, _to_z(state.x, lower, upper), state.x))
     n_params = state.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]

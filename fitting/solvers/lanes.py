@@ -11,14 +11,16 @@ its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterati
 and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
 expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
 fit of another texel count (another ``B``) reuses it.  The tail runs at two widths at most (:func:`_bucket`).
-The problems start *fresh* (:func:`_lm_prepare_batch_first`, elementwise): a problem's first iteration in the lanes
+The problems start *fresh* (``batched_lm.fresh_state_host``, on the host): a problem's first iteration in the lanes
 evaluates the normal equations at its start (``batched_lm._lm_iterate``), so no initialisation that evaluates the
 model is compiled per ``B`` (it was, until a 16^2 Lafortune k = 2 fit compiled its four, one per parameter count
 and problem count, in 3.2 s of its 8.4 s of compile time and klobe k = 1..4 its four in 1.9 s of 16.5 s; with the
 evaluation in the lanes: 5.8 s and 15.1 s, the rounds' own compile time +5 %, scratch measurements).  Warm fits
 took about as long (scratch: Lafortune at 16^2 0.89 s either way, klobe k = 2 at 32^2 2.73 s instead of 2.92 s)
 to 2-7 % longer (``benchmarks/bench_fit.py --model lafortune``, corduroy; probably because a problem's first
-round spends one of its iterations on the start).  The finalisation and the small gathers and scatters are compiled per ``B``.
+round spends one of its iterations on the start).  The small gathers and scatters are compiled per ``B``; the
+preparation and the finalisation (:func:`_finish`) run in numpy (a 16^2 Lafortune fit then compiled 4.0-4.8 s
+instead of 5.8-5.9 s, scratch).
 
 Measured (2-core CPU, no persistent cache), against the rounds that gathered and scattered inside their jit with
 a tail shrinking by 4 down to 16 lanes: klobe k = 1..4 on 16^2 texels in one process compiled 23 s instead of
@@ -47,9 +49,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_prepare, _to_batch_last
-from btfbench.fitting.solvers.bounds import _to_x, _to_z
-from btfbench.fitting.solvers.lm import LMResult, _finalise
+from btfbench.fitting.solvers.batched_lm import _lm_iterate, _to_batch_last, fresh_state_host
+from btfbench.fitting.solvers.bounds import _to_x
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult
 
 __all__: list[str] = []
 
@@ -79,18 +81,6 @@ def _static_options(options):
                     jnp.asarray(options.compact_every, jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnums=(0,))
-def _lm_prepare_batch_first(transform, x0, lower, upper):
-    """``(x0 clipped into the bounds, the state of all problems, fresh)``
-    (:func:`btfbench.fitting.solvers.batched_lm._lm_prepare`), batch first (``x0``, ``lower``, ``upper``
-    ``[B, P]``); with ``transform`` the state's ``x`` holds the MINUIT ``z`` of ``x0``.  Elementwise only: the
-    evaluation at ``x0`` happens in the lanes (a problem's first iteration), so nothing that evaluates the model is
-    compiled per ``B``."""
-    x0 = jnp.clip(x0, lower, upper)
-    z0 = _to_z(x0.T, lower.T, upper.T) if transform else x0.T
-    return x0, _to_batch_first(_lm_prepare(z0))
-
-
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
 def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper,
               row_chunks=None, limits=None):
@@ -110,19 +100,27 @@ def _to_batch_first(tree):
     return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _finish(residual_fn, n_res, x0, x, iters, converged, data, shared, lower, upper, cost, cost0):
-    """:func:`btfbench.fitting.solvers.lm._finalise` of the final batch-first state (``cost`` / ``cost0`` = 0.5
-    sum r^2 at the end / at ``x0``, ``n_res`` residuals each)."""
-    scale = 2.0 / n_res  # cost = 0.5 sum r^2 -> mean r^2
-    return _finalise(residual_fn, x0, x, iters, converged, data, shared, lower, upper, cost * scale,
-                     cost0 * scale)
+def _finish(n_res, x0, x, iters, converged, lower, upper, cost, cost0) -> LMResult:
+    """:func:`btfbench.fitting.solvers.lm._finalise` of the final batch-first state, on the host (numpy: clip,
+    select and scale are exact in either, and a jit would be compiled per batch size): ``cost`` / ``cost0`` = 0.5
+    sum r^2 at the end / at ``x0``, ``n_res`` residuals each."""
+    scale = np.float32(2.0 / n_res)  # cost = 0.5 sum r^2 -> mean r^2
+    loss, loss0 = cost * scale, cost0 * scale
+    x = np.clip(x, lower, upper)
+    bad = ~(np.all(np.isfinite(x), axis=-1) & np.isfinite(loss))
+    x = np.where(bad[:, None], x0, x)
+    loss = np.where(bad, loss0, loss)
+    # x0 itself may be non-finite if the caller's initialisation saw NaN data: zero it rather than leak it.
+    x = np.where(np.isfinite(x), x, np.float32(0.0))
+    loss = np.where(np.isfinite(loss), loss, np.float32(LOSS_NONFINITE))
+    return LMResult(params=jnp.asarray(x), converged=jnp.asarray(converged & ~bad),
+                    iterations=jnp.asarray(iters.astype(np.int32)), loss=jnp.asarray(loss), fallback=jnp.asarray(bad))
 
 
 @jax.jit
 def _to_x_jit(z, lower, upper):
-    """``x(z)`` of the MINUIT transform, in a jit of its own: fused into :func:`_finish`, XLA's code for it rounds
-    differently in the last bits."""
+    """``x(z)`` of the MINUIT transform, in a jit of its own: fused into a jitted finalisation, XLA's code for it
+    rounded differently in the last bits."""
     return _to_x(z, lower, upper)[0]
 
 
@@ -137,7 +135,8 @@ def _bucket(count, full, narrow_tail=True):
 @jax.jit
 def _gather(full, data, lower, upper, index):
     """The rows ``index [W]`` of the batch-first state ``full``, ``data``, ``lower`` and ``upper`` of all
-    problems: ``(state, data, lower, upper)`` of the lanes (a small jit, compiled per ``B`` and ``W``)."""
+    problems: ``(state, data, lower, upper)`` of the lanes (a small jit, compiled per ``B`` and ``W``; on the host
+    instead, in numpy, the rounds of a warm klobe or Lafortune fit took 1.2-1.4x as long)."""
     return jax.tree.map(lambda a: a[index], (full, data, lower, upper))
 
 
@@ -191,10 +190,11 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     """
     static_options, limits = _static_options(options)
     statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform)
-    # Every problem starts fresh: its first lane iteration evaluates it at x0 (module docstring).
-    x0, full = _lm_prepare_batch_first(transform, x0, lower, upper)
-    done = np.zeros(x0.shape[0], bool)
-    state = {"full": full}
+    n_res = _residual_count(residual_fn, x0, data, shared)
+    # Every problem starts fresh, its state built on the host: its first lane iteration evaluates it at x0.
+    lower_h, upper_h = np.asarray(lower), np.asarray(upper)
+    x0 = np.clip(np.asarray(x0), lower_h, upper_h)
+    state = {"full": jax.tree.map(jnp.asarray, fresh_state_host(x0))}
 
     def run_round(index):
         index = jnp.asarray(index)
@@ -203,11 +203,11 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 
-    _refill(done, min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round, bool(options.narrow_tail))
-    full = state["full"]
-    x = _to_x_jit(full.x, lower, upper) if transform else full.x
-    return _finish(residual_fn, _residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,
-                   data, shared, lower, upper, full.cost, full.cost0)
+    _refill(np.zeros(x0.shape[0], bool), min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round,
+            bool(options.narrow_tail))
+    full = jax.tree.map(np.asarray, state["full"])
+    x = np.asarray(_to_x_jit(full.x, lower, upper)) if transform else full.x
+    return _finish(n_res, x0, x, full.iters, full.converged, lower_h, upper_h, full.cost, full.cost0)
 
 
 def _residual_count(residual_fn, x0, data, shared) -> int:

@@ -15,7 +15,7 @@ import pytest
 
 from btfbench.fitting.options import LMOptions
 from btfbench.fitting.solvers import lanes
-from btfbench.fitting.solvers.batched_lm import _lm_iterate
+from btfbench.fitting.solvers.batched_lm import _lm_iterate, fresh_state_host
 from btfbench.fitting.solvers.lm import solve_batched
 from btfbench.models.klobe import LM_DEFAULTS, bounds, lobe_jacobian, lobe_residual
 
@@ -67,8 +67,8 @@ def _round_in_jit(residual_fn, jacobian_fn, broadcasting, options, transform, fu
 def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform):
     """:func:`lanes._solve_lm_compacted` with the rounds of :func:`_round_in_jit` (same schedule)."""
     statics = (residual_fn, jacobian_fn, broadcasting, options, transform)
-    x0, full = lanes._lm_prepare_batch_first(transform, x0, lower, upper)
-    state = {"full": full}
+    x0 = np.clip(np.asarray(x0), np.asarray(lower), np.asarray(upper))
+    state = {"full": jax.tree.map(jnp.asarray, fresh_state_host(x0))}
 
     def run_round(index):
         state["full"], done = _round_in_jit(*statics, state["full"], jnp.asarray(index), data, shared, lower,
@@ -77,10 +77,10 @@ def _reference(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared
 
     lanes._refill(np.zeros(x0.shape[0], bool), min(x0.shape[0], max(int(options.lanes), lanes.MIN_LANES)),
                   run_round, bool(options.narrow_tail))
-    full = state["full"]
-    x = lanes._to_x_jit(full.x, lower, upper) if transform else full.x
-    return lanes._finish(residual_fn, lanes._residual_count(residual_fn, x0, data, shared), x0, x, full.iters,
-                         full.converged, data, shared, lower, upper, full.cost, full.cost0)
+    full = jax.tree.map(np.asarray, state["full"])
+    x = np.asarray(lanes._to_x_jit(full.x, lower, upper)) if transform else full.x
+    return lanes._finish(lanes._residual_count(residual_fn, x0, data, shared), x0, x, full.iters, full.converged,
+                         np.asarray(lower), np.asarray(upper), full.cost, full.cost0)
 
 
 def _assert_identical(a, b):

@@ -127,7 +127,8 @@ def test_small_fit_in_lanes_equals_one_loop(rng, k):
 def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
     """Small fits of other field and light counts in one light bucket (RTI captures of other sizes) run the LM
     programs the first compiled: its batch is padded to SMALL_BATCH, the lanes' rounds do not depend on the
-    batch, so the second compiles only the steps between the solves for its light count."""
+    batch (the preparation and finalisation run on the host), so the second compiles only the
+    steps between the solves for its light count."""
     from btfbench.fitting.solvers import lanes
 
     assert klobe.SMALL_BATCH == LMOptions().lanes
@@ -137,8 +138,7 @@ def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
     lights_40 = _hemisphere(rng, 40)
     fit_fields(_fields(rng, lights_40)[:150], lights_40, 1, OPTIONS)
     assert widths and all(shape[0] >= klobe.SMALL_BATCH for shape in widths)  # the lanes, on the padded batch
-    compiled = {name: getattr(lanes, name)._cache_size()
-                for name in ("_lm_lanes", "_lm_prepare_batch_first", "_gather", "_scatter", "_finish")}
+    compiled = {name: getattr(lanes, name)._cache_size() for name in ("_lm_lanes", "_to_x_jit")}
     lights_45 = _hemisphere(rng, 45)
     lobes, stats = fit_fields(_fields(rng, lights_45)[:90], lights_45, 1, OPTIONS)
     assert {name: getattr(lanes, name)._cache_size() for name in compiled} == compiled
@@ -147,8 +147,8 @@ def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
 
 def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
     """A chunk of at most SHARED_SHAPE_FIELDS fields fitted on 27 of a BTF's 81 lights pads its light axis to
-    81: after the full fit it compiles only the per-light-count steps, not the LM solves (an initialisation and
-    rounds at two lane widths); with the sharing off, 29 lights compile those again.  The masked fit itself is
+    81: after the full fit it compiles only the per-light-count steps, not the LM rounds; with the sharing off,
+    29 lights compile those again.  The masked fit itself is
     the one of the 27 lights alone up to float round-off (losses within 1e-3 relative)."""
     from btfbench.data.synthetic import generate
     from btfbench.fitting.driver import fit_btf
@@ -162,13 +162,18 @@ def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
     def mask(n):
         return tuple(bool(b) for b in np.isin(np.arange(btf.n_lights), np.linspace(0, btf.n_lights - 1, n).astype(int)))
 
+    from btfbench.fitting.solvers import lanes
+
     fit_btf(model, btf, FitOptions(lm=lm, threads=1))
+    rounds = lanes._lm_lanes._cache_size()
     with compile_clock() as shared:
         masked = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
+    assert lanes._lm_lanes._cache_size() == rounds  # no LM round of its own
     with monkeypatch.context() as m:
         m.setattr(klobe, "SHARED_SHAPE_FIELDS", 0)
         with compile_clock() as own:
             fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(29)))
         alone = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
-    assert shared.compiles + 4 <= own.compiles, (shared.compiles, own.compiles)
+    assert lanes._lm_lanes._cache_size() > rounds
+    assert shared.compiles + 1 <= own.compiles, (shared.compiles, own.compiles)
     np.testing.assert_allclose(masked.stats["loss"], alone.stats["loss"], rtol=1e-3, atol=1e-9)
