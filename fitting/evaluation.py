@@ -231,14 +231,14 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
                     if m is None or len(run) == group:
                         break
                     run.append(m)
-                fields = _pad_list(run, group) if len(view_vecs) > group else run
+                fields = _padded(np.asarray(run), group) if len(view_vecs) > group else run
                 lum, rgb = fields_prediction(fit, model, fields, np.repeat(view_vecs[v:v + 1], len(fields), axis=0),
                                              light_vecs)
                 pending = [(lum[i], rgb[i]) for i in range(len(run))]
             yield pending.pop(0)
             continue
         used = [(int(f), float(wt)) for f, wt in zip(ids.tolist(), wts.tolist()) if wt > 0]
-        if group > 1:
+        if group > 1:  # stackable and small: the (up to 4) fields in one call
             lum, rgb = fields_prediction(fit, model, [f for f, _ in used],
                                          np.repeat(view_vecs[v:v + 1], len(used), axis=0), light_vecs)
             parts = [(lum[i], rgb[i]) for i in range(len(used))]
@@ -247,10 +247,6 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
         weights = [wt for _, wt in used]
         yield _blend([p[0] for p in parts], weights), _blend([p[1] for p in parts], weights)
 
-
-def _pad_list(items: list, size: int) -> list:
-    """``items`` extended to ``size`` entries by copies of its last one."""
-    return items + [items[-1]] * (size - len(items))
 
 
 def reconstruct(fit, btf_or_samplings, views=None, lights=None, kind: str = "luminance") -> np.ndarray:

@@ -33,14 +33,19 @@ def available_cores() -> int:
 
 
 @contextlib.contextmanager
-def capped(cores: int):
-    """Fits on this thread use at most ``cores`` cores inside the block."""
-    previous = getattr(_local, "cap", None)
-    _local.cap = max(1, int(cores))
+def _setting(name: str, value: int, default):
+    """This thread's ``name`` set to ``max(1, value)`` inside the block, then back to what it was."""
+    previous = getattr(_local, name, default)
+    setattr(_local, name, max(1, int(value)))
     try:
         yield
     finally:
-        _local.cap = previous
+        setattr(_local, name, previous)
+
+
+def capped(cores: int):
+    """Fits on this thread use at most ``cores`` cores inside the block."""
+    return _setting("cap", cores, None)
 
 
 def lent() -> int:
@@ -48,15 +53,9 @@ def lent() -> int:
     return getattr(_local, "lent", 1)
 
 
-@contextlib.contextmanager
 def lending(threads: int):
     """Lend ``threads`` threads to the model calls on this thread inside the block."""
-    previous = getattr(_local, "lent", 1)
-    _local.lent = max(1, int(threads))
-    try:
-        yield
-    finally:
-        _local.lent = previous
+    return _setting("lent", threads, 1)
 
 
 def map_ordered(fn, items, threads: int) -> list:

@@ -219,13 +219,20 @@ def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, 
     :func:`_normal_equations`; ``tol``: a traced tolerance in place of ``options.tol``)."""
     n_batch = x0.shape[-1]
     cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box, row_chunks)
-    mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(x0.dtype).tiny)
-    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
-    # A problem already stationary at x0 (a dark texel, a padded row) is done before the first step.
-    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= (options.tol if tol is None else tol))
+    mu, done, stationary = _start(options, cost, jtj, grad, options.tol if tol is None else tol)
     return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
-                    done=~finite | stationary, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32),
+                    done=done, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32),
                     fresh=jnp.zeros((n_batch,), bool), cost0=cost)
+
+
+def _start(options, cost, jtj, grad, tol):
+    """``(mu, done, converged)`` of problems evaluated at their start (``cost [B]``, ``J^T J [P, P, B]``,
+    ``J^T r [P, B]``): the initial damping, and done when not finite or already stationary (a dark texel, a padded
+    row: converged before the first step).  Shared by :func:`_lm_init` and a fresh problem's first iteration."""
+    mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(jtj.dtype).tiny)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
+    stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= tol)
+    return mu, ~finite | stationary, stationary
 
 
 def fresh_state_host(x0: np.ndarray) -> _LMState:
@@ -320,12 +327,10 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
         done = done | small | stalled | capped
         converged = st.converged | small | stalled
         # A fresh problem takes what _lm_init computes at x0 (x_new = x for it).
-        finite0 = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0)
-        stationary0 = finite0 & (jnp.max(jnp.abs(grad_new), axis=0) <= tol)
-        mu0 = options.damping * jnp.maximum(_diag_max(jtj_new), jnp.finfo(x.dtype).tiny)
+        mu0, done0, stationary0 = _start(options, cost_new, jtj_new, grad_new, tol)
         return it + 1, _LMState(x=x, cost=jnp.where(fresh, cost_new, cost), jtj=jnp.where(fresh, jtj_new, jtj),
                                 grad=jnp.where(fresh, grad_new, grad), mu=jnp.where(fresh, mu0, mu),
-                                nu=jnp.where(fresh, 2.0, nu), done=jnp.where(fresh, ~finite0 | stationary0, done),
+                                nu=jnp.where(fresh, 2.0, nu), done=jnp.where(fresh, done0, done),
                                 converged=jnp.where(fresh, stationary0, converged),
                                 iters=jnp.where(fresh, st.iters, iters), fresh=jnp.zeros_like(fresh),
                                 cost0=jnp.where(fresh, cost_new, st.cost0))

@@ -51,7 +51,7 @@ import numpy as np
 
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, _to_batch_last, fresh_state_host
 from btfbench.fitting.solvers.bounds import _to_x
-from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult
+from btfbench.fitting.solvers.lm import LMResult, _finalise
 
 __all__: list[str] = []
 
@@ -101,20 +101,12 @@ def _to_batch_first(tree):
 
 
 def _finish(n_res, x0, x, iters, converged, lower, upper, cost, cost0) -> LMResult:
-    """:func:`btfbench.fitting.solvers.lm._finalise` of the final batch-first state, on the host (numpy: clip,
-    select and scale are exact in either, and a jit would be compiled per batch size): ``cost`` / ``cost0`` = 0.5
-    sum r^2 at the end / at ``x0``, ``n_res`` residuals each."""
+    """:func:`btfbench.fitting.solvers.lm._finalise` of the final batch-first state, on the host (numpy: a jit would
+    be compiled per batch size): ``cost`` / ``cost0`` = 0.5 sum r^2 at the end / at ``x0``, ``n_res`` residuals
+    each."""
     scale = np.float32(2.0 / n_res)  # cost = 0.5 sum r^2 -> mean r^2
-    loss, loss0 = cost * scale, cost0 * scale
-    x = np.clip(x, lower, upper)
-    bad = ~(np.all(np.isfinite(x), axis=-1) & np.isfinite(loss))
-    x = np.where(bad[:, None], x0, x)
-    loss = np.where(bad, loss0, loss)
-    # x0 itself may be non-finite if the caller's initialisation saw NaN data: zero it rather than leak it.
-    x = np.where(np.isfinite(x), x, np.float32(0.0))
-    loss = np.where(np.isfinite(loss), loss, np.float32(LOSS_NONFINITE))
-    return LMResult(params=jnp.asarray(x), converged=jnp.asarray(converged & ~bad),
-                    iterations=jnp.asarray(iters.astype(np.int32)), loss=jnp.asarray(loss), fallback=jnp.asarray(bad))
+    result = _finalise(None, x0, x, iters, converged, None, None, lower, upper, cost * scale, cost0 * scale, xp=np)
+    return LMResult(*(jnp.asarray(a) for a in result))
 
 
 @jax.jit

@@ -216,19 +216,21 @@ def _mean_sq(residual_fn, x, data, shared):
 
 
 def _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper, loss=None,
-              loss0=None) -> LMResult:
+              loss0=None, xp=jnp) -> LMResult:
     """Replace non-finite problems by their (finite) initial guess; ``loss`` / ``loss0`` (mean squared residual
-    at ``x`` / ``x0``) are recomputed unless given (the batched LM has them from its state)."""
-    x = jnp.clip(x, lower, upper)
+    at ``x`` / ``x0``) are recomputed unless given (the batched LM has them from its state).  ``xp``: ``jnp``, or
+    ``numpy`` for concrete arrays with ``loss`` and ``loss0`` given (the refilled lanes finalise on the host:
+    clip and select are exact in either)."""
+    x = xp.clip(x, lower, upper)
     if loss is None:
         loss = _mean_sq(residual_fn, x, data, shared)
-    bad = ~(jnp.all(jnp.isfinite(x), axis=-1) & jnp.isfinite(loss))
-    x = jnp.where(bad[:, None], x0, x)
+    bad = ~(xp.all(xp.isfinite(x), axis=-1) & xp.isfinite(loss))
+    x = xp.where(bad[:, None], x0, x)
     if loss0 is None:
         loss0 = _mean_sq(residual_fn, x0, data, shared)
-    loss = jnp.where(bad, loss0, loss)
+    loss = xp.where(bad, loss0, loss)
     # x0 itself may be non-finite if the caller's initialisation saw NaN data: zero it rather than leak it.
-    x = jnp.where(jnp.isfinite(x), x, 0.0)
-    loss = jnp.where(jnp.isfinite(loss), loss, LOSS_NONFINITE)
-    return LMResult(params=x, converged=converged & ~bad, iterations=iterations.astype(jnp.int32),
+    x = xp.where(xp.isfinite(x), x, 0.0)
+    loss = xp.where(xp.isfinite(loss), loss, LOSS_NONFINITE)
+    return LMResult(params=x, converged=converged & ~bad, iterations=iterations.astype(xp.int32),
                     loss=loss, fallback=bad)
