@@ -8,6 +8,7 @@ code version) and memory-mapped from there; a material given by path is opened w
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -46,9 +47,11 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
     path = synthetic_path(ctx, spec)
     cached = path.exists()
     t0 = time.perf_counter()
+    clean = None
     if not cached:
+        clean = _clean_counterpart(ctx, spec) if measured is not None else None
         btf = generate(spec.synthetic, texels=spec.texels, sampling=spec.sampling, seed=spec.seed,
-                       progress=True, measured=measured)
+                       progress=True, measured=measured, clean=clean)
         btf.name = spec.name
         save_native(btf, path)
     btf = load_native(path, verify=True)
@@ -58,8 +61,20 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
                               "texels": spec.texels, "data_hash": btf.content_hash, "seconds": seconds,
                               "cached": cached, "error": None,
                               "measured": None if measured is None else btf.meta.get("measured")})
-    print(loaded_line(spec, btf, cached, seconds), file=sys.stderr, flush=True)
+    line = loaded_line(spec, btf, cached, seconds)
+    print(line + (" from the cached clean rendering" if clean is not None else ""), file=sys.stderr, flush=True)
     return btf
+
+
+def _clean_counterpart(ctx: RunContext, spec: MaterialSpec):
+    """The clean rendering of the measured-like material ``spec`` when this run's cache holds it (e.g. the clean
+    material of the same name, texels, seed and sampling was loaded first), verified; else None.  A measured-like
+    capture of it is the capture of a new rendering, value for value (``btfbench.data.synthetic.scene_of``), and
+    skips the rendering (at 64^2 about 17 s of the 27 s of a measured material, 2-core CPU)."""
+    path = synthetic_path(ctx, dataclasses.replace(spec, measured=None))
+    if not path.exists():
+        return None
+    return load_native(path, verify=True)
 
 
 def loaded_line(spec: MaterialSpec, btf, cached: bool, seconds: float) -> str:

@@ -100,7 +100,7 @@ from btfbench.data.synthetic.analytic import klobe_luminance, klobe_truth, lafor
 from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, march_step, visible_point_map
 from btfbench.data.synthetic.surfaces import DEPTH_MATERIALS, Surface, surface
 
-__all__ = ["MATERIALS", "DEPTH_MATERIALS", "generate", "generate_to", "prepare", "SyntheticScene",
+__all__ = ["MATERIALS", "DEPTH_MATERIALS", "generate", "generate_to", "prepare", "scene_of", "SyntheticScene",
            "heightfield", "visible_points", "RenderSettings", "Surface"]
 
 #: Every material :func:`generate` knows.
@@ -201,6 +201,34 @@ def prepare(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003
     return SyntheticScene(material, texels, vs, ls, int(seed), render, truth, meta)
 
 
+def scene_of(clean: BTF, material: str, texels: int, seed: int, light_sampling: str | Sampling,
+             view_sampling: str | Sampling) -> SyntheticScene:
+    """The :class:`SyntheticScene` of a clean rendering generated before: ``render_view(i)`` reads view ``i``
+    of ``clean`` back (a float32 copy) instead of rendering it, ``meta`` and ``truth`` are the rendering's.
+
+    ``clean`` must be :func:`generate`'s clean output (in memory, or saved and loaded again with
+    :func:`btfbench.data.io.load_native`) for the same ``material``, ``texels``, ``seed`` and samplings;
+    the render settings and ``lobes`` are the caller's to match (the experiment runner's cache key holds
+    them).  Raises ``ValueError`` naming what differs."""
+    meta = {k: v for k, v in (clean.meta or {}).items() if k != "path"}  # "path": added by load_native
+    wanted = {"material": material, "texels": int(texels), "seed": int(seed)}
+    found = {k: meta.get(k) for k in wanted}
+    if found != wanted or meta.get("generator") != "btfbench.data.synthetic" or "measured" in meta:
+        raise ValueError(f"{clean.name}: not the clean synthetic rendering of {wanted} (its meta: {found}"
+                         f"{', measured' if 'measured' in meta else ''})")
+    ls, vs = _as_sampling(light_sampling), _as_sampling(view_sampling)
+    for what, mine, theirs in (("light", ls, clean.light_sampling), ("view", vs, clean.view_sampling)):
+        if mine.vectors.shape != theirs.vectors.shape or not np.array_equal(mine.vectors, theirs.vectors):
+            raise ValueError(f"{clean.name}: its {what} sampling is not {mine.name!r}")
+    if tuple(clean.data.shape) != (len(vs), len(ls), int(texels), int(texels), 3):
+        raise ValueError(f"{clean.name}: shape {tuple(clean.data.shape)} is not that of {wanted}")
+
+    def render(i):
+        return np.array(clean.data[i], dtype=np.float32)
+
+    return SyntheticScene(material, int(texels), vs, ls, int(seed), render, dict(clean.truth or {}), meta)
+
+
 def _progress(it, total, enabled, desc):
     if not enabled:
         return it
@@ -212,20 +240,27 @@ def _progress(it, total, enabled, desc):
 def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
              progress: bool = False, *, light_sampling: str | Sampling | None = None,
              view_sampling: str | Sampling | None = None, lobes: int = 2,
-             settings: RenderSettings | None = None, measured=None) -> BTF:
+             settings: RenderSettings | None = None, measured=None, clean: BTF | None = None) -> BTF:
     """Render a synthetic material into an in-memory BTF ``[V, L, N, N, 3]`` float32 (N <= 128).
 
     ``sampling``: ``"ubo2003"`` (81 x 81), ``"ubo2014"`` (151 x 151) or a :class:`Sampling` for both
     directions; ``light_sampling``/``view_sampling`` override one of them.  Known parameters go to
     ``BTF.truth``.  ``measured``: a :class:`~btfbench.data.synthetic.measured.MeasuredSettings` (or None, the
     clean rendering) applied view by view (:func:`btfbench.data.synthetic.measured.measure_view`, seeded by
-    ``seed``); the name gets ``-measured``.  Use :func:`generate_to` for larger textures.
+    ``seed``); the name gets ``-measured``.  ``clean``: the clean rendering of this very material, generated
+    before (e.g. read back from a cache): its reflectance fields are captured instead of rendered again
+    (:func:`scene_of`; the same values, meta and truth as a rendering).  Use :func:`generate_to` for larger
+    textures.
     """
     if int(texels) > MAX_IN_MEMORY_TEXELS:
         raise ValueError(f"texels={texels} > {MAX_IN_MEMORY_TEXELS} does not fit in memory here; "
                          "use btfbench.data.synthetic.generate_to(path, ...) to stream it to disk")
-    scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
-                    view_sampling=view_sampling, lobes=lobes, settings=settings)
+    if clean is not None:
+        scene = scene_of(clean, material, texels, seed, light_sampling if light_sampling is not None else sampling,
+                         view_sampling if view_sampling is not None else sampling)
+    else:
+        scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
+                        view_sampling=view_sampling, lobes=lobes, settings=settings)
     data = np.empty(scene.shape, dtype=np.float32)
     capture = _Capture(measured, seed)
     with contextlib.closing(_captured_views(scene, capture, progress, material)) as views:

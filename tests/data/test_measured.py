@@ -8,7 +8,7 @@ import pytest
 
 from btfbench.data.colour import luminance, srgb_encode
 from btfbench.data.directions import from_vectors, sph_to_vec
-from btfbench.data.io import load_native
+from btfbench.data.io import load_native, save_native
 from btfbench.data.io.images import decode_lut, quantise_srgb
 from btfbench.data.synthetic import generate, generate_to
 from btfbench.data.synthetic.measured import (MEASURED_KEYS, MeasuredSettings, apply, jpeg_roundtrip,
@@ -194,3 +194,39 @@ def test_an_error_in_a_rendered_view_stops_generate_to_and_leaves_nothing(tmp_pa
         generate_to(tmp_path / "x.btfn", "corduroy", texels=8, sampling=SMALL, seed=1)
     assert not (tmp_path / "x.btfn").exists() and list(tmp_path.iterdir()) == []
     assert len(calls) <= 4 + 2  # the views already submitted finish; no later one starts
+
+
+@pytest.mark.parametrize("material", ["corduroy", "klobe"])
+def test_capture_of_a_saved_clean_rendering_equals_a_new_rendering(tmp_path, material):
+    """``generate(clean=...)`` captures the clean views read back from a native store instead of rendering them
+    again: the same values, content hash, name, meta and truth as a measured-like generation from scratch."""
+    settings = MeasuredSettings(jpeg_quality=75)
+    direct = generate(material, texels=8, sampling=SMALL, seed=3, measured=settings)
+    save_native(generate(material, texels=8, sampling=SMALL, seed=3), tmp_path / "clean.btfn")
+    clean = load_native(tmp_path / "clean.btfn", verify=True)
+    derived = generate(material, texels=8, sampling=SMALL, seed=3, measured=settings, clean=clean)
+    assert np.array_equal(derived.data, direct.data) and derived.content_hash == direct.content_hash
+    assert derived.name == direct.name == f"{material}-measured"
+    assert derived.meta == direct.meta
+    assert sorted(derived.truth) == sorted(direct.truth)
+    for key, value in direct.truth.items():
+        assert derived.truth[key].dtype == value.dtype and np.array_equal(derived.truth[key], value), key
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seed": 4}, "not the clean synthetic rendering"),
+    ({"texels": 16}, "not the clean synthetic rendering"),
+    ({"material": "flat"}, "not the clean synthetic rendering"),
+    ({"sampling": "ubo2003"}, "light sampling is not 'ubo2003'"),
+])
+def test_capture_of_another_rendering_is_refused(change, message):
+    clean = generate("klobe", texels=8, sampling=SMALL, seed=3)
+    args = dict({"material": "klobe", "texels": 8, "sampling": SMALL, "seed": 3}, **change)
+    with pytest.raises(ValueError, match=message):
+        generate(args.pop("material"), measured=MeasuredSettings(), clean=clean, **args)
+
+
+def test_capture_of_a_measured_capture_is_refused():
+    once = generate("klobe", texels=8, sampling=SMALL, seed=3, measured=MeasuredSettings())
+    with pytest.raises(ValueError, match="measured"):
+        generate("klobe", texels=8, sampling=SMALL, seed=3, measured=MeasuredSettings(), clean=once)

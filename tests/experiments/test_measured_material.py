@@ -12,10 +12,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from btfbench.data import synthetic
 from btfbench.data.io import load_native
+from btfbench.data.synthetic.measured import measured_settings
 from btfbench.data.io.images import decode_lut
 from btfbench.experiments.runner import run
 from btfbench.experiments.tables import PAPER_TABLE1
+
+PREPARE = synthetic.prepare
 
 CONFIG = '''name = "measured-tiny"
 table1_models = ["ptm"]
@@ -40,7 +44,25 @@ def measured_run(tmp_path_factory):
     cfg = d / "cfg.toml"
     cfg.write_text(CONFIG)
     out = d / "out"
-    return out, run(cfg, out=out, sections=("table1",))
+    rendered = []
+    with pytest.MonkeyPatch.context() as mp:  # count the renderings: the measured capture reuses the clean one
+        mp.setattr(synthetic, "prepare", lambda *a, **kw: rendered.append(a[0]) or PREPARE(*a, **kw))
+        ctx = run(cfg, out=out, sections=("table1",))
+    ctx.renderings = rendered
+    return out, ctx
+
+
+def test_measured_capture_is_the_capture_of_the_cached_clean_rendering(measured_run):
+    """Rendered once (the clean material); the measured-like one captured from the clean one in the cache, value
+    for value what a generation from scratch gives."""
+    _, ctx = measured_run
+    assert ctx.renderings == ["corduroy"]
+    direct = synthetic.generate("corduroy", texels=8, measured=measured_settings({"jpeg_quality": 75}))
+    meas = ctx.materials["corduroy_measured"]
+    assert np.array_equal(np.asarray(meas.data), direct.data) and meas.content_hash == direct.content_hash
+    assert {k: v for k, v in meas.meta.items() if k != "path"} == json.loads(json.dumps(direct.meta))
+    assert sorted(meas.truth) == sorted(direct.truth)
+    assert all(np.array_equal(meas.truth[k], direct.truth[k]) for k in direct.truth)
 
 
 def test_measured_capture_is_generated_and_cached_apart(measured_run):
