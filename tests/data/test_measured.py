@@ -230,3 +230,20 @@ def test_capture_of_a_measured_capture_is_refused():
     once = generate("klobe", texels=8, sampling=SMALL, seed=3, measured=MeasuredSettings())
     with pytest.raises(ValueError, match="measured"):
         generate("klobe", texels=8, sampling=SMALL, seed=3, measured=MeasuredSettings(), clean=once)
+
+
+@pytest.mark.parametrize("shifts", [np.array([0.3, -0.2]), np.array([1.7, -2.25]), "per image"])
+def test_registration_plane_by_plane_equals_one_shift_of_the_whole_array(shifts):
+    from scipy import ndimage
+
+    from btfbench.data.synthetic.measured import register
+
+    rng = np.random.default_rng(5)
+    images = rng.random((6, 12, 10, 3))
+    if isinstance(shifts, str):
+        shifts = rng.uniform(-0.5, 0.5, (6, 2))
+        want = np.stack([ndimage.shift(img, (dy, dx, 0.0), order=1, mode="grid-wrap")
+                         for img, (dy, dx) in zip(images, shifts)])
+    else:
+        want = ndimage.shift(images, (0.0, shifts[0], shifts[1], 0.0), order=1, mode="grid-wrap")
+    assert np.array_equal(register(images, shifts), want)

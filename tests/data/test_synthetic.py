@@ -249,3 +249,57 @@ def test_generate_to_float16_keeps_truth(tmp_path):
     mem = generate("klobe", texels=8, sampling=SMALL, seed=1)
     np.testing.assert_array_equal(btf.truth["lobes"], mem.truth["lobes"])
     np.testing.assert_allclose(np.asarray(btf.data, np.float32), mem.data, atol=2e-3)
+
+
+# --- the renderer's fast paths against the plain formulas they replace (same values, bit for bit) ----------------
+
+
+def _plain_bilinear(maps, x, y):
+    n_y, n_x = maps.shape[-2:]
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0).astype(maps.dtype), (y - y0).astype(maps.dtype)
+    ix0, iy0 = x0.astype(np.int64) % n_x, y0.astype(np.int64) % n_y
+    ix1, iy1 = (ix0 + 1) % n_x, (iy0 + 1) % n_y
+    flat = maps.reshape(maps.shape[:-2] + (n_y * n_x,))
+    return ((flat[..., iy0 * n_x + ix0] * (1 - fx) + flat[..., iy0 * n_x + ix1] * fx) * (1 - fy)
+            + (flat[..., iy1 * n_x + ix0] * (1 - fx) + flat[..., iy1 * n_x + ix1] * fx) * fy)
+
+
+def _plain_visibility(height, directions, step, eps=0.05):
+    """Every point marched every step until no ray is below the top (the renderer marches the candidates only)."""
+    n = height.shape[0]
+    ys, xs = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64), indexing="ij")
+    xs, ys, h0, hmax = xs.ravel(), ys.ravel(), height.ravel(), height.max()
+    out = np.ones((len(directions), n * n), np.float32)
+    for i, d in enumerate(directions):
+        rho = np.hypot(d[0], d[1])
+        if rho < 1e-9 or d[2] <= 0:
+            out[i] = 1.0 if d[2] > 0 else 0.0
+            continue
+        rise, dx, dy = d[2] / rho, d[0] / rho, d[1] / rho
+        lit = np.ones(n * n, bool)
+        for k in range(1, int(np.ceil((hmax - height.min()) / rise / step)) + 2):
+            ray_z = h0 + k * step * rise
+            active = ray_z < hmax
+            if not active.any():
+                break
+            lit &= ~(active & (_plain_bilinear(height, xs + k * step * dx, ys + k * step * dy) > ray_z + eps))
+        out[i] = lit
+    return out.reshape(len(directions), n, n)
+
+
+@pytest.mark.parametrize("material", sorted(DEPTH_MATERIALS))
+def test_shadow_march_and_lookups_equal_the_plain_formulas(material):
+    from btfbench.data.synthetic.render import _bilinear, light_visibility
+
+    h = heightfield(material, texels=16, seed=1).height
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(40, 3))
+    d[:, 2] = np.abs(d[:, 2]) * rng.uniform(0.05, 1.0, 40)  # many grazing directions: long marches
+    d = np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True), [[0, 0, 1.0], [1.0, 0, 0]]])
+    vis = light_visibility(h, d, step=0.35)
+    assert 0.05 < vis.mean() < 0.99 and np.array_equal(vis, _plain_visibility(h, d, 0.35))
+    x, y = rng.uniform(-20, 40, 500), rng.uniform(-20, 40, 500)
+    for maps in (h, rng.random((3, 4, 16, 16)).astype(np.float32)):
+        got, want = _bilinear(maps, x, y), _plain_bilinear(maps, x, y)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
