@@ -36,17 +36,32 @@ def _setup(ctx: RunContext):
 
 def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
     """``(rgb, mask, ms_per_frame)``; the frame time is measured on GL with glFinish over ``frames`` draws."""
-    if device != "gl":
-        t0 = time.perf_counter()
-        rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
-        return rgb, mask, (time.perf_counter() - t0) * 1e3 if frames else np.nan
-    r = GLRenderer(fit, dtype=dtype)
-    try:
-        rgb, mask = r.render(scene, camera, lights, size)
-        ms = r.time_frames(scene, camera, lights, size, frames=frames, warmup=1) * 1e3 if frames else np.nan
-        return rgb, mask, ms
-    finally:
-        r.release()
+    return _render_scenes(fit, [scene], camera, lights, size, device, frames, dtypes=(dtype,))[scene, dtype]
+
+
+def _render_scenes(fit, scenes, camera, lights, size, device, frames: int = 0, dtypes=("f32", "f16")) -> dict:
+    """``{(scene, dtype): (rgb, mask, ms_per_frame)}`` for every scene and storage dtype: one GL renderer per dtype
+    draws every scene (its textures are packed and uploaded once: a 64^2 ``raw`` fit's 4 renders took 5.8 s with
+    a renderer each, 2-core CPU, llvmpipe); the frame time (``frames`` draws, glFinish) of the first scene in the
+    first dtype only, NaN elsewhere."""
+    out = {}
+    for d, dtype in enumerate(dtypes):
+        timed = [frames if (d == 0 and i == 0) else 0 for i in range(len(scenes))]
+        if device != "gl":
+            for scene, n in zip(scenes, timed):
+                t0 = time.perf_counter()
+                rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
+                out[scene, dtype] = (rgb, mask, (time.perf_counter() - t0) * 1e3 if n else np.nan)
+            continue
+        r = GLRenderer(fit, dtype=dtype)
+        try:
+            for scene, n in zip(scenes, timed):
+                rgb, mask = r.render(scene, camera, lights, size)
+                ms = r.time_frames(scene, camera, lights, size, frames=n, warmup=1) * 1e3 if n else np.nan
+                out[scene, dtype] = (rgb, mask, ms)
+        finally:
+            r.release()
+    return out
 
 
 def _bad_pixels(rgb16, rgb32, mask) -> int:
@@ -69,10 +84,10 @@ def render_models(ctx: RunContext) -> RenderResult:
         fig, axes = plt.subplots(len(scenes), len(entries), figsize=(1.9 * len(entries), 2.0 * len(scenes)),
                                  squeeze=False)
         for c, e in enumerate(entries):
+            images = _render_scenes(e.fit, scenes, camera, lights, size, device, frames)
             for r, scene in enumerate(scenes):
-                rgb, mask, ms = _render(e.fit, scene, camera, lights, size, "f32", device,
-                                        frames=frames if r == 0 else 0)
-                rgb16, mask16, _ = _render(e.fit, scene, camera, lights, size, "f16", device)
+                rgb, mask, ms = images[scene, "f32"]
+                rgb16 = images[scene, "f16"][0]
                 bad = _bad_pixels(rgb16, rgb, mask)
                 f16_bad[(mname, e.spec.label)] = f16_bad.get((mname, e.spec.label), 0) + bad
                 rows.append({"material": mname, "model": e.spec.label, "scene": scene, "size": size,
@@ -132,8 +147,8 @@ def scene_choice(ctx: RunContext, budget: float) -> pd.DataFrame:
         ref, mask, _ = _render(raw.fit, scene, camera, lights, size, "f32", device)
         y_ref = luminance(ref)[mask]
         cands = []
-        for e in entries:
-            rgb, m2, _ = _render(e.fit, scene, camera, lights, size, "f32", device)
+        for e in entries:  # the raw entry's own render is the reference (drawn once)
+            rgb = ref if e is raw else _render(e.fit, scene, camera, lights, size, "f32", device)[0]
             err = float(np.abs(luminance(rgb)[mask] - y_ref).mean())
             cands.append((e.bytes_per_texel, e.spec.label, err))
         ok = sorted(c for c in cands if c[2] <= budget and c[1] != "raw")
