@@ -114,6 +114,7 @@ from btfbench.data.chunks import DARK_LUMINANCE
 from btfbench.fitting import init as pinit
 from btfbench.fitting import memo
 from btfbench.fitting import threads as fit_threads
+from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
 from btfbench.fitting.options import LMOptions
 
@@ -511,7 +512,7 @@ def _inside(lobe, kappa, h_cap):
 # batched backend can compact its active set between rounds.
 
 
-@functools.partial(jax.jit, static_argnames=("n_padded",))
+@fast_compile_jit(static_argnames=("n_padded",))
 def _first_starts(normalised, dark, lights, lowpass, kappa, h_cap, n_padded: int):
     """Stage 1: the two candidate starts ``[2B, 4]`` (the broad low-pass lobe, then the lobe on the strongest
     high-pass peak) and the target ``[2B, n_padded]`` they are solved on, for normalised fields ``[B, L]``."""
@@ -522,7 +523,7 @@ def _first_starts(normalised, dark, lights, lowpass, kappa, h_cap, n_padded: int
             jnp.concatenate([target, target], axis=0))
 
 
-@jax.jit
+@fast_compile_jit
 def _better_candidate(result: LMResult):
     """Per field the better of the two stage-1 solves ``result`` (``[2B]`` problems): ``(theta [B, 4], loss,
     converged, iterations, fallback)`` ``[B]`` (iterations: the larger, fallback: both)."""
@@ -535,7 +536,7 @@ def _better_candidate(result: LMResult):
     return theta, loss, converged, iterations, result.fallback[:b] & result.fallback[b:]
 
 
-@jax.jit
+@fast_compile_jit
 def _next_start(theta, normalised, dark, lights, lowpass, kappa, h_cap):
     """Stage j: ``theta [B, 4(j-1)]`` plus a lobe on the strongest high-pass peak of the residual -> ``[B, 4j]``."""
     unexplained = normalised - _model(theta, lights, kappa)
@@ -543,7 +544,7 @@ def _next_start(theta, normalised, dark, lights, lowpass, kappa, h_cap):
     return _null_where(jnp.concatenate([theta, lobe], axis=-1), dark)
 
 
-@jax.jit
+@fast_compile_jit
 def _keep_better(stage: LMResult, theta, loss, converged, iterations, fallback):
     """Stage j's solve where it fits better than stage j-1 (``theta [B, 4(j-1)]``), else stage j-1 plus a null
     lobe: ``(theta [B, 4j], loss, converged, iterations, fallback)`` ``[B]``."""
@@ -715,7 +716,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     return out_lobes, out
 
 
-@jax.jit
+@fast_compile_jit
 def _normalise(fields):
     """``(clean [B, L], normalised [B, L], scale [B], dark [B], bad [B])``: non-finite fields zeroed, each
     divided by its maximum (1 for dark fields)."""
@@ -756,13 +757,13 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
 # hundred small compiles per capture, 4-6 s on a 2-core CPU).
 
 
-@jax.jit
+@fast_compile_jit
 def _fold_split(clean, scale, train_idx, test_idx):
     """``(training fields normalised by scale [B, L_train], held-out fields [B, L_test])`` of ``clean [B, L]``."""
     return clean[:, train_idx] / scale[:, None], clean[:, test_idx]
 
 
-@jax.jit
+@fast_compile_jit
 def _fold_errors(thetas, scale, test_lights, truth, kappa):
     """Per stage j the held-out squared error summed over the fold's lights, and the sum of its squares:
     ``(sse [k, B], sq_sq [k, B])`` for the stage solutions ``thetas`` (``[B, 4j]`` each)."""
@@ -774,7 +775,7 @@ def _fold_errors(thetas, scale, test_lights, truth, kappa):
     return jnp.stack(sse), jnp.stack(sq_sq)
 
 
-@jax.jit
+@fast_compile_jit
 def _one_se_choice(sse, sq_sq, n):
     """Index ``[B]`` of the smallest stage whose ``sse [k, B]`` is within one standard error of the smallest."""
     se = jnp.sqrt(jnp.maximum(sq_sq / n - jnp.square(sse / n), 0.0) * n)
@@ -783,7 +784,7 @@ def _one_se_choice(sse, sq_sq, n):
     return jnp.argmax(sse <= limit, axis=0)
 
 
-@jax.jit
+@fast_compile_jit
 def _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, lights, kappa):
     """Pinned lobes ``[B, k, 4]`` of the internal ``theta [B, 4k]`` and the per-field stats (``loss``: mean
     squared luminance residual of the pinned lobes at the unpadded ``lights [L, 3]``); dark and non-finite

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, _to_batch_last, fresh_state_host
 from btfbench.fitting.solvers.bounds import _to_x
 from btfbench.fitting.solvers.lm import LMResult, _finalise
@@ -81,14 +82,15 @@ def _static_options(options):
                     jnp.asarray(options.compact_every, jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
+@fast_compile_jit(static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
 def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper,
               row_chunks=None, limits=None):
     """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
     ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
     ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``; ``row_chunks``: the
     residual chunks summed (``batched_lm._normal_equations``); ``limits``: ``(tol, max_iter, compact_every)``
-    traced (:func:`_static_options`)."""
+    traced (:func:`_static_options`).  Compiled with :func:`btfbench.fitting.codegen.fast_compile_jit`'s options
+    (about half the compile time at the same run time)."""
     tol, max_iter, n_iter = (None, None, options.compact_every) if limits is None else limits
     state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
                         n_iter, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks,
@@ -124,7 +126,7 @@ def _bucket(count, full, narrow_tail=True):
     return narrow if narrow_tail and count <= narrow and narrow >= TAIL_MIN_LANES else full
 
 
-@jax.jit
+@fast_compile_jit
 def _gather(full, data, lower, upper, index):
     """The rows ``index [W]`` of the batch-first state ``full``, ``data``, ``lower`` and ``upper`` of all
     problems: ``(state, data, lower, upper)`` of the lanes (a small jit, compiled per ``B`` and ``W``; on the host
@@ -132,7 +134,7 @@ def _gather(full, data, lower, upper, index):
     return jax.tree.map(lambda a: a[index], (full, data, lower, upper))
 
 
-@functools.partial(jax.jit, donate_argnums=(0,))
+@fast_compile_jit(donate_argnums=(0,))
 def _scatter(full, index, part):
     """``full`` with the lanes ``part`` written back into its rows ``index`` (in place: ``full`` is donated; a
     repeated index is written with the same values twice)."""
