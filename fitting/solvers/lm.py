@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.options import LMOptions
 
 __all__ = ["LMResult", "solve_batched", "SOLVERS", "LOSS_NONFINITE", "make_jacobian"]
@@ -177,8 +178,11 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
                                            upper, transform, row_chunks)
     else:
         backend = importlib.import_module(_BACKENDS[options.solver])
-        result = _solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower,
-                            upper, row_chunks)
+        # The batched backend's one while loop is compiled like its lanes (btfbench.fitting.codegen), so that the
+        # two give the same fits up to their schedules; jaxopt and optimistix keep XLA's defaults.
+        solve_jit = _solve_jit_fast if options.solver == "batched" else _solve_jit
+        result = solve_jit(backend.solve, residual_fn, jac, layout, options, transform, x0, data, shared, lower,
+                           upper, row_chunks)
     if n_res is None or int(residual_rows) == n_res:
         return result
     # The losses are means over all n_res rows, the zero padding included: rescaled to the real rows.
@@ -208,6 +212,10 @@ def _solve_jit(backend_solve, residual_fn, jacobian_fn, broadcasting, options, t
     x, iterations, converged = backend_solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared,
                                              lower, upper, **extra)
     return _finalise(residual_fn, x0, x, iterations, converged, data, shared, lower, upper)
+
+
+#: :func:`_solve_jit` compiled with :func:`btfbench.fitting.codegen.fast_compile_options` (the batched backend).
+_solve_jit_fast = fast_compile_jit(_solve_jit.__wrapped__, static_argnums=(0, 1, 2, 3, 4, 5))
 
 
 def _mean_sq(residual_fn, x, data, shared):

@@ -6,13 +6,13 @@ the batch size), the tail runs at two widths, and a solve of another batch size 
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.options import LMOptions
 from btfbench.fitting.solvers import lanes
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, fresh_state_host
@@ -49,7 +49,7 @@ def _klobe(rng, n, k=2, n_lights=40):
     return x0.astype(np.float32), fields.astype(np.float32), shared, lower, upper
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
+@fast_compile_jit(static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))  # compiled like the lanes' rounds
 def _round_in_jit(residual_fn, jacobian_fn, broadcasting, options, transform, full, index, data, shared, lower,
                   upper):
     """The reference round: gather problems ``index`` of the batch-first ``full`` state of all problems into
