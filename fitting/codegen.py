@@ -12,7 +12,8 @@ emitters round some operations differently).  The lanes' gathers and scatters, a
 (klobe 5.9-7.4 s against 6.1-7.5 s, Lafortune 3.8 s against 3.7-4.1 s, the same fits bit for bit: they copy).
 With the option on *every* program (``XLA_FLAGS``), warm Lafortune fits ran up to 1.3x slower, so only the
 programs named here use it: the lane rounds and their gathers and scatters
-(:mod:`btfbench.fitting.solvers.lanes`) and klobe's steps between its solves (:mod:`btfbench.models.klobe`),
+(:mod:`btfbench.fitting.solvers.lanes`), the batched backend's single while loop (so that it and the lanes give
+the same fits up to their schedules, as before) and klobe's steps between its solves (:mod:`btfbench.models.klobe`),
 i.e. what a cold ``btfbench run quick`` compiles most: there (scratch, cold, no real data) the compile time
 fell from 26.0 s to 18.0 s and the run from 93.5 s to 90.2 s, before the gathers and scatters were added.
 

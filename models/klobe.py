@@ -102,7 +102,6 @@ from :data:`LM_DEFAULTS`); the model never resolves them itself.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 

@@ -43,7 +43,6 @@ Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
