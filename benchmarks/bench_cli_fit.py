@@ -14,7 +14,10 @@ What is measured, all in this run on this machine:
   ``fields / (wall - start-up)`` ("after start-up");
 * **model**: the model's ``fit_chunk`` (what the driver calls) in this process on the same reflectance fields (all of
   them, read into RAM first, warm: compiled by a first call on the same shapes) -- the benchmark rate the CLI
-  should match.
+  should match;
+* **refill**: the same model passes with the LM lanes refilled by the host between rounds
+  (``LMOptions.refill = "host"``) and on the device (klobe's default), alternated ``--refill-runs`` times each:
+  the best pass of each and their ratio.
 
 The ratio CLI / model is the share of the model's rate that loading, validation, initialisation and writing
 leave.  The machine may be shared: the load average is printed with the numbers.
@@ -46,6 +49,7 @@ def main() -> None:
     ap.add_argument("--material", default="corduroy")
     ap.add_argument("--lobes", type=int, default=2)
     ap.add_argument("--runs", type=int, default=2, help="CLI runs (the first one compiles)")
+    ap.add_argument("--refill-runs", type=int, default=2, help="model passes per LM refill schedule (0: skip)")
     ap.add_argument("--workdir", default="/tmp/btfbench-cli-fit")
     args = ap.parse_args()
 
@@ -105,6 +109,25 @@ def main() -> None:
           f"(load {os.getloadavg()[0]:.2f})")
     best = max(cli_rates[1:] or cli_rates)
     print(f"CLI after start-up / model: {best / model_rate:.2f} (best warm-cache CLI run {best:,.0f} fields/s)")
+
+    if args.refill_runs > 0:
+        import dataclasses
+
+        schedules = {name: dataclasses.replace(options, lm=dataclasses.replace(options.lm, refill=name))
+                     for name in ("host", "device")}
+        model.fit_chunk(chunks[0], views, lights, schedules["host"])  # warm-up of the host's rounds
+        passes = {name: [] for name in schedules}
+        for run in range(args.refill_runs):
+            for name in (("host", "device") if run % 2 == 0 else ("device", "host")):
+                t0 = time.perf_counter()
+                for lum in chunks:
+                    model.fit_chunk(lum, views, lights, schedules[name])
+                passes[name].append(time.perf_counter() - t0)
+        for name, times in passes.items():
+            print(f"model, LM lanes refilled on the {name}: best of {len(times)} passes {min(times):.2f} s, "
+                  f"{fields / min(times):,.0f} fields/s")
+        print(f"refilled on the device / on the host: {min(passes['device']) / min(passes['host']):.2f} of the time "
+              f"(load {os.getloadavg()[0]:.2f})")
 
 
 if __name__ == "__main__":

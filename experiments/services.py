@@ -24,7 +24,8 @@ __all__ = ["fit_options", "fit_key", "fit_model", "prefit", "cached_fit", "bytes
 PREFIT_THREADS = 2
 
 #: ``[fit]`` keys that belong to the LM solver (the rest are :class:`FitOptions` fields).
-LM_KEYS = frozenset({"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping", "compact_every", "lanes"})
+LM_KEYS = frozenset({"solver", "jacobian", "linear_solver", "max_iter", "tol", "damping", "compact_every", "lanes",
+                     "refill"})
 
 
 def fit_options(ctx: RunContext, light_mask=None, progress=True) -> FitOptions:

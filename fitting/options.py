@@ -15,7 +15,7 @@ __all__ = ["LMOptions", "FitOptions", "GENERIC_LM", "INDEPENDENT_CHUNK_TEXELS", 
 
 #: What ``"auto"`` / ``None`` fields of :class:`LMOptions` mean for a model without its own preference
 #: (``btfbench.models.base.Model.lm_defaults``): the reference backend and tight tolerances.
-GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3, "scaling": "identity"}
+GENERIC_LM = {"solver": "jaxopt", "tol": 1e-6, "damping": 1e-3, "scaling": "identity", "refill": "device"}
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,12 @@ class LMOptions:
         quarter of the lanes (a second compiled width; :func:`btfbench.fitting.solvers.lanes._bucket`).  False:
         the tail stays at ``lanes``, one compiled width (klobe's small chunks, where the second compile costs
         more than the narrow tail saves: :data:`btfbench.models.klobe.ONE_WIDTH_FIELDS`).
+    refill: ``"batched"`` with ``compact_every > 0`` only: where finished problems leave their lanes.
+        ``"host"``: rounds of ``compact_every`` iterations, between which the host refills the lanes (one compiled
+        round per lane width, whatever the batch size); ``"device"``: after every iteration, inside one compiled
+        loop per batch size, which holds the waiting problems (no idle iterations, no round trips; the narrow tail
+        on the host as before); ``"auto"``: the model's preference, else :data:`GENERIC_LM`'s ``"device"``
+        (faster on klobe and Lafortune: :mod:`btfbench.fitting.solvers.lanes`).
     """
 
     solver: str = "auto"
@@ -68,12 +74,14 @@ class LMOptions:
     compact_every: int = 4
     lanes: int = 1024
     narrow_tail: bool = True
+    refill: str = "auto"
 
     def resolved(self, solver: str | None = None, tol: float | None = None,
-                 damping: float | None = None, scaling: str | None = None) -> "LMOptions":
+                 damping: float | None = None, scaling: str | None = None,
+                 refill: str | None = None) -> "LMOptions":
         """These options with ``"auto"`` / ``None`` fields replaced by the given preferences, then by
         :data:`GENERIC_LM`; explicit fields are kept."""
-        prefer = {"solver": solver, "tol": tol, "damping": damping, "scaling": scaling}
+        prefer = {"solver": solver, "tol": tol, "damping": damping, "scaling": scaling, "refill": refill}
         changes = {}
         for name, generic in GENERIC_LM.items():
             current = getattr(self, name)

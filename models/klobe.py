@@ -157,8 +157,11 @@ _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: klobe's LM preferences (``KLobe.lm_defaults``): the batched backend (benchmarks/bench_fit.py: several times
 #: vmapped jaxopt's rate at the same loss), a relative tolerance of 1e-4 and an initial damping of 1e-4 (the
 #: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
-#: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.
-LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4}
+#: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.  Lanes refilled
+#: on the device (``LMOptions.refill``, :func:`btfbench.fitting.solvers.lanes._solve_lm_device`): a chunk's stage-1
+#: problems need 5 iterations and its stage-2 problems 11 on average, so rounds of 4 left about a quarter and an
+#: eighth of their lane iterations idle, and the host's refills between rounds cost as much again.
+LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4, "refill": "device"}
 #: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.
 MAX_BATCH = 8192

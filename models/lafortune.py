@@ -99,7 +99,11 @@ COARSE_STRIDE = 4
 #: rounds gather and scatter in jits of their own, every 2 iterations is faster than every one (scratch, warm
 #: k = 2 corduroy fits, medians of 3 interleaved: 0.36 s against 0.42 s at 8^2 texels, 0.90 against 1.01 at 16^2,
 #: 3.91 against 4.52 at 32^2; every 3 at 32^2: 4.26).  The result is the same bit for bit: each problem's iterations
-#: are its own whichever lanes share its round, and the lanes take ``compact_every`` as a traced value.
+#: are its own whichever lanes share its round, and the lanes take ``compact_every`` as a traced value.  With the
+#: lanes refilled on the device after every iteration (``LMOptions.refill = "device"``, the default) there are no
+#: rounds and ``COMPACT_EVERY`` applies only to ``refill = "host"``: warm k = 2 fits of 16^2 corduroy took 0.75-0.80x
+#: the host schedule's time at the same mean loss and iterations, cold compiles about the same (scratch
+#: ``/tmp/s27/laf.py``, ``/tmp/s27/lafcold.py``, alternated).
 LANES = 64
 COMPACT_EVERY = 2
 #: Iteration cap and tolerance of the coarse stage (``_solve_starts``), which only chooses the start: against 50 and

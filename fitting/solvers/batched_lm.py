@@ -276,11 +276,6 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     ``J^T r``, ``mu``, ``done`` and ``converged`` set as :func:`_lm_init` sets them; its iteration count stays 0."""
     if transform:  # a fresh problem holds its start x0; the iterations run in its z
         state = state._replace(x=jnp.where(state.fresh, _to_z(state.x, lower, upper), state.x))
-    n_params = state.x.shape[0]
-    n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
-    eye = jnp.eye(n_params, dtype=state.x.dtype)[:, :, None]
-    tol = options.tol if tol is None else tol
-    max_iter = options.max_iter if max_iter is None else max_iter
 
     def cond(carry):
         it, st = carry
@@ -288,54 +283,67 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
 
     def body(carry):
         it, st = carry
-        x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
-        scale = _damping_scale(jtj, options.scaling)  # [P, B]
-        if transform:
-            free = jnp.ones_like(x)
-            a = jtj + mu * eye * scale[None, :, :]
-        else:
-            # Coordinates at a bound whose descent direction points outward are held fixed this step.
-            active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-            free = (~active).astype(x.dtype)  # [P, B]
-            a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
-        step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
-        x_new = x + step if transform else jnp.clip(x + step, lower, upper)
-        fresh = st.fresh
-        x_new = jnp.where(fresh, x, x_new)  # a fresh problem is evaluated at its start
-        h = x_new - x
-        cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
-                                                        shared, (lower, upper) if transform else None, row_chunks)
-        jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
-        predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
-        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
-        ok = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0) & jnp.isfinite(rho)
-        accept = ok & (rho > 0) & ~done
-        mu_accept = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        mu = jnp.where(accept, mu_accept, jnp.where(done, mu, mu * nu))
-        nu = jnp.where(accept, 2.0, jnp.where(done, nu, 2.0 * nu))
-        x = jnp.where(accept, x_new, x)
-        small_cost = (cost - cost_new) <= tol * cost
-        cost = jnp.where(accept, cost_new, cost)
-        jtj = jnp.where(accept, jtj_new, jtj)
-        grad = jnp.where(accept, grad_new, grad)
-        # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
-        # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
-        small = ~done & (_step_converged(h, x, grad * free, tol, axis=0) | (accept & small_cost))
-        stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
-        iters = st.iters + (~done).astype(jnp.int32)
-        capped = iters >= max_iter  # each problem's own cap: lanes run problems of different ages
-        done = done | small | stalled | capped
-        converged = st.converged | small | stalled
-        # A fresh problem takes what _lm_init computes at x0 (x_new = x for it).
-        mu0, done0, stationary0 = _start(options, cost_new, jtj_new, grad_new, tol)
-        return it + 1, _LMState(x=x, cost=jnp.where(fresh, cost_new, cost), jtj=jnp.where(fresh, jtj_new, jtj),
-                                grad=jnp.where(fresh, grad_new, grad), mu=jnp.where(fresh, mu0, mu),
-                                nu=jnp.where(fresh, 2.0, nu), done=jnp.where(fresh, done0, done),
-                                converged=jnp.where(fresh, stationary0, converged),
-                                iters=jnp.where(fresh, st.iters, iters), fresh=jnp.zeros_like(fresh),
-                                cost0=jnp.where(fresh, cost_new, st.cost0))
+        return it + 1, _lm_step(residual_fn, jacobian_fn, broadcasting, options, st, data, shared, lower, upper,
+                                transform, row_chunks, tol, max_iter)
 
     return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
+
+
+def _lm_step(residual_fn, jacobian_fn, broadcasting, options, st: _LMState, data, shared, lower, upper,
+             transform=False, row_chunks=None, tol=None, max_iter=None) -> _LMState:
+    """One LM iteration of :func:`_lm_iterate` on every problem of ``st`` not yet done (all arrays batch last;
+    with ``transform`` a fresh problem's ``x`` must already hold its ``z``)."""
+    n_params = st.x.shape[0]
+    n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
+    eye = jnp.eye(n_params, dtype=st.x.dtype)[:, :, None]
+    tol = options.tol if tol is None else tol
+    max_iter = options.max_iter if max_iter is None else max_iter
+
+    x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
+    scale = _damping_scale(jtj, options.scaling)  # [P, B]
+    if transform:
+        free = jnp.ones_like(x)
+        a = jtj + mu * eye * scale[None, :, :]
+    else:
+        # Coordinates at a bound whose descent direction points outward are held fixed this step.
+        active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        free = (~active).astype(x.dtype)  # [P, B]
+        a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
+    step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
+    x_new = x + step if transform else jnp.clip(x + step, lower, upper)
+    fresh = st.fresh
+    x_new = jnp.where(fresh, x, x_new)  # a fresh problem is evaluated at its start
+    h = x_new - x
+    cost_new, jtj_new, grad_new = _normal_equations(residual_fn, jacobian_fn, broadcasting, x_new, data,
+                                                    shared, (lower, upper) if transform else None, row_chunks)
+    jtj_h = jnp.sum(jtj * h[None, :], axis=1)  # [P, B]
+    predicted = -jnp.sum(h * grad, axis=0) - 0.5 * jnp.sum(h * jtj_h, axis=0)
+    rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
+    ok = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(grad_new), axis=0) & jnp.isfinite(rho)
+    accept = ok & (rho > 0) & ~done
+    mu_accept = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    mu = jnp.where(accept, mu_accept, jnp.where(done, mu, mu * nu))
+    nu = jnp.where(accept, 2.0, jnp.where(done, nu, 2.0 * nu))
+    x = jnp.where(accept, x_new, x)
+    small_cost = (cost - cost_new) <= tol * cost
+    cost = jnp.where(accept, cost_new, cost)
+    jtj = jnp.where(accept, jtj_new, jtj)
+    grad = jnp.where(accept, grad_new, grad)
+    # As jaxopt, the step test also applies to a rejected step: at a minimum in float32 the steps are
+    # rejected for rounding noise, and waiting for mu to blow up would waste ~10 iterations per problem.
+    small = ~done & (_step_converged(h, x, grad * free, tol, axis=0) | (accept & small_cost))
+    stalled = ~done & ~accept & (mu > 1e16 * (1.0 + _diag_max(jtj)))
+    iters = st.iters + (~done).astype(jnp.int32)
+    capped = iters >= max_iter  # each problem's own cap: lanes run problems of different ages
+    done = done | small | stalled | capped
+    converged = st.converged | small | stalled
+    # A fresh problem takes what _lm_init computes at x0 (x_new = x for it).
+    mu0, done0, stationary0 = _start(options, cost_new, jtj_new, grad_new, tol)
+    return _LMState(x=x, cost=jnp.where(fresh, cost_new, cost), jtj=jnp.where(fresh, jtj_new, jtj),
+                    grad=jnp.where(fresh, grad_new, grad), mu=jnp.where(fresh, mu0, mu), nu=jnp.where(fresh, 2.0, nu),
+                    done=jnp.where(fresh, done0, done), converged=jnp.where(fresh, stationary0, converged),
+                    iters=jnp.where(fresh, st.iters, iters), fresh=jnp.zeros_like(fresh),
+                    cost0=jnp.where(fresh, cost_new, st.cost0))
 
 
 def _to_batch_last(tree):

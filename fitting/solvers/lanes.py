@@ -6,7 +6,25 @@ every ``LMOptions.compact_every`` iterations: finished problems leave, waiting o
 (:func:`_solve_lm_compacted`), so the iterations computed are close to the iterations the problems need,
 whatever their spread (vmapped jaxopt's while loop runs every problem until the slowest one stops).
 
-Compiled shapes: the LM state of all ``B`` problems is stored batch first between rounds; each round gathers
+Two schedules (``LMOptions.refill``):
+
+* ``"host"`` (:func:`_solve_lm_compacted`): rounds of ``compact_every`` iterations, the lanes refilled by the host
+  between them (below);
+* ``"device"`` (:func:`_solve_lm_device`, klobe's): the lanes are refilled after every iteration inside one
+  compiled while loop that holds all ``B`` problems (:func:`_device_lanes`): a finished lane writes its result
+  and takes the next waiting problem in the same program, so no lane idles until a round ends and nothing runs
+  between rounds; once no problem waits and at most a quarter of the lanes run, the host runs the rest at that
+  width (one :func:`_lm_lanes` call).  The loop is compiled per batch size (klobe pads its batches to powers of
+  two, and each parameter count comes with one batch size in a fit).  Measured on klobe k = 2, one 1024-texel
+  chunk of 64^2 corduroy (82,944 fields, warm, one fit thread; scratch ``/tmp/s27/ab3.py``, the two alternated
+  in one process, 2-core CPU): 0.88x the host schedule's time (median of 6 paired runs; 0.83x in a prototype's
+  10), the same mean iterations (16.73), mean losses within 3e-6 relative, 1.6 % of the fields differing in
+  their last bits or beyond.  Where the time went with the host's rounds (scratch ``/tmp/s27/rounds.py``, the
+  same chunk): stage-1 problems need 5.2 iterations and stage-2 ones 10.8 on average, so rounds of 4 left
+  about 1.5 lane iterations per problem idle, and the gathers, scatters and host refills between the 730
+  rounds took 1.5 s beside the rounds' 6.6 s.
+
+Compiled shapes of the host's rounds: the LM state of all ``B`` problems is stored batch first between rounds; each round gathers
 its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterations on them (:func:`_lm_lanes`)
 and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
 expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
@@ -49,8 +67,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.fitting.codegen import fast_compile_jit
-from btfbench.fitting.solvers.batched_lm import _lm_iterate, _to_batch_last, fresh_state_host
-from btfbench.fitting.solvers.bounds import _to_x
+from btfbench.fitting.solvers.batched_lm import _LMState, _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
+from btfbench.fitting.solvers.bounds import _to_x, _to_z
 from btfbench.fitting.solvers.lm import LMResult, _finalise
 
 __all__: list[str] = []
@@ -74,9 +92,9 @@ def _static_options(options):
     """``(options without tol, max_iter and compact_every, (tol, max_iter, compact_every) as arrays)``: the jits
     below take the three as traced values, so fits that differ only in them (Lafortune's coarse and full stages,
     its small and large calls) share their programs.  The tolerance is the float32 the state is compared in
-    either way.  ``narrow_tail`` is the host's schedule (:func:`_refill`), not part of any program, so it is
-    dropped too."""
-    static = dataclasses.replace(options, tol=0.0, max_iter=0, compact_every=1, narrow_tail=True)
+    either way.  ``narrow_tail`` and ``refill`` choose the schedule (:func:`_refill`, :func:`_solve_lm_device`),
+    not the iterations, so they are dropped too (a width the device loop stops at is its own static argument)."""
+    static = dataclasses.replace(options, tol=0.0, max_iter=0, compact_every=1, narrow_tail=True, refill="host")
     return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32),
                     jnp.asarray(options.compact_every, jnp.int32))
 
@@ -206,3 +224,121 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
 def _residual_count(residual_fn, x0, data, shared) -> int:
     """Residuals per problem, from the shapes of the first problem (traced, not run)."""
     return jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
+
+
+def _fresh_lanes(x0, index):
+    """Batch-last state of the problems ``index [W]`` not evaluated yet, started at ``x0 [B, P]`` (the device
+    form of ``batched_lm.fresh_state_host``)."""
+    n_params = x0.shape[1]
+    width = index.shape[0]
+
+    def zeros(*shape, kind=None):
+        return jnp.zeros(shape + (width,), kind or x0.dtype)
+
+    return _LMState(x=x0[index].T, cost=zeros(), jtj=zeros(n_params, n_params), grad=zeros(n_params), mu=zeros(),
+                    nu=jnp.full((width,), 2.0, x0.dtype), done=zeros(kind=bool), converged=zeros(kind=bool),
+                    iters=zeros(kind=jnp.int32), fresh=jnp.ones((width,), bool), cost0=zeros())
+
+
+@fast_compile_jit(static_argnums=(0, 1, 2, 3, 4, 5, 6))
+def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, width, stop_active, x0, data, shared,
+                  lower, upper, row_chunks=None, limits=None):
+    """The LM over ``width`` lanes refilled after every iteration, in one while loop (:func:`_solve_lm_device`).
+
+    All batch first: ``x0 [B, P]`` (inside the bounds), data leaves ``[B, ...]``, bounds ``[B, P]``.  The lanes
+    start on problems ``0 .. width - 1``; after each iteration (``batched_lm._lm_step``) every lane whose problem is
+    done writes its result into the outputs and takes the next waiting problem, fresh (its next iteration
+    evaluates it at its start).  A lane with no problem left holds the id ``B`` (frozen; its writes are dropped).
+    The loop ends once no problem waits and at most ``stop_active`` lanes still run.
+
+    Returns ``(lanes, ids [width], (x, iters, converged, cost, cost0))``: the lanes' batch-last state and problem
+    ids at the end, and per problem ``[B, ...]`` the results of every problem that finished (``x`` holds ``z``
+    with ``transform``); the problems still running are those lanes with ``ids < B`` not done."""
+    tol, max_iter, _ = limits
+    n_batch = x0.shape[0]
+    def rows(tree, index):
+        return _to_batch_last(jax.tree.map(lambda a: a[index], tree))
+
+    ids = jnp.arange(width, dtype=jnp.int32)
+    lanes = _fresh_lanes(x0, ids)
+    out = (jnp.zeros_like(x0), jnp.zeros((n_batch,), jnp.int32), jnp.zeros((n_batch,), bool),
+           jnp.zeros((n_batch,), x0.dtype), jnp.zeros((n_batch,), x0.dtype))
+
+    def cond(carry):
+        lanes, ids, waiting, _, _, _, _ = carry
+        running = jnp.sum((~lanes.done & (ids < n_batch)).astype(jnp.int32))
+        return (waiting < n_batch) | (running > stop_active)
+
+    def body(carry):
+        lanes, ids, waiting, out, lane_data, lane_lower, lane_upper = carry
+        if transform:  # a fresh problem holds its start x0; the iterations run in its z
+            lanes = lanes._replace(x=jnp.where(lanes.fresh, _to_z(lanes.x, lane_lower, lane_upper), lanes.x))
+        lanes = _lm_step(residual_fn, jacobian_fn, broadcasting, options, lanes, lane_data, shared, lane_lower,
+                         lane_upper, transform, row_chunks, tol, max_iter)
+        finished = lanes.done & (ids < n_batch)
+        written = jnp.where(finished, ids, n_batch)  # out of range: dropped
+        out = tuple(o.at[written].set(v, mode="drop") for o, v in
+                    zip(out, (lanes.x.T, lanes.iters, lanes.converged, lanes.cost, lanes.cost0)))
+        count = finished.astype(jnp.int32)
+        new_id = waiting + jnp.cumsum(count) - 1
+        refilled = finished & (new_id < n_batch)
+        ids = jnp.where(finished, jnp.where(refilled, new_id, n_batch), ids)
+        waiting = jnp.minimum(waiting + jnp.sum(count), n_batch)
+        index = jnp.clip(new_id, 0, n_batch - 1)
+
+        def merge(old, new):
+            return jnp.where(refilled, new, old)
+
+        lanes = jax.tree.map(merge, lanes, _fresh_lanes(x0, index))
+        lane_data = jax.tree.map(merge, lane_data, rows(data, index))
+        return (lanes, ids, waiting, out, lane_data, merge(lane_lower, lower[index].T),
+                merge(lane_upper, upper[index].T))
+
+    carry = (lanes, ids, jnp.asarray(width, jnp.int32), out, rows(data, ids), lower[ids].T, upper[ids].T)
+    lanes, ids, _, out, _, _, _ = jax.lax.while_loop(cond, body, carry)
+    return lanes, ids, out
+
+
+def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper,
+                     transform=False, row_chunks=None) -> LMResult:
+    """The batched LM over ``options.lanes`` lanes refilled on the device after every iteration
+    (``LMOptions.refill = "device"``; concrete inputs only).
+
+    Against :func:`_solve_lm_compacted` (rounds of ``compact_every`` iterations, refilled by the host): no lane
+    sits idle until a round ends, and no round trip to the host, gather or scatter runs between rounds; the price
+    is that the loop, which holds all ``B`` problems, is compiled per batch size (the models pad their batches to
+    a few sizes).  Once no problem waits and at most a quarter of the lanes run, the loop ends and the host runs
+    the rest at that narrower width (:func:`_bucket`, without ``narrow_tail`` or below :data:`TAIL_MIN_LANES`: the
+    loop runs to the end), in one :func:`_lm_lanes` call until they are all done.  Each problem's iterations are
+    those of a single while loop over the batch (``batched_lm._lm_step``), computed in other lanes and fusions (the
+    last bits may differ, as between lane widths)."""
+    static_options, limits = _static_options(options)
+    n_res = _residual_count(residual_fn, x0, data, shared)
+    lower_h, upper_h = np.asarray(lower), np.asarray(upper)
+    x0 = np.clip(np.asarray(x0), lower_h, upper_h)
+    n_batch = x0.shape[0]
+    width = min(n_batch, max(int(options.lanes), MIN_LANES))
+    tail = _bucket(width // SHRINK, width, bool(options.narrow_tail))
+    stop_active = tail if tail < width else 0
+    lanes, ids, out = _device_lanes(residual_fn, jacobian_fn, broadcasting, static_options, transform, width,
+                                    stop_active, jnp.asarray(x0), data, shared, lower, upper, row_chunks, limits)
+    x, iters, converged, cost, cost0 = (np.array(a) for a in out)
+    ids = np.asarray(ids)
+    running = np.flatnonzero((ids < n_batch) & ~np.asarray(lanes.done))
+    if running.size:
+        # The tail: the running lanes' states at the narrow width, spare lanes frozen copies of the last one.
+        pick = np.concatenate([running, np.full(tail - running.size, running[-1])])
+        state = jax.tree.map(lambda a: np.moveaxis(np.asarray(a), -1, 0)[pick], lanes)
+        state = state._replace(done=state.done | (np.arange(tail) >= running.size))
+        index = jnp.asarray(ids[pick])
+        until_done = (limits[0], limits[1], limits[1])  # one call: every problem stops at its own max_iter
+        part = _lm_lanes(residual_fn, jacobian_fn, broadcasting, static_options, transform,
+                         jax.tree.map(jnp.asarray, state), jax.tree.map(lambda a: a[index], data), shared,
+                         lower[index], upper[index], row_chunks, until_done)
+        mine = ids[running]
+        for name, values in (("x", x), ("iters", iters), ("converged", converged), ("cost", cost),
+                             ("cost0", cost0)):
+            values[mine] = np.asarray(getattr(part, name))[:running.size]
+    if transform:
+        x = np.asarray(_to_x_jit(x, lower, upper))
+    return _finish(n_res, x0, x, iters, converged, lower_h, upper_h, cost, cost0)

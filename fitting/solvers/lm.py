@@ -100,6 +100,8 @@ def _check_options(options: LMOptions) -> None:
                          f"{options.scaling!r}")
     if options.jacobian not in ("analytic", "forward"):
         raise ValueError(f"LMOptions.jacobian must be 'analytic' or 'forward', not {options.jacobian!r}")
+    if options.refill not in ("host", "device"):
+        raise ValueError(f"LMOptions.refill must be 'host' or 'device' once resolved, not {options.refill!r}")
 
 
 def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_fn: Callable | None = None,
@@ -174,8 +176,9 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
             row_chunks = jnp.asarray(-(-int(residual_rows) // layout), jnp.int32)
     if options.solver == "batched" and options.compact_every > 0 and not _traced(x0, data, shared, lower, upper):
         lanes = importlib.import_module(_LANES)
-        result = lanes._solve_lm_compacted(residual_fn, jac, layout, options, x0, data, shared, lower,
-                                           upper, transform, row_chunks)
+        solve_lanes = lanes._solve_lm_device if options.refill == "device" else lanes._solve_lm_compacted
+        result = solve_lanes(residual_fn, jac, layout, options, x0, data, shared, lower, upper, transform,
+                             row_chunks)
     else:
         backend = importlib.import_module(_BACKENDS[options.solver])
         # The batched backend's one while loop is compiled like its lanes (btfbench.fitting.codegen), so that the

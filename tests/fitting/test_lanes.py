@@ -167,7 +167,7 @@ def test_without_narrow_tail_one_width_runs_and_no_program_is_added(rng, monkeyp
 def test_rounds_compile_once_per_lane_width_whatever_the_batch(rng):
     """A second solve of another batch size (same parameters and data shape per problem) compiles no round: the
     rounds are compiled per lane width, not per batch size."""
-    options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64).resolved()
+    options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64, refill="host").resolved()
     for n in (200, 300):
         x0, y = _decay(rng, n)
         solve_batched(decay_residual, x0, y, options, shared=T)
@@ -202,3 +202,120 @@ def test_rounds_take_tol_max_iter_and_compact_every_as_traced_values(rng):
     assert int(np.max(np.asarray(results[1].iterations))) == 7
     assert not np.array_equal(np.asarray(results[0].params), np.asarray(results[2].params))
     _assert_identical(results[0], results[3])
+
+
+# --- lanes refilled on the device (LMOptions.refill = "device") --------------------------------------------------
+
+
+def _decay_args(rng, n, options, transform, stationary=()):
+    """Decay problems as ``_solve_lm_*`` takes them; the problems ``stationary`` get data equal to the model at
+    their start (zero residual: done at their first evaluation, 0 iterations)."""
+    x0, y = _decay(rng, n)
+    x0 = np.clip(x0, 0.0, 5.0)
+    for i in stationary:
+        y[i] = np.asarray(decay_residual(jnp.asarray(x0[i]), jnp.zeros(24, jnp.float32), T))
+    lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
+    upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
+    return (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, transform)
+
+
+def _assert_close(device, host, same_iterations=0.98, params=True):
+    """Each problem solved as in the host's rounds: the same iterations for almost all problems (the last bits of
+    other fusions can move where one stops), and where they are the same, losses to round-off (and parameters,
+    unless ``params=False``: in klobe's flat directions round-off moves them further); the mean loss within 1e-4
+    relative."""
+    same = np.asarray(device.iterations) == np.asarray(host.iterations)
+    assert same.mean() >= same_iterations, same.mean()
+    if params:
+        np.testing.assert_allclose(np.asarray(device.params)[same], np.asarray(host.params)[same], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(device.loss)[same], np.asarray(host.loss)[same], rtol=1e-3, atol=1e-8)
+    assert np.mean(np.asarray(device.converged) == np.asarray(host.converged)) >= same_iterations
+    np.testing.assert_allclose(np.mean(np.asarray(device.loss)), np.mean(np.asarray(host.loss)), rtol=1e-4)
+
+
+@pytest.mark.parametrize("transform", [False, True])
+@pytest.mark.parametrize("n, n_lanes, tail", [(40, 64, []), (300, 16, []), (700, 256, [64])])
+def test_device_refill_solves_every_problem_as_the_host_rounds(rng, monkeypatch, n, n_lanes, tail, transform):
+    """Every problem is solved once, as the host's rounds solve it: fewer problems than lanes (one width, no
+    refill), 300 problems on 16 lanes (refilled many times; 16 / 4 is below TAIL_MIN_LANES, so the loop runs to
+    the end) and 700 on 256 (refills, then the last 64 or fewer on the host at 64 lanes); problems stationary at
+    their start (in the first lanes, a refilled lane and the last problem) finish at their first evaluation,
+    with 0 iterations (projected bounds)."""
+    stationary = (0, 1, n // 2, n - 1)
+    host_options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=n_lanes).resolved()
+    device_options = dataclasses.replace(host_options, refill="device")
+    host = lanes._solve_lm_compacted(*_decay_args(np.random.default_rng(5), n, host_options, transform, stationary))
+    widths = []
+    real = lanes._lm_lanes
+    monkeypatch.setattr(lanes, "_lm_lanes", lambda *a: widths.append(a[5].x.shape[0]) or real(*a))
+    args = _decay_args(np.random.default_rng(5), n, device_options, transform, stationary)
+    device = lanes._solve_lm_device(*args)
+    assert widths == tail
+    iterations = np.asarray(device.iterations)
+    # With the transform they start at x(z(x0)), x0 to round-off, where the residual is no longer exactly 0.
+    assert np.all(iterations[list(stationary)] <= (1 if transform else 0))
+    np.testing.assert_allclose(np.asarray(device.params)[list(stationary)], np.asarray(args[4])[list(stationary)],
+                               rtol=1e-5 if transform else 0, atol=1e-7 if transform else 0)
+    others = np.setdiff1d(np.arange(n), stationary)
+    assert iterations[others].min() >= 1 and iterations.max() <= 40
+    assert np.ptp(iterations[others]) > 2  # problems finish at different iterations: lanes are refilled
+    _assert_close(device, host)
+
+
+def test_device_refill_through_the_seam_and_for_klobe(rng, monkeypatch):
+    """``refill="device"`` (the default) reaches the device loop through ``solve_batched``; on klobe's
+    broadcasting residual and Jacobian (k = 2, P = 8; refills and the narrow tail) it solves each problem as the
+    host's rounds do."""
+    assert LMOptions().resolved(**LM_DEFAULTS).refill == "device"
+    assert LMOptions().resolved().refill == "device"
+    assert LMOptions(refill="host").resolved(**LM_DEFAULTS).refill == "host"
+    x0, fields, shared, lower, upper = _klobe(rng, 1500)
+    options = LMOptions(max_iter=50, lanes=256).resolved(**LM_DEFAULTS)
+    calls = []
+    real = lanes._solve_lm_device
+    monkeypatch.setattr(lanes, "_solve_lm_device", lambda *a, **kw: calls.append(a[4].shape) or real(*a, **kw))
+    device = solve_batched(lobe_residual, x0, fields, options, jacobian_fn=lobe_jacobian, lower=lower, upper=upper,
+                           shared=shared, broadcasting=True)
+    assert calls == [(1500, 8)]
+    host = solve_batched(lobe_residual, x0, fields, dataclasses.replace(options, refill="host"),
+                         jacobian_fn=lobe_jacobian, lower=lower, upper=upper, shared=shared, broadcasting=True)
+    assert len(calls) == 1
+    assert np.ptp(np.asarray(device.iterations)) > 4
+    # Measured: 2 of 1500 problems stopped at another iteration; 17 moved a parameter by more than 1e-4 (at most
+    # 0.16, along flat directions), their losses within 6.3e-4 relative, their models within 2.7e-4 of the field
+    # maximum.
+    _assert_close(device, host, same_iterations=0.99, params=False)
+
+    def model(result):
+        return np.asarray(lobe_residual(jnp.asarray(np.asarray(result.params).T), jnp.zeros(fields.T.shape), shared)).T
+
+    np.testing.assert_allclose(model(device) / fields.max(axis=1, keepdims=True),
+                               model(host) / fields.max(axis=1, keepdims=True), rtol=0, atol=2e-3)
+
+
+def test_device_refill_compiles_once_per_batch_size_with_traced_limits(rng):
+    """The device loop is compiled per batch size (it holds every problem): a second solve of the same size with
+    another tolerance and iteration cap compiles nothing (both traced; the cap reaches the solve), a third of
+    another size compiles once more."""
+    base = LMOptions(solver="batched", max_iter=40, lanes=16, refill="device").resolved()
+    runs = []
+    for n, max_iter, tol in ((200, 40, 1e-6), (200, 6, 1e-3), (300, 40, 1e-6)):
+        options = dataclasses.replace(base, max_iter=max_iter, tol=tol)
+        x0, y = _decay(np.random.default_rng(1), n)
+        runs.append(solve_batched(decay_residual, x0, y, options, shared=T))
+        if len(runs) == 1:
+            compiled = lanes._device_lanes._cache_size()
+        if len(runs) == 2:
+            assert lanes._device_lanes._cache_size() == compiled
+    assert lanes._device_lanes._cache_size() == compiled + 1
+    assert int(np.max(np.asarray(runs[1].iterations))) == 6
+    assert int(np.max(np.asarray(runs[0].iterations))) > 6
+
+
+def test_refill_must_be_resolved():
+    """An unresolved or unknown ``refill`` is refused by the seam with ValueError naming it."""
+    x0, y = _decay(np.random.default_rng(0), 8)
+    for bad in ("auto", "gpu"):
+        options = dataclasses.replace(LMOptions(solver="batched").resolved(), refill=bad)
+        with pytest.raises(ValueError, match="refill"):
+            solve_batched(decay_residual, x0, y, options, shared=T)

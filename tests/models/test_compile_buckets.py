@@ -133,12 +133,12 @@ def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
 
     assert klobe.SMALL_BATCH == LMOptions().lanes
     widths = []
-    solve = lanes._solve_lm_compacted
-    monkeypatch.setattr(lanes, "_solve_lm_compacted", lambda *a, **kw: widths.append(a[4].shape) or solve(*a, **kw))
+    solve = lanes._solve_lm_device  # klobe's lanes are refilled on the device (LM_DEFAULTS["refill"])
+    monkeypatch.setattr(lanes, "_solve_lm_device", lambda *a, **kw: widths.append(a[4].shape) or solve(*a, **kw))
     lights_40 = _hemisphere(rng, 40)
     fit_fields(_fields(rng, lights_40)[:150], lights_40, 1, OPTIONS)
     assert widths and all(shape[0] >= klobe.SMALL_BATCH for shape in widths)  # the lanes, on the padded batch
-    compiled = {name: getattr(lanes, name)._cache_size() for name in ("_lm_lanes", "_to_x_jit")}
+    compiled = {name: getattr(lanes, name)._cache_size() for name in ("_device_lanes", "_lm_lanes", "_to_x_jit")}
     lights_45 = _hemisphere(rng, 45)
     lobes, stats = fit_fields(_fields(rng, lights_45)[:90], lights_45, 1, OPTIONS)
     assert {name: getattr(lanes, name)._cache_size() for name in compiled} == compiled
@@ -164,16 +164,19 @@ def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
 
     from btfbench.fitting.solvers import lanes
 
+    def lm_programs():  # klobe's device-refilled lanes and the host rounds of a narrow tail
+        return lanes._device_lanes._cache_size() + lanes._lm_lanes._cache_size()
+
     fit_btf(model, btf, FitOptions(lm=lm, threads=1))
-    rounds = lanes._lm_lanes._cache_size()
+    rounds = lm_programs()
     with compile_clock() as shared:
         masked = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
-    assert lanes._lm_lanes._cache_size() == rounds  # no LM round of its own
+    assert lm_programs() == rounds  # no LM program of its own
     with monkeypatch.context() as m:
         m.setattr(klobe, "SHARED_SHAPE_FIELDS", 0)
         with compile_clock() as own:
             fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(29)))
         alone = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
-    assert lanes._lm_lanes._cache_size() > rounds
+    assert lm_programs() > rounds
     assert shared.compiles + 1 <= own.compiles, (shared.compiles, own.compiles)
     np.testing.assert_allclose(masked.stats["loss"], alone.stats["loss"], rtol=1e-3, atol=1e-9)

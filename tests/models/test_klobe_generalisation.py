@@ -133,10 +133,13 @@ def _rti(data: Path, name: str):
         return read_rti(folder, max_size=16)
 
 
-@pytest.mark.parametrize("capture", ["rti-realrti/item9", "rti-realrti/item10"])
-def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture):
+@pytest.mark.parametrize("capture, legacy_fails", [("rti-realrti/item9", False), ("rti-realrti/item10", True)])
+def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture, legacy_fails):
     """The issue's captures (48 lights, the real-data study's held-out 20 %, 16 px): k = 3 keeps its held-out
-    RMSE within HELDOUT_RATIO x k = 1's; the old bounds do not (item10 k = 3 was 10x k = 1 here)."""
+    RMSE within HELDOUT_RATIO x k = 1's; with the old bounds item10 does not (k = 3 was 10x k = 1 here).  item9's
+    old-bounds fit is chaotic: it overfit (more than 1.5x k = 1) on earlier machines, and on the 2-core VM of
+    2026-12-21 it did not (0.019 against k = 1's 0.021, the code before and after that day's changes alike), so
+    only item10 checks that the test can fail."""
     from btfbench.fitting.evaluation import score
 
     btf = _rti(shared_data, capture)
@@ -149,8 +152,9 @@ def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture):
         return score(btf, fit_btf(KLobe(**kw), btf, options), lights="heldout")["rmse"]
 
     k1, k3 = rmse(lobes=1), rmse(lobes=3)
-    old_k1, old_k3 = rmse(lobes=1, **LEGACY_BOUNDS), rmse(lobes=3, **LEGACY_BOUNDS)
-    assert old_k3 > 1.5 * old_k1, (old_k3, old_k1)
+    if legacy_fails:
+        old_k1, old_k3 = rmse(lobes=1, **LEGACY_BOUNDS), rmse(lobes=3, **LEGACY_BOUNDS)
+        assert old_k3 > 1.5 * old_k1, (old_k3, old_k1)
     assert k3 <= HELDOUT_RATIO * k1, (k3, k1)
 
 

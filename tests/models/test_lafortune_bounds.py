@@ -94,8 +94,8 @@ def test_lobe_driven_to_its_bound_comes_back(rng, monkeypatch):
 # every=0 (the one-loop solve, 19 s) is slow: `pytest -m slow` and CI run it; every=1 stays in the default suite.
 @pytest.mark.parametrize("every", [pytest.param(0, marks=pytest.mark.slow), 1])
 def test_transformed_bounds_hold_and_lanes_match_one_loop(rng, every):
-    """``bounds="transform"`` on the batched backend: results inside the bounds, and the refilled lanes give
-    the single while loop's result."""
+    """``bounds="transform"`` on the batched backend: results inside the bounds, and the refilled lanes (rounds
+    refilled by the host, lanes refilled on the device) give the single while loop's result."""
     q, w, n_max = _bonn()
     truth = _broad_two_lobe_truth(rng, 6)
     lum_g, q_g, w_g = merge_equal_samples(_values(truth, q, w), q, w)
@@ -104,8 +104,8 @@ def test_transformed_bounds_hold_and_lanes_match_one_loop(rng, every):
     lower, upper = model.bounds(n_max)
     shared = (jnp.asarray(q_g, jnp.float32), jnp.asarray(w_g, jnp.float32))
     results = []
-    for compact in (every, 3):
-        options = LMOptions(solver="batched", max_iter=30, compact_every=compact, lanes=16).resolved(
+    for compact, refill in ((every, "host"), (3, "host"), (3, "device")):
+        options = LMOptions(solver="batched", max_iter=30, compact_every=compact, lanes=16, refill=refill).resolved(
             tol=1e-6, damping=1e-3, scaling="marquardt")
         res = solve_batched(lafortune_residual, jnp.asarray(x0[0]), jnp.asarray(lum_g.T, jnp.float32), options,
                             jacobian_fn=lafortune_jacobian, lower=lower, upper=upper, shared=shared,
@@ -114,8 +114,9 @@ def test_transformed_bounds_hold_and_lanes_match_one_loop(rng, every):
         assert np.all(params >= lower - 1e-6) and np.all(params <= upper + 1e-4)
         assert not np.asarray(res.fallback).any()
         results.append(res)
-    np.testing.assert_allclose(np.asarray(results[0].loss), np.asarray(results[1].loss), rtol=1e-4, atol=1e-10)
-    np.testing.assert_array_equal(np.asarray(results[0].iterations), np.asarray(results[1].iterations))
+    for other in results[1:]:
+        np.testing.assert_allclose(np.asarray(results[0].loss), np.asarray(other.loss), rtol=1e-4, atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(results[0].iterations), np.asarray(other.iterations))
 
 
 def test_unknown_bounds_mode_is_refused():

@@ -65,8 +65,8 @@ def test_problem_bucket():
 
 def test_padded_problems_fit_equals_unpadded_fit_and_other_sizes_share_its_programs(btf, monkeypatch):
     """Padded to 256 problems per call, the fit is the unpadded one up to float round-off (the tolerances of the
-    padded rows above); a fit of another texel count then compiles no LM round (the LM evaluates its starts in
-    the rounds: nothing that evaluates the model is compiled per problem count)."""
+    padded rows above); a fit of another texel count in the same bucket then compiles no LM program (the LM
+    evaluates its starts in its lanes, and the lanes refilled on the device are compiled per padded count)."""
     model = get_model("lafortune", lobes=1)
     padded = fit_btf(model, btf, OPTIONS)
     with monkeypatch.context() as m:
@@ -75,9 +75,12 @@ def test_padded_problems_fit_equals_unpadded_fit_and_other_sizes_share_its_progr
     np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
     np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
     np.testing.assert_array_equal(padded.stats["fallback"], plain.stats["fallback"])
-    compiled = lanes._lm_lanes._cache_size()
+    def lm_programs():  # the device-refilled lanes (compiled per padded problem count) and the host's rounds
+        return lanes._device_lanes._cache_size() + lanes._lm_lanes._cache_size()
+
+    compiled = lm_programs()
     fit_btf(model, btf.subset(y=slice(0, 2), x=slice(0, 3)), OPTIONS)  # 6 texels instead of 16
-    assert lanes._lm_lanes._cache_size() == compiled
+    assert lm_programs() == compiled
 
 
 @pytest.mark.slow  # 10 s: `pytest -m slow` and CI; the padded-rows fit above checks the buckets by default
