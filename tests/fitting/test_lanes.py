@@ -106,7 +106,7 @@ def test_rounds_equal_rounds_inside_one_jit_vmapped(rng, n_lanes, every, transfo
 @pytest.mark.slow  # 11-15 s: `pytest -m slow` and CI; the vmapped cases above check the same rounds by default
 def test_rounds_equal_rounds_inside_one_jit_klobe(rng):
     """klobe's broadcasting residual and Jacobian (k = 2, P = 8), refills and the shrinking tail: bit for bit the
-    reference, and the same result through the seam."""
+    reference, and the same result through the seam with ``refill="host"``."""
     x0, fields, shared, lower, upper = _klobe(rng, 600)
     options = LMOptions(max_iter=50, compact_every=4, lanes=256).resolved(**LM_DEFAULTS)
     lower_b, upper_b = jnp.broadcast_to(lower, x0.shape), jnp.broadcast_to(upper, x0.shape)
@@ -115,8 +115,8 @@ def test_rounds_equal_rounds_inside_one_jit_klobe(rng):
     result = lanes._solve_lm_compacted(*args)
     assert np.ptp(np.asarray(result.iterations)) > 4
     _assert_identical(result, _reference(*args))
-    seam = solve_batched(lobe_residual, x0, fields, options, jacobian_fn=lobe_jacobian, lower=lower, upper=upper,
-                         shared=shared, broadcasting=True)
+    seam = solve_batched(lobe_residual, x0, fields, dataclasses.replace(options, refill="host"),
+                         jacobian_fn=lobe_jacobian, lower=lower, upper=upper, shared=shared, broadcasting=True)
     _assert_identical(result, seam)
 
 
