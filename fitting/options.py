@@ -48,8 +48,9 @@ class LMOptions:
         parameters) or ``"auto"`` (the model's: ``"marquardt"`` for ``lafortune``, else ``"identity"``).  The
         jaxopt and optimistix backends always damp with ``mu I``.
     compact_every: ``"batched"`` only: every this many iterations, finished problems leave their lanes and
-        waiting ones take them (0: never; one while loop over the whole batch; also what happens when
-        ``solve_batched`` is called inside a caller's ``jit``).
+        waiting ones take them (with ``refill="host"``; with ``"device"`` any value > 0 refills after every
+        iteration).  0: never; one while loop over the whole batch (also what happens when ``solve_batched`` is
+        called inside a caller's ``jit``).
     lanes: ``"batched"`` with ``compact_every > 0`` only: problems iterated side by side (the compiled batch
         width; 1024 was the fastest of 512-4096 on klobe k = 2 on a 2-core CPU).
     narrow_tail: ``"batched"`` with ``compact_every > 0`` only: once no problem waits, the last ones run in a

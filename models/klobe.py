@@ -159,8 +159,9 @@ _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
 #: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
 #: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.  Lanes refilled
 #: on the device (``LMOptions.refill``, :func:`btfbench.fitting.solvers.lanes._solve_lm_device`): a chunk's stage-1
-#: problems need 5 iterations and its stage-2 problems 11 on average, so rounds of 4 left about a quarter and an
-#: eighth of their lane iterations idle, and the host's refills between rounds cost as much again.
+#: problems need 5 iterations and its stage-2 problems 11 on average, so rounds of 4 left about a fifth and a
+#: ninth of their lane iterations idle, and the gathers, scatters and host refills between the rounds took 1.5 s
+#: beside the rounds' 6.6 s (scratch, one 1024-texel chunk of 64^2 corduroy, k = 2, one thread).
 LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4, "refill": "device"}
 #: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.

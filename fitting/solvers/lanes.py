@@ -10,7 +10,7 @@ Two schedules (``LMOptions.refill``):
 
 * ``"host"`` (:func:`_solve_lm_compacted`): rounds of ``compact_every`` iterations, the lanes refilled by the host
   between them (below);
-* ``"device"`` (:func:`_solve_lm_device`, klobe's): the lanes are refilled after every iteration inside one
+* ``"device"`` (:func:`_solve_lm_device`, the default): the lanes are refilled after every iteration inside one
   compiled while loop that holds all ``B`` problems (:func:`_device_lanes`): a finished lane writes its result
   and takes the next waiting problem in the same program, so no lane idles until a round ends and nothing runs
   between rounds; once no problem waits and at most a quarter of the lanes run, the host runs the rest at that
@@ -24,7 +24,8 @@ Two schedules (``LMOptions.refill``):
   about 1.5 lane iterations per problem idle, and the gathers, scatters and host refills between the 730
   rounds took 1.5 s beside the rounds' 6.6 s.
 
-Compiled shapes of the host's rounds: the LM state of all ``B`` problems is stored batch first between rounds; each round gathers
+Compiled shapes of the host's rounds: the LM state of all ``B`` problems is stored batch first between rounds;
+each round gathers
 its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterations on them (:func:`_lm_lanes`)
 and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
 expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
@@ -256,6 +257,7 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
     with ``transform``); the problems still running are those lanes with ``ids < B`` not done."""
     tol, max_iter, _ = limits
     n_batch = x0.shape[0]
+
     def rows(tree, index):
         return _to_batch_last(jax.tree.map(lambda a: a[index], tree))
 
