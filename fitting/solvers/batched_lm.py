@@ -235,20 +235,21 @@ def _start(options, cost, jtj, grad, tol):
     return mu, ~finite | stationary, stationary
 
 
-def fresh_state_host(x0: np.ndarray) -> _LMState:
-    """The state of problems not evaluated yet, *batch first* numpy arrays (``x0 [B, P]``, already inside the
+def fresh_state_host(x0, xp=np) -> _LMState:
+    """The state of problems not evaluated yet, *batch first* arrays (``x0 [B, P]``, already inside the
     bounds; its MINUIT ``z`` is taken in the problem's first iteration): :func:`_lm_iterate` evaluates the normal
-    equations at ``x0`` then, which sets what :func:`_lm_init` would.  Built on the host, so that nothing is
-    compiled per batch size."""
+    equations at ``x0`` then, which sets what :func:`_lm_init` would.  Built on the host (``xp = numpy``), so that
+    nothing is compiled per batch size; ``xp = jax.numpy`` builds it inside a jit (the lanes refilled on the
+    device)."""
     n_batch, n_params = x0.shape
     dtype = x0.dtype
 
     def zeros(*shape, kind=None):
-        return np.zeros((n_batch,) + shape, kind or dtype)
+        return xp.zeros((n_batch,) + shape, kind or dtype)
 
-    return _LMState(x=np.array(x0, dtype, copy=True), cost=zeros(), jtj=zeros(n_params, n_params),
-                    grad=zeros(n_params), mu=zeros(), nu=np.full((n_batch,), 2.0, dtype), done=zeros(kind=bool),
-                    converged=zeros(kind=bool), iters=zeros(kind=np.int32), fresh=np.ones((n_batch,), bool),
+    return _LMState(x=xp.array(x0, dtype, copy=True), cost=zeros(), jtj=zeros(n_params, n_params),
+                    grad=zeros(n_params), mu=zeros(), nu=xp.full((n_batch,), 2.0, dtype), done=zeros(kind=bool),
+                    converged=zeros(kind=bool), iters=zeros(kind=xp.int32), fresh=xp.ones((n_batch,), bool),
                     cost0=zeros())
 
 

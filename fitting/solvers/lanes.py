@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.fitting.codegen import fast_compile_jit
-from btfbench.fitting.solvers.batched_lm import _LMState, _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
+from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
 from btfbench.fitting.solvers.bounds import _to_x, _to_z
 from btfbench.fitting.solvers.lm import LMResult, _finalise
 
@@ -228,17 +228,9 @@ def _residual_count(residual_fn, x0, data, shared) -> int:
 
 
 def _fresh_lanes(x0, index):
-    """Batch-last state of the problems ``index [W]`` not evaluated yet, started at ``x0 [B, P]`` (the device
-    form of ``batched_lm.fresh_state_host``)."""
-    n_params = x0.shape[1]
-    width = index.shape[0]
-
-    def zeros(*shape, kind=None):
-        return jnp.zeros(shape + (width,), kind or x0.dtype)
-
-    return _LMState(x=x0[index].T, cost=zeros(), jtj=zeros(n_params, n_params), grad=zeros(n_params), mu=zeros(),
-                    nu=jnp.full((width,), 2.0, x0.dtype), done=zeros(kind=bool), converged=zeros(kind=bool),
-                    iters=zeros(kind=jnp.int32), fresh=jnp.ones((width,), bool), cost0=zeros())
+    """Batch-last state of the problems ``index [W]`` not evaluated yet, started at ``x0 [B, P]``
+    (``batched_lm.fresh_state_host`` built inside the jit)."""
+    return _to_batch_last(fresh_state_host(x0[index], xp=jnp))
 
 
 @fast_compile_jit(static_argnums=(0, 1, 2, 3, 4, 5, 6))
