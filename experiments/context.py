@@ -38,6 +38,8 @@ class RunContext:
     out: Path
     quick: bool
     materials: dict[str, Any] = field(default_factory=dict)
+    #: The config's materials this run was restricted to (``btfbench run --materials``), None: all of them.
+    materials_filter: tuple[str, ...] | None = None
     entries: list[FitEntry] = field(default_factory=list)
     results: RunResults = field(default_factory=RunResults)
     figures: dict[str, list[str]] = field(default_factory=dict)

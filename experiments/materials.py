@@ -41,14 +41,22 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
                                   "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
                                   "cached": False, "error": None})
         return btf
-    from btfbench.data.synthetic import generate  # lazy: only synthetic materials need it (scipy.ndimage)
+    # lazy: only synthetic materials need it (scipy.ndimage)
+    from btfbench.data.synthetic import MAX_IN_MEMORY_TEXELS, generate, generate_to
 
     measured = spec.measured_settings()  # None: the clean rendering; else a measured-like capture of it
     path = synthetic_path(ctx, spec)
     cached = path.exists()
     t0 = time.perf_counter()
     clean = None
-    if not cached:
+    if not cached and spec.texels > MAX_IN_MEMORY_TEXELS:
+        # The paper's 256^2 x 81 x 81 (4.8 GiB of float32): rendered straight into the cache, one view at a
+        # time (atomic: an interrupted run leaves no half-written store), then memory-mapped below.  The same
+        # values as generate(); a measured-like material is rendered again rather than captured from the
+        # cached clean one.
+        generate_to(path, spec.synthetic, texels=spec.texels, sampling=spec.sampling, seed=spec.seed,
+                    progress=True, measured=measured)
+    elif not cached:
         clean = _clean_counterpart(ctx, spec) if measured is not None else None
         btf = generate(spec.synthetic, texels=spec.texels, sampling=spec.sampling, seed=spec.seed,
                        progress=True, measured=measured, clean=clean)

@@ -95,6 +95,8 @@ def _command(ctx: RunContext) -> str:
     cfg = ctx.config
     name = cfg.source.stem if cfg.source else cfg.name
     cmd = f"btfbench run {name}" + (" --quick" if ctx.quick else "")
+    if getattr(ctx, "materials_filter", None):
+        cmd += " --materials " + ",".join(ctx.materials_filter)
     default = Path("results") / (cfg.name + ("-quick" if ctx.quick and not cfg.name.endswith("quick") else ""))
     try:
         out = ctx.out.resolve().relative_to(Path.cwd().resolve())

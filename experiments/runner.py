@@ -28,7 +28,7 @@ from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit
 from btfbench.experiments.step_results import ViewHoldoutResult
 from btfbench.experiments.store import Store
 
-__all__ = ["run", "RunContext", "load_material", "SECTIONS", "SECTION_STEPS", "SECTION_NEEDS"]
+__all__ = ["run", "RunContext", "load_material", "select_materials", "SECTIONS", "SECTION_STEPS", "SECTION_NEEDS"]
 
 
 def say(msg: str) -> None:
@@ -47,6 +47,23 @@ def run_fits(ctx: RunContext) -> None:
 
 
 # --- entry points ----------------------------------------------------------------------------------------
+def select_materials(cfg, materials) -> tuple[str, ...] | None:
+    """Keep only the materials named in ``materials`` (an iterable of names; None: all) in ``cfg``, in the
+    config's order; returns the names (None for all).  A name the config lacks, or an empty selection, is a
+    ``ValueError`` naming the config and its materials."""
+    if materials is None:
+        return None
+    chosen = tuple(dict.fromkeys(str(m) for m in materials))
+    names = [m.name for m in cfg.materials]
+    unknown = [m for m in chosen if m not in names]
+    if unknown or not chosen:
+        where = cfg.source if cfg.source else cfg.name
+        what = ", ".join(map(repr, unknown)) if unknown else "named"
+        raise ValueError(f"{where}: no material {what} (the config's materials: {', '.join(names)})")
+    cfg.materials = [m for m in cfg.materials if m.name in chosen]
+    return chosen
+
+
 SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "pareto", "stability", "view_holdout",
             "budget", "real_data", "synthesis")
 
@@ -86,7 +103,7 @@ SECTION_NEEDS = {
 
 def run(config, out=None, force: bool = False, quick: bool = False, sections=SECTIONS,
         materials_override: dict | None = None, overrides: dict | None = None,
-        models_filter=None, client=None, on_step=None) -> RunContext:
+        models_filter=None, client=None, on_step=None, materials=None) -> RunContext:
     """Run ``config`` (name or path); returns the context with every measured number.
 
     ``client``: a ``distributed.Client``: the steps (materials, fits, scores, sections) run as tasks on its
@@ -96,9 +113,11 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     ``quick=True`` shrinks every synthetic material to at most 16^2 texels (and the studies accordingly).
     ``materials_override``: per-material field overrides (``{"texels": 8}``); ``overrides``: per-section
     config overrides (``{"stability": {"texels": 4}}``, merged into that section); ``models_filter``: model
-    labels to keep; all three for the test suite.
+    labels to keep; all three for the test suite.  ``materials``: names of the config's materials to run (the
+    others are left out; ``btfbench run --materials``), checked before anything runs.
     """
     cfg = load_config(config)
+    chosen = select_materials(cfg, materials)
     if models_filter is not None:
         cfg.models = [m for m in cfg.models if m.label in set(models_filter)]
     for section, values in (overrides or {}).items():
@@ -117,7 +136,7 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     out = Path(out) if out else Path("results") / name
     out.mkdir(parents=True, exist_ok=True)
     store = Store(out, force=force)
-    ctx = RunContext(config=cfg, store=store, out=out, quick=quick)
+    ctx = RunContext(config=cfg, store=store, out=out, quick=quick, materials_filter=chosen)
     t0 = time.perf_counter()
     if client is None:
         for m in cfg.materials:
