@@ -82,10 +82,12 @@ def _luminance_times_colour(model) -> bool:
 
 
 @functools.lru_cache(maxsize=256)
-def _evaluator(model):
+def _evaluator(model, per_field: bool = False):
     """jit(vmap over rows) of the model: (row params, shared, colour, lights, row views) ->
     ``(rgb [n, L, 3] or None, luminance [n, L] or None)``; a row is one texel of one field (per-view models) or
-    one texel at one view (per-texel models), ``views [n, 3]``.
+    one texel at one view (per-texel models), ``views [n, 3]``.  ``per_field``: a second vmap over ``F`` fields
+    with shared arrays of their own (:func:`_shares_per_field`: pca's basis, raw's light directions): texel
+    params, colour and views ``[F, n, ...]``, shared ``[F, ...]``, outputs ``[F, n, L, ...]``.
 
     A luminance-times-colour model (:func:`_luminance_times_colour`) returns only its luminance; the caller forms
     RGB = Y x colour on the host, which is the definition of :meth:`btfbench.models.base.Model.evaluate_rgb`.
@@ -103,7 +105,8 @@ def _evaluator(model):
         rgb = model.evaluate_rgb(params, colour, lights, view)
         return rgb, None if model.rgb_native else model.evaluate(params, lights, view)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, 0)))
+    rows = jax.vmap(one, in_axes=(0, None, 0, None, 0))
+    return jax.jit(jax.vmap(rows, in_axes=(0, 0, 0, None, 0)) if per_field else rows)
 
 
 def _padded(array: np.ndarray, size: int) -> np.ndarray:
@@ -114,10 +117,57 @@ def _padded(array: np.ndarray, size: int) -> np.ndarray:
 
 
 def _stacks_fields(model, n_lights: int) -> bool:
-    """True when several fields (or views) of a fit can be evaluated in one call: a per-view model without
-    per-field shared arrays, or a per-texel model (its shared arrays, e.g. the ``neural`` decoder, are the same
-    for every view).  ``pca`` and ``raw`` share per-field arrays, so they are evaluated field by field."""
+    """True when several fields (or views) of a fit can be evaluated in one call as rows of one batch: a per-view
+    model without per-field shared arrays, or a per-texel model (its shared arrays, e.g. the ``neural`` decoder,
+    are the same for every view).  ``pca`` and ``raw`` share per-field arrays: their fields are stacked along an
+    axis of their own instead (:func:`_shares_per_field`)."""
     return not model.per_view or not model.shared_shapes(n_lights)
+
+
+def _shares_per_field(model, n_lights: int) -> bool:
+    """True for a per-view model with shared arrays per field (``pca``, ``raw``): several of its fields are
+    evaluated in one call by a vmap over the fields (``_evaluator(model, per_field=True)``)."""
+    return bool(model.per_view and model.shared_shapes(n_lights))
+
+
+def _fields_prediction_per_field(fit, model, fields, view_vecs, light_vecs):
+    """:func:`fields_prediction` of several fields of a model with per-field shared arrays, in one call of
+    :func:`_evaluator` ``(model, per_field=True)`` while the ``F x H x W`` rows fit in :data:`EVAL_TEXELS`
+    (else field by field).  The field axis is padded to a power of two by copies of the last field (sliced
+    off), so a few compiled shapes serve every group; each (field, texel) row is evaluated on its own."""
+    h, w = fit.height, fit.width
+    n = h * w
+    n_f = len(fields)
+    if n_f * n > EVAL_TEXELS:
+        parts = [fields_prediction(fit, model, [f], view_vecs[i:i + 1], light_vecs) for i, f in enumerate(fields)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    n_l = len(fit.light_sampling)
+    shared_names = set(model.shared_shapes(n_l))
+    size = 1 << int(np.ceil(np.log2(n_f)))
+    index = list(fields) + [fields[-1]] * (size - n_f)
+    shared = {k: jnp.asarray(np.asarray(v[index])) for k, v in fit.params.items() if k in shared_names}
+    flat = {k: jnp.asarray(np.asarray(v[index]).reshape((size, n) + v.shape[3:]))
+            for k, v in fit.params.items() if k not in shared_names}
+    if fit.colour is None:
+        colour = np.ones((size, n, 3), np.float32)
+    elif fit.colour.ndim == 4:
+        colour = np.asarray(fit.colour[index], np.float32).reshape(size, n, 3)
+    else:
+        colour = np.broadcast_to(np.asarray(fit.colour, np.float32).reshape(1, n, 3), (size, n, 3))
+    views = np.repeat(_padded(view_vecs, size)[:, None, :], n, axis=1)  # [size, n, 3]
+    light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
+    n_lights = light_vecs.shape[0]
+    lights = jnp.asarray(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
+    rgb_part, lum_part = _evaluator(model, True)(flat, shared, jnp.asarray(colour), lights, jnp.asarray(views))
+    lum = None if lum_part is None else np.asarray(lum_part)[:n_f, :, :n_lights]  # [F, n, L]
+    if rgb_part is None:  # RGB = Y x colour (see _evaluator)
+        rgb = lum[..., None] * colour[:n_f, :, None, :]
+    else:
+        rgb = np.asarray(rgb_part)[:n_f, :, :n_lights]
+    rgb = rgb.reshape(n_f, h, w, n_lights, 3).transpose(0, 3, 1, 2, 4)
+    if model.rgb_native:
+        return luminance(rgb), rgb
+    return lum.reshape(n_f, h, w, n_lights).transpose(0, 3, 1, 2), rgb
 
 
 def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.ndarray, np.ndarray]:
@@ -125,9 +175,10 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
 
     ``fields``: ``F`` field indices of a per-view fit (``view_vecs`` then only sets ``F``: per-view models
     ignore the view), or ``None`` for a per-texel fit, evaluated at each of the ``F`` views ``view_vecs``
-    ``[F, 3]``.  Several fields in one call need :func:`_stacks_fields` (else ``F`` must be 1).  The ``F x H x W``
-    rows are evaluated in calls of at most :data:`EVAL_TEXELS` rows, padded to a power of two by copies of the
-    last row (sliced off); every row is evaluated on its own.
+    ``[F, 3]``.  The ``F x H x W`` rows are evaluated in calls of at most :data:`EVAL_TEXELS` rows, padded to a
+    power of two by copies of the last row (sliced off); every row is evaluated on its own.  A model with
+    per-field shared arrays (:func:`_shares_per_field`) stacks its fields along an axis of their own
+    (:func:`_fields_prediction_per_field`).
     """
     n_l = len(fit.light_sampling)
     view_vecs = np.asarray(view_vecs, np.float32).reshape(-1, 3)
@@ -135,7 +186,9 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     if fields is not None and len(fields) != n_f:
         raise ValueError(f"{len(fields)} fields but {n_f} view vectors")
     if n_f > 1 and not _stacks_fields(model, n_l):
-        raise ValueError(f"{model.id} shares per-field arrays: evaluate its fields one at a time")
+        if fields is None or not _shares_per_field(model, n_l):
+            raise ValueError(f"{model.id}: its fields cannot be evaluated together")
+        return _fields_prediction_per_field(fit, model, [int(f) for f in fields], view_vecs, light_vecs)
     shared_names = set(model.shared_shapes(n_l))
     h, w = fit.height, fit.width
     n = h * w
@@ -202,7 +255,8 @@ def _blend(parts, weights):
 def iter_reconstruction(fit, view_vecs, light_vecs):
     """Yield ``(lum [L, H, W], rgb [L, H, W, 3])`` for each view vector ``[V', 3]`` at lights ``[L', 3]``.
 
-    Where the model allows it (:func:`_stacks_fields`), the fields of consecutive views are evaluated together,
+    The fields of consecutive views are evaluated together (as rows of one batch, :func:`_stacks_fields`, or
+    along a field axis for models with per-field shared arrays, :func:`_shares_per_field`),
     up to :data:`EVAL_TEXELS` rows per call (a 16^2 fit: 16 views per call instead of one), the last group
     padded to the same count with copies of its last view (so every group runs one compiled evaluator); the
     values are those of one view at a time.
@@ -210,7 +264,8 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
     model = model_of(fit)
     view_vecs = np.asarray(view_vecs, np.float64).reshape(-1, 3)
     n_texels = fit.height * fit.width
-    group = max(1, EVAL_TEXELS // n_texels) if _stacks_fields(model, len(fit.light_sampling)) else 1
+    n_l = len(fit.light_sampling)
+    group = max(1, EVAL_TEXELS // n_texels) if _stacks_fields(model, n_l) or _shares_per_field(model, n_l) else 1
     if not model.per_view:
         for g0 in range(0, len(view_vecs), group):
             part = view_vecs[g0:g0 + group]

@@ -216,10 +216,12 @@ def test_rgb_is_luminance_times_colour_for_pca_at_full_size():
 
 @pytest.mark.parametrize("model_id, opts, shape", [("klobe", {"lobes": 2}, (16, 16)), ("ptm", {}, (7, 9)),
                                                    ("lafortune", {"lobes": 1}, (16, 16)),
-                                                   ("neural", {}, (9, 9))])
+                                                   ("neural", {}, (9, 9)), ("pca", {"components": 4}, (16, 16)),
+                                                   ("raw", {}, (7, 9))])
 def test_fields_evaluated_together_equal_one_at_a_time(rng, model_id, opts, shape):
     """iter_reconstruction evaluates the fields (per-texel models: the views) of consecutive measured views in
-    one call, padded to a full group; each view's values are those of its own call, measured or interpolated."""
+    one call, padded to a full group; each view's values are those of its own call, measured or interpolated.
+    pca and raw, whose fields have shared arrays of their own, stack them along a field axis."""
     from btfbench.data.directions import Sampling
     from btfbench.fitting import evaluation
     from btfbench.models import model_of
@@ -230,7 +232,8 @@ def test_fields_evaluated_together_equal_one_at_a_time(rng, model_id, opts, shap
     model = model_of(fit)
     n = shape[0] * shape[1]
     group = evaluation.EVAL_TEXELS // n
-    assert evaluation._stacks_fields(model, 81) and 1 < group < 81  # several groups, the last one padded
+    assert evaluation._stacks_fields(model, 81) != evaluation._shares_per_field(model, 81)
+    assert 1 < group < 81  # several groups, the last one padded
     between = Sampling(name="between", theta=np.array([22.0, 50.0]), phi=np.array([10.0, 200.0]))
     # Measured views, two interpolated ones in the middle, then measured again.
     views = np.concatenate([sampling.vectors[:group + 3], between.vectors, sampling.vectors[40:]])
