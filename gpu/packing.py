@@ -26,6 +26,7 @@ import numpy as np
 
 from btfbench.gpu.program import HOOK_INCLUDE, model_hook
 from btfbench.models import model_of
+from btfbench.models.base import TextureLayers
 from btfbench.models.raw import light_sampling_of
 
 __all__ = ["PackedFit", "pack_fit", "render_model", "to_storage", "numpy_dtype"]
@@ -62,13 +63,14 @@ def to_storage(a, dtype: str) -> np.ndarray:
 class PackedFit:
     """Texture-ready arrays of a fit (storage dtype applied) and the GLSL defines that select its hook.
 
-    ``params``: ``[layers, h, w, C]``; ``colour``: ``[fields, H, W, 4]`` or None (RGB-native); ``shared``:
+    ``params``: ``[layers, h, w, C]``, an array or :class:`btfbench.models.base.TextureLayers` (made one layer at
+    a time as they are uploaded: ``raw``'s light atlas); ``colour``: ``[fields, H, W, 4]`` or None (RGB-native); ``shared``:
     ``[rows, L, 4]`` or None; ``defines``: name -> value for the program; ``fields``: number of reflectance
     fields; ``texels``: ``(H, W)``.
     """
 
     model_id: str
-    params: np.ndarray
+    params: Any
     colour: np.ndarray | None
     shared: np.ndarray | None
     defines: dict
@@ -117,7 +119,7 @@ def pack_fit(fit, dtype: str = "f32") -> PackedFit:
     texels, shared, hook_defines = model.gpu_layout(p, n_lights)
     defines = {"MODEL": fit.model_id, "PER_VIEW": int(per_view), **hook_defines}
     if "PARAM_GROUPS" in hook_defines:      # already texture layers (module docstring)
-        params = np.asarray(texels, np.float32)
+        params = texels if isinstance(texels, TextureLayers) else np.asarray(texels, np.float32)
     else:
         params, g = _groups(np.asarray(texels, np.float32))
         defines["PARAM_GROUPS"] = max(g, 1)
@@ -125,6 +127,11 @@ def pack_fit(fit, dtype: str = "f32") -> PackedFit:
         defines["RGB_NATIVE"] = 1
     defines["N_LIGHT_SAMPLES"] = n_lights
     colour = None if model.rgb_native else _colour(fit.colour)
-    cast = (lambda a: None if a is None else to_storage(a, dtype))
+
+    def cast(a):
+        if isinstance(a, TextureLayers):  # cast layer by layer as they are made
+            return a.with_storage(lambda x: to_storage(x, dtype), numpy_dtype(dtype))
+        return None if a is None else to_storage(a, dtype)
+
     return PackedFit(fit.model_id, cast(params), cast(colour), cast(shared), defines, int(fit.n_fields), (h, w),
                      model_hook(model))

@@ -20,6 +20,7 @@ from btfbench.gpu.cubemap import interpolation_cubemaps
 from btfbench.gpu.packing import PackedFit, pack_fit
 from btfbench.gpu.program import build_program
 from btfbench.gpu.scene import Camera, Light, image_size, make_mesh
+from btfbench.models.base import TextureLayers
 from btfbench.models.raw import light_sampling_of
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
@@ -116,8 +117,13 @@ class GLRenderer:
         tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
         return self._keep(tex)
 
-    def _array(self, data: np.ndarray, dt: str):
+    def _array(self, data, dt: str):
         layers, h, w, comps = data.shape
+        if isinstance(data, TextureLayers):  # made and uploaded one layer at a time (never whole on the host)
+            tex = self._nearest(self.ctx.texture_array((w, h, layers), comps, None, dtype=dt))
+            for i in range(layers):
+                tex.write(data.layer(i), viewport=(0, 0, i, w, h, 1))
+            return tex
         return self._nearest(self.ctx.texture_array((w, h, layers), comps, np.ascontiguousarray(data), dtype=dt))
 
     def _texture(self, size, comps, data, dt):

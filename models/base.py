@@ -42,7 +42,7 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-__all__ = ["Model", "StreamFit", "smooth_map"]
+__all__ = ["Model", "StreamFit", "TextureLayers", "smooth_map"]
 
 
 def smooth_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
@@ -55,6 +55,60 @@ def smooth_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -
         fx, fy, ph = rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0), rng.uniform(0, 2 * np.pi)
         out += np.cos(2 * np.pi * (fx * x + fy * y) + ph)
     return scale * out / 3
+
+
+class TextureLayers:
+    """A texture array ``[layers, h, w, C]`` made one layer at a time: ``layer(i)`` -> ``[h, w, C]``.
+
+    What :meth:`Model.gpu_layout` may return as ``texels`` when the layout is texture layers already (it defines
+    ``PARAM_GROUPS``) and too large to build whole beside the fit: ``raw`` at the paper's 256^2 x 81 x 81 is a
+    5.2 GB float32 light atlas, on top of the 4.8 GB fit and the 5.2 GB the GL driver allocates for the texture.
+    The GL renderer uploads it layer by layer (:class:`btfbench.gpu.renderer.GLRenderer`); ``np.asarray`` builds
+    the whole array (the WebGL export, tests).  ``storage``: a function applied to each layer as it is made
+    (:func:`btfbench.gpu.packing.to_storage`), with ``dtype`` the dtype it returns.
+    """
+
+    def __init__(self, shape, make, dtype=np.float32, storage=None):
+        self.shape = tuple(int(n) for n in shape)
+        self.dtype = np.dtype(dtype)
+        self._make = make
+        self._storage = storage
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def nbytes(self) -> int:
+        return self.size * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def layer(self, i: int) -> np.ndarray:
+        """Layer ``i`` ``[h, w, C]``, C-contiguous, in :attr:`dtype`."""
+        a = np.asarray(self._make(int(i)))
+        if self._storage is not None:
+            a = self._storage(a)
+        if a.shape != self.shape[1:]:
+            raise ValueError(f"texture layer {i}: shape {a.shape}, expected {self.shape[1:]}")
+        return np.ascontiguousarray(a, self.dtype)
+
+    def with_storage(self, storage, dtype) -> "TextureLayers":
+        """The same layers passed through ``storage`` (returning ``dtype``) as each is made."""
+        first = self._storage
+        both = storage if first is None else (lambda a: storage(first(a)))
+        return TextureLayers(self.shape, self._make, dtype, both)
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.empty(self.shape, self.dtype)
+        for i in range(self.shape[0]):
+            out[i] = self.layer(i)
+        return out if dtype is None else out.astype(dtype, copy=False)
 
 
 class StreamFit(NamedTuple):
@@ -144,7 +198,8 @@ class Model(abc.ABC):
           texel the ``P`` floats in hook order.  The GPU code zero-pads them to ``ceil(P / 4)`` RGBA groups,
           texture layer ``field * groups + g`` holding floats ``4g .. 4g + 3`` (define ``PARAM_GROUPS``).
           When ``defines`` holds ``PARAM_GROUPS`` itself, ``texels`` is already the texture array
-          ``[F * PARAM_GROUPS, h, w, C]`` (``C <= 4``) and is stored as it is (``raw``'s light atlas).
+          ``[F * PARAM_GROUPS, h, w, C]`` (``C <= 4``) and is stored as it is (``raw``'s light atlas), either
+          an array or a :class:`TextureLayers` made one layer at a time.
         * ``shared`` ``[rows, L, 4]`` float32 per-field arrays for the 2D texture ``u_shared``, or ``None``.
         * ``defines``: the hook's build defines (:meth:`gpu_defines` by default); the GPU code adds ``MODEL``,
           ``PER_VIEW``, ``PARAM_GROUPS``, ``N_LIGHT_SAMPLES`` and, for RGB-native models, ``RGB_NATIVE``.

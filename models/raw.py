@@ -34,7 +34,7 @@ from btfbench.data.directions import SAMPLINGS, Sampling, from_vectors, nearest4
 from btfbench.data.fit import Fit
 
 from btfbench.data.chunks import iter_chunks, light_indices
-from btfbench.models.base import Model, StreamFit
+from btfbench.models.base import Model, StreamFit, TextureLayers
 from btfbench.models.registry import register
 
 __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "atlas_tiles", "SNAP_DEGREES"]
@@ -152,16 +152,24 @@ class Raw(Model):
 
     def gpu_layout(self, params: dict, n_lights: int):
         """The light atlas (module docstring) ``[V, tiles_y H, tiles_x W, 3]``, one layer per field (so
-        ``PARAM_GROUPS = 1``, stored as it is); defines ``RAW_TILES_X`` and ``LIGHT_INTERP``."""
-        rgb = np.asarray(params["rgb"], np.float32)
+        ``PARAM_GROUPS = 1``, stored as it is), as :class:`btfbench.models.base.TextureLayers`: each field's
+        layer is made when it is uploaded (at 256^2 x 81 x 81 the whole atlas is 5.2 GB of float32, one layer
+        64 MB); defines ``RAW_TILES_X`` and ``LIGHT_INTERP``."""
+        rgb = params["rgb"]
         v, h, w = rgb.shape[:3]
         tx = atlas_tiles(n_lights)
         ty = -(-n_lights // tx)
-        atlas = np.zeros((v, ty * h, tx * w, 3), np.float32)
-        for j in range(n_lights):
-            y0, x0 = (j // tx) * h, (j % tx) * w
-            atlas[:, y0:y0 + h, x0:x0 + w] = rgb[:, :, :, j]
-        return atlas, None, {"RAW_TILES_X": tx, "LIGHT_INTERP": 1, "PARAM_GROUPS": 1}
+
+        def layer(field: int) -> np.ndarray:
+            atlas = np.zeros((ty * h, tx * w, 3), np.float32)
+            src = np.asarray(rgb[field], np.float32)  # [H, W, L, 3]
+            for j in range(n_lights):
+                y0, x0 = (j // tx) * h, (j % tx) * w
+                atlas[y0:y0 + h, x0:x0 + w] = src[:, :, j]
+            return atlas
+
+        return (TextureLayers((v, ty * h, tx * w, 3), layer), None,
+                {"RAW_TILES_X": tx, "LIGHT_INTERP": 1, "PARAM_GROUPS": 1})
 
     def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
         """RGB ~ U(0, 1); smooth: luminance ``0.2 + 0.5 lz (0.5 + 0.5 vz)`` times a smooth map and ``colour``."""

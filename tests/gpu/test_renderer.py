@@ -180,6 +180,41 @@ def test_float16_out_of_range_parameters_stay_finite(gl, fit_factory):
     assert np.all(np.isfinite(img))
 
 
+@pytest.mark.parametrize("dtype", ["f32", "f16"])
+def test_raw_light_atlas_is_uploaded_layer_by_layer_as_the_whole_array(gl, fit_factory, dtype):
+    """raw's light atlas is made and uploaded one field at a time (TextureLayers; at 256^2 x 81 x 81 the whole
+    float32 atlas is 5.2 GB): the texture read back equals the atlas of the module docstring's formula, texel
+    ``(x + (j % tiles_x) W, y + (j // tiles_x) H)`` of layer ``field`` = ``rgb[field, y, x, j]``, in the storage
+    dtype (f16: clipped to 65504, never Inf), and ``np.asarray`` of the layers is that array too."""
+    from btfbench.gpu.packing import numpy_dtype, pack_fit
+    from btfbench.models.base import TextureLayers
+    from btfbench.models.raw import atlas_tiles
+
+    fit = fit_factory("raw", texels=5)
+    rgb = fit.params["rgb"]
+    rgb[3, 1, 2, 7] = 1e6                                                    # beyond the half-float range
+    v, h, w, n_l, _ = rgb.shape
+    tx = atlas_tiles(n_l)
+    ty = -(-n_l // tx)
+    expected = np.zeros((v, ty * h, tx * w, 3), np.float32)
+    for j in range(n_l):
+        expected[:, (j // tx) * h:(j // tx + 1) * h, (j % tx) * w:(j % tx + 1) * w] = rgb[:, :, :, j]
+    if dtype == "f16":
+        expected = np.clip(expected, -65504, 65504)
+    expected = expected.astype(numpy_dtype(dtype))
+    packed = pack_fit(fit, dtype)
+    assert isinstance(packed.params, TextureLayers) and packed.params.nbytes == expected.nbytes
+    np.testing.assert_array_equal(np.asarray(packed.params), expected)
+    r = GLRenderer(fit, dtype=dtype, cube_resolution=CUBE)
+    try:
+        tex = r.textures["u_params"]
+        back = np.frombuffer(tex.read(), numpy_dtype(dtype)).reshape(expected.shape)
+    finally:
+        r.release()
+    np.testing.assert_array_equal(back, expected)
+    assert np.isfinite(back).all()
+
+
 @pytest.mark.parametrize("model_id", ["klobe", "raw"])
 def test_identity_index_equals_no_index(renderers, model_id):
     r = renderers(model_id)
