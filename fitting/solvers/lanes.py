@@ -223,8 +223,32 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
 
 
 def _residual_count(residual_fn, x0, data, shared) -> int:
-    """Residuals per problem, from the shapes of the first problem (traced, not run)."""
-    return jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
+    """Residuals per problem, from the shapes of the first problem (traced, not run), remembered per residual
+    function, shapes and dtypes (:data:`_RESIDUAL_COUNTS`): traced in every solve it had cost 3-16 ms each, 0.5 s
+    of a 64^2 ``btfbench fit`` of klobe k = 2.  A leaf that cannot be hashed is traced every time."""
+
+    def struct(a, drop=0):
+        return (np.shape(a)[drop:], str(a.dtype)) if hasattr(a, "dtype") else a
+
+    key = (residual_fn, *jax.tree.flatten((struct(x0, 1), jax.tree.map(lambda a: struct(a, 1), data),
+                                           jax.tree.map(struct, shared))))
+    key = (key[0], key[2], tuple(key[1]))
+    try:
+        return _RESIDUAL_COUNTS[key]
+    except TypeError:  # unhashable
+        key = None
+    except KeyError:
+        pass
+    count = jax.eval_shape(lambda: residual_fn(x0[0], jax.tree.map(lambda a: a[0], data), shared)).shape[0]
+    if key is not None:
+        if len(_RESIDUAL_COUNTS) >= 256:
+            _RESIDUAL_COUNTS.clear()
+        _RESIDUAL_COUNTS[key] = count
+    return count
+
+
+#: ``(residual_fn, treedef, leaves) -> residuals per problem`` of :func:`_residual_count` (at most 256).
+_RESIDUAL_COUNTS: dict = {}
 
 
 def _fresh_lanes(x0, index):

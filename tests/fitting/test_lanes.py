@@ -319,3 +319,31 @@ def test_refill_must_be_resolved():
         options = dataclasses.replace(LMOptions(solver="batched").resolved(), refill=bad)
         with pytest.raises(ValueError, match="refill"):
             solve_batched(decay_residual, x0, y, options, shared=T)
+
+
+def test_residual_count_is_traced_once_per_function_and_shapes(rng, monkeypatch):
+    """The lanes' residual count: the residual's length, traced once per residual function and shapes (it had been
+    traced in every solve), and traced every time for a leaf that cannot be hashed."""
+    x0, y = _decay(rng, 8)
+    traces = []
+
+    def counted(x, y, t):
+        traces.append(1)
+        return decay_residual(x, y, t)
+
+    assert lanes._residual_count(counted, x0, jnp.asarray(y), T) == 24
+    assert lanes._residual_count(counted, x0 + 1.0, jnp.asarray(y) * 2.0, T + 1.0) == 24  # other values
+    assert len(traces) == 1
+    assert lanes._residual_count(counted, x0[:4], jnp.asarray(y)[:4, :12], T[:12]) == 12  # other shapes
+    assert len(traces) == 2
+
+    class Unhashable:
+        __hash__ = None
+
+    def with_flag(x, y, shared):
+        traces.append(1)
+        return decay_residual(x, y, shared[0])
+
+    for _ in range(2):
+        assert lanes._residual_count(with_flag, x0, jnp.asarray(y), (T, Unhashable())) == 24
+    assert len(traces) == 4
