@@ -22,6 +22,8 @@ This module also holds the light interpolation used by :mod:`btfbench.models.pca
 from __future__ import annotations
 
 import functools
+import os
+import tempfile
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -73,6 +75,31 @@ def light_sampling_of(source) -> Sampling:
         source = d
     d = np.ascontiguousarray(np.asarray(source, dtype=np.float32).reshape(-1, 3))
     return _sampling_from_bytes(d.tobytes(), d.shape[0])
+
+
+#: A raw fit's ``params["rgb"]`` of more bytes than this is held in an unlinked temporary file (``$TMPDIR``),
+#: memory-mapped (:func:`sample_array`): its pages are the page cache's, which the kernel can write out and
+#: drop, not anonymous memory.  A 256^2 x 81 x 81 fit is 5.2 GB: `btfbench run paper`, which keeps every fit
+#: of its materials for the figures and studies, peaked at 18.4 GiB RSS on one material, 9.6-9.8 GiB of it
+#: anonymous, mostly that copy.
+FILE_BACKED_BYTES = 1 << 30
+
+
+def sample_array(shape) -> np.ndarray:
+    """Zeroed float32 ``[*shape]``: in memory, or above :data:`FILE_BACKED_BYTES` an ``np.memmap`` of an unlinked
+    temporary file, its space reserved first (``posix_fallocate``: a full disk is found here, not by a write to
+    the map later); where the file cannot be made or reserved, in memory after all.  The file goes with the
+    array (the map keeps it open; no name is left on disk)."""
+    shape = tuple(int(n) for n in shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * 4
+    if nbytes > FILE_BACKED_BYTES:
+        try:
+            with tempfile.TemporaryFile(prefix="btfbench-raw-") as fh:
+                os.posix_fallocate(fh.fileno(), 0, nbytes)
+                return np.memmap(fh, dtype=np.float32, mode="w+", shape=shape)
+        except (OSError, AttributeError):  # no room, no fallocate on this platform or file system
+            pass
+    return np.zeros(shape, dtype=np.float32)
 
 
 def atlas_tiles(n_lights: int) -> int:
@@ -202,10 +229,11 @@ class Raw(Model):
         raise NotImplementedError("raw stores RGB: it fits by fit_stream (it streams the data itself)")
 
     def fit_stream(self, btf, options) -> StreamFit:
-        """Copy the (fitted lights of the) data into ``params["rgb"] [V, H, W, L, 3]``, streamed by texel rows."""
+        """Copy the (fitted lights of the) data into ``params["rgb"] [V, H, W, L, 3]``, streamed by texel rows
+        (above :data:`FILE_BACKED_BYTES` into a memory-mapped temporary file: :func:`sample_array`)."""
         lights = light_indices(btf.n_lights, options.light_mask)
         v, h, w = btf.n_views, btf.height, btf.width
-        rgb = np.zeros((v, h, w, len(lights), 3), dtype=np.float32)
+        rgb = sample_array((v, h, w, len(lights), 3))
         nonfinite = 0
         for chunk in iter_chunks(btf, lights, options.chunk_texels, options.progress, desc="raw"):
             rows = chunk.y1 - chunk.y0

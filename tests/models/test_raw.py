@@ -50,3 +50,28 @@ def test_memory_is_the_data():
     data_bytes = 81 * 81 * 256 * 256 * 3 * 4
     light_dirs = 81 * 81 * 3 * 4  # shared measured light set, one copy per view
     assert model.memory_bytes(256, 256, 81, 81) == data_bytes + light_dirs
+
+
+def test_large_samples_are_file_backed_and_equal(rng, monkeypatch):
+    """Above FILE_BACKED_BYTES the samples live in a memory-mapped temporary file, with the same values; where
+    the file's space cannot be reserved (a full disk), in memory."""
+    import errno
+
+    from btfbench.models import raw
+
+    btf = _btf(rng)
+    in_memory = fit_btf(get_model("raw"), btf)
+    assert not isinstance(in_memory.params["rgb"], np.memmap)
+    monkeypatch.setattr(raw, "FILE_BACKED_BYTES", 0)
+    mapped = fit_btf(get_model("raw"), btf)
+    assert isinstance(mapped.params["rgb"], np.memmap)
+    np.testing.assert_array_equal(mapped.params["rgb"], in_memory.params["rgb"])
+    np.testing.assert_array_equal(reconstruct(mapped, btf, views=[3], kind="rgb"), btf.data[[3]])
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(raw.os, "posix_fallocate", full)
+    fallback = fit_btf(get_model("raw"), btf)
+    assert not isinstance(fallback.params["rgb"], np.memmap)
+    np.testing.assert_array_equal(fallback.params["rgb"], in_memory.params["rgb"])
