@@ -30,6 +30,7 @@ import numpy as np
 
 from btfbench.data.colour import delta_e2000_sum, luminance
 from btfbench.data.directions import Sampling
+from btfbench.fitting.transfer import to_device
 from btfbench.models import model_of
 from btfbench.models.base import Model
 from btfbench.models.raw import light_weights_host
@@ -145,8 +146,8 @@ def _fields_prediction_per_field(fit, model, fields, view_vecs, light_vecs):
     shared_names = set(model.shared_shapes(n_l))
     size = 1 << int(np.ceil(np.log2(n_f)))
     index = list(fields) + [fields[-1]] * (size - n_f)
-    shared = {k: jnp.asarray(np.asarray(v[index])) for k, v in fit.params.items() if k in shared_names}
-    flat = {k: jnp.asarray(np.asarray(v[index]).reshape((size, n) + v.shape[3:]))
+    shared = {k: to_device(np.asarray(v[index])) for k, v in fit.params.items() if k in shared_names}
+    flat = {k: to_device(np.asarray(v[index]).reshape((size, n) + v.shape[3:]))
             for k, v in fit.params.items() if k not in shared_names}
     if fit.colour is None:
         colour = np.ones((size, n, 3), np.float32)
@@ -157,8 +158,8 @@ def _fields_prediction_per_field(fit, model, fields, view_vecs, light_vecs):
     views = np.repeat(_padded(view_vecs, size)[:, None, :], n, axis=1)  # [size, n, 3]
     light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
     n_lights = light_vecs.shape[0]
-    lights = jnp.asarray(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
-    rgb_part, lum_part = _evaluator(model, True)(flat, shared, jnp.asarray(colour), lights, jnp.asarray(views))
+    lights = to_device(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
+    rgb_part, lum_part = _evaluator(model, True)(flat, shared, to_device(colour), lights, to_device(views))
     lum = None if lum_part is None else np.asarray(lum_part)[:n_f, :, :n_lights]  # [F, n, L]
     if rgb_part is None:  # RGB = Y x colour (see _evaluator)
         rgb = lum[..., None] * colour[:n_f, :, None, :]
@@ -194,7 +195,7 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     n = h * w
     if fields is None:
         params = dict(fit.params)
-        shared = {k: jnp.asarray(v) for k, v in params.items() if k in shared_names}
+        shared = {k: to_device(v) for k, v in params.items() if k in shared_names}
         # One row per (view, texel), view-major: the texel arrays repeated for each view.
         flat = {k: np.tile(np.asarray(v).reshape((n,) + v.shape[2:]), (n_f,) + (1,) * (v.ndim - 2))
                 for k, v in params.items() if k not in shared_names}
@@ -202,7 +203,7 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
         colour = np.tile(colour, (n_f, 1))
     else:
         fields = [int(f) for f in fields]
-        shared = {k: jnp.asarray(v[fields[0]]) for k, v in fit.params.items() if k in shared_names}
+        shared = {k: to_device(v[fields[0]]) for k, v in fit.params.items() if k in shared_names}
         flat = {k: np.asarray(v[fields]).reshape((n_f * n,) + v.shape[3:])
                 for k, v in fit.params.items() if k not in shared_names}
         if fit.colour is None:
@@ -214,7 +215,7 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     views = np.repeat(view_vecs, n, axis=0)  # [F n, 3]
     light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
     n_lights = light_vecs.shape[0]
-    lights = jnp.asarray(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
+    lights = to_device(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
     evaluate = _evaluator(model)
     rows = n_f * n
     rgb = np.empty((rows, n_lights, 3), np.float32)
@@ -222,9 +223,9 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     for t0 in range(0, rows, EVAL_TEXELS):
         t1 = min(rows, t0 + EVAL_TEXELS)
         size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
-        chunk = {k: jnp.asarray(_padded(v[t0:t1], size)) for k, v in flat.items()}
-        rgb_part, lum_part = evaluate(chunk, shared, jnp.asarray(_padded(colour[t0:t1], size)), lights,
-                                      jnp.asarray(_padded(views[t0:t1], size)))
+        chunk = {k: to_device(_padded(v[t0:t1], size)) for k, v in flat.items()}
+        rgb_part, lum_part = evaluate(chunk, shared, to_device(_padded(colour[t0:t1], size)), lights,
+                                      to_device(_padded(views[t0:t1], size)))
         if lum is not None:
             lum[t0:t1] = np.asarray(lum_part)[:t1 - t0, :n_lights]
         if rgb_part is None:  # RGB = Y x colour (see _evaluator)

@@ -116,6 +116,7 @@ from btfbench.fitting import threads as fit_threads
 from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
 from btfbench.fitting.options import LMOptions
+from btfbench.fitting.transfer import to_device
 
 from btfbench.models.base import Model
 from btfbench.models.lafortune import exponent_bound
@@ -444,7 +445,7 @@ def bounds(k: int, peak_max: float = PEAK_MAX, n_max: float = N_MAX):
     g_max = float(np.log(peak_max))
     lower = np.tile(np.array([-PQ_MAX, -PQ_MAX, G_MIN, N_MIN], np.float32), k)
     upper = np.tile(np.array([PQ_MAX, PQ_MAX, g_max, n_max], np.float32), k)
-    return jnp.asarray(lower), jnp.asarray(upper)
+    return to_device(lower), to_device(upper)
 
 
 def light_bucket(n_lights: int, small: bool = False) -> int:
@@ -568,11 +569,11 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
     """
     b = fields.shape[0]
     lights_host = np.asarray(lights, np.float32)
-    lights_padded = jnp.asarray(_pad_lights(lights_host, n_padded))
-    lights = jnp.asarray(lights_host)
-    lowpass = jnp.asarray(lowpass)
-    kappa = jnp.asarray(limits.kappa, jnp.float32)
-    h_cap = jnp.asarray(np.log(START_PEAK * limits.peak_max), jnp.float32)
+    lights_padded = to_device(_pad_lights(lights_host, n_padded))
+    lights = to_device(lights_host)
+    lowpass = to_device(lowpass)
+    kappa = to_device(limits.kappa, jnp.float32)
+    h_cap = to_device(np.log(START_PEAK * limits.peak_max), jnp.float32)
     if init == "fixed":
         # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
         guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
@@ -586,8 +587,8 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
                                n_padded, options, limits)
     stored = [] if key is None else session.stages(key, k)
     if stored:  # stages 1..J of an earlier fit on exactly these fields and settings (fitting/memo.py)
-        theta, loss, converged, iterations, fallback = (jnp.asarray(x) for x in stored[-1])
-        stages = [(jnp.asarray(s[0]), jnp.asarray(s[2])) for s in stored]
+        theta, loss, converged, iterations, fallback = (to_device(x) for x in stored[-1])
+        stages = [(to_device(s[0]), to_device(s[2])) for s in stored]
         target = _pad_axis(fields, n_padded)  # the values of the first stage's target2[:b]
     else:
         starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
@@ -683,7 +684,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     cv = None
     if select == "cv" and k > 1:
         fold_of = cv_folds(len(lights), int(folds), seed)
-        cv = [(fold_of != f, jnp.asarray(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
+        cv = [(fold_of != f, to_device(pinit.lowpass_matrix(lights[fold_of != f]))) for f in range(int(folds))]
     small = n_fields <= SMALL_FIELDS
     batch = min(MAX_BATCH, max(SMALL_BATCH if small else 64, 1 << int(np.ceil(np.log2(max(n_fields, 1))))))
     # The light count whose shapes the solves of a chunk of at most SHARED_SHAPE_FIELDS fields share (module
@@ -706,7 +707,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         m = part.shape[0]
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
-        lobes, stats = _fit_batch(jnp.asarray(part), lights, k, options, jnp.asarray(lowpass), init, limits, cv,
+        lobes, stats = _fit_batch(to_device(part), lights, k, options, to_device(lowpass), init, limits, cv,
                                   n_padded)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
@@ -743,17 +744,17 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
     # then the same for the fold fits as for the fit they choose for (with the training maximum instead, a held-
     # out brightest sample tightened the bound and k = 1 lost to stacked lobes on one-lobe fields).
     _, _, scale, _, _ = _normalise(clean)
-    kappa = jnp.asarray(limits.kappa, jnp.float32)
+    kappa = to_device(limits.kappa, jnp.float32)
     for train, lowpass in cv:
-        train_idx, test_idx = jnp.asarray(np.flatnonzero(train)), jnp.asarray(np.flatnonzero(~train))
+        train_idx, test_idx = to_device(np.flatnonzero(train)), to_device(np.flatnonzero(~train))
         normalised, truth = _fold_split(clean, scale, train_idx, test_idx)
-        stages, its, _ = _fit_normalised(normalised, dark, jnp.asarray(lights[train]), k, options, lowpass,
+        stages, its, _ = _fit_normalised(normalised, dark, to_device(lights[train]), k, options, lowpass,
                                          "principal", limits, n_padded(int(train.sum())))
         iterations = iterations + its
-        fold_sse, fold_sq_sq = _fold_errors(tuple(theta for theta, _ in stages), scale, jnp.asarray(lights[~train]),
+        fold_sse, fold_sq_sq = _fold_errors(tuple(theta for theta, _ in stages), scale, to_device(lights[~train]),
                                             truth, kappa)
         sse, sq_sq = sse + fold_sse, sq_sq + fold_sq_sq
-    return _one_se_choice(sse, sq_sq, jnp.asarray(float(len(lights)), jnp.float32)), iterations
+    return _one_se_choice(sse, sq_sq, to_device(float(len(lights)), jnp.float32)), iterations
 
 
 # The CV steps around the fold fits are jitted (compiled per fold shape) rather than run op by op (about a
@@ -818,5 +819,5 @@ def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, n_padded):
         every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
         theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]
         converged = jnp.take_along_axis(jnp.stack([c for _, c in stages]), chosen[None], axis=0)[0]
-    return _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, jnp.asarray(lights),
-                   jnp.asarray(limits.kappa, jnp.float32))
+    return _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, to_device(lights),
+                   to_device(limits.kappa, jnp.float32))

@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model
 from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
@@ -469,7 +470,7 @@ class Lafortune(Model):
         if lm.solver == "batched":
             lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES),
                                      compact_every=min(int(lm.compact_every), COMPACT_EVERY))
-        shared = (jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32))
+        shared = (to_device(q, jnp.float32), to_device(w, jnp.float32))
         out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
                np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
         block = max(1, BATCH_PROBLEMS // n_starts)  # texels per call; all their starts together
@@ -487,8 +488,8 @@ class Lafortune(Model):
             x0[count:] = pad
             data = np.zeros((size, lum_t.shape[1]), lum_t.dtype)
             data[:count].reshape(n_starts, width, -1)[:] = lum_t[b0:b1]  # each start's copy of the texels' rows
-            res = solve_batched(lafortune_residual, jnp.asarray(x0), jnp.asarray(data), lm, jacobian_fn=jac,
-                                lower=jnp.asarray(lower), upper=jnp.asarray(upper), shared=shared,
+            res = solve_batched(lafortune_residual, to_device(x0), to_device(data), lm, jacobian_fn=jac,
+                                lower=to_device(lower), upper=to_device(upper), shared=shared,
                                 broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS,
                                 residual_rows=rows)
             xs = np.asarray(res.params)[:count].reshape(n_starts, width, n_params)
@@ -582,7 +583,7 @@ def _losses(x_all, lum_t, q, w, block: int = 512) -> np.ndarray:
     s_count, n, n_params = x_all.shape
     x = x_all.reshape(-1, n_params)
     out = np.empty(len(x))
-    qj, wj = jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32)
+    qj, wj = to_device(q, jnp.float32), to_device(w, jnp.float32)
     size = min(block, len(x))
     for b0 in range(0, len(x), size):
         b1 = min(len(x), b0 + size)
@@ -590,5 +591,5 @@ def _losses(x_all, lum_t, q, w, block: int = 512) -> np.ndarray:
         pad = size - (b1 - b0)
         xb = np.pad(x[b0:b1], ((0, pad), (0, 0)), mode="edge")
         db = np.pad(lum_t[idx], ((0, pad), (0, 0)), mode="edge")
-        out[b0:b1] = np.asarray(_losses_jit(jnp.asarray(xb, jnp.float32), jnp.asarray(db), qj, wj))[: b1 - b0]
+        out[b0:b1] = np.asarray(_losses_jit(to_device(xb, jnp.float32), to_device(db), qj, wj))[: b1 - b0]
     return np.where(np.isfinite(out), out, np.inf).reshape(s_count, n)

@@ -80,6 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices, rows_per_chunk, tile_bounds
+from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model, StreamFit, smooth_map
 from btfbench.models.registry import register
 
@@ -289,7 +290,7 @@ class Neural(Model):
                             bad_input[t0:t0 + n] = ~chunk.finite.all(axis=(0, 1))
                     if decoder is None:
                         ok = chunk.lum if chunk.finite is None else chunk.lum[chunk.finite]
-                        decoder = {k: jnp.asarray(v) for k, v in self.init_decoder(rng, float(ok.mean()) if ok.size
+                        decoder = {k: to_device(v) for k, v in self.init_decoder(rng, float(ok.mean()) if ok.size
                                                                                       else 0.0).items()}
                         dec_mu = jax.tree.map(jnp.zeros_like, decoder)
                         dec_nu = jax.tree.map(jnp.zeros_like, decoder)
@@ -298,7 +299,7 @@ class Neural(Model):
                     rows = slice(t0, t0 + n)
                     params = {"decoder": decoder, "latent": _pad_rows(latent[rows], n_pad)}
                     opt = optax.ScaleByAdamState(
-                        count=jnp.asarray(count, jnp.int32),
+                        count=to_device(count, jnp.int32),
                         mu={"decoder": dec_mu, "latent": _pad_rows(lat_mu[rows], n_pad)},
                         nu={"decoder": dec_nu, "latent": _pad_rows(lat_nu[rows], n_pad)})
                     ts = time.perf_counter()
@@ -308,7 +309,7 @@ class Neural(Model):
                         lr = np.zeros(BLOCK_STEPS, np.float32)
                         lr[:active] = np.asarray(schedule(np.arange(step, step + active)), np.float32)
                         params, opt, block_loss, block_ok = _train_block(self.layers)(params, opt, *batch,
-                                                                                      jnp.asarray(lr))
+                                                                                      to_device(lr))
                         block_ok = np.asarray(block_ok)[:active]
                         losses.append(np.asarray(block_loss)[:active])
                         skipped += int(np.sum(~block_ok))
@@ -328,7 +329,7 @@ class Neural(Model):
                 bar.close()
 
         decoder = {k: np.array(v, np.float32) for k, v in decoder.items()}
-        dec_j = {k: jnp.asarray(v) for k, v in decoder.items()}
+        dec_j = {k: to_device(v) for k, v in decoder.items()}
         # Last pass: the per-texel training loss over every fitted sample.  With several chunks the decoder
         # kept changing after a chunk's last visit, so that chunk's latents are first refitted to the final
         # decoder (latents only, decoder frozen: no chunk can pull the decoder away from another).
@@ -348,7 +349,7 @@ class Neural(Model):
                     batch = _draw(rng, chunk, views, lights, self.batch)
                     lr = np.zeros(BLOCK_STEPS, np.float32)
                     lr[:active] = np.asarray(refit_schedule(np.arange(first, first + active)), np.float32)
-                    lat, opt = _refit_block(self.layers)(dec_j, lat, opt, *batch, jnp.asarray(lr))
+                    lat, opt = _refit_block(self.layers)(dec_j, lat, opt, *batch, to_device(lr))
                 latent[rows] = np.asarray(lat)[:n]
             loss[rows] = _texel_mse(dec_j, latent[rows], chunk, views, lights, self.layers)
         if refit_steps:
@@ -405,7 +406,7 @@ def _bucket(n: int) -> int:
 def _pad_rows(a: np.ndarray, rows: int):
     out = np.zeros((rows,) + a.shape[1:], np.float32)
     out[:len(a)] = a
-    return jnp.asarray(out)
+    return to_device(out)
 
 
 def _warmup(total_steps: int) -> int:
@@ -439,8 +440,8 @@ def _draw(rng: np.random.Generator, chunk, views, lights, batch: int):
     target = chunk.lum[v_idx, l_idx, texel]
     weight = (np.ones(target.shape, np.float32) if chunk.finite is None
               else chunk.finite[v_idx, l_idx, texel].astype(np.float32))
-    return (jnp.asarray(texel.astype(np.int32)), jnp.asarray(lights[l_idx]), jnp.asarray(views[v_idx]),
-            jnp.asarray(target), jnp.asarray(weight))
+    return (to_device(texel.astype(np.int32)), to_device(lights[l_idx]), to_device(views[v_idx]),
+            to_device(target), to_device(weight))
 
 
 def _batch_loss(decoder, latent, texel, light, view, target, weight, layers):
@@ -544,6 +545,6 @@ def _texel_mse(decoder, latent: np.ndarray, chunk, views, lights, layers: int) -
         y = np.zeros(EVAL_SAMPLES, np.float32)
         wt = np.zeros(EVAL_SAMPLES, np.float32)
         y[:stop - start], wt[:stop - start] = lum[start:stop], weight[start:stop]
-        sq, cnt = fn(decoder, lat, vp, lp, jnp.asarray(y), jnp.asarray(wt), jnp.int32(start), jnp.int32(n),
+        sq, cnt = fn(decoder, lat, vp, lp, to_device(y), to_device(wt), jnp.int32(start), jnp.int32(n),
                      jnp.int32(l_count), sq, cnt)
     return (np.asarray(sq, np.float64) / np.maximum(np.asarray(cnt, np.float64), 1.0))[:n].astype(np.float32)

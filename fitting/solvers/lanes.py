@@ -71,6 +71,7 @@ from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
 from btfbench.fitting.solvers.bounds import _to_x, _to_z
 from btfbench.fitting.solvers.lm import LMResult, _finalise
+from btfbench.fitting.transfer import to_device
 
 __all__: list[str] = []
 
@@ -126,7 +127,7 @@ def _finish(n_res, x0, x, iters, converged, lower, upper, cost, cost0) -> LMResu
     each."""
     scale = np.float32(2.0 / n_res)  # cost = 0.5 sum r^2 -> mean r^2
     result = _finalise(None, x0, x, iters, converged, None, None, lower, upper, cost * scale, cost0 * scale, xp=np)
-    return LMResult(*(jnp.asarray(a) for a in result))
+    return LMResult(*(to_device(a) for a in result))
 
 
 @jax.jit
@@ -206,10 +207,10 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     # Every problem starts fresh, its state built on the host: its first lane iteration evaluates it at x0.
     lower_h, upper_h = np.asarray(lower), np.asarray(upper)
     x0 = np.clip(np.asarray(x0), lower_h, upper_h)
-    state = {"full": jax.tree.map(jnp.asarray, fresh_state_host(x0))}
+    state = {"full": jax.tree.map(to_device, fresh_state_host(x0))}
 
     def run_round(index):
-        index = jnp.asarray(index)
+        index = to_device(index)
         lane_state, lane_data, lane_lower, lane_upper = _gather(state["full"], data, lower, upper, index)
         lanes = _lm_lanes(*statics, lane_state, lane_data, shared, lane_lower, lane_upper, row_chunks, limits)
         state["full"] = _scatter(state["full"], index, lanes)
@@ -339,7 +340,7 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
     tail = _bucket(width // SHRINK, width, bool(options.narrow_tail))
     stop_active = tail if tail < width else 0
     lanes, ids, out = _device_lanes(residual_fn, jacobian_fn, broadcasting, static_options, transform, width,
-                                    stop_active, jnp.asarray(x0), data, shared, lower, upper, row_chunks, limits)
+                                    stop_active, to_device(x0), data, shared, lower, upper, row_chunks, limits)
     x, iters, converged, cost, cost0 = (np.array(a) for a in out)
     ids = np.asarray(ids)
     running = np.flatnonzero((ids < n_batch) & ~np.asarray(lanes.done))
@@ -348,10 +349,10 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
         pick = np.concatenate([running, np.full(tail - running.size, running[-1])])
         state = jax.tree.map(lambda a: np.moveaxis(np.asarray(a), -1, 0)[pick], lanes)
         state = state._replace(done=state.done | (np.arange(tail) >= running.size))
-        index = jnp.asarray(ids[pick])
+        index = to_device(ids[pick])
         until_done = (limits[0], limits[1], limits[1])  # one call: every problem stops at its own max_iter
         part = _lm_lanes(residual_fn, jacobian_fn, broadcasting, static_options, transform,
-                         jax.tree.map(jnp.asarray, state), jax.tree.map(lambda a: a[index], data), shared,
+                         jax.tree.map(to_device, state), jax.tree.map(lambda a: a[index], data), shared,
                          lower[index], upper[index], row_chunks, until_done)
         mine = ids[running]
         for name, values in (("x", x), ("iters", iters), ("converged", converged), ("cost", cost),

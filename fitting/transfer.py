@@ -1,0 +1,28 @@
+"""Host arrays onto the device without a compile per shape.
+
+In jax 0.10 ``jnp.asarray(numpy_array)`` (and ``jnp.array``) runs a small jitted ``stage`` program, compiled
+once per shape and dtype: about 14 ms for each new shape on this project's 2-core CPU, and a cold ``btfbench
+run quick`` met 465 of them (JAX_LOG_COMPILES=1; its fits, scores and studies hand chunks of many sizes to
+jax).  ``jax.device_put`` makes the same array (the same values bit for bit, the dtype canonicalised the same
+way: float64 to float32 without x64) without compiling anything.  :func:`to_device` is that, for the host
+arrays of the hot paths; anything else (a jax array, a Python scalar, whose weak type ``jnp.asarray`` keeps)
+goes through ``jnp.asarray`` as before.
+
+As with ``jnp.asarray``, the copy may still be under way when the call returns: do not write into the numpy
+array until the result has been used.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["to_device"]
+
+
+def to_device(a, dtype=None) -> jax.Array:
+    """``jnp.asarray(a, dtype)``; a numpy array (or numpy scalar) by ``jax.device_put``, compiling nothing."""
+    if isinstance(a, (np.ndarray, np.generic)):
+        return jax.device_put(a if dtype is None else np.asarray(a, dtype=dtype))
+    return jnp.asarray(a, dtype)
