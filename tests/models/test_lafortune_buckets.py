@@ -85,8 +85,9 @@ def test_padded_problems_fit_equals_unpadded_fit_and_other_sizes_share_its_progr
 
 @pytest.mark.slow  # 10 s: `pytest -m slow` and CI; the padded-rows fit above checks the buckets by default
 def test_light_and_view_subsets_reuse_the_full_fits_programs(btf, monkeypatch):
-    """After the full fit, a fit on 27 of the lights compiles only per-shape helpers, not its LM solves; without
-    the buckets it compiles them again (LM rounds and initialisations: at least 4 more compiles)."""
+    """After the full fit, a fit on 27 of the lights compiles nothing here (host arrays reach the device without a
+    program per shape: btfbench.fitting.transfer); without the buckets it compiles its solves again (the coarse and
+    the full LM rounds and the losses of the starts: 3 compiles)."""
     model = get_model("lafortune", lobes=1)
     fit_btf(model, btf, OPTIONS)
     with compile_clock() as bucketed:
@@ -95,4 +96,4 @@ def test_light_and_view_subsets_reuse_the_full_fits_programs(btf, monkeypatch):
         m.setattr(lafortune, "row_bucket", _exact)
         with compile_clock() as exact:
             fit_btf(model, btf, FitOptions(lm=OPTIONS.lm, threads=1, light_mask=_mask(29)))
-    assert bucketed.compiles + 4 <= exact.compiles, (bucketed.compiles, exact.compiles)
+    assert bucketed.compiles + 3 <= exact.compiles, (bucketed.compiles, exact.compiles)
