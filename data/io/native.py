@@ -87,8 +87,8 @@ class NativeWriter:
         nbytes = int(np.prod(self.shape, dtype=np.int64)) * dtype.itemsize
         check_free_space(self.path.parent, nbytes, self.path)
         self._tmp = tmp_sibling(self.path)
-        self._tmp.mkdir(parents=True)
         try:
+            self._tmp.mkdir(parents=True)
             self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype,
                                                   shape=self.shape)
             _reserve(self._tmp / "data.npy")
@@ -109,34 +109,39 @@ class NativeWriter:
         return False
 
     def close(self) -> Path:
-        self.data.flush()
-        digest = content_hash(self.data, self.view_sampling.vectors, self.light_sampling.vectors)
-        del self.data
-        sidecar = {
-            "format": FORMAT,
-            "version": 1,
-            "name": self.name,
-            "shape": list(self.shape),
-            "dtype": str(self.dtype),
-            "layout": "[view, light, y, x, channel]",
-            "view_sampling": self.view_sampling.to_json(),
-            "light_sampling": self.light_sampling.to_json(),
-            "colour_space": COLOUR_SPACE,
-            "source": self.source,
-            "content_hash": digest,
-            "meta": self.meta,
-        }
-        with open(self._tmp / "meta.json", "w") as fh:
-            fh.write(json.dumps(sidecar, indent=1))
-            fh.flush()
-            os.fsync(fh.fileno())
-        if self.truth:
-            np.savez(self._tmp / "truth.npz", **self.truth)
-        if self.path.exists():
-            if not self.overwrite:
-                shutil.rmtree(self._tmp, ignore_errors=True)
+        """Hash, write the sidecar and rename the folder onto ``path``.  An exception on the way (a full disk, the
+        Ctrl-C or SIGTERM of a long hash) removes the temporary folder before it propagates."""
+        try:
+            self.data.flush()
+            digest = content_hash(self.data, self.view_sampling.vectors, self.light_sampling.vectors)
+            del self.data
+            sidecar = {
+                "format": FORMAT,
+                "version": 1,
+                "name": self.name,
+                "shape": list(self.shape),
+                "dtype": str(self.dtype),
+                "layout": "[view, light, y, x, channel]",
+                "view_sampling": self.view_sampling.to_json(),
+                "light_sampling": self.light_sampling.to_json(),
+                "colour_space": COLOUR_SPACE,
+                "source": self.source,
+                "content_hash": digest,
+                "meta": self.meta,
+            }
+            with open(self._tmp / "meta.json", "w") as fh:
+                fh.write(json.dumps(sidecar, indent=1))
+                fh.flush()
+                os.fsync(fh.fileno())
+            if self.truth:
+                np.savez(self._tmp / "truth.npz", **self.truth)
+            if self.path.exists() and not self.overwrite:
                 raise FileExistsError(f"{self.path}: already exists")
-        replace_path(self._tmp, self.path)
+            replace_path(self._tmp, self.path)
+        except BaseException:
+            self.__dict__.pop("data", None)
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise
         return self.path
 
 

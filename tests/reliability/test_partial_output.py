@@ -140,3 +140,22 @@ def test_fit_checks_free_space_before_fitting(tmp_path, capsys, tiny_native, mon
     assert code == 3
     assert_one_error(err, "fit", "no space left on device: needs")
     assert not (tmp_path / "f").exists() and leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("stage", ["content_hash", "replace_path"])
+def test_interrupt_while_the_native_writer_closes_leaves_nothing(tmp_path, monkeypatch, stage):
+    """Ctrl-C (or SIGTERM's Terminated) during the hash or the rename of a finished native write: no output, no
+    temporary folder (the hash of a large BTF takes seconds, a window a real signal hit)."""
+    from btfbench.data.directions import ubo2003
+    from btfbench.data.io import native
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(native, stage, interrupted)
+    s = ubo2003()
+    out = tmp_path / "n"
+    with pytest.raises(KeyboardInterrupt):
+        with native.NativeWriter(out, (1, 81, 2, 2, 3), s.__class__("v", s.theta[:1], s.phi[:1]), s, "n") as w:
+            w.data[:] = 0.5
+    assert not out.exists() and leftovers(tmp_path) == [] and list(tmp_path.iterdir()) == []
