@@ -93,8 +93,7 @@ class NativeWriter:
                                                   shape=self.shape)
             _reserve(self._tmp / "data.npy")
         except BaseException:
-            self.__dict__.pop("data", None)
-            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._discard()
             raise
 
     def __enter__(self):
@@ -102,11 +101,15 @@ class NativeWriter:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is not None:
-            del self.data
-            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._discard()
             return False
         self.close()
         return False
+
+    def _discard(self) -> None:
+        """Drop the memmap (if open) and remove the temporary folder: every way out that is not a finished write."""
+        self.__dict__.pop("data", None)
+        shutil.rmtree(self._tmp, ignore_errors=True)
 
     def close(self) -> Path:
         """Hash, write the sidecar and rename the folder onto ``path``.  An exception on the way (a full disk, the
@@ -139,8 +142,7 @@ class NativeWriter:
                 raise FileExistsError(f"{self.path}: already exists")
             replace_path(self._tmp, self.path)
         except BaseException:
-            self.__dict__.pop("data", None)
-            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._discard()
             raise
         return self.path
 
