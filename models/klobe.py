@@ -178,9 +178,9 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: 32 px, klobe k = 1, 2, 3 and cv 2, 3) spent 178 s of its 213 s of klobe fitting compiling it.  The lanes'
 #: rounds are compiled per parameter count, light bucket and lane width only.
 SMALL_FIELDS = 2048
-#: Smallest batch of a small fit (:data:`SMALL_FIELDS`): the default lane width (``LMOptions.lanes``), so that every
-#: small fit runs its lanes at that one width and all small fits of up to 1024 fields share one batch size (the
-#: gathers and scatters are compiled per batch size).  The padding fields are dark:
+#: Smallest batch of a small fit (:data:`SMALL_FIELDS`): at least the default lane width (``LMOptions.lanes``), so
+#: that every small fit runs its lanes at that one width, and all small fits of up to 1024 fields share one batch
+#: size (the lanes refilled on the device are compiled per batch size).  The padding fields are dark:
 #: the lanes are done with them after evaluating their start.
 SMALL_BATCH = 1024
 #: A :func:`fit_fields` call of at most this many fields runs its LM lanes

@@ -78,8 +78,8 @@ __all__: list[str] = []
 #: Fewest lanes run side by side (a smaller ``LMOptions.lanes`` is raised to it).
 MIN_LANES = 16
 #: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width,
-#: if it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 1024 lanes at 1024 and 256,
-#: Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail (shrinking by 4 down to 16:
+#: if it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64 (1024 and 256
+#: when this was measured), Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail (shrinking by 4 down to 16:
 #: 1024, 256, 64, 16) this halved klobe's compiled rounds (k = 1..4 at 16^2 texels: 8 instead of 16) and
 #: Lafortune's (k = 2 at 16^2: 16.0 s of compile time instead of 32.6 s, load 2.2-2.4, for 1.60 s instead of
 #: 1.49 s per fit, warm).  The narrow widths had run few, cheap rounds (klobe k = 2 at 32^2 texels, P = 8: 43

@@ -135,7 +135,7 @@ def test_small_fits_of_other_sizes_share_the_lm_programs(rng, monkeypatch):
     steps between the solves for its light count."""
     from btfbench.fitting.solvers import lanes
 
-    assert klobe.SMALL_BATCH == LMOptions().lanes
+    assert klobe.SMALL_BATCH >= LMOptions().lanes  # every small fit runs its lanes at the default width
     widths = []
     solve = lanes._solve_lm_device  # klobe's lanes are refilled on the device (LM_DEFAULTS["refill"])
     monkeypatch.setattr(lanes, "_solve_lm_device", lambda *a, **kw: widths.append(a[4].shape) or solve(*a, **kw))
