@@ -260,28 +260,31 @@ def _fresh_lanes(x0, index):
 
 @fast_compile_jit(static_argnums=(0, 1, 2, 3, 4, 5, 6))
 def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, width, stop_active, x0, data, shared,
-                  lower, upper, row_chunks=None, limits=None):
+                  lower, upper, row_chunks=None, limits=None, n_problems=None):
     """The LM over ``width`` lanes refilled after every iteration, in one while loop (:func:`_solve_lm_device`).
 
     All batch first: ``x0 [B, P]`` (inside the bounds), data leaves ``[B, ...]``, bounds ``[B, P]``.  The lanes
     start on problems ``0 .. width - 1``; after each iteration (``batched_lm._lm_step``) every lane whose problem is
     done writes its result into the outputs and takes the next waiting problem, fresh (its next iteration
     evaluates it at its start).  A lane with no problem left holds the id ``B`` (frozen; its writes are dropped).
-    The loop ends once no problem waits and at most ``stop_active`` lanes still run.
+    The loop ends once no problem waits and at most ``stop_active`` lanes still run.  ``n_problems`` (int32
+    scalar, traced; None: ``B``): only problems ``0 .. n_problems - 1`` are solved, the rows after them being padding that
+    never enters a lane (:data:`SHARE_BATCH_FACTOR`), so one compiled loop serves every problem count up to ``B``.
 
     Returns ``(lanes, ids [width], (x, iters, converged, cost, cost0))``: the lanes' batch-last state and problem
     ids at the end, and per problem ``[B, ...]`` the results of every problem that finished (``x`` holds ``z``
-    with ``transform``); the problems still running are those lanes with ``ids < B`` not done."""
+    with ``transform``); the problems still running are those lanes with ``ids < n_problems`` not done."""
     tol, max_iter, _ = limits
-    n_batch = x0.shape[0]
+    n_rows = x0.shape[0]  # out of range: a lane without a problem, a dropped write
+    n_batch = jnp.asarray(n_rows if n_problems is None else n_problems, jnp.int32)
 
     def rows(tree, index):
         return _to_batch_last(jax.tree.map(lambda a: a[index], tree))
 
     ids = jnp.arange(width, dtype=jnp.int32)
     lanes = _fresh_lanes(x0, ids)
-    out = (jnp.zeros_like(x0), jnp.zeros((n_batch,), jnp.int32), jnp.zeros((n_batch,), bool),
-           jnp.zeros((n_batch,), x0.dtype), jnp.zeros((n_batch,), x0.dtype))
+    out = (jnp.zeros_like(x0), jnp.zeros((n_rows,), jnp.int32), jnp.zeros((n_rows,), bool),
+           jnp.zeros((n_rows,), x0.dtype), jnp.zeros((n_rows,), x0.dtype))
 
     def cond(carry):
         lanes, ids, waiting, _, _, _, _ = carry
@@ -295,13 +298,13 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
         lanes = _lm_step(residual_fn, jacobian_fn, broadcasting, options, lanes, lane_data, shared, lane_lower,
                          lane_upper, transform, row_chunks, tol, max_iter)
         finished = lanes.done & (ids < n_batch)
-        written = jnp.where(finished, ids, n_batch)  # out of range: dropped
+        written = jnp.where(finished, ids, n_rows)  # out of range: dropped
         out = tuple(o.at[written].set(v, mode="drop") for o, v in
                     zip(out, (lanes.x.T, lanes.iters, lanes.converged, lanes.cost, lanes.cost0)))
         count = finished.astype(jnp.int32)
         new_id = waiting + jnp.cumsum(count) - 1
         refilled = finished & (new_id < n_batch)
-        ids = jnp.where(finished, jnp.where(refilled, new_id, n_batch), ids)
+        ids = jnp.where(finished, jnp.where(refilled, new_id, n_rows), ids)
         waiting = jnp.minimum(waiting + jnp.sum(count), n_batch)
         index = jnp.clip(new_id, 0, n_batch - 1)
 
@@ -339,9 +342,17 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
     width = min(n_batch, max(int(options.lanes), MIN_LANES))
     tail = _bucket(width // SHRINK, width, bool(options.narrow_tail))
     stop_active = tail if tail < width else 0
-    lanes, ids, out = _device_lanes(residual_fn, jacobian_fn, broadcasting, static_options, transform, width,
-                                    stop_active, to_device(x0), data, shared, lower, upper, row_chunks, limits)
-    x, iters, converged, cost, cost0 = (np.array(a) for a in out)
+    statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform, width, stop_active)
+    n_rows = _shared_rows(statics, x0, data, shared, lower, row_chunks)
+    if n_rows > n_batch:  # padded to a batch compiled before: copies of the last problem, never solved
+        x0_rows = _pad_rows(x0, n_rows)
+        data = jax.tree.map(lambda a: to_device(_pad_rows(np.asarray(a), n_rows)), data)
+        lower, upper = to_device(_pad_rows(lower_h, n_rows)), to_device(_pad_rows(upper_h, n_rows))
+    else:
+        x0_rows = x0
+    lanes, ids, out = _device_lanes(*statics, to_device(x0_rows), data, shared, lower, upper, row_chunks, limits,
+                                    to_device(np.int32(n_batch)))
+    x, iters, converged, cost, cost0 = (np.array(a)[:n_batch] for a in out)
     ids = np.asarray(ids)
     running = np.flatnonzero((ids < n_batch) & ~np.asarray(lanes.done))
     if running.size:
@@ -358,6 +369,52 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
         for name, values in (("x", x), ("iters", iters), ("converged", converged), ("cost", cost),
                              ("cost0", cost0)):
             values[mine] = np.asarray(getattr(part, name))[:running.size]
-    if transform:
-        x = np.asarray(_to_x_jit(x, lower, upper))
+    if transform:  # on the unpadded rows: the compiled shapes (and so the last bits) of an unpadded solve
+        x = np.asarray(_to_x_jit(x, lower_h, upper_h))
     return _finish(n_res, x0, x, iters, converged, lower_h, upper_h, cost, cost0)
+
+
+#: A call of :func:`_solve_lm_device` runs a device loop compiled for up to this many times its problem count
+#: when one exists (the same program in all else: residual, options, lane widths, the shapes of one problem's
+#: data): its problems are padded to that batch with copies of the last one, which never enter a lane
+#: (``_device_lanes(..., n_problems=)``), so the fits of other sizes in one process share the loop the first
+#: compiled (Lafortune's 256 texels of the stability study after the 1024 of its starts, klobe's 4096-field
+#: batches after its 8192).  Each problem is solved as without the padding, bit for bit
+#: (``tests/fitting/test_lanes.py``).  1: every batch size compiles its own loop.
+SHARE_BATCH_FACTOR = 4
+#: ``key of the statics and one problem's shapes -> batch sizes compiled`` (:func:`_shared_rows`; at most 256 keys).
+_BATCH_ROWS: dict = {}
+
+
+def _shared_rows(statics, x0, data, shared, lower, row_chunks) -> int:
+    """The batch to run ``x0.shape[0]`` problems at: the smallest one compiled before for the same ``statics`` and
+    shapes of one problem, if at most :data:`SHARE_BATCH_FACTOR` times theirs, else their own (then remembered).
+    Arguments that cannot be hashed: their own."""
+    n = int(x0.shape[0])
+    if SHARE_BATCH_FACTOR <= 1:
+        return n
+
+    def struct(a, drop=0):
+        return (np.shape(a)[drop:], str(a.dtype)) if hasattr(a, "dtype") else a
+
+    leaves, treedef = jax.tree.flatten((jax.tree.map(lambda a: struct(a, 1), (x0, data, lower)),
+                                        jax.tree.map(struct, shared), row_chunks is None))
+    key = (statics, treedef, tuple(leaves))
+    try:
+        sizes = _BATCH_ROWS.get(key)
+    except TypeError:  # unhashable
+        return n
+    fits = [size for size in sizes or () if n <= size <= n * SHARE_BATCH_FACTOR]
+    if fits:
+        return min(fits)
+    if sizes is None:
+        if len(_BATCH_ROWS) >= 256:
+            _BATCH_ROWS.clear()
+        sizes = _BATCH_ROWS.setdefault(key, set())
+    sizes.add(n)
+    return n
+
+
+def _pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
+    """``a [B, ...]`` extended to ``[rows, ...]`` by copies of its last row."""
+    return np.concatenate([a, np.repeat(a[-1:], rows - a.shape[0], axis=0)], axis=0)

@@ -312,6 +312,35 @@ def test_device_refill_compiles_once_per_batch_size_with_traced_limits(rng):
     assert int(np.max(np.asarray(runs[0].iterations))) > 6
 
 
+@pytest.mark.parametrize("transform", [False, True])
+def test_device_refill_pads_to_a_compiled_batch_bit_for_bit(rng, monkeypatch, transform):
+    """A solve of fewer problems runs the loop compiled for a larger batch (up to SHARE_BATCH_FACTOR times
+    theirs), its problems padded: no new loop is compiled, and each problem's result is the one of the solve
+    compiled for its own count, bit for bit (refills, a narrow tail on the host, stationary problems); with
+    the sharing off (factor 1) the smaller count compiles a loop of its own."""
+    options = dataclasses.replace(LMOptions(solver="batched", max_iter=40, lanes=256).resolved(), refill="device")
+    small = _decay_args(np.random.default_rng(3), 700, options, transform, stationary=(0, 350, 699))
+    monkeypatch.setattr(lanes, "_BATCH_ROWS", {})
+    monkeypatch.setattr(lanes, "SHARE_BATCH_FACTOR", 1)
+    own = lanes._solve_lm_device(*small)
+    compiled = lanes._device_lanes._cache_size()
+    monkeypatch.setattr(lanes, "SHARE_BATCH_FACTOR", 4)
+    lanes._solve_lm_device(*_decay_args(np.random.default_rng(4), 2000, options, transform))
+    assert lanes._device_lanes._cache_size() == compiled + 1
+    rows = []
+    real = lanes._device_lanes
+    monkeypatch.setattr(lanes, "_device_lanes", lambda *a: rows.append(a[7].shape[0]) or real(*a))
+    padded = lanes._solve_lm_device(*small)
+    assert rows == [2000] and real._cache_size() == compiled + 1
+    for name in ("params", "iterations", "converged", "loss", "fallback"):
+        np.testing.assert_array_equal(np.asarray(getattr(padded, name)), np.asarray(getattr(own, name)), err_msg=name)
+    assert np.asarray(padded.params).shape == (700, 3)
+    assert np.ptp(np.asarray(padded.iterations)) > 2
+    # More than SHARE_BATCH_FACTOR times fewer: its own batch.
+    lanes._solve_lm_device(*_decay_args(np.random.default_rng(5), 400, options, transform))
+    assert rows[-1] == 400
+
+
 def test_refill_must_be_resolved():
     """An unresolved or unknown ``refill`` is refused by the seam with ValueError naming it."""
     x0, y = _decay(np.random.default_rng(0), 8)
