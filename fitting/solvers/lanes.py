@@ -62,6 +62,7 @@ Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -378,12 +379,13 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
 #: when one exists (the same program in all else: residual, options, lane widths, the shapes of one problem's
 #: data): its problems are padded to that batch with copies of the last one, which never enter a lane
 #: (``_device_lanes(..., n_problems=)``), so the fits of other sizes in one process share the loop the first
-#: compiled (Lafortune's 256 texels of the stability study after the 1024 of its starts, klobe's 4096-field
-#: batches after its 8192).  Each problem is solved as without the padding, bit for bit
-#: (``tests/fitting/test_lanes.py``).  1: every batch size compiles its own loop.
+#: compiled (in a quick run: Lafortune's 256-problem solves after the 1024 and 512 of its batched starts, klobe's
+#: 4096- and 8192-field batches after its 8192 and 16384).  Each problem is solved as without the padding, bit
+#: for bit (``tests/fitting/test_lanes.py``).  1: every batch size compiles its own loop.
 SHARE_BATCH_FACTOR = 4
 #: ``key of the statics and one problem's shapes -> batch sizes compiled`` (:func:`_shared_rows`; at most 256 keys).
 _BATCH_ROWS: dict = {}
+_BATCH_ROWS_LOCK = threading.Lock()
 
 
 def _shared_rows(statics, x0, data, shared, lower, row_chunks) -> int:
@@ -401,17 +403,19 @@ def _shared_rows(statics, x0, data, shared, lower, row_chunks) -> int:
                                         jax.tree.map(struct, shared), row_chunks is None))
     key = (statics, treedef, tuple(leaves))
     try:
-        sizes = _BATCH_ROWS.get(key)
+        hash(key)
     except TypeError:  # unhashable
         return n
-    fits = [size for size in sizes or () if n <= size <= n * SHARE_BATCH_FACTOR]
-    if fits:
-        return min(fits)
-    if sizes is None:
-        if len(_BATCH_ROWS) >= 256:
-            _BATCH_ROWS.clear()
-        sizes = _BATCH_ROWS.setdefault(key, set())
-    sizes.add(n)
+    with _BATCH_ROWS_LOCK:  # fit threads solve side by side
+        sizes = _BATCH_ROWS.get(key)
+        fits = [size for size in sizes or () if n <= size <= n * SHARE_BATCH_FACTOR]
+        if fits:
+            return min(fits)
+        if sizes is None:
+            if len(_BATCH_ROWS) >= 256:
+                _BATCH_ROWS.clear()
+            sizes = _BATCH_ROWS.setdefault(key, set())
+        sizes.add(n)
     return n
 
 
