@@ -15,7 +15,8 @@ Two schedules (``LMOptions.refill``):
   and takes the next waiting problem in the same program, so no lane idles until a round ends and nothing runs
   between rounds; once no problem waits and at most a quarter of the lanes run, the host runs the rest at that
   width (one :func:`_lm_lanes` call).  The loop is compiled per batch size (klobe pads its batches to powers of
-  two, and each parameter count comes with one batch size in a fit).  Measured on klobe k = 2, one 1024-texel
+  two, and each parameter count comes with one batch size in a fit), and a smaller batch runs a loop compiled
+  for up to 4x its size, padded (:data:`SHARE_BATCH_FACTOR`).  Measured on klobe k = 2, one 1024-texel
   chunk of 64^2 corduroy (82,944 fields, warm, one fit thread; scratch ``/tmp/s27/ab3.py``, the two alternated
   in one process, 2-core CPU): 0.88x the host schedule's time (median of 6 paired runs; 0.83x in a prototype's
   10), the same mean iterations (16.73), mean losses within 3e-6 relative, 1.6 % of the fields differing in
@@ -78,15 +79,16 @@ __all__: list[str] = []
 
 #: Fewest lanes run side by side (a smaller ``LMOptions.lanes`` is raised to it).
 MIN_LANES = 16
-#: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width,
-#: if it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64 (1024 and 256
-#: when this was measured), Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail (shrinking by 4 down to 16:
-#: 1024, 256, 64, 16) this halved klobe's compiled rounds (k = 1..4 at 16^2 texels: 8 instead of 16) and
-#: Lafortune's (k = 2 at 16^2: 16.0 s of compile time instead of 32.6 s, load 2.2-2.4, for 1.60 s instead of
-#: 1.49 s per fit, warm).  The narrow widths had run few, cheap rounds (klobe k = 2 at 32^2 texels, P = 8: 43
-#: rounds at 16 lanes and 23 at 64, 0.04 s each in all; a tail at 1024 and 64 instead fitted in 4.70 s, this
-#: one in 4.57 s, warm medians).  Widths change results in the last bits (module docstring): on klobe k = 1..4 at 16^2 texels
-#: 0-0.5 % of the fields' losses changed, the mean loss by less than 1e-6 relative (one field of 20,736 by 3 %).
+#: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width, if
+#: it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64 (1024 and 256
+#: when this was measured), Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail
+#: (shrinking by 4 down to 16: 1024, 256, 64, 16) this halved klobe's compiled rounds (k = 1..4 at 16^2 texels: 8
+#: instead of 16) and Lafortune's (k = 2 at 16^2: 16.0 s of compile time instead of 32.6 s, load 2.2-2.4, for 1.60 s
+#: instead of 1.49 s per fit, warm).  The narrow widths had run few, cheap rounds (klobe k = 2 at 32^2 texels, P =
+#: 8: 43 rounds at 16 lanes and 23 at 64, 0.04 s each in all; a tail at 1024 and 64 instead fitted in 4.70 s, this
+#: one in 4.57 s, warm medians).  Widths change results in the last bits (module docstring): on klobe k = 1..4 at
+#: 16^2 texels 0-0.5 % of the fields' losses changed, the mean loss by less than 1e-6 relative (one field of 20,736
+#: by 3 %).
 SHRINK = 4
 TAIL_MIN_LANES = 64
 
@@ -269,8 +271,9 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
     done writes its result into the outputs and takes the next waiting problem, fresh (its next iteration
     evaluates it at its start).  A lane with no problem left holds the id ``B`` (frozen; its writes are dropped).
     The loop ends once no problem waits and at most ``stop_active`` lanes still run.  ``n_problems`` (int32
-    scalar, traced; None: ``B``): only problems ``0 .. n_problems - 1`` are solved, the rows after them being padding that
-    never enters a lane (:data:`SHARE_BATCH_FACTOR`), so one compiled loop serves every problem count up to ``B``.
+    scalar, traced; None: ``B``): only problems ``0 .. n_problems - 1`` are solved, the rows after them being
+    padding that never enters a lane (:data:`SHARE_BATCH_FACTOR`), so one compiled loop serves every problem count
+    up to ``B``.
 
     Returns ``(lanes, ids [width], (x, iters, converged, cost, cost0))``: the lanes' batch-last state and problem
     ids at the end, and per problem ``[B, ...]`` the results of every problem that finished (``x`` holds ``z``
@@ -327,14 +330,15 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
     """The batched LM over ``options.lanes`` lanes refilled on the device after every iteration
     (``LMOptions.refill = "device"``; concrete inputs only).
 
-    Against :func:`_solve_lm_compacted` (rounds of ``compact_every`` iterations, refilled by the host): no lane
-    sits idle until a round ends, and no round trip to the host, gather or scatter runs between rounds; the price
-    is that the loop, which holds all ``B`` problems, is compiled per batch size (the models pad their batches to
-    a few sizes).  Once no problem waits and at most a quarter of the lanes run, the loop ends and the host runs
-    the rest at that narrower width (:func:`_bucket`, without ``narrow_tail`` or below :data:`TAIL_MIN_LANES`: the
-    loop runs to the end), in one :func:`_lm_lanes` call until they are all done.  Each problem's iterations are
-    those of a single while loop over the batch (``batched_lm._lm_step``), computed in other lanes and fusions (the
-    last bits may differ, as between lane widths)."""
+    Against :func:`_solve_lm_compacted` (rounds of ``compact_every`` iterations, refilled by the host): no lane sits
+    idle until a round ends, and no round trip to the host, gather or scatter runs between rounds; the price is that
+    the loop, which holds all ``B`` problems, is compiled per batch size (the models pad their batches to a few
+    sizes; a batch at most :data:`SHARE_BATCH_FACTOR` times smaller than one compiled before is padded to it and
+    runs that loop, :func:`_shared_rows`).  Once no problem waits and at most a quarter of the lanes run, the loop
+    ends and the host runs the rest at that narrower width (:func:`_bucket`, without ``narrow_tail`` or below
+    :data:`TAIL_MIN_LANES`: the loop runs to the end), in one :func:`_lm_lanes` call until they are all done.  Each
+    problem's iterations are those of a single while loop over the batch (``batched_lm._lm_step``), computed in
+    other lanes and fusions (the last bits may differ, as between lane widths)."""
     static_options, limits = _static_options(options)
     n_res = _residual_count(residual_fn, x0, data, shared)
     lower_h, upper_h = np.asarray(lower), np.asarray(upper)
