@@ -319,7 +319,7 @@ def test_device_refill_pads_to_a_compiled_batch_bit_for_bit(rng, monkeypatch, tr
     compiled for its own count, bit for bit (refills, a narrow tail on the host, stationary problems); with
     the sharing off (factor 1) the smaller count compiles a loop of its own."""
     options = dataclasses.replace(LMOptions(solver="batched", max_iter=40, lanes=256).resolved(), refill="device")
-    small = _decay_args(np.random.default_rng(3), 700, options, transform, stationary=(0, 350, 699))
+    small = _decay_args(np.random.default_rng(3), 700, options, transform, stationary=(0, 350))
     monkeypatch.setattr(lanes, "_BATCH_ROWS", {})
     monkeypatch.setattr(lanes, "SHARE_BATCH_FACTOR", 1)
     own = lanes._solve_lm_device(*small)
@@ -335,7 +335,8 @@ def test_device_refill_pads_to_a_compiled_batch_bit_for_bit(rng, monkeypatch, tr
     for name in ("params", "iterations", "converged", "loss", "fallback"):
         np.testing.assert_array_equal(np.asarray(getattr(padded, name)), np.asarray(getattr(own, name)), err_msg=name)
     assert np.asarray(padded.params).shape == (700, 3)
-    assert np.ptp(np.asarray(padded.iterations)) > 2
+    iterations = np.asarray(padded.iterations)
+    assert np.delete(iterations, [0, 350]).min() >= 1 and np.ptp(iterations) > 2  # every problem solved, the last too
     # More than SHARE_BATCH_FACTOR times fewer: its own batch.
     lanes._solve_lm_device(*_decay_args(np.random.default_rng(5), 400, options, transform))
     assert rows[-1] == 400
