@@ -111,9 +111,12 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
 def test_small_fit_in_lanes_equals_one_loop(rng, k):
     """A small fit runs the refilled lanes (its batch padded to SMALL_BATCH); one while loop over the batch
     (``compact_every = 0``) gives the same fit to float round-off: luminance within 1e-4 of the field maximum,
-    but for at most 2 of the 66 fields, where round-off sends the LM down another path.  Measured on the 2-core VM
-    of 2026-12-21: one field (37 against 39 iterations, losses 11 % apart), with the lanes refilled on the device
-    or by the host, and with the code before the device refill too (which on earlier VMs had matched all 66)."""
+    but for at most 3 % of the 198 fields, where round-off sends the LM down another path, and the same mean
+    loss within 1 %.  Measured (2-core VM of 2026-12-23, this test's fields): with the 1024 lanes of before, as
+    wide as the one loop, 0 fields; with the default 256, which refill, 3 (losses 1.858e-4 / 1.845e-4,
+    5.07e-6 / 5.08e-6, 7.3e-6 / 5.1e-7; mean loss 0.1 % apart); with the seeds 1 and 2, 2 and 2 fields; with
+    seed 0, 8, the one loop stuck on one field at a loss of 5.9e-4 that the lanes fit to 7e-15 (mean loss 9 %
+    lower in the lanes).  On the VM of 2026-12-21, at 1024 lanes: one field."""
     import dataclasses
 
     lights = _hemisphere(rng, 30)
@@ -123,7 +126,7 @@ def test_small_fit_in_lanes_equals_one_loop(rng, k):
     y_one = np.asarray(klobe_luminance(one_loop[2:, None], lights[None]))
     y_lanes = np.asarray(klobe_luminance(lanes[2:, None], lights[None]))
     off = np.abs(y_one - y_lanes).max(axis=1) / fields[2:].max(axis=1)
-    assert np.count_nonzero(off > 1e-4) <= 2, np.flatnonzero(off > 1e-4)
+    assert np.count_nonzero(off > 1e-4) <= 0.03 * off.size, np.flatnonzero(off > 1e-4)
     np.testing.assert_allclose(np.mean(lane_stats["loss"]), np.mean(one_stats["loss"]), rtol=1e-2)
     np.testing.assert_array_equal(one_stats["fallback"], lane_stats["fallback"])
 
