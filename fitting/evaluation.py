@@ -30,7 +30,7 @@ import numpy as np
 
 from btfbench.data.colour import delta_e2000_sum, luminance
 from btfbench.data.directions import Sampling
-from btfbench.fitting.transfer import to_device
+from btfbench.fitting.transfer import pad_rows, to_device
 from btfbench.models import model_of
 from btfbench.models.base import Model
 from btfbench.models.raw import light_weights_host
@@ -110,13 +110,6 @@ def _evaluator(model, per_field: bool = False):
     return jax.jit(jax.vmap(rows, in_axes=(0, 0, 0, None, 0)) if per_field else rows)
 
 
-def _padded(array: np.ndarray, size: int) -> np.ndarray:
-    """``array [m, ...]`` extended to ``[size, ...]`` by copies of its last row."""
-    if array.shape[0] == size:
-        return array
-    return np.concatenate([array, np.repeat(array[-1:], size - array.shape[0], axis=0)], axis=0)
-
-
 def _stacks_fields(model, n_lights: int) -> bool:
     """True when several fields (or views) of a fit can be evaluated in one call as rows of one batch: a per-view
     model without per-field shared arrays, or a per-texel model (its shared arrays, e.g. the ``neural`` decoder,
@@ -155,10 +148,10 @@ def _fields_prediction_per_field(fit, model, fields, view_vecs, light_vecs):
         colour = np.asarray(fit.colour[index], np.float32).reshape(size, n, 3)
     else:
         colour = np.broadcast_to(np.asarray(fit.colour, np.float32).reshape(1, n, 3), (size, n, 3))
-    views = np.repeat(_padded(view_vecs, size)[:, None, :], n, axis=1)  # [size, n, 3]
+    views = np.repeat(pad_rows(view_vecs, size)[:, None, :], n, axis=1)  # [size, n, 3]
     light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
     n_lights = light_vecs.shape[0]
-    lights = to_device(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
+    lights = to_device(pad_rows(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
     rgb_part, lum_part = _evaluator(model, True)(flat, shared, to_device(colour), lights, to_device(views))
     lum = None if lum_part is None else np.asarray(lum_part)[:n_f, :, :n_lights]  # [F, n, L]
     if rgb_part is None:  # RGB = Y x colour (see _evaluator)
@@ -215,7 +208,7 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     views = np.repeat(view_vecs, n, axis=0)  # [F n, 3]
     light_vecs = np.asarray(light_vecs, np.float32).reshape(-1, 3)
     n_lights = light_vecs.shape[0]
-    lights = to_device(_padded(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
+    lights = to_device(pad_rows(light_vecs, -(-n_lights // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET))
     evaluate = _evaluator(model)
     rows = n_f * n
     rgb = np.empty((rows, n_lights, 3), np.float32)
@@ -223,9 +216,9 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     for t0 in range(0, rows, EVAL_TEXELS):
         t1 = min(rows, t0 + EVAL_TEXELS)
         size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
-        chunk = {k: to_device(_padded(v[t0:t1], size)) for k, v in flat.items()}
-        rgb_part, lum_part = evaluate(chunk, shared, to_device(_padded(colour[t0:t1], size)), lights,
-                                      to_device(_padded(views[t0:t1], size)))
+        chunk = {k: to_device(pad_rows(v[t0:t1], size)) for k, v in flat.items()}
+        rgb_part, lum_part = evaluate(chunk, shared, to_device(pad_rows(colour[t0:t1], size)), lights,
+                                      to_device(pad_rows(views[t0:t1], size)))
         if lum is not None:
             lum[t0:t1] = np.asarray(lum_part)[:t1 - t0, :n_lights]
         if rgb_part is None:  # RGB = Y x colour (see _evaluator)
@@ -271,7 +264,7 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
         for g0 in range(0, len(view_vecs), group):
             part = view_vecs[g0:g0 + group]
             count = len(part)
-            part = _padded(part, group) if len(view_vecs) > group else part
+            part = pad_rows(part, group) if len(view_vecs) > group else part
             lum, rgb = fields_prediction(fit, model, None, part, light_vecs)
             for i in range(count):
                 yield lum[i], rgb[i]
@@ -287,7 +280,7 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
                     if m is None or len(run) == group:
                         break
                     run.append(m)
-                fields = _padded(np.asarray(run), group) if len(view_vecs) > group else run
+                fields = pad_rows(np.asarray(run), group) if len(view_vecs) > group else run
                 lum, rgb = fields_prediction(fit, model, fields, np.repeat(view_vecs[v:v + 1], len(fields), axis=0),
                                              light_vecs)
                 pending = [(lum[i], rgb[i]) for i in range(len(run))]

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["to_device"]
+__all__ = ["to_device", "pad_rows"]
 
 
 def to_device(a, dtype=None) -> jax.Array:
@@ -26,3 +26,11 @@ def to_device(a, dtype=None) -> jax.Array:
     if isinstance(a, (np.ndarray, np.generic)):
         return jax.device_put(a if dtype is None else np.asarray(a, dtype=dtype))
     return jnp.asarray(a, dtype)
+
+
+def pad_rows(array: np.ndarray, size: int) -> np.ndarray:
+    """``array [m, ...]`` (host) extended to ``[size, ...]`` by copies of its last row (itself when ``m == size``):
+    the padding of batches to a compiled shape, sliced off afterwards."""
+    if array.shape[0] == size:
+        return array
+    return np.concatenate([array, np.repeat(array[-1:], size - array.shape[0], axis=0)], axis=0)

@@ -73,7 +73,7 @@ from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
 from btfbench.fitting.solvers.bounds import _to_x, _to_z
 from btfbench.fitting.solvers.lm import LMResult, _finalise
-from btfbench.fitting.transfer import to_device
+from btfbench.fitting.transfer import pad_rows, to_device
 
 __all__: list[str] = []
 
@@ -231,12 +231,7 @@ def _residual_count(residual_fn, x0, data, shared) -> int:
     function, shapes and dtypes (:data:`_RESIDUAL_COUNTS`): traced in every solve it had cost 3-16 ms each, 0.5 s
     of a 64^2 ``btfbench fit`` of klobe k = 2.  A leaf that cannot be hashed is traced every time."""
 
-    def struct(a, drop=0):
-        return (np.shape(a)[drop:], str(a.dtype)) if hasattr(a, "dtype") else a
-
-    key = (residual_fn, *jax.tree.flatten((struct(x0, 1), jax.tree.map(lambda a: struct(a, 1), data),
-                                           jax.tree.map(struct, shared))))
-    key = (key[0], key[2], tuple(key[1]))
+    key = _shapes_key(residual_fn, (x0, data), shared)
     try:
         return _RESIDUAL_COUNTS[key]
     except TypeError:  # unhashable
@@ -253,6 +248,19 @@ def _residual_count(residual_fn, x0, data, shared) -> int:
 
 #: ``(residual_fn, treedef, leaves) -> residuals per problem`` of :func:`_residual_count` (at most 256).
 _RESIDUAL_COUNTS: dict = {}
+
+
+def _shapes_key(head, per_problem, whole) -> tuple:
+    """``(head, treedef, leaves)``: a key of the shapes and dtypes of ``per_problem`` (pytree of batch-first
+    arrays, the batch axis left out) and ``whole`` (pytree, whole shapes); leaves that are not arrays enter as
+    themselves, so the key may be unhashable."""
+
+    def struct(a, drop):
+        return (np.shape(a)[drop:], str(a.dtype)) if hasattr(a, "dtype") else a
+
+    leaves, treedef = jax.tree.flatten((jax.tree.map(lambda a: struct(a, 1), per_problem),
+                                        jax.tree.map(lambda a: struct(a, 0), whole)))
+    return head, treedef, tuple(leaves)
 
 
 def _fresh_lanes(x0, index):
@@ -350,9 +358,9 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
     statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform, width, stop_active)
     n_rows = _shared_rows(statics, x0, data, shared, lower, row_chunks)
     if n_rows > n_batch:  # padded to a batch compiled before: copies of the last problem, never solved
-        x0_rows = _pad_rows(x0, n_rows)
-        data = jax.tree.map(lambda a: to_device(_pad_rows(np.asarray(a), n_rows)), data)
-        lower, upper = to_device(_pad_rows(lower_h, n_rows)), to_device(_pad_rows(upper_h, n_rows))
+        x0_rows = pad_rows(x0, n_rows)
+        data = jax.tree.map(lambda a: to_device(pad_rows(np.asarray(a), n_rows)), data)
+        lower, upper = to_device(pad_rows(lower_h, n_rows)), to_device(pad_rows(upper_h, n_rows))
     else:
         x0_rows = x0
     lanes, ids, out = _device_lanes(*statics, to_device(x0_rows), data, shared, lower, upper, row_chunks, limits,
@@ -400,12 +408,7 @@ def _shared_rows(statics, x0, data, shared, lower, row_chunks) -> int:
     if SHARE_BATCH_FACTOR <= 1:
         return n
 
-    def struct(a, drop=0):
-        return (np.shape(a)[drop:], str(a.dtype)) if hasattr(a, "dtype") else a
-
-    leaves, treedef = jax.tree.flatten((jax.tree.map(lambda a: struct(a, 1), (x0, data, lower)),
-                                        jax.tree.map(struct, shared), row_chunks is None))
-    key = (statics, treedef, tuple(leaves))
+    key = _shapes_key(statics, (x0, data, lower), (shared, row_chunks is None))
     try:
         hash(key)
     except TypeError:  # unhashable
@@ -421,8 +424,3 @@ def _shared_rows(statics, x0, data, shared, lower, row_chunks) -> int:
             sizes = _BATCH_ROWS.setdefault(key, set())
         sizes.add(n)
     return n
-
-
-def _pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
-    """``a [B, ...]`` extended to ``[rows, ...]`` by copies of its last row."""
-    return np.concatenate([a, np.repeat(a[-1:], rows - a.shape[0], axis=0)], axis=0)
