@@ -306,8 +306,7 @@ class Neural(Model):
                     for first in range(0, per_visit, BLOCK_STEPS):
                         active = min(BLOCK_STEPS, per_visit - first)
                         batch = _draw(rng, chunk, views, lights, self.batch)
-                        lr = np.zeros(BLOCK_STEPS, np.float32)
-                        lr[:active] = np.asarray(schedule(np.arange(step, step + active)), np.float32)
+                        lr = _block_rates(schedule, step, active)
                         params, opt, block_loss, block_ok = _train_block(self.layers)(params, opt, *batch,
                                                                                       to_device(lr))
                         block_ok = np.asarray(block_ok)[:active]
@@ -347,8 +346,7 @@ class Neural(Model):
                 for first in range(0, refit_steps, BLOCK_STEPS):
                     active = min(BLOCK_STEPS, refit_steps - first)
                     batch = _draw(rng, chunk, views, lights, self.batch)
-                    lr = np.zeros(BLOCK_STEPS, np.float32)
-                    lr[:active] = np.asarray(refit_schedule(np.arange(first, first + active)), np.float32)
+                    lr = _block_rates(refit_schedule, first, active)
                     lat, opt = _refit_block(self.layers)(dec_j, lat, opt, *batch, to_device(lr))
                 latent[rows] = np.asarray(lat)[:n]
             loss[rows] = _texel_mse(dec_j, latent[rows], chunk, views, lights, self.layers)
@@ -420,6 +418,16 @@ def _schedule(peak: float, total_steps: int):
                                               warmup_steps=_warmup(total_steps),
                                               decay_steps=max(int(total_steps), _warmup(total_steps) + 1),
                                               end_value=float(peak) * END_LR_FRACTION)
+
+
+def _block_rates(schedule, first: int, active: int) -> np.ndarray:
+    """Learning rates ``[BLOCK_STEPS]`` float32 of steps ``first .. first + active - 1``, then zeros (the padded
+    steps of a short last block).  The schedule is evaluated on all BLOCK_STEPS steps of the block and cut, so its
+    jnp operations run at one shape: a short last block of another length compiled each of them again (about
+    0.5 s of eager compiles per process, jax's compile log).  Elementwise, so the kept values are the same."""
+    lr = np.array(schedule(np.arange(first, first + BLOCK_STEPS)), np.float32)
+    lr[active:] = 0.0
+    return lr
 
 
 def _bar(options, total: int, label: str):

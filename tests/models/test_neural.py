@@ -161,3 +161,19 @@ def test_memory_is_latents_and_colour_per_texel_plus_the_decoder_once():
 def test_bad_options_are_refused(bad):
     with pytest.raises(ValueError, match="neural needs"):
         Neural(**bad)
+
+
+def test_block_rates_are_the_schedule_at_the_blocks_steps_then_zeros():
+    """A block's learning rates are the schedule's own values at its steps, bit for bit (the schedule is evaluated
+    on the whole block, one shape for every block, and cut), and 0 on the padded steps of a short last block."""
+    from btfbench.models import neural
+
+    total = 3 * neural.BLOCK_STEPS + 11  # a short last block
+    schedule = neural._schedule(0.03, total)
+    for first in range(0, total, neural.BLOCK_STEPS):
+        active = min(neural.BLOCK_STEPS, total - first)
+        lr = neural._block_rates(schedule, first, active)
+        assert lr.shape == (neural.BLOCK_STEPS,) and lr.dtype == np.float32
+        np.testing.assert_array_equal(lr[:active], np.asarray(schedule(np.arange(first, first + active)), np.float32))
+        assert not lr[active:].any()
+    assert active == 11 and lr[:active].min() > 0
