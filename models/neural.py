@@ -423,8 +423,8 @@ def _schedule(peak: float, total_steps: int):
 def _block_rates(schedule, first: int, active: int) -> np.ndarray:
     """Learning rates ``[BLOCK_STEPS]`` float32 of steps ``first .. first + active - 1``, then zeros (the padded
     steps of a short last block).  The schedule is evaluated on all BLOCK_STEPS steps of the block and cut, so its
-    jnp operations run at one shape: a short last block of another length compiled each of them again (about
-    0.5 s of eager compiles per process, jax's compile log).  Elementwise, so the kept values are the same."""
+    jnp operations run at one shape: a short last block of another length compiled each of them again (14 eager
+    compiles, 0.3-0.5 s, in a process's first neural fit).  Elementwise, so the kept values are the same."""
     lr = np.array(schedule(np.arange(first, first + BLOCK_STEPS)), np.float32)
     lr[active:] = 0.0
     return lr
