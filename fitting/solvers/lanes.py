@@ -271,7 +271,7 @@ def _fresh_lanes(x0, index):
 
 @fast_compile_jit(static_argnums=(0, 1, 2, 3, 4, 5, 6))
 def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, width, stop_active, x0, data, shared,
-                  lower, upper, row_chunks=None, limits=None, n_problems=None):
+                  lower, upper, row_chunks, limits, n_problems):
     """The LM over ``width`` lanes refilled after every iteration, in one while loop (:func:`_solve_lm_device`).
 
     All batch first: ``x0 [B, P]`` (inside the bounds), data leaves ``[B, ...]``, bounds ``[B, P]``.  The lanes
@@ -279,16 +279,15 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
     done writes its result into the outputs and takes the next waiting problem, fresh (its next iteration
     evaluates it at its start).  A lane with no problem left holds the id ``B`` (frozen; its writes are dropped).
     The loop ends once no problem waits and at most ``stop_active`` lanes still run.  ``n_problems`` (int32
-    scalar, traced; None: ``B``): only problems ``0 .. n_problems - 1`` are solved, the rows after them being
-    padding that never enters a lane (:data:`SHARE_BATCH_FACTOR`), so one compiled loop serves every problem count
-    up to ``B``.
+    scalar, traced): only problems ``0 .. n_problems - 1`` are solved, the rows after them being padding that
+    never enters a lane (:data:`SHARE_BATCH_FACTOR`), so one compiled loop serves every problem count up to ``B``.
 
     Returns ``(lanes, ids [width], (x, iters, converged, cost, cost0))``: the lanes' batch-last state and problem
     ids at the end, and per problem ``[B, ...]`` the results of every problem that finished (``x`` holds ``z``
     with ``transform``); the problems still running are those lanes with ``ids < n_problems`` not done."""
     tol, max_iter, _ = limits
     n_rows = x0.shape[0]  # out of range: a lane without a problem, a dropped write
-    n_batch = jnp.asarray(n_rows if n_problems is None else n_problems, jnp.int32)
+    n_batch = jnp.asarray(n_problems, jnp.int32)
 
     def rows(tree, index):
         return _to_batch_last(jax.tree.map(lambda a: a[index], tree))
