@@ -33,7 +33,8 @@ from btfbench.gpu.scene import TORUS_RADII, Camera, Light, image_size, sphere_po
 from btfbench.models.raw import light_sampling_of
 from btfbench.models.registry import model_of
 
-__all__ = ["LOBE_MAX_LOG", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates"]
+__all__ = ["LOBE_MAX_LOG", "FILTERS", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates",
+           "bilinear_stencil", "texel_stencil"]
 
 LOBE_MAX_LOG = 11.0  # must equal LOBE_MAX_LOG in gpu/shaders/lobe.glsl
 
@@ -108,6 +109,64 @@ def texel_coordinates(uv, tiling: float, texels: tuple[int, int], index=None):
         return row, col
     idx = np.asarray(index)[row, col]
     return idx[:, 0].astype(np.int64), idx[:, 1].astype(np.int64)
+
+
+#: Texel filters of :func:`texel_stencil`, :func:`shade` and the shader (``TEXEL_FILTER`` 0 / 1).
+FILTERS = ("nearest", "bilinear")
+
+
+def _bilinear_axis(f, n: int):
+    """Lower texel, upper texel (wrapping) and the upper weight along one axis of ``n`` texels, for ``f`` in
+    [0, 1) (float32, the shader's arithmetic: texel i's centre is at (i + 0.5) / n)."""
+    x = f * np.float32(n) - np.float32(0.5)
+    x0 = np.floor(x)
+    frac = (x - x0).astype(np.float32)
+    lo = np.mod(x0.astype(np.int64), n)
+    return lo, np.mod(lo + 1, n), frac
+
+
+def bilinear_stencil(uv, tiling: float, texels: tuple[int, int], index=None):
+    """The 4 texels around surface ``uv`` and their bilinear weights, wrapping at the sample's edges.
+
+    ``uv`` ``[P, 2]`` (u -> column, v -> row, untiled; any real values), ``tiling``: repetitions of the sample
+    over the unit uv square, ``texels``: ``(H, W)`` of the sample.  Returns ``(rows, cols, weights)``, each
+    ``[P, 4]``: rows/cols int64 sample texels in the order (r0, c0), (r0, c1), (r1, c0), (r1, c1) and float32
+    weights ``(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy`` (non-negative, summing to 1), where texel i's centre
+    sits at tiled coordinate (i + 0.5) / n, so a pixel at a texel centre has weight 1 on that texel alone.
+    Computed in float32 like the shader's ``texel_taps`` (``gpu/shaders/frame.glsl``).
+
+    With an index texture ``index`` ``[H', W', 2]`` (int (row, column) into the sample, from texture synthesis)
+    the stencil is taken over the index texels (wrapping at ``(H', W')``) and each tap returns the sample texel
+    its index texel stores: the blend is over the 4 nearest texels of the synthesised texture.
+
+    A renderer blends the model's OUTPUT (radiance) at the 4 texels with these weights, never its parameters,
+    so the filtering is valid for non-linear models.
+    """
+    f = np.asarray(uv, np.float32).reshape(-1, 2) * np.float32(tiling)
+    f = f - np.floor(f)
+    size = texels if index is None else np.asarray(index).shape[:2]
+    c0, c1, fx = _bilinear_axis(f[:, 0], int(size[1]))
+    r0, r1, fy = _bilinear_axis(f[:, 1], int(size[0]))
+    rows = np.stack([r0, r0, r1, r1], -1)
+    cols = np.stack([c0, c1, c0, c1], -1)
+    gx, gy = np.float32(1) - fx, np.float32(1) - fy
+    weights = np.stack([gx * gy, fx * gy, gx * fy, fx * fy], -1).astype(np.float32)
+    if index is None:
+        return rows, cols, weights
+    idx = np.asarray(index)[rows, cols]                                  # [P, 4, 2]
+    return idx[..., 0].astype(np.int64), idx[..., 1].astype(np.int64), weights
+
+
+def texel_stencil(uv, tiling: float, texels: tuple[int, int], index=None, filter: str = "bilinear"):
+    """``(rows, cols, weights)`` ``[P, K]`` of the texel filter ``filter``: ``"bilinear"`` (K = 4,
+    :func:`bilinear_stencil`) or ``"nearest"`` (K = 1, :func:`texel_coordinates`, weight 1).  The blend of a
+    per-texel quantity ``q [H, W, ...]`` is ``sum_k weights[:, k, None] * q[rows[:, k], cols[:, k]]``."""
+    if filter == "bilinear":
+        return bilinear_stencil(uv, tiling, texels, index)
+    if filter == "nearest":
+        row, col = texel_coordinates(np.asarray(uv).reshape(-1, 2), tiling, texels, index)
+        return row[:, None], col[:, None], np.ones((len(row), 1), np.float32)
+    raise ValueError(f"unknown texel filter {filter!r}; known: {', '.join(FILTERS)}")
 
 
 def _unit(x):

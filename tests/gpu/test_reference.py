@@ -98,3 +98,46 @@ def test_cpu_identity_index_equals_no_index(fit_factory):
     a, _ = render_cpu(fit, "sphere", Camera(40, 10), [Light.directional(30, 0)], size=32, tiling=2.0)
     b, _ = render_cpu(fit, "sphere", Camera(40, 10), [Light.directional(30, 0)], size=32, tiling=2.0, index=ident)
     assert np.array_equal(a, b)
+
+
+def test_bilinear_stencil_weights_wrap_and_reduce_to_the_texel_at_its_centre():
+    from btfbench.gpu.reference import bilinear_stencil
+
+    # (4, 8) texels: centres at ((i + 0.5) / 8, (j + 0.5) / 4)
+    uv = np.array([[2.5 / 8, 1.5 / 4],          # a texel centre: weight 1 on (1, 2)
+                   [0.0, 0.0],                  # the corner: the 4 wrapped corner texels, 1/4 each
+                   [3.0 / 8, 1.5 / 4],          # halfway between columns 2 and 3 of row 1
+                   [0.25 / 8, 3.875 / 4]], np.float32)
+    rows, cols, w = bilinear_stencil(uv, 1.0, (4, 8))
+    assert rows.shape == cols.shape == w.shape == (4, 4) and w.dtype == np.float32
+    np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-6)
+    assert (rows[0, 0], cols[0, 0], w[0, 0]) == (1, 2, 1.0) and np.all(w[0, 1:] == 0)
+    assert rows[1].tolist() == [3, 3, 0, 0] and cols[1].tolist() == [7, 0, 7, 0]
+    np.testing.assert_allclose(w[1], 0.25)
+    assert cols[2, :2].tolist() == [2, 3] and np.allclose(w[2], [0.5, 0.5, 0, 0])
+    # u 0.25 texel: 0.25 of column 7 (wrapped), 0.75 of column 0; v 3.875: 0.625 row 3, 0.375 row 0 (wrapped)
+    assert cols[3].tolist() == [7, 0, 7, 0] and rows[3].tolist() == [3, 3, 0, 0]
+    np.testing.assert_allclose(w[3], [0.25 * 0.625, 0.75 * 0.625, 0.25 * 0.375, 0.75 * 0.375], atol=1e-6)
+    # tiling 2: uv and uv + 1/2 pick the same stencil
+    a = bilinear_stencil(uv * 0.5, 2.0, (4, 8))
+    b = bilinear_stencil(uv * 0.5 + 0.5, 2.0, (4, 8))
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=1e-5)
+
+
+def test_bilinear_stencil_through_an_index_blends_the_synthesised_neighbours():
+    from btfbench.gpu.reference import bilinear_stencil, texel_stencil
+
+    rng = np.random.default_rng(3)
+    index = np.stack([rng.integers(0, 4, (6, 5)), rng.integers(0, 8, (6, 5))], -1)
+    uv = rng.random((50, 2))
+    rows, cols, w = bilinear_stencil(uv, 1.0, (4, 8), index)
+    irows, icols, iw = bilinear_stencil(uv, 1.0, (6, 5))          # the same stencil over the index texels
+    assert np.array_equal(w, iw)
+    assert np.array_equal(rows, index[irows, icols, 0]) and np.array_equal(cols, index[irows, icols, 1])
+    r1, c1, w1 = texel_stencil(uv, 1.0, (4, 8), index, filter="nearest")
+    assert r1.shape == (50, 1) and np.all(w1 == 1)
+    row, col = texel_coordinates(uv, 1.0, (4, 8), index)
+    assert np.array_equal(r1[:, 0], row) and np.array_equal(c1[:, 0], col)
+    with pytest.raises(ValueError, match="unknown texel filter"):
+        texel_stencil(uv, 1.0, (4, 8), filter="cubic")
