@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 IMPORTS = ("import btfbench.cli, btfbench.cli.fit, btfbench.fitting.driver, btfbench.models.klobe, "
            "btfbench.data.io.native, jax, jax.numpy")
@@ -131,4 +132,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_cli_fit")

@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def _peak_rss_mb() -> float:
@@ -206,4 +207,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_dask")

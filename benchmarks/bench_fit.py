@@ -50,6 +50,7 @@ from btfbench.fitting.driver import resolved_fit_options
 from btfbench.fitting.solvers.lm import solve_batched
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models.klobe import KLobe, bounds, fit_fields, initial_theta, lobe_jacobian, lobe_residual
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def make_fields(n_fields: int, lights: np.ndarray, seed: int) -> np.ndarray:
@@ -374,4 +375,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_fit")

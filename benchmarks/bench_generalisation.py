@@ -38,6 +38,7 @@ from btfbench.fitting.evaluation import score
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models import get_model
 from btfbench.models.klobe import LEGACY_BOUNDS
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -137,4 +138,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_generalisation")

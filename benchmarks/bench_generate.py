@@ -19,6 +19,7 @@ import numpy as np
 
 from btfbench.data.colour import luminance
 from btfbench.data.synthetic import MATERIALS, RENDER_THREADS, generate, generate_to, prepare
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def main() -> None:
@@ -55,4 +56,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_generate")

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 MATERIALS = ("corduroy", "knitted_wool", "proposte")
 BASELINES = {"ptm": {}, "klobe": {"lobes": 2}, "lafortune": {"lobes": 2}}
@@ -170,4 +171,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_neural")

@@ -29,6 +29,7 @@ from btfbench.gpu.context import get_context  # noqa: E402
 from btfbench.gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
 from btfbench.gpu.scene import Camera, Light, image_size  # noqa: E402
 from btfbench.models.testing import model_options, random_fit  # noqa: E402
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def bench_fit(model_id: str, texels: int, lobes: int, components: int, seed: int = 0):
@@ -139,4 +140,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    harness.run(main, "bench_render")

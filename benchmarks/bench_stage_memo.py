@@ -26,6 +26,7 @@ import argparse
 import os
 
 import numpy as np
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def main() -> None:
@@ -86,4 +87,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_stage_memo")

@@ -22,6 +22,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def _status_kib(pid: int, key: str) -> int:
@@ -83,4 +84,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    harness.run(main, "bench_stream")

@@ -30,6 +30,7 @@ from btfbench.data import texsynth as ts  # noqa: E402
 from btfbench.data.container import BTF  # noqa: E402
 from btfbench.data.directions import Sampling, ubo2003  # noqa: E402
 from btfbench.experiments.texsynth_figure import figure6  # noqa: E402
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 PAPER = {"full_MB": 400.0, "sample_MB": 24.0, "index_MB_below": 1.0, "total_MB": 25.0}
 MB = 1e6
@@ -138,4 +139,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    harness.run(main, "bench_texsynth")

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
 def _rss_anon_kb() -> int:
@@ -122,4 +123,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    harness.run(main, "bench_ubo2014")
