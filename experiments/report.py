@@ -19,7 +19,7 @@ from btfbench.experiments.studies import COLLAPSE_DB, LOBE_TOLERANCE_DB, TAIL_GU
 from btfbench.experiments.tables import PAPER_TABLE1, REFERENCE_MODEL
 from btfbench.fitting.options import GENERIC_LM
 
-__all__ = ["write_report"]
+__all__ = ["SECTIONS", "render_report", "write_report"]
 
 
 def _f(x, fmt=".4f"):
@@ -105,10 +105,13 @@ def _command(ctx: RunContext) -> str:
     return cmd if Path(out) == default else f"{cmd} --out {out.as_posix()}"
 
 
-def write_report(ctx: RunContext) -> None:
-    """``REPORT.md`` from the typed step results in ``ctx.results`` (sections that did not run are left out)."""
+def _lm_text(prefs: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in {**GENERIC_LM, **prefs}.items())
+
+
+def _header(ctx: RunContext) -> str:
+    """Title, description, materials and models, the fit and LM settings, the command that regenerates it."""
     cfg = ctx.config
-    res = ctx.results
     lines = [f"# btfbench report: {cfg.name}", ""]
     if cfg.description:
         lines += [cfg.description, ""]
@@ -116,18 +119,19 @@ def write_report(ctx: RunContext) -> None:
                      for n, b in ctx.materials.items())
     from btfbench.models import MODELS  # lazy: the models import jax
 
-    def lm_text(prefs):
-        return ", ".join(f"{k} {v}" for k, v in {**GENERIC_LM, **prefs}.items())
-
     fit_cfg = ", ".join(f"{k} = {v}" for k, v in sorted(dict(cfg.fit).items()))
-    own = "; ".join(f"{mid}: {lm_text(cls.lm_defaults)}" for mid, cls in sorted(MODELS.items()) if cls.lm_defaults)
+    own = "; ".join(f"{mid}: {_lm_text(cls.lm_defaults)}" for mid, cls in sorted(MODELS.items()) if cls.lm_defaults)
     lines += [f"Materials: {mats}. Models: {', '.join(m.label for m in cfg.models)}.", "",
               f"Fit settings (`[fit]`): {fit_cfg or 'the defaults'}. LM settings left unset are each model's own "
-              f"({own}; the others: {lm_text({})}); every fit record in the cache states the values used.", "",
+              f"({own}; the others: {_lm_text({})}); every fit record in the cache states the values used.", "",
               "Regenerate with `" + _command(ctx) + "`; only wall-clock timings change between reruns.", ""]
+    return "\n".join(lines)
 
-    lines += ["## Table 1: average luminance difference between data and model", ""]
-    t1 = res.table1
+
+def _table1_section(ctx: RunContext) -> str:
+    """Table 1 (the paper's layout and all models), its findings and the clean-vs-measured comparison."""
+    lines = ["## Table 1: average luminance difference between data and model", ""]
+    t1 = ctx.results.table1
     if t1 is not None:
         lines += [_md(t1.paper_layout, ".5f"), "", "All models (memory per texel in bytes, float32; fit time "
                   "in seconds on this machine; the tail of |dY| over the same samples as the mean: its 99th "
@@ -142,167 +146,256 @@ def write_report(ctx: RunContext) -> None:
                       "8-bit sRGB JPEG; models are fitted to and scored against the capture itself, as the paper "
                       "scored against its measured data.", "", _md(t1.clean_vs_measured, ".4g"), ""]
             lines += _measured_findings(t1.clean_vs_measured) + [""]
+    return "\n".join(lines)
 
-    if res.figure3 is not None:
-        df = res.figure3.table
-        lines += ["## Figure 3: BTF asymmetry (reflectance fields vs light fields)", "", _figs(ctx, "figure3"), "",
-                  _md(df.drop(columns=["texel"]), ".4f"), ""]
-        wins = [(r.material, r.ptm_per_reflectance_field, r.ptm_per_light_field) for r in df.itertuples()]
-        txt = "; ".join(f"{m}: {_f(a)} per reflectance field vs {_f(b)} per light field "
-                        f"({_f(b / a, '.2f')}x)" for m, a, b in wins)
-        better = all(a < b for _, a, b in wins)
-        disc = "; ".join(f"{r.material}: E_v {_f(r.discontinuity_E_v, '.3f')} vs E_l {_f(r.discontinuity_E_l, '.3f')}"
-                         for r in df.itertuples())
-        lines += [f"The same biquadratic fitted per 4D slice: {txt}. Fitting reflectance fields is "
-                  f"{'better on every material' if better else 'not better on every material'}, the paper's "
-                  f"reason (section 4.1) for choosing them. Ring discontinuity of the energy series "
-                  f"(mean relative jump between azimuthal neighbours): {disc}.", ""]
 
-    if res.figure4 is not None:
-        df = res.figure4.summary
-        lines += ["## Figure 4: original, klobe (k=2) and PTM per view", "", _figs(ctx, "figure4"), ""]
-        if len(df):
-            piv = df.pivot_table(index=["material", "view_theta"], columns="model",
-                                 values="mean_abs_luminance_error").reset_index()
-            lines += [_md(piv, ".4f"), ""]
-            g = df.groupby(["model", "view_theta"])["mean_abs_luminance_error"].mean()
-            parts = []
-            for model in df["model"].unique():
-                thetas = sorted(df["view_theta"].unique())
-                parts.append(f"{model}: " + " -> ".join(f"{_f(g[(model, t)])} (theta_v={t})" for t in thetas))
-            lines += ["Mean |dY| of the shown images averaged over materials, overhead to grazing: "
-                      + "; ".join(parts) + ".", ""]
+def _figure3_section(ctx: RunContext) -> str:
+    """Figure 3: one biquadratic per reflectance field against one per light field."""
+    if ctx.results.figure3 is None:
+        return ""
+    df = ctx.results.figure3.table
+    lines = ["## Figure 3: BTF asymmetry (reflectance fields vs light fields)", "", _figs(ctx, "figure3"), "",
+             _md(df.drop(columns=["texel"]), ".4f"), ""]
+    wins = [(r.material, r.ptm_per_reflectance_field, r.ptm_per_light_field) for r in df.itertuples()]
+    txt = "; ".join(f"{m}: {_f(a)} per reflectance field vs {_f(b)} per light field "
+                    f"({_f(b / a, '.2f')}x)" for m, a, b in wins)
+    better = all(a < b for _, a, b in wins)
+    disc = "; ".join(f"{r.material}: E_v {_f(r.discontinuity_E_v, '.3f')} vs E_l {_f(r.discontinuity_E_l, '.3f')}"
+                     for r in df.itertuples())
+    lines += [f"The same biquadratic fitted per 4D slice: {txt}. Fitting reflectance fields is "
+              f"{'better on every material' if better else 'not better on every material'}, the paper's "
+              f"reason (section 4.1) for choosing them. Ring discontinuity of the energy series "
+              f"(mean relative jump between azimuthal neighbours): {disc}.", ""]
+    return "\n".join(lines)
 
-    if "figure5" in ctx.figures:
-        lines += ["## Figure 5: one texel's reflectance field", "", _figs(ctx, "figure5"), "",
-                  "Measured light samples (dots) over the fitted hemisphere (maps) and the phi = 0/180 slice.", ""]
 
-    if res.renders is not None:
-        r = res.renders
-        lines += ["## Renders through the shared view-interpolation shader", "", _figs(ctx, "renders"), "",
-                  r.text, ""]
-        if r.table is not None:
-            lines += [_md(r.table, ".4g"), ""]
+def _figure4_section(ctx: RunContext) -> str:
+    """Figure 4: original, klobe and PTM images per view, and their errors from overhead to grazing."""
+    if ctx.results.figure4 is None:
+        return ""
+    df = ctx.results.figure4.summary
+    lines = ["## Figure 4: original, klobe (k=2) and PTM per view", "", _figs(ctx, "figure4"), ""]
+    if len(df):
+        piv = df.pivot_table(index=["material", "view_theta"], columns="model",
+                             values="mean_abs_luminance_error").reset_index()
+        lines += [_md(piv, ".4f"), ""]
+        g = df.groupby(["model", "view_theta"])["mean_abs_luminance_error"].mean()
+        parts = []
+        for model in df["model"].unique():
+            thetas = sorted(df["view_theta"].unique())
+            parts.append(f"{model}: " + " -> ".join(f"{_f(g[(model, t)])} (theta_v={t})" for t in thetas))
+        lines += ["Mean |dY| of the shown images averaged over materials, overhead to grazing: "
+                  + "; ".join(parts) + ".", ""]
+    return "\n".join(lines)
 
-    if "pareto" in ctx.figures:
-        lines += ["## Speed and memory vs accuracy", "", _figs(ctx, "pareto"), ""]
-        pf = res.pareto.table if res.pareto is not None else None
-        if pf is not None and len(pf):
-            front = pf[(pf["pareto"]) & (pf["axis"] == "fit_seconds")].groupby("material")["model"].apply(list)
-            lines += ["Pareto-optimal (fit time vs error): " + "; ".join(f"{m}: {', '.join(v)}"
-                                                                          for m, v in front.items()) + ".", ""]
 
-    vh = res.view_holdout.table if res.view_holdout is not None else None
-    if vh is not None and len(vh):
-        lines += ["## Held-out views: what a rendered frame contains", "",
-                  "Each model fitted on every other azimuth of each view ring (the poles kept) of a centred crop, "
-                  "and scored at the views it never saw, reconstructed from the fitted views by the shader's "
-                  "4-nearest view weights (all lights). The `raw` row interpolates the measured data of the fitted "
-                  "views the same way: the floor of view interpolation.", "",
-                  _md(vh, ".4g"), ""]
+def _figure5_section(ctx: RunContext) -> str:
+    """Figure 5: one texel's measured light samples over the fitted hemisphere."""
+    if "figure5" not in ctx.figures:
+        return ""
+    return "\n".join(["## Figure 5: one texel's reflectance field", "", _figs(ctx, "figure5"), "",
+                      "Measured light samples (dots) over the fitted hemisphere (maps) and the phi = 0/180 slice.", ""])
 
-    if res.stability is not None:
-        st = res.stability
-        conv, cdf = st.convergence, st.crop
-        lines += ["## Stability: where each method fails", "",
-                  "### Full-size fits: convergence, non-finite values, float16 renders", "",
-                  "The Table 1 fits at full size: LM non-convergence rate, non-finite parameters, fallback texels, "
-                  "float16 render failures per scene (as in the render table) and the full-size score's maximum "
-                  "|dY|, fraction of samples above 0.1 and non-finite predictions.", "",
-                  _md(conv, ".4g"), ""]
-        if len(conv):
-            worst_nc = conv.sort_values("lm_nonconvergence_rate", ascending=False).iloc[0]
-            lines += [f"Non-finite parameters over all full-size fits: {int(conv['nonfinite_params'].sum())}. "
-                      f"Highest LM non-convergence: {worst_nc['model']} on {worst_nc['material']} "
-                      f"({_f(worst_nc['lm_nonconvergence_rate'], '.3f')}).", ""]
-        lines += [f"### On a centred {st.texels}x{st.texels} crop: noise, grazing angles, sparse lights", "",
-                  f"Refitted on a centred {st.texels}x{st.texels} crop of each material; noise is additive "
-                  f"Gaussian (sigma = {', '.join(map(str, st.noise))}, seeded), scored against the clean crop "
-                  f"(mean and p99 of |dY|); the sparse fit uses {st.sparse} random lights and is scored on all of "
-                  "them. These errors are of the crop, not comparable with Table 1's full-size values.", "",
-                  _md(cdf, ".4g"), ""]
-        if len(cdf):
-            hi = max(st.noise)
-            growth = (cdf[f"error_noise_{hi:g}"] / cdf["error_noise_0"]).to_numpy()
-            lines += [f"Error growth from sigma 0 to {hi:g}: {_f(np.nanmin(growth), '.2f')}x to "
-                      f"{_f(np.nanmax(growth), '.2f')}x. Grazing views (theta_v = 75) vs overhead: "
-                      + "; ".join(f"{r.material}/{r.model}: {_f(r.error_view_theta75)} vs {_f(r.error_view_theta0)}"
-                                  for r in cdf.itertuples()) + ".", ""]
 
-    if res.budget is not None:
-        b = res.budget
-        lines += ["## The cheapest model a scene needs", "",
-                  f"Budgets: mean luminance error <= {b.luminance_budget:g}, mean Delta E 2000 <= "
-                  f"{b.delta_e_budget:g}.", "", _md(b.choice, ".4g"), ""]
-        if len(b.adaptive):
-            lines += ["Per-texel adaptive klobe (smallest k meeting the luminance budget per texel):", "",
-                      _md(b.adaptive, ".4g"), ""]
-            lines += ["Adaptive k against the cheapest fixed k whose mean error meets the budget (the largest k "
-                      "where none does); the adaptive choice also keeps every texel within the budget where some "
-                      "k can, a fixed k only the mean: " + "; ".join(
-                          f"{r.material}: fixed k = {r.fixed_k} "
-                          f"({'meets' if r.fixed_k_meets_budget else 'does NOT meet'} the budget: mean "
-                          f"{_f(r.mean_error_fixed)}, {r.texels_over_budget_fixed} texels over, "
-                          f"{_f(r.bytes_per_texel_fixed, '.0f')} B/texel) vs adaptive "
-                          f"{_f(r.bytes_per_texel_adaptive, '.0f')} B/texel ({r.texels_over_budget} texels over): "
-                          f"{_f(r.saving_vs_fixed, '.2f')}x" for r in b.adaptive.itertuples()) + ".", ""]
-        if len(b.scene):
-            lines += ["Scene-driven choice (rendered image vs the raw rendering of the same scene):", "",
-                      _md(b.scene, ".4g"), ""]
+def _renders_section(ctx: RunContext) -> str:
+    """The scenes rendered through the shared view-interpolation shader, with their table."""
+    r = ctx.results.renders
+    if r is None:
+        return ""
+    lines = ["## Renders through the shared view-interpolation shader", "", _figs(ctx, "renders"), "", r.text, ""]
+    if r.table is not None:
+        lines += [_md(r.table, ".4g"), ""]
+    return "\n".join(lines)
 
-    if res.real_data is not None:
-        rd = res.real_data
-        lines += ["## Real RTI captures with held-out lights", ""]
-        if rd.table is None:
-            lines += [rd.note or "skipped", ""]
-        else:
-            df = rd.table
-            lines += [f"Each capture downsampled to at most {rd.max_size} px; {int(rd.holdout * 100)} % of "
-                      "its lights held out and scored (mean, p99 and maximum of |dY| and the fraction above 0.1 "
-                      "over the held-out lights only).", "", _md(df, ".4g"), ""]
-            if "rejected_images" in df:
-                rejected = df.drop_duplicates("capture")
-                rejected = rejected[rejected["rejected_images"] != "-"]
-                lines += [("Images whose light failed are neither fitted nor scored (`btfbench.data.quality`: "
-                           f"mean luminance below {OUTLIER_RATIO:g}x a robust biquadratic fit over the light "
-                           f"directions and a robust z-score below -{OUTLIER_Z:g}; only darkening is flagged, "
-                           "since highlights are reflectance): "
-                           + "; ".join(f"{r.capture}: {r.rejected_images}" for r in rejected.itertuples()) + ".")
-                          if len(rejected) else "No image was rejected as a failed light.", ""]
-            crit = lobe_criterion(df)
-            if len(crit):
-                kept = crit.groupby("model", sort=False).agg(captures=("capture", "size"),
-                                                              keeps_k1=("keeps_k1", "sum"),
-                                                              reaches_ptm=("reaches_ptm", "sum")).reset_index()
-                lines += [f"More lobes must not cost held-out accuracy: per klobe variant, the captures on which "
-                          f"its held-out PSNR is at least k = 1's minus {LOBE_TOLERANCE_DB:g} dB (`keeps_k1`) "
-                          "and at least PTM's (`reaches_ptm`):", "", _md(kept, ".4g"), "",
-                          _md(crit, ".4g"), ""]
-            lines += [f"Best model, by a stated robust rule: the highest held-out PSNR (the lowest RMSE) among the "
-                      f"models whose held-out PSNR lies no more than {COLLAPSE_DB:g} dB below the simplest model's "
-                      f"(the fewest stored floats per texel on that capture) and whose held-out p99 |dY| is at most "
-                      f"{TAIL_GUARD:g}x the capture's smallest. The mean |dY| alone is not used: it rewards a fit "
-                      "that is exact on most held-out samples and far off on a few.", ""]
-            best = df[df["robust_best"]]
-            mean_best = df.loc[df.groupby("capture", sort=False)["heldout_mean_abs_luminance_error"].idxmin()]
-            by_mean = dict(zip(mean_best["capture"], mean_best["model"]))
-            lines += ["Best held-out model per capture: " + "; ".join(
-                f"{r.capture}: {r.model} ({_f(r.heldout_psnr_db, '.1f')} dB, p99 "
-                f"{_f(r.heldout_p99_abs_luminance_error)}; simplest: {r.simplest_model}"
-                + (f"; by mean |dY| alone: {by_mean[r.capture]}" if by_mean[r.capture] != r.model else "") + ")"
-                for r in best.itertuples()) + ".", ""]
-            flagged = df[df["collapsed"]]
-            lines += [(f"Flagged: held-out PSNR more than {COLLAPSE_DB:g} dB below the simplest model's: "
-                       + "; ".join(f"{r.capture}: {r.model} {_f(r.heldout_psnr_db, '.1f')} dB "
-                                   f"({_f(r.psnr_drop_vs_simplest_db, '.1f')} dB below {r.simplest_model})"
-                                   for r in flagged.itertuples()) + ".") if len(flagged) else
-                      f"No model's held-out PSNR lies more than {COLLAPSE_DB:g} dB below the simplest model's.", ""]
 
-    if res.synthesis is not None:
-        sy = res.synthesis
-        lines += ["## Memory reduction by BTF texture synthesis", "", _figs(ctx, "synthesis"), "",
-                  _md(sy.memory, ".4g"), "", _md(sy.quality, ".4g"), "", sy.text, ""]
+def _pareto_section(ctx: RunContext) -> str:
+    """Speed and memory against accuracy, with the Pareto-optimal models per material."""
+    if "pareto" not in ctx.figures:
+        return ""
+    lines = ["## Speed and memory vs accuracy", "", _figs(ctx, "pareto"), ""]
+    pf = ctx.results.pareto.table if ctx.results.pareto is not None else None
+    if pf is not None and len(pf):
+        front = pf[(pf["pareto"]) & (pf["axis"] == "fit_seconds")].groupby("material")["model"].apply(list)
+        lines += ["Pareto-optimal (fit time vs error): " + "; ".join(f"{m}: {', '.join(v)}"
+                                                                      for m, v in front.items()) + ".", ""]
+    return "\n".join(lines)
 
-    for note in ctx.notes:
-        lines += [f"> {note}", ""]
-    atomic_write_text(ctx.out / "REPORT.md", "\n".join(lines).rstrip() + "\n")
+
+def _view_holdout_section(ctx: RunContext) -> str:
+    """Held-out views: fitted on every other azimuth, scored at the interpolated ones."""
+    vh = ctx.results.view_holdout.table if ctx.results.view_holdout is not None else None
+    if vh is None or not len(vh):
+        return ""
+    return "\n".join(["## Held-out views: what a rendered frame contains", "",
+                      "Each model fitted on every other azimuth of each view ring (the poles kept) of a centred crop, "
+                      "and scored at the views it never saw, reconstructed from the fitted views by the shader's "
+                      "4-nearest view weights (all lights). The `raw` row interpolates the measured data of the fitted "
+                      "views the same way: the floor of view interpolation.", "",
+                      _md(vh, ".4g"), ""])
+
+
+def _stability_section(ctx: RunContext) -> str:
+    """Where each method fails: full-size convergence and float16 renders, then noise, grazing views and sparse
+    lights on a crop."""
+    st = ctx.results.stability
+    if st is None:
+        return ""
+    conv, cdf = st.convergence, st.crop
+    lines = ["## Stability: where each method fails", "",
+             "### Full-size fits: convergence, non-finite values, float16 renders", "",
+             "The Table 1 fits at full size: LM non-convergence rate, non-finite parameters, fallback texels, "
+             "float16 render failures per scene (as in the render table) and the full-size score's maximum "
+             "|dY|, fraction of samples above 0.1 and non-finite predictions.", "",
+             _md(conv, ".4g"), ""]
+    if len(conv):
+        worst_nc = conv.sort_values("lm_nonconvergence_rate", ascending=False).iloc[0]
+        lines += [f"Non-finite parameters over all full-size fits: {int(conv['nonfinite_params'].sum())}. "
+                  f"Highest LM non-convergence: {worst_nc['model']} on {worst_nc['material']} "
+                  f"({_f(worst_nc['lm_nonconvergence_rate'], '.3f')}).", ""]
+    lines += [f"### On a centred {st.texels}x{st.texels} crop: noise, grazing angles, sparse lights", "",
+              f"Refitted on a centred {st.texels}x{st.texels} crop of each material; noise is additive "
+              f"Gaussian (sigma = {', '.join(map(str, st.noise))}, seeded), scored against the clean crop "
+              f"(mean and p99 of |dY|); the sparse fit uses {st.sparse} random lights and is scored on all of "
+              "them. These errors are of the crop, not comparable with Table 1's full-size values.", "",
+              _md(cdf, ".4g"), ""]
+    if len(cdf):
+        hi = max(st.noise)
+        growth = (cdf[f"error_noise_{hi:g}"] / cdf["error_noise_0"]).to_numpy()
+        lines += [f"Error growth from sigma 0 to {hi:g}: {_f(np.nanmin(growth), '.2f')}x to "
+                  f"{_f(np.nanmax(growth), '.2f')}x. Grazing views (theta_v = 75) vs overhead: "
+                  + "; ".join(f"{r.material}/{r.model}: {_f(r.error_view_theta75)} vs {_f(r.error_view_theta0)}"
+                              for r in cdf.itertuples()) + ".", ""]
+    return "\n".join(lines)
+
+
+def _adaptive_text(adaptive: pd.DataFrame) -> str:
+    """Per material: adaptive k's bytes per texel against the cheapest fixed k meeting the budget."""
+    return ("Adaptive k against the cheapest fixed k whose mean error meets the budget (the largest k "
+            "where none does); the adaptive choice also keeps every texel within the budget where some "
+            "k can, a fixed k only the mean: " + "; ".join(
+                f"{r.material}: fixed k = {r.fixed_k} "
+                f"({'meets' if r.fixed_k_meets_budget else 'does NOT meet'} the budget: mean "
+                f"{_f(r.mean_error_fixed)}, {r.texels_over_budget_fixed} texels over, "
+                f"{_f(r.bytes_per_texel_fixed, '.0f')} B/texel) vs adaptive "
+                f"{_f(r.bytes_per_texel_adaptive, '.0f')} B/texel ({r.texels_over_budget} texels over): "
+                f"{_f(r.saving_vs_fixed, '.2f')}x" for r in adaptive.itertuples()) + ".")
+
+
+def _budget_section(ctx: RunContext) -> str:
+    """The cheapest model meeting the error budgets: per material, per texel (adaptive k) and per scene."""
+    b = ctx.results.budget
+    if b is None:
+        return ""
+    lines = ["## The cheapest model a scene needs", "",
+             f"Budgets: mean luminance error <= {b.luminance_budget:g}, mean Delta E 2000 <= "
+             f"{b.delta_e_budget:g}.", "", _md(b.choice, ".4g"), ""]
+    if len(b.adaptive):
+        lines += ["Per-texel adaptive klobe (smallest k meeting the luminance budget per texel):", "",
+                  _md(b.adaptive, ".4g"), ""]
+        lines += [_adaptive_text(b.adaptive), ""]
+    if len(b.scene):
+        lines += ["Scene-driven choice (rendered image vs the raw rendering of the same scene):", "",
+                  _md(b.scene, ".4g"), ""]
+    return "\n".join(lines)
+
+
+def _rejected_text(df: pd.DataFrame) -> str:
+    """The captures' images rejected as failed lights, or that none was."""
+    rejected = df.drop_duplicates("capture")
+    rejected = rejected[rejected["rejected_images"] != "-"]
+    if not len(rejected):
+        return "No image was rejected as a failed light."
+    return ("Images whose light failed are neither fitted nor scored (`btfbench.data.quality`: "
+            f"mean luminance below {OUTLIER_RATIO:g}x a robust biquadratic fit over the light "
+            f"directions and a robust z-score below -{OUTLIER_Z:g}; only darkening is flagged, "
+            "since highlights are reflectance): "
+            + "; ".join(f"{r.capture}: {r.rejected_images}" for r in rejected.itertuples()) + ".")
+
+
+def _lobe_criterion_lines(df: pd.DataFrame) -> list[str]:
+    """Per klobe variant: on how many captures more lobes keep k = 1's and PTM's held-out accuracy."""
+    crit = lobe_criterion(df)
+    if not len(crit):
+        return []
+    kept = crit.groupby("model", sort=False).agg(captures=("capture", "size"),
+                                                  keeps_k1=("keeps_k1", "sum"),
+                                                  reaches_ptm=("reaches_ptm", "sum")).reset_index()
+    return [f"More lobes must not cost held-out accuracy: per klobe variant, the captures on which "
+            f"its held-out PSNR is at least k = 1's minus {LOBE_TOLERANCE_DB:g} dB (`keeps_k1`) "
+            "and at least PTM's (`reaches_ptm`):", "", _md(kept, ".4g"), "",
+            _md(crit, ".4g"), ""]
+
+
+def _best_model_lines(df: pd.DataFrame) -> list[str]:
+    """The robust best-model rule, the best model per capture and the models flagged as collapsed."""
+    lines = [f"Best model, by a stated robust rule: the highest held-out PSNR (the lowest RMSE) among the "
+             f"models whose held-out PSNR lies no more than {COLLAPSE_DB:g} dB below the simplest model's "
+             f"(the fewest stored floats per texel on that capture) and whose held-out p99 |dY| is at most "
+             f"{TAIL_GUARD:g}x the capture's smallest. The mean |dY| alone is not used: it rewards a fit "
+             "that is exact on most held-out samples and far off on a few.", ""]
+    best = df[df["robust_best"]]
+    mean_best = df.loc[df.groupby("capture", sort=False)["heldout_mean_abs_luminance_error"].idxmin()]
+    by_mean = dict(zip(mean_best["capture"], mean_best["model"]))
+    lines += ["Best held-out model per capture: " + "; ".join(
+        f"{r.capture}: {r.model} ({_f(r.heldout_psnr_db, '.1f')} dB, p99 "
+        f"{_f(r.heldout_p99_abs_luminance_error)}; simplest: {r.simplest_model}"
+        + (f"; by mean |dY| alone: {by_mean[r.capture]}" if by_mean[r.capture] != r.model else "") + ")"
+        for r in best.itertuples()) + ".", ""]
+    flagged = df[df["collapsed"]]
+    lines += [(f"Flagged: held-out PSNR more than {COLLAPSE_DB:g} dB below the simplest model's: "
+               + "; ".join(f"{r.capture}: {r.model} {_f(r.heldout_psnr_db, '.1f')} dB "
+                           f"({_f(r.psnr_drop_vs_simplest_db, '.1f')} dB below {r.simplest_model})"
+                           for r in flagged.itertuples()) + ".") if len(flagged) else
+              f"No model's held-out PSNR lies more than {COLLAPSE_DB:g} dB below the simplest model's.", ""]
+    return lines
+
+
+def _real_data_section(ctx: RunContext) -> str:
+    """Real RTI captures with held-out lights: the scores, rejected images, the lobe criterion, the best model."""
+    rd = ctx.results.real_data
+    if rd is None:
+        return ""
+    lines = ["## Real RTI captures with held-out lights", ""]
+    if rd.table is None:
+        return "\n".join(lines + [rd.note or "skipped", ""])
+    df = rd.table
+    lines += [f"Each capture downsampled to at most {rd.max_size} px; {int(rd.holdout * 100)} % of "
+              "its lights held out and scored (mean, p99 and maximum of |dY| and the fraction above 0.1 "
+              "over the held-out lights only).", "", _md(df, ".4g"), ""]
+    if "rejected_images" in df:
+        lines += [_rejected_text(df), ""]
+    lines += _lobe_criterion_lines(df)
+    lines += _best_model_lines(df)
+    return "\n".join(lines)
+
+
+def _synthesis_section(ctx: RunContext) -> str:
+    """Memory reduction by BTF texture synthesis: memory and quality tables."""
+    sy = ctx.results.synthesis
+    if sy is None:
+        return ""
+    return "\n".join(["## Memory reduction by BTF texture synthesis", "", _figs(ctx, "synthesis"), "",
+                      _md(sy.memory, ".4g"), "", _md(sy.quality, ".4g"), "", sy.text, ""])
+
+
+def _notes_section(ctx: RunContext) -> str:
+    """The run's notes (skipped steps, substitutions), one quoted line each."""
+    return "\n".join(line for note in ctx.notes for line in (f"> {note}", ""))
+
+
+#: The report's sections in order: each renderer takes the run context and returns its markdown ("" when the
+#: section did not run). A section is one renderer added here.
+SECTIONS = (_header, _table1_section, _figure3_section, _figure4_section, _figure5_section, _renders_section,
+            _pareto_section, _view_holdout_section, _stability_section, _budget_section, _real_data_section,
+            _synthesis_section, _notes_section)
+
+
+def render_report(ctx: RunContext) -> str:
+    """The text of ``REPORT.md``: the :data:`SECTIONS` that have content, one after the other."""
+    parts = [text if text.endswith("\n") else text + "\n" for text in (render(ctx) for render in SECTIONS) if text]
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def write_report(ctx: RunContext) -> None:
+    """``REPORT.md`` from the typed step results in ``ctx.results`` (sections that did not run are left out)."""
+    atomic_write_text(ctx.out / "REPORT.md", render_report(ctx))
