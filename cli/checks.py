@@ -22,7 +22,7 @@ import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["check_output", "direction", "direction_list", "int_range", "positive_float", "allow_negative_values",
+__all__ = ["check_output", "check_replaceable", "direction", "direction_list", "int_range", "positive_float", "allow_negative_values",
            "open_data", "add_allow_subset"]
 
 
@@ -30,15 +30,52 @@ def _inside(child: Path, parent: Path) -> bool:
     return child == parent or parent in child.parents
 
 
+#: What each kind of output is called in a refusal (:func:`check_output` ``replaces``).
+_KIND_NAMES = {"store": "native BTF store", "fit": "fit folder", "page": "viewer page folder", "run": "run folder",
+               "angle-folders": "UBO2003/UTIA folder", "png": "PNG image", "npy": ".npy array", "npz": ".npz file",
+               "json": "JSON file", "btf": "UBO2014 .btf file", "file": "regular file"}
+
+
+def check_replaceable(out, replaces, flag: str = "-o") -> None:
+    """Raise ``FileExistsError`` naming ``out`` unless it is an output ``--force`` may replace: one of the kinds
+    ``replaces`` (a kind or a tuple of kinds of :func:`btfbench.data.files.output_kind`: ``"store"``, ``"fit"``,
+    ``"page"``, ``"run"``, ``"angle-folders"``, ``"png"``, ``"npy"``, ``"npz"``, ``"json"``, ``"btf"``, ``"file"``
+    for any regular file), recognised by btfbench's own marker or the file's signature.  A folder without a
+    marker, a device, a FIFO or a file of another type is never replaced."""
+    from btfbench.data.files import output_kind
+
+    kinds = (replaces,) if isinstance(replaces, str) else tuple(replaces)
+    found = output_kind(out)
+    if found in kinds or (found is not None and found != "file" and "file" in kinds and not Path(out).is_dir()):
+        return
+    wanted = " or ".join(_KIND_NAMES.get(k, k) for k in kinds)
+    from btfbench.data.files import _special_kind
+
+    special = _special_kind(out)
+    if special is not None:
+        what = f"a {special}"
+    elif Path(out).is_dir():
+        what = f"a {_KIND_NAMES[found]}" if found in _KIND_NAMES else "a folder btfbench did not write (no btfbench marker)"
+    else:
+        what = f"a {_KIND_NAMES.get(found, 'file')} of another type" if found != "file" else "a file of another type"
+    raise FileExistsError(f"{flag} {out}: --force replaces only a {wanted} btfbench wrote, and this is {what}; "
+                          f"remove it yourself or choose another path")
+
+
 def check_output(out, *, inputs=(), force: bool = False, flag: str = "-o", create_parents: bool = True,
-                 allow_inside: bool = False) -> Path:
+                 allow_inside: bool = False, replaces=("store", "fit", "page", "run", "angle-folders", "file")) -> Path:
     """Check the output path ``out`` before any work; returns it as a :class:`Path`.
 
     Refuses (ValueError) an output equal to an input, inside one, or holding one (``--force`` would destroy
-    the data); an existing output without ``force`` (FileExistsError); an output under a file
-    (NotADirectoryError) or in a folder that cannot be written (PermissionError); with ``create_parents=False``
-    a missing parent folder (FileNotFoundError).  ``allow_inside``: a new file inside an input folder is fine
-    (a render next to its fit), only the input itself and folders holding it are refused."""
+    the data); an existing output without ``force`` (FileExistsError); with ``force``, an existing output that
+    is not one of the kinds ``replaces`` btfbench wrote (:func:`check_replaceable`: a folder without btfbench's
+    marker, a device, a FIFO, a file of another type; FileExistsError); a name too long for the file system
+    with the atomic writer's suffix (ValueError); an output under a file (NotADirectoryError) or in a folder
+    that cannot be written (PermissionError); with ``create_parents=False`` a missing parent folder
+    (FileNotFoundError).  ``allow_inside``: a new file inside an input folder is fine (a render next to its
+    fit), only the input itself and folders holding it are refused."""
+    from btfbench.data.files import check_name_length
+
     out = Path(out)
     resolved = out.resolve()
     for inp in inputs:
@@ -49,6 +86,9 @@ def check_output(out, *, inputs=(), force: bool = False, flag: str = "-o", creat
             raise ValueError(f"{flag} {out}: the output would overwrite the input {inp} (choose another path)")
     if os.path.lexists(out) and not force:
         raise FileExistsError(f"{out}: already exists (use --force to replace it)")
+    if os.path.lexists(out):
+        check_replaceable(out, replaces, flag)
+    check_name_length(out, flag)
     if out.is_dir() and not out.is_symlink() and force and not os.access(out, os.W_OK | os.X_OK):
         raise PermissionError(errno.EACCES, "cannot replace this folder (permission denied)", str(out))
     ancestor = resolved.parent
@@ -149,17 +189,30 @@ def allow_negative_values(parser: argparse.ArgumentParser) -> None:
     parser._negative_number_matcher = _NEGATIVE_VALUE  # argparse's own hook (an attribute of every parser)
 
 
-def open_data(path, verify: bool = True, allow_subset: bool = False):
+def open_data(path, verify: bool = True, allow_subset: bool = False, **kwargs):
     """:func:`btfbench.data.io.open_btf` plus, with ``verify``, the content-hash check of a native store
-    (:func:`btfbench.data.io.native.verify_content`), so a fit or a score never reads data that changed.
-    ``allow_subset`` reaches the UBO2003/UTIA readers (a capture with view folders missing)."""
+    (:func:`btfbench.data.io.native.verify_content`: the data and the sidecar's metadata), so a command never
+    reads data that changed; and always the refusal of NaN/Inf values (checked in the same pass as the hash).
+    ``allow_subset`` reaches the UBO2003/UTIA readers (a capture with view folders missing); ``kwargs`` reach
+    :func:`btfbench.data.io.open_btf` (``components`` of a UBO2014 file).  The one call every command that
+    reads data makes (``fit``, ``score``, ``convert``, ``synthesize``, ``render`` and ``view`` of a data source,
+    ``evaluate``)."""
+    from btfbench.data.container import NonFiniteScan
+    from btfbench.data.errors import BTFFormatError
+    from btfbench.data.files import check_readable
     from btfbench.data.io import detect_layout, open_btf
     from btfbench.data.io.native import verify_content
 
+    check_readable(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: does not exist")
-    kwargs = {"allow_subset": True} if allow_subset and detect_layout(path) in ("ubo2003", "utia") else {}
+    if allow_subset and detect_layout(path) in ("ubo2003", "utia"):
+        kwargs["allow_subset"] = True
     btf = open_btf(path, **kwargs)
     if verify:
-        verify_content(btf)
+        verify_content(btf, finite=True)
+    else:
+        problem = NonFiniteScan(btf.data.shape).scan_all(btf.data).problem()
+        if problem:
+            raise BTFFormatError(path, problem)
     return btf

@@ -57,6 +57,8 @@ def add_arguments(p) -> None:
                    help=f"allow a dense .npy larger than {NPY_LIMIT_BYTES >> 30} GiB, or a .btf from a source "
                         f"larger than {BTF_LIMIT_BYTES >> 30} GiB (dense float32)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native SRC (the copy then records a hash of what was read)")
 
 
 def run(args) -> int:
@@ -65,8 +67,9 @@ def run(args) -> int:
 
     import numpy as np
 
-    from btfbench.data.files import atomic_file, refuse_existing
-    from btfbench.data.io import detect_layout, open_btf
+    from btfbench.cli.checks import check_output, open_data
+    from btfbench.data.files import atomic_file
+    from btfbench.data.io import detect_layout
 
     src, dst = Path(args.src), Path(args.output)
     if not src.exists():
@@ -74,16 +77,17 @@ def run(args) -> int:
     layout = args.layout or {".npy": "npy", ".btf": "btf"}.get(dst.suffix.lower(), "native")
     if args.components is not None and args.components < 1:
         raise ValueError(f"--components must be >= 1, got {args.components}")
-    refuse_existing(dst, args.force)
-    if dst.resolve() == src.resolve():
-        raise ValueError(f"{dst}: the output is the source")
+    # DST is never SRC, inside it or a folder holding it, and --force replaces only an output of DST's kind.
+    check_output(dst, inputs=[src], force=args.force,
+                 replaces={"npy": "npy", "btf": "btf", "native": "store"}.get(layout, "angle-folders"))
     kind = detect_layout(src)
     kwargs = {}
     if args.components is not None and layout != "btf":
         if kind != "ubo2014":
             raise ValueError(f"--components applies to UBO2014 .btf sources, {src} is {kind}")
         kwargs["components"] = args.components
-    btf = open_btf(src, **kwargs)
+    # The source's content hash is checked first: a damaged store is refused, never copied under a fresh hash.
+    btf = open_data(src, verify=not args.no_verify, **kwargs)
     t0 = time.perf_counter()
     if layout == "npy":
         nbytes = int(np.prod(btf.data.shape, dtype=np.int64)) * 4
@@ -91,8 +95,12 @@ def run(args) -> int:
             raise ValueError(f"{dst}: a dense float32 .npy of shape {tuple(btf.data.shape)} is {nbytes / 2**30:.1f} "
                              f"GiB (limit {NPY_LIMIT_BYTES >> 30} GiB); write a native store (a folder DST) or "
                              "pass --force-large")
+        from btfbench.data.io.native import check_free_space, reserve_blocks
+
+        check_free_space(dst.resolve().parent, nbytes, dst)
         with atomic_file(dst, overwrite=args.force) as tmp:
             out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=tuple(btf.data.shape))
+            reserve_blocks(tmp)  # ENOSPC now, never a SIGBUS in the memory-mapped writes below
             for v in range(btf.n_views):
                 out[v] = np.asarray(btf.data[v], dtype=np.float32)
             out.flush()

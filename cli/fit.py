@@ -157,7 +157,7 @@ def run(args) -> int:
 
     if not Path(args.data).exists():
         raise FileNotFoundError(f"{args.data}: does not exist")
-    out = check_output(args.output, inputs=[args.data], force=args.force)
+    out = check_output(args.output, inputs=[args.data], force=args.force, replaces="fit")
     model = model_from_args(args)
     btf = open_data(args.data, verify=not args.no_verify, allow_subset=args.allow_subset)
     lm_kwargs = {}

@@ -73,7 +73,8 @@ def run(args) -> int:
     from btfbench.cli.checks import check_output
 
     measured = measured_from_args(args)
-    out = check_output(args.output, force=args.force)
+    out = check_output(args.output, force=args.force,
+                       replaces="store" if args.layout == "native" else "angle-folders")
     if args.layout == "native" and args.texels > 128:
         # Too large to hold in memory (5 GB at 256^2): stream view by view into the native writer.
         from btfbench.data.synthetic import generate_to

@@ -46,17 +46,22 @@ def add_arguments(p) -> None:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--raw", default=None, help="also save the linear float image as .npy")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native store rendered as the raw model")
 
 
-def load_renderable(path):
-    """A :class:`btfbench.data.fit.Fit` from a fit folder or a ``.ptm`` file, or the raw fit of a data source."""
+def load_renderable(path, verify: bool = True):
+    """A :class:`btfbench.data.fit.Fit` from a fit folder or a ``.ptm`` file, or the raw fit of a data source
+    (read through :func:`btfbench.cli.checks.open_data`: its content hash checked unless ``verify`` is false,
+    NaN/Inf refused)."""
     from btfbench.data.fit import Fit
 
     if Fit.is_fit(path):
         from btfbench.models import load_fit
 
         return load_fit(path)
-    from btfbench.data.io import detect_layout, open_btf
+    from btfbench.cli.checks import open_data
+    from btfbench.data.io import detect_layout
 
     if detect_layout(path) == "ptm":  # a PTM file is already a fitted model (one view)
         from btfbench.data.io.ptm import load_ptm
@@ -65,7 +70,7 @@ def load_renderable(path):
 
     from btfbench.gpu.render import raw_fit_from_btf
 
-    return raw_fit_from_btf(open_btf(path))
+    return raw_fit_from_btf(open_data(path, verify=verify))
 
 
 def save_png(rgb, path) -> None:
@@ -91,11 +96,12 @@ def run(args) -> int:
     from btfbench.cli.checks import check_output
     from btfbench.data.files import atomic_file
 
-    out = check_output(args.output, inputs=[args.fit], force=args.force, create_parents=False, allow_inside=True)
+    out = check_output(args.output, inputs=[args.fit], force=args.force, create_parents=False, allow_inside=True,
+                       replaces="png")
     if args.raw:
         check_output(args.raw, inputs=[args.fit, args.output], force=args.force, flag="--raw",
-                     create_parents=False, allow_inside=True)
-    fit = load_renderable(args.fit)
+                     create_parents=False, allow_inside=True, replaces="npy")
+    fit = load_renderable(args.fit, verify=not args.no_verify)
     theta, phi = parse_direction(args.view)
     lights = parse_lights(args.light, point=args.point_light)
     index = None

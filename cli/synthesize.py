@@ -22,16 +22,17 @@ def add_arguments(p) -> None:
     p.add_argument("--wrap", action="store_true", help="the sample is a tileable tile (toroidal neighbourhoods)")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--force", action="store_true")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native store (trust the hash its sidecar records)")
 
 
 def run(args) -> int:
-    from btfbench.data.io import open_btf
     from btfbench.data.texsynth import save_index, synthesize
 
-    from btfbench.cli.checks import check_output
+    from btfbench.cli.checks import check_output, open_data
 
-    out = check_output(args.output, inputs=[args.data], force=args.force)
-    btf = open_btf(args.data)
+    out = check_output(args.output, inputs=[args.data], force=args.force, replaces="npz")
+    btf = open_data(args.data, verify=not args.no_verify)
     origin = getattr(args, "origin", None)
     origin = (0, 0) if origin is None else tuple(int(c) for c in str(origin).split(","))
     tindex = synthesize(btf, sample=args.sample, size=args.size, seed=args.seed, origin=origin,

@@ -64,6 +64,8 @@ def add_arguments(p) -> None:
                         "8-bit sRGB)")
     p.add_argument("--timeout", type=positive_float, default=120.0, help="seconds to wait for the browser")
     p.add_argument("--force", action="store_true", help="replace an existing --out folder or --screenshot file")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the content-hash check of a native store shown as the raw model")
 
 
 def _state(args, n_fits: int):
@@ -99,16 +101,17 @@ def run(args) -> int:
     for path in args.fit:
         if not Path(path).exists():
             raise FileNotFoundError(f"{path}: does not exist")
-    out = check_output(args.out, inputs=args.fit, force=args.force, flag="--out") if args.out else None
+    out = (check_output(args.out, inputs=args.fit, force=args.force, flag="--out", replaces="page") if args.out
+           else None)
     shot = None
     if args.screenshot:
         shot = check_output(args.screenshot, inputs=args.fit + ([args.out] if args.out else []), force=args.force,
-                            flag="--screenshot", create_parents=False, allow_inside=True)
+                            flag="--screenshot", create_parents=False, allow_inside=True, replaces="png")
     state: ViewState = _state(args, len(args.fit))
     if shot is not None and find_chromium() is None:
         raise BrowserUnavailableError(f"chromium not found: {INSTALL_HINT}")
 
-    fits = [load_renderable(p) for p in args.fit]
+    fits = [load_renderable(p, verify=not args.no_verify) for p in args.fit]
     labels = _labels(args.fit, fits)
     build = dict(labels=labels, dtype=args.dtype, state=state,
                  title="btfbench viewer: " + ", ".join(labels[:4]) + (" ..." if len(labels) > 4 else ""))

@@ -23,14 +23,53 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash"]
+__all__ = ["BTF", "content_hash", "NonFiniteScan"]
 
 
-def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_bytes: int = 64 << 20) -> str:
+class NonFiniteScan:
+    """Counts the NaN/Inf values of a ``[V, ...]`` array fed to it in chunks of whole views, ``scan(start, rows)``
+    (``rows``: views ``start, start + 1, ...``), and remembers the first one's ``(view, light, y, x, channel)``;
+    :meth:`scan_all` feeds a whole array view by view.  :func:`content_hash` takes one as ``on_chunk``, so a
+    verified read checks the values in the same pass as the hash."""
+
+    def __init__(self, shape):
+        self.shape = tuple(int(s) for s in shape)
+        self.count = 0
+        self.first: tuple[int, ...] | None = None
+
+    def __call__(self, start: int, rows) -> None:
+        rows = np.asarray(rows)
+        if rows.dtype.kind != "f":
+            return
+        bad = ~np.isfinite(rows)
+        n = int(np.count_nonzero(bad))
+        if n and self.first is None:
+            flat = int(np.flatnonzero(bad.reshape(-1))[0]) + start * int(np.prod(self.shape[1:], dtype=np.int64))
+            self.first = tuple(int(i) for i in np.unravel_index(flat, self.shape))
+        self.count += n
+
+    def scan_all(self, data) -> "NonFiniteScan":
+        for v in range(self.shape[0]):
+            self(v, np.asarray(data[v:v + 1]))
+        return self
+
+    def problem(self) -> str | None:
+        """The one-line problem for a refusal (None when every value is finite)."""
+        if not self.count:
+            return None
+        total = int(np.prod(self.shape, dtype=np.int64))
+        where = ", ".join(f"{k} {i}" for k, i in zip(("view", "light", "y", "x", "channel"), self.first))
+        return (f"{self.count} of {total} values are NaN or infinite (the first at {where}); btfbench refuses "
+                f"non-finite reflectance data (repair or crop the data)")
+
+
+def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_bytes: int = 64 << 20,
+                 on_chunk=None) -> str:
     """SHA-256 over the data values (as stored), shape, dtype and both direction sets, streamed in chunks.
 
     A lazily decoded source (``data`` with a ``content_hash()`` method, e.g. a UBO2014 file) hashes itself
-    without decoding every value.
+    without decoding every value.  ``on_chunk(start, rows)``, when given, sees every chunk of whole views
+    (a :class:`NonFiniteScan`); it is not called for a source that hashes itself.
     """
     own = getattr(data, "content_hash", None)
     if callable(own):
@@ -42,7 +81,10 @@ def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_
     flat = data.reshape(data.shape[0], -1) if data.ndim > 1 else data.reshape(1, -1)
     rows = max(1, chunk_bytes // max(1, flat[0].nbytes))
     for start in range(0, flat.shape[0], rows):
-        h.update(memoryview(np.ascontiguousarray(flat[start:start + rows])).cast("B"))  # no extra copy
+        chunk = np.ascontiguousarray(flat[start:start + rows])
+        h.update(memoryview(chunk).cast("B"))  # no extra copy
+        if on_chunk is not None:
+            on_chunk(start, chunk)
     return "sha256:" + h.hexdigest()
 
 

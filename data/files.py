@@ -38,7 +38,8 @@ from typing import Any, Iterator
 import numpy as np
 
 __all__ = ["read_sidecar", "has_sidecar", "tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
-           "replace_path", "json_default", "to_json", "json_safe", "refuse_existing"]
+           "replace_path", "json_default", "to_json", "json_safe", "refuse_existing", "OUTPUT_MARKER",
+           "write_marker", "read_marker", "output_kind", "check_readable", "check_name_length", "safe_name"]
 
 
 #: A temporary sibling without a process id in its name is stale after this many seconds.
@@ -136,11 +137,160 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def refuse_existing(path, overwrite: bool) -> Path:
-    """``path``; raises ``FileExistsError`` naming it when it exists and ``overwrite`` is false."""
+    """``path``; raises ``FileExistsError`` naming it when it exists and ``overwrite`` is false, and
+    ``FileExistsError`` too when it is a special file (a device, a FIFO, a socket): never replaced."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists (pass --force / overwrite=True to replace it)")
+    kind = _special_kind(path)
+    if kind is not None:
+        raise FileExistsError(f"{path}: is a {kind}, not a file or folder btfbench wrote; refusing to replace it")
     return path
+
+
+#: File of btfbench's own marker in the output folders that carry no sidecar of their own (run folders,
+#: UBO2003 folders written by btfbench): ``{"format": "btfbench-output", "kind": ..., ...}``.
+OUTPUT_MARKER = ".btfbench-output.json"
+_MARKER_FORMAT = "btfbench-output"
+
+#: The signatures of the files btfbench writes, by kind (``--force`` replaces a file only of the expected kind).
+_FILE_SIGNATURES = {"png": (b"\x89PNG\r\n\x1a\n",), "npy": (b"\x93NUMPY",), "npz": (b"PK\x03\x04", b"PK\x05\x06"),
+                    "json": (b"{", b"["), "btf": (b"!",)}
+
+#: Sidecars that mark a folder as a btfbench output: kind -> (file, its "format").
+_FOLDER_SIDECARS = {"store": ("meta.json", "btfbench-native"), "fit": ("fit.json", "btfbench-fit")}
+
+
+def _special_kind(path) -> str | None:
+    """``"FIFO"``, ``"character device"``, ``"block device"`` or ``"socket"`` for such a ``path`` (followed
+    through symlinks), else None (a regular file, a folder, a missing path)."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    for test, name in ((stat.S_ISFIFO, "FIFO"), (stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"),
+                       (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return name
+    return None
+
+
+def check_readable(path, what: str = "data") -> Path:
+    """``path``, refused (:class:`btfbench.data.errors.BTFFormatError`) when it is a FIFO, a device or a socket:
+    checked with ``stat`` only, never opened, so a FIFO never blocks the reader.  A missing path passes (the
+    caller reports it)."""
+    kind = _special_kind(path)
+    if kind is not None:
+        from btfbench.data.errors import BTFFormatError
+
+        raise BTFFormatError(path, f"is a {kind}, not a regular file or folder ({what} must be one)")
+    return Path(path)
+
+
+def write_marker(folder, kind: str, **fields) -> Path:
+    """Write btfbench's marker (:data:`OUTPUT_MARKER`) into ``folder``: it makes ``folder`` an output that
+    ``--force`` may replace (:func:`output_kind`); ``fields`` are recorded with it."""
+    path = Path(folder) / OUTPUT_MARKER
+    atomic_write_text(path, json.dumps({"format": _MARKER_FORMAT, "kind": kind, **fields}, default=json_default))
+    return path
+
+
+def read_marker(folder) -> dict | None:
+    """The marker :func:`write_marker` wrote into ``folder`` (None when there is none or it is unreadable)."""
+    path = Path(folder) / OUTPUT_MARKER
+    if _special_kind(path) is not None:
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("format") == _MARKER_FORMAT else None
+
+
+def _viewer_page(folder: Path) -> bool:
+    manifest = folder / "data" / "manifest.js"
+    if not (folder / "index.html").is_file() or not manifest.is_file() or _special_kind(manifest):
+        return False
+    try:
+        with open(manifest, "rb") as fh:
+            return b"btfbench-viewer" in fh.read(1 << 16)
+    except OSError:
+        return False
+
+
+def output_kind(path) -> str | None:
+    """Which btfbench output ``path`` is, from btfbench's own marks: a folder is ``"store"`` (native sidecar),
+    ``"fit"`` (fit sidecar), ``"page"`` (a viewer page), or the kind of its :data:`OUTPUT_MARKER` (``"run"``,
+    ``"angle-folders"``, ...); a regular file is the kind whose signature it starts with (``"png"``, ``"npy"``,
+    ``"npz"``, ``"json"``, ``"btf"``) or ``"file"``.  None for anything else (a folder without a mark, a device,
+    a FIFO, a missing path).  Never opens a special file."""
+    path = Path(path)
+    if not os.path.exists(path) or _special_kind(path) is not None:
+        return None
+    if path.is_dir():
+        for kind, (name, fmt) in _FOLDER_SIDECARS.items():
+            if _special_kind(path / name) is None and has_sidecar(path / name, fmt):
+                return kind
+        if _viewer_page(path):
+            return "page"
+        marker = read_marker(path)
+        return str(marker.get("kind")) if marker else None
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return None
+    for kind, signatures in _FILE_SIGNATURES.items():
+        if head.startswith(signatures):
+            return kind
+    return "file"
+
+
+#: The longest suffix a temporary sibling adds to a name (:func:`tmp_sibling`: ``.NAME.partial-PID@HOST-XXXXXXXX``,
+#: process ids up to 10 digits), plus the ``.parts`` folder of a distributed fit.
+_SIBLING_EXTRA = len(".") + len(".partial-") + 10 + len("@000000-") + 8 + len(".parts")
+
+
+def check_name_length(path, flag: str = "-o") -> None:
+    """Raise ``ValueError`` naming ``path`` when its name, with the suffix of the atomic writers' temporary
+    sibling, would exceed the file system's name limit (``NAME_MAX``, 255 bytes on most): checked before any
+    work, so the write never fails at the end naming a hidden temporary."""
+    path = Path(path)
+    folder = path.resolve().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        limit = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):
+        limit = 255
+    for part in path.parts[:-1]:
+        if len(os.fsencode(part)) > limit:
+            raise ValueError(f"{flag} {path}: the folder name {part[:40]!r}... is {len(os.fsencode(part))} bytes, "
+                             f"longer than the {limit} bytes the file system allows")
+    n = len(os.fsencode(path.name))
+    if n + _SIBLING_EXTRA > limit:
+        raise ValueError(f"{flag} {path}: the name is {n} bytes; the file system allows {limit} and the atomic "
+                         f"writer's temporary adds up to {_SIBLING_EXTRA}, so at most {limit - _SIBLING_EXTRA} "
+                         f"bytes fit (choose a shorter name)")
+
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,99}$")
+
+
+def safe_name(name, what: str, where=None) -> str:
+    """``name`` when it can be used as one file-name component inside an output folder (letters, digits,
+    ``. _ + -``, not starting with ``.`` or ``-``, at most 100 characters): no ``/``, ``\\``, ``..`` or
+    absolute path can make an output land outside its folder.  Otherwise :class:`btfbench.data.errors.
+    BTFFormatError` naming ``where`` (the config or data file the name comes from)."""
+    text = str(name)
+    if not _SAFE_NAME.match(text) or ".." in text:
+        from btfbench.data.errors import BTFFormatError
+
+        raise BTFFormatError(where, f"{what} {text!r} cannot be used in file names (letters, digits and . _ + - "
+                                    f"only, not starting with '.' or '-', no '..', at most 100 characters)")
+    return text
 
 
 def replace_path(tmp: Path, path: Path) -> None:
@@ -211,10 +361,13 @@ def read_sidecar(path, fmt: str, missing: str) -> dict:
     from btfbench.data.errors import BTFFormatError
 
     path = Path(path)
+    check_readable(path, "a sidecar")
     try:
         meta = json.loads(path.read_text())
     except FileNotFoundError:
         raise BTFFormatError(path, f"missing ({missing})") from None
+    except UnicodeDecodeError as exc:
+        raise BTFFormatError(path, f"not UTF-8 text (byte {exc.start}): not a JSON sidecar") from None
     except (OSError, ValueError) as exc:
         raise BTFFormatError(path, f"unreadable JSON: {exc}") from None
     if not isinstance(meta, dict) or meta.get("format") != fmt:
@@ -224,7 +377,10 @@ def read_sidecar(path, fmt: str, missing: str) -> dict:
 
 
 def has_sidecar(path, fmt: str) -> bool:
-    """True when ``path`` is a readable JSON object whose ``"format"`` is ``fmt`` (never raises)."""
+    """True when ``path`` is a readable JSON object whose ``"format"`` is ``fmt`` (never raises; never opens a
+    FIFO or a device)."""
+    if _special_kind(path) is not None:
+        return False
     try:
         meta = json.loads(Path(path).read_text())
     except (OSError, ValueError):

@@ -26,7 +26,7 @@ import numpy as np
 
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import atomic_folder, has_sidecar, json_default, read_sidecar
+from btfbench.data.files import atomic_folder, check_readable, has_sidecar, json_default, read_sidecar
 
 __all__ = ["Fit", "FIT_FORMAT", "FIT_VERSION", "STAT_NAMES"]
 
@@ -130,9 +130,11 @@ class Fit:
 
     @staticmethod
     def load(path) -> "Fit":
-        """Read a fit folder; any unreadable or inconsistent file raises :class:`BTFFormatError` naming it."""
+        """Read a fit folder; any unreadable or inconsistent file, or a parameter or colour array holding NaN/Inf,
+        raises :class:`BTFFormatError` naming it."""
         path = Path(path)
         meta_path = path / "fit.json"
+        check_readable(path / "params.npz", "a fit's params.npz")
         meta = read_sidecar(meta_path, FIT_FORMAT, "not a btfbench fit")
         if meta.get("version", 1) > FIT_VERSION:
             raise BTFFormatError(meta_path, f"version {meta['version']} is newer than this btfbench reads "
@@ -150,6 +152,12 @@ class Fit:
             raise BTFFormatError(npz, "missing") from None
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             raise BTFFormatError(npz, f"unreadable ({type(exc).__name__}: {exc})") from None
+        arrays = dict(params, **({"colour": colour} if colour is not None else {}))
+        for name, arr in arrays.items():  # a fit never holds NaN/Inf (save refuses them): damaged or edited
+            if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+                bad = int(np.count_nonzero(~np.isfinite(arr)))
+                raise BTFFormatError(npz, f"{'parameter ' + repr(name) if name != 'colour' else 'the colour array'} "
+                                          f"holds {bad} non-finite values (NaN/Inf): not a usable fit")
         try:
             view_sampling = Sampling.from_json(meta["view_sampling"])
             light_sampling = Sampling.from_json(meta["light_sampling"])

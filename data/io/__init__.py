@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import check_readable
 from btfbench.data.io.native import is_native, load_native, save_native
 
 __all__ = ["open_btf", "detect_layout", "load_native", "save_native"]
@@ -15,7 +16,7 @@ __all__ = ["open_btf", "detect_layout", "load_native", "save_native"]
 
 def detect_layout(path) -> str:
     """One of ``native``, ``ubo2003``, ``utia``, ``rti``, ``ptm``, ``ubo2014``; raises :class:`BTFFormatError`."""
-    p = Path(path)
+    p = check_readable(path)
     if not p.exists():
         raise BTFFormatError(p, "does not exist")
     if p.is_file():

@@ -23,6 +23,7 @@ import numpy as np
 
 from btfbench.data.colour import srgb_decode, srgb_encode
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import check_readable
 
 __all__ = ["read_linear_rgb", "write_srgb", "decode_lut", "quantise_srgb", "quantisation_error_bound", "box_downsample",
            "ArraySink", "exr_available"]
@@ -219,7 +220,7 @@ def read_linear_rgb(path) -> np.ndarray:
     PNG/JPEG (8 or 16 bit, grey or RGB, alpha dropped) are sRGB-decoded; ``.exr`` is read as linear.
     Raises :class:`BTFFormatError` naming the file for unreadable data or non-finite/negative values.
     """
-    path = Path(path)
+    path = check_readable(path, "an image")
     if path.suffix.lower() == ".exr":
         img = _read_exr(path)
         if not np.all(np.isfinite(img)):

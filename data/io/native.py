@@ -32,10 +32,10 @@ import numpy as np
 from btfbench.data.container import BTF, content_hash
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import clean_stale, has_sidecar, read_sidecar, replace_path, tmp_sibling
+from btfbench.data.files import check_readable, clean_stale, has_sidecar, read_sidecar, replace_path, tmp_sibling
 
 __all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter", "verify_content", "recorded_hash",
-           "check_free_space"]
+           "check_free_space", "reserve_blocks"]
 
 #: Head-room kept free beyond the array itself (sidecar, truth.npz, the file system's own needs).
 _FREE_MARGIN_BYTES = 16 << 20
@@ -91,7 +91,7 @@ class NativeWriter:
             self._tmp.mkdir(parents=True)
             self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype,
                                                   shape=self.shape)
-            _reserve(self._tmp / "data.npy")
+            reserve_blocks(self._tmp / "data.npy")
         except BaseException:
             self._discard()
             raise
@@ -132,6 +132,7 @@ class NativeWriter:
                 "content_hash": digest,
                 "meta": self.meta,
             }
+            sidecar["meta_hash"] = metadata_hash(sidecar)
             with open(self._tmp / "meta.json", "w") as fh:
                 fh.write(json.dumps(sidecar, indent=1))
                 fh.flush()
@@ -147,7 +148,7 @@ class NativeWriter:
         return self.path
 
 
-def _reserve(file: Path) -> None:
+def reserve_blocks(file: Path) -> None:
     """Allocate the blocks of the (sparse) memmap file now: ENOSPC here instead of SIGBUS in a later write."""
     if not hasattr(os, "posix_fallocate"):
         return
@@ -162,22 +163,52 @@ def _reserve(file: Path) -> None:
         os.close(fd)
 
 
+#: The sidecar entries :func:`metadata_hash` covers: everything that describes the data besides the data itself.
+_HASHED_ENTRIES = ("name", "shape", "dtype", "layout", "view_sampling", "light_sampling", "colour_space", "source",
+                   "content_hash", "meta")
+
+
+def metadata_hash(sidecar: dict) -> str:
+    """SHA-256 of the sidecar's descriptive entries (:data:`_HASHED_ENTRIES`: name, shape, samplings, the free
+    ``meta`` with its seed, texels and generator settings, and the content hash), as canonical JSON: recorded as
+    ``meta_hash``, so an edited sidecar fails :func:`verify_content` as changed data does.  Stores written
+    before it was recorded have none and are verified on their content hash alone."""
+    import hashlib
+
+    body = {k: sidecar.get(k) for k in _HASHED_ENTRIES}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, default=str)
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+
 def recorded_hash(btf: BTF) -> str | None:
     """The content hash the native sidecar of ``btf`` recorded (None for a BTF not read from a native store)."""
     return getattr(btf, "_recorded_hash", None)
 
 
-def verify_content(btf: BTF) -> str:
+def verify_content(btf: BTF, finite: bool = False) -> str:
     """Recompute ``btf``'s content hash and return it; raises :class:`BTFFormatError` when it differs from the
-    hash its native sidecar recorded.  Afterwards ``btf.content_hash`` is the verified value, so caches keyed on
-    it never serve a result for changed data.  A BTF not read from a native store is hashed from its data."""
-    actual = content_hash(btf.data, btf.views, btf.lights)
+    hash its native sidecar recorded, or when the sidecar's descriptive entries no longer match the
+    ``meta_hash`` it recorded (:func:`metadata_hash`: the sidecar was edited).  Afterwards ``btf.content_hash``
+    is the verified value, so caches keyed on it never serve a result for changed data.  A BTF not read from a
+    native store is hashed from its data.  ``finite``: also refuse NaN/Inf values, checked in the same pass."""
+    from btfbench.data.container import NonFiniteScan
+
+    scan = NonFiniteScan(btf.data.shape) if finite else None
+    actual = content_hash(btf.data, btf.views, btf.lights, on_chunk=scan)
     btf._hash = actual
     recorded = recorded_hash(btf)
+    folder = Path(btf.meta.get("path", btf.name))
     if recorded is not None and recorded != actual:
-        where = Path(btf.meta.get("path", btf.name)) / "data.npy"
-        raise BTFFormatError(where, f"content hash mismatch: the sidecar records {recorded}, the data hashes to "
-                                    f"{actual} (the data changed after it was written)")
+        raise BTFFormatError(folder / "data.npy", f"content hash mismatch: the sidecar records {recorded}, the data "
+                                                  f"hashes to {actual} (the data changed after it was written)")
+    sidecar = getattr(btf, "_sidecar", None)
+    if sidecar is not None and sidecar.get("meta_hash") is not None and metadata_hash(sidecar) != sidecar["meta_hash"]:
+        raise BTFFormatError(folder / "meta.json", "metadata hash mismatch: the sidecar's entries (name, shape, "
+                                                   "samplings, meta) changed after the store was written")
+    if scan is not None and getattr(btf.data, "content_hash", None) is not None:
+        scan.scan_all(btf.data)  # a source that hashes itself (UBO2014): its values are scanned on their own
+    if scan is not None and scan.problem():
+        raise BTFFormatError(folder / "data.npy" if recorded is not None else folder, scan.problem())
     return actual
 
 
@@ -201,12 +232,24 @@ def load_native(path, mmap: bool = True, verify: bool = False) -> BTF:
     meta_path = p / "meta.json"
     sidecar = read_sidecar(meta_path, FORMAT, "not a btfbench native BTF")
     data_path = p / "data.npy"
+    check_readable(data_path, "a store's data.npy")
+    if data_path.is_file() and data_path.stat().st_size == 0:
+        raise BTFFormatError(data_path, "empty file (0 bytes): the store's data array is missing")
     try:
-        data = np.load(data_path, mmap_mode="r" if mmap else None)
+        data = np.load(data_path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except FileNotFoundError:
         raise BTFFormatError(data_path, "missing data array") from None
+    except IsADirectoryError:
+        raise BTFFormatError(data_path, "is a folder, not a .npy array") from None
     except ValueError as exc:
+        if "pickle" in str(exc):
+            raise BTFFormatError(data_path, "holds pickled Python objects, not a float array (btfbench never "
+                                            "unpickles data: it could run code)") from None
         raise BTFFormatError(data_path, f"unreadable array: {exc}") from None
+    except EOFError:
+        raise BTFFormatError(data_path, "truncated .npy file (it ends inside its header)") from None
+    if data.dtype not in (np.float32, np.float16):
+        raise BTFFormatError(data_path, f"dtype {data.dtype} is not float32 or float16")
     if list(data.shape) != list(sidecar["shape"]):
         raise BTFFormatError(data_path, f"shape {list(data.shape)} disagrees with sidecar {sidecar['shape']}")
     truth = {}
@@ -226,6 +269,7 @@ def load_native(path, mmap: bool = True, verify: bool = False) -> BTF:
     )
     btf._hash = sidecar.get("content_hash")
     btf._recorded_hash = btf._hash
+    btf._sidecar = sidecar
     if verify:
         verify_content(btf)
     return btf

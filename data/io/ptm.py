@@ -61,7 +61,7 @@ import numpy as np
 
 from btfbench.data.colour import LUMINANCE_WEIGHTS, srgb_decode
 from btfbench.data.directions import Sampling
-from btfbench.data.files import atomic_write_bytes
+from btfbench.data.files import atomic_write_bytes, check_readable
 from btfbench.data.fit import Fit
 from btfbench.data.errors import BTFFormatError
 
@@ -228,7 +228,7 @@ def _decode_jpeg_planes(path: Path, r: _Reader, n: int, width: int, height: int)
 
 def read_ptm(path) -> PTMFile:
     """Parse a ``.ptm`` file (see the module docstring); raises :class:`BTFFormatError` naming the problem."""
-    path = Path(path)
+    path = check_readable(path, "a .ptm file")
     try:
         blob = path.read_bytes()
     except OSError as exc:

@@ -39,6 +39,7 @@ import numpy as np
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, from_vectors
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import check_readable
 from btfbench.data.io.images import ArraySink, box_downsample, read_linear_rgb
 
 __all__ = ["RTIWarning", "LightList", "read_lp", "read_rti", "write_rti", "find_lp", "VIEW_SAMPLING_NAME"]
@@ -100,6 +101,7 @@ def _resolve(lp: Path, name: str) -> Path | None:
 def read_lp(path) -> LightList:
     """Parse and check an ``.lp`` light list (see the module docstring for the quirks handled)."""
     lp = find_lp(path)
+    check_readable(lp, "a light list")
     try:
         text = lp.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:

@@ -35,7 +35,7 @@ import numpy as np
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, ubo2003
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import atomic_folder
+from btfbench.data.files import atomic_folder, write_marker
 from btfbench.data.io.images import ArraySink, read_linear_rgb, write_exr, write_srgb
 
 __all__ = ["looks_like", "parse_name", "read_ubo2003", "write_ubo2003", "read_angle_folders",
@@ -235,6 +235,7 @@ def write_angle_folders(btf: BTF, path, name: Callable[[int, int, int, int, int]
                     write_exr(target, img)
                 else:
                     write_srgb(target, img, bits=bits, quality=quality)
+        write_marker(tmp, "angle-folders", name=btf.name)  # lets --force replace it later
     return Path(path)
 
 

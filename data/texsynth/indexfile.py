@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import atomic_file
+from btfbench.data.files import atomic_file, check_readable
 
 __all__ = ["INDEX_FORMAT", "TextureIndex", "save_index", "load_index", "lookup"]
 
@@ -85,7 +85,7 @@ def save_index(tindex: TextureIndex, path, overwrite: bool = False) -> Path:
 
 def load_index(path) -> TextureIndex:
     """Read and validate an index file; any problem raises :class:`BTFFormatError` naming the file."""
-    path = Path(path)
+    path = check_readable(path, "an index file")
     if not path.is_file():
         raise BTFFormatError(path, "index file does not exist")
     try:

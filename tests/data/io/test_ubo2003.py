@@ -75,7 +75,7 @@ def test_full_sampling_maps_onto_ubo2003(tmp_path, rng):
 def test_angles_come_from_names_not_running_numbers(tmp_path, rng):
     btf = small_btf(rng, view_ids=(0, 5))
     write_ubo2003(btf, tmp_path / "u")
-    for view in (tmp_path / "u").iterdir():
+    for view in (p for p in (tmp_path / "u").iterdir() if p.is_dir()):    # btfbench's marker file beside them
         files = sorted(view.iterdir())
         for k, f in enumerate(files):  # reverse the running numbers
             f.rename(view / f"tmp{k}")
