@@ -267,8 +267,12 @@ _EVALUATE = {"klobe": _luminance_klobe, "ptm": _luminance_ptm, "lafortune": _lum
 
 
 def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float = 1.0, dtype: str = "f32",
-          index=None, cube_resolution: int | None = None) -> np.ndarray:
+          index=None, cube_resolution: int | None = None, filter: str = "bilinear") -> np.ndarray:
     """Linear RGB ``[S, S, 3]`` float32 of ``fit`` on a G-buffer (0 outside ``gbuffer["mask"]``).
+
+    ``filter``: ``"bilinear"`` evaluates the model at the 4 texels of :func:`bilinear_stencil` and blends the
+    resulting radiance (not the parameters) with its weights; ``"nearest"`` evaluates the one texel of
+    :func:`texel_coordinates`.  The shader does the same (``TEXEL_FILTER``).
 
     ``cube_resolution``: None evaluates the exact 4-nearest weights (:func:`btfbench.data.directions.nearest4`) per
     pixel; an int instead reads them from the cube-map tables of that size the shader samples
@@ -316,24 +320,30 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     e = np.stack(e_list, axis=1)                                         # [P, nl, 3]
 
     h, w = fit.texel_shape
-    row, col = texel_coordinates(np.asarray(gbuffer["uv"])[mask], tiling, (h, w), index)
+    rows, cols, taps = texel_stencil(np.asarray(gbuffer["uv"])[mask], tiling, (h, w), index, filter)   # [P, K]
     if fit.per_view:
         ids, wv = _neighbours(fit.view_sampling, v, cube_resolution)                       # [P, 4]
     else:
         ids, wv = np.zeros((len(pos), 1), np.int64), np.ones((len(pos), 1))
-    value = evaluate(p, ids, row, col, l, v, fit, cube_resolution)
-    if model.rgb_native:
-        field = np.einsum("pvlc,plc->pvc", value, e)
-    else:
-        colour = to_storage(fit.colour, dtype).astype(np.float64)
-        colour = colour[ids, row[:, None], col[:, None]] if colour.ndim == 4 else colour[row, col][:, None]
-        field = np.einsum("pvl,plc->pvc", value, e) * colour
-    out[mask] = np.einsum("pv,pvc->pc", wv, field)
+    colour = None if model.rgb_native else to_storage(fit.colour, dtype).astype(np.float64)
+    radiance = np.zeros((len(pos), 3))
+    for k in range(rows.shape[1]):                                       # the model's radiance per texel tap
+        row, col = rows[:, k], cols[:, k]
+        value = evaluate(p, ids, row, col, l, v, fit, cube_resolution)
+        if model.rgb_native:
+            field = np.einsum("pvlc,plc->pvc", value, e)
+        else:
+            c = colour[ids, row[:, None], col[:, None]] if colour.ndim == 4 else colour[row, col][:, None]
+            field = np.einsum("pvl,plc->pvc", value, e) * c
+        radiance += taps[:, k, None].astype(np.float64) * np.einsum("pv,pvc->pc", wv, field)
+    out[mask] = radiance
     return out
 
 
 def render_cpu(fit, scene: str, camera: Camera, lights: list[Light], size=512, tiling: float = 1.0,
-               dtype: str = "f32", index=None, gbuffer: dict | None = None, cube_resolution: int | None = None):
-    """``(rgb [S, S, 3] float32, mask [S, S] bool)`` without GL (analytic G-buffer unless one is given)."""
+               dtype: str = "f32", index=None, gbuffer: dict | None = None, cube_resolution: int | None = None,
+               filter: str = "bilinear"):
+    """``(rgb [S, S, 3] float32, mask [S, S] bool)`` without GL (analytic G-buffer unless one is given;
+    ``filter`` as in :func:`shade`)."""
     gb = gbuffer if gbuffer is not None else raycast_gbuffer(scene, camera, size)
-    return shade(fit, gb, camera, lights, tiling, dtype, index, cube_resolution), gb["mask"]
+    return shade(fit, gb, camera, lights, tiling, dtype, index, cube_resolution, filter), gb["mask"]

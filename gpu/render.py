@@ -25,13 +25,17 @@ def raw_fit_from_btf(btf):
 
 def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list[Light] | None = None,
            size: int = 512, tiling: float = 1.0, dtype: str = "f32", device: str = "gl", index=None,
-           cube_resolution: int = 128):
+           cube_resolution: int = 128, filter: str = "bilinear"):
     """Render ``fit`` (a :class:`btfbench.data.fit.Fit`) -> ``(rgb [S, S, 3] float32, mask [S, S] bool)``.
 
     ``device="gl"``: the GLSL renderer (:class:`btfbench.gpu.renderer.GLRenderer`, needs EGL).  ``device="cpu"``: the
     numpy reference (:mod:`btfbench.gpu.reference`) on an analytic G-buffer, exact 4-nearest weights, no GL at all.
-    Defaults: camera and one light of intensity 1 at the pole.
+    ``filter``: texel filter, ``"bilinear"`` (the model's radiance at the 4 nearest texels, blended) or
+    ``"nearest"``.  Defaults: camera and one light of intensity 1 at the pole.
     """
+    from btfbench.gpu.renderer import check_filter
+
+    check_filter(filter)
     camera = camera or Camera()
     lights = lights or [Light.directional(0.0, 0.0)]
     if device == "gl":
@@ -39,7 +43,7 @@ def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list
 
         r = GLRenderer(fit, dtype=dtype, cube_resolution=cube_resolution, index=index)
         try:
-            return r.render(scene, camera, lights, size, tiling)
+            return r.render(scene, camera, lights, size, tiling, filter)
         finally:
             r.release()
     if device == "cpu":
@@ -47,5 +51,5 @@ def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list
         from btfbench.gpu.renderer import check_index
 
         idx = None if index is None else check_index(index, fit.texel_shape)
-        return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx)
+        return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx, filter=filter)
     raise ValueError(f"unknown device {device!r}; use gl or cpu")

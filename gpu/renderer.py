@@ -6,7 +6,9 @@ Usage::
     rgb, mask = r.render("sphere", Camera(60, 30), [Light.directional(45, 90)], size=512)
 
 ``rgb`` ``[size, size, 3]`` float32 linear radiance, row 0 = top of the image; ``mask`` ``[size, size]`` bool
-(pixels covered by the surface).  See ``gpu/shaders/btf.frag.glsl`` for the equation (paper eq. 3, the
+(pixels covered by the surface).  ``filter``: ``"bilinear"`` (default) blends the model's radiance at the 4
+texels around each pixel's uv (:func:`btfbench.gpu.reference.bilinear_stencil`), ``"nearest"`` shades the one
+texel the uv falls in.  See ``gpu/shaders/btf.frag.glsl`` for the equation (paper eq. 3, the
 cosine already inside the BTF) and :mod:`btfbench.gpu.packing` for the texture layouts.  The model's GLSL hook
 comes from the model (``glsl_hook``, :func:`btfbench.gpu.program.model_hook`).
 """
@@ -23,9 +25,11 @@ from btfbench.gpu.scene import Camera, Light, image_size, make_mesh
 from btfbench.models.base import TextureLayers
 from btfbench.models.raw import light_sampling_of
 
-__all__ = ["GLRenderer", "MAX_LIGHTS", "plane_view_projection", "check_index"]
+__all__ = ["GLRenderer", "MAX_LIGHTS", "FILTERS", "plane_view_projection", "check_index", "check_filter"]
 
 MAX_LIGHTS = 8
+#: Texel filters, as the shader's build define ``TEXEL_FILTER`` (``gpu/shaders/frame.glsl``).
+FILTERS = {"nearest": 0, "bilinear": 1}
 
 # Texture units of the shading program.
 _UNITS = {"u_params": 0, "u_colour": 1, "u_view_a": 2, "u_view_b": 3, "u_light_a": 4, "u_light_b": 5,
@@ -49,6 +53,13 @@ def check_index(index, texels: tuple[int, int]) -> np.ndarray:
     if idx.size and (idx.min() < 0 or idx[..., 0].max() >= h or idx[..., 1].max() >= w):
         raise ValueError(f"index texture points outside the {h}x{w} sample")
     return np.ascontiguousarray(idx.astype(np.int32))
+
+
+def check_filter(filter: str) -> str:
+    """``filter`` if it is one of :data:`FILTERS`, else ``ValueError`` naming the known ones."""
+    if filter not in FILTERS:
+        raise ValueError(f"unknown texel filter {filter!r}; known: {', '.join(FILTERS)}")
+    return filter
 
 
 class GLRenderer:
@@ -94,18 +105,21 @@ class GLRenderer:
         self._fbos = {}
 
     # --- GL objects -----------------------------------------------------------------------------------
-    def _shading_program(self, n_lights: int):
-        """The shading program for ``n_lights`` lights (compiled once per count, see btf.frag.glsl)."""
-        if n_lights not in self._programs:
-            prog = self._keep(build_program(self.ctx, "btf.vert.glsl", "btf.frag.glsl",
-                                            dict(self._defines, N_LIGHTS=n_lights), includes=self.packed.includes))
+    def _shading_program(self, n_lights: int, filter: str = "bilinear"):
+        """The shading program for ``n_lights`` lights and texel ``filter`` (compiled once per pair, see
+        btf.frag.glsl)."""
+        key = (n_lights, check_filter(filter))
+        if key not in self._programs:
+            defines = dict(self._defines, N_LIGHTS=n_lights, TEXEL_FILTER=FILTERS[filter])
+            prog = self._keep(build_program(self.ctx, "btf.vert.glsl", "btf.frag.glsl", defines,
+                                            includes=self.packed.includes))
             for name, unit in _UNITS.items():
                 if name in prog:
                     prog[name].value = unit
             if "u_texels" in prog:
                 prog["u_texels"].value = (self.packed.texels[1], self.packed.texels[0])
-            self._programs[n_lights] = prog
-        return self._programs[n_lights]
+            self._programs[key] = prog
+        return self._programs[key]
 
     def _keep(self, obj):
         self._objects.append(obj)
@@ -169,16 +183,18 @@ class GLRenderer:
             program["u_view_projection"].write(vp.T.astype(np.float32).tobytes())
         return ortho
 
-    def draw(self, scene: str, camera: Camera, lights: list[Light], size, tiling: float = 1.0):
+    def draw(self, scene: str, camera: Camera, lights: list[Light], size, tiling: float = 1.0,
+             filter: str = "bilinear"):
         """Render into this renderer's float framebuffer (no read-back; for timing).  Returns the framebuffer.
 
-        ``size``: int (square) or ``(width, height)``; the plane scene is stretched to fill any aspect.
+        ``size``: int (square) or ``(width, height)``; the plane scene is stretched to fill any aspect;
+        ``filter``: texel filter, ``"bilinear"`` | ``"nearest"`` (module docstring).
         """
         import moderngl
 
         if not 0 < len(lights) <= MAX_LIGHTS:
             raise ValueError(f"need 1..{MAX_LIGHTS} lights, got {len(lights)}")
-        self.program = self._shading_program(len(lights))
+        self.program = self._shading_program(len(lights), filter)
         ortho = self._camera_uniforms(self.program, scene, camera, size)
         self._set("u_orthographic", int(ortho))
         self._set("u_view_dir", tuple(camera.direction.astype(np.float32)))
@@ -201,9 +217,11 @@ class GLRenderer:
         self._vao(scene, self.program).render(moderngl.TRIANGLES)
         return fbo
 
-    def render(self, scene: str, camera: Camera, lights: list[Light], size=512, tiling: float = 1.0):
-        """``(rgb [H, W, 3] float32, mask [H, W] bool)``, row 0 = top of the image (``size`` as in draw)."""
-        fbo = self.draw(scene, camera, lights, size, tiling)
+    def render(self, scene: str, camera: Camera, lights: list[Light], size=512, tiling: float = 1.0,
+               filter: str = "bilinear"):
+        """``(rgb [H, W, 3] float32, mask [H, W] bool)``, row 0 = top of the image (``size``, ``filter`` as in
+        draw)."""
+        fbo = self.draw(scene, camera, lights, size, tiling, filter)
         img = _read(fbo, 0, size)
         return img[..., :3].copy(), img[..., 3] > 0.5
 
@@ -230,16 +248,16 @@ class GLRenderer:
         self.ctx.finish()
 
     def time_frames(self, scene: str, camera: Camera, lights: list[Light], size, frames: int = 60,
-                    warmup: int = 5, tiling: float = 1.0) -> float:
+                    warmup: int = 5, tiling: float = 1.0, filter: str = "bilinear") -> float:
         """Seconds per frame: ``warmup`` draws, then ``frames`` draws timed up to one glFinish."""
         import time
 
         for _ in range(warmup):
-            self.draw(scene, camera, lights, size, tiling)
+            self.draw(scene, camera, lights, size, tiling, filter)
         self.finish()
         t0 = time.perf_counter()
         for _ in range(frames):
-            self.draw(scene, camera, lights, size, tiling)
+            self.draw(scene, camera, lights, size, tiling, filter)
         self.finish()
         return (time.perf_counter() - t0) / max(frames, 1)
 

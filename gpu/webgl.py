@@ -50,7 +50,7 @@ import numpy as np
 from btfbench.gpu.cubemap import interpolation_cubemaps
 from btfbench.gpu.packing import pack_fit
 from btfbench.gpu.program import load_source
-from btfbench.gpu.renderer import MAX_LIGHTS
+from btfbench.gpu.renderer import FILTERS, MAX_LIGHTS, check_filter
 from btfbench.gpu.scene import SCENES, make_mesh
 from btfbench.models.raw import light_sampling_of
 
@@ -149,10 +149,11 @@ def _epilogue() -> str:
     return (VIEWER_DIR / "srgb.glsl").read_text() + (VIEWER_DIR / "epilogue.frag.glsl").read_text()
 
 
-def es_shaders(packed) -> dict[str, str]:
+def es_shaders(packed, filter: str = "bilinear") -> dict[str, str]:
     """``{"vertex", "fragment"}`` GLSL ES 3.00 sources of the shading program of a
-    :class:`btfbench.gpu.packing.PackedFit` (its defines and hook; ``USE_INDEX`` 0; no ``N_LIGHTS``)."""
-    defines = dict(packed.defines, USE_INDEX=0)
+    :class:`btfbench.gpu.packing.PackedFit` (its defines and hook; ``USE_INDEX`` 0; no ``N_LIGHTS``; texel
+    ``filter`` ``"bilinear"`` | ``"nearest"`` as the desktop renderer's, :data:`btfbench.gpu.renderer.FILTERS`)."""
+    defines = dict(packed.defines, USE_INDEX=0, TEXEL_FILTER=FILTERS[check_filter(filter)])
     vertex = load_source("btf.vert.glsl", defines, includes=packed.includes)
     fragment = load_source("btf.frag.glsl", defines, includes=packed.includes)
     return {"vertex": to_es(vertex, "vertex", "btf.vert.glsl"),
@@ -242,9 +243,10 @@ class _Blobs:
         return name
 
 
-def _fit_entry(fit, label: str, dtype: str, cube_resolution: int, blobs: _Blobs, index: int) -> dict:
+def _fit_entry(fit, label: str, dtype: str, cube_resolution: int, blobs: _Blobs, index: int,
+               filter: str = "bilinear") -> dict:
     packed = pack_fit(fit, dtype)
-    shaders = es_shaders(packed)
+    shaders = es_shaders(packed, filter)
     textures = {"u_params": {"kind": "array", "blob": blobs.add(f"fit{index}-params", packed.params)}}
     if packed.colour is not None:
         textures["u_colour"] = {"kind": "array", "blob": blobs.add(f"fit{index}-colour", packed.colour)}
@@ -270,14 +272,14 @@ def _js_string(value) -> str:
 
 
 def build_page(fits, out_dir, *, labels=None, dtype: str = "f32", cube_resolution: int = 128, embed: bool = True,
-               state: ViewState | None = None, title: str = "btfbench viewer") -> Path:
+               state: ViewState | None = None, title: str = "btfbench viewer", filter: str = "bilinear") -> Path:
     """Write the viewer page of ``fits`` (:class:`btfbench.data.fit.Fit` s) into the existing folder ``out_dir``.
 
     ``labels``: one name per fit (default: the model ids); ``dtype``: parameter texture storage ``f32`` | ``f16``;
     ``cube_resolution``: texels per cube-map face (the desktop renderer's default 128, so frames match
     ``btfbench render``); ``embed``: blobs as base64 scripts (works from ``file://``), else ``.bin`` files for
-    :func:`serve`; ``state``: the initial frame (default: the fits side by side, up to :data:`MAX_PANELS`).
-    Returns ``out_dir / "index.html"``.
+    :func:`serve`; ``state``: the initial frame (default: the fits side by side, up to :data:`MAX_PANELS`);
+    ``filter``: texel filter of the shading programs (as ``btfbench render --filter``).  Returns ``out_dir / "index.html"``.
     """
     fits = list(fits)
     if not fits:
@@ -288,7 +290,9 @@ def build_page(fits, out_dir, *, labels=None, dtype: str = "f32", cube_resolutio
     state = (state or ViewState(panels=list(range(min(len(fits), MAX_PANELS))))).check(len(fits))
     out = Path(out_dir)
     blobs = _Blobs()
-    entries = [_fit_entry(f, lab, dtype, cube_resolution, blobs, i) for i, (f, lab) in enumerate(zip(fits, labels))]
+    check_filter(filter)
+    entries = [_fit_entry(f, lab, dtype, cube_resolution, blobs, i, filter)
+               for i, (f, lab) in enumerate(zip(fits, labels))]
     meshes = {}
     for scene in SCENES:
         mesh = make_mesh(scene)

@@ -15,7 +15,8 @@
 // light intensity / distance^2.
 //
 // Build-time defines (gpu/packing.py): MODEL (hook file models/{MODEL}.glsl), PER_VIEW, PARAM_GROUPS,
-// N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, N_LIGHTS and the hook's own (LOBES, COMPONENTS...).
+// N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, N_LIGHTS and the hook's own (LOBES, COMPONENTS...);
+// TEXEL_FILTER (frame.glsl: 0 nearest texel, 1 the model's outputs at the 4 nearest texels blended bilinearly).
 // N_LIGHTS is compiled in (one program per light count): a loop bounded by a uniform runs ~4x slower
 // on llvmpipe than the unrolled constant loop.
 #ifndef LIGHT_INTERP
@@ -57,7 +58,9 @@ uniform vec3 u_light_rgb[N_LIGHTS];
 
 void main() {
     mat3 tbn = tangent_frame(f_normal, f_tangent);
-    ivec2 texel = texel_of(f_uv * u_tiling);
+    ivec2 taps[N_TAPS];
+    float tap_w[N_TAPS];
+    texel_taps(f_uv * u_tiling, taps, tap_w);
 
     vec3 v_world = u_orthographic != 0 ? u_view_dir : normalize(u_eye - f_position);
     vec3 v = to_tangent(tbn, v_world);
@@ -102,19 +105,24 @@ void main() {
         // No skip of zero weights: the branch-free loop is ~15 % faster on llvmpipe, and a zero weight times
         // the (finite) value of a valid field id adds exactly 0.
         int field = view_ids[k];
-        model_load(field, texel);
         vec3 field_sum = vec3(0.0);
-        for (int i = 0; i < N_LIGHTS; ++i) {
-            if (l_dir[i].z <= 0.0) continue;
+        // the model's radiance at each texel tap, blended with the filter's weights (one tap: nearest)
+        for (int t = 0; t < N_TAPS; ++t) {
+            model_load(field, taps[t]);
+            vec3 tap_sum = vec3(0.0);
+            for (int i = 0; i < N_LIGHTS; ++i) {
+                if (l_dir[i].z <= 0.0) continue;
 #if RGB_NATIVE
-            field_sum += model_rgb(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+                tap_sum += model_rgb(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
 #else
-            field_sum += model_luminance(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
+                tap_sum += model_luminance(l_dir[i], v, l_ids[i], l_w[i]) * l_rgb[i];
 #endif
-        }
+            }
 #if !RGB_NATIVE
-        field_sum *= texelFetch(u_colour, ivec3(texel, field), 0).rgb;
+            tap_sum *= texelFetch(u_colour, ivec3(taps[t], field), 0).rgb;
 #endif
+            field_sum += tap_w[t] * tap_sum;
+        }
         radiance += view_w[k] * field_sum;
     }
     out_colour = vec4(radiance, 1.0);

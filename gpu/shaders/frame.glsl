@@ -33,3 +33,54 @@ ivec2 texel_of(vec2 uv_tiled) {
     return min(ivec2(floor(f * vec2(u_texels))), u_texels - 1);
 #endif
 }
+
+// Texel filter (build define TEXEL_FILTER): 0 = nearest, one tap; 1 = bilinear, the 4 texels around the
+// uv with weights (1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy, wrapping at the edges (texel i's centre at
+// (i + 0.5) / n).  The program blends the model's OUTPUT at the taps, never its parameters (valid for
+// non-linear models).  With an index texture the stencil is over the index texels, each tap the sample
+// texel its index texel stores.  gpu/reference.py (bilinear_stencil) computes the same in float32.
+#ifndef TEXEL_FILTER
+#define TEXEL_FILTER 0
+#endif
+#if TEXEL_FILTER
+const int N_TAPS = 4;
+#else
+const int N_TAPS = 1;
+#endif
+
+// (column, row) of the sample texel at texel t of the stencil's grid (the index, or the sample itself).
+ivec2 stencil_texel(ivec2 t) {
+#if USE_INDEX
+    ivec2 rc = texelFetch(u_index, t, 0).xy;
+    return ivec2(rc.y, rc.x);
+#else
+    return t;
+#endif
+}
+
+void texel_taps(vec2 uv_tiled, out ivec2 taps[N_TAPS], out float weights[N_TAPS]) {
+#if TEXEL_FILTER
+    vec2 f = fract(uv_tiled);
+#if USE_INDEX
+    ivec2 size = textureSize(u_index, 0);
+#else
+    ivec2 size = u_texels;
+#endif
+    vec2 x = f * vec2(size) - 0.5;
+    vec2 x0 = floor(x);
+    vec2 fr = x - x0;
+    ivec2 lo = (ivec2(x0) + size) % size;      // x0 >= -1: both operands non-negative
+    ivec2 hi = (lo + 1) % size;
+    taps[0] = stencil_texel(lo);
+    taps[1] = stencil_texel(ivec2(hi.x, lo.y));
+    taps[2] = stencil_texel(ivec2(lo.x, hi.y));
+    taps[3] = stencil_texel(hi);
+    weights[0] = (1.0 - fr.x) * (1.0 - fr.y);
+    weights[1] = fr.x * (1.0 - fr.y);
+    weights[2] = (1.0 - fr.x) * fr.y;
+    weights[3] = fr.x * fr.y;
+#else
+    taps[0] = texel_of(uv_tiled);
+    weights[0] = 1.0;
+#endif
+}

@@ -5,7 +5,8 @@ On a mismatch the actual, reference and (x8 amplified) difference images are wri
 
     BTFBENCH_REGEN_GOLDEN=1 python -m pytest tests/gpu/test_golden.py
 
-Tolerance, in 8-bit sRGB counts: mean |diff| <= 0.5 and at most 1 % of the pixels off by more than 3.  That
+The renders use the nearest-texel filter (the bilinear filter's parity with the CPU reference is in
+test_renderer.py).  Tolerance, in 8-bit sRGB counts: mean |diff| <= 0.5 and at most 1 % of the pixels off by more than 3.  That
 absorbs what legitimately differs between llvmpipe and a vendor GPU -- fast exp/log approximations,
 silhouette coverage at sub-pixel precision, a cube-map texel chosen on the other side of an exact border --
 while any change of the equation, a model hook, a frame convention or the interpolation shows up as a
@@ -48,7 +49,7 @@ def _to_png(rgb):
 def test_golden(gl, fit_factory, name):
     model_id, dtype, scene, camera, lights, tiling = CASES[name]
     r = GLRenderer(fit_factory(model_id, smooth=True), dtype=dtype, cube_resolution=64)
-    rgb, mask = r.render(scene, camera, lights, size=64, tiling=tiling)
+    rgb, mask = r.render(scene, camera, lights, size=64, tiling=tiling, filter="nearest")
     r.release()
     assert mask.any() and np.all(np.isfinite(rgb))
     actual = _to_png(rgb)

@@ -141,3 +141,20 @@ def test_bilinear_stencil_through_an_index_blends_the_synthesised_neighbours():
     assert np.array_equal(r1[:, 0], row) and np.array_equal(c1[:, 0], col)
     with pytest.raises(ValueError, match="unknown texel filter"):
         texel_stencil(uv, 1.0, (4, 8), filter="cubic")
+
+
+@pytest.mark.parametrize("model_id", ["klobe", "pca", "lafortune"])
+def test_cpu_bilinear_frame_is_the_stencil_blend_of_per_texel_radiance(fit_factory, model_id):
+    """The reference blends the model's radiance (not its parameters) at the 4 stencil texels."""
+    from btfbench.gpu.reference import bilinear_stencil
+
+    fit = fit_factory(model_id)
+    cam, lights = Camera(35.0, 40.0), [Light.directional(50.0, 160.0)]
+    per_texel, _ = render_cpu(fit, "plane", cam, lights, size=8, filter="nearest")
+    centred, _ = render_cpu(fit, "plane", cam, lights, size=8, filter="bilinear")
+    np.testing.assert_allclose(centred, per_texel, rtol=1e-6)
+    gb = raycast_gbuffer("plane", cam, 20)
+    img, _ = render_cpu(fit, "plane", cam, lights, tiling=1.5, gbuffer=gb, filter="bilinear")
+    rows, cols, weights = bilinear_stencil(gb["uv"].reshape(-1, 2), 1.5, (8, 8))
+    expect = np.einsum("pk,pkc->pc", weights, per_texel[rows, cols]).reshape(img.shape)
+    np.testing.assert_allclose(img, expect, rtol=1e-5, atol=1e-7)

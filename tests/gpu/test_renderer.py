@@ -228,17 +228,18 @@ def test_identity_index_equals_no_index(renderers, model_id):
     ri.release()
 
 
-def test_permuted_index_matches_the_reference(renderers):
+@pytest.mark.parametrize("filter", ["nearest", "bilinear"])
+def test_permuted_index_matches_the_reference(renderers, filter):
     r = renderers("ptm")
     rng = np.random.default_rng(1)
     h, w = r.packed.texels
     index = np.stack([rng.integers(0, h, (12, 20)), rng.integers(0, w, (12, 20))], -1)
     ri = renderers("ptm", index=index)
     cam = Camera(35.0, 250.0)
-    img, _ = ri.render("sphere", cam, LIGHTS, size=40)
-    ref = shade(r.fit, ri.gbuffer("sphere", cam, 40), cam, LIGHTS, index=index, cube_resolution=CUBE)
+    img, _ = ri.render("sphere", cam, LIGHTS, size=40, filter=filter)
+    ref = shade(r.fit, ri.gbuffer("sphere", cam, 40), cam, LIGHTS, index=index, cube_resolution=CUBE, filter=filter)
     assert np.abs(img - ref).mean() < 1e-3
-    plain, _ = r.render("sphere", cam, LIGHTS, size=40)
+    plain, _ = r.render("sphere", cam, LIGHTS, size=40, filter=filter)
     assert np.abs(plain - img).mean() > 1e-2        # the index does change the picture
     ri.release()
     with pytest.raises(ValueError, match="outside"):
@@ -284,3 +285,45 @@ def test_unknown_model_is_a_clear_error(fit_factory):
     with pytest.raises(ValueError, match="cannot render a fit of model 'no-such-model'"):
         pack_fit(fit)
 
+
+
+# --- texel filters ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("filter", ["nearest", "bilinear"])
+@pytest.mark.parametrize("model_id", MODEL_IDS)
+def test_texel_filters_match_the_cpu_reference_on_a_tiled_sphere(renderers, model_id, filter):
+    r = renderers(model_id)
+    cam = Camera(50.0, 100.0)
+    img, mask = r.render("sphere", cam, LIGHTS, size=32, tiling=2.5, filter=filter)
+    ref = shade(r.fit, r.gbuffer("sphere", cam, 32), cam, LIGHTS, tiling=2.5, cube_resolution=CUBE, filter=filter)
+    assert np.all(np.isfinite(img)) and mask.mean() > 0.3
+    assert np.abs(img - ref).mean() < 1e-3
+    # nearest: a pixel on a texel border may pick the other texel; bilinear is continuous there
+    assert np.mean(np.abs(img - ref).max(-1) > 1e-4 * max(1.0, float(np.abs(ref).max()))) < 0.01
+
+
+@pytest.mark.parametrize("model_id", ["klobe", "raw", "neural"])
+def test_bilinear_filter_blends_the_model_outputs_at_the_four_texels(renderers, model_id):
+    """On the plane (one view and light for every pixel) the bilinear frame is the stencil blend of the
+    per-texel radiance (the plane at one pixel per texel centre), not the radiance of blended parameters."""
+    from btfbench.gpu.reference import bilinear_stencil
+
+    r = renderers(model_id)
+    cam, lights = Camera(35.0, 40.0), [Light.directional(50.0, 160.0)]
+    h, w = r.packed.texels
+    per_texel, _ = r.render("plane", cam, lights, size=(w, h), filter="nearest")
+    at_centres, _ = r.render("plane", cam, lights, size=(w, h), filter="bilinear")
+    np.testing.assert_allclose(at_centres, per_texel, rtol=1e-5, atol=1e-6)     # weight 1 at a texel centre
+    img, _ = r.render("plane", cam, lights, size=44, tiling=1.5, filter="bilinear")
+    uv = r.gbuffer("plane", cam, 44)["uv"].reshape(-1, 2)
+    rows, cols, weights = bilinear_stencil(uv, 1.5, (h, w))
+    expect = np.einsum("pk,pkc->pc", weights, per_texel[rows, cols]).reshape(img.shape)
+    np.testing.assert_allclose(img, expect, rtol=1e-4, atol=1e-5)
+    nearest, _ = r.render("plane", cam, lights, size=44, tiling=1.5, filter="nearest")
+    assert np.abs(nearest - img).mean() > 1e-3 * float(np.abs(img).mean())        # the filter changes the frame
+
+
+def test_unknown_texel_filter_is_a_clear_error(renderers):
+    r = renderers("ptm")
+    with pytest.raises(ValueError, match="unknown texel filter 'cubic'"):
+        r.render("plane", Camera(), LIGHTS, size=8, filter="cubic")

@@ -48,7 +48,7 @@ def _subsequence(needles, haystack) -> bool:
 def test_es_variant_is_the_shared_program_rewritten(fit_factory, model_id):
     packed = pack_fit(fit_factory(model_id))
     es = es_shaders(packed)
-    defines = dict(packed.defines, USE_INDEX=0)
+    defines = dict(packed.defines, USE_INDEX=0, TEXEL_FILTER=1)           # the bilinear texel filter
     for stage, name in (("vertex", "btf.vert.glsl"), ("fragment", "btf.frag.glsl")):
         desktop = load_source(name, defines, includes=packed.includes).splitlines()
         assert desktop[0] == "#version 450 core"
