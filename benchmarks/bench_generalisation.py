@@ -1,4 +1,4 @@
-"""Held-out-light generalisation of klobe (issue 11): the old lobe bounds against the new ones, measured in one run.
+"""Held-out-light generalisation of klobe: the old lobe bounds against the new ones, measured in one run.
 
 Part 1, real captures: every RTI capture under ``--root`` (folders with a ``dirs.lp``; default
 ``../shared/data``), downsampled to at most ``--size`` px (16: the quick run's ``[real_data] max_size``; 32:

@@ -1,4 +1,4 @@
-"""Fits that generalise (issue 11): the error at views the fit never saw, i.e. what a rendered frame contains.
+"""Fits that generalise: the error at views the fit never saw, i.e. what a rendered frame contains.
 
 :func:`view_holdout_study` fits every model on every other azimuth of each view ring of every multi-view
 material (:func:`btfbench.fitting.view_holdout.view_split`) and scores the held-out views, reconstructed by the

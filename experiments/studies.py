@@ -315,7 +315,7 @@ def robust_choice(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-#: Generalisation criterion for klobe on real captures (issue 11): held-out PSNR of k = 2 and k = 3 at least
+#: Generalisation criterion for klobe on real captures: held-out PSNR of k = 2 and k = 3 at least
 #: that of k = 1 minus this many dB.
 LOBE_TOLERANCE_DB = 1.0
 

@@ -1,4 +1,4 @@
-"""Details of the tables and the report found in review (issue 11, part 5) and the tail errors (part 3), read from
+"""Details of the tables and the report (column names, rounding, findings) and the tail errors, read from
 the small quick run of conftest.py (``runs``) and, where the run cannot show a case, from hand-built frames."""
 
 from __future__ import annotations

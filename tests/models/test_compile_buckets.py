@@ -112,11 +112,9 @@ def test_small_fit_in_lanes_equals_one_loop(rng, k):
     """A small fit runs the refilled lanes (its batch padded to SMALL_BATCH); one while loop over the batch
     (``compact_every = 0``) gives the same fit to float round-off: luminance within 1e-4 of the field maximum,
     but for at most 3 % of the 198 fields, where round-off sends the LM down another path, and the same mean
-    loss within 1 %.  Measured (2-core VM of 2026-12-23, this test's fields): with the 1024 lanes of before, as
-    wide as the one loop, 0 fields; with the default 256, which refill, 3 (losses 1.858e-4 / 1.845e-4,
-    5.07e-6 / 5.08e-6, 7.3e-6 / 5.1e-7; mean loss 0.1 % apart); with the seeds 1 and 2, 2 and 2 fields; with
-    seed 0, 8, the one loop stuck on one field at a loss of 5.9e-4 that the lanes fit to 7e-15 (mean loss 9 %
-    lower in the lanes).  On the VM of 2026-12-21, at 1024 lanes: one field."""
+    loss within 1 %.  Why not bit for bit: the lanes and the one loop are different compiled programs whose float
+    round-off differs, and on a few fields that sends the LM down another path, to a loss of the same size
+    (or, rarely, a lower one where the one loop stalls)."""
     import dataclasses
 
     lights = _hemisphere(rng, 30)

@@ -1,4 +1,4 @@
-"""klobe fits that generalise (issue 11): bounded lobes do not blow up between sparse lights, and the per-field
+"""klobe fits that generalise: bounded lobes do not blow up between sparse lights, and the per-field
 choice of k by cross-validation inside the fitted lights (``select="cv"``).
 
 The failure these tests catch: with the old bounds (a lobe peak up to e^4 ~ 55x the field maximum, exponents up
@@ -135,11 +135,10 @@ def _rti(data: Path, name: str):
 
 @pytest.mark.parametrize("capture, legacy_fails", [("rti-realrti/item9", False), ("rti-realrti/item10", True)])
 def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture, legacy_fails):
-    """The issue's captures (48 lights, the real-data study's held-out 20 %, 16 px): k = 3 keeps its held-out
-    RMSE within HELDOUT_RATIO x k = 1's; with the old bounds item10 does not (k = 3 was 10x k = 1 here).  item9's
-    old-bounds fit is chaotic: it overfit (more than 1.5x k = 1) on earlier machines, and on the 2-core VM of
-    2026-12-21 it did not (0.019 against k = 1's 0.021, the code before and after that day's changes alike), so
-    only item10 checks that the test can fail."""
+    """Two sparse real captures (48 lights, the real-data study's held-out 20 %, 16 px): k = 3 keeps its
+    held-out RMSE within HELDOUT_RATIO x k = 1's; with the old bounds item10 does not (k = 3 is several times
+    k = 1).  item9's old-bounds fit is chaotic (it may or may not overfit, depending on round-off of the
+    machine), so only item10 checks that the test can fail."""
     from btfbench.fitting.evaluation import score
 
     btf = _rti(shared_data, capture)
