@@ -1,6 +1,6 @@
 """Persistent jax compilation cache, so repeated runs and CLI calls do not recompile the LM solvers.
 
-Compiling a batched Levenberg-Marquardt solve costs seconds on a 2-core CPU, often more than the fit of a
+Compiling a batched Levenberg-Marquardt solve costs seconds on a CPU, often more than the fit of a
 small BTF itself; jax can keep compiled executables on disk.  Location: ``$BTFBENCH_JAX_CACHE`` or
 ``~/.cache/btfbench/jax``; set ``BTFBENCH_JAX_CACHE=off`` to disable.  A folder that cannot be created or
 written (read-only HOME) disables the cache silently.

@@ -103,7 +103,7 @@ def _delta_e2000_kernel() -> _Kernels:
         f = []
         for row in rows:
             t = row[0] * c[0] + row[1] * c[1] + row[2] * c[2]
-            # t^(1/3) as exp(log(t) / 3): a few ulp in float32, and 7x faster than XLA's cbrt on this CPU.
+            # t^(1/3) as exp(log(t) / 3): a few ulp in float32, and much faster than XLA's cbrt on CPU.
             f.append(jnp.where(t > eps, jnp.exp(jnp.log(jnp.maximum(t, eps)) * (1.0 / 3.0)),
                                (841.0 / 108.0) * t + 16.0 / 116.0))
         return 116.0 * f[1] - 16.0, 500.0 * (f[0] - f[1]), 200.0 * (f[1] - f[2])
@@ -174,9 +174,9 @@ def _blocks(a: np.ndarray, b: np.ndarray):
 def delta_e2000(rgb_a, rgb_b) -> np.ndarray:
     """CIE Delta E 2000 ``[...]`` (float32) between two linear Rec.709 RGB arrays ``[..., 3]`` (D65 Lab).
 
-    colour-science's definition (:func:`delta_e2000_reference`) evaluated in float32 by one jitted kernel,
-    7-10x faster here (1.68e6 samples: 0.20-0.32 s against 2.1 s); tested against it within 1e-3 Delta E on
-    random colours, greys and the hue wrap-around.
+    colour-science's definition (:func:`delta_e2000_reference`) evaluated in float32 by one jitted kernel, several
+    times faster than colour-science's numpy on the millions of samples of a score; tested against it within 1e-3
+    Delta E on random colours, greys and the hue wrap-around.
     Negative RGB counts as 0.  Evaluated in blocks of :data:`DELTA_E_BLOCK` samples.
     """
     a, b, shape = _as_pairs(rgb_a, rgb_b)

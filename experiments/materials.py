@@ -78,8 +78,7 @@ def _clean_counterpart(ctx: RunContext, spec: MaterialSpec):
     """The clean rendering of the measured-like material ``spec`` when this run's cache holds it (e.g. the clean
     material of the same name, texels, seed and sampling was loaded first), verified; else None.  A measured-like
     capture of it is the capture of a new rendering, value for value (``btfbench.data.synthetic.scene_of``), and
-    skips the rendering (Table 1 at 64^2, 2-core CPU: a measured-like material took 26.7 s with its rendering,
-    7.4-10.1 s captured from the cached clean one, after the renderer's fast paths)."""
+    skips the rendering, the larger part of generating a measured-like material."""
     path = synthetic_path(ctx, dataclasses.replace(spec, measured=None))
     if not path.exists():
         return None

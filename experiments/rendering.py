@@ -41,8 +41,8 @@ def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
 
 def _render_scenes(fit, scenes, camera, lights, size, device, frames: int = 0, dtypes=("f32", "f16")) -> dict:
     """``{(scene, dtype): (rgb, mask, ms_per_frame)}`` for every scene and storage dtype: one GL renderer per dtype
-    draws every scene (its textures are packed and uploaded once: a 64^2 ``raw`` fit's 4 renders took 5.8 s with
-    a renderer each, 2-core CPU, llvmpipe); the frame time (``frames`` draws, glFinish) of the first scene in the
+    draws every scene (its textures are packed and uploaded once, the costly part for a large fit such as
+    ``raw``); the frame time (``frames`` draws, glFinish) of the first scene in the
     first dtype only, NaN elsewhere."""
     out = {}
     for d, dtype in enumerate(dtypes):

@@ -2,8 +2,8 @@
 
 Fit times in the records and tables exclude compilation: the first fit of a shape in a process pays for tracing,
 lowering and XLA's compile (seconds on CPU), every later fit of that shape does not, so a wall time with the
-compile inside compares a material fitted first with one fitted second (the issue that asked for it: klobe k = 1
-took 15.0 s on corduroy, fitted first, against 2.95 s on knitted_wool).  Counted events:
+compile inside compares a material fitted first with one fitted second (a klobe fit of the first material of a
+run would look several times slower than the same fit of the second).  Counted events:
 :data:`COMPILE_EVENTS`; a compile served by the persistent compilation cache counts its (short) load only.
 Clocks are per thread and nest (each open clock on the thread counts the event); a worker thread counts into
 the clocks open on the thread that started it through :func:`counting_into` (the driver's fit threads).  With

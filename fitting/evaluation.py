@@ -45,14 +45,12 @@ PSNR_PEAK = 1.0
 EVAL_TEXELS = 4096
 #: At most this many (light, texel) samples per view enter the Delta E 2000 mean (:func:`delta_e_subsample`: a
 #: regular stride over the view's samples, shifted from view to view; all of them for BTFs of at most 101 texels
-#: at 81 lights).  :func:`btfbench.data.colour.delta_e2000_sum` runs about 4-7e6 samples/s on this 2-core CPU, so
-#: the full 81 x 81 x 256^2 (4.3e8 samples) would add minutes to a score.  It was 65,536 (2^16) until the Delta E
-#: of a 16^2 x 81 x 81 score (all its 1.7e6 samples) took about 0.24 s of its 0.32-0.37 s; at 8,192 the Delta E
-#: of nine klobe, Lafortune, pca and neural fits of the quick run (16^2) moved by 0.00-0.05 % from the full mean,
-#: and their scores took 0.4-0.7x the time (scratch measurements).
+#: at 81 lights).  Delta E 2000 costs far more per sample than the luminance errors, so the full 81 x 81 x 256^2
+#: (4.3e8 samples) would add minutes to a score, while the mean of a regular subsample stays close to the full
+#: one (``tests/fitting/test_evaluation.py`` compares them).
 DELTA_E_SAMPLES = 1 << 13
-#: |dY| above this (linear luminance; 1.0 = white) counts into ``frac_abs_luminance_error_over_0.1``: about 60 %
-#: of the synthetic materials' mean luminance (0.16) and 10x the klobe k = 2 mean error on them.
+#: |dY| above this (linear luminance; 1.0 = white) counts into ``frac_abs_luminance_error_over_0.1``: a large
+#: fraction of a typical fabric's mean luminance, and many times a good fit's mean error.
 TAIL_THRESHOLD = 0.1
 #: The percentile of |dY| reported as ``p99_abs_luminance_error``.
 TAIL_PERCENTILE = 99.0

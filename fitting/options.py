@@ -52,13 +52,9 @@ class LMOptions:
         iteration).  0: never; one while loop over the whole batch (also what happens when ``solve_batched`` is
         called inside a caller's ``jit``).
     lanes: ``"batched"`` with ``compact_every > 0`` only: problems iterated side by side (the compiled batch
-        width).  256: the lanes' Jacobians ``[81, P, lanes]`` stay in the caches.  Measured (scratch, 2-core
-        CPU, no persistent cache, one process, the widths alternated, fastest of 2 warm fits): klobe k = 4 on
-        16^2 corduroy 3.40 s at 256 against 5.42 s at 1024 (3.83 s at 128), k = 2 on 16^2 0.67 s against
-        0.88 s, k = 2 on 64^2 9.53 s against 10.12 s (512: 10.43 s, 128: 8.75 s), k = 4 on 32^2 14.3 s
-        against 18.1 s, the mean losses within 1e-4 relative; the cold fits compiled less, too (k = 4 on 16^2:
-        8.8 s against 12.5 s).  1024 had been the fastest of 512-4096 on klobe k = 2.  Lafortune caps its own
-        lanes lower (``btfbench.models.lafortune.LANES``).
+        width).  256: the lanes' Jacobians ``[81, P, lanes]`` stay in the caches, which made warm klobe fits
+        faster than wider lanes (and their cold compiles shorter) at the same mean losses to 1e-4 relative.
+        Lafortune caps its own lanes lower (``btfbench.models.lafortune.LANES``).
     narrow_tail: ``"batched"`` with ``compact_every > 0`` only: once no problem waits, the last ones run in a
         quarter of the lanes (a second compiled width; :func:`btfbench.fitting.solvers.lanes._bucket`).  False:
         the tail stays at ``lanes``, one compiled width (klobe's small chunks, where the second compile costs

@@ -1,9 +1,8 @@
 """Host arrays onto the device without a compile per shape.
 
 In jax 0.10 ``jnp.asarray(numpy_array)`` (and ``jnp.array``) runs a small jitted ``stage`` program, compiled
-once per shape and dtype: about 14 ms for each new shape on this project's 2-core CPU, and a cold ``btfbench
-run quick`` compiled 155 of them (``JAX_LOG_COMPILES=1``; its fits, scores and studies hand chunks of many sizes
-to jax).  ``jax.device_put`` makes the same array (the same values bit for bit, the dtype canonicalised the same
+once per shape and dtype, and a cold ``btfbench run quick`` would compile over a hundred of them
+(``JAX_LOG_COMPILES=1`` shows them; its fits, scores and studies hand chunks of many sizes to jax).  ``jax.device_put`` makes the same array (the same values bit for bit, the dtype canonicalised the same
 way: float64 to float32 without x64) without compiling anything.  :func:`to_device` is that, for the host
 arrays of the hot paths; anything else (a jax array, a Python scalar, whose weak type ``jnp.asarray`` keeps)
 goes through ``jnp.asarray`` as before.

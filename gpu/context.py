@@ -3,7 +3,7 @@
 Every GL object in :mod:`gpu` is created from the context returned by :func:`get_context`; nothing else calls
 ``moderngl.create_standalone_context``.  The context is headless (EGL), OpenGL 4.5 core: Mesa llvmpipe on a
 machine without a GPU, the vendor driver where one exists.  It is created once per process and shared,
-because creating EGL contexts repeatedly leaks driver resources and costs ~100 ms each.
+because creating EGL contexts repeatedly leaks driver resources and is slow.
 """
 
 from __future__ import annotations

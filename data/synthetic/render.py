@@ -66,7 +66,7 @@ def _corners(shape, x: np.ndarray, y: np.ndarray, dtype):
 def _lookup(maps: np.ndarray, stencil) -> np.ndarray:
     """``maps`` ``[..., N_y, N_x]`` at the points of ``stencil`` (:func:`_corners`) -> ``[..., P]``:
     ``(m00 (1 - fx) + m01 fx) (1 - fy) + (m10 (1 - fx) + m11 fx) fy``, evaluated in place in that order (the same
-    values as the expression, about 3x faster on the renderer's ``[L, J, P]`` lookups)."""
+    values as the expression, without its temporaries: the renderer's ``[L, J, P]`` lookups are its hot path)."""
     (i00, i01, i10, i11), fx, fy = stencil
     flat = maps.reshape(maps.shape[:-2] + (-1,))
     gx = 1 - fx
@@ -115,7 +115,7 @@ def light_visibility(height: np.ndarray, directions: np.ndarray, step: float = 0
         n_steps = int(np.ceil((hmax - height.min()) / rise / step)) + 1
         lit = np.ones(n * n, dtype=bool)
         # Only the points still lit whose ray is still below the top can change: march those alone (the same
-        # arithmetic per point, so the same maps as marching every point; 64^2 corduroy: 5.0x faster).
+        # arithmetic per point, so the same maps as marching every point, for a fraction of the work).
         idx, px, py, pz = np.arange(n * n), xs, ys, h0
         for k in range(1, n_steps + 1):
             t = k * step
@@ -269,7 +269,7 @@ class HeightfieldRenderer:
         rgb = np.empty((len(self.jitter), 3, n * n), dtype=np.float32)
         # Chunks of texels bound the [L, J, P] temporaries (~100 MB) at 256^2.
         # Evaluated in place where that gives the same values (renders of every view bit for bit those of the
-        # plain expressions; 64^2, three materials, every 10th view: 0.18 -> 0.08 s per view, 2-core CPU, scratch).
+        # plain expressions), to save the temporaries' allocation and passes over memory.
         for p0 in range(0, n * n, _CHUNK):
             qx, qy = q[p0:p0 + _CHUNK, 0], q[p0:p0 + _CHUNK, 1]
             index, fx, fy = stencil = _corners((n, n), qx, qy, self.point_maps.dtype)  # float64 weights
