@@ -92,7 +92,7 @@ def test_tracked_files_carry_no_development_history():
     "the table of " + "commit" + " 03278e4",
     "a quick run at " + "a0aa4e4" + ", after the change",
     "pytest 9.2.0 (" + "Dec" + " 2026)",
-    "measured on the VM of " + "2026" + "-12-21",
+    "measured on the " + "VM" + " of 2026" + "-12-21",
     "not measured: no GPU " + "was" + " lent",
 ])
 def test_scan_catches_a_planted_trace(tmp_path, planted):
@@ -114,5 +114,5 @@ def test_scan_leaves_product_text_alone(tmp_path):
     ]) + "\n")
     assert scan([scratch], tmp_path) == []
     style = tmp_path / "viewer.css"
-    style.write_text("body { background: #111; color: #999; }\n")
+    style.write_text("body { background: " + "#" + "111; color: " + "#" + "999; }\n")
     assert scan([style], tmp_path) == []
