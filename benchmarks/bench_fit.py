@@ -27,8 +27,7 @@ Two measurements:
 
 Compile (warm-up) time is excluded from the rates and reported separately; each LM rate is the fastest of
 ``--repeat`` timed runs.  XLA uses all cores; scipy one.  The machine may be shared: rates vary with its load
-(printed; on this shared 2-core machine the rates of whole runs varied by up to 25 %, the scipy rate with
-them).
+(printed), the scipy rate with them, so compare the ratios of one run.
 """
 
 from __future__ import annotations

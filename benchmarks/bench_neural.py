@@ -4,7 +4,7 @@ light and view errors, GL frame time and GL-vs-CPU agreement (prints numbers; no
 
     python benchmarks/bench_neural.py                                   # 3 materials, 16^2 texels, 81 x 81
     python benchmarks/bench_neural.py --materials corduroy --texels 32 --steps 4000
-    python benchmarks/bench_neural.py --baselines ptm,klobe,lafortune   # lafortune: ~1 s per texel here
+    python benchmarks/bench_neural.py --baselines ptm,klobe,lafortune   # lafortune is the slow one
 
 Data: the synthetic ``corduroy``, ``knitted_wool`` and ``proposte`` materials (the quick run's), rendered once
 into ``--workdir`` (native stores, memory-mapped like every fit of the runner).

@@ -10,7 +10,7 @@ Renders the sphere (or ``--scene``) filling most of the frame with random parame
 (model, dtype) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
 (llvmpipe renders on the CPU) the numbers are noisy; run it twice, and compare with the ``bare-klobe``
 calibration line of the same run.  ``--scene plane`` (the full frame at one view: coherent fetches) runs
-~2.5x faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
+faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
 """
 
 from __future__ import annotations

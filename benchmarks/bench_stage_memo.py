@@ -12,8 +12,8 @@ What is measured, all in this process on this machine (the fits of Table 1: ``ex
   runner makes them: the fit of k continues from the stages the fit of k - 1 stored.
 
 Both passes run after a warm-up pass of the same fits (so neither pays jax compilation), alternating ``--reps``
-times (this machine's speed drifts by tens of percent within minutes: identical warm fits of k = 1 at 32^2 took
-1.7-3.1 s), and every time is the median over the reps of the driver's ``fit_wall_s`` minus ``compile_s`` (what
+times (a shared machine's speed can drift by tens of percent within minutes, and alternating spreads the drift
+over both passes), and every time is the median over the reps of the driver's ``fit_wall_s`` minus ``compile_s`` (what
 the tables report).  Per k the memo pass prints the time its
 record charges (its own time plus the charged time of the fit it continued from: :mod:`btfbench.fitting.memo`)
 and its own time; "charged / scratch" >= 1 means the accounting does not undercount a fit from scratch.  The
