@@ -54,6 +54,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "run an experiment config (TOML) and write tables, figures and a report"),
     "verify": ("verify", "check a native store's data against its recorded content hash"),
     "convert": ("convert", "convert a data source (e.g. a UBO2014 .btf) to .npy, a native store, a UBO2003 folder or a UBO2014 .btf"),
+    "evaluate": ("evaluate", "render fits at unmeasured directions and score them against the truth (FLIP, SSIM, PSNR, |dY|, Delta E)"),
+    "leaderboard": ("leaderboard", "merge image-space result files into one table per dataset, sorted by FLIP"),
 }
 
 #: Exit codes of :func:`main`, one per class of failure (see the module docstring).
@@ -62,7 +64,7 @@ EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "inte
 
 
 #: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
-PLUGIN_COMMANDS = ("fit", "score", "render", "view", "run")
+PLUGIN_COMMANDS = ("fit", "score", "render", "view", "run", "evaluate")
 
 
 def command_module(name: str):

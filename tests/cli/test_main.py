@@ -58,7 +58,7 @@ def test_module_contract(name):
     module = command_module(name)
     assert module.HELP == COMMANDS[name][1]
     assert callable(module.add_arguments) and callable(module.run)
-    assert bool(getattr(module, "USES_JAX", False)) == (name in ("fit", "score", "run", "render"))
+    assert bool(getattr(module, "USES_JAX", False)) == (name in ("fit", "score", "run", "render", "evaluate"))
 
 
 _PROBE = """

@@ -1,0 +1,263 @@
+"""The heightfield generator evaluated per point: each sample at its own view and light direction.
+
+:class:`btfbench.data.synthetic.render.HeightfieldRenderer` renders a whole reflectance field at once: one view
+for every texel and a fixed light set, with the light-only work (cast-shadow maps, diffuse maps) done on the
+heightfield grid.  A rendered frame of a curved surface needs the material at a different (view, light) pair
+for every pixel.  :class:`PointwiseRenderer` evaluates the same rendering model (module docstring of
+:mod:`btfbench.data.synthetic`) for arrays of points, each with its own tangent-frame directions:
+
+* masking / parallax: the visible point ``q`` of each sample is found by marching its own camera ray
+  (:func:`visible_points_at`, the arithmetic of :func:`~btfbench.data.synthetic.render.visible_point_map`
+  per point: for one common view both give the same points);
+* cast shadows: each of the ``J`` directions of the sample's finite light source is marched from ``q``
+  itself (:func:`visibility_at`, the test of :func:`~btfbench.data.synthetic.render.light_visibility` from an
+  arbitrary point), so the direct diffuse ``rho(q) E_l(q)`` and the Blinn-Phong highlight are exact at the
+  sample's light;
+* the two terms that are spatial blurs of the whole lit tile (the subsurface share ``s (G_0.8 * D - D)`` and
+  the one-bounce interreflection) cannot be evaluated per point without rendering the tile per sample; they
+  are low-pass in the light by construction (section 4.1 of the paper, the reason the generator has them),
+  and are taken from the generator's own maps at ``base_lights`` (default: the 81 UBO2003 lights)
+  interpolated with the 4-nearest weights of :func:`btfbench.data.directions.nearest4` in the light.
+  :meth:`PointwiseRenderer.exact_light` adds a light to that set, so samples that share one light (a plane
+  under a directional light) get these terms exactly too.
+
+Frames: tangent space (z = normal), directions unit vectors pointing away from the surface.  Positions are
+in texel units on the reference plane: texel ``(row, col)`` is the point ``(x, y) = (col, row)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from btfbench.data.directions import Sampling, get_sampling, nearest4
+from btfbench.data.synthetic.render import (HeightfieldRenderer, RenderSettings, _bilinear, _corners, _lookup,
+                                            _normals, march_step)
+from btfbench.data.synthetic.surfaces import Surface
+
+__all__ = ["visible_points_at", "visibility_at", "disk_directions_at", "PointwiseRenderer"]
+
+
+def _unit_rows(d) -> np.ndarray:
+    d = np.asarray(d, dtype=np.float64)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: np.ndarray,
+                      step: float = 0.35) -> np.ndarray:
+    """Visible heightfield point ``[P, 2]`` ``(x, y)`` of reference-plane points ``x, y`` ``[P]`` (texel units)
+    seen along unit ``views`` ``[P, 3]`` (one per point).
+
+    The ray from ``(x, y, h_max)`` along ``-view`` is marched as in
+    :func:`btfbench.data.synthetic.render.visible_point_map` (descent ``ds = min(step / tan theta, depth / 4)``
+    per step, secant refinement of the first sample below the surface); with every view equal and texel-centre
+    points both give the same points.  Not wrapped (lookups wrap).
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    v = _unit_rows(np.broadcast_to(views, (len(x), 3)))
+    hmax, depth = float(height.max()), float(height.max() - height.min())
+    out = np.stack([x, y], axis=-1)
+    rho = np.hypot(v[:, 0], v[:, 1])
+    moving = np.flatnonzero(rho >= 1e-9) if depth > 0 else np.zeros(0, np.int64)
+    if moving.size == 0:
+        return out
+    xm, ym, vm, rm = x[moving], y[moving], v[moving], rho[moving]
+    tan_t = rm / np.maximum(vm[:, 2], 1e-6)
+    dx, dy = -vm[:, 0] / rm, -vm[:, 1] / rm
+    ds = np.minimum(step / tan_t, depth / 4)
+    n_steps = np.ceil(depth / ds).astype(np.int64) + 1
+    s_hit = np.full(len(moving), depth)
+    start = hmax - _bilinear(height, xm, ym)           # ray height minus surface at s = 0 (>= 0)
+    prev_gap = start.copy()
+    live = np.arange(len(moving))                      # points not yet below the surface, within their steps
+    for k in range(1, int(n_steps.max()) + 1):
+        live = live[n_steps[live] >= k]
+        if live.size == 0:
+            break
+        s = np.minimum(k * ds[live], depth)
+        gap = (hmax - s) - _bilinear(height, xm[live] + s * tan_t[live] * dx[live],
+                                     ym[live] + s * tan_t[live] * dy[live])
+        new = gap <= 0
+        if new.any():
+            hit = live[new]
+            frac = prev_gap[hit] / np.maximum(prev_gap[hit] - gap[new], 1e-12)
+            s_hit[hit] = s[new] - ds[hit] + frac * ds[hit]
+        prev_gap[live] = gap
+        live = live[~new]
+    s_hit = np.where(start <= 0, 0.0, np.clip(s_hit, 0.0, depth))
+    out[moving, 0] = xm + s_hit * tan_t * dx
+    out[moving, 1] = ym + s_hit * tan_t * dy
+    return out
+
+
+def visibility_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, directions: np.ndarray, step: float = 0.35,
+                  eps: float = 0.05) -> np.ndarray:
+    """``[P]`` float32: 1 where the heightfield point above ``(x, y)`` ``[P]`` sees unit direction ``[P, 3]``.
+
+    The cast-shadow test of :func:`btfbench.data.synthetic.render.light_visibility` from arbitrary points: the ray
+    from ``(x, y, h(x, y))`` (bilinear, periodic) towards the direction, in steps of ``step`` texels along the
+    tangent plane until it rises above the highest point of the tile, is shadowed when a sample of the
+    heightfield lies above it by more than ``eps`` texels.  Directions at or below the horizon see nothing.
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    d = _unit_rows(np.broadcast_to(directions, (len(x), 3)))
+    hmax, hmin = float(height.max()), float(height.min())
+    out = (d[:, 2] > 0).astype(np.float32)
+    rho = np.hypot(d[:, 0], d[:, 1])
+    live = np.flatnonzero((d[:, 2] > 0) & (rho >= 1e-9))
+    if live.size == 0 or hmax <= hmin:
+        return out
+    rise = d[live, 2] / rho[live]
+    dx, dy = d[live, 0] / rho[live], d[live, 1] / rho[live]
+    z0 = _bilinear(height, x[live], y[live])
+    xs, ys = x[live], y[live]
+    n_steps = np.ceil((hmax - hmin) / rise / step).astype(np.int64) + 1
+    idx = np.arange(live.size)
+    for k in range(1, int(n_steps.max()) + 1):
+        t = k * step
+        ray_z = z0[idx] + t * rise[idx]
+        keep = (ray_z < hmax) & (n_steps[idx] >= k)
+        idx, ray_z = idx[keep], ray_z[keep]
+        if idx.size == 0:
+            break
+        hs = _bilinear(height, xs[idx] + t * dx[idx], ys[idx] + t * dy[idx])
+        shadowed = hs > ray_z + eps
+        if shadowed.any():
+            out[live[idx[shadowed]]] = 0.0
+            idx = idx[~shadowed]
+    return out
+
+
+def disk_directions_at(centres: np.ndarray, radius_deg: float, count: int) -> np.ndarray:
+    """``[P, J, 3]`` directions of the finite light source around each unit ``centres`` ``[P, 3]``: the centre,
+    then a ring at 0.7 of ``radius_deg`` (the generator's ``_disk_directions`` for many centres at once)."""
+    c = _unit_rows(centres)
+    if count <= 1 or radius_deg <= 0:
+        return c[:, None]
+    helper = np.where((np.abs(c[:, 2]) < 0.9)[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    e1 = _unit_rows(np.cross(c, helper))
+    e2 = np.cross(c, e1)
+    r = np.tan(np.deg2rad(radius_deg)) * 0.7
+    ang = 2 * np.pi * np.arange(count - 1) / (count - 1)
+    ring = c[:, None] + r * (np.cos(ang)[None, :, None] * e1[:, None] + np.sin(ang)[None, :, None] * e2[:, None])
+    d = np.concatenate([c[:, None], ring], axis=1)
+    d[..., 2] = np.maximum(d[..., 2], 0.02)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+#: Samples evaluated at once by :meth:`PointwiseRenderer.radiance` (bounds the ``[P, J]`` temporaries).
+_CHUNK = 16384
+
+
+class PointwiseRenderer:
+    """The rendering model of a heightfield :class:`Surface` at arbitrary per-sample directions.
+
+    ``base_lights``: the light directions at which the tile-blur terms are taken from the generator's maps and
+    interpolated (a :class:`Sampling` or its name; default ``"ubo2003"``).  See the module docstring.
+    """
+
+    def __init__(self, surf: Surface, settings: RenderSettings | None = None,
+                 base_lights: Sampling | str = "ubo2003"):
+        self.surface = surf
+        self.settings = settings or RenderSettings()
+        self.n = surf.height.shape[0]
+        self.step = march_step(self.settings, self.n)
+        self.base = get_sampling(base_lights) if isinstance(base_lights, str) else base_lights
+        self.normal_maps = np.ascontiguousarray(_normals(surf.height).transpose(2, 0, 1))          # [3, N, N]
+        self.albedo_maps = np.ascontiguousarray(surf.albedo.transpose(2, 0, 1))                   # [3, N, N]
+        self._residual = self._residuals(self.base.vectors)                                       # [L, 3, N, N]
+        self._exact: dict[tuple, np.ndarray] = {}
+
+    def _residuals(self, lights: np.ndarray) -> np.ndarray:
+        """The tile-blur terms (subsurface share and interreflection) ``[L, 3, N, N]`` of the generator at unit
+        ``lights`` ``[L, 3]``: its diffuse maps minus the direct diffuse ``rho E_l`` on the grid."""
+        r = HeightfieldRenderer(self.surface, np.asarray(lights, np.float64), self.settings)
+        ndl = np.einsum("ljc,yxc->ljyx", r.jitter, r.normals).clip(0, None)
+        direct = (r.visibility * ndl).mean(axis=1)[:, None] * self.albedo_maps[None]            # [L, 3, N, N]
+        return (r.diffuse.astype(np.float64) - direct).astype(np.float32)
+
+    def exact_light(self, light) -> None:
+        """Evaluate the tile-blur terms exactly at unit ``light`` ``[3]`` for every later sample with that
+        light (to float tolerance 1e-9), instead of interpolating them."""
+        key = tuple(np.round(_unit_rows(light), 12))
+        if key not in self._exact:
+            self._exact[key] = self._residuals(np.asarray(key)[None])[0]
+
+    def _residual_at(self, lights: np.ndarray, stencil) -> np.ndarray:
+        """``[3, P]`` tile-blur terms at the visible points (``stencil``) for unit ``lights`` ``[P, 3]``."""
+        out = np.zeros((3, len(lights)))
+        done = np.zeros(len(lights), bool)
+        (i00, i01, i10, i11), fx, fy = stencil
+        for key, maps in self._exact.items():
+            hit = ~done & (np.abs(lights - np.asarray(key)).max(axis=1) < 1e-9)
+            if hit.any():
+                sub = ((i00[hit], i01[hit], i10[hit], i11[hit]), fx[hit], fy[hit])
+                out[:, hit] = _lookup(maps.astype(np.float64), sub)
+                done |= hit
+        rest = np.flatnonzero(~done)
+        if rest.size:
+            ids, weights = nearest4(self.base, lights[rest])                                     # [R, 4]
+            flat = self._residual.reshape(len(self.base), 3, -1)
+            for k in range(ids.shape[1]):
+                lids = ids[:, k]
+                w00 = (1 - fx[rest]) * (1 - fy[rest])
+                w01 = fx[rest] * (1 - fy[rest])
+                w10 = (1 - fx[rest]) * fy[rest]
+                w11 = fx[rest] * fy[rest]
+                value = (flat[lids, :, i00[rest]] * w00[:, None] + flat[lids, :, i01[rest]] * w01[:, None]
+                         + flat[lids, :, i10[rest]] * w10[:, None] + flat[lids, :, i11[rest]] * w11[:, None])
+                out[:, rest] += (value * weights[:, k, None]).T
+        return out
+
+    def radiance(self, x: np.ndarray, y: np.ndarray, views: np.ndarray, lights: np.ndarray) -> np.ndarray:
+        """Linear RGB ``[P, 3]`` float32 of the material at reference-plane points ``x, y`` ``[P]`` (texel
+        units) seen from unit ``views`` ``[P, 3]`` under a directional light of unit irradiance at normal
+        incidence from unit ``lights`` ``[P, 3]`` (tangent frame).  0 where the light is at or below the
+        horizon (``l_z <= 0``, as the renderer cuts it)."""
+        x = np.asarray(x, dtype=np.float64).ravel()
+        y = np.asarray(y, dtype=np.float64).ravel()
+        views = _unit_rows(np.broadcast_to(views, (len(x), 3)))
+        lights = _unit_rows(np.broadcast_to(lights, (len(x), 3)))
+        out = np.zeros((len(x), 3), np.float32)
+        for p0 in range(0, len(x), _CHUNK):
+            sl = slice(p0, p0 + _CHUNK)
+            out[sl] = self._radiance_chunk(x[sl], y[sl], views[sl], lights[sl])
+        return out
+
+    def _radiance_chunk(self, x, y, v, l):
+        st, surf, height = self.settings, self.surface, self.surface.height
+        n = self.n
+        lit = l[:, 2] > 0
+        q = visible_points_at(height, x, y, v, self.step)
+        stencil = _corners((n, n), q[:, 0], q[:, 1], np.float64)
+        corners = np.stack(stencil[0], axis=1)                                                    # [P, 4] flat
+        normal = _lookup(self.normal_maps, stencil)                                               # [3, P]
+        normal = (normal / np.linalg.norm(normal, axis=0, keepdims=True)).T                       # [P, 3]
+        ks = _lookup(surf.specular, stencil)
+        shin = _lookup(surf.shininess, stencil)
+        jitter = disk_directions_at(np.where(lit[:, None], l, [0.0, 0.0, 1.0]), st.light_radius_deg,
+                                    st.light_samples)                                             # [P, J, 3]
+        n_p, n_j = jitter.shape[:2]
+        # Cast shadows on the heightfield grid, as the generator's maps, at the 4 grid points around q, each
+        # marched towards this sample's own light directions; bilinear at q like the generator's lookups.
+        cx, cy = (corners % n).astype(np.float64), (corners // n).astype(np.float64)             # [P, 4]
+        rays = np.broadcast_to(jitter[:, None], (n_p, 4, n_j, 3)).reshape(-1, 3)
+        vis_c = visibility_at(height, np.repeat(cx.ravel(), n_j), np.repeat(cy.ravel(), n_j), rays,
+                              self.step).reshape(n_p, 4, n_j)                                     # [P, 4, J]
+        fx, fy = stencil[1], stencil[2]
+        w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)       # [P, 4]
+        n_c = self.normal_maps.reshape(3, -1)[:, corners].transpose(1, 2, 0)                      # [P, 4, 3]
+        albedo_c = self.albedo_maps.reshape(3, -1)[:, corners].transpose(1, 2, 0)                 # [P, 4, 3]
+        ndl_c = np.einsum("pjc,pkc->pkj", jitter, n_c).clip(0, None)
+        direct = ((vis_c * ndl_c).mean(axis=2)[..., None] * albedo_c * w[..., None]).sum(axis=1)  # [P, 3]
+        vis = (vis_c * w[..., None]).sum(axis=1)                                                  # [P, J]
+        ndl = np.einsum("pjc,pc->pj", jitter, normal).clip(0, None)
+        half = jitter + v[:, None]
+        half /= np.linalg.norm(half, axis=-1, keepdims=True)
+        lobe = np.exp(shin[:, None] * np.log(np.einsum("pjc,pc->pj", half, normal).clip(1e-6, None)))
+        spec = ks * (vis * ndl * lobe).mean(axis=1)
+        radiance = direct + self._residual_at(l, stencil).T + spec[:, None]
+        radiance *= st.exposure
+        radiance[~lit] = 0.0
+        return radiance

@@ -1,0 +1,300 @@
+"""Evaluate fitted models in image space: every model renders the protocol's frames, each is scored against its truth.
+
+``evaluate(btf, fits, frames=12, size=256)`` returns an :class:`EvaluationResult`: the frames, the truth, every
+model's renders and FLIP maps, a per-frame table and a summary (mean and worst frame per model).  Renders go
+through the shared shader (:class:`btfbench.gpu.renderer.GLRenderer`) where an OpenGL context exists and
+through the CPU reference (:func:`btfbench.gpu.reference.shade`) otherwise; the truth uses the same G-buffer,
+so coverage and uv agree pixel for pixel.  See :mod:`btfbench.experiments.imageeval.protocol` for the frames,
+:mod:`~btfbench.experiments.imageeval.truth` for the truth and :mod:`~btfbench.experiments.imageeval.metrics`
+for the metrics.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from btfbench.experiments.imageeval.metrics import METRICS, frame_metrics
+from btfbench.experiments.imageeval.protocol import (DEFAULT_FRAMES, DEFAULT_SIZE, PROTOCOL, SCENES, Frame,
+                                                     exposure_of, frame_set, heldout_split, measured_frame_set)
+from btfbench.experiments.imageeval.truth import SyntheticTruth, measured_truth, truth_kind
+
+__all__ = ["EvaluationResult", "evaluate", "check_fit", "training_data", "fit_for_protocol", "model_label",
+           "frames_of"]
+
+
+def training_data(btf):
+    """``(train_btf, light_mask)``: what a model may be fitted on for measured-data frames (the fitted views of
+    :func:`~btfbench.experiments.imageeval.protocol.heldout_split`, with the held-out lights masked out).
+    Synthetic data have no held-out samples: ``(btf, None)``."""
+    if truth_kind(btf) == "synthetic":
+        return btf, None
+    from btfbench.data.container import BTF
+    from btfbench.fitting.view_holdout import view_split
+
+    fv, _, fl, _ = heldout_split(btf.view_sampling, btf.light_sampling)
+    mask = np.zeros(btf.n_lights, bool)
+    mask[fl] = True
+    if len(fv) == btf.n_views:
+        return btf, tuple(bool(x) for x in mask)
+    sampling = view_split(btf.view_sampling)[2]
+    sub = btf.subset(views=fv)
+    train = BTF(data=sub.data, view_sampling=sampling, light_sampling=btf.light_sampling, name=btf.name,
+                meta=dict(btf.meta or {}, imageeval_training=True))
+    return train, tuple(bool(x) for x in mask)
+
+
+def fit_for_protocol(btf, model, options=None):
+    """Fit ``model`` (a :class:`btfbench.models.base.Model`) as the protocol allows on ``btf``: on all of it
+    (synthetic) or on :func:`training_data` (measured).  ``options``: :class:`btfbench.fitting.options.FitOptions`."""
+    from dataclasses import replace
+
+    from btfbench.fitting.driver import fit_btf
+    from btfbench.fitting.options import FitOptions
+
+    train, mask = training_data(btf)
+    options = options or FitOptions()
+    if mask is not None:
+        options = replace(options, light_mask=mask)
+    return fit_btf(model, train, options)
+
+
+def check_fit(btf, fit, name: str = "fit") -> None:
+    """Refuse a fit that cannot be evaluated on ``btf``'s frames: another texel size, another data source, or
+    (measured data) one fitted on the protocol's held-out samples.  Raises ``ValueError`` naming ``name``."""
+    if tuple(fit.texel_shape) != (btf.height, btf.width):
+        raise ValueError(f"{name}: a fit of {fit.texel_shape[0]}x{fit.texel_shape[1]} texels, the data "
+                         f"{btf.name!r} has {btf.height}x{btf.width}")
+    fit_hash = (fit.record or {}).get("data_hash")
+    if truth_kind(btf) == "synthetic":
+        if fit_hash is not None and fit_hash != btf.content_hash:
+            raise ValueError(f"{name}: fitted to another BTF (data hash {str(fit_hash)[:12]}..., "
+                             f"{btf.name!r} is {btf.content_hash[:12]}...)")
+        return
+    train, mask = training_data(btf)
+    if fit_hash is not None and fit_hash == btf.content_hash and len(train.view_sampling) < btf.n_views:
+        raise ValueError(f"{name}: fitted on every view of {btf.name!r}, the protocol's held-out views included; "
+                         f"fit it on the training views (btfbench.experiments.imageeval.fit_for_protocol)")
+    if fit_hash is not None and fit_hash not in (train.content_hash, btf.content_hash):
+        raise ValueError(f"{name}: fitted to another BTF (data hash {str(fit_hash)[:12]}...), not to {btf.name!r} "
+                         f"or its training views")
+    heldout = set(np.flatnonzero(~np.asarray(mask)).tolist())
+    if "heldout_lights" in (fit.record or {}) and not heldout <= set(fit.record["heldout_lights"]):
+        raise ValueError(f"{name}: fitted on the protocol's held-out lights of {btf.name!r}; fit it with those "
+                         f"lights masked (btfbench.experiments.imageeval.fit_for_protocol)")
+
+
+def model_label(fit) -> str:
+    """The model with its options, e.g. ``klobe(k=2)`` (the fit's recorded label, else its id and options)."""
+    label = (fit.record or {}).get("label")
+    if label:
+        return str(label)
+    opts = ", ".join(f"{k}={v}" for k, v in sorted((fit.options or {}).items()))
+    return f"{fit.model_id}({opts})" if opts else fit.model_id
+
+
+def frames_of(btf, n: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, scenes=SCENES) -> list[Frame]:
+    """The protocol's frames of ``btf``: :func:`frame_set` (synthetic) or :func:`measured_frame_set`."""
+    if truth_kind(btf) == "synthetic":
+        return frame_set(btf.content_hash, n, size, scenes)
+    return measured_frame_set(btf.content_hash, btf.view_sampling, btf.light_sampling, n, size)
+
+
+@dataclass
+class EvaluationResult:
+    """What :func:`evaluate` measured.
+
+    ``frames``: the :class:`Frame` list; ``truth``, ``masks``: ``[S, S, 3]`` float32 linear and ``[S, S]`` bool
+    per frame (the mask is the truth's coverage; metrics count covered pixels only); ``renders[label]`` and
+    ``flip_maps[label]``: per frame ``[S, S, 3]`` float32 linear and ``[S, S]`` float32 LDR-FLIP map;
+    ``per_frame``: pandas DataFrame, one row per (model, frame) with the frame's scene and directions and every
+    metric of :data:`METRICS`; ``summary``: one row per model, ``<metric>_mean`` and ``<metric>_worst`` (the
+    worst frame's value) plus ``worst_frame`` (by FLIP), ``bytes_per_texel``, ``fit_time_s``, ``frame_time_s``;
+    ``info``: protocol, data (name, hash, shape, truth kind, HDR), exposure, device, stage timings.
+    """
+
+    frames: list[Frame]
+    truth: list[np.ndarray]
+    masks: list[np.ndarray]
+    renders: dict[str, list[np.ndarray]]
+    flip_maps: dict[str, list[np.ndarray]]
+    per_frame: object
+    summary: object
+    info: dict
+    models: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def labels(self) -> list[str]:
+        return list(self.renders)
+
+    def records(self) -> list[dict]:
+        """One result record per model (:func:`btfbench.experiments.imageeval.results.result_record`)."""
+        from btfbench.experiments.imageeval.results import result_record
+
+        return [result_record(self, label) for label in self.labels]
+
+    def save(self, out, overwrite: bool = False):
+        """Write everything into folder ``out`` atomically (:func:`btfbench.experiments.imageeval.results.save_evaluation`)."""
+        from btfbench.experiments.imageeval.results import save_evaluation
+
+        return save_evaluation(self, out, overwrite=overwrite)
+
+
+def _accepts(fn, name: str) -> bool:
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+class _Renderers:
+    """One renderer per fit on the chosen device, and the G-buffer every frame's truth shares with them."""
+
+    def __init__(self, fits, device: str):
+        self.fits, self.device = fits, device
+        self.gl = []
+        if device == "gl":
+            from btfbench.gpu.renderer import GLRenderer
+
+            self.gl = [GLRenderer(f, dtype="f32") for f in fits]
+
+    def gbuffer(self, frame: Frame) -> dict:
+        if self.gl:
+            return self.gl[0].gbuffer(frame.scene, frame.camera, frame.size)
+        from btfbench.gpu.reference import raycast_gbuffer
+
+        return raycast_gbuffer(frame.scene, frame.camera, frame.size)
+
+    def render(self, i: int, frame: Frame, gbuffer: dict) -> np.ndarray:
+        extra = {}
+        if self.gl:
+            r = self.gl[i]
+            if _accepts(r.render, "filter"):
+                extra["filter"] = frame.filter
+            rgb, _ = r.render(frame.scene, frame.camera, frame.lights, frame.size, frame.tiling, **extra)
+            return rgb
+        from btfbench.gpu.reference import shade
+
+        if _accepts(shade, "filter"):
+            extra["filter"] = frame.filter
+        return shade(self.fits[i], gbuffer, frame.camera, frame.lights, frame.tiling, **extra)
+
+    def release(self):
+        for r in self.gl:
+            r.release()
+
+
+def _device(device: str) -> str:
+    if device not in ("auto", "gl", "cpu"):
+        raise ValueError(f"unknown device {device!r}; use auto, gl or cpu")
+    if device != "auto":
+        return device
+    from btfbench.gpu.context import gl_available
+
+    return "gl" if gl_available() else "cpu"
+
+
+def _unique_labels(fits, labels) -> list[str]:
+    out, seen = [], {}
+    for i, fit in enumerate(fits):
+        label = labels[i] if labels is not None else model_label(fit)
+        seen[label] = seen.get(label, 0) + 1
+        out.append(label if seen[label] == 1 else f"{label}#{seen[label]}")
+    return out
+
+
+def _bytes_per_texel(fit) -> float:
+    from btfbench.models.registry import model_of
+
+    n_lights = len(fit.record.get("fitted_lights", range(len(fit.light_sampling))))
+    memory = model_of(fit).memory_bytes(fit.height, fit.width, len(fit.view_sampling), n_lights)
+    return float(memory) / (fit.height * fit.width)
+
+
+def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, *, labels=None, device: str = "auto",
+             scenes=SCENES, names=None, progress=None) -> EvaluationResult:
+    """Render and score ``fits`` (:class:`btfbench.data.fit.Fit` list) on the protocol's frames of ``btf``.
+
+    ``frames``, ``size``: frame count and pixels per side; ``labels``: one name per fit (default
+    :func:`model_label`, made unique); ``device``: ``auto`` (GL where a context exists, else CPU), ``gl`` or
+    ``cpu``; ``scenes``: the scenes cycled by synthetic frames; ``names``: the fits' names in error messages;
+    ``progress``: a callable taking one status line, or None.  Every fit is checked first (:func:`check_fit`).
+    """
+    import pandas as pd
+
+    fits = list(fits)
+    if not fits:
+        raise ValueError("nothing to evaluate: give at least one fit")
+    for i, fit in enumerate(fits):
+        check_fit(btf, fit, (names or [f"fit {i + 1}"] * len(fits))[i])
+    frame_list = frames_of(btf, frames, size, scenes)
+    kind = truth_kind(btf)
+    device = _device(device)
+    labels = _unique_labels(fits, labels)
+    say = progress or (lambda line: None)
+    timings = {}
+    renderers = _Renderers(fits, device)
+    try:
+        t0 = time.perf_counter()
+        gbuffers = [renderers.gbuffer(f) for f in frame_list]
+        maker = SyntheticTruth(btf) if kind == "synthetic" else None
+        truths, masks = [], []
+        for f, gb in zip(frame_list, gbuffers):
+            truths.append(maker.render(f, gb) if maker is not None else measured_truth(btf, f, gb))
+            masks.append(np.asarray(gb["mask"], bool))
+            say(f"truth frame {f.index} ({f.scene})")
+        timings["truth_s"] = time.perf_counter() - t0
+        exposure = exposure_of(truths, masks)
+        hdr = kind == "synthetic" or bool(max(float(t.max()) for t in truths) > 1.0)
+        renders, frame_times = {}, {}
+        for i, label in enumerate(labels):
+            t1 = time.perf_counter()
+            renders[label] = [renderers.render(i, f, gb) for f, gb in zip(frame_list, gbuffers)]
+            frame_times[label] = (time.perf_counter() - t1) / len(frame_list)
+            say(f"rendered {label}")
+        timings["render_s"] = float(sum(frame_times.values()) * len(frame_list))
+    finally:
+        renderers.release()
+    t2 = time.perf_counter()
+    rows, flip_maps = [], {}
+    for label in labels:
+        flip_maps[label] = []
+        for f, truth, mask, rgb in zip(frame_list, truths, masks, renders[label]):
+            values, fmap = frame_metrics(truth, rgb, mask, exposure, hdr=hdr)
+            flip_maps[label].append(fmap)
+            rows.append({"model": label, "frame": f.index, "scene": f.scene, "view_theta": f.view[0],
+                         "view_phi": f.view[1], "light_theta": f.light[0], "light_phi": f.light[1],
+                         "covered": int(mask.sum()), **values})
+        say(f"scored {label}")
+    timings["metrics_s"] = time.perf_counter() - t2
+    per_frame = pd.DataFrame(rows)
+    models = {}
+    summary_rows = []
+    for fit, label in zip(fits, labels):
+        sub = per_frame[per_frame.model == label]
+        row = {"model": label}
+        for m in METRICS:
+            col = sub[m].astype(float)
+            row[f"{m}_mean"] = float(col.mean()) if col.notna().any() else float("nan")
+            worst = col.max() if m not in ("ssim", "psnr") else col.min()
+            row[f"{m}_worst"] = float(worst) if col.notna().any() else float("nan")
+        row["worst_frame"] = int(sub.loc[sub.flip.astype(float).idxmax(), "frame"]) if sub.flip.notna().any() else -1
+        info = {"model": fit.model_id, "label": label, "options": dict(fit.options or {}),
+                "bytes_per_texel": _bytes_per_texel(fit),
+                "fit_time_s": (fit.record or {}).get("fit_wall_s"), "frame_time_s": frame_times[label],
+                "fit_data_hash": (fit.record or {}).get("data_hash")}
+        models[label] = info
+        row.update(bytes_per_texel=info["bytes_per_texel"], fit_time_s=info["fit_time_s"],
+                   frame_time_s=info["frame_time_s"])
+        summary_rows.append(row)
+    summary = pd.DataFrame(summary_rows)
+    info = {"protocol": PROTOCOL, "data": {"name": btf.name, "hash": btf.content_hash,
+                                           "shape": [btf.n_views, btf.n_lights, btf.height, btf.width],
+                                           "truth": kind, "hdr": hdr},
+            "exposure": exposure, "device": device, "frames": len(frame_list), "size": int(size),
+            "timings": timings}
+    return EvaluationResult(frame_list, truths, masks, renders, flip_maps, per_frame, summary, info, models)
+
