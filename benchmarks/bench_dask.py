@@ -2,7 +2,7 @@
 
     python benchmarks/bench_dask.py                          # klobe k = 2 on a 64^2 x 81 x 81 corduroy, 1/2/4 workers,
                                                              # tiles of 256 and of 512 texels
-    python benchmarks/bench_dask.py --workers 2 --chunk-texels 256   # the 1 process vs 2 workers only
+    python benchmarks/bench_dask.py --workers 2 --chunk-texels 256   # 1 process against 2 workers only
     python benchmarks/bench_dask.py --data some.btfn --workers 1,2 --chunk-texels 1024
 
 Data: ``btfbench generate corduroy --texels 64`` (written to a temporary folder unless ``--data``).  Every run fits

@@ -3,7 +3,7 @@ the same frame, the static page and the server, and one clear error line for bad
 
 The screenshot tests run headless Chromium (skipped, with the install command, when there is none) and compare
 with ``btfbench render`` on the desktop GL context (skipped without EGL): mean |diff| of 8-bit sRGB in [0, 1]
-<= 0.01, the issue's bound; on failure actual / reference / difference PNGs are written to the test's tmp folder.
+<= 0.01 (the viewer's stated bound); on failure actual / reference / difference PNGs are written to the test's tmp folder.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ orbits the camera and a shift-drag moves the light; the page from disk makes no 
 page fetches its binary blobs and draws the same frame; missing page data is a clear error.  The parity of
 every model with ``btfbench render`` is in ``tests/cli/test_view.py``.
 
-Images are compared as 8-bit sRGB in [0, 1]; ``mean |diff| <= 0.01`` is the issue's bound (edges may differ
+Images are compared as 8-bit sRGB in [0, 1]; ``mean |diff| <= 0.01`` is the stated bound (edges may differ
 by rasterisation between llvmpipe and SwiftShader).
 """
 

@@ -24,7 +24,7 @@ from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit
 from btfbench.models.lafortune import exponent_bound
 
 #: The stated bound: k = 3's held-out RMSE is at most this multiple of k = 1's, i.e. its held-out PSNR at most
-#: 1 dB below (the issue's criterion).
+#: 1 dB below (the generalisation criterion of ``btfbench.experiments.studies.LOBE_TOLERANCE_DB``).
 HELDOUT_RATIO = 10 ** (1 / 20)
 
 
