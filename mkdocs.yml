@@ -30,6 +30,8 @@ plugins:
           paths: [build/api-src]
           options:
             docstring_style: google
+            docstring_options:
+              warn_missing_types: false
             show_source: false
             show_root_heading: true
             members_order: source

@@ -26,10 +26,17 @@ LUMINANCE_WEIGHTS = np.asarray(_SRGB.matrix_RGB_to_XYZ[1], dtype=np.float64)
 
 
 def luminance(rgb) -> np.ndarray:
-    """Relative luminance Y ``[...]`` of linear Rec.709 RGB ``[..., 3]`` (matches ``colour.RGB_to_XYZ``'s Y).
+    """Relative luminance Y of linear Rec.709 RGB (matches ``colour.RGB_to_XYZ``'s Y, D65): the one luminance
+    every fit and score uses.
 
     Computed as a dot product with the colour-science matrix row so it also works on memory-mapped arrays
     without materialising XYZ.
+
+    Arguments:
+        rgb: linear RGB ``[..., 3]`` (any array-like, a memory map included).
+
+    Returns:
+        Y ``[...]`` float32 (1.0 = white).
     """
     rgb = np.asarray(rgb)
     if rgb.shape[-1] != 3:

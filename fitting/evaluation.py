@@ -297,11 +297,20 @@ def iter_reconstruction(fit, view_vecs, light_vecs):
 
 
 def reconstruct(fit, btf_or_samplings, views=None, lights=None, kind: str = "luminance") -> np.ndarray:
-    """The model at the measured (view, light) pairs of a BTF (or a ``(view_sampling, light_sampling)`` pair).
+    """The model at the measured (view, light) pairs of a BTF, as :func:`score` evaluates it.
 
-    ``views``/``lights``: index arrays into those samplings (default all).  Returns luminance
-    ``[V', L', H, W]`` (``kind="luminance"``) or RGB ``[V', L', H, W, 3]`` (``kind="rgb"``).  Holds the whole
-    result in RAM: for large BTFs use :func:`iter_reconstruction` or :func:`score`.
+    Holds the whole result in RAM: for large BTFs use :func:`iter_reconstruction` or :func:`score`.
+
+    Arguments:
+        fit: a :class:`btfbench.data.fit.Fit`.
+        btf_or_samplings: a :class:`btfbench.data.container.BTF` or a ``(view_sampling, light_sampling)`` pair
+            (directions in the tangent frame, z = normal).
+        views: index array into the view sampling (default all).
+        lights: index array into the light sampling (default all).
+        kind: ``"luminance"`` or ``"rgb"`` (linear Rec.709).
+
+    Returns:
+        Luminance ``[V', L', H, W]`` or RGB ``[V', L', H, W, 3]`` float32.
     """
     if kind not in ("luminance", "rgb"):
         raise ValueError(f"kind must be 'luminance' or 'rgb', got {kind!r}")
@@ -410,15 +419,29 @@ def _ring_table(sum_abs: dict, count: dict) -> dict:
 
 
 def score(btf, fit, lights=None) -> dict:
-    """Errors of ``fit`` against ``btf`` at the measured pairs, streamed view by view; returns a JSON-able dict.
+    """Errors of ``fit`` against ``btf`` at the measured (view, light) pairs, streamed view by view.
 
-    ``lights``: None or ``"all"``, ``"heldout"`` / ``"fitted"`` (from ``fit.record``), or light indices.
-    Keys: ``mean_abs_luminance_error`` (the paper's), ``rmse``, ``psnr`` (peak :data:`PSNR_PEAK`; None for an exact fit),
-    the tail errors over the same samples ``p99_abs_luminance_error``, ``max_abs_luminance_error`` and
-    ``frac_abs_luminance_error_over_0.1`` (module docstring; luminance units, 1.0 = white),
-    ``view_theta_error`` / ``light_theta_error`` (mean abs luminance error per theta ring, keys in degrees),
-    ``delta_e2000`` (mean over views of the per-view mean, see :data:`DELTA_E_SAMPLES`), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
-    ``memory_bytes_per_texel``, ``lights`` (label), ``n_lights_scored``, ``data_hash_match``.
+    The one scoring protocol of btfbench (``btfbench score``, every score of ``btfbench run``): every texel and
+    view of the data at the scored lights; one view of data and one of prediction are in RAM at a time.
+
+    Arguments:
+        btf: the data, a :class:`btfbench.data.container.BTF` ``[V, L, H, W, 3]`` of linear RGB with the fit's
+            texel size.
+        fit: a :class:`btfbench.data.fit.Fit` of any registered model.
+        lights: the scored lights: None or ``"all"``, ``"heldout"`` / ``"fitted"`` (from ``fit.record``), or
+            an index array into ``btf``'s lights.
+
+    Returns:
+        A JSON-able dict: ``mean_abs_luminance_error`` (the paper's Table 1 metric), ``rmse``, ``psnr`` (peak
+        :data:`PSNR_PEAK`; None for an exact fit), the tail errors over the same samples
+        ``p99_abs_luminance_error``, ``max_abs_luminance_error`` and ``frac_abs_luminance_error_over_0.1``
+        (luminance units, 1.0 = white), ``view_theta_error`` / ``light_theta_error`` (mean abs luminance error
+        per theta ring, keys in degrees), ``delta_e2000`` (mean over views of the per-view mean, see
+        :data:`DELTA_E_SAMPLES`), ``nan_count``, ``model``, ``label``, ``options``, ``memory_bytes``,
+        ``memory_bytes_per_texel``, ``lights`` (label), ``n_lights_scored``, ``data_hash_match``.
+
+    Raises:
+        ValueError: the fit's texel size differs from the data's, or the light selection is invalid.
     """
     if (fit.height, fit.width) != (btf.height, btf.width):
         raise ValueError(f"fit is {fit.height}x{fit.width} texels, data is {btf.height}x{btf.width}")
