@@ -22,7 +22,8 @@ import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["check_output", "check_replaceable", "direction", "direction_list", "int_range", "positive_float", "allow_negative_values",
+__all__ = ["check_output", "check_replaceable", "direction", "direction_list", "int_range", "positive_float",
+           "float_range", "scheduler_address", "MAX_TILING", "allow_negative_values",
            "open_data", "add_allow_subset"]
 
 
@@ -108,6 +109,11 @@ def check_output(out, *, inputs=(), force: bool = False, flag: str = "-o", creat
     return out
 
 
+#: Largest ``--tiling`` (texture repeats across an object): beyond it float32 texture coordinates lose the
+#: precision to address texels and a frame comes out black.
+MAX_TILING = 1024.0
+
+
 def _number(text: str, what: str) -> float:
     try:
         value = float(text)
@@ -170,6 +176,33 @@ def positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
     return value
+
+
+def float_range(lo: float, hi: float, lo_open: bool = True, hi_open: bool = False):
+    """argparse ``type=``: a finite float in ``(lo, hi]`` (``lo_open`` / ``hi_open`` choose the brackets)."""
+    def parse(text: str) -> float:
+        value = _number(text, "value")
+        if value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+            raise argparse.ArgumentTypeError(f"{value:g} lies outside {'(' if lo_open else '['}{lo:g}, {hi:g}"
+                                             f"{')' if hi_open else ']'}")
+        return value
+    parse.__name__ = "number"
+    return parse
+
+
+#: A Dask scheduler address: ``[tcp|tls|ucx|ws|wss://]HOST[:PORT]``, HOST a name, an IPv4 address or ``[IPv6]``.
+_ADDRESS = re.compile(r"^(?:(?P<scheme>tcp|tls|ucx|ws|wss)://)?(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*)"
+                      r"(?::(?P<port>\d{1,5}))?/?$")
+
+
+def scheduler_address(text: str) -> str:
+    """argparse ``type=``: a Dask scheduler address (``tcp://host:8786``, ``host:8786``, ``tls://[::1]:8786``),
+    checked by its form and port range before any connection is tried (a malformed one would otherwise be
+    retried for the connection timeout)."""
+    m = _ADDRESS.match(text.strip())
+    if not m or (m["port"] is not None and not 0 < int(m["port"]) <= 65535):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a scheduler address (expected e.g. tcp://host:8786)")
+    return text.strip()
 
 
 #: argparse reads a token that starts with '-' as an option unless it looks like a plain negative number; a

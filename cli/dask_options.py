@@ -12,10 +12,12 @@ __all__ = ["add_cluster_arguments", "cluster_client", "task_bar"]
 def add_cluster_arguments(p, what: str, sees: str) -> None:
     """``--workers`` / ``--scheduler`` (exclusive) and ``--dashboard``; ``what`` the command does on the cluster,
     ``sees`` what its workers must see under the same paths (for the help)."""
+    from btfbench.cli.checks import int_range, scheduler_address
+
     cluster = p.add_mutually_exclusive_group()
-    cluster.add_argument("--workers", type=int, default=None, metavar="N",
+    cluster.add_argument("--workers", type=int_range(1, 1024), default=None, metavar="N",
                          help=f"{what} on a Dask LocalCluster of N single-threaded worker processes (127.0.0.1)")
-    cluster.add_argument("--scheduler", default=None, metavar="ADDRESS",
+    cluster.add_argument("--scheduler", default=None, metavar="ADDRESS", type=scheduler_address,
                          help=f"{what} on an existing Dask cluster, e.g. tcp://host:8786 (its workers must see "
                               f"{sees} under the same paths)")
     p.add_argument("--dashboard", action="store_true", help="with --workers: serve the Dask dashboard (address printed)")

@@ -27,7 +27,7 @@ MAX_SIZE = 8192
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import allow_negative_values, direction, direction_list, int_range, positive_float
+    from btfbench.cli.checks import MAX_TILING, allow_negative_values, direction, direction_list, float_range, int_range
 
     allow_negative_values(p)
     p.add_argument("fit")
@@ -39,7 +39,8 @@ def add_arguments(p) -> None:
                         "also as --light=-10,0)")
     p.add_argument("--point-light", action="store_true", help="treat --light as a point light position")
     p.add_argument("--size", type=int_range(1, MAX_SIZE), default=512, help=f"image side in pixels (1..{MAX_SIZE})")
-    p.add_argument("--tiling", type=positive_float, default=1.0)
+    p.add_argument("--tiling", type=float_range(0.0, MAX_TILING), default=1.0,
+                   help=f"texture repeats across the object, in (0, {MAX_TILING:g}]")
     p.add_argument("--dtype", default="f32", choices=["f32", "f16"])
     p.add_argument("--device", default="gl", choices=["gl", "cpu"])
     p.add_argument("--index", default=None, help="index texture from `btfbench synthesize`")

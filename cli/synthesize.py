@@ -12,18 +12,30 @@ HELP = "BTF texture synthesis (Tong et al. 2002): write an index texture"
 
 
 def add_arguments(p) -> None:
+    from btfbench.cli.checks import int_range
+
     p.add_argument("data")
-    p.add_argument("--sample", type=int, default=64, help="side of the sample crop in texels")
-    p.add_argument("--size", type=int, default=256, help="side of the synthesised index texture")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--origin", default=None, help="Y,X of the sample crop in DATA (default 0,0)")
-    p.add_argument("--dims", type=int, default=16, help="PCA dimensions m of the appearance vectors")
-    p.add_argument("--textons", type=int, default=128, help="k-means textons r")
+    p.add_argument("--sample", type=int_range(2, 4096), default=64, help="side of the sample crop in texels")
+    p.add_argument("--size", type=int_range(1, 16384), default=256, help="side of the synthesised index texture")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--origin", default=None, type=_origin, help="Y,X of the sample crop in DATA (default 0,0)")
+    p.add_argument("--dims", type=int_range(1, 4096), default=16, help="PCA dimensions m of the appearance vectors")
+    p.add_argument("--textons", type=int_range(1, 1 << 16), default=128, help="k-means textons r")
     p.add_argument("--wrap", action="store_true", help="the sample is a tileable tile (toroidal neighbourhoods)")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--force", action="store_true")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
+
+
+def _origin(text: str) -> str:
+    """argparse ``type=``: ``Y,X``, two integers >= 0."""
+    import argparse
+
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"{text!r} is not Y,X (two integers >= 0)")
+    return text
 
 
 def run(args) -> int:

@@ -34,7 +34,8 @@ DEFAULT_PORT = 8765
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import allow_negative_values, direction, direction_list, int_range, positive_float
+    from btfbench.cli.checks import (MAX_TILING, allow_negative_values, direction, direction_list, float_range,
+                                     int_range, positive_float)
 
     allow_negative_values(p)
     p.add_argument("fit", nargs="+", help="fit folder, .ptm file or data source (shown as the raw model)")
@@ -52,8 +53,9 @@ def add_arguments(p) -> None:
     p.add_argument("--point-light", action="store_true", help="treat --light as a point light position")
     p.add_argument("--size", type=int_range(1, MAX_SIZE), default=512,
                    help=f"side of each panel in pixels (1..{MAX_SIZE})")
-    p.add_argument("--exposure", type=positive_float, default=1.0, help="linear scale before the sRGB encoding")
-    p.add_argument("--tiling", type=positive_float, default=1.0)
+    p.add_argument("--exposure", type=float_range(0.0, 1e6), default=1.0, help="linear scale before the sRGB encoding")
+    p.add_argument("--tiling", type=float_range(0.0, MAX_TILING), default=1.0,
+                   help=f"texture repeats across the object, in (0, {MAX_TILING:g}]")
     p.add_argument("--dtype", default="f32", choices=["f32", "f16"], help="parameter texture storage")
     p.add_argument("--diff", type=int_range(1, 1 << 20), default=None, metavar="K",
                    help="heat map of every other panel's sRGB difference against the K-th FIT (1-based)")

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import check_readable, safe_name
 
 __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 
@@ -112,13 +113,22 @@ def load_config(name_or_path) -> Config:
         p = CONFIG_DIR / f"{name_or_path}.toml"
     if not p.is_file():
         known = sorted(f.stem for f in CONFIG_DIR.glob("*.toml"))
+    check_readable(p, "a config")
         raise FileNotFoundError(f"{name_or_path}: no such config (known in experiments/: {known})")
     try:
-        raw = tomllib.loads(p.read_text())
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise _err(p, f"not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); TOML files "
+                      f"are UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise _err(p, f"invalid TOML: {exc}") from None
     unknown = set(raw) - _TOP_KEYS
     if unknown:
+    # Names become file names under --out (figures, tables, caches): none may lead outside it.
+    if "name" in raw:
+        safe_name(raw["name"], "the run name", p)
+    for mname in raw.get("materials", {}) if isinstance(raw.get("materials"), dict) else ():
+        safe_name(mname, "material name", p)
         raise _err(p, f"unknown top-level keys {sorted(unknown)}")
     from btfbench.experiments.config_schema import check_config
 

@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from btfbench.data.files import read_marker, write_marker
 from btfbench.experiments import figures, generalisation, report, studies, tables
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
@@ -134,7 +135,8 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
                          for m in cfg.materials]
     name = cfg.name + ("-quick" if quick and not cfg.name.endswith("quick") else "")
     out = Path(out) if out else Path("results") / name
-    out.mkdir(parents=True, exist_ok=True)
+    identity = run_identity(cfg, quick, sections, overrides, models_filter)
+    open_run_folder(out, identity)
     store = Store(out, force=force)
     ctx = RunContext(config=cfg, store=store, out=out, quick=quick, materials_filter=chosen)
     t0 = time.perf_counter()
@@ -155,5 +157,46 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     ctx.results.total_seconds = time.perf_counter() - t0
     report.write_report(ctx)
     store.write_records()
+    write_marker(out, "run", complete=True, identity=identity)
     say(f"[run] {cfg.name}: wrote {out}/REPORT.md in {ctx.results.total_seconds:.1f} s")
     return ctx
+
+
+#: Top-level files of a run folder that a run writes (tables, figures, records, the report); ``cache/`` is kept.
+_RUN_OUTPUT_SUFFIXES = (".png", ".csv", ".md", ".tex", ".jsonl")
+
+
+def run_identity(cfg, quick, sections, overrides, models_filter) -> str:
+    """A digest of what a run computes (the resolved config, ``quick``, sections, overrides): two runs with the
+    same identity write the same outputs, so one may resume the other."""
+    import hashlib
+    import json
+
+    body = json.dumps([dataclasses.asdict(cfg), bool(quick), list(sections), overrides, models_filter],
+                      sort_keys=True, default=str)
+    return hashlib.sha256(body.encode()).hexdigest()[:16]
+
+
+def open_run_folder(out: Path, identity: str) -> None:
+    """Make ``out`` the folder of a run of ``identity``, before any work.
+
+    Refused (``ValueError`` naming it): a file, or a non-empty folder that is not a run folder (no run marker,
+    :func:`btfbench.data.files.write_marker`, and none of a run's files).  The folder is marked incomplete until
+    the run ends (the marker's ``complete``).  A folder last written by a run of another identity -- finished or
+    interrupted -- starts clean: its tables, figures, records and report are removed (the step cache stays and is
+    keyed by content), so a folder never mixes the outputs of two runs; a run of the same identity resumes."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a folder (a run writes a folder of tables and figures)")
+    if out.is_dir() and any(out.iterdir()):
+        marker = read_marker(out)
+        legacy = marker is None and ((out / "REPORT.md").is_file() or (out / "records.jsonl").is_file()
+                                     or (out / "cache" / "steps").is_dir())
+        if marker is not None and marker.get("kind") != "run" or marker is None and not legacy:
+            raise ValueError(f"--out {out}: a non-empty folder that is not a btfbench run folder (no run marker); "
+                             f"choose a new or empty folder")
+        if legacy or marker.get("identity") != identity:
+            for f in out.iterdir():
+                if f.is_file() and not f.is_symlink() and f.suffix in _RUN_OUTPUT_SUFFIXES:
+                    f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_marker(out, "run", complete=False, identity=identity)

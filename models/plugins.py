@@ -33,7 +33,8 @@ __all__ = ["ENTRY_POINT_GROUP", "load_plugin", "load_plugins", "load_entry_point
 
 def load_plugin(spec: str) -> type:
     """Import ``module:Class`` (or a module whose import registers models, ``module``), register the class;
-    returns it.  Errors (missing module, attribute, not a Model) are one ``ValueError`` naming ``spec``."""
+    returns it.  Errors (missing module, attribute, not a Model; a module that raises, has a syntax error or calls
+    ``sys.exit`` while imported) are one ``ValueError`` naming ``spec``."""
     module_name, _, attr = spec.partition(":")
     if not module_name:
         raise ValueError(f"plugin {spec!r}: expected 'module:Class'")
@@ -41,6 +42,12 @@ def load_plugin(spec: str) -> type:
         module = importlib.import_module(module_name)
     except ImportError as exc:
         raise ValueError(f"plugin {spec!r}: cannot import {module_name!r} ({exc})") from None
+    except SyntaxError as exc:
+        raise ValueError(f"plugin {spec!r}: syntax error in {exc.filename}, line {exc.lineno}: {exc.msg}") from None
+    except SystemExit as exc:  # sys.exit() in a plugin's import would end btfbench silently with its code
+        raise ValueError(f"plugin {spec!r}: importing {module_name!r} called sys.exit({exc.code!r})") from None
+    except Exception as exc:  # a third-party import can fail in any way: one plugin error naming it
+        raise ValueError(f"plugin {spec!r}: importing {module_name!r} raised {type(exc).__name__}: {exc}") from None
     if not attr:
         return None
     try:
