@@ -29,7 +29,8 @@ from btfbench.data.directions import nearest4
 
 from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
 from btfbench.gpu.packing import render_model, to_storage
-from btfbench.gpu.scene import TORUS_RADII, Camera, Light, image_size, sphere_position, torus_position
+from btfbench.gpu.scene import (TORUS_RADII, Camera, Light, image_size, sphere_position, tiling_pair,
+                                torus_position)
 from btfbench.models.raw import light_sampling_of
 from btfbench.models.registry import model_of
 
@@ -98,9 +99,10 @@ def texel_coordinates(uv, tiling: float, texels: tuple[int, int], index=None):
     """``(row, column)`` ``[P]`` of the sample texel at surface ``uv`` ``[P, 2]`` (texel-centred, wrapping).
 
     Computed in float32 like the shader, so boundary pixels pick the same texel.  With an index texture
-    ``[H', W', 2]`` the uv first selects an index texel whose (row, column) is returned.
+    ``[H', W', 2]`` the uv first selects an index texel whose (row, column) is returned.  ``tiling``: one
+    number or ``(along u, along v)``.
     """
-    f = np.asarray(uv, np.float32) * np.float32(tiling)
+    f = np.asarray(uv, np.float32) * np.asarray(tiling_pair(tiling), np.float32)
     f = f - np.floor(f)
     size = texels if index is None else np.asarray(index).shape[:2]
     col = np.minimum(np.floor(f[:, 0] * np.float32(size[1])).astype(np.int64), size[1] - 1)
@@ -129,7 +131,7 @@ def bilinear_stencil(uv, tiling: float, texels: tuple[int, int], index=None):
     """The 4 texels around surface ``uv`` and their bilinear weights, wrapping at the sample's edges.
 
     ``uv`` ``[P, 2]`` (u -> column, v -> row, untiled; any real values), ``tiling``: repetitions of the sample
-    over the unit uv square, ``texels``: ``(H, W)`` of the sample.  Returns ``(rows, cols, weights)``, each
+    over the unit uv square, one number or ``(along u, along v)``, ``texels``: ``(H, W)`` of the sample.  Returns ``(rows, cols, weights)``, each
     ``[P, 4]``: rows/cols int64 sample texels in the order (r0, c0), (r0, c1), (r1, c0), (r1, c1) and float32
     weights ``(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy`` (non-negative, summing to 1), where texel i's centre
     sits at tiled coordinate (i + 0.5) / n, so a pixel at a texel centre has weight 1 on that texel alone.
@@ -142,7 +144,7 @@ def bilinear_stencil(uv, tiling: float, texels: tuple[int, int], index=None):
     A renderer blends the model's OUTPUT (radiance) at the 4 texels with these weights, never its parameters,
     so the filtering is valid for non-linear models.
     """
-    f = np.asarray(uv, np.float32).reshape(-1, 2) * np.float32(tiling)
+    f = np.asarray(uv, np.float32).reshape(-1, 2) * np.asarray(tiling_pair(tiling), np.float32)
     f = f - np.floor(f)
     size = texels if index is None else np.asarray(index).shape[:2]
     c0, c1, fx = _bilinear_axis(f[:, 0], int(size[1]))

@@ -21,7 +21,7 @@ from btfbench.gpu.context import get_context
 from btfbench.gpu.cubemap import interpolation_cubemaps
 from btfbench.gpu.packing import PackedFit, pack_fit
 from btfbench.gpu.program import build_program
-from btfbench.gpu.scene import Camera, Light, image_size, make_mesh
+from btfbench.gpu.scene import Camera, Light, image_size, make_mesh, tiling_pair
 from btfbench.models.base import TextureLayers
 from btfbench.models.raw import light_sampling_of
 
@@ -188,7 +188,8 @@ class GLRenderer:
         """Render into this renderer's float framebuffer (no read-back; for timing).  Returns the framebuffer.
 
         ``size``: int (square) or ``(width, height)``; the plane scene is stretched to fill any aspect;
-        ``filter``: texel filter, ``"bilinear"`` | ``"nearest"`` (module docstring).
+        ``tiling``: repetitions of the sample over the uv square, one number or ``(along u, along v)``
+        (:func:`btfbench.gpu.scene.material_tiling` gives square texels at a fixed density); ``filter``: texel filter, ``"bilinear"`` | ``"nearest"`` (module docstring).
         """
         import moderngl
 
@@ -199,7 +200,7 @@ class GLRenderer:
         self._set("u_orthographic", int(ortho))
         self._set("u_view_dir", tuple(camera.direction.astype(np.float32)))
         self._set("u_eye", tuple(camera.eye.astype(np.float32)))
-        self._set("u_tiling", float(tiling))
+        self._set("u_tiling", tiling_pair(tiling))
         pos = np.zeros((len(lights), 4), np.float32)
         rgb = np.zeros((len(lights), 3), np.float32)
         for i, light in enumerate(lights):

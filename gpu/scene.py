@@ -23,7 +23,8 @@ import numpy as np
 from btfbench.data.directions import sph_to_vec
 
 __all__ = ["image_size", "Mesh", "Camera", "Light", "SCENES", "make_mesh", "plane_mesh", "sphere_mesh", "torus_mesh",
-           "TORUS_RADII", "parse_direction", "parse_lights"]
+           "TORUS_RADII", "parse_direction", "parse_lights", "tiling_pair", "material_tiling",
+           "SURFACE_EXTENT", "MATERIAL_DENSITY"]
 
 TORUS_RADII = (1.0, 0.4)
 
@@ -120,6 +121,41 @@ def make_mesh(scene: str) -> Mesh:
         return SCENES[scene]()
     except KeyError:
         raise ValueError(f"unknown scene {scene!r}; known: {sorted(SCENES)}") from None
+
+
+def tiling_pair(tiling) -> tuple[float, float]:
+    """``(along u, along v)`` repetitions from one number (both) or a pair; ``ValueError`` unless positive and
+    finite."""
+    t = np.broadcast_to(np.asarray(tiling, np.float64), (2,)) if np.ndim(tiling) == 0 else np.asarray(tiling, float)
+    if t.shape != (2,) or not np.all(np.isfinite(t)) or not np.all(t > 0):
+        raise ValueError(f"tiling must be a positive number or a pair (u, v) of them, got {tiling!r}")
+    return float(t[0]), float(t[1])
+
+
+#: World length of each scene's uv square along u and along v at its reference line (plane: the unit square;
+#: sphere: the equator and a meridian of the unit sphere; torus: the tube's centre circle and its cross-section).
+SURFACE_EXTENT = {"plane": (1.0, 1.0), "sphere": (2 * np.pi, np.pi),
+                  "torus": (2 * np.pi * TORUS_RADII[0], 2 * np.pi * TORUS_RADII[1])}
+#: Texels per world unit of :func:`material_tiling` (the unit sphere's radius is 1): at the default camera a
+#: 256^2 frame shows about 98 pixels per unit, so a texel covers ~2.4 pixels there (~1.2 at 128^2).
+MATERIAL_DENSITY = 40.0
+
+
+def material_tiling(scene: str, texels: tuple[int, int], density: float = MATERIAL_DENSITY) -> tuple[float, float]:
+    """``(along u, along v)`` repetitions of an ``(H, W)`` sample that show it at a realistic scale:
+    ``density`` texels per world unit along u, rounded to whole repetitions (>= 1) so the u seam stays
+    seamless; along v the sphere (no v seam: v runs pole to pole) takes the repetitions that make texels
+    square, the torus (its v wraps) whole ones again.  The plane is the rectified sample itself: ``(1, 1)``.
+    A 64^2 sample: sphere ``(4, 2)``, torus ``(4, 2)``."""
+    if scene == "plane":
+        return 1.0, 1.0
+    if scene not in SURFACE_EXTENT:
+        raise ValueError(f"unknown scene {scene!r}; known: {sorted(SURFACE_EXTENT)}")
+    (lu, lv), (h, w) = SURFACE_EXTENT[scene], texels
+    tu = float(max(1, round(lu * density / w)))
+    if scene == "sphere":
+        return tu, tu * (lv / lu) * (w / h)
+    return tu, float(max(1, round(lv * density / h)))
 
 
 @dataclass(frozen=True)

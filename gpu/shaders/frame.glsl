@@ -1,7 +1,7 @@
 // Tangent frame and surface lookups shared by the shading program (Meseth et al. 2003, 5.2-5.3).
 // Frame: x = tangent (increasing u), z = normal, y = z cross x; directions point away from the surface.
 
-uniform float u_tiling;        // texture repetitions over the uv range
+uniform vec2 u_tiling;         // texture repetitions over the uv range, (along u, along v)
 uniform ivec2 u_texels;        // (W, H) of the BTF sample
 #if USE_INDEX
 uniform isampler2D u_index;    // [H', W'] of (row, column) texel coordinates into the sample

@@ -396,7 +396,7 @@
     if (u.u_orthographic) gl.uniform1i(u.u_orthographic.loc, state.scene === 'plane' ? 1 : 0);
     if (u.u_view_dir) gl.uniform3fv(u.u_view_dir.loc, dir);
     if (u.u_eye) gl.uniform3fv(u.u_eye.loc, scale3(dir, state.distance));
-    if (u.u_tiling) gl.uniform1f(u.u_tiling.loc, state.tiling);
+    if (u.u_tiling) gl.uniform2f(u.u_tiling.loc, state.tiling, state.tiling);
     if (u.u_encode_exposure) gl.uniform1f(u.u_encode_exposure.loc, targetFormat === 'rgba8' ? state.exposure : 0);
     const lights = packedLights(state);
     // the compiler may trim unused trailing array elements: write only the active ones

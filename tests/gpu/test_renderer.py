@@ -294,8 +294,9 @@ def test_unknown_model_is_a_clear_error(fit_factory):
 def test_texel_filters_match_the_cpu_reference_on_a_tiled_sphere(renderers, model_id, filter):
     r = renderers(model_id)
     cam = Camera(50.0, 100.0)
-    img, mask = r.render("sphere", cam, LIGHTS, size=32, tiling=2.5, filter=filter)
-    ref = shade(r.fit, r.gbuffer("sphere", cam, 32), cam, LIGHTS, tiling=2.5, cube_resolution=CUBE, filter=filter)
+    tiling = (3.0, 1.5)                                             # (along u, along v): square texels
+    img, mask = r.render("sphere", cam, LIGHTS, size=32, tiling=tiling, filter=filter)
+    ref = shade(r.fit, r.gbuffer("sphere", cam, 32), cam, LIGHTS, tiling=tiling, cube_resolution=CUBE, filter=filter)
     assert np.all(np.isfinite(img)) and mask.mean() > 0.3
     assert np.abs(img - ref).mean() < 1e-3
     # nearest: a pixel on a texel border may pick the other texel; bilinear is continuous there

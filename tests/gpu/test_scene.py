@@ -47,3 +47,27 @@ def test_parsing():
     lights = parse_lights("0,0;45,90", point=True, distance=2.0)
     np.testing.assert_allclose(lights[0].position, [0, 0, 2], atol=1e-12)
     np.testing.assert_allclose(lights[1].intensity, 4.0)
+
+
+def test_material_tiling_gives_square_texels_at_the_density_and_seamless_wraps():
+    import math
+
+    from btfbench.gpu.scene import MATERIAL_DENSITY, SURFACE_EXTENT, material_tiling, tiling_pair
+
+    assert material_tiling("plane", (64, 64)) == (1.0, 1.0)
+    assert material_tiling("sphere", (64, 64)) == (4.0, 2.0) == material_tiling("torus", (64, 64))
+    for texels in [(8, 8), (32, 64), (64, 64), (256, 256)]:
+        tu, tv = material_tiling("sphere", texels)
+        assert tu == round(tu) >= 1                                  # the u seam wraps
+        lu, lv = SURFACE_EXTENT["sphere"]
+        assert math.isclose(lu / (tu * texels[1]), lv / (tv * texels[0]))   # square texels
+        tu, tv = material_tiling("torus", texels)
+        assert tu == round(tu) >= 1 and tv == round(tv) >= 1        # the torus wraps both ways
+    # the density: 64 texels along u at 40 per unit on the 2 pi equator
+    assert material_tiling("sphere", (64, 64), density=MATERIAL_DENSITY) == (round(2 * math.pi * 40 / 64), 2.0)
+    assert tiling_pair(2) == (2.0, 2.0) and tiling_pair((3, 1.5)) == (3.0, 1.5)
+    for bad in (0, -1, (1, 0), (1, 2, 3), float("nan")):
+        with pytest.raises(ValueError, match="tiling"):
+            tiling_pair(bad)
+    with pytest.raises(ValueError, match="unknown scene"):
+        material_tiling("cube", (8, 8))
