@@ -20,6 +20,7 @@ btfbench to compare with.
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import shutil
 import tempfile
@@ -70,6 +71,10 @@ def main(argv=None) -> int:
     ap.add_argument("--components", type=int, nargs=3, default=[32, 16, 16], help="components per channel (Y U V)")
     ap.add_argument("--dir", default=None, help="scratch folder (default: a temporary folder, removed at the end)")
     ap.add_argument("--keep", action="store_true", help="keep the scratch files")
+    ap.add_argument("--reference", action="store_true",
+                    help="also time the reference decode (UBO2014Array.decode_reference, the step-by-step decode) "
+                         "and its store write, in the same run, and print the ratio")
+    ap.add_argument("--no-store", action="store_true", help="time the decode only (no native store written)")
     args = ap.parse_args(argv)
 
     from btfbench.data.directions import Sampling, ubo2014
@@ -102,24 +107,81 @@ def main(argv=None) -> int:
                         cosine_in_data=False, overwrite=True)
     t_write = time.perf_counter() - t0
     del factors
-    t0 = time.perf_counter()
-    with AnonPeak() as anon:
-        btf = read_ubo2014(src)
-        out = stream_to_native(btf, scratch / "bench.btfn", overwrite=True)
-    t_decode = time.perf_counter() - t0
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     fields = n * n * w * w
     print(f"texels {w}x{w}, {n} views x {n} lights, components {args.components}, "
-          f"file {src.stat().st_size / 1e6:.1f} MB, store {need / 1e9:.2f} GB")
-    print(f"write {t_write:.2f} s, decode+store {t_decode:.2f} s (includes the store's content hash), "
-          f"{fields / t_decode / 1e6:.2f} M fields/s, peak RSS {peak_mb:.0f} MB (incl. store pages), "
-          f"peak anonymous RSS {anon.peak / 1024:.0f} MB")
+          f"file {src.stat().st_size / 1e6:.1f} MB, store {need / 1e9:.2f} GB, file written in {t_write:.2f} s")
+    rows = []
+    paths = (["reference"] if args.reference else []) + ["fast"]
+    for which in paths:
+        btf = read_ubo2014(src)
+        with AnonPeak() as anon:
+            t_dec = _decode_only(btf, which)
+        rows.append({"path": which, "step": "decode (no store)", "s": t_dec, "M fields/s": fields / t_dec / 1e6,
+                     "anon peak MB": anon.peak / 1024})
+        if args.no_store:
+            continue
+        os.sync()
+        btf = read_ubo2014(src)
+        t0 = time.perf_counter()
+        with AnonPeak() as anon:
+            out = (stream_to_native if which == "fast" else _stream_reference)(btf, scratch / "bench.btfn",
+                                                                               overwrite=True)
+        t_store = time.perf_counter() - t0
+        rows.append({"path": which, "step": "decode + store + hash", "s": t_store,
+                     "M fields/s": fields / t_store / 1e6, "anon peak MB": anon.peak / 1024})
+        if not args.keep:
+            shutil.rmtree(out, ignore_errors=True)
+        os.sync()
+    for r in rows:
+        print(f"{r['path']:9s} {r['step']:22s} {r['s']:8.2f} s  {r['M fields/s']:6.2f} M fields/s  "
+              f"peak anonymous RSS {r['anon peak MB']:.0f} MB")
+    if args.reference:
+        for step in ("decode (no store)", "decode + store + hash"):
+            ref = [r["s"] for r in rows if r["path"] == "reference" and r["step"] == step]
+            new = [r["s"] for r in rows if r["path"] == "fast" and r["step"] == step]
+            if ref and new:
+                print(f"{step}: fast / reference time = {new[0] / ref[0]:.3f} ({ref[0] / new[0]:.2f}x as fast)")
+    cols = ["path", "step", "s", "M fields/s", "anon peak MB"]
+    harness.table("decode", cols, [[r[c] for c in cols] for r in rows])
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB (incl. store pages)")
     if not args.keep:
-        shutil.rmtree(out, ignore_errors=True)
         src.unlink(missing_ok=True)
         if args.dir is None:
             shutil.rmtree(scratch, ignore_errors=True)
     return 0
+
+
+def _decode_only(btf, which: str) -> float:
+    """Seconds to decode every view into one reused buffer (no store): the decode's own cost."""
+    data = btf.data
+    v_n, l_n, h, w, _ = data.shape
+    idx = [np.arange(k) for k in (l_n, h, w)]
+    buf = np.empty((1, l_n, h, w, 3), np.float32)
+    t0 = time.perf_counter()
+    for v in range(v_n):
+        if which == "fast":
+            data.decode([v], *idx, out=buf)
+        else:
+            buf[...] = data.decode_reference([v], *idx)
+    return time.perf_counter() - t0
+
+
+def _stream_reference(btf, path, overwrite=False):
+    """The store write as it was before the fast decode: the reference decode of each view, a finiteness check,
+    the memory-mapped assignment, then the content hash read back from the finished store."""
+    from btfbench.data.io.native import NativeWriter
+
+    data = btf.data
+    v_n, l_n, h, w, _ = data.shape
+    idx = [np.arange(k) for k in (l_n, h, w)]
+    with NativeWriter(path, data.shape, btf.view_sampling, btf.light_sampling, btf.name, meta=dict(btf.meta),
+                      overwrite=overwrite) as wr:
+        for v in range(v_n):
+            block = np.asarray(data.decode_reference([v], *idx)[0], dtype=np.float32)
+            if not np.isfinite(block).all():
+                raise SystemExit(f"view {v} decodes to non-finite values")
+            wr.data[v] = block
+    return Path(path)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash", "NonFiniteScan"]
+__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan"]
 
 
 class NonFiniteScan:
@@ -63,6 +63,16 @@ class NonFiniteScan:
                 f"non-finite reflectance data (repair or crop the data)")
 
 
+def content_hasher(shape, dtype, views: np.ndarray, lights: np.ndarray):
+    """The SHA-256 object :func:`content_hash` starts from (shape, dtype and both direction sets); feeding it the
+    values of the views in order, as stored, gives the same digest (a writer can hash while it writes)."""
+    h = hashlib.sha256()
+    h.update(repr((tuple(int(n) for n in shape), str(np.dtype(dtype)))).encode())
+    h.update(np.ascontiguousarray(views, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(lights, dtype=np.float64).tobytes())
+    return h
+
+
 def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_bytes: int = 64 << 20,
                  on_chunk=None) -> str:
     """SHA-256 over the data values (as stored), shape, dtype and both direction sets, streamed in chunks.
@@ -74,10 +84,7 @@ def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_
     own = getattr(data, "content_hash", None)
     if callable(own):
         return own()
-    h = hashlib.sha256()
-    h.update(repr((tuple(data.shape), str(data.dtype))).encode())
-    h.update(np.ascontiguousarray(views, dtype=np.float64).tobytes())
-    h.update(np.ascontiguousarray(lights, dtype=np.float64).tobytes())
+    h = content_hasher(data.shape, data.dtype, views, lights)
     flat = data.reshape(data.shape[0], -1) if data.ndim > 1 else data.reshape(1, -1)
     rows = max(1, chunk_bytes // max(1, flat[0].nbytes))
     for start in range(0, flat.shape[0], rows):

@@ -25,7 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices
+from btfbench.data.lowrank import linear_factors
 from btfbench.models.base import Model, StreamFit
+from btfbench.models.factor_fits import pca_from_factors
 from btfbench.models.registry import register
 from btfbench.models.raw import interpolate_lights, light_weights
 
@@ -105,7 +107,12 @@ class PCA(Model):
         raise NotImplementedError("pca couples texels through its basis: it fits by fit_stream (two streaming passes)")
 
     def fit_stream(self, btf, options) -> StreamFit:
-        """Two passes over texel-row chunks: per-view covariance -> eigenbasis -> projected weights."""
+        """Two passes over texel-row chunks: per-view covariance -> eigenbasis -> projected weights.  Data with a
+        linear low-rank form (a UBO2014 file with a linear decode) is fitted from its factors instead, without
+        decoding (:func:`btfbench.models.factor_fits.pca_from_factors`)."""
+        factors = linear_factors(btf)
+        if factors is not None:
+            return pca_from_factors(self.components, btf, factors, options)
         lights = light_indices(btf.n_lights, options.light_mask)
         n_l = len(lights)
         c = int(self.components)

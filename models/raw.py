@@ -36,7 +36,9 @@ from btfbench.data.directions import SAMPLINGS, Sampling, from_vectors, nearest4
 from btfbench.data.fit import Fit
 
 from btfbench.data.chunks import iter_chunks, light_indices
+from btfbench.data.lowrank import linear_factors
 from btfbench.models.base import Model, StreamFit, TextureLayers
+from btfbench.models.factor_fits import raw_from_factors
 from btfbench.models.registry import register
 
 __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "atlas_tiles", "SNAP_DEGREES"]
@@ -230,7 +232,12 @@ class Raw(Model):
 
     def fit_stream(self, btf, options) -> StreamFit:
         """Copy the (fitted lights of the) data into ``params["rgb"] [V, H, W, L, 3]``, streamed by texel rows
-        (above :data:`FILE_BACKED_BYTES` into a memory-mapped temporary file: :func:`sample_array`)."""
+        (above :data:`FILE_BACKED_BYTES` into a memory-mapped temporary file: :func:`sample_array`).  Data with
+        a linear low-rank form (a UBO2014 file with a linear decode) is written view by view from its factors
+        (:func:`btfbench.models.factor_fits.raw_from_factors`)."""
+        factors = linear_factors(btf)
+        if factors is not None:
+            return raw_from_factors(btf, factors, options, sample_array)
         lights = light_indices(btf.n_lights, options.light_mask)
         v, h, w = btf.n_views, btf.height, btf.width
         rgb = sample_array((v, h, w, len(lights), 3))

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from btfbench.data.container import BTF, content_hash
+from btfbench.data.container import BTF, content_hash, content_hasher
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable, clean_stale, has_sidecar, read_sidecar, replace_path, tmp_sibling
@@ -95,6 +95,22 @@ class NativeWriter:
         except BaseException:
             self._discard()
             raise
+        self._hasher = content_hasher(self.shape, dtype, view_sampling.vectors, light_sampling.vectors)
+        self._hashed_views = 0
+
+    def write_view(self, v: int, block) -> None:
+        """``data[v] = block`` (``[L, H, W, 3]``), hashed on the way while views arrive in order 0, 1, ...: then
+        :meth:`close` needs no second pass over the written data (at 43.8 GB, a re-read from disk).  Views
+        written out of order, or into ``data`` directly after this, leave the hash to :meth:`close`."""
+        values = np.ascontiguousarray(block, dtype=self.dtype)
+        if values.shape != self.shape[1:]:
+            raise ValueError(f"write_view: view {v} has shape {values.shape}, the store's views are {self.shape[1:]}")
+        if self._hasher is not None and int(v) == self._hashed_views:
+            self._hasher.update(memoryview(values.reshape(-1)).cast("B"))
+            self._hashed_views += 1
+        else:
+            self._hasher = None
+        self.data[v] = values
 
     def __enter__(self):
         return self
@@ -116,7 +132,10 @@ class NativeWriter:
         Ctrl-C or SIGTERM of a long hash) removes the temporary folder before it propagates."""
         try:
             self.data.flush()
-            digest = content_hash(self.data, self.view_sampling.vectors, self.light_sampling.vectors)
+            if self._hasher is not None and self._hashed_views == self.shape[0]:
+                digest = "sha256:" + self._hasher.hexdigest()
+            else:
+                digest = content_hash(self.data, self.view_sampling.vectors, self.light_sampling.vectors)
             del self.data
             sidecar = {
                 "format": FORMAT,

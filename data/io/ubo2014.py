@@ -452,6 +452,33 @@ def _take(arr: np.ndarray, idx: np.ndarray, k: int, dtype) -> np.ndarray:
     return np.asarray(out, dtype=dtype)
 
 
+#: DFMF colour models whose inverse is linear (affine for PCA): the decode is one matrix product.
+_LINEAR_MODELS = (0, 1, 3, 4)
+#: Temporaries of a non-linear decode are bounded by about this many bytes per block of rows.
+_DECODE_BLOCK_BYTES = 64 << 20
+
+
+def _planes_nonlinear(planes: np.ndarray, model: int, eps) -> None:
+    """In place on channel planes ``[3, ...]``: the element-wise steps of :func:`colour_inverse` for the
+    logarithmic models (9, 10, 11, 12), before its colour matrix."""
+    if model == 12:
+        np.exp(planes, out=planes)
+        planes -= eps
+        return
+    y = planes[0]
+    np.exp(y, out=y)
+    y -= eps
+    if model == 10:
+        uv = planes[1:]
+        sign = np.sign(uv)
+        np.abs(uv, out=uv)
+        uv += np.log(eps)
+        np.exp(uv, out=uv)
+        uv *= sign
+    elif model == 11:
+        planes[1:] *= (y + eps)[None]
+
+
 class UBO2014Array:
     """A read-only ``[V, L, H, W, 3]`` float32 array-like over a UBO2014 file, decoded on indexing.
 
@@ -501,8 +528,165 @@ class UBO2014Array:
             return dense
         return arr
 
-    def decode(self, views, lights, ys, xs) -> np.ndarray:
-        """The outer block ``[len(views), len(lights), len(ys), len(xs), 3]`` float32 (index arrays)."""
+    # --- fast decode ------------------------------------------------------------------------------------
+    @property
+    def linear(self) -> bool:
+        """True when the decoded values are linear in the factor values (see :meth:`linear_factors`)."""
+        h = self.header
+        if h.format == "DFMF":
+            return h.colour_model in _LINEAR_MODELS
+        return not h.dynamic_range_reduction
+
+    def _mix_matrix(self) -> np.ndarray:
+        """``rgb = channels @ M + offset`` of the (linear part of the) inverse colour model: ``(M [3, 3], offset)``."""
+        h = self.header
+        m = h.colour_model if h.format == "DFMF" else 0
+        if m == 3:
+            return np.asarray(h.colour_matrix, np.float64), np.asarray(h.colour_mean, np.float64)
+        if m == 4:
+            return M_YCOCG2RGB.T.copy(), None
+        if m in (1, 9, 10, 11):
+            return M_YUV2RGB.T.copy(), None
+        return np.eye(3), None
+
+    def _direction_rows(self, rows: np.ndarray) -> np.ndarray:
+        """``[r, K]`` direction factor rows of the linear form (cosine folded in; the constant column last)."""
+        h = self.header
+        if h.format == "DFMF":
+            parts = [_take(self._factor(c, "direction"), rows, f.k, self._work) for c, f in enumerate(h.factors)]
+        else:
+            f = h.factors[0]
+            parts = [_take(self._factor(0, "direction"), rows * 3 + c, f.k, self._work) for c in range(3)]
+        if self._mix_matrix()[1] is not None:
+            parts.append(np.ones((rows.size, 1), self._work))
+        d = np.concatenate(parts, axis=1)
+        if self.cosine_applied:
+            d *= self._cos[rows % self.shape[1]][:, None]
+        return d
+
+    def _texel_cols(self, cols: np.ndarray | None) -> np.ndarray:
+        """``[c, K]`` texel factor rows of the linear form (``cols`` None: all texels)."""
+        h = self.header
+        if cols is None:
+            cols = np.arange(self.shape[2] * self.shape[3])
+        if h.format == "DFMF":
+            parts = [_take(self._factor(c, "texel"), cols, f.k, self._work) for c, f in enumerate(h.factors)]
+        else:
+            parts = [_take(self._factor(0, "texel"), cols, h.factors[0].k, self._work)] * 3
+        if self._mix_matrix()[1] is not None:
+            parts.append(np.ones((cols.size, 1), self._work))
+        return np.concatenate(parts, axis=1)
+
+    def _mix_rows(self) -> np.ndarray:
+        """``mix [K, 3]`` of the linear form: row j of channel c's block is row c of the colour matrix."""
+        h = self.header
+        m, offset = self._mix_matrix()
+        ks = [f.k for f in h.factors] if h.format == "DFMF" else [h.factors[0].k] * 3
+        rows = [np.repeat(m[c][None, :], k, axis=0) for c, k in enumerate(ks)]  # FMF: m is the identity
+        if offset is not None:
+            rows.append(offset[None, :])
+        return np.concatenate(rows, axis=0)
+
+    def linear_factors(self):
+        """:class:`btfbench.data.lowrank.LinearFactors` of this file when its decode is linear (DFMF with colour
+        model RGB, YUV, PCA or YCoCg; FMF without dynamic-range reduction), else None."""
+        from btfbench.data.lowrank import LinearFactors
+
+        if not self.linear:
+            return None
+        return LinearFactors(shape=self.shape, mix=self._mix_rows(), direction=self._direction_rows,
+                             texel=self._texel_cols, dtype=np.dtype(self._work))
+
+    def _rgb_texels(self, cols: np.ndarray) -> np.ndarray:
+        """``B [K, c * 3]``, ``B[j, x * 3 + ch] = mix[j, ch] * texel[x, j]``: one product ``direction @ B`` decodes
+        rows x texels x channels in the stored layout.  Cached for all texels while it fits the cache budget."""
+        n_tex = self.shape[2] * self.shape[3]
+        whole = cols.size == n_tex and bool(np.array_equal(cols, np.arange(n_tex)))
+        if whole and ("rgb_texels",) in self._cache:
+            return self._cache[("rgb_texels",)]
+        t = self._texel_cols(cols)  # [c, K]
+        mix = self._mix_rows().astype(self._work)
+        b = np.empty((t.shape[1], cols.size, 3), self._work)
+        np.multiply(t.T[:, :, None], mix[:, None, :], out=b)
+        b = b.reshape(t.shape[1], cols.size * 3)
+        if whole and sum(a.nbytes for a in self._cache.values()) + b.nbytes <= self._cache_bytes:
+            self._cache[("rgb_texels",)] = b
+        return b
+
+    def _decode_nonlinear(self, rows: np.ndarray, cols: np.ndarray, out: np.ndarray) -> None:
+        """``out [r, c * 3]`` for a file with a logarithmic colour model or dynamic-range reduction: per block of
+        rows, the channel products as planes, the element-wise ``exp`` steps in place, then the colour matrix and
+        the cosine (the operations of :meth:`decode_reference` in its order, on bounded temporaries)."""
+        h = self.header
+        r, c = rows.size, cols.size
+        m, _ = self._mix_matrix()
+        m = m.astype(self._work)
+        eps = self._work(DRR_EPS)
+        step = max(1, _DECODE_BLOCK_BYTES // max(1, 3 * c * np.dtype(self._work).itemsize))
+        if h.format == "DFMF":
+            texels = [_take(self._factor(ch, "texel"), cols, f.k, self._work).T for ch, f in enumerate(h.factors)]
+        else:
+            texels = _take(self._factor(0, "texel"), cols, h.factors[0].k, self._work).T
+        for i in range(0, r, step):
+            blk = rows[i:i + step]
+            b = blk.size
+            if h.format == "DFMF":
+                planes = np.empty((3, b, c), self._work)
+                for ch, f in enumerate(h.factors):
+                    np.matmul(_take(self._factor(ch, "direction"), blk, f.k, self._work), texels[ch], out=planes[ch])
+                _planes_nonlinear(planes, h.colour_model, eps)
+                vals = (planes.reshape(3, b * c).T @ m).reshape(b, c * 3)
+            else:
+                rows3 = (blk[:, None] * 3 + np.arange(3)[None, :]).reshape(-1)
+                p = _take(self._factor(0, "direction"), rows3, h.factors[0].k, self._work) @ texels  # [b * 3, c]
+                if h.dynamic_range_reduction:
+                    np.exp(p, out=p)
+                    p -= eps
+                vals = np.ascontiguousarray(p.reshape(b, 3, c).transpose(0, 2, 1)).reshape(b, c * 3)
+            if self.cosine_applied:
+                vals *= self._cos[blk % self.shape[1]][:, None]
+            out[i:i + b] = vals
+
+    def decode(self, views, lights, ys, xs, out: np.ndarray | None = None) -> np.ndarray:
+        """The outer block ``[len(views), len(lights), len(ys), len(xs), 3]`` float32 (index arrays).
+
+        Linear files (:attr:`linear`): one matrix product ``direction @ B`` (:meth:`_rgb_texels`: the colour
+        matrix and the cosine folded into the factors) written straight into ``out``; others
+        :meth:`_decode_nonlinear`.  ``out``: optional C-contiguous float32 array of the block's shape (e.g. a
+        memory-mapped view of a store) to decode into.  Equal to :meth:`decode_reference` up to float32 rounding
+        (the sums run in another order).
+        """
+        views, lights, ys, xs = (np.asarray(a, dtype=np.int64).reshape(-1) for a in (views, lights, ys, xs))
+        shape = (views.size, lights.size, ys.size, xs.size, 3)
+        if out is None:
+            out = np.empty(shape, np.float32)
+        elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"decode: out must be a C-contiguous float32 array of shape {shape}, got "
+                             f"{out.dtype} {out.shape}")
+        nl, w = self.shape[1], self.shape[3]
+        rows = (views[:, None] * nl + lights[None, :]).reshape(-1)
+        cols = (ys[:, None] * w + xs[None, :]).reshape(-1)
+        r, c = rows.size, cols.size
+        if r == 0 or c == 0:
+            return out
+        flat = out.reshape(r, c * 3)
+        if not self.linear:
+            self._decode_nonlinear(rows, cols, flat)
+            return out
+        d = self._direction_rows(rows)
+        b = self._rgb_texels(cols)
+        if self._work == np.float32:
+            np.matmul(d, b, out=flat)
+        else:
+            step = max(1, _DECODE_BLOCK_BYTES // max(1, c * 3 * 8))
+            for i in range(0, r, step):
+                flat[i:i + step] = d[i:i + step] @ b
+        return out
+
+    def decode_reference(self, views, lights, ys, xs) -> np.ndarray:
+        """The outer block as :meth:`decode` gives it, computed step by step as btflib does (channel products,
+        then the inverse colour model, the dynamic-range restoration and the cosine, each on the whole block):
+        the reference the fast :meth:`decode` is tested and benchmarked against."""
         h = self.header
         views, lights, ys, xs = (np.asarray(a, dtype=np.int64).reshape(-1) for a in (views, lights, ys, xs))
         nl, w = self.shape[1], self.shape[3]
@@ -636,21 +820,54 @@ def read_ubo2014(path, components: int | None = None, name: str | None = None) -
 def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, progress=None) -> Path:
     """Decode ``btf`` (any BTF; a UBO2014 file view by view) into a native store at ``path``.
 
-    One view (``[L, H, W, 3]``, 290 MB for 151 lights at 400^2) is decoded and written at a time, so the
-    dense tensor is never held; the store is atomic (:class:`btfbench.data.io.native.NativeWriter`) and a
-    non-finite decoded value (e.g. an ``exp`` overflow) stops the write with nothing left behind.
-    ``progress``: optional callable ``(views_done, views_total)``.
+    One view (``[L, H, W, 3]``, 290 MB for 151 lights at 400^2) is decoded at a time into one of two buffers
+    (:meth:`UBO2014Array.decode` with ``out``) while a second thread checks, hashes and writes the view before
+    it (:meth:`btfbench.data.io.native.NativeWriter.write_view`, which hashes as it writes, so the store is not
+    read back for its content hash): about 0.6 GB of memory at 400^2 x 151 x 151, the dense tensor never held.
+    The store is atomic (:class:`btfbench.data.io.native.NativeWriter`) and a non-finite decoded value (e.g. an
+    ``exp`` overflow) stops the write with nothing left behind.  ``progress``: optional callable
+    ``(views_done, views_total)``.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from btfbench.data.io.native import NativeWriter
 
     meta = dict(btf.meta)
-    with NativeWriter(path, btf.data.shape, btf.view_sampling, btf.light_sampling, btf.name, dtype=dtype,
-                      source=meta.get("source", ""), meta=meta, truth=btf.truth, overwrite=overwrite) as w:
-        for v in range(btf.n_views):
-            block = np.asarray(btf.data[v], dtype=np.float32)
-            if not np.isfinite(block).all():
-                raise BTFFormatError(meta.get("path", btf.name), f"view {v} decodes to non-finite values")
-            w.data[v] = block
-            if progress is not None:
-                progress(v + 1, btf.n_views)
+    where = meta.get("path", btf.name)
+    data = btf.data
+    shape = tuple(int(n) for n in data.shape)
+    fast = isinstance(data, UBO2014Array)
+    idx = [np.arange(n) for n in shape[1:4]]
+
+    def write(w, v, block):
+        total = np.add.reduce(block.reshape(-1))  # finite unless a value is NaN/Inf (or the sum overflows)
+        if not np.isfinite(total) and not np.isfinite(block).all():
+            raise BTFFormatError(where, f"view {v} decodes to non-finite values")
+        w.write_view(v, block)
+        if progress is not None:
+            progress(v + 1, shape[0])
+
+    with NativeWriter(path, shape, btf.view_sampling, btf.light_sampling, btf.name, dtype=dtype,
+                      source=meta.get("source", ""), meta=meta, truth=btf.truth, overwrite=overwrite) as w, \
+            ThreadPoolExecutor(1, thread_name_prefix="btfbench-store") as pool:
+        buffers = [np.empty(shape[1:], np.float32) for _ in range(2 if fast else 0)]
+        pending: list = [None, None]
+        try:
+            for v in range(shape[0]):
+                slot = v % 2
+                if pending[slot] is not None:
+                    pending[slot].result()  # the buffer's last view is written: reuse it
+                if fast:
+                    block = data.decode([v], *idx, out=buffers[slot].reshape((1,) + shape[1:])).reshape(shape[1:])
+                else:
+                    block = np.asarray(data[v], dtype=np.float32)
+                pending[slot] = pool.submit(write, w, v, block)
+            for f in pending:
+                if f is not None:
+                    f.result()
+        except BaseException:
+            for f in pending:
+                if f is not None:
+                    f.cancel()
+            raise
     return Path(path)
