@@ -32,6 +32,18 @@ _link_api_tree()
 
 
 def on_files(files, config):
+    """Add every page of :data:`btfbench.cli.reference_pages.PAGES` to the build's files, generated now.
+
+    Arguments:
+        files: the build's :class:`mkdocs.structure.files.Files` (the Markdown under ``docs/``).
+        config: the MkDocs config.
+
+    Returns:
+        ``files`` with the generated pages added.
+
+    Raises:
+        PluginError: a page of a generated page's name is committed under ``docs/``.
+    """
     from btfbench.cli.reference_pages import PAGES
 
     for rel, make in PAGES.items():
