@@ -14,7 +14,7 @@ pages as files (for reading them without MkDocs).
 
 from __future__ import annotations
 
-if not __name__.startswith("btfbench."):
+if not (__name__.startswith("btfbench.") or __package__ == "btfbench.cli"):  # the second: python -m btfbench.cli.reference_pages
     raise ImportError(f"{__name__!r} is a subpackage of btfbench: import btfbench.{__name__}")
 
 import argparse
