@@ -135,6 +135,9 @@ def error_message(exc: BaseException) -> str:
     if isinstance(exc, MemoryError):
         return f"out of memory{': ' + str(exc) if str(exc) else ''}"
     if isinstance(exc, OSError) and exc.strerror and exc.filename and not isinstance(exc, FileExistsError):
+    if isinstance(exc, OSError) and exc.errno == errno.EFBIG:  # the process's file-size limit (ulimit -f, RLIMIT_FSIZE)
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}file too large: the file-size limit of this process (ulimit -f) was reached"
         text = f"{exc.filename}: {exc.strerror}"
     elif isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
         text = "no space left on device"
@@ -146,8 +149,23 @@ def error_message(exc: BaseException) -> str:
 
 
 def main(argv=None) -> int:
+class _ClosedStdout:
+    """``sys.stdout`` when the process started with it closed (``btfbench ... >&-``): a write is one error."""
+
+    closed = False
+
+    def write(self, text):
+        raise OSError(errno.EBADF, "standard output is closed: nowhere to write the result (run it with stdout open,"
+                                   " or >/dev/null to discard it)", "stdout")
+
+    def flush(self):
+        pass
+
+
     argv = sys.argv[1:] if argv is None else list(argv)
     name = _command_in(argv)
+    if sys.stdout is None:
+        sys.stdout = _ClosedStdout()
     try:
         args = build_parser(*([name] if name else [])).parse_args(argv)
     except KeyboardInterrupt:

@@ -261,7 +261,7 @@ def load_native(path, mmap: bool = True, verify: bool = False) -> BTF:
     except IsADirectoryError:
         raise BTFFormatError(data_path, "is a folder, not a .npy array") from None
     except ValueError as exc:
-        if "pickle" in str(exc):
+        if "pickle" in str(exc) or "Python objects" in str(exc):
             raise BTFFormatError(data_path, "holds pickled Python objects, not a float array (btfbench never "
                                             "unpickles data: it could run code)") from None
         raise BTFFormatError(data_path, f"unreadable array: {exc}") from None
