@@ -15,8 +15,8 @@ never a bus error in a memory-mapped write.  Loading never copies ``data.npy`` i
 Verification: ``content_hash`` in the sidecar is the SHA-256 of the data written (:func:`btfbench.data.container.
 content_hash`).  :func:`load_native` trusts it unless ``verify=True``; :func:`verify_content` recomputes it and
 raises :class:`BTFFormatError` on a mismatch (data changed after it was written).  Reading for a fit, a score or
-an experiment run verifies; ``btfbench verify PATH`` does it on demand.  Cost: about 1 s per GB (sha256 runs at
-~1.2 GB/s on one core of the 2-core CI machine, on top of reading the file).
+an experiment run verifies; ``btfbench verify PATH`` does it on demand.  Cost: one SHA-256 pass over the data on
+one core, on top of reading the file.
 """
 
 from __future__ import annotations
