@@ -10,8 +10,9 @@ Frames of one data source are a pure function of (data content hash, protocol ve
 frame ``i`` is drawn from ``numpy.random.default_rng([seed, i])`` with ``seed`` the first 8 bytes of
 ``sha256(protocol + data hash)``, so the first ``n`` frames are the same for any larger ``n``
 (:func:`frame_set`).  Scenes cycle plane, sphere, torus; frames ``i % 4 == 0`` put the light at
-theta in [70, 85] degrees, frames ``i % 4 == 1`` the camera at theta in [60, 80] degrees (grazing, where
-the paper says models fail), the others draw the camera in [0, 60) and the light in [0, 70) with
+theta in [70, 80] degrees, frames ``i % 4 == 1`` the camera at theta in [60, 75] degrees (grazing, where
+the paper says models fail; the UBO samplings' last ring is at 75 degrees, so lights beyond it are
+extrapolated by every model), the others draw the camera in [0, 60) and the light in [0, 70) with
 ``cos theta`` uniform; azimuths are uniform.  Directions are continuous: off the measurement grid.
 
 Measured data (nothing is known off the grid) use :func:`measured_frame_set`: orthographic planes at held-out
@@ -44,8 +45,8 @@ FILTER = "bilinear"
 #: Percentile of the truth's covered luminance that the exposure maps to 1.
 EXPOSURE_PERCENTILE = 99.0
 
-_GRAZING_LIGHT = (70.0, 85.0)
-_GRAZING_VIEW = (60.0, 80.0)
+_GRAZING_LIGHT = (70.0, 80.0)
+_GRAZING_VIEW = (60.0, 75.0)
 _VIEW_MAX, _LIGHT_MAX = 60.0, 70.0
 
 

@@ -130,11 +130,16 @@ class SyntheticTruth:
             return out
         light = frame.lights[0]
         v, l, uv = pixel_directions(gbuffer, frame.camera, light)
-        if self.renderer is not None and gbuffer.get("orthographic") and light.position is None:
-            self.renderer.exact_light(l[0])                               # one tangent light for every pixel
         rows, cols, weights = texel_stencil(uv, frame.tiling, self.shape, frame.filter)
         k = rows.shape[1]
-        values = self.texel_values(rows.ravel(), cols.ravel(), np.repeat(v, k, axis=0), np.repeat(l, k, axis=0))
+        if self.renderer is not None and gbuffer.get("orthographic") and light.position is None:
+            # One view and one light for every pixel: the generator's own reflectance field at that pair.
+            from btfbench.data.synthetic.render import HeightfieldRenderer
+
+            field = HeightfieldRenderer(self.renderer.surface, l[:1], self.renderer.settings).render_view(v[0])[0]
+            values = field[rows.ravel(), cols.ravel()]
+        else:
+            values = self.texel_values(rows.ravel(), cols.ravel(), np.repeat(v, k, axis=0), np.repeat(l, k, axis=0))
         out[mask] = np.einsum("pk,pkc->pc", weights.astype(np.float64), values.reshape(len(v), k, 3))
         return out
 
