@@ -16,11 +16,14 @@ HELP = "render a synthetic BTF material"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("material", help="corduroy, knitted_wool, proposte, flat, klobe, lafortune")
+    p.add_argument("material", help="corduroy, knitted_wool, proposte, flat, klobe, lafortune, or path traced "
+                                    "with Mitsuba 3 (btfbench[mitsuba]): yarn_twill, yarn_plain, yarn_knit")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--texels", type=int, default=64, help="texels per side (8..256)")
     p.add_argument("--sampling", default="ubo2003", choices=["ubo2003", "ubo2014"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--spp", type=int, default=None,
+                   help="camera paths per texel of the path-traced yarn_* materials (default 64)")
     p.add_argument("--layout", default="native", choices=["native", "ubo2003"])
     p.add_argument("--dtype", default="float32", choices=["float32", "float16"], help="native on-disk dtype")
     p.add_argument("--force", action="store_true", help="replace an existing output")
@@ -66,6 +69,24 @@ def measured_from_args(args):
     return measured_settings({flag[2:].replace("-", "_"): v for flag, v in given.items()})
 
 
+def spp_check(args) -> None:
+    """``--spp`` only for the path-traced materials, and at least 1; those materials need Mitsuba: one
+    ``ValueError`` naming the problem before any work."""
+    from btfbench.data.synthetic import PATH_TRACED_MATERIALS
+
+    if args.spp is not None and args.material not in PATH_TRACED_MATERIALS:
+        raise ValueError(f"--spp applies to the path-traced materials ({', '.join(PATH_TRACED_MATERIALS)}), "
+                         f"not {args.material}")
+    if args.spp is not None and args.spp < 1:
+        raise ValueError(f"--spp must be >= 1, got {args.spp}")
+    if args.material in PATH_TRACED_MATERIALS:
+        from btfbench.data.synthetic.mitsuba_backend import MitsubaUnavailable, mitsuba_reason
+
+        reason = mitsuba_reason()
+        if reason is not None:
+            raise MitsubaUnavailable(f"{args.material}: {reason}")
+
+
 def run(args) -> int:
     from btfbench.data.io import save_native
     from btfbench.data.synthetic import generate
@@ -73,6 +94,7 @@ def run(args) -> int:
     from btfbench.cli.checks import check_output
 
     measured = measured_from_args(args)
+    spp_check(args)
     out = check_output(args.output, force=args.force,
                        replaces="store" if args.layout == "native" else "angle-folders")
     if args.layout == "native" and args.texels > 128:
@@ -80,12 +102,12 @@ def run(args) -> int:
         from btfbench.data.synthetic import generate_to
 
         generate_to(out, args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
-                    progress=not args.quiet, dtype=args.dtype, overwrite=args.force, measured=measured)
+                    progress=not args.quiet, dtype=args.dtype, overwrite=args.force, measured=measured, spp=args.spp)
         print(f"wrote {out} (native, streamed): {args.material}{'-measured' if measured else ''} "
               f"{args.texels}x{args.texels} texels, sampling {args.sampling}")
         return 0
     btf = generate(args.material, texels=args.texels, sampling=args.sampling, seed=args.seed,
-                   progress=not args.quiet, measured=measured)
+                   progress=not args.quiet, measured=measured, spp=args.spp)
     if args.layout == "native":
         save_native(btf, out, dtype=args.dtype, overwrite=args.force)
     else:

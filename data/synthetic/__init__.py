@@ -69,6 +69,10 @@ tests use 32^2.
 * ``klobe``, ``lafortune``: analytic, see :mod:`btfbench.data.synthetic.analytic` (known parameters in ``BTF.truth``
   in the pinned layouts; ``lobes=k`` chooses k, default 2).
 
+* ``yarn_twill``, ``yarn_plain``, ``yarn_knit``: path traced from 3D yarn geometry with Mitsuba 3 (multiple
+  bounces, translucent yarns, an anisotropic fibre highlight; the optional extra ``btfbench[mitsuba]``), the same
+  radiometric convention (exposure ``X = 1.4``): :mod:`btfbench.data.synthetic.pathtraced`.
+
 Depth materials store their maps in ``truth`` too (``height`` in texels, ``albedo``, ``specular``,
 ``shininess``).  Everything is deterministic for a seed and resolution independent (the same seed gives
 the same material at every texel count).
@@ -100,11 +104,15 @@ from btfbench.data.synthetic.analytic import klobe_luminance, klobe_truth, lafor
 from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, march_step, visible_point_map
 from btfbench.data.synthetic.surfaces import DEPTH_MATERIALS, Surface, surface
 
-__all__ = ["MATERIALS", "DEPTH_MATERIALS", "generate", "generate_to", "prepare", "scene_of", "SyntheticScene",
+__all__ = ["MATERIALS", "DEPTH_MATERIALS", "PATH_TRACED_MATERIALS", "generate", "generate_to", "prepare", "scene_of", "SyntheticScene",
            "heightfield", "visible_points", "RenderSettings", "Surface"]
 
+#: Path-traced yarn materials (Mitsuba 3, the optional extra ``btfbench[mitsuba]``):
+#: :mod:`btfbench.data.synthetic.pathtraced`.
+PATH_TRACED_MATERIALS = ("yarn_twill", "yarn_plain", "yarn_knit")
+
 #: Every material :func:`generate` knows.
-MATERIALS = ("corduroy", "knitted_wool", "proposte", "flat", "klobe", "lafortune")
+MATERIALS = ("corduroy", "knitted_wool", "proposte", "flat", "klobe", "lafortune") + PATH_TRACED_MATERIALS
 
 #: Largest texel count :func:`generate` holds in memory (128^2 x 81 x 81 x 3 float32 = 1.3 GB).
 MAX_IN_MEMORY_TEXELS = 128
@@ -151,8 +159,11 @@ class SyntheticScene:
 
 def prepare(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0, *,
             light_sampling: str | Sampling | None = None, view_sampling: str | Sampling | None = None,
-            lobes: int = 2, settings: RenderSettings | None = None) -> SyntheticScene:
-    """Build a :class:`SyntheticScene`; ``light_sampling``/``view_sampling`` override ``sampling``."""
+            lobes: int = 2, settings=None, spp: int | None = None) -> SyntheticScene:
+    """Build a :class:`SyntheticScene`; ``light_sampling``/``view_sampling`` override ``sampling``.  ``settings``:
+    a :class:`RenderSettings` (heightfield materials) or a
+    :class:`~btfbench.data.synthetic.pathtrace.PathSettings` (path-traced ones); ``spp``: camera paths per texel
+    of a path-traced material (default :data:`btfbench.data.synthetic.pathtraced.DEFAULT_SPP`)."""
     if material not in MATERIALS:
         raise ValueError(f"unknown material {material!r}; known: {', '.join(MATERIALS)}")
     texels = int(texels)
@@ -163,6 +174,17 @@ def prepare(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003
     lights, views = ls.vectors, vs.vectors
     meta = {"source": f"btfbench synthetic {material}", "generator": "btfbench.data.synthetic", "material": material,
             "seed": int(seed), "texels": texels}
+    if spp is not None and material not in PATH_TRACED_MATERIALS:
+        raise ValueError(f"spp applies to the path-traced materials ({', '.join(PATH_TRACED_MATERIALS)}), "
+                         f"not {material!r}")
+    if material in PATH_TRACED_MATERIALS:
+        from btfbench.data.synthetic.pathtraced import path_settings, prepare_pathtraced
+
+        st = path_settings(spp, settings)
+        render, extra = prepare_pathtraced(material, texels, views, lights, int(seed), st)
+        meta.update(extra, source=f"btfbench path-traced {material} (Mitsuba {extra['pathtrace']['mitsuba']}, "
+                                  f"{extra['pathtrace']['variant']}, {st.spp} spp)")
+        return SyntheticScene(material, texels, vs, ls, int(seed), render, {}, meta)
     if material in DEPTH_MATERIALS or material == "flat":
         surf = surface(material, texels, seed)
         truth = {"albedo": surf.albedo.astype(np.float32)}
@@ -240,7 +262,8 @@ def _progress(it, total, enabled, desc):
 def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
              progress: bool = False, *, light_sampling: str | Sampling | None = None,
              view_sampling: str | Sampling | None = None, lobes: int = 2,
-             settings: RenderSettings | None = None, measured=None, clean: BTF | None = None) -> BTF:
+             settings=None, measured=None, clean: BTF | None = None, spp: int | None = None,
+             cache: bool = True) -> BTF:
     """Render a synthetic material into an in-memory BTF ``[V, L, N, N, 3]`` float32 (N <= 128).
 
     ``sampling``: ``"ubo2003"`` (81 x 81), ``"ubo2014"`` (151 x 151) or a :class:`Sampling` for both
@@ -250,17 +273,21 @@ def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo200
     ``seed``); the name gets ``-measured``.  ``clean``: the clean rendering of this very material, generated
     before (e.g. read back from a cache): its reflectance fields are captured instead of rendered again
     (:func:`scene_of`; the same values, meta and truth as a rendering).  Use :func:`generate_to` for larger
-    textures.
+    textures.  ``spp``: camera paths per texel of a path-traced material; its clean rendering is cached by its
+    provenance unless ``cache=False`` (:mod:`btfbench.data.synthetic.pathtraced`).
     """
     if int(texels) > MAX_IN_MEMORY_TEXELS:
         raise ValueError(f"texels={texels} > {MAX_IN_MEMORY_TEXELS} does not fit in memory here; "
                          "use btfbench.data.synthetic.generate_to(path, ...) to stream it to disk")
+    if material in PATH_TRACED_MATERIALS and clean is None and cache:
+        clean = _cached_pathtraced(material, texels, sampling, seed, progress, light_sampling, view_sampling,
+                                   settings, spp)
     if clean is not None:
         scene = scene_of(clean, material, texels, seed, light_sampling if light_sampling is not None else sampling,
                          view_sampling if view_sampling is not None else sampling)
     else:
         scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
-                        view_sampling=view_sampling, lobes=lobes, settings=settings)
+                        view_sampling=view_sampling, lobes=lobes, settings=settings, spp=spp)
     data = np.empty(scene.shape, dtype=np.float32)
     capture = _Capture(measured, seed)
     with contextlib.closing(_captured_views(scene, capture, progress, material)) as views:
@@ -269,6 +296,32 @@ def generate(material: str, texels: int = 64, sampling: str | Sampling = "ubo200
     return BTF(data=data, view_sampling=scene.view_sampling, light_sampling=scene.light_sampling,
                name=capture.name(material), meta=capture.meta(scene.meta, data.size),
                truth=capture.truth(scene.truth))
+
+
+def _cached_pathtraced(material, texels, sampling, seed, progress, light_sampling, view_sampling, settings,
+                       spp) -> BTF:
+    """The clean rendering of a path-traced material from the cache of
+    :func:`btfbench.data.synthetic.pathtraced.cache_path` (rendered and stored there when missing; a cache that
+    cannot be written is skipped)."""
+    from btfbench.data.io.native import is_native, load_native, save_native
+    from btfbench.data.synthetic.pathtraced import cache_path, path_settings
+
+    st = path_settings(spp, settings)
+    ls = _as_sampling(light_sampling if light_sampling is not None else sampling)
+    vs = _as_sampling(view_sampling if view_sampling is not None else sampling)
+    path = cache_path(material, texels, ls, vs, seed, st)
+    if path is not None and is_native(path):
+        btf = load_native(path, mmap=False, verify=True)
+        btf.meta.pop("path", None)
+        return btf
+    btf = generate(material, texels, sampling, seed, progress, light_sampling=light_sampling,
+                   view_sampling=view_sampling, settings=st, cache=False)
+    if path is not None:
+        try:
+            save_native(btf, path, overwrite=True)
+        except OSError:
+            pass
+    return btf
 
 
 #: Views rendered (and captured) side by side by :func:`generate` and :func:`generate_to`: the renderer's
@@ -347,15 +400,15 @@ class _Capture:
 def generate_to(path, material: str, texels: int = 64, sampling: str | Sampling = "ubo2003", seed: int = 0,
                 progress: bool = False, *, light_sampling: str | Sampling | None = None,
                 view_sampling: str | Sampling | None = None, lobes: int = 2,
-                settings: RenderSettings | None = None, dtype: str = "float32",
-                overwrite: bool = False, measured=None) -> Path:
+                settings=None, dtype: str = "float32",
+                overwrite: bool = False, measured=None, spp: int | None = None) -> Path:
     """Render straight into a native BTF folder at ``path``, one reflectance field at a time (atomic,
     never holds more than one view in RAM; 256^2 x 81 x 81 is 5 GB on disk in float32).  ``measured``: as in
     :func:`generate` (the same values: each view's capture draws from its own seeded stream)."""
     from btfbench.data.io.native import NativeWriter
 
     scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
-                    view_sampling=view_sampling, lobes=lobes, settings=settings)
+                    view_sampling=view_sampling, lobes=lobes, settings=settings, spp=spp)
     capture = _Capture(measured, seed)
     with NativeWriter(path, scene.shape, scene.view_sampling, scene.light_sampling, capture.name(material),
                       dtype=dtype, source=capture.meta(scene.meta, 0).get("source", ""), meta=scene.meta,
