@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from btfbench.data.colour import luminance
-from btfbench.data.synthetic import MATERIALS, RENDER_THREADS, generate, generate_to, prepare
+from btfbench.data.synthetic import MATERIALS, PATH_TRACED_MATERIALS, RENDER_THREADS, generate, generate_to, prepare
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
 
@@ -26,7 +26,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--texels", type=int, default=64)
     ap.add_argument("--sampling", default="ubo2003")
-    ap.add_argument("--materials", default=",".join(MATERIALS))
+    ap.add_argument("--materials", default=",".join(m for m in MATERIALS if m not in PATH_TRACED_MATERIALS),
+                    help="the path-traced materials have their own benchmark, bench_pathtraced.py")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stream", default=None, help="write to this native folder (one material only)")
     args = ap.parse_args()

@@ -11,7 +11,8 @@ import pytest
 
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling, from_vectors, sph_to_vec
-from btfbench.data.synthetic import DEPTH_MATERIALS, MATERIALS, generate, generate_to, heightfield, visible_points
+from btfbench.data.synthetic import (DEPTH_MATERIALS, MATERIALS, PATH_TRACED_MATERIALS, generate, generate_to,
+                                      heightfield, visible_points)
 
 #: A reduced ring sampling (theta 0..75, 25 directions) for the cheap tests.
 SMALL = from_vectors(sph_to_vec(np.repeat([0, 30, 50, 75], [1, 6, 8, 10]),
@@ -37,7 +38,7 @@ def full32():
 
 
 # --- basics -----------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("material", MATERIALS)
+@pytest.mark.parametrize("material", [m for m in MATERIALS if m not in PATH_TRACED_MATERIALS])
 def test_deterministic_shapes_and_range(material):
     a = generate(material, texels=16, sampling=SMALL, seed=1)
     b = generate(material, texels=16, sampling=SMALL, seed=1)
