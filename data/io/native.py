@@ -97,20 +97,39 @@ class NativeWriter:
             raise
         self._hasher = content_hasher(self.shape, dtype, view_sampling.vectors, light_sampling.vectors)
         self._hashed_views = 0
+        self._sequential = None  # SequentialWriter of the views written in order (write_view)
 
     def write_view(self, v: int, block) -> None:
-        """``data[v] = block`` (``[L, H, W, 3]``), hashed on the way while views arrive in order 0, 1, ...: then
-        :meth:`close` needs no second pass over the written data (at 43.8 GB, a re-read from disk).  Views
-        written out of order, or into ``data`` directly after this, leave the hash to :meth:`close`."""
+        """``data[v] = block`` (``[L, H, W, 3]``).  While views arrive in order 0, 1, ... each is hashed on the way,
+        so :meth:`close` needs no second pass over the data (at 43.8 GB, a re-read from disk), and written past
+        the page cache (:class:`btfbench.data.io.sequential.SequentialWriter`, ``O_DIRECT`` where available:
+        the kernel's write-back rate is a tenth of the disk's on the CI machine).  A view out of order ends both
+        (later views go through the memory map, :meth:`close` hashes the whole array); so does writing into
+        ``data`` directly, which this cannot see: mix the two only with ``data`` writes of views not yet written
+        through this method, or none."""
+        from btfbench.data.io.sequential import SequentialWriter
+
         values = np.ascontiguousarray(block, dtype=self.dtype)
         if values.shape != self.shape[1:]:
             raise ValueError(f"write_view: view {v} has shape {values.shape}, the store's views are {self.shape[1:]}")
         if self._hasher is not None and int(v) == self._hashed_views:
             self._hasher.update(memoryview(values.reshape(-1)).cast("B"))
+            if self._sequential is None and v == 0:
+                self._sequential = SequentialWriter(self._tmp / "data.npy", int(self.data.offset))
+            if self._sequential is not None:
+                self._sequential.write(values)
+            else:
+                self.data[v] = values
             self._hashed_views += 1
-        else:
-            self._hasher = None
+            return
+        self._hasher = None
+        self._end_sequential()
         self.data[v] = values
+
+    def _end_sequential(self) -> None:
+        seq, self._sequential = self.__dict__.get("_sequential"), None
+        if seq is not None:
+            seq.close()
 
     def __enter__(self):
         return self
@@ -125,12 +144,17 @@ class NativeWriter:
     def _discard(self) -> None:
         """Drop the memmap (if open) and remove the temporary folder: every way out that is not a finished write."""
         self.__dict__.pop("data", None)
+        try:
+            self._end_sequential()
+        except OSError:
+            pass  # the folder goes anyway
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def close(self) -> Path:
         """Hash, write the sidecar and rename the folder onto ``path``.  An exception on the way (a full disk, the
         Ctrl-C or SIGTERM of a long hash) removes the temporary folder before it propagates."""
         try:
+            self._end_sequential()  # its writes synced
             self.data.flush()
             if self._hasher is not None and self._hashed_views == self.shape[0]:
                 digest = "sha256:" + self._hasher.hexdigest()

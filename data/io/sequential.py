@@ -1,0 +1,108 @@
+"""Sequential writes of a large file region past the page cache (``O_DIRECT``), for stores of tens of GB.
+
+Written through the page cache (a memory map or plain writes), a 43.8 GB store goes to disk at the kernel's
+write-back rate, and that rate, not the disk, sets the time: on the 2-core CI machine (ext4 on a virtio disk)
+``dd if=/dev/zero of=FILE bs=16M count=128 conv=fdatasync`` gives 249 MB/s, the same with ``oflag=direct``
+2.7 GB/s.  A store also fills the page cache with pages no one reads again.  :class:`SequentialWriter` appends
+bytes from a start offset on: whole 4096-byte blocks through an ``O_DIRECT`` descriptor from an aligned bounce
+buffer, the unaligned head and tail of the region through an ordinary descriptor (the two never touch the same
+block).  Where ``O_DIRECT`` is not available (another OS, a file system such as tmpfs that refuses it, an
+``EINVAL`` on the first write) it writes everything through the ordinary descriptor: the same bytes, slower.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+
+import numpy as np
+
+__all__ = ["SequentialWriter", "BLOCK", "CHUNK"]
+
+#: Alignment of ``O_DIRECT`` offsets, lengths and buffers (the logical block size of common disks, and the page).
+BLOCK = 4096
+#: Bytes per direct write (the bounce buffer's size).
+CHUNK = 16 << 20
+
+
+class SequentialWriter:
+    """Append bytes to ``path`` (an existing file of its final size) from byte ``offset`` on.
+
+    ``write(data)`` writes the next ``len(data)`` bytes; ``close()`` writes nothing more, syncs the file and closes
+    both descriptors.  ``direct``: False to never try ``O_DIRECT``.  After a write error the writer is unusable.
+    """
+
+    def __init__(self, path, offset: int, direct: bool = True):
+        self.path = str(path)
+        self.pos = int(offset)
+        self._fd = os.open(self.path, os.O_WRONLY)
+        self._direct_fd = None
+        self._buf = None
+        if direct and hasattr(os, "O_DIRECT"):
+            try:
+                self._direct_fd = os.open(self.path, os.O_WRONLY | os.O_DIRECT)
+                self._buf = mmap.mmap(-1, CHUNK)  # page-aligned anonymous memory
+            except OSError:
+                self._direct_fd = None
+
+    @property
+    def direct(self) -> bool:
+        """Whether whole blocks still go through ``O_DIRECT``."""
+        return self._direct_fd is not None
+
+    def _plain(self, data: memoryview) -> None:
+        done = 0
+        while done < len(data):
+            done += os.pwrite(self._fd, data[done:], self.pos + done)
+        self.pos += len(data)
+
+    def _drop_direct(self) -> None:
+        if self._direct_fd is not None:
+            os.close(self._direct_fd)
+        self._direct_fd = None
+
+    def write(self, data) -> None:
+        """Write the bytes of ``data`` (a C-contiguous array or any buffer) at the current position."""
+        view = memoryview(np.ascontiguousarray(data).reshape(-1)).cast("B") if isinstance(data, np.ndarray) \
+            else memoryview(data).cast("B")
+        if self._direct_fd is None:
+            self._plain(view)
+            return
+        head = min((-self.pos) % BLOCK, len(view))
+        if head:
+            self._plain(view[:head])
+        i = head
+        buf = np.frombuffer(self._buf, np.uint8)
+        while len(view) - i >= BLOCK:
+            n = min(CHUNK, (len(view) - i) // BLOCK * BLOCK)
+            buf[:n] = np.frombuffer(view[i:i + n], np.uint8)
+            try:
+                written = os.pwrite(self._direct_fd, memoryview(self._buf)[:n], self.pos)
+            except OSError:
+                # EINVAL: this file system takes no direct writes after all; the rest goes the ordinary way
+                self._drop_direct()
+                self._plain(view[i:])
+                return
+            if written != n:  # a short direct write leaves an unaligned position: finish the ordinary way
+                self.pos += written
+                self._drop_direct()
+                self._plain(view[i + written:])
+                return
+            self.pos += n
+            i += n
+        if i < len(view):
+            self._plain(view[i:])
+
+    def close(self) -> None:
+        """Sync the written data to disk and close the descriptors (idempotent)."""
+        try:
+            if self._fd is not None:
+                os.fsync(self._fd)
+        finally:
+            self._drop_direct()
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+            if self._buf is not None:
+                self._buf.close()
+                self._buf = None
