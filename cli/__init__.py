@@ -56,6 +56,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("convert", "convert a data source (e.g. a UBO2014 .btf) to .npy, a native store, a UBO2003 folder or a UBO2014 .btf"),
     "evaluate": ("evaluate", "render fits at unmeasured directions and score them against the truth (FLIP, SSIM, PSNR, |dY|, Delta E)"),
     "leaderboard": ("leaderboard", "merge image-space result files into one table per dataset, sorted by FLIP"),
+    "models": ("models", "list the models with their size knobs, options, storage precisions and citations (no jax needed)"),
 }
 
 #: Exit codes of :func:`main`, one per class of failure (see the module docstring).
@@ -64,7 +65,7 @@ EXIT_CODES: dict[str, int] = {"ok": 0, "internal": 1, "usage": 2, "io": 3, "inte
 
 
 #: Subcommands that take ``--plugin MODULE:CLASS`` (models from other packages, :mod:`btfbench.models.plugins`).
-PLUGIN_COMMANDS = ("fit", "score", "render", "view", "run", "evaluate")
+PLUGIN_COMMANDS = ("fit", "score", "render", "view", "run", "evaluate", "models")
 
 
 def command_module(name: str):
@@ -134,10 +135,10 @@ def error_message(exc: BaseException) -> str:
     """One line describing ``exc`` for the user."""
     if isinstance(exc, MemoryError):
         return f"out of memory{': ' + str(exc) if str(exc) else ''}"
-    if isinstance(exc, OSError) and exc.strerror and exc.filename and not isinstance(exc, FileExistsError):
     if isinstance(exc, OSError) and exc.errno == errno.EFBIG:  # the process's file-size limit (ulimit -f, RLIMIT_FSIZE)
         where = f"{exc.filename}: " if exc.filename else ""
         return f"{where}file too large: the file-size limit of this process (ulimit -f) was reached"
+    if isinstance(exc, OSError) and exc.strerror and exc.filename and not isinstance(exc, FileExistsError):
         text = f"{exc.filename}: {exc.strerror}"
     elif isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
         text = "no space left on device"
@@ -148,7 +149,6 @@ def error_message(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def main(argv=None) -> int:
 class _ClosedStdout:
     """``sys.stdout`` when the process started with it closed (``btfbench ... >&-``): a write is one error."""
 
@@ -162,10 +162,11 @@ class _ClosedStdout:
         pass
 
 
+def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    name = _command_in(argv)
     if sys.stdout is None:
         sys.stdout = _ClosedStdout()
+    name = _command_in(argv)
     try:
         args = build_parser(*([name] if name else [])).parse_args(argv)
     except KeyboardInterrupt:

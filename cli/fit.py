@@ -1,4 +1,4 @@
-"""``btfbench fit DATA --model ID [--lobes K] [--components C] [--holdout F --seed S] -o FIT``.
+"""``btfbench fit DATA --model ID [--lobes K] [--components C] [--model-option KEY=VALUE] [--holdout F --seed S] -o FIT``.
 
 Fits any data source :func:`btfbench.data.io.open_btf` reads and writes a fit folder
 (:meth:`btfbench.data.fit.Fit.save`); refuses to overwrite without ``--force`` (checked before fitting).
@@ -15,26 +15,56 @@ from its finished tiles; the folder is removed once the fit is saved.
 
 Checked before the fit (:mod:`btfbench.cli.checks`): ``-o`` is not the input, not inside it and does not hold
 it (``fit X -o X --force`` is refused), its folder is writable (not under a file, not read-only); the model and
-its options; a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves at least as many
+its options, against the model's spec (:meth:`btfbench.models.spec.ModelSpec.check`: one line naming the model,
+the option and what it allows); a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves at least as many
 fitted lights as the model has parameters per texel and field (the average colour not counted).
 """
 
 from __future__ import annotations
 
+import json
+
+from btfbench.cli.checks import add_allow_subset
+from btfbench.cli.dask_options import add_cluster_arguments
+from btfbench.models.spec import builtin_specs
+
 HELP = "fit a model to a data source"
 USES_JAX = True
 
-__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "holdout_mask", "model_from_args"]
+__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "holdout_mask", "model_from_args", "model_flags",
+           "option_value"]
+
+
+def model_flags() -> dict[str, list[tuple[str, object]]]:
+    """The per-model flags ``--NAME``: the built-in models' options with :attr:`Option.flag
+    <btfbench.models.spec.Option.flag>`, each name -> ``[(model id, option), ...]`` (from the specs alone)."""
+    flags: dict[str, list] = {}
+    for model_id, spec in builtin_specs().items():
+        for opt in spec.options:
+            if opt.flag:
+                flags.setdefault(opt.name, []).append((model_id, opt))
+    return flags
+
+
+def option_value(text: str):
+    """A model option's value as given on the command line: JSON when it parses (``2``, ``2.5``, ``true``,
+    ``null``, ``"cv"``), else the string itself."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def add_arguments(p) -> None:
     p.add_argument("data")
     p.add_argument("--model", required=True)
-    p.add_argument("--lobes", type=int, default=None, help="lobes k (klobe, lafortune)")
-    p.add_argument("--components", type=int, default=None, help="components c (pca)")
+    for name, owners in model_flags().items():
+        p.add_argument(f"--{name}", default=None, metavar=name.upper(),
+                       help="; ".join(f"{mid}: {opt.help or name}, {opt.allowed()} (default {opt.default})"
+                                      for mid, opt in owners))
     p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="any other option of the model's class, e.g. --model-option order=2 (repeatable; VALUE is "
-                        "read as JSON when it parses, else as a string)")
+                   help="any option of the model, e.g. --model-option order=2 (repeatable; VALUE is read as JSON "
+                        "when it parses, else as a string; `btfbench models` lists every model's options)")
     p.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out light choice")
     p.add_argument("--max-iter", type=int, default=None)
@@ -53,11 +83,7 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="tiles fitted at once in this process, one thread each (default 0: one per CPU core; "
                         "independent-texel models only; never changes the result)")
-    from btfbench.cli.dask_options import add_cluster_arguments
-
     add_cluster_arguments(p, what="fit the tiles", sees="DATA and the output folder")
-    from btfbench.cli.checks import add_allow_subset
-
     add_allow_subset(p)
 
 
@@ -99,31 +125,26 @@ def check_holdout(model, n_lights: int, mask) -> None:
 
 
 def model_from_args(args):
-    """The model named by ``--model`` with the options given on the command line (``--lobes``, ``--components``)."""
-    import dataclasses
-    import json
+    """The model named by ``--model`` with the options given on the command line (the per-model flags of
+    :func:`model_flags`, then ``--model-option KEY=VALUE``), checked against the model's spec first."""
+    from btfbench.models import get_model, spec_of
 
-    from btfbench.models import get_model, model_class
-
+    spec = spec_of(args.model)
     opts = {}
-    if args.lobes is not None:
-        opts["lobes"] = args.lobes
-    if args.components is not None:
-        opts["components"] = args.components
+    for name in model_flags():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        opt = spec.option(name)
+        if opt is None or not opt.flag:
+            raise ValueError(f"model {args.model!r} takes no --{name} ({spec.options_text()})")
+        opts[name] = option_value(value)
     for item in getattr(args, "model_option", None) or ():
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ValueError(f"--model-option {item!r}: expected KEY=VALUE")
-        try:
-            opts[key] = json.loads(value)
-        except ValueError:
-            opts[key] = value
-    cls = model_class(args.model)
-    fields = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
-    unknown = sorted(set(opts) - fields)
-    if unknown:
-        flags = ", ".join(f"--{u}" for u in unknown)
-        raise ValueError(f"model {args.model!r} takes no {flags}")
+        opts[key] = option_value(value)
+    spec.check(opts)
     try:
         return get_model(args.model, **opts)
     except TypeError as exc:  # an option of the wrong type is bad input, not an internal error

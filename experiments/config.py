@@ -111,9 +111,9 @@ def load_config(name_or_path) -> Config:
     p = Path(name_or_path)
     if not p.suffix and not p.exists():
         p = CONFIG_DIR / f"{name_or_path}.toml"
+    check_readable(p, "a config")
     if not p.is_file():
         known = sorted(f.stem for f in CONFIG_DIR.glob("*.toml"))
-    check_readable(p, "a config")
         raise FileNotFoundError(f"{name_or_path}: no such config (known in experiments/: {known})")
     try:
         raw = tomllib.loads(p.read_text(encoding="utf-8"))
@@ -122,13 +122,13 @@ def load_config(name_or_path) -> Config:
                       f"are UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise _err(p, f"invalid TOML: {exc}") from None
-    unknown = set(raw) - _TOP_KEYS
-    if unknown:
     # Names become file names under --out (figures, tables, caches): none may lead outside it.
     if "name" in raw:
         safe_name(raw["name"], "the run name", p)
     for mname in raw.get("materials", {}) if isinstance(raw.get("materials"), dict) else ():
         safe_name(mname, "material name", p)
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
         raise _err(p, f"unknown top-level keys {sorted(unknown)}")
     from btfbench.experiments.config_schema import check_config
 
@@ -178,8 +178,9 @@ def load_config(name_or_path) -> Config:
 
 
 def _check_models(path, plugins, models) -> None:
-    """Register the config's plugins and check that every model id and option is known, before any work."""
-    from btfbench.models import get_model, load_plugins
+    """Register the config's plugins and check every model id and option against the model's spec (then the
+    model's own checks), before any work."""
+    from btfbench.models import check_options, get_model, load_plugins
 
     try:
         load_plugins(plugins)
@@ -187,6 +188,7 @@ def _check_models(path, plugins, models) -> None:
         raise _err(path, str(exc)) from None
     for spec in models:
         try:
+            check_options(spec.id, spec.options)
             get_model(spec.id, **spec.options)
         except (TypeError, ValueError) as exc:
             raise _err(path, f"model {spec.label}: {exc}") from None

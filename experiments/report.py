@@ -18,6 +18,7 @@ from btfbench.data.quality import OUTLIER_RATIO, OUTLIER_Z
 from btfbench.experiments.studies import COLLAPSE_DB, LOBE_TOLERANCE_DB, TAIL_GUARD, lobe_criterion
 from btfbench.experiments.tables import PAPER_TABLE1, REFERENCE_MODEL
 from btfbench.fitting.options import GENERIC_LM
+from btfbench.models.registry import SPECS
 
 __all__ = ["SECTIONS", "render_report", "write_report"]
 
@@ -117,10 +118,8 @@ def _header(ctx: RunContext) -> str:
         lines += [cfg.description, ""]
     mats = ", ".join(f"{n} ({b.height}x{b.width} texels, {b.n_views} views x {b.n_lights} lights)"
                      for n, b in ctx.materials.items())
-    from btfbench.models import MODELS  # lazy: the models import jax
-
     fit_cfg = ", ".join(f"{k} = {v}" for k, v in sorted(dict(cfg.fit).items()))
-    own = "; ".join(f"{mid}: {_lm_text(cls.lm_defaults)}" for mid, cls in sorted(MODELS.items()) if cls.lm_defaults)
+    own = "; ".join(f"{mid}: {_lm_text(spec.lm_defaults)}" for mid, spec in sorted(SPECS.items()) if spec.lm_defaults)
     lines += [f"Materials: {mats}. Models: {', '.join(m.label for m in cfg.models)}.", "",
               f"Fit settings (`[fit]`): {fit_cfg or 'the defaults'}. LM settings left unset are each model's own "
               f"({own}; the others: {_lm_text({})}); every fit record in the cache states the values used.", "",

@@ -42,7 +42,10 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-__all__ = ["Model", "StreamFit", "TextureLayers", "smooth_map"]
+__all__ = ["Model", "SPEC_FACTS", "StreamFit", "TextureLayers", "smooth_map"]
+
+#: The class attributes a model with a spec takes from it.
+SPEC_FACTS = ("id", "per_view", "citation", "couples_texels", "lm_defaults")
 
 
 def smooth_map(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
@@ -127,6 +130,11 @@ class StreamFit(NamedTuple):
 class Model(abc.ABC):
     """Abstract base of every reflectance model.  Subclasses are frozen dataclasses whose fields are options."""
 
+    #: The model's spec (:class:`btfbench.models.spec.ModelSpec`): its facts as plain values, read without
+    #: importing the model.  A class that sets it takes :data:`SPEC_FACTS` (``id``, ``per_view``, ``citation``,
+    #: ``couples_texels``, ``lm_defaults``) from it (:meth:`__init_subclass__`).  ``None``: the registry reads a
+    #: spec from the class.
+    spec: ClassVar[Any] = None
     id: ClassVar[str]
     per_view: ClassVar[bool]
     citation: ClassVar[str]
@@ -149,6 +157,14 @@ class Model(abc.ABC):
     #: Order in which the default :meth:`gpu_layout` concatenates the per-texel parameter arrays (the order the
     #: GLSL hook reads them); empty: the order of :meth:`param_shapes`.
     gpu_params: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        spec = cls.__dict__.get("spec")
+        if spec is not None:
+            for name in SPEC_FACTS:
+                if name not in cls.__dict__:
+                    setattr(cls, name, getattr(spec, name))
 
     @classmethod
     def legacy_options(cls, options: dict) -> dict:

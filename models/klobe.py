@@ -119,9 +119,12 @@ from btfbench.fitting.options import LMOptions
 from btfbench.fitting.transfer import to_device
 
 from btfbench.models.base import Model
+from btfbench.models.klobe_spec import (CV_FOLDS, LM_DEFAULTS, N_MIN, PEAK_MAX, PEAK_REFERENCES, SELECTIONS,
+                                        SPEC)
 from btfbench.models.lafortune import exponent_bound
 from btfbench.models.lobes import MAX_LOG
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 
 __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fields", "internal_to_pinned",
            "initial_theta", "bounds", "lobes_used", "light_bucket", "lobe_exponent_bound", "peak_kappa", "cv_folds",
@@ -129,24 +132,15 @@ __all__ = ["KLobe", "klobe_luminance", "lobe_residual", "lobe_jacobian", "fit_fi
            "SMALL_LIGHT_BUCKET", "SHARED_SHAPE_FIELDS", "PAD_LIGHT", "SMALL_FIELDS", "SMALL_BATCH", "ONE_WIDTH_FIELDS",
            "MAX_BATCH"]
 
-N_MIN = 0.25
 #: Largest lobe exponent whatever the light sampling (:func:`lobe_exponent_bound` is usually lower).
 N_MAX = 256.0
 #: Lower bound of the third internal parameter (``h``, or ``g``: log value on the normalised field); a null
 #: lobe sits there.  The upper bound is ``log(peak_max)``.
 G_MIN = -30.0
-#: Default ``peak_max``: a lobe's value half a light spacing off its axis is at most the field's largest fitted
-#: sample (module docstring).
-PEAK_MAX = 1.1
-#: The bounds before issue 11 (a peak up to e^4 ~ 55x the field maximum, exponents up to 256): pass them as
+#: The wider bounds (a peak up to e^4 ~ 55x the field maximum on the axis, exponents up to 256): pass them as
 #: ``KLobe(..., **LEGACY_BOUNDS)`` to measure against.
 LEGACY_BOUNDS = {"peak_max": float(np.exp(4.0)), "exponent_max": 256.0, "peak_reference": "axis"}
-#: Where ``peak_max`` bounds a lobe: half the mean light spacing off its axis, or on it (module docstring).
-PEAK_REFERENCES = ("half_spacing", "axis")
 PQ_MAX = 20.0
-#: ``select="cv"``: folds of the fitted lights.
-CV_FOLDS = 4
-SELECTIONS = ("fixed", "cv")
 #: A new lobe starts at most at this fraction of ``peak_max``: a start on the bound would stay there under the
 #: MINUIT reparametrisation of the jaxopt and optimistix backends (zero derivative at the bound).
 START_PEAK = 0.9
@@ -155,15 +149,6 @@ START_PEAK = 0.9
 NULL_PEAK = 1e-6
 _DOT_MIN = 1e-6
 _NULL_LOBE = (0.0, 0.0, G_MIN, 1.0)
-#: klobe's LM preferences (``KLobe.lm_defaults``): the batched backend (benchmarks/bench_fit.py: several times
-#: vmapped jaxopt's rate at the same loss), a relative tolerance of 1e-4 and an initial damping of 1e-4 (the
-#: principal-direction start is close: less damping means fewer iterations).  On the benchmark's fields tol 1e-4
-#: instead of 1e-6 cut the mean iterations from 21.6 to 11.4 for a 0.1 % higher median RMSE.  Lanes refilled
-#: on the device (``LMOptions.refill``, :func:`btfbench.fitting.solvers.lanes._solve_lm_device`): a chunk's stage-1
-#: problems need 5 iterations and its stage-2 problems 11 on average, so rounds of 4 left about a fifth and a
-#: ninth of their lane iterations idle, and the gathers, scatters and host refills between the rounds took 1.5 s
-#: beside the rounds' 6.6 s (scratch, one 1024-texel chunk of 64^2 corduroy, k = 2, one thread).
-LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4, "refill": "device"}
 #: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.
 MAX_BATCH = 8192
@@ -233,11 +218,7 @@ class KLobe(Model):
     select: str = "fixed"
     folds: int = CV_FOLDS
 
-    id: ClassVar[str] = "klobe"
-    per_view: ClassVar[bool] = True
-    lm_defaults: ClassVar[dict] = LM_DEFAULTS
-    citation: ClassVar[str] = ("J. Meseth, G. Mueller, R. Klein, 'Preserving Realism in Real-Time Rendering of "
-                               "Bidirectional Texture Functions', OpenSG Symposium 2003, eq. 1")
+    spec: ClassVar[ModelSpec] = SPEC
 
     def __post_init__(self):
         if not 1 <= int(self.lobes) <= 4:

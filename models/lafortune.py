@@ -54,7 +54,9 @@ import numpy as np
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model
 from btfbench.models.lobes import MAX_LOG
+from btfbench.models.lafortune_spec import SPEC
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 
 __all__ = ["Lafortune", "lafortune_residual", "lafortune_jacobian", "lafortune_value", "direction_products",
            "cosine_weights", "exponent_bound", "STANDARD_LOBES", "N_MAX", "MAX_LOG", "RESIDUAL_CHUNK",
@@ -243,18 +245,9 @@ class Lafortune(Model):
     nested: bool = True
     cosine: bool = True
 
-    id: ClassVar[str] = "lafortune"
-    per_view: ClassVar[bool] = False
-    #: The batched LM backend with Marquardt's scaling (``mu diag(J^T J)``, as MINPACK): the parameters have
-    #: very different units (rho_s ~ 0.05, C ~ 1, n ~ 20) and rho_s |C|^n is degenerate; with it the iterations
-    #: from the same starts halved and the loss was lower (benchmarks/bench_fit.py --model lafortune).
-    lm_defaults: ClassVar[dict] = {"solver": "batched", "tol": 1e-6, "damping": 1e-3, "scaling": "marquardt"}
+    spec: ClassVar[ModelSpec] = SPEC
     #: Hook ``models/lafortune.glsl`` reads (rho_s, Cx, Cy, Cz, n) per lobe, then rho_d.
     gpu_params: ClassVar[tuple[str, ...]] = ("lobes", "rho_d")
-    citation: ClassVar[str] = ("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial "
-                               "Bi-directional Reflectance Distribution Functions', Graphics Hardware 2002; "
-                               "E. P. F. Lafortune, S.-C. Foo, K. E. Torrance, D. P. Greenberg, 'Non-linear "
-                               "Approximation of Reflectance Functions', SIGGRAPH 1997")
 
     def __post_init__(self):
         if not 1 <= int(self.lobes) <= len(STANDARD_LOBES):

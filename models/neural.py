@@ -82,7 +82,9 @@ import numpy as np
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices, rows_per_chunk, tile_bounds
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model, StreamFit, smooth_map
+from btfbench.models.neural_spec import SPEC
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 
 __all__ = ["Neural", "decode", "decoder_names", "LOSS_CURVE_POINTS"]
 
@@ -132,12 +134,7 @@ class Neural(Model):
     learning_rate: float = 1e-2
     epochs: int = 4
 
-    id: ClassVar[str] = "neural"
-    per_view: ClassVar[bool] = False
-    couples_texels: ClassVar[bool] = True
-    citation: ClassVar[str] = ("G. Rainer, W. Jakob, A. Ghosh, T. Weyrich, 'Neural BTF Compression and "
-                               "Interpolation', Computer Graphics Forum (Eurographics) 38(2), 2019 (per-texel "
-                               "latent code, one decoder MLP shared by the material)")
+    spec: ClassVar[ModelSpec] = SPEC
     gpu_params: ClassVar[tuple[str, ...]] = ("latent",)
 
     def __post_init__(self):

@@ -28,7 +28,9 @@ from btfbench.data.chunks import field_colour, iter_chunks, light_indices
 from btfbench.data.lowrank import linear_factors
 from btfbench.models.base import Model, StreamFit
 from btfbench.models.factor_fits import pca_from_factors
+from btfbench.models.pca_spec import SPEC
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 from btfbench.models.raw import interpolate_lights, light_weights
 
 __all__ = ["PCA"]
@@ -41,11 +43,7 @@ class PCA(Model):
 
     components: int = 8
 
-    id: ClassVar[str] = "pca"
-    per_view: ClassVar[bool] = True
-    couples_texels: ClassVar[bool] = True
-    citation: ClassVar[str] = ("M. Sattler, R. Sarlette, R. Klein, 'Efficient and Realistic Visualization of "
-                               "Cloth', Eurographics Symposium on Rendering 2003 (per-view PCA of the BTF)")
+    spec: ClassVar[ModelSpec] = SPEC
 
     def __post_init__(self):
         if int(self.components) < 1:

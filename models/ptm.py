@@ -20,7 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.models.base import Model
+from btfbench.models.ptm_spec import SPEC
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 
 __all__ = ["PTM", "ptm_basis", "RCOND"]
 
@@ -40,10 +42,7 @@ def ptm_basis(lights):
 class PTM(Model):
     """Polynomial texture map per view (biquadratic in the projected light direction)."""
 
-    id: ClassVar[str] = "ptm"
-    per_view: ClassVar[bool] = True
-    citation: ClassVar[str] = ("T. Malzbender, D. Gelb, H. Wolters, 'Polynomial Texture Maps', "
-                               "SIGGRAPH 2001, pp. 519-528")
+    spec: ClassVar[ModelSpec] = SPEC
 
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"coeffs": (6,)}

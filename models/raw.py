@@ -39,7 +39,9 @@ from btfbench.data.chunks import iter_chunks, light_indices
 from btfbench.data.lowrank import linear_factors
 from btfbench.models.base import Model, StreamFit, TextureLayers
 from btfbench.models.factor_fits import raw_from_factors
+from btfbench.models.raw_spec import SPEC
 from btfbench.models.registry import register
+from btfbench.models.spec import ModelSpec
 
 __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "atlas_tiles", "SNAP_DEGREES"]
 
@@ -162,12 +164,7 @@ def interpolate_lights(table, ids, weights):
 class Raw(Model):
     """The measured RGB samples, interpolated over lights with the 4-nearest rule (no fitting)."""
 
-    id: ClassVar[str] = "raw"
-    per_view: ClassVar[bool] = True
-    couples_texels: ClassVar[bool] = True
-    citation: ClassVar[str] = ("Measured data as the reference; light interpolation of Meseth, Mueller, Klein, "
-                               "'Preserving Realism in Real-Time Rendering of Bidirectional Texture Functions', "
-                               "OpenSG Symposium 2003, section 5.4")
+    spec: ClassVar[ModelSpec] = SPEC
 
     @property
     def rgb_native(self) -> bool:
