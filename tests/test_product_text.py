@@ -23,7 +23,8 @@ _HEX = r"(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,12}"
 
 #: kind of history -> pattern.  ``#N`` is not searched in style sheets, markup and shaders (colours, ``#version``).
 PATTERNS: dict[str, re.Pattern] = {
-    "numbered work stop": re.compile(r"\b[Ss]tops? \d+\b|\bstop-\d+\b|\b(?:this|that|earlier|previous|later) stops?\b"
+    "numbered work stop": re.compile(r"\b[Ss]tops? \d+\b|\bstop-\d+\b|\b(?:this|earlier|previous|later) stop\b"
+                                     r"|\b(?:earlier|previous|later) stops\b"
                                      r"|\bstop's\b|\b[Ww]ork steps? \d+\b"),
     "tracker number": re.compile(r"\b[Ii]ssues? \d+\b|\b(?:PR|pull request) ?#?\d+\b"),
     "tracker #number": re.compile(r"(?<![\w&#/])#\d{1,4}\b(?![0-9A-Fa-f])"),
@@ -87,6 +88,7 @@ def test_tracked_files_carry_no_development_history():
 
 @pytest.mark.parametrize("planted", [
     "fitted as in " + "stop" + " 34",
+    "the runs of this " + "stop",
     "the bound of " + "issue" + " 12",
     "see " + "#" + "12 for the discussion",
     "the table of " + "commit" + " 03278e4",
@@ -109,7 +111,7 @@ def test_scan_leaves_product_text_alone(tmp_path):
         "y = jax.lax.stop_gradient(x)  # rings theta 0..75 step 15",
         "data_hash = 'sha256:88790a24cb071369a9bdac08eebe018919e9818c1aa6a509c042754d780cf9d6'",
         "# Meseth, Mueller, Klein, OpenSG Symposium 2003, eq. 1; Rainer et al. 2019",
-        "Ctrl-C stops the server; the first problem stops the run",
+        "Ctrl-C stops the server; the first problem stops the run; a function that stops the watcher; signals that stop the run",
         "stale = '.out.partial-123-0123abcd'",
     ]) + "\n")
     assert scan([scratch], tmp_path) == []
