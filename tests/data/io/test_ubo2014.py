@@ -339,3 +339,80 @@ def test_content_hash_without_decoding(tmp_path, rng):
     btf = read_ubo2014(path)
     assert verify_content(btf) == btf.content_hash == read_ubo2014(path).content_hash  # what fit / run call
     assert btf.content_hash.startswith("sha256:")
+
+
+# --- the fast decode --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt,model,drr", [("DFMF", m, 0) for m in (0, 1, 3, 4, 9, 10, 11, 12)]
+                         + [("FMF", 0, 0), ("FMF", 0, 1)])
+@pytest.mark.parametrize("scalar_size", [2, 4, 8])
+@pytest.mark.parametrize("cosine", [True, False])
+def test_decode_equals_the_reference_decode(tmp_path, rng, fmt, model, drr, scalar_size, cosine):
+    """The one-product decode (linear files) and the in-place planes (exp files) give btflib's step-by-step
+    values to float32 rounding: |difference| <= 1e-6 of the block's largest value (0 for double factors)."""
+    data, views, lights = small_dense(rng)
+    path = write_ubo2014(tmp_path / "f.btf", data, views, lights, fmt=fmt, colour_model=model,
+                         scalar_size=scalar_size, cosine_in_data=cosine, dynamic_range_reduction=drr)
+    a = read_ubo2014(path).data
+    assert a.linear is (model in (0, 1, 3, 4) and not drr)
+    for key in ([np.arange(n) for n in a.shape[:4]], ([2, 0], [3, 1], [1], [4, 0, 2])):
+        ref = a.decode_reference(*key)
+        new = a.decode(*key)
+        tol = 1e-6 * np.abs(ref).max() if scalar_size != 8 else 1e-12
+        assert np.abs(new - ref).max() <= tol
+    out = np.full((1,) + a.shape[1:], np.nan, np.float32)
+    assert a.decode([1], *[np.arange(n) for n in a.shape[1:4]], out=out) is out
+    np.testing.assert_array_equal(out, a.decode([1], *[np.arange(n) for n in a.shape[1:4]]))
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        a.decode([1], [0], [0], [0], out=np.zeros((1, 1, 1, 1, 3), np.float64))
+
+
+def test_linear_factors_reproduce_the_values(tmp_path, rng):
+    """value[v, l, y, x, :] = direction[v L + l] . (mix * texel[y W + x]), cosine and PCA mean included."""
+    data, views, lights = small_dense(rng)
+    path = write_ubo2014(tmp_path / "p.btf", data, views, lights, colour_model=3, scalar_size=8,
+                         cosine_in_data=False)
+    a = read_ubo2014(path).data
+    lf = a.linear_factors()
+    v_n, l_n, h, w, _ = a.shape
+    d = lf.direction(np.arange(v_n * l_n))
+    t = lf.texel(None)
+    values = np.einsum("rj,jc,nj->rnc", d, lf.mix, t).reshape(a.shape)
+    np.testing.assert_allclose(values, data, rtol=1e-6, atol=1e-6)
+    c = lf.view_matrix(1, [0, 2])
+    np.testing.assert_allclose((t @ c).reshape(h, w, 2, 3), np.moveaxis(data[1, [0, 2]], 0, 2), rtol=1e-6, atol=1e-6)
+    log_file = write_ubo2014(tmp_path / "q.btf", data, views, lights, colour_model=9, scalar_size=4)
+    assert read_ubo2014(log_file).data.linear_factors() is None
+
+
+def test_stream_to_native_equals_the_decode_and_its_hash(tmp_path, rng):
+    from btfbench.data.io.native import verify_content
+    from btfbench.data.io.ubo2014 import stream_to_native
+
+    data, views, lights = small_dense(rng)
+    for model in (1, 9):
+        btf = read_ubo2014(write_ubo2014(tmp_path / f"s{model}.btf", data, views, lights, colour_model=model,
+                                         scalar_size=4))
+        seen = []
+        out = stream_to_native(btf, tmp_path / f"s{model}.btfn", progress=lambda i, n: seen.append((i, n)))
+        store = open_btf(out)
+        # the same values; the row blocking of the product (one view against all) may move the last bit
+        np.testing.assert_allclose(np.asarray(store.data), np.asarray(btf.data), rtol=1e-6, atol=1e-6)
+        verify_content(store)
+        assert seen == [(i + 1, 3) for i in range(3)]
+
+
+def test_stream_to_native_stops_on_a_non_finite_view(tmp_path, rng):
+    from btfbench.data.io.ubo2014 import stream_to_native
+
+    data, views, lights = small_dense(rng)
+    path = write_ubo2014(tmp_path / "o.btf", data, views, lights, colour_model=12, scalar_size=4)
+    btf = read_ubo2014(path)
+    f = btf.data.header.factors[0]
+    f.direction = np.array(f.direction, copy=True)
+    f.direction[2 * 4:3 * 4] *= 1e4  # view 2 overflows in exp
+    btf.data._cache.clear()
+    with pytest.raises(BTFFormatError, match="view 2 decodes to non-finite values"), \
+            np.errstate(over="ignore", invalid="ignore"):
+        stream_to_native(btf, tmp_path / "o.btfn")
+    assert not (tmp_path / "o.btfn").exists()
+    assert not any(p.name.startswith(".o.btfn") for p in tmp_path.iterdir())
