@@ -41,7 +41,7 @@ __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 CONFIG_DIR = Path(__file__).resolve().parent
 
 _TOP_KEYS = {"name", "description", "materials", "models", "fit", "figures", "renders", "stability", "budget",
-             "real_data", "synthesis", "table1_models", "paper", "plugins"}
+             "real_data", "synthesis", "table1_models", "paper", "plugins", "image_eval"}
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,8 @@ class Config:
     paper: dict[str, Any]
     source: Path | None = None
     plugins: list[str] = field(default_factory=list)
+    #: ``[image_eval]``: the image-space evaluation study (:mod:`btfbench.experiments.image_eval_study`); empty: off.
+    image_eval: dict[str, Any] = field(default_factory=dict)
 
 
 def _err(path, msg):
@@ -158,6 +160,11 @@ def load_config(name_or_path) -> Config:
     real_models = [ModelSpec(id=m["id"], options={k: v for k, v in m.items() if k != "id"})
                    for m in raw.get("real_data", {}).get("models", [])]
     _check_models(p, plugins, models + real_models)
+    image_eval = raw.get("image_eval", {})
+    for key, known in (("models", [m.label for m in models]), ("materials", [m.name for m in materials])):
+        unknown = [x for x in image_eval.get(key, []) if x not in known]
+        if unknown:
+            raise _err(p, f"[image_eval] {key}: {unknown} not among the config's {key} ({', '.join(known)})")
     return Config(
         name=raw.get("name", p.stem),
         description=raw.get("description", ""),
@@ -174,6 +181,7 @@ def load_config(name_or_path) -> Config:
         paper=raw.get("paper", {}),
         source=p,
         plugins=plugins,
+        image_eval=image_eval,
     )
 
 

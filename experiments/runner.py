@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from btfbench.data.files import read_marker, write_marker
-from btfbench.experiments import figures, generalisation, report, studies, tables
+from btfbench.experiments import figures, generalisation, image_eval_study, report, studies, tables
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
@@ -65,8 +65,8 @@ def select_materials(cfg, materials) -> tuple[str, ...] | None:
     return chosen
 
 
-SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "pareto", "stability", "view_holdout",
-            "budget", "real_data", "synthesis")
+SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "image_eval", "pareto", "stability",
+            "view_holdout", "budget", "real_data", "synthesis")
 
 
 def _view_holdout(ctx: RunContext):
@@ -85,6 +85,7 @@ SECTION_STEPS = {
     "figure4": figures.figure4,
     "figure5": figures.figure5,
     "renders": figures.renders,
+    "image_eval": image_eval_study.image_eval,
     "pareto": figures.pareto,
     "stability": studies.stability,
     "view_holdout": _view_holdout,
@@ -96,9 +97,9 @@ SECTION_STEPS = {
 #: The earlier sections whose results (``ctx.results``) a section reads, besides the materials and the fitted
 #: entries every section may read: on a Dask cluster a section waits for these and sees only them.
 SECTION_NEEDS = {
-    "pareto": ("table1", "renders"),
+    "pareto": ("table1", "renders", "image_eval"),
     "stability": ("renders",),
-    "budget": ("table1",),
+    "budget": ("table1", "image_eval"),
 }
 
 

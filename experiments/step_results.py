@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import pandas as pd
 
 __all__ = ["Table1Result", "ViewHoldoutResult", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
-           "BudgetResult", "RealDataResult", "SynthesisResult", "RunResults"]
+           "BudgetResult", "RealDataResult", "SynthesisResult", "ImageEvalResult", "RunResults"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +118,22 @@ class SynthesisResult:
     text: str
 
 
+@dataclass(frozen=True, eq=False)
+class ImageEvalResult:
+    """Image-space evaluation (:mod:`btfbench.experiments.image_eval_study`): ``table`` one row per (material,
+    model) (``image_eval.csv``), ``per_frame`` one row per (material, model, frame) (``image_eval_frames.csv``),
+    ``info`` per material (protocol, exposure, truth kind, timings, the grid's frames); ``table`` is None (and
+    ``note`` says why) when the config has no ``[image_eval]``."""
+
+    table: pd.DataFrame | None
+    per_frame: pd.DataFrame | None
+    note: str | None = None
+    device: str | None = None
+    frames: int | None = None
+    size: int | None = None
+    info: dict | None = None
+
+
 @dataclass(slots=True)
 class RunResults:
     """The results of the sections that ran (``slots``: a misspelt section cannot be stored).
@@ -135,4 +151,5 @@ class RunResults:
     budget: BudgetResult | None = None
     real_data: RealDataResult | None = None
     synthesis: SynthesisResult | None = None
+    image_eval: ImageEvalResult | None = None
     total_seconds: float | None = None

@@ -12,6 +12,7 @@ OVERRIDES = {
     "renders": {"size": 32, "frames": 1},
     "real_data": {"max_size": 6, "models": [{"id": "ptm"}, {"id": "pca", "components": 4}]},
     "synthesis": {"sample": 8, "size": 16},
+    "image_eval": {"size": 16, "frames": 2},
 }
 
 # The paper's three models, one more klobe and a PCA (the slow test runs every model of quick.toml).
