@@ -33,7 +33,7 @@ from btfbench.data.directions import Sampling
 from btfbench.fitting.transfer import pad_rows, to_device
 from btfbench.models import model_of
 from btfbench.models.base import Model
-from btfbench.models.raw import light_weights_host
+from btfbench.data.lightsets import light_weights_host
 
 __all__ = ["reconstruct", "iter_reconstruction", "fields_prediction", "score", "select_lights", "PSNR_PEAK",
            "EVAL_TEXELS", "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS",

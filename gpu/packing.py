@@ -27,7 +27,7 @@ import numpy as np
 from btfbench.gpu.program import HOOK_INCLUDE, model_hook
 from btfbench.models import model_of
 from btfbench.models.base import TextureLayers
-from btfbench.models.raw import light_sampling_of
+from btfbench.data.lightsets import light_sampling_of
 
 __all__ = ["PackedFit", "pack_fit", "render_model", "to_storage", "numpy_dtype"]
 

@@ -31,7 +31,7 @@ from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
 from btfbench.gpu.packing import render_model, to_storage
 from btfbench.gpu.scene import (TORUS_RADII, Camera, Light, image_size, sphere_position, tiling_pair,
                                 torus_position)
-from btfbench.models.raw import light_sampling_of
+from btfbench.data.lightsets import light_sampling_of
 from btfbench.models.registry import model_of
 
 __all__ = ["LOBE_MAX_LOG", "FILTERS", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates",

@@ -23,7 +23,7 @@ from btfbench.gpu.packing import PackedFit, pack_fit
 from btfbench.gpu.program import build_program
 from btfbench.gpu.scene import Camera, Light, image_size, make_mesh, tiling_pair
 from btfbench.models.base import TextureLayers
-from btfbench.models.raw import light_sampling_of
+from btfbench.data.lightsets import light_sampling_of
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "FILTERS", "plane_view_projection", "check_index", "check_filter"]
 

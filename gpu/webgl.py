@@ -52,7 +52,7 @@ from btfbench.gpu.packing import pack_fit
 from btfbench.gpu.program import load_source
 from btfbench.gpu.renderer import FILTERS, MAX_LIGHTS, check_filter
 from btfbench.gpu.scene import SCENES, make_mesh
-from btfbench.models.raw import light_sampling_of
+from btfbench.data.lightsets import light_sampling_of
 
 __all__ = ["VIEWER_DIR", "ES_VERSION", "ES_PRECISION", "ShaderPortError", "to_es", "es_shaders", "ViewState",
            "build_page", "serve", "MAX_PANELS", "MAX_EMBED_BYTES", "VIEWER_FORMAT"]

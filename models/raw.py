@@ -6,8 +6,8 @@ Per view, texel and measured light the RGB sample is stored: ``params["rgb"]`` `
 
 Measured light set: shared array ``params["light_dirs"]`` ``[V, L, 3]`` (float32 unit vectors, tangent frame,
 z = normal; the same set in every field).  It equals ``Fit.light_sampling`` unless the fit used a light mask,
-then it holds only the fitted lights.  :func:`light_sampling_of` turns it (or a whole fit) back into a
-:class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
+then it holds only the fitted lights.  :func:`btfbench.data.lightsets.light_sampling_of` turns it (or a whole
+fit) back into a :class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
 the ring-bilinear one; other sets use nearest4's inverse-angle rule); the GPU renderer builds its light
 cube maps from ``light_sampling_of(fit)``.
 
@@ -32,8 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.data.colour import LUMINANCE_WEIGHTS
-from btfbench.data.directions import SAMPLINGS, Sampling, from_vectors, nearest4
-from btfbench.data.fit import Fit
+from btfbench.data.lightsets import SNAP_DEGREES, light_sampling_of, light_weights_host
 
 from btfbench.data.chunks import iter_chunks, light_indices
 from btfbench.data.lowrank import linear_factors
@@ -44,42 +43,6 @@ from btfbench.models.registry import register
 from btfbench.models.spec import ModelSpec
 
 __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "atlas_tiles", "SNAP_DEGREES"]
-
-#: A query light within this angle (degrees) of a measured light takes that sample alone, so evaluating at
-#: the measured directions reproduces the stored values exactly despite float32 round-off in the angles.
-SNAP_DEGREES = 1e-3
-
-
-@functools.lru_cache(maxsize=32)
-def _sampling_from_bytes(raw: bytes, count: int) -> Sampling:
-    dirs = np.frombuffer(raw, dtype=np.float32).reshape(count, 3).astype(np.float64)
-    for factory in SAMPLINGS.values():
-        s = factory()
-        if len(s) == count and np.allclose(s.vectors, dirs, atol=1e-5):
-            return s
-    return from_vectors(dirs, name="measured")
-
-
-def light_sampling_of(source) -> Sampling:
-    """The :class:`Sampling` the light dimension of parameters refers to.
-
-    ``source``: a measured light set ``[L, 3]`` (a named ring sampling when it is one), or a
-    :class:`btfbench.data.fit.Fit`: its ``params["light_dirs"]`` ``[V, L, 3]`` (pca, raw) when present and
-    different from ``fit.light_sampling`` (a fit with held-out lights keeps only the fitted ones; field 0's set,
-    the same in every field), else ``fit.light_sampling``.
-    """
-    if isinstance(source, Fit):
-        dirs = source.params.get("light_dirs")
-        s = source.light_sampling
-        if dirs is None:
-            return s
-        d = np.asarray(dirs, np.float64).reshape(-1, np.shape(dirs)[-2], 3)[0]
-        if len(s) == len(d) and np.allclose(s.vectors, d, atol=1e-5):
-            return s
-        source = d
-    d = np.ascontiguousarray(np.asarray(source, dtype=np.float32).reshape(-1, 3))
-    return _sampling_from_bytes(d.tobytes(), d.shape[0])
-
 
 #: A raw fit's ``params["rgb"]`` of more bytes than this is held in an unlinked temporary file (``$TMPDIR``),
 #: memory-mapped (:func:`sample_array`): its pages are the page cache's, which the kernel can write out and
@@ -109,23 +72,6 @@ def sample_array(shape) -> np.ndarray:
 def atlas_tiles(n_lights: int) -> int:
     """Tiles per row of the raw light atlas (``ceil(sqrt(L))``)."""
     return int(np.ceil(np.sqrt(n_lights)))
-
-
-def light_weights_host(sampling: Sampling, lights) -> tuple[np.ndarray, np.ndarray]:
-    """numpy: ``nearest4`` ids ``[..., 4]`` (int32) and weights ``[..., 4]`` (float32), snapped at measured lights."""
-    lights = np.asarray(lights, dtype=np.float64)
-    ids, w = nearest4(sampling, lights)
-    flat = lights.reshape(-1, 3)
-    norm = np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-12)
-    cos = (flat / norm) @ sampling.vectors.T
-    best = np.argmax(cos, axis=1)
-    snap = cos[np.arange(len(best)), best] >= np.cos(np.deg2rad(SNAP_DEGREES))
-    ids = ids.reshape(-1, 4)
-    w = w.reshape(-1, 4)
-    ids = np.where(snap[:, None], best[:, None], ids)
-    w = np.where(snap[:, None], np.array([1.0, 0.0, 0.0, 0.0]), w)
-    shape = lights.shape[:-1] + (4,)
-    return ids.reshape(shape).astype(np.int32), w.reshape(shape).astype(np.float32)
 
 
 def _host_callback(own_ndim: int, light, dirs):

@@ -1,9 +1,10 @@
 """The import rule of docs/ARCHITECTURE.md, checked on the real tree and shown to fail on a violation.
 
 * ``lint-imports`` (import-linter) keeps the contracts in ``pyproject.toml``: the layers
-  data <- fitting.solvers/init/options <- models <- fitting.driver <- gpu | fitting.evaluation |
-  fitting.distributed <- experiments <- cli,
-  and a data core free of optimiser, GL and plotting libraries.
+  data <- fitting's solver-side base (options | codegen | transfer | compile_clock) <- fitting's solver side
+  (solvers, init, threads, memo) <- models <- fitting's driver side (driver <- gpu | evaluation | distributed
+  <- view_holdout) <- experiments <- cli, and a data core free of optimiser, GL and plotting libraries.
+* Every module of the package lies in exactly one layer: none is unchecked.
 * No import circle between modules, counting function-level imports too (grimp records them), so no
   function-level import can be there to dodge a circle; the ones left are laziness.
 * The generic names ``btf``, ``models``, ``fitting``, ``gpu``, ``experiments`` are not importable.
@@ -72,8 +73,37 @@ def test_scratch_copy_of_the_tree_passes(tmp_path):
     assert "Analyzed" in result.stdout and "Contracts: 2 kept, 0 broken." in result.stdout
 
 
+def _layers() -> list[list[str]]:
+    """The layers contract of ``pyproject.toml``: per layer, its modules (``|`` and ``:`` separated)."""
+    import re
+    import tomllib
+
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]
+    layers = next(c for c in config["contracts"] if c["type"] == "layers")["layers"]
+    return [[m.strip() for m in re.split(r"[|:]", layer)] for layer in layers]
+
+
+def test_every_module_lies_in_exactly_one_layer():
+    layers = _layers()
+    graph = grimp.build_graph(*ROOTS)
+    unchecked, twice = [], []
+    for module in sorted(m for m in graph.modules if m.startswith("btfbench.")):
+        homes = [i for i, layer in enumerate(layers)
+                 if any(module == m or module.startswith(m + ".") for m in layer)]
+        if not homes:
+            unchecked.append(module)
+        elif len(homes) > 1:
+            twice.append(module)
+    # The fitting package's own __init__ holds no code: it is the folder of two layers' modules.
+    assert unchecked == ["btfbench.fitting"], unchecked
+    assert not {d for d in graph.find_modules_directly_imported_by("btfbench.fitting") if d.startswith("btfbench")}
+    assert twice == []
+
+
 @pytest.mark.parametrize("importer, line", [
     ("data/colour.py", "from btfbench.experiments import runner  # deliberate violation\n"),
+    ("fitting/transfer.py", "from btfbench.fitting import memo  # deliberate violation\n"),
+    ("fitting/memo.py", "def _late():\n    from btfbench.models import base  # deliberate violation\n"),
     ("models/ptm.py", "def _late():\n    from btfbench.fitting.driver import fit_btf  # deliberate violation\n"),
     ("data/directions.py", "import moderngl  # deliberate violation\n"),
 ])
