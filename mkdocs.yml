@@ -58,6 +58,7 @@ nav:
       - Mitsuba materials: guide/mitsuba.md
   - Reference:
       - Models: reference/models.md
+      - Model options: reference/model-options.md
       - Metrics: reference/metrics.md
       - Image-space evaluation: reference/evaluation.md
       - File formats: reference/formats.md

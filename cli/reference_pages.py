@@ -1,11 +1,12 @@
-"""The generated reference pages of the documentation site: the command line and the config schema.
+"""The generated reference pages of the documentation site: command line, config schema, model options.
 
 Both pages are written from the code that parses and checks the input, so they cannot drift from it:
 
 * ``reference/cli.md`` from the ``btfbench`` argparse parser (:func:`btfbench.cli.build_parser` with every
   subcommand's arguments), one section per subcommand in :data:`btfbench.cli.COMMANDS` order;
 * ``reference/config.md`` from :mod:`btfbench.experiments.config_schema` (every section, key, kind and range
-  :func:`~btfbench.experiments.config_schema.check_config` enforces) and the shipped ``quick.toml`` as an example.
+  :func:`~btfbench.experiments.config_schema.check_config` enforces) and the shipped ``quick.toml`` as an example;
+* ``reference/model-options.md`` from the built-in models' specs (:mod:`btfbench.models.spec`).
 
 The MkDocs hook ``docs/hooks.py`` adds them to every site build (``mkdocs build``), so the site always shows the
 parser and schema of the code it is built from; ``python -m btfbench.cli.reference_pages DIR`` writes the same
@@ -18,6 +19,7 @@ if not (__name__.startswith("btfbench.") or __package__ == "btfbench.cli"):  # t
     raise ImportError(f"{__name__!r} is a subpackage of btfbench: import btfbench.{__name__}")
 
 import argparse
+import json
 import os
 import sys
 from contextlib import contextmanager
@@ -195,8 +197,54 @@ def config_page() -> str:
     return "\n".join(lines) + "\n"
 
 
+def model_options_page() -> str:
+    """The Markdown of ``reference/model-options.md``: every built-in model's options, from its spec.
+
+    Returns:
+        The page text, generated from :func:`btfbench.models.spec.builtin_specs` (the specs the registry, the
+        command line and the config checker read): per model its summary, layout, options with kind, default,
+        allowed values and help, the size knobs and the texture precisions.  Plugins are left out, so the page
+        does not depend on what is installed (``btfbench models`` lists them).
+    """
+    from btfbench.models.spec import builtin_specs
+
+    lines = [
+        "# Model options",
+        "",
+        "<!-- generated from the model specs (models/*_spec.py) by btfbench.cli.reference_pages; do not edit -->",
+        "",
+        "Every option of every built-in model, as `btfbench fit --model-option KEY=VALUE` and a config's "
+        "`[[models]]` tables take them (defaults and values as in TOML); options marked *(flag)* also have their "
+        "own `btfbench fit --KEY` flag, and `btfbench models` lists the same. Options are checked before any work. *Size knobs* set how many floats a texel stores "
+        "or how large the model is (the rate-distortion studies sweep them over the range given). The "
+        "equations, layouts and bytes per texel are in [models](models.md).",
+    ]
+    for model_id, spec in builtin_specs().items():
+        lines += ["", f"## `{model_id}`", "", (spec.summary[:1].upper() + spec.summary[1:] + ".") if spec.summary
+                  else "", "",
+                  f"- per view: {'yes' if spec.per_view else 'no (one parameter set per texel)'}"
+                  + ("; texels coupled (fitted as one)" if spec.couples_texels else ""),
+                  f"- layout: {spec.layout}" if spec.layout else "- layout: see [models](models.md)",
+                  f"- texture precisions: {', '.join(spec.precisions)}",
+                  f"- citation: {spec.citation}", ""]
+        if not spec.options:
+            lines.append("No options.")
+            continue
+        lines += ["| option | kind | default | allowed | knob | meaning |", "|---|---|---|---|---|---|"]
+        for o in spec.options:
+            knob = ""
+            if o.knob:
+                sweep = (".." if o.kind in ("int", "float") else ", ").join(map(str, o.sweep or ()))
+                knob = "size knob" + (f", swept {sweep}" if sweep else "")
+            name = f"`{o.name}`" + (" (flag)" if o.flag else "")
+            lines.append(f"| {name} | {o.kind} | `{json.dumps(o.default)}` | {_cell(o.allowed())} | {_cell(knob)} | "
+                         f"{_cell(o.help)} |")
+    return "\n".join(lines) + "\n"
+
+
 #: page path under docs/ -> function returning its Markdown.
-PAGES = {"reference/cli.md": cli_page, "reference/config.md": config_page}
+PAGES = {"reference/cli.md": cli_page, "reference/config.md": config_page,
+         "reference/model-options.md": model_options_page}
 
 
 def write_pages(folder) -> list[Path]:

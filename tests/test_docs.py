@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from btfbench.cli import COMMANDS, EXIT_CODES, build_parser
-from btfbench.cli.reference_pages import PAGES, cli_page, config_page, write_pages
+from btfbench.cli.reference_pages import PAGES, cli_page, config_page, model_options_page, write_pages
 from btfbench.experiments.config_schema import MATERIAL_KEYS, SECTIONS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -54,6 +54,17 @@ def test_config_page_has_every_section_and_key():
     assert "one of `auto`, `jaxopt`, `optimistix`, `batched`" in page  # [fit] solver's choices
 
 
+def test_model_options_page_has_every_option():
+    from btfbench.models.spec import builtin_specs
+
+    page = model_options_page()
+    for model_id, spec in builtin_specs().items():
+        section = page.split(f"\n## `{model_id}`\n")[1].split("\n## ")[0]
+        for option in spec.options:
+            assert f"| `{option.name}`" in section, (model_id, option.name)
+        assert spec.citation in section
+
+
 def test_write_pages(tmp_path):
     written = write_pages(tmp_path)
     assert sorted(p.relative_to(tmp_path).as_posix() for p in written) == sorted(PAGES)
@@ -79,3 +90,28 @@ def test_site_builds_strict(tmp_path):
     assert run.returncode == 0, run.stderr[-4000:]
     assert (tmp_path / "site" / "reference" / "cli" / "index.html").exists()
     assert (tmp_path / "site" / "reference" / "api" / "index.html").exists()
+
+
+def _readme() -> str:
+    return (ROOT / "README.md").read_text()
+
+
+def test_readme_first_screen_is_setup_main_job_and_tests():
+    """The first code block of the README holds exactly the setup, the main job and the test command."""
+    text = _readme()
+    first = re.search(r"```bash\n(.*?)```", text, flags=re.S)
+    assert first and text.index(first.group(0)) < 1500, "the commands must be on the first screen"
+    commands = [line.split("#")[0].strip() for line in first.group(1).splitlines() if line.strip()]
+    assert commands == ['python -m pip install -e ".[test]"', "btfbench run quick", "python -m pytest"]
+    assert "python -m pytest -m slow" in first.group(1)
+
+
+def test_readme_is_a_short_guide():
+    assert len(_readme().splitlines()) <= 160
+
+
+def test_pages_as_a_module(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "btfbench.cli.reference_pages", str(tmp_path)], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "reference" / "cli.md").read_text().startswith("# Command line")
