@@ -25,6 +25,7 @@ import errno
 import json
 import os
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -113,18 +114,28 @@ class NativeWriter:
         if values.shape != self.shape[1:]:
             raise ValueError(f"write_view: view {v} has shape {values.shape}, the store's views are {self.shape[1:]}")
         if self._hasher is not None and int(v) == self._hashed_views:
-            self._hasher.update(memoryview(values.reshape(-1)).cast("B"))
-            if self._sequential is None and v == 0:
-                self._sequential = SequentialWriter(self._tmp / "data.npy", int(self.data.offset))
-            if self._sequential is not None:
-                self._sequential.write(values)
-            else:
-                self.data[v] = values
+            # the hash (one core) runs beside the write (the copy to the disk); hashlib releases the GIL
+            hashing = threading.Thread(target=self._hasher.update, args=(memoryview(values.reshape(-1)).cast("B"),),
+                                       name="btfbench-store-hash")
+            hashing.start()
+            try:
+                if self._sequential is None and v == 0:
+                    self._sequential = SequentialWriter(self._tmp / "data.npy", self.view_offset(0))
+                if self._sequential is not None:
+                    self._sequential.write(values)
+                else:
+                    self.data[v] = values
+            finally:
+                hashing.join()
             self._hashed_views += 1
             return
         self._hasher = None
         self._end_sequential()
         self.data[v] = values
+
+    def view_offset(self, v: int) -> int:
+        """Byte offset of view ``v`` in ``data.npy`` (for :func:`btfbench.data.io.sequential.aligned_array`)."""
+        return int(self.data.offset) + int(v) * int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
 
     def _end_sequential(self) -> None:
         seq, self._sequential = self.__dict__.get("_sequential"), None

@@ -17,12 +17,26 @@ import os
 
 import numpy as np
 
-__all__ = ["SequentialWriter", "BLOCK", "CHUNK"]
+__all__ = ["SequentialWriter", "aligned_array", "BLOCK", "CHUNK"]
 
 #: Alignment of ``O_DIRECT`` offsets, lengths and buffers (the logical block size of common disks, and the page).
 BLOCK = 4096
 #: Bytes per direct write (the bounce buffer's size).
 CHUNK = 16 << 20
+
+
+def aligned_array(raw: mmap.mmap, shape, dtype, file_offset: int) -> np.ndarray:
+    """An array ``[*shape]`` of ``dtype`` inside ``raw`` (page-aligned memory of at least its size plus
+    :data:`BLOCK` bytes) placed so that its bytes bound for the file's aligned blocks lie at aligned addresses
+    when it is written at ``file_offset``: :meth:`SequentialWriter.write` then hands them to the disk directly
+    instead of through its bounce buffer."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    shift = int(file_offset) % BLOCK
+    if shift % dtype.itemsize or len(raw) < shift + nbytes:
+        raise ValueError(f"aligned_array: {nbytes} bytes at shift {shift} do not fit a buffer of {len(raw)} bytes "
+                         f"as {dtype}")
+    return np.frombuffer(raw, dtype=dtype, count=nbytes // dtype.itemsize, offset=shift).reshape(shape)
 
 
 class SequentialWriter:
@@ -73,11 +87,17 @@ class SequentialWriter:
             self._plain(view[:head])
         i = head
         buf = np.frombuffer(self._buf, np.uint8)
+        src = np.frombuffer(view, np.uint8)
+        zero_copy = (src[i:].ctypes.data % BLOCK == 0) if i < len(src) else False
         while len(view) - i >= BLOCK:
-            n = min(CHUNK, (len(view) - i) // BLOCK * BLOCK)
-            buf[:n] = np.frombuffer(view[i:i + n], np.uint8)
+            n = min(CHUNK * (4 if zero_copy else 1), (len(view) - i) // BLOCK * BLOCK)
+            if zero_copy:
+                chunk = view[i:i + n]  # aligned memory: straight to the disk
+            else:
+                buf[:n] = src[i:i + n]
+                chunk = memoryview(self._buf)[:n]
             try:
-                written = os.pwrite(self._direct_fd, memoryview(self._buf)[:n], self.pos)
+                written = os.pwrite(self._direct_fd, chunk, self.pos)
             except OSError:
                 # EINVAL: this file system takes no direct writes after all; the rest goes the ordinary way
                 self._drop_direct()

@@ -55,6 +55,7 @@ when first asked for): cheap and stable, but not equal to the hash of the same v
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import struct
 from dataclasses import dataclass, field
@@ -831,6 +832,7 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     from concurrent.futures import ThreadPoolExecutor
 
     from btfbench.data.io.native import NativeWriter
+    from btfbench.data.io.sequential import BLOCK, aligned_array
 
     meta = dict(btf.meta)
     where = meta.get("path", btf.name)
@@ -850,7 +852,8 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     with NativeWriter(path, shape, btf.view_sampling, btf.light_sampling, btf.name, dtype=dtype,
                       source=meta.get("source", ""), meta=meta, truth=btf.truth, overwrite=overwrite) as w, \
             ThreadPoolExecutor(1, thread_name_prefix="btfbench-store") as pool:
-        buffers = [np.empty(shape[1:], np.float32) for _ in range(2 if fast else 0)]
+        view_bytes = int(np.prod(shape[1:], dtype=np.int64)) * 4
+        raws = [mmap.mmap(-1, view_bytes + BLOCK) for _ in range(2 if fast else 0)]  # page-aligned buffers
         pending: list = [None, None]
         try:
             for v in range(shape[0]):
@@ -858,7 +861,9 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
                 if pending[slot] is not None:
                     pending[slot].result()  # the buffer's last view is written: reuse it
                 if fast:
-                    block = data.decode([v], *idx, out=buffers[slot].reshape((1,) + shape[1:])).reshape(shape[1:])
+                    # placed so that a float32 store's direct writes take it without a copy
+                    buf = aligned_array(raws[slot], (1,) + shape[1:], np.float32, w.view_offset(v))
+                    block = data.decode([v], *idx, out=buf).reshape(shape[1:])
                 else:
                     block = np.asarray(data[v], dtype=np.float32)
                 pending[slot] = pool.submit(write, w, v, block)

@@ -61,3 +61,30 @@ def test_write_view_refuses_a_wrong_shape(tmp_path):
         with NativeWriter(tmp_path / "b", (2, 3, 4, 4, 3), views, lights, "b") as w:
             w.write_view(0, np.zeros((3, 4, 5, 3), np.float32))
     assert not (tmp_path / "b").exists()
+
+
+def test_aligned_array_writes_without_the_bounce_buffer(tmp_path, rng):
+    """An array placed by aligned_array for its file offset goes to the disk as it is; another through the bounce
+    buffer; both write the same bytes."""
+    import mmap
+
+    offset, shape = 128 + 3 * BLOCK, (3, BLOCK // 4 + 5)
+    raw = mmap.mmap(-1, 3 * BLOCK + 60 + 2 * BLOCK)
+    arr = sequential.aligned_array(raw, shape, np.float32, offset)
+    arr[...] = rng.uniform(size=shape)
+    for placed in (True, False):
+        src = arr if placed else np.concatenate([np.zeros(1, np.float32), arr.reshape(-1)])[1:]
+        path = tmp_path / f"g{placed}.bin"
+        path.write_bytes(bytes(offset + arr.nbytes))
+        w = SequentialWriter(path, offset)
+        if not w.direct:
+            pytest.skip("this file system takes no O_DIRECT writes")
+        bounce = np.frombuffer(w._buf, np.uint8)
+        bounce[:] = 0xAB
+        w.write(src)
+        assert bool((bounce == 0xAB).all()) is placed
+        del bounce
+        w.close()
+        assert path.read_bytes()[offset:] == arr.tobytes()
+    with pytest.raises(ValueError, match="do not fit"):
+        sequential.aligned_array(raw, (10 * BLOCK,), np.float32, offset)
