@@ -67,20 +67,19 @@ N_MAX = 512.0
 #: Smallest start value of rho_s relative to the texel's mean luminance: a start exactly on the bound 0 has a
 #: zero derivative and could never leave it.
 RHO_FLOOR = 1e-2
-#: Samples per chunk of the normal equations (3 Bonn views x 81 lights); 1.9x faster per LM iteration than one
-#: pass over all 6561 samples (2-core CPU, 128-512 texels per batch).
+#: Samples per chunk of the normal equations (3 Bonn views x 81 lights): chunks keep the Jacobian of a chunk in
+#: the caches, which makes an LM iteration faster than one pass over all 6561 samples.
 RESIDUAL_CHUNK = 243
 #: Fewest residual chunks a solve is compiled for (:func:`row_bucket`): 8 x 243 = 1,944 rows, more than the
 #: 1,529 merged rows of the 81 x 81 Bonn sampling (:func:`merge_equal_samples`), so a fit on any subset of it
 #: shares the full fit's programs.  Not more: the rows are copied into the LM lanes
-#: every iteration, and at 16 chunks (3,888 rows) two fit threads fitted 194-213 Lafortune texels/s on 16^2
-#: corduroy instead of 276-285 (benchmarks/bench_fit.py --model lafortune).
+#: every iteration, so a larger bucket slows every fit down (``benchmarks/bench_fit.py --model lafortune``
+#: measures the rate).
 MIN_ROW_CHUNKS = 8
 #: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks): the full
 #: stage's bucket, so that the coarse and the full solves of one parameter count run one compiled LM round (the
-#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`).  A scratch
-#: timing, 16^2 corduroy, k = 2, no persistent cache: 9.9 s of compile instead of 14.3-14.9 s at 4 chunks, warm
-#: fits 1.01-1.10 s against 1.00-1.20 s.
+#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`): fewer compiles,
+#: and warm fits as fast as with a bucket of their own.
 COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
@@ -97,21 +96,17 @@ COARSE_MIN_SAMPLES = 2048
 COARSE_STRIDE = 4
 #: LM lanes of the batched backend for Lafortune (its Jacobian chunk is ``[RESIDUAL_CHUNK, P, lanes]``), refilled
 #: every :data:`COMPACT_EVERY` iterations.  An iteration over 1529 rows costs so much more than a refill that
-#: narrow lanes refilled after every iteration lose the least to finished problems: 64 lanes refilled every
-#: iteration fitted 1.2-1.3x more texels/s than 256 refilled every 4 (the lanes had been 51-82 % busy).  Since the
-#: rounds gather and scatter in jits of their own, every 2 iterations is faster than every one (scratch, warm
-#: k = 2 corduroy fits, medians of 3 interleaved: 0.36 s against 0.42 s at 8^2 texels, 0.90 against 1.01 at 16^2,
-#: 3.91 against 4.52 at 32^2; every 3 at 32^2: 4.26).  The result is the same bit for bit: each problem's iterations
-#: are its own whichever lanes share its round, and the lanes take ``compact_every`` as a traced value.  With the
-#: lanes refilled on the device after every iteration (``LMOptions.refill = "device"``, the default) there are no
-#: rounds and ``COMPACT_EVERY`` applies only to ``refill = "host"``: warm k = 2 fits of 16^2 corduroy took 0.75-0.80x
-#: the host schedule's time at the same mean loss and iterations, cold compiles about the same (scratch
-#: ``/tmp/s27/laf.py``, ``/tmp/s27/lafcold.py``, alternated).
+#: narrow lanes refilled often lose the least to finished problems (wide lanes refilled rarely sit partly idle).
+#: Since the rounds gather and scatter in jits of their own, a refill every 2 iterations is faster than every one.
+#: The result is the same bit for bit: each problem's iterations are its own whichever lanes share its round, and
+#: the lanes take ``compact_every`` as a traced value.  With the lanes refilled on the device after every
+#: iteration (``LMOptions.refill = "device"``, the default) there are no rounds and ``COMPACT_EVERY`` applies only
+#: to ``refill = "host"``; the device schedule is the faster one at the same mean loss and iterations.
 LANES = 64
 COMPACT_EVERY = 2
-#: Iteration cap and tolerance of the coarse stage (``_solve_starts``), which only chooses the start: against 50 and
-#: 1e-6, 1.3-1.4x the texels/s at 0.995x (corduroy) and 1.000x (lafortune) the bounded scipy loop's loss
-#: (benchmarks/bench_fit.py --model lafortune).
+#: Iteration cap and tolerance of the coarse stage (``_solve_starts``), which only chooses the start: looser than
+#: the full stage's 50 and 1e-6, for more texels/s at the same loss against the bounded scipy loop
+#: (``benchmarks/bench_fit.py --model lafortune`` compares them).
 COARSE_MAX_ITER = 20
 COARSE_TOL = 1e-4
 
@@ -333,7 +328,7 @@ class Lafortune(Model):
         every[:, 3] = np.minimum(every[:, 3], n_max)
         # The columns of every combination are among 1 + 7 shared ones: their products are formed once.
         basis = wcol * np.concatenate([np.ones((m, 1)), _clamped_pow(q @ every[:, :3].T, every[:, 3])], axis=1)
-        basis_t = np.ascontiguousarray(basis.T)  # a transposed operand made numpy's matmul ~20x slower here
+        basis_t = np.ascontiguousarray(basis.T)  # a transposed operand makes numpy's matmul far slower
         basis_lum = basis_t @ lum  # [8, N]
         basis_sq = basis_t @ basis  # [8, 8]
         for ci, combo in enumerate(combos):

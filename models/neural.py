@@ -24,10 +24,9 @@ Decisions (and why):
   also make the neural column the only one whose colour varies with direction.
 * **Decoder size.**  Two hidden layers of 32 ReLU units (``layers = 2``, ``hidden = 32``, ``latent = 8``): 1,569
   floats (6.3 KB) of which the latent rows of ``w0`` are folded by the GLSL hook into a per-pixel constant in
-  ``model_load``, leaving 6 + 32 + 1 rows per light.  Measured on the synthetic corduroy at 16^2 texels (2000
-  steps, mean |dY| on 65 fitted lights): hidden 16 / 32 / 64: 0.027 / 0.022 / 0.019 (64 is 2.5x slower to
-  train and to render), three hidden layers 0.021; softplus and SiLU instead of ReLU 0.031 and 0.027.  ReLU is
-  also exact to evaluate in GLSL and numpy alike.
+  ``model_load``, leaving 6 + 32 + 1 rows per light.  A wider or deeper decoder fits the synthetic fabrics only
+  slightly better and is slower to train and to render; softplus and SiLU fitted worse than ReLU, which is also
+  exact to evaluate in GLSL and numpy alike.
 * **Optimiser.**  optax Adam (``optax.scale_by_adam``: b1 0.9, b2 0.999, eps 1e-8; the step is
   ``-lr * update``) with ``lr`` from ``optax.warmup_cosine_decay_schedule`` at the global step: linear warm-up
   over the first 5 % of the steps (at most 100) to ``learning_rate``, cosine decay to 1 % of it at the last
@@ -420,8 +419,8 @@ def _schedule(peak: float, total_steps: int):
 def _block_rates(schedule, first: int, active: int) -> np.ndarray:
     """Learning rates ``[BLOCK_STEPS]`` float32 of steps ``first .. first + active - 1``, then zeros (the padded
     steps of a short last block).  The schedule is evaluated on all BLOCK_STEPS steps of the block and cut, so its
-    jnp operations run at one shape: a short last block of another length compiled each of them again (14 eager
-    compiles, 0.3-0.5 s, in a process's first neural fit).  Elementwise, so the kept values are the same."""
+    jnp operations run at one shape: a short last block of another length would compile each of them again in a
+    process's first neural fit.  Elementwise, so the kept values are the same."""
     lr = np.array(schedule(np.arange(first, first + BLOCK_STEPS)), np.float32)
     lr[active:] = 0.0
     return lr

@@ -46,9 +46,8 @@ __all__ = ["Raw", "light_sampling_of", "light_weights", "light_weights_host", "a
 
 #: A raw fit's ``params["rgb"]`` of more bytes than this is held in an unlinked temporary file (``$TMPDIR``),
 #: memory-mapped (:func:`sample_array`): its pages are the page cache's, which the kernel can write out and
-#: drop, not anonymous memory.  A 256^2 x 81 x 81 fit is 5.2 GB: `btfbench run paper`, which keeps every fit
-#: of its materials for the figures and studies, peaked at 18.4 GiB RSS on one material, 9.6-9.8 GiB of it
-#: anonymous, mostly that copy.
+#: drop, not anonymous memory.  A 256^2 x 81 x 81 fit is 5.2 GB, and `btfbench run paper` keeps every fit of
+#: its materials for the figures and studies: in anonymous memory that copy would be most of the run's.
 FILE_BACKED_BYTES = 1 << 30
 
 
