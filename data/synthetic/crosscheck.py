@@ -23,7 +23,7 @@ import numpy as np
 
 from btfbench.data.colour import luminance
 from btfbench.data.synthetic.pathtrace import PathSettings, PathTracer, ShadePoint, TileGeometry
-from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, _bilinear, _normals
+from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, _bilinear, _corners, _normals
 from btfbench.data.synthetic.surfaces import Surface, surface
 
 __all__ = ["heightfield_geometry", "CrossCheck", "cross_check", "DIRECT_SETTINGS"]
@@ -49,14 +49,21 @@ def heightfield_geometry(surf: Surface, subdivide: int = 2) -> TileGeometry:
     maps = np.concatenate([_normals(h).transpose(2, 0, 1), surf.albedo.transpose(2, 0, 1), surf.specular[None],
                            surf.shininess[None]]).astype(np.float64)             # [8, N, N]
     geo = TileGeometry(texels=n, vertices=verts, faces=faces.astype(np.int64), z_top=float(h.max()), shade=None,
-                       replicas=1, camera_offset=0.0)
+                       replicas=1, camera_offset=0.0, corners=True)
     fn = geo.face_normals()
+
+    flat = maps.reshape(8, -1)
 
     def shade(face, b1, b2, points):
         m_ = _bilinear(maps, points[:, 0], points[:, 1]).T                        # [P, 8]
         nrm = m_[:, :3] / np.linalg.norm(m_[:, :3], axis=1, keepdims=True)
         zeros = np.zeros(len(points))
-        return ShadePoint(n=nrm, ng=fn[face], albedo=m_[:, 3:6], tau=zeros, ks=m_[:, 6], expo=m_[:, 7], tangent=None)
+        (i00, i01, i10, i11), fx, fy = _corners((n, n), points[:, 0], points[:, 1], np.float64)
+        idx = np.stack([i00, i01, i10, i11], axis=1)                              # [P, 4]
+        w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+        corners = (w, flat[:3, idx].transpose(1, 2, 0), flat[3:6, idx].transpose(1, 2, 0))
+        return ShadePoint(n=nrm, ng=fn[face], albedo=m_[:, 3:6], tau=zeros, ks=m_[:, 6], expo=m_[:, 7], tangent=None,
+                          corners=corners)
 
     geo.shade = shade
     return geo

@@ -51,6 +51,11 @@ __all__ = ["PathSettings", "ShadePoint", "TileGeometry", "PathTracer", "bsdf_eva
 _EPS = 1e-4
 _EPS_RAY = 1e-2
 
+#: Without jitter, camera rays start this far (texels) off the texel centre: a ray from a grid point along an axis
+#: or a diagonal would run exactly along mesh edges (a heightfield mesh's grid lines), where Embree's intersection
+#: may miss both triangles.
+_CENTRE_NUDGE = (3.1e-4, 4.7e-4)
+
 
 @dataclass(frozen=True)
 class PathSettings:
@@ -81,7 +86,11 @@ class ShadePoint:
     """Shading inputs at ``P`` hit points: ``n`` ``[P, 3]`` unit shading normal, ``ng`` ``[P, 3]`` unit geometric
     normal, ``albedo`` ``[P, 3]`` linear RGB, ``tau`` ``[P]`` translucency, ``ks`` ``[P]`` specular strength,
     ``expo`` ``[P]`` lobe exponent, ``tangent`` ``[P, 3]`` unit fibre direction (fibre BSDF) or None
-    (Blinn-Phong)."""
+    (Blinn-Phong).  ``corners``: None, or the heightfield generator's interpolated diffuse term, ``(weights [P, 4],
+    normals [P, 4, 3], albedo [P, 4, 3])`` of the four texel centres around each point: the diffuse radiance is
+    then ``sum_i w_i rho_i max(n_i . l, 0)`` (the generator interpolates its per-texel irradiance maps) instead of
+    ``rho max(n . l, 0)``, and the shading normal is used as it is (one-sided, as the generator's); the numpy
+    path only."""
 
     n: np.ndarray
     ng: np.ndarray
@@ -90,6 +99,7 @@ class ShadePoint:
     ks: np.ndarray
     expo: np.ndarray
     tangent: np.ndarray | None = None
+    corners: tuple | None = None
 
     def take(self, idx: np.ndarray) -> "ShadePoint":
         return ShadePoint(self.n[idx], self.ng[idx], self.albedo[idx], self.tau[idx], self.ks[idx], self.expo[idx],
@@ -103,7 +113,8 @@ class TileGeometry:
     for the ray queries; ``shade(face, b1, b2, points)`` gives the :class:`ShadePoint` at hits on base faces
     ``face`` ``[P]`` with barycentrics ``b1, b2`` ``[P]`` at ``points`` ``[P, 3]`` (wrapped into the tile).
     ``camera_offset``: the texel centre's offset from the integer grid (0.5: texel x covers ``[x, x + 1)``;
-    0: texel x is centred on ``x``, the heightfield generator's grid)."""
+    0: texel x is centred on ``x``, the heightfield generator's grid).  ``corners``: ``shade`` fills
+    :attr:`ShadePoint.corners` (the numpy path is used)."""
 
     texels: int
     vertices: np.ndarray
@@ -112,6 +123,7 @@ class TileGeometry:
     shade: Callable[..., ShadePoint]
     replicas: int = 2
     camera_offset: float = 0.5
+    corners: bool = False
 
     def replicated(self) -> tuple[np.ndarray, np.ndarray]:
         """``(vertices, faces)`` of the ``(2 r + 1)^2`` copies; face ``k`` of copy ``c`` is ``c F + k``."""
@@ -252,16 +264,24 @@ class PathTracer:
         self.n_faces = len(geometry.faces)
         self.face_normals = geometry.face_normals()
         self.rays = 0
-        vectorised = getattr(intersector, "vectorised", False) and fused
+        vectorised = getattr(intersector, "vectorised", False) and fused and not geometry.corners
         self._fused = _FusedNEE(intersector.scene, self.lights) if vectorised else None
 
     def _nee_numpy(self, acc, alive, point, sp, wo, throughput) -> None:
         """Add next-event estimation at ``point`` ``[P, 3]`` to every light into ``acc[alive]`` (numpy)."""
         lights = self.lights
         colour, cos_l = bsdf_eval(sp, wo, lights)
-        weight = colour * np.abs(cos_l)[..., None] * throughput[:, None, :]          # [P, L, 3]
         geo_side = sp.ng @ lights.T                                                   # [P, L]
-        consistent = (geo_side > 0) == (cos_l > 0)
+        if sp.corners is None:
+            weight = colour * np.abs(cos_l)[..., None] * throughput[:, None, :]      # [P, L, 3]
+            consistent = (geo_side > 0) == (cos_l > 0)
+        else:
+            w, normals, albedo = sp.corners
+            ndl = np.maximum(np.einsum("pkc,lc->plk", normals, lights), 0.0)        # [P, L, 4]
+            diffuse = np.einsum("plk,pk,pkc->plc", ndl, w, albedo)
+            spec = (colour - (1.0 - sp.tau)[:, None, None] * sp.albedo[:, None, :]) * np.maximum(cos_l, 0)[..., None]
+            weight = (diffuse + spec) * throughput[:, None, :]
+            consistent = geo_side > 0
         pi, li = np.nonzero(consistent & (weight.max(axis=-1) > 0))
         if pi.size:
             o = point[pi] + _EPS * sp.ng[pi] * np.sign(geo_side[pi, li])[:, None] + _EPS_RAY * lights[li]
@@ -294,7 +314,7 @@ class PathTracer:
         if st.jitter:
             jx, jy = rng.random(p_count) - 0.5, rng.random(p_count) - 0.5
         else:
-            jx = jy = np.zeros(p_count)
+            jx, jy = np.full(p_count, _CENTRE_NUDGE[0]), np.full(p_count, _CENTRE_NUDGE[1])
         origin = np.stack([tx + geo.camera_offset + jx, ty + geo.camera_offset + jy,
                            np.full(p_count, geo.z_top)], axis=1)
         origin += v * 1e-3  # just above the reference plane (nothing is higher than z_top)
@@ -319,7 +339,8 @@ class PathTracer:
             wo = -direction
             side = np.where(_dot(sp.ng, wo) >= 0, 1.0, -1.0)[:, None]       # two-sided: normals face w_o
             sp.ng = sp.ng * side
-            sp.n = sp.n * np.where(_dot(sp.n, wo) >= 0, 1.0, -1.0)[:, None]
+            if sp.corners is None:
+                sp.n = sp.n * np.where(_dot(sp.n, wo) >= 0, 1.0, -1.0)[:, None]
             # Next-event estimation to every light.
             if self._fused is not None:
                 self._fused.add(acc_dr, alive, point, sp, wo, throughput)

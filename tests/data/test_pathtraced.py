@@ -242,11 +242,11 @@ def test_scalar_variant_gives_the_same_values():
 def test_cross_check_direct_light_agrees_with_the_generator():
     """corduroy at 16^2, a few directions: Mitsuba (exact mesh intersections and shadow rays) and btfbench's renderer
     (ray marching, interpolated shadow maps), direct light only, agree to a mean |dY| of 0.005 at normal view
-    (these inputs give 0.001) and 0.03 over all (0.022); the exposure left out (1 instead of 1.4) would be off by
+    (these inputs give 0.0014) and 0.02 over all (0.0096); the exposure left out (1 instead of 1.4) would be off by
     0.06."""
     from btfbench.data.synthetic.crosscheck import cross_check
 
     c = cross_check("corduroy", 16, FEW.vectors, FEW.vectors)
     assert c.mitsuba.shape == c.reference.shape == (3, 3, 16, 16, 3)
-    assert c.abs_dy[0].mean() < 0.005 and c.mean_abs_dy < 0.03, (c.abs_dy[0].mean(), c.mean_abs_dy)
+    assert c.abs_dy[0].mean() < 0.005 and c.mean_abs_dy < 0.02, (c.abs_dy[0].mean(), c.mean_abs_dy)
     assert c.mean_y > 0.1

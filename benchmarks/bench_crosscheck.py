@@ -1,0 +1,96 @@
+"""The heightfield materials through Mitsuba against btfbench's renderer: mean |dY| per material and view ring.
+
+Direct light with shadows only, the generator's BRDF and sharp camera on both sides
+(:mod:`btfbench.data.synthetic.crosscheck`); every ``--view-step``-th view of the sampling against all its lights.
+Prints per material the mean and 99th percentile of |dY| (luminance), the mean luminance, and the mean |dY| per
+view ring; ``--figure PATH`` draws, for the first material, the two renderings and |dY| at the (view, light) pair
+of largest mean |dY|, and the mean |dY| per view ring of every material.
+
+    python benchmarks/bench_crosscheck.py --texels 32 --view-step 1 --figure docs/guide/mitsuba-crosscheck.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from btfbench.data.colour import luminance  # noqa: E402
+from btfbench.data.directions import get_sampling  # noqa: E402
+from btfbench.data.synthetic import DEPTH_MATERIALS  # noqa: E402
+import harness  # noqa: E402  (machine, versions, peak RSS, --json)
+
+
+def main() -> None:
+    from btfbench.data.synthetic.crosscheck import cross_check
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--materials", default=",".join(DEPTH_MATERIALS))
+    ap.add_argument("--texels", type=int, default=32)
+    ap.add_argument("--sampling", default="ubo2003", choices=["ubo2003", "ubo2014"])
+    ap.add_argument("--view-step", type=int, default=1, help="every n-th view of the sampling")
+    ap.add_argument("--figure", default=None)
+    args = ap.parse_args()
+    s = get_sampling(args.sampling)
+    views = np.arange(0, len(s), max(1, args.view_step))
+    rings = sorted(set(s.theta[views].tolist()))
+    results, rows = {}, []
+    for material in args.materials.split(","):
+        t0 = time.perf_counter()
+        c = cross_check(material, args.texels, s.vectors[views], s.vectors)
+        dt = time.perf_counter() - t0
+        per_ring = [float(c.abs_dy[s.theta[views] == r].mean()) for r in rings]
+        results[material] = (c, per_ring)
+        rows.append([material, args.texels, len(views), len(s), round(c.mean_abs_dy, 4), round(c.p99_abs_dy, 3),
+                     round(c.mean_y, 3), *[round(x, 4) for x in per_ring]])
+        print(f"{material:13s} {args.texels}^2, {len(views)} views x {len(s)} lights ({c.variant}, {dt:.0f} s): "
+              f"mean |dY| {c.mean_abs_dy:.4f}, p99 {c.p99_abs_dy:.3f}, mean Y {c.mean_y:.3f}; per view ring "
+              + ", ".join(f"{r:g}: {x:.4f}" for r, x in zip(rings, per_ring)), flush=True)
+    harness.table("cross-check", ["material", "texels", "views", "lights", "mean |dY|", "p99 |dY|", "mean Y",
+                                  *[f"view {r:g} deg" for r in rings]], rows)
+    if args.figure:
+        _figure(args.figure, results, rings, s, views)
+        print(f"figure: {args.figure}")
+
+
+def _figure(path, results, rings, s, views) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    first = next(iter(results))
+    c, _ = results[first]
+    d = c.abs_dy.mean(axis=(2, 3))
+    vi, li = np.unravel_index(d.argmax(), d.shape)
+    fig, ax = plt.subplots(1, 4, figsize=(15, 3.6))
+    y_m, y_r = luminance(c.mitsuba[vi, li]), luminance(c.reference[vi, li])
+    vmax = float(max(y_m.max(), y_r.max()))
+    for a, img, title in ((ax[0], y_m, "Mitsuba (mesh, shadow rays)"), (ax[1], y_r, "btfbench renderer")):
+        a.imshow(img, cmap="gray", vmin=0, vmax=vmax, interpolation="nearest")
+        a.set_title(title, fontsize=9)
+        a.axis("off")
+    im = ax[2].imshow(np.abs(y_m - y_r), cmap="magma", vmin=0, interpolation="nearest")
+    ax[2].set_title(f"|dY|, view {s.theta[views[vi]]:g}/{s.phi[views[vi]]:g}, light {s.theta[li]:g}/{s.phi[li]:g}",
+                    fontsize=9)
+    ax[2].axis("off")
+    fig.colorbar(im, ax=ax[2], fraction=0.046)
+    for material, (cc, per_ring) in results.items():
+        ax[3].plot(rings, per_ring, marker="o", label=f"{material} (mean {cc.mean_abs_dy:.3f})")
+    ax[3].axhline(0.01, color="gray", lw=0.8, ls="--")
+    ax[3].set_xlabel("view theta (deg)")
+    ax[3].set_ylabel("mean |dY|")
+    ax[3].legend(fontsize=8)
+    fig.suptitle(f"{first}: direct light with shadows, Mitsuba vs btfbench ({c.mitsuba.shape[2]}^2 texels)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    harness.run(main, "bench_crosscheck")
