@@ -42,7 +42,7 @@ def add_arguments(p) -> None:
                    help="renderer: the OpenGL shader, the CPU reference, or GL where a context exists (default)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--out", default=None, metavar="DIR", help="write metrics, result files, frames and FLIP maps")
-    p.add_argument("--force", action="store_true", help="replace an existing --out folder")
+    p.add_argument("--force", action="store_true", help="replace an existing --out folder of btfbench evaluate")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
 
@@ -99,7 +99,12 @@ def run(args) -> int:
     for path in [args.data] + list(args.fit):
         if not Path(path).exists():
             raise FileNotFoundError(f"{path}: does not exist")
-    out = check_output(args.out, inputs=[args.data] + list(args.fit), force=args.force, flag="--out") if args.out else None
+    out = None
+    if args.out:
+        from btfbench.experiments.imageeval.results import OUTPUT_KIND
+
+        out = check_output(args.out, inputs=[args.data] + list(args.fit), force=args.force, flag="--out",
+                           replaces=OUTPUT_KIND)
     btf = open_data(args.data, verify=not args.no_verify)
     fits = [_load(p, btf, args.data) for p in args.fit]
     for path, fit in zip(args.fit, fits):

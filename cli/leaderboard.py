@@ -35,7 +35,7 @@ def run(args) -> int:
         if suffix not in (".md", ".html", ".htm"):
             raise ValueError(f"--out {args.out}: the board is written as .md or .html, not {suffix or 'no suffix'}")
         out = check_output(args.out, inputs=args.result, force=args.force, flag="--out", create_parents=False,
-                           allow_inside=True)
+                           allow_inside=True, replaces="file")
     tables = leaderboard_tables(read_results(args.result))
     text = render_markdown(tables)
     if out is None:

@@ -27,6 +27,8 @@ in texel units on the reference plane: texel ``(row, col)`` is the point ``(x, y
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from btfbench.data.directions import Sampling, get_sampling, nearest4
@@ -34,12 +36,26 @@ from btfbench.data.synthetic.render import (HeightfieldRenderer, RenderSettings,
                                             _normals, march_step)
 from btfbench.data.synthetic.surfaces import Surface
 
-__all__ = ["visible_points_at", "visibility_at", "disk_directions_at", "PointwiseRenderer"]
+__all__ = ["visible_points_at", "visibility_at", "disk_directions_at", "PointwiseRenderer", "THREADS"]
 
 
 def _unit_rows(d) -> np.ndarray:
     d = np.asarray(d, dtype=np.float64)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+#: Steepest camera ray marched, tan(89 deg): a view closer to the horizon (the silhouette pixels of a curved
+#: surface) descends at least ``step / _TAN_MAX`` per step, so its march ends; the generator's views never come
+#: near it (its samplings end at 75 degrees).
+_TAN_MAX = float(np.tan(np.deg2rad(89.0)))
+
+
+def _heights(height: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The bilinear, periodic heightfield at ``x, y`` ``[P]`` in the marches (scipy's ``map_coordinates``, 1.8x
+    the speed of the generator's lookup; the same values to 1e-14 texels)."""
+    from scipy.ndimage import map_coordinates
+
+    return map_coordinates(height, [y, x], order=1, mode="grid-wrap", prefilter=False)
 
 
 def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: np.ndarray,
@@ -49,7 +65,7 @@ def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: n
 
     The ray from ``(x, y, h_max)`` along ``-view`` is marched as in
     :func:`btfbench.data.synthetic.render.visible_point_map` (descent ``ds = min(step / tan theta, depth / 4)``
-    per step, secant refinement of the first sample below the surface); with every view equal and texel-centre
+    per step, at least ``step / tan 89 deg``; secant refinement of the first sample below the surface); with every view equal and texel-centre
     points both give the same points.  Not wrapped (lookups wrap).
     """
     x = np.asarray(x, dtype=np.float64).ravel()
@@ -64,7 +80,7 @@ def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: n
     xm, ym, vm, rm = x[moving], y[moving], v[moving], rho[moving]
     tan_t = rm / np.maximum(vm[:, 2], 1e-6)
     dx, dy = -vm[:, 0] / rm, -vm[:, 1] / rm
-    ds = np.minimum(step / tan_t, depth / 4)
+    ds = np.maximum(np.minimum(step / tan_t, depth / 4), step / _TAN_MAX)
     n_steps = np.ceil(depth / ds).astype(np.int64) + 1
     s_hit = np.full(len(moving), depth)
     start = hmax - _bilinear(height, xm, ym)           # ray height minus surface at s = 0 (>= 0)
@@ -75,8 +91,8 @@ def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: n
         if live.size == 0:
             break
         s = np.minimum(k * ds[live], depth)
-        gap = (hmax - s) - _bilinear(height, xm[live] + s * tan_t[live] * dx[live],
-                                     ym[live] + s * tan_t[live] * dy[live])
+        gap = (hmax - s) - _heights(height, xm[live] + s * tan_t[live] * dx[live],
+                                    ym[live] + s * tan_t[live] * dy[live])
         new = gap <= 0
         if new.any():
             hit = live[new]
@@ -110,22 +126,27 @@ def visibility_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, directions: 
         return out
     rise = d[live, 2] / rho[live]
     dx, dy = d[live, 0] / rho[live], d[live, 1] / rho[live]
-    z0 = _bilinear(height, x[live], y[live])
     xs, ys = x[live], y[live]
-    n_steps = np.ceil((hmax - hmin) / rise / step).astype(np.int64) + 1
-    idx = np.arange(live.size)
-    for k in range(1, int(n_steps.max()) + 1):
+    z0 = _bilinear(height, xs, ys)
+    alive = np.ones(live.size, bool)
+    # Every ray is marched until it is shadowed or above the top of the tile (which also ends the generator's
+    # n_steps = ceil((hmax - hmin) / rise / step) + 1 steps); the arrays are compacted only when a quarter of
+    # them is done, so most steps gather nothing.
+    for k in range(1, 1 << 30):
         t = k * step
-        ray_z = z0[idx] + t * rise[idx]
-        keep = (ray_z < hmax) & (n_steps[idx] >= k)
-        idx, ray_z = idx[keep], ray_z[keep]
-        if idx.size == 0:
+        ray_z = z0 + t * rise
+        alive &= ray_z < hmax
+        n_alive = int(np.count_nonzero(alive))
+        if n_alive == 0:
             break
-        hs = _bilinear(height, xs[idx] + t * dx[idx], ys[idx] + t * dy[idx])
-        shadowed = hs > ray_z + eps
+        if n_alive < 0.75 * alive.size:
+            live, rise, dx, dy, xs, ys, z0, ray_z = (a[alive] for a in (live, rise, dx, dy, xs, ys, z0, ray_z))
+            alive = np.ones(live.size, bool)
+        hs = _heights(height, xs + t * dx, ys + t * dy)
+        shadowed = alive & (hs > ray_z + eps)
         if shadowed.any():
-            out[live[idx[shadowed]]] = 0.0
-            idx = idx[~shadowed]
+            out[live[shadowed]] = 0.0
+            alive &= ~shadowed
     return out
 
 
@@ -146,8 +167,10 @@ def disk_directions_at(centres: np.ndarray, radius_deg: float, count: int) -> np
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-#: Samples evaluated at once by :meth:`PointwiseRenderer.radiance` (bounds the ``[P, J]`` temporaries).
+#: Samples evaluated at once by :meth:`PointwiseRenderer.radiance` (bounds the ``[P, 4, J]`` temporaries).
 _CHUNK = 16384
+#: Chunks rendered side by side (numpy's array work releases the GIL); the values do not depend on it.
+THREADS = 2
 
 
 class PointwiseRenderer:
@@ -166,8 +189,9 @@ class PointwiseRenderer:
         self.base = get_sampling(base_lights) if isinstance(base_lights, str) else base_lights
         self.normal_maps = np.ascontiguousarray(_normals(surf.height).transpose(2, 0, 1))          # [3, N, N]
         self.albedo_maps = np.ascontiguousarray(surf.albedo.transpose(2, 0, 1))                   # [3, N, N]
-        self._residual = self._residuals(self.base.vectors)                                       # [L, 3, N, N]
+        self._residual = None                   # [L, 3, N, N] at the base lights, made on first use
         self._exact: dict[tuple, np.ndarray] = {}
+        self._lock = threading.Lock()
 
     def _residuals(self, lights: np.ndarray) -> np.ndarray:
         """The tile-blur terms (subsurface share and interreflection) ``[L, 3, N, N]`` of the generator at unit
@@ -197,6 +221,9 @@ class PointwiseRenderer:
                 done |= hit
         rest = np.flatnonzero(~done)
         if rest.size:
+            with self._lock:
+                if self._residual is None:
+                    self._residual = self._residuals(self.base.vectors)
             ids, weights = nearest4(self.base, lights[rest])                                     # [R, 4]
             flat = self._residual.reshape(len(self.base), 3, -1)
             for k in range(ids.shape[1]):
@@ -220,9 +247,19 @@ class PointwiseRenderer:
         views = _unit_rows(np.broadcast_to(views, (len(x), 3)))
         lights = _unit_rows(np.broadcast_to(lights, (len(x), 3)))
         out = np.zeros((len(x), 3), np.float32)
-        for p0 in range(0, len(x), _CHUNK):
-            sl = slice(p0, p0 + _CHUNK)
+        chunks = [slice(p0, p0 + _CHUNK) for p0 in range(0, len(x), _CHUNK)]
+
+        def one(sl):
             out[sl] = self._radiance_chunk(x[sl], y[sl], views[sl], lights[sl])
+
+        if len(chunks) <= 1 or THREADS <= 1:
+            for sl in chunks:
+                one(sl)
+            return out
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(THREADS, len(chunks)), thread_name_prefix="btfbench-truth") as pool:
+            list(pool.map(one, chunks))
         return out
 
     def _radiance_chunk(self, x, y, v, l):
@@ -241,10 +278,19 @@ class PointwiseRenderer:
         n_p, n_j = jitter.shape[:2]
         # Cast shadows on the heightfield grid, as the generator's maps, at the 4 grid points around q, each
         # marched towards this sample's own light directions; bilinear at q like the generator's lookups.
-        cx, cy = (corners % n).astype(np.float64), (corners // n).astype(np.float64)             # [P, 4]
-        rays = np.broadcast_to(jitter[:, None], (n_p, 4, n_j, 3)).reshape(-1, 3)
-        vis_c = visibility_at(height, np.repeat(cx.ravel(), n_j), np.repeat(cy.ravel(), n_j), rays,
-                              self.step).reshape(n_p, 4, n_j)                                     # [P, 4, J]
+        # Samples of one pixel (its texel stencil) share the light and mostly the grid points: each distinct
+        # (grid point, light) pair is marched once.
+        # (Runs of equal lights number the lights without a sort; a light that comes back later only costs a
+        # second march of the same rays.)
+        light_id = np.concatenate([[0], np.cumsum(np.any(l[1:] != l[:-1], axis=1))])
+        keys = (np.repeat(light_id, 4) * (n * n) + corners.ravel()).astype(np.int64)
+        unique_keys, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        pair_corner = unique_keys % (n * n)
+        pair_light = l[first // 4]
+        pair_jitter = disk_directions_at(pair_light, st.light_radius_deg, st.light_samples).reshape(-1, 3)
+        vis_pairs = visibility_at(height, np.repeat((pair_corner % n).astype(np.float64), n_j),
+                                  np.repeat((pair_corner // n).astype(np.float64), n_j), pair_jitter, self.step)
+        vis_c = vis_pairs.reshape(len(unique_keys), n_j)[inverse.ravel()].reshape(n_p, 4, n_j)          # [P, 4, J]
         fx, fy = stencil[1], stencil[2]
         w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)       # [P, 4]
         n_c = self.normal_maps.reshape(3, -1)[:, corners].transpose(1, 2, 0)                      # [P, 4, 3]

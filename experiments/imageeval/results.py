@@ -17,6 +17,7 @@ reads one back and refuses another format or protocol version with one line.
 
 The ``--out`` folder (:func:`save_evaluation`)::
 
+    .btfbench-output.json            btfbench's output marker (kind "evaluation")
     frames.json                      protocol, data, exposure, device, every frame (scene, directions, size,
                                      tiling, filter, camera distance and field of view)
     metrics.csv, metrics.json        one row per (model, frame)
@@ -42,9 +43,11 @@ from btfbench.experiments.imageeval.metrics import METRICS
 from btfbench.experiments.imageeval.protocol import PROTOCOL, tone_map
 
 __all__ = ["RESULT_FORMAT", "RESULT_VERSION", "result_record", "load_result", "save_evaluation", "versions",
-           "result_name", "slug", "read_record"]
+           "result_name", "slug", "read_record", "OUTPUT_KIND"]
 
 RESULT_FORMAT = "btfbench-eval-result"
+#: The kind of btfbench output an ``--out`` folder is (its marker, so that ``--force`` may replace it).
+OUTPUT_KIND = "evaluation"
 RESULT_VERSION = 1
 
 
@@ -168,13 +171,14 @@ def _npy(array, path) -> None:
 def save_evaluation(result, out, overwrite: bool = False) -> Path:
     """Write the ``--out`` folder of ``result`` (layout in the module docstring), atomically: the folder
     appears complete or not at all.  Returns its path."""
-    from btfbench.data.files import atomic_folder, json_safe
+    from btfbench.data.files import atomic_folder, json_safe, write_marker
 
     names = {label: slug(label) for label in result.labels}
     if len(set(names.values())) != len(names):
         raise ValueError(f"model labels {sorted(names)} give the same file names; pass distinct labels")
     with atomic_folder(out, overwrite=overwrite) as tmp:
         tmp = Path(tmp)
+        write_marker(tmp, OUTPUT_KIND, protocol=result.info["protocol"])
         frames_dir = tmp / "frames"
         frames_dir.mkdir()
         (tmp / "results").mkdir()

@@ -96,3 +96,18 @@ def test_leaderboard_refuses_another_protocol_version(stores, tmp_path, capsys):
     assert main(["leaderboard", str(src), str(old), "--out", str(board)]) == 2
     assert "different protocol versions" in _one_error_line(capsys)
     assert not board.exists()
+
+
+def test_evaluate_force_replaces_its_own_folder_only(stores, tmp_path, capsys):
+    _, flat, _, _ = stores
+    out = tmp_path / "eval"
+    args = ["evaluate", str(flat), str(flat), "--frames", "1", "--size", "8", "--device", "cpu", "--out", str(out)]
+    assert main(args) == 0
+    assert main(args) == 2 and "already exists" in _one_error_line(capsys)
+    assert main(args + ["--force"]) == 0
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep")
+    capsys.readouterr()
+    assert main(args[:-1] + [str(foreign), "--force"]) == 2
+    assert "--force replaces only" in _one_error_line(capsys) and (foreign / "notes.txt").read_text() == "keep"
