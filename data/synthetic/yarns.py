@@ -17,9 +17,9 @@ Materials (:data:`YARN_MATERIALS`):
   one per weft: diagonal wales), indigo warp, ecru weft, cotton-like (twist 25 deg, e = 12, tau = 0.3).
 * ``plain``: a plain weave (over one, under one) of 4 x 4 yarns, two greens, tau = 0.35.
 * ``knit``: stockinette (jersey), 2 wales x 2 courses per tile; each course is the loop curve
-  ``x = (t + 0.75 sin 2t) / 2 pi``, ``y = y_k + 0.33 cos t``, ``z = 0.09 (cos 2t + 1)`` (tile units per loop),
-  so that the heads of one course pass through the loops of the next; red and cream courses, wool-like
-  (twist 35 deg, e = 6, tau = 0.4).
+  ``x = (t + 0.75 sin 2t) / 2 pi``, ``y = y_k + 0.6 cos t``, ``z = 0.12 (cos 2t + 1) + r`` (in loop widths and
+  course heights), a round yarn of radius ``r = 0.17`` loop widths, so that the heads of one course reach into
+  the loops of the next; red and cream courses, wool-like (twist 35 deg, e = 6, tau = 0.4).
 """
 
 from __future__ import annotations
