@@ -112,7 +112,8 @@ class EvaluationResult:
     ``flip_maps[label]``: per frame ``[S, S, 3]`` float32 linear and ``[S, S]`` float32 LDR-FLIP map;
     ``per_frame``: pandas DataFrame, one row per (model, frame) with the frame's scene and directions and every
     metric of :data:`METRICS`; ``summary``: one row per model, ``<metric>_mean`` and ``<metric>_worst`` (the
-    worst frame's value) plus ``worst_frame`` (by FLIP), ``bytes_per_texel``, ``fit_time_s``, ``frame_time_s``;
+    worst frame's value) plus ``worst_frame`` (by FLIP), ``bytes_per_texel``, ``fit_time_s``, ``frame_time_s`` (GL:
+    seconds per frame drawn up to glFinish, :meth:`_Renderers.frame_time`; CPU: wall seconds per rendered frame);
     ``info``: protocol, data (name, hash, shape, truth kind, HDR), exposure, device, stage timings.
     """
 
@@ -181,6 +182,18 @@ class _Renderers:
         if _accepts(shade, "filter"):
             extra["filter"] = frame.filter
         return shade(self.fits[i], gbuffer, frame.camera, frame.lights, frame.tiling, **extra)
+
+    def frame_time(self, i: int, frames: list[Frame]) -> float | None:
+        """GL: seconds per frame of fit ``i`` drawn to its framebuffer up to glFinish (no read-back), the mean over
+        the first frame of each scene (:meth:`btfbench.gpu.renderer.GLRenderer.time_frames`, 2 warm-up draws, 5
+        timed).  None on the CPU (the caller uses the wall time of its renders)."""
+        if not self.gl:
+            return None
+        r = self.gl[i]
+        firsts = {f.scene: f for f in reversed(frames)}.values()
+        extra = {"filter": frames[0].filter} if _accepts(r.time_frames, "filter") else {}
+        return float(np.mean([r.time_frames(f.scene, f.camera, f.lights, f.size, frames=5, warmup=2, tiling=f.tiling,
+                                            **extra) for f in firsts]))
 
     def release(self):
         for r in self.gl:
@@ -253,9 +266,11 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
         for i, label in enumerate(labels):
             t1 = time.perf_counter()
             renders[label] = [renderers.render(i, f, gb) for f, gb in zip(frame_list, gbuffers)]
-            frame_times[label] = (time.perf_counter() - t1) / len(frame_list)
+            wall = (time.perf_counter() - t1) / len(frame_list)
+            timings["render_s"] = timings.get("render_s", 0.0) + wall * len(frame_list)
+            drawn = renderers.frame_time(i, frame_list)
+            frame_times[label] = wall if drawn is None else drawn
             say(f"rendered {label}")
-        timings["render_s"] = float(sum(frame_times.values()) * len(frame_list))
     finally:
         renderers.release()
     t2 = time.perf_counter()
