@@ -108,8 +108,7 @@ def build_parser(*with_arguments: str) -> argparse.ArgumentParser:
     return p
 
 
-class Terminated(BaseException):
-    """Raised in the main thread on SIGTERM, so that the atomic writers clean up as for Ctrl-C."""
+from btfbench.cli.signals import Terminated  # noqa: E402  (raised in the main thread on SIGTERM)
 
 
 def _on_sigterm(signum, frame):
@@ -178,6 +177,9 @@ def main(argv=None) -> int:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (main() called from a thread): leave SIGTERM alone
         pass
+    from btfbench.cli.signals import announce, install
+
+    unwatch = install(args.command)  # ends the process if the main thread cannot unwind in time
     try:
         module = command_module(args.command)
         if getattr(module, "USES_JAX", False):
@@ -201,7 +203,7 @@ def main(argv=None) -> int:
             import traceback
 
             traceback.print_exc()
-        print(f"btfbench {args.command}: error: interrupted", file=sys.stderr)
+        announce(args.command)
         return exit_code_for(exc)
     except Exception as exc:
         if debug:
@@ -211,5 +213,6 @@ def main(argv=None) -> int:
         print(f"btfbench {args.command}: error: {error_message(exc)}", file=sys.stderr)
         return exit_code_for(exc)
     finally:
+        unwatch()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

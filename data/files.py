@@ -39,7 +39,8 @@ import numpy as np
 
 __all__ = ["read_sidecar", "has_sidecar", "tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
            "replace_path", "json_default", "to_json", "json_safe", "refuse_existing", "OUTPUT_MARKER",
-           "write_marker", "read_marker", "output_kind", "check_readable", "check_name_length", "safe_name"]
+           "write_marker", "read_marker", "output_kind", "check_readable", "check_name_length", "safe_name",
+           "remove_live_temporaries"]
 
 
 #: A temporary sibling without a process id in its name is stale after this many seconds.
@@ -52,10 +53,31 @@ _SIBLING = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?:(?P<pid>\d+)(?
 _HOST = hashlib.blake2b(socket.gethostname().encode(), digest_size=3).hexdigest()
 
 
+#: The ``partial`` temporaries this process created (:func:`tmp_sibling`); those still on disk are half-written.
+_LIVE: set[Path] = set()
+
+
 def tmp_sibling(path, kind: str = "partial") -> Path:
-    """A hidden, unique sibling of ``path``: ``.NAME.<kind>-PID@HOST-XXXXXXXX`` (this process and machine)."""
+    """A hidden, unique sibling of ``path``: ``.NAME.<kind>-PID@HOST-XXXXXXXX`` (this process and machine).  A
+    ``partial`` one is remembered, so :func:`remove_live_temporaries` can remove it if the process must end
+    before its writer does."""
     path = Path(path)
-    return path.parent / f".{path.name}.{kind}-{os.getpid()}@{_HOST}-{uuid.uuid4().hex[:8]}"
+    tmp = path.parent / f".{path.name}.{kind}-{os.getpid()}@{_HOST}-{uuid.uuid4().hex[:8]}"
+    if kind == "partial":
+        _LIVE.add(tmp)
+    return tmp
+
+
+def remove_live_temporaries() -> list[Path]:
+    """Remove the half-written temporaries of this process that are still on disk (a finished write renamed
+    its temporary away); returns them.  For a process ending at once on a signal (:mod:`btfbench.cli.signals`)."""
+    removed = []
+    for tmp in list(_LIVE):
+        if os.path.lexists(tmp):
+            _remove(tmp)
+            removed.append(tmp)
+        _LIVE.discard(tmp)
+    return removed
 
 
 def _pid_running(pid: int) -> bool:

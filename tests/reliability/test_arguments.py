@@ -20,7 +20,7 @@ from .conftest import assert_one_error, leftovers, run_cli
     ("--view", "inf,0", "finite"),
     ("--size", "0", "outside [1, 8192]"),
     ("--size", "100000", "outside [1, 8192]"),
-    ("--tiling", "-1", "must be > 0"),
+    ("--tiling", "-1", "lies outside (0, 1024]"),
 ])
 def test_render_refuses_bad_arguments(tmp_path, capsys, tiny_native, flag, value, fragment):
     out = tmp_path / "r.png"

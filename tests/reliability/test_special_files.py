@@ -6,7 +6,6 @@ from __future__ import annotations
 import collections
 import errno
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -97,12 +96,9 @@ def test_blocks_are_reserved_before_the_memory_mapped_npy(tmp_path, capsys, tiny
 
 
 def test_the_file_size_limit_is_named(tmp_path, tiny_native):
-    def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
-
-    out = tmp_path / "x.npy"
-    proc = subprocess.run([sys.executable, "-m", "btfbench.cli", "convert", str(tiny_native), "-o", str(out),
-                           "--quiet"], capture_output=True, text=True, env=child_env(), cwd=REPO, preexec_fn=limit,
+    out = tmp_path / "x.npy"                                  # ulimit -f 4: 4 KiB, less than the 17 KB array
+    proc = subprocess.run(f"ulimit -f 4 && exec {sys.executable} -m btfbench.cli convert {tiny_native} -o {out} --quiet",
+                          shell=True, executable="/bin/bash", capture_output=True, text=True, env=child_env(), cwd=REPO,
                           timeout=120)
     assert proc.returncode == 3, proc.stderr
     assert_one_error(proc.stderr, "convert", "file-size limit", "ulimit -f")

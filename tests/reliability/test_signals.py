@@ -1,0 +1,112 @@
+"""SIGINT/SIGTERM stop a command within a few seconds even while its main thread is inside a jitted loop (where
+Python runs no signal handler); what is half-written is removed; one line, exit 130/143."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from btfbench.cli.signals import GRACE_S
+
+from .conftest import REPO, assert_one_error, child_env, leftovers, spawn
+
+#: A command whose main thread never returns from a jitted loop (the loop's step is 0 at run time), holding an
+#: atomic writer's temporary.
+CHILD = """
+import sys, types
+import btfbench.cli as cli
+
+def run(args):
+    import jax, jax.numpy as jnp
+    from btfbench.data.files import atomic_file
+    forever = jax.jit(lambda x, step: jax.lax.while_loop(lambda v: v < 2.0, lambda v: v + step, x))
+    with atomic_file(sys.argv[1]) as tmp:
+        tmp.write_bytes(b"half")
+        forever(jnp.float32(0.0), jnp.float32(0.0)).block_until_ready()  # compiled first: JIT work is C too
+        print("ready", flush=True)
+        forever(jnp.float32(0.0), jnp.float32(0.0)).block_until_ready()
+    return 0
+
+cli.command_module = lambda name: types.SimpleNamespace(add_arguments=lambda p: None, run=run, USES_JAX=False)
+sys.exit(cli.main(["info"]))
+"""
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_stops_a_jitted_loop(tmp_path, sig, code):
+    out = tmp_path / "out.bin"
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=child_env(JAX_PLATFORMS="cpu"), cwd=REPO)
+    try:
+        # the first call never returns either: the watcher is what ends it
+        time.sleep(0.1)
+        deadline = time.monotonic() + 90
+        while not leftovers(tmp_path):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the child did not start its write (exit {proc.poll()}): {proc.communicate()[1]}")
+            time.sleep(0.01)
+        time.sleep(1.0)                                      # inside the compile or the loop by now
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=GRACE_S + 20)
+        seconds = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == code, err
+    assert seconds < GRACE_S + 3, seconds
+    assert_one_error(err, "info", "interrupted")
+    assert not out.exists() and leftovers(tmp_path) == []
+
+
+def test_a_second_signal_stops_at_once(tmp_path):
+    out = tmp_path / "out.bin"
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=child_env(JAX_PLATFORMS="cpu"), cwd=REPO)
+    try:
+        deadline = time.monotonic() + 90
+        while not leftovers(tmp_path):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the child did not start its write: {proc.communicate()[1]}")
+            time.sleep(0.01)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+        seconds = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130 and seconds < GRACE_S, (seconds, err)
+    assert_one_error(err, "info", "interrupted")
+    assert leftovers(tmp_path) == []
+
+
+def test_sigterm_stops_a_klobe_fit_within_seconds(tmp_path, tiny_native):
+    out = tmp_path / "fit"
+    proc = spawn("fit", tiny_native, "--model", "klobe", "--lobes", "3", "--max-iter", "1000", "--tol", "1e-12",
+                 "-o", out)
+    try:
+        time.sleep(4.0)                                       # importing, compiling or fitting by now
+        if proc.poll() is not None:
+            pytest.skip(f"the fit finished before the signal (exit {proc.returncode})")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=GRACE_S + 20)
+        seconds = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143, err
+    assert seconds < GRACE_S + 3, seconds
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "btfbench fit: error: interrupted"
+    assert not out.exists() and leftovers(tmp_path) == []
