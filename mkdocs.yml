@@ -53,6 +53,7 @@ nav:
       - Data sources: guide/data.md
       - Experiments and configs: guide/experiments.md
       - The viewer: guide/viewer.md
+      - Texture synthesis: guide/synthesis.md
       - Scale-out on Dask: guide/dask.md
       - Adding a model: guide/plugins.md
       - Mitsuba materials: guide/mitsuba.md
