@@ -179,12 +179,19 @@ def _blocks(a: np.ndarray, b: np.ndarray):
 
 
 def delta_e2000(rgb_a, rgb_b) -> np.ndarray:
-    """CIE Delta E 2000 ``[...]`` (float32) between two linear Rec.709 RGB arrays ``[..., 3]`` (D65 Lab).
+    """CIE Delta E 2000 between two linear Rec.709 RGB arrays, through CIE L*a*b* with the D65 white (Y = 1).
 
     colour-science's definition (:func:`delta_e2000_reference`) evaluated in float32 by one jitted kernel, several
     times faster than colour-science's numpy on the millions of samples of a score; tested against it within 1e-3
-    Delta E on random colours, greys and the hue wrap-around.
-    Negative RGB counts as 0.  Evaluated in blocks of :data:`DELTA_E_BLOCK` samples.
+    Delta E on random colours, greys and the hue wrap-around.  Evaluated in blocks of :data:`DELTA_E_BLOCK`
+    samples, so memory stays bounded whatever the input size.
+
+    Arguments:
+        rgb_a: linear RGB ``[..., 3]``; negative values count as 0.
+        rgb_b: linear RGB of the same shape.
+
+    Returns:
+        Delta E 2000 ``[...]`` float32.
     """
     a, b, shape = _as_pairs(rgb_a, rgb_b)
     kernel = _delta_e2000_kernel().rgb

@@ -21,7 +21,15 @@ __all__ = ["to_device", "pad_rows"]
 
 
 def to_device(a, dtype=None) -> jax.Array:
-    """``jnp.asarray(a, dtype)``; a numpy array (or numpy scalar) by ``jax.device_put``, compiling nothing."""
+    """``jnp.asarray(a, dtype)`` without a compile for a numpy input (module docstring).
+
+    Arguments:
+        a: a numpy array or scalar (moved by ``jax.device_put``), or anything ``jnp.asarray`` takes.
+        dtype: the dtype to convert to first (None: ``a``'s, canonicalised as jax does).
+
+    Returns:
+        The jax array, the same values bit for bit as ``jnp.asarray(a, dtype)``.
+    """
     if isinstance(a, (np.ndarray, np.generic)):
         return jax.device_put(a if dtype is None else np.asarray(a, dtype=dtype))
     return jnp.asarray(a, dtype)
