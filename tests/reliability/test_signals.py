@@ -12,7 +12,7 @@ import pytest
 
 from btfbench.cli.signals import GRACE_S
 
-from .conftest import REPO, assert_one_error, child_env, leftovers, spawn
+from .conftest import REPO, assert_one_error, child_env, leftovers
 
 #: A command whose main thread never returns from a jitted loop (the loop's step is 0 at run time), holding an
 #: atomic writer's temporary.
@@ -36,29 +36,39 @@ sys.exit(cli.main(["info"]))
 """
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_stops_a_jitted_loop(tmp_path, sig, code):
-    out = tmp_path / "out.bin"
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=child_env(JAX_PLATFORMS="cpu"), cwd=REPO)
+def _signal_child(argv, tmp_path, signals, wait_for_partial: bool, settle: float):
+    """Start ``argv``, wait (for an atomic writer's temporary under ``tmp_path`` when ``wait_for_partial``, then
+    ``settle`` seconds), send ``signals`` 0.2 s apart; returns (exit code, stderr, seconds from the first signal
+    to the exit).  The child is killed if it outlives the test."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=child_env(JAX_PLATFORMS="cpu"), cwd=REPO)
     try:
-        # the first call never returns either: the watcher is what ends it
-        time.sleep(0.1)
         deadline = time.monotonic() + 90
-        while not leftovers(tmp_path):
+        while wait_for_partial and not leftovers(tmp_path):
             if proc.poll() is not None or time.monotonic() > deadline:
                 pytest.fail(f"the child did not start its write (exit {proc.poll()}): {proc.communicate()[1]}")
             time.sleep(0.01)
-        time.sleep(1.0)                                      # inside the compile or the loop by now
+        time.sleep(settle)
+        if proc.poll() is not None:
+            pytest.skip(f"the command finished before the signal (exit {proc.returncode})")
         t0 = time.monotonic()
-        proc.send_signal(sig)
+        for i, sig in enumerate(signals):
+            if i:
+                time.sleep(0.2)
+            proc.send_signal(sig)
         _, err = proc.communicate(timeout=GRACE_S + 20)
-        seconds = time.monotonic() - t0
+        return proc.returncode, err, time.monotonic() - t0
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == code, err
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_stops_a_jitted_loop(tmp_path, sig, code):
+    out = tmp_path / "out.bin"
+    got, err, seconds = _signal_child([sys.executable, "-c", CHILD, str(out)], tmp_path, [sig], True, 1.0)
+    assert got == code, err
     assert seconds < GRACE_S + 3, seconds
     assert_one_error(err, "info", "interrupted")
     assert not out.exists() and leftovers(tmp_path) == []
@@ -66,47 +76,19 @@ def test_a_signal_stops_a_jitted_loop(tmp_path, sig, code):
 
 def test_a_second_signal_stops_at_once(tmp_path):
     out = tmp_path / "out.bin"
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=child_env(JAX_PLATFORMS="cpu"), cwd=REPO)
-    try:
-        deadline = time.monotonic() + 90
-        while not leftovers(tmp_path):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"the child did not start its write: {proc.communicate()[1]}")
-            time.sleep(0.01)
-        time.sleep(0.5)
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
-        time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-        seconds = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 130 and seconds < GRACE_S, (seconds, err)
+    got, err, seconds = _signal_child([sys.executable, "-c", CHILD, str(out)], tmp_path,
+                                      [signal.SIGINT, signal.SIGINT], True, 0.5)
+    assert got == 130 and seconds < GRACE_S, (seconds, err)
     assert_one_error(err, "info", "interrupted")
     assert leftovers(tmp_path) == []
 
 
 def test_sigterm_stops_a_klobe_fit_within_seconds(tmp_path, tiny_native):
     out = tmp_path / "fit"
-    proc = spawn("fit", tiny_native, "--model", "klobe", "--lobes", "3", "--max-iter", "1000", "--tol", "1e-12",
-                 "-o", out)
-    try:
-        time.sleep(4.0)                                       # importing, compiling or fitting by now
-        if proc.poll() is not None:
-            pytest.skip(f"the fit finished before the signal (exit {proc.returncode})")
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=GRACE_S + 20)
-        seconds = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 143, err
+    argv = [sys.executable, "-m", "btfbench.cli", "fit", str(tiny_native), "--model", "klobe", "--lobes", "3",
+            "--max-iter", "1000", "--tol", "1e-12", "-o", str(out)]
+    got, err, seconds = _signal_child(argv, tmp_path, [signal.SIGTERM], False, 4.0)  # compiling or fitting by now
+    assert got == 143, err
     assert seconds < GRACE_S + 3, seconds
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "btfbench fit: error: interrupted"
     assert not out.exists() and leftovers(tmp_path) == []
