@@ -32,7 +32,10 @@ HELP = "fit a model to a data source"
 USES_JAX = True
 
 __all__ = ["HELP", "USES_JAX", "add_arguments", "run", "holdout_mask", "model_from_args", "model_flags",
-           "option_value"]
+           "option_value", "SOLVER_CHOICES"]
+
+#: ``--solver`` values: ``auto`` and :data:`btfbench.fitting.solvers.lm.SOLVERS` (spelled out: no jax import here).
+SOLVER_CHOICES = ("auto", "jaxopt", "batched", "optimistix")
 
 
 def model_flags() -> dict[str, list[tuple[str, object]]]:
@@ -56,6 +59,9 @@ def option_value(text: str):
 
 
 def add_arguments(p) -> None:
+    from btfbench.cli.checks import allow_negative_values
+
+    allow_negative_values(p)  # "--tol -1e-3" is a (refused) value, not an unknown option
     p.add_argument("data")
     p.add_argument("--model", required=True)
     for name, owners in model_flags().items():
@@ -65,12 +71,15 @@ def add_arguments(p) -> None:
     p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
                    help="any option of the model, e.g. --model-option order=2 (repeatable; VALUE is read as JSON "
                         "when it parses, else as a string; `btfbench models` lists every model's options)")
-    p.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit")
-    p.add_argument("--seed", type=int, default=0, help="seed of the held-out light choice")
-    p.add_argument("--max-iter", type=int, default=None)
+    from btfbench.cli.checks import int_range
+
+    p.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit, in [0, 1)")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="seed of the held-out light choice")
+    p.add_argument("--max-iter", type=int_range(1, 1_000_000), default=None)
     p.add_argument("--tol", type=float, default=None,
-                   help="LM convergence tolerance (default: the model's, klobe 1e-4, others 1e-6)")
-    p.add_argument("--solver", default=None, help="LM backend: auto (default: batched for klobe, jaxopt otherwise), jaxopt, batched or optimistix")
+                   help="LM convergence tolerance, finite and > 0 (default: the model's, klobe 1e-4, others 1e-6)")
+    p.add_argument("--solver", default=None, choices=SOLVER_CHOICES,
+                   help="LM backend: auto (default: batched for klobe, jaxopt otherwise), jaxopt, batched or optimistix")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--force", action="store_true")
     p.add_argument("--quiet", action="store_true")
@@ -114,8 +123,13 @@ def min_lights(model, n_lights: int) -> int:
 
 
 def check_holdout(model, n_lights: int, mask) -> None:
-    """Refuse a held-out light choice that leaves fewer lights than :func:`min_lights`."""
+    """Refuse a fit with more unknowns per texel and field than samples: fewer fitted lights (all of them, or
+    those a held-out choice leaves) than :func:`min_lights` (a 6-coefficient PTM on one light)."""
     if mask is None:
+        need = min_lights(model, n_lights)
+        if n_lights < need:
+            raise ValueError(f"the data has {n_lights} light(s), fewer than the {need} parameters per texel of "
+                             f"{model.label}: the fit would be underdetermined (use a smaller model or more lights)")
         return
     kept = int(sum(mask))
     need = min_lights(model, kept)
@@ -170,6 +184,7 @@ def _fit_on_cluster(args, model, btf, options, out):
 
 
 def run(args) -> int:
+    import math
     from pathlib import Path
 
     from btfbench.cli.checks import check_output, open_data
@@ -187,8 +202,8 @@ def run(args) -> int:
             raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
         lm_kwargs["max_iter"] = args.max_iter
     if args.tol is not None:
-        if not args.tol > 0:
-            raise ValueError(f"--tol must be > 0, got {args.tol}")
+        if not (args.tol > 0 and math.isfinite(args.tol)):  # inf would stop at once, "converged"
+            raise ValueError(f"--tol must be > 0 and finite, got {args.tol}")
         lm_kwargs["tol"] = args.tol
     if args.solver is not None:
         lm_kwargs["solver"] = args.solver

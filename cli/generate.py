@@ -19,9 +19,11 @@ def add_arguments(p) -> None:
     p.add_argument("material", help="corduroy, knitted_wool, proposte, flat, klobe, lafortune, or path traced "
                                     "with Mitsuba 3 (btfbench[mitsuba]): yarn_twill, yarn_plain, yarn_knit")
     p.add_argument("-o", "--output", required=True)
+    from btfbench.cli.checks import int_range
+
     p.add_argument("--texels", type=int, default=64, help="texels per side (8..256)")
     p.add_argument("--sampling", default="ubo2003", choices=["ubo2003", "ubo2014"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     p.add_argument("--spp", type=int, default=None,
                    help="camera paths per texel of the path-traced yarn_* materials (default 64)")
     p.add_argument("--layout", default="native", choices=["native", "ubo2003"])
