@@ -9,10 +9,11 @@ for every pixel.  :class:`PointwiseRenderer` evaluates the same rendering model 
 * masking / parallax: the visible point ``q`` of each sample is found by marching its own camera ray
   (:func:`visible_points_at`, the arithmetic of :func:`~btfbench.data.synthetic.render.visible_point_map`
   per point: for one common view both give the same points);
-* cast shadows: each of the ``J`` directions of the sample's finite light source is marched from ``q``
-  itself (:func:`visibility_at`, the test of :func:`~btfbench.data.synthetic.render.light_visibility` from an
-  arbitrary point), so the direct diffuse ``rho(q) E_l(q)`` and the Blinn-Phong highlight are exact at the
-  sample's light;
+* cast shadows: each of the ``J`` directions of the sample's finite light source is marched from the 4
+  heightfield grid points around ``q`` (:func:`visibility_at`, the test of
+  :func:`~btfbench.data.synthetic.render.light_visibility` from arbitrary points) and the results are blended
+  bilinearly at ``q``, as the generator looks up its shadow maps; so the direct diffuse ``rho E_l`` and the
+  Blinn-Phong highlight are the generator's at the sample's own light;
 * the two terms that are spatial blurs of the whole lit tile (the subsurface share ``s (G_0.8 * D - D)`` and
   the one-bounce interreflection) cannot be evaluated per point without rendering the tile per sample; they
   are low-pass in the light by construction (section 4.1 of the paper, the reason the generator has them),
@@ -65,8 +66,9 @@ def visible_points_at(height: np.ndarray, x: np.ndarray, y: np.ndarray, views: n
 
     The ray from ``(x, y, h_max)`` along ``-view`` is marched as in
     :func:`btfbench.data.synthetic.render.visible_point_map` (descent ``ds = min(step / tan theta, depth / 4)``
-    per step, at least ``step / tan 89 deg``; secant refinement of the first sample below the surface); with every view equal and texel-centre
-    points both give the same points.  Not wrapped (lookups wrap).
+    per step, at least ``step / tan 89 deg``; secant refinement of the first sample below the surface); with every
+    view equal and texel-centre points both give the same points (to 1e-9 texels: the marches' lookups use
+    :func:`_heights`).  Not wrapped (lookups wrap).
     """
     x = np.asarray(x, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()

@@ -138,7 +138,8 @@ class EvaluationResult:
         return [result_record(self, label) for label in self.labels]
 
     def save(self, out, overwrite: bool = False):
-        """Write everything into folder ``out`` atomically (:func:`btfbench.experiments.imageeval.results.save_evaluation`)."""
+        """Write everything into folder ``out`` atomically
+        (:func:`btfbench.experiments.imageeval.results.save_evaluation`)."""
         from btfbench.experiments.imageeval.results import save_evaluation
 
         return save_evaluation(self, out, overwrite=overwrite)

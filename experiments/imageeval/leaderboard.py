@@ -86,13 +86,18 @@ def leaderboard_tables(records) -> list[dict]:
                 raise ValueError(f"dataset {name!r}: {first_path} and {path} evaluated different data (hashes "
                                  f"{first['data']['hash'][:19]}... and {r['data']['hash'][:19]}...); one table "
                                  f"holds one data hash")
-        flip = lambda item: (item[1]["metrics"]["flip"]["mean"] is None, item[1]["metrics"]["flip"]["mean"] or 0.0)  # noqa: E731
-        rows = [[_cell(get(r), fmt) for _title, get, fmt in COLUMNS] for _p, r in sorted(items, key=flip)]
+        rows = [[_cell(get(r), fmt) for _title, get, fmt in COLUMNS] for _p, r in sorted(items, key=_by_flip)]
         frames = first.get("frames", {})
         tables.append({"dataset": name, "hash": first["data"]["hash"], "protocol": first["protocol"],
                        "truth": first["data"].get("truth"), "frames": frames.get("count"), "size": frames.get("size"),
                        "columns": [c[0] for c in COLUMNS], "rows": rows})
     return tables
+
+
+def _by_flip(item) -> tuple:
+    """Sort key of a ``(path, record)``: mean FLIP ascending, results without one last."""
+    flip = item[1]["metrics"]["flip"]["mean"]
+    return (flip is None, flip or 0.0)
 
 
 def _cell(value, fmt: str) -> str:

@@ -80,7 +80,8 @@ def slug(text: str) -> str:
 
 
 def result_record(result, label: str) -> dict:
-    """The result file's object for model ``label`` of an :class:`~btfbench.experiments.imageeval.evaluate.EvaluationResult`."""
+    """The result file's object for model ``label`` of an
+    :class:`~btfbench.experiments.imageeval.evaluate.EvaluationResult`."""
     from btfbench.data.files import json_safe
 
     sub = result.per_frame[result.per_frame.model == label]
@@ -117,7 +118,8 @@ def result_record(result, label: str) -> dict:
 
 def result_name(record: dict) -> str:
     """``<data hash 12>-<model label>-<protocol>.json``, a file name that says what the result holds."""
-    return f"{record['data']['hash'].split(':')[-1][:12]}-{slug(record['model']['label'])}-{slug(record['protocol'])}.json"
+    digest = record["data"]["hash"].split(":")[-1][:12]
+    return f"{digest}-{slug(record['model']['label'])}-{slug(record['protocol'])}.json"
 
 
 def read_record(path) -> dict:

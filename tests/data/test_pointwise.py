@@ -13,7 +13,8 @@ from btfbench.data.synthetic.render import (HeightfieldRenderer, RenderSettings,
 
 N = 16
 #: A few base lights keep the generator's light-only work small.
-BASE = Sampling(name="five", theta=np.array([0.0, 30.0, 45.0, 60.0, 75.0]), phi=np.array([0.0, 90.0, 200.0, 300.0, 20.0]))
+BASE = Sampling(name="five", theta=np.array([0.0, 30.0, 45.0, 60.0, 75.0]),
+                phi=np.array([0.0, 90.0, 200.0, 300.0, 20.0]))
 
 
 def _grid(n=N):
