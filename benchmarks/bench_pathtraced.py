@@ -33,6 +33,9 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--sampling", default="ubo2003", choices=["ubo2003", "ubo2014"])
     ap.add_argument("--views", type=int, default=9, help="views to render (0: all of the sampling)")
+    ap.add_argument("--noise", action="store_true",
+                    help="render the views again with seed 1: the Monte Carlo noise, mean |dY| of one rendering "
+                         "from its expectation, estimated as mean |Y(seed 0) - Y(seed 1)| / sqrt 2")
     args = ap.parse_args()
     sampling = get_sampling(args.sampling)
     n_views = len(sampling)
@@ -48,10 +51,11 @@ def main() -> None:
     scene.render_view(int(chosen[0]))
     print(f"first view (kernel compilation included): {time.perf_counter() - t0:.2f} s", flush=True)
     paths = args.texels ** 2 * args.spp
-    rows, times = [], []
+    rows, times, first = [], [], {}
     for i in chosen:
         t0 = time.perf_counter()
         rf = scene.render_view(int(i))
+        first[int(i)] = rf
         dt = time.perf_counter() - t0
         times.append(dt)
         rows.append([int(i), float(sampling.theta[i]), float(sampling.phi[i]), round(dt, 3), round(paths / dt),
@@ -65,6 +69,14 @@ def main() -> None:
           f"({paths * len(sampling) / per_view:.3g} (path, light) pairs/s); all {n_views} views: "
           f"{'measured' if len(chosen) == n_views else f'extrapolated from {len(chosen)} views'} "
           f"{total:.0f} s ({total / 60:.1f} min)")
+    if args.noise:
+        from btfbench.data.colour import luminance
+
+        again = prepare(args.material, args.texels, sampling, seed=1, spp=args.spp)
+        diffs = [np.abs(luminance(first[i]) - luminance(again.render_view(i))).mean() for i in first]
+        y = np.mean([luminance(rf).mean() for rf in first.values()])
+        print(f"Monte Carlo noise at {args.spp} spp: mean |dY| {np.mean(diffs) / np.sqrt(2):.4f} of one rendering "
+              f"from its expectation (mean Y {y:.3f}; {len(first)} views x {len(sampling)} lights, seeds 0 and 1)")
 
 
 if __name__ == "__main__":
