@@ -107,8 +107,14 @@ def run(args) -> int:
         with atomic_file(dst, overwrite=args.force) as tmp:
             out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=tuple(btf.data.shape))
             reserve_blocks(tmp)  # ENOSPC now, never a SIGBUS in the memory-mapped writes below
+            from btfbench.data.io.ubo2014 import UBO2014Array
+
+            idx = [np.arange(n) for n in btf.data.shape[1:4]]
             for v in range(btf.n_views):
-                out[v] = np.asarray(btf.data[v], dtype=np.float32)
+                if isinstance(btf.data, UBO2014Array):  # decoded straight into the mapped file
+                    btf.data.decode([v], *idx, out=out[v:v + 1])
+                else:
+                    out[v] = np.asarray(btf.data[v], dtype=np.float32)
             out.flush()
             del out
     elif layout == "btf":

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from btfbench.data.blas import one_blas_thread
 from btfbench.data.chunks import DARK_LUMINANCE, light_indices
 from btfbench.data.colour import LUMINANCE_WEIGHTS
 from btfbench.data.lowrank import LinearFactors
@@ -57,7 +58,13 @@ def _stats(v: int, h: int, w: int, loss, iterations: int) -> dict:
 
 def pca_from_factors(components: int, btf, lf: LinearFactors, options) -> StreamFit:
     """:class:`StreamFit` of ``pca`` with ``components`` terms from ``lf`` (module docstring); the arrays and
-    statistics of :meth:`btfbench.models.pca.PCA.fit_stream`."""
+    statistics of :meth:`btfbench.models.pca.PCA.fit_stream`.  Its products and ``eigh`` calls are small and
+    run on one BLAS thread (:func:`btfbench.data.blas.one_blas_thread`)."""
+    with one_blas_thread():
+        return _pca_from_factors(components, btf, lf, options)
+
+
+def _pca_from_factors(components: int, btf, lf: LinearFactors, options) -> StreamFit:
     lights = light_indices(btf.n_lights, options.light_mask)
     n_l, c = len(lights), int(components)
     if c > n_l:

@@ -485,8 +485,11 @@ class UBO2014Array:
 
     ``a[key]`` takes any numpy basic/advanced index over the five axes (ints, slices, index or boolean arrays,
     ``...``) with numpy's semantics and decodes only the outer block of views x lights x rows x columns the key
-    touches (``U[rows] @ SxV[cols]^T`` per channel), then applies the inverse colour model, the dynamic-range
-    restoration and the light cosine.  ``np.asarray(a)`` decodes everything (use on small files only).
+    touches (:meth:`decode`: for a linear decode one product of the factors with the colour matrix and the light
+    cosine folded in, else the channel products with the inverse colour model, the dynamic-range restoration and
+    the cosine applied in place).  ``np.asarray(a)`` decodes everything (use on small files only).  Linearly
+    decoded files also expose their factors (:meth:`linear_factors`), from which ``pca`` and ``raw`` fit without
+    decoding (:mod:`btfbench.models.factor_fits`).
     """
 
     ndim = 5
@@ -822,8 +825,8 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     """Decode ``btf`` (any BTF; a UBO2014 file view by view) into a native store at ``path``.
 
     One view (``[L, H, W, 3]``, 290 MB for 151 lights at 400^2) is decoded at a time into one of two buffers
-    (:meth:`UBO2014Array.decode` with ``out``) while a second thread checks, hashes and writes the view before
-    it (:meth:`btfbench.data.io.native.NativeWriter.write_view`, which hashes as it writes, so the store is not
+    (:meth:`UBO2014Array.decode` with ``out``, on one BLAS thread: :func:`btfbench.data.blas.one_blas_thread`)
+    while other threads check, hash and write the view before it (:meth:`btfbench.data.io.native.NativeWriter.write_view`, which hashes as it writes, so the store is not
     read back for its content hash): about 0.6 GB of memory at 400^2 x 151 x 151, the dense tensor never held.
     The store is atomic (:class:`btfbench.data.io.native.NativeWriter`) and a non-finite decoded value (e.g. an
     ``exp`` overflow) stops the write with nothing left behind.  ``progress``: optional callable
@@ -831,6 +834,7 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    from btfbench.data.blas import one_blas_thread
     from btfbench.data.io.native import NativeWriter
     from btfbench.data.io.sequential import BLOCK, aligned_array
 
@@ -851,7 +855,7 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
 
     with NativeWriter(path, shape, btf.view_sampling, btf.light_sampling, btf.name, dtype=dtype,
                       source=meta.get("source", ""), meta=meta, truth=btf.truth, overwrite=overwrite) as w, \
-            ThreadPoolExecutor(1, thread_name_prefix="btfbench-store") as pool:
+            ThreadPoolExecutor(1, thread_name_prefix="btfbench-store") as pool, one_blas_thread():
         view_bytes = int(np.prod(shape[1:], dtype=np.int64)) * 4
         raws = [mmap.mmap(-1, view_bytes + BLOCK) for _ in range(2 if fast else 0)]  # page-aligned buffers
         pending: list = [None, None]
