@@ -11,7 +11,6 @@ for the metrics.
 
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 
@@ -99,7 +98,7 @@ def model_label(fit) -> str:
 def frames_of(btf, n: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, scenes=SCENES) -> list[Frame]:
     """The protocol's frames of ``btf``: :func:`frame_set` (synthetic) or :func:`measured_frame_set`."""
     if truth_kind(btf) == "synthetic":
-        return frame_set(btf.content_hash, n, size, scenes)
+        return frame_set(btf.content_hash, n, size, scenes, texels=(btf.height, btf.width))
     return measured_frame_set(btf.content_hash, btf.view_sampling, btf.light_sampling, n, size)
 
 
@@ -145,13 +144,6 @@ class EvaluationResult:
         return save_evaluation(self, out, overwrite=overwrite)
 
 
-def _accepts(fn, name: str) -> bool:
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 class _Renderers:
     """One renderer per fit on the chosen device, and the G-buffer every frame's truth shares with them."""
 
@@ -171,18 +163,13 @@ class _Renderers:
         return raycast_gbuffer(frame.scene, frame.camera, frame.size)
 
     def render(self, i: int, frame: Frame, gbuffer: dict) -> np.ndarray:
-        extra = {}
         if self.gl:
-            r = self.gl[i]
-            if _accepts(r.render, "filter"):
-                extra["filter"] = frame.filter
-            rgb, _ = r.render(frame.scene, frame.camera, frame.lights, frame.size, frame.tiling, **extra)
+            rgb, _ = self.gl[i].render(frame.scene, frame.camera, frame.lights, frame.size, frame.tiling,
+                                       filter=frame.filter)
             return rgb
         from btfbench.gpu.reference import shade
 
-        if _accepts(shade, "filter"):
-            extra["filter"] = frame.filter
-        return shade(self.fits[i], gbuffer, frame.camera, frame.lights, frame.tiling, **extra)
+        return shade(self.fits[i], gbuffer, frame.camera, frame.lights, frame.tiling, filter=frame.filter)
 
     def frame_time(self, i: int, frames: list[Frame]) -> float | None:
         """GL: seconds per frame of fit ``i`` drawn to its framebuffer up to glFinish (no read-back), the mean over
@@ -192,9 +179,8 @@ class _Renderers:
             return None
         r = self.gl[i]
         firsts = {f.scene: f for f in reversed(frames)}.values()
-        extra = {"filter": frames[0].filter} if _accepts(r.time_frames, "filter") else {}
         return float(np.mean([r.time_frames(f.scene, f.camera, f.lights, f.size, frames=5, warmup=2, tiling=f.tiling,
-                                            **extra) for f in firsts]))
+                                            filter=f.filter) for f in firsts]))
 
     def release(self):
         for r in self.gl:

@@ -2,7 +2,8 @@
 
 A *frame* is one rendered image: a scene (``plane``, ``sphere`` or ``torus`` of :mod:`btfbench.gpu.scene`), a
 camera direction, one directional light of unit irradiance, a square size in pixels, the material's tiling
-over the surface's uv square and the texel filter.  Directions are ``(theta, phi)`` degrees in the world frame
+over the surface's uv square (along u and v: :func:`btfbench.gpu.scene.material_tiling`, the sample at a fixed
+texel density, once on the plane) and the texel filter.  Directions are ``(theta, phi)`` degrees in the world frame
 (z up); on the ``plane`` scene the world frame is the sample's tangent frame, so they are the view and light
 directions of every pixel.
 
@@ -29,15 +30,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["PROTOCOL", "SCENES", "TILING", "DEFAULT_FRAMES", "DEFAULT_SIZE", "FILTER", "Frame", "frame_seed",
+__all__ = ["PROTOCOL", "SCENES", "tiling_of", "DEFAULT_FRAMES", "DEFAULT_SIZE", "FILTER", "Frame", "frame_seed",
            "frame_set", "heldout_split", "measured_frame_set", "exposure_of", "tone_map", "EXPOSURE_PERCENTILE"]
 
 #: Name and version of the protocol, stored in every result; a change of anything below is a new version.
 PROTOCOL = "btfbench-eval/1"
 SCENES = ("plane", "sphere", "torus")
-#: Repetitions of the material over the scene's uv square: the plane shows the sample once (rectified, as
-#: measured); the sphere's and torus' uv squares wrap the whole surface, which the sample covers 4 x 4 times.
-TILING = {"plane": 1.0, "sphere": 4.0, "torus": 4.0}
 DEFAULT_FRAMES = 12
 DEFAULT_SIZE = 256
 #: Texel filter of every frame (truth and renders): the bilinear blend of the 4 nearest texels' values.
@@ -55,7 +53,8 @@ class Frame:
     """One evaluation frame.
 
     ``view``, ``light``: ``(theta, phi)`` degrees, world frame (z up; the tangent frame on the plane);
-    ``size``: pixels per side; ``tiling``: sample repetitions over uv; ``filter``: texel filter.
+    ``size``: pixels per side; ``tiling``: sample repetitions over uv ``(along u, along v)``; ``filter``: texel
+    filter.
     ``view_index`` / ``light_index``: the measured sample pair of a measured-data frame (else None).
     """
 
@@ -64,19 +63,19 @@ class Frame:
     view: tuple[float, float]
     light: tuple[float, float]
     size: int
-    tiling: float
+    tiling: tuple[float, float]
     filter: str = FILTER
     view_index: int | None = None
     light_index: int | None = None
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["view"], d["light"] = list(self.view), list(self.light)
+        d["view"], d["light"], d["tiling"] = list(self.view), list(self.light), list(self.tiling)
         return d
 
     @staticmethod
     def from_json(d: dict) -> "Frame":
-        return Frame(**{**d, "view": tuple(d["view"]), "light": tuple(d["light"])})
+        return Frame(**{**d, "view": tuple(d["view"]), "light": tuple(d["light"]), "tiling": tuple(d["tiling"])})
 
     @property
     def camera(self):
@@ -100,6 +99,14 @@ def _check(n: int, size: int) -> None:
         raise ValueError(f"the frame size must be at least 1 pixel, got {size}")
 
 
+def tiling_of(scene: str, texels: tuple[int, int]) -> tuple[float, float]:
+    """``(along u, along v)`` repetitions of an ``(H, W)`` sample on ``scene``
+    (:func:`btfbench.gpu.scene.material_tiling`: ``(1, 1)`` on the plane)."""
+    from btfbench.gpu.scene import material_tiling
+
+    return tuple(float(t) for t in material_tiling(scene, (int(texels[0]), int(texels[1]))))
+
+
 def frame_seed(data_hash: str, protocol: str = PROTOCOL) -> int:
     """The frames' seed: the first 8 bytes of ``sha256(protocol + "|" + data_hash)`` as an integer."""
     return int.from_bytes(hashlib.sha256(f"{protocol}|{data_hash}".encode()).digest()[:8], "little")
@@ -112,8 +119,9 @@ def _theta(rng, lo: float, hi: float) -> float:
 
 
 def frame_set(data_hash: str, n: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, scenes=SCENES,
-              protocol: str = PROTOCOL) -> list[Frame]:
-    """The ``n`` frames of a data source with content hash ``data_hash`` (see the module docstring)."""
+              protocol: str = PROTOCOL, texels: tuple[int, int] = (64, 64)) -> list[Frame]:
+    """The ``n`` frames of a data source with content hash ``data_hash`` and ``texels`` ``(H, W)`` per sample
+    (which sets the tiling, :func:`tiling_of`); see the module docstring."""
     _check(n, size)
     if protocol != PROTOCOL:
         raise ValueError(f"unknown evaluation protocol {protocol!r}; this btfbench implements {PROTOCOL}")
@@ -134,7 +142,7 @@ def frame_set(data_hash: str, n: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE,
         view_p, light_p = (float(x) for x in rng.uniform(0.0, 360.0, 2))
         scene = scenes[i % len(scenes)]
         frames.append(Frame(i, scene, (round(view_t, 6), round(view_p, 6)), (round(light_t, 6), round(light_p, 6)),
-                            int(size), TILING[scene]))
+                            int(size), tiling_of(scene, texels)))
     return frames
 
 
@@ -183,7 +191,7 @@ def measured_frame_set(data_hash: str, view_sampling, light_sampling, n: int = D
         used.add(pair)
         v, l = pair
         frames.append(Frame(i, "plane", (float(vt[v]), float(vp[v])), (float(lt[l]), float(lp[l])), int(size),
-                            TILING["plane"], view_index=v, light_index=l))
+                            tiling_of("plane", (1, 1)), view_index=v, light_index=l))
     return frames
 
 

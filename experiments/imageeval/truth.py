@@ -40,14 +40,12 @@ def truth_kind(btf) -> str:
     return "measured"
 
 
-def texel_stencil(uv, tiling: float, texels: tuple[int, int], filter: str):
-    """``(rows, cols, weights)`` ``[P, K]`` of the renderer's texel filter (:mod:`btfbench.gpu.reference`)."""
-    from btfbench.gpu import reference
+def texel_stencil(uv, tiling, texels: tuple[int, int], filter: str):
+    """``(rows, cols, weights)`` ``[P, K]`` of the renderers' texel filter
+    (:func:`btfbench.gpu.reference.texel_stencil`; ``tiling`` one number or ``(along u, along v)``)."""
+    from btfbench.gpu.reference import texel_stencil as renderer_stencil
 
-    if hasattr(reference, "texel_stencil"):
-        return reference.texel_stencil(uv, tiling, texels, None, filter)
-    row, col = reference.texel_coordinates(np.asarray(uv).reshape(-1, 2), tiling, texels)
-    return row[:, None], col[:, None], np.ones((len(row), 1), np.float32)
+    return renderer_stencil(uv, tiling, texels, None, filter)
 
 
 def _unit(x):

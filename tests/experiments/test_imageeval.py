@@ -95,6 +95,10 @@ def test_frame_set_quotas_and_scenes():
     assert sum(f.light[0] >= 70 for f in frames) >= 3 and sum(f.view[0] >= 60 for f in frames) >= 3
     assert {f.scene for f in frames} == {"plane", "sphere", "torus"}
     assert all(0 <= f.view[0] < 90 and 0 <= f.light[0] < 90 for f in frames)
+    from btfbench.gpu.scene import material_tiling
+
+    assert all(f.tiling == material_tiling(f.scene, (64, 64)) for f in frames)
+    assert frame_set("sha256:0123", 3, 32, texels=(16, 16))[1].tiling == material_tiling("sphere", (16, 16))
 
 
 @pytest.mark.parametrize("n, size", [(0, 32), (4, 0)])
@@ -119,7 +123,7 @@ def test_truth_equals_sampled_btf_at_grid_directions(material, filter, corduroy)
     vs, ls = btf.view_sampling, btf.light_sampling
     for view, light in [(40, 10), (75, 80), (0, 0), (62, 33)]:
         frame = Frame(0, "plane", (float(vs.theta[view]), float(vs.phi[view])),
-                      (float(ls.theta[light]), float(ls.phi[light])), 16, 1.0, filter)
+                      (float(ls.theta[light]), float(ls.phi[light])), 16, (1.0, 1.0), filter)
         image = truth.render(frame, raycast_gbuffer("plane", frame.camera, 16))
         np.testing.assert_allclose(image, btf.data[view, light], rtol=0, atol=GRID_ATOL)
 
@@ -131,13 +135,13 @@ def test_curved_truth_is_the_generator_per_pixel(corduroy):
     from btfbench.data.synthetic.surfaces import surface
     from btfbench.experiments.imageeval.truth import pixel_directions
 
-    frame = Frame(0, "sphere", (50.0, 20.0), (40.0, 200.0), 24, 1.0, "nearest")
+    frame = Frame(0, "sphere", (50.0, 20.0), (40.0, 200.0), 24, (2.0, 1.0), "nearest")
     gb = raycast_gbuffer("sphere", frame.camera, 24)
     image = SyntheticTruth(corduroy).render(frame, gb)
     v, l, uv = pixel_directions(gb, frame.camera, frame.lights[0])
     from btfbench.experiments.imageeval.truth import texel_stencil
 
-    rows, cols, _ = texel_stencil(uv, 1.0, (16, 16), "nearest")
+    rows, cols, _ = texel_stencil(uv, (2.0, 1.0), (16, 16), "nearest")
     renderer = PointwiseRenderer(surface("corduroy", 16, 0), base_lights=corduroy.light_sampling)
     for p in (0, len(v) // 3, len(v) // 2, len(v) - 1):
         expect = renderer.radiance(cols[p:p + 1, 0].astype(float), rows[p:p + 1, 0].astype(float), v[p], l[p])
