@@ -1,7 +1,8 @@
 """Leaderboards merged from result files: one table per dataset, sorted by FLIP.
 
 Result files (:mod:`btfbench.experiments.imageeval.results`) from any number of runs or machines are merged;
-a table holds the results of one dataset (data name) of one content hash under one protocol version, and
+a table holds the results of one dataset (data name and shape: views, lights, texels) of one content hash under
+one protocol version, and
 :func:`leaderboard_tables` refuses, with one line naming two files that disagree, to put results of different
 protocol versions or different data hashes in one table.  Rows are sorted by mean FLIP (best first), one row
 per result file.
@@ -73,7 +74,7 @@ def leaderboard_tables(records) -> list[dict]:
     """
     groups: dict[str, list] = {}
     for path, r in records:
-        groups.setdefault(r["data"].get("name") or r["data"]["hash"][:12], []).append((path, r))
+        groups.setdefault(_dataset(r), []).append((path, r))
     tables = []
     for name in sorted(groups):
         items = groups[name]
@@ -92,6 +93,14 @@ def leaderboard_tables(records) -> list[dict]:
                        "truth": first["data"].get("truth"), "frames": frames.get("count"), "size": frames.get("size"),
                        "columns": [c[0] for c in COLUMNS], "rows": rows})
     return tables
+
+
+def _dataset(record: dict) -> str:
+    """A dataset's table title: its name and shape, ``corduroy [81 x 81 x 64 x 64]`` (views, lights, texels)."""
+    data = record["data"]
+    shape = data.get("shape")
+    name = data.get("name") or data["hash"].split(":")[-1][:12]
+    return f"{name} [{' x '.join(str(s) for s in shape)}]" if isinstance(shape, list) and shape else name
 
 
 def _by_flip(item) -> tuple:
