@@ -111,3 +111,16 @@ def test_evaluate_force_replaces_its_own_folder_only(stores, tmp_path, capsys):
     capsys.readouterr()
     assert main(args[:-1] + [str(foreign), "--force"]) == 2
     assert "--force replaces only" in _one_error_line(capsys) and (foreign / "notes.txt").read_text() == "keep"
+
+
+def test_measured_data_raw_from_training_views_and_fits_that_saw_heldout_samples_refused(tmp_path, capsys):
+    store = save_native(generate("klobe", 8, seed=0), tmp_path / "klobe")    # per-view material: measured truth
+    assert main(["fit", str(store), "--model", "ptm", "-o", str(tmp_path / "full.fit"), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(store), str(store), "--frames", "2", "--size", "8", "--device", "cpu",
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["info"]["data"]["truth"] == "measured" and summary["summary"][0]["flip_mean"] > 0
+    assert main(["evaluate", str(store), str(tmp_path / "full.fit"), "--frames", "2", "--size", "8",
+                 "--device", "cpu", "--out", str(tmp_path / "eval")]) == 2
+    assert "held-out" in _one_error_line(capsys) and not (tmp_path / "eval").exists()
