@@ -36,7 +36,7 @@ def load_material(ctx: RunContext, spec: MaterialSpec):
         btf = open_btf(spec.path)
         # The fit cache is keyed on content_hash: recompute it (a native store's is checked against its sidecar)
         # so that changed data never gets a cached result.
-        verify_content(btf)
+        verify_content(btf, finite=True)  # NaN/Inf refused in the same pass as the hash
         ctx.store.records.append({"kind": "load", "material": spec.name, "path": spec.path,
                                   "data_hash": btf.content_hash, "seconds": time.perf_counter() - t0,
                                   "cached": False, "error": None})
@@ -102,7 +102,7 @@ def open_material(ctx: RunContext, spec: MaterialSpec, content_hash: str):
             raise FileNotFoundError(f"{spec.path}: material {spec.name!r} not found (every process of the run must "
                                     f"see the data path)")
         btf = open_btf(spec.path)
-        verify_content(btf)
+        verify_content(btf, finite=True)  # NaN/Inf refused in the same pass as the hash
         where = spec.path
     else:
         path = synthetic_path(ctx, spec)

@@ -65,3 +65,15 @@ def test_fit_with_nonfinite_parameters_is_refused_by_every_reader(tmp_path, caps
         assert code == 2, (argv, err)
         assert_one_error(err, argv[0], "params.npz", "parameter 'coeffs' holds 1 non-finite values")
     assert not (tmp_path / "r.png").exists() and not (tmp_path / "page").exists()
+
+
+def test_a_run_refuses_a_nonfinite_path_material(nan_store, tmp_path):
+    import types
+
+    from btfbench.data.errors import BTFFormatError
+    from btfbench.experiments.config import MaterialSpec
+    from btfbench.experiments.runner import load_material
+
+    ctx = types.SimpleNamespace(store=types.SimpleNamespace(records=[], cache=tmp_path / "cache", version="t"))
+    with pytest.raises(BTFFormatError, match="729 of 11664 values are NaN or infinite"):
+        load_material(ctx, MaterialSpec(name="nan", path=str(nan_store)))
