@@ -10,8 +10,10 @@ its sample origin is added, so the index addresses the full fit).
 Arguments are checked before anything is loaded (:mod:`btfbench.cli.checks`): ``--view THETA,PHI`` finite with
 theta in [0, 90), every ``--light`` direction finite with theta in [0, 90] (negative values parse both as
 ``--light -10,0`` and ``--light=-10,0``, and are then refused as below the horizon), ``--size`` in [1, 8192],
-``--tiling`` > 0, the folders of ``-o`` and ``--raw`` existing and writable.  The PNG and the ``--raw`` array are
-written atomically as a pair: both appear or neither does.
+``--tiling`` > 0 (``--material-scale`` replaces it by :func:`btfbench.gpu.scene.material_tiling`), ``--filter``
+``bilinear`` (the default: the model's outputs at the 4 nearest texels blended) or ``nearest``, the folders of
+``-o`` and ``--raw`` existing and writable.  The PNG and the ``--raw`` array are written atomically as a pair:
+both appear or neither does.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ def add_arguments(p) -> None:
     p.add_argument("--size", type=int_range(1, MAX_SIZE), default=512, help=f"image side in pixels (1..{MAX_SIZE})")
     p.add_argument("--tiling", type=float_range(0.0, MAX_TILING), default=1.0,
                    help=f"texture repeats across the object, in (0, {MAX_TILING:g}]")
+    p.add_argument("--material-scale", action="store_true",
+                   help="tile the sample (or the --index texture) at a realistic scale instead of --tiling: square "
+                        "texels, 40 per unit of the unit sphere's radius, whole repeats (gpu.scene.material_tiling)")
+    p.add_argument("--filter", default="bilinear", choices=["bilinear", "nearest"],
+                   help="texel filter: the model's outputs at the 4 nearest texels blended bilinearly (default), or "
+                        "the one nearest texel")
     p.add_argument("--dtype", default="f32", choices=["f32", "f16"])
     p.add_argument("--device", default="gl", choices=["gl", "cpu"])
     p.add_argument("--index", default=None, help="index texture from `btfbench synthesize`")
@@ -110,8 +118,13 @@ def run(args) -> int:
         from btfbench.data.texsynth.indexfile import load_index
 
         index = load_index(args.index).source_coordinates()
-    rgb, mask = render(fit, args.scene, Camera(theta, phi), lights, size=args.size, tiling=args.tiling,
-                       dtype=args.dtype, device=args.device, index=index)
+    tiling = args.tiling
+    if args.material_scale:
+        from btfbench.gpu.scene import material_tiling
+
+        tiling = material_tiling(args.scene, fit.texel_shape if index is None else index.shape[:2])
+    rgb, mask = render(fit, args.scene, Camera(theta, phi), lights, size=args.size, tiling=tiling,
+                       dtype=args.dtype, device=args.device, index=index, filter=args.filter)
     # Both files or neither: each goes to a temporary; the renames come only after both are complete.
     with atomic_file(out, overwrite=args.force) as tmp_png:
         if args.raw:

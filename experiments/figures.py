@@ -189,33 +189,43 @@ def renders(ctx: RunContext) -> RenderResult:
 
 # --- Speed / memory vs accuracy -------------------------------------------------------------------------
 def pareto(ctx: RunContext) -> ParetoResult:
-    """Accuracy vs fit time (and GL frame time where measured) per material, with the Pareto front."""
+    """Accuracy vs fit time (and GL frame time where measured) per material, with the Pareto front; a second
+    row with the image-space evaluation's mean FLIP as the error when that study ran (``error`` column)."""
+    from btfbench.experiments.image_eval_study import flip_errors
+
     df = ctx.results.table1.entries.copy()
     render_ms = ctx.results.renders.render_ms if ctx.results.renders is not None else {}
     df["render_ms"] = [render_ms.get(m, np.nan) for m in df["model"]]
+    errors = [("mean_abs_luminance_error", "mean |luminance error|")]
+    flip = flip_errors(ctx)
+    if flip is not None:
+        df = df.merge(flip[["material", "model", "flip_mean"]], on=["material", "model"], how="left")
+        errors.append(("flip_mean", "mean FLIP (frames at unmeasured directions)"))
     rows = []
     for mname, sub in df.groupby("material", sort=False):
         sub = sub[sub["model_id"] != "raw"] if (sub["model_id"] != "raw").sum() >= 2 else sub
         panels = [("fit_seconds", "fit time (s)")]
         if np.isfinite(sub["render_ms"]).any():
             panels.append(("render_ms", "render time (ms/frame)"))
-        fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4), squeeze=False)
-        for ax, (col, xlabel) in zip(axes[0], panels):
-            ok = np.isfinite(sub[col]) & np.isfinite(sub["mean_abs_luminance_error"])
-            s = sub[ok]
-            front = pareto_front(s[col].to_numpy(), s["mean_abs_luminance_error"].to_numpy())
-            sizes = 20 + 200 * s["bytes_per_texel"] / max(float(df["bytes_per_texel"].max()), 1)
-            ax.scatter(s[col], s["mean_abs_luminance_error"], s=sizes, alpha=0.6)
-            for (_, r), f in zip(s.iterrows(), front):
-                ax.annotate(r["model"], (r[col], r["mean_abs_luminance_error"]), fontsize=7,
-                            fontweight="bold" if f else "normal")
-                rows.append({"material": mname, "axis": col, "model": r["model"], "pareto": bool(f)})
-            fr = s[front].sort_values(col)
-            ax.plot(fr[col], fr["mean_abs_luminance_error"], "r--", lw=1, label="Pareto front")
-            ax.set_xscale("log")
-            ax.set_xlabel(xlabel)
-            ax.set_ylabel("mean |luminance error|")
-            ax.legend(fontsize=8)
+        errs = [(e, label) for e, label in errors if np.isfinite(sub[e]).any()]
+        fig, axes = plt.subplots(len(errs), len(panels), figsize=(5.2 * len(panels), 4 * len(errs)), squeeze=False)
+        for (err, ylabel), ax_row in zip(errs, axes):
+            for ax, (col, xlabel) in zip(ax_row, panels):
+                ok = np.isfinite(sub[col]) & np.isfinite(sub[err])
+                s = sub[ok]
+                front = pareto_front(s[col].to_numpy(), s[err].to_numpy())
+                sizes = 20 + 200 * s["bytes_per_texel"] / max(float(df["bytes_per_texel"].max()), 1)
+                ax.scatter(s[col], s[err], s=sizes, alpha=0.6)
+                for (_, r), f in zip(s.iterrows(), front):
+                    ax.annotate(r["model"], (r[col], r[err]), fontsize=7, fontweight="bold" if f else "normal")
+                    rows.append({"material": mname, "axis": col, "error": err, "model": r["model"],
+                                 "pareto": bool(f)})
+                fr = s[front].sort_values(col)
+                ax.plot(fr[col], fr[err], "r--", lw=1, label="Pareto front")
+                ax.set_xscale("log")
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel(ylabel)
+                ax.legend(fontsize=8)
         fig.suptitle(f"{mname}: accuracy vs cost (marker size = bytes per texel)", fontsize=10)
         fig.tight_layout()
         path = ctx.out / f"pareto_{mname}.png"

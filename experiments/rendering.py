@@ -1,7 +1,10 @@
 """Renders of the run through the shared GPU view-interpolation shader (:mod:`gpu`).
 
 Sphere and torus per model side by side, the measured frame time per model, float16-vs-float32 pixel
-failures (the paper's black/white pixels) and the scene-driven model choice.  Without an EGL context the
+failures (the paper's black/white pixels) and the scene-driven model choice.  The material is shown at a
+realistic scale: tiled with :func:`btfbench.gpu.scene.material_tiling` (``[renders] texel_density`` texels per
+world unit, the unit sphere's radius being 1; square texels, whole repetitions) and filtered (``[renders]
+filter``, default ``bilinear``: the model's outputs at the 4 nearest texels blended).  Without an EGL context the
 CPU reference renderer (the same equation, :mod:`btfbench.gpu.reference`) is used and the report says so.
 """
 
@@ -19,7 +22,7 @@ from btfbench.experiments.step_results import RenderResult
 from btfbench.gpu.context import gl_available
 from btfbench.gpu.render import render
 from btfbench.gpu.renderer import GLRenderer
-from btfbench.gpu.scene import Camera, Light
+from btfbench.gpu.scene import MATERIAL_DENSITY, Camera, Light, material_tiling
 
 __all__ = ["render_models", "scene_choice"]
 
@@ -34,30 +37,41 @@ def _setup(ctx: RunContext):
     return cfg, camera, lights, device
 
 
-def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0):
+def _texels(cfg) -> tuple[str, float]:
+    """The texel filter and density of the run's renders (``[renders] filter``, ``texel_density``)."""
+    return str(cfg.get("filter", "bilinear")), float(cfg.get("texel_density", MATERIAL_DENSITY))
+
+
+def _render(fit, scene, camera, lights, size, dtype, device, frames: int = 0, texels=("bilinear", MATERIAL_DENSITY)):
     """``(rgb, mask, ms_per_frame)``; the frame time is measured on GL with glFinish over ``frames`` draws."""
-    return _render_scenes(fit, [scene], camera, lights, size, device, frames, dtypes=(dtype,))[scene, dtype]
+    return _render_scenes(fit, [scene], camera, lights, size, device, frames, dtypes=(dtype,),
+                          texels=texels)[scene, dtype]
 
 
-def _render_scenes(fit, scenes, camera, lights, size, device, frames: int = 0, dtypes=("f32", "f16")) -> dict:
+def _render_scenes(fit, scenes, camera, lights, size, device, frames: int = 0, dtypes=("f32", "f16"),
+                   texels=("bilinear", MATERIAL_DENSITY)) -> dict:
     """``{(scene, dtype): (rgb, mask, ms_per_frame)}`` for every scene and storage dtype: one GL renderer per dtype
     draws every scene (its textures are packed and uploaded once, the costly part for a large fit such as
     ``raw``); the frame time (``frames`` draws, glFinish) of the first scene in the
-    first dtype only, NaN elsewhere."""
+    first dtype only, NaN elsewhere.  ``texels``: ``(filter, density)`` (:func:`_texels`)."""
     out = {}
+    filter, density = texels
+    tiling = {scene: material_tiling(scene, fit.texel_shape, density) for scene in scenes}
     for d, dtype in enumerate(dtypes):
         timed = [frames if (d == 0 and i == 0) else 0 for i in range(len(scenes))]
         if device != "gl":
             for scene, n in zip(scenes, timed):
                 t0 = time.perf_counter()
-                rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu")
+                rgb, mask = render(fit, scene, camera, lights, size=size, dtype=dtype, device="cpu",
+                                   tiling=tiling[scene], filter=filter)
                 out[scene, dtype] = (rgb, mask, (time.perf_counter() - t0) * 1e3 if n else np.nan)
             continue
         r = GLRenderer(fit, dtype=dtype)
         try:
             for scene, n in zip(scenes, timed):
-                rgb, mask = r.render(scene, camera, lights, size)
-                ms = r.time_frames(scene, camera, lights, size, frames=n, warmup=1) * 1e3 if n else np.nan
+                rgb, mask = r.render(scene, camera, lights, size, tiling[scene], filter)
+                ms = (r.time_frames(scene, camera, lights, size, frames=n, warmup=1, tiling=tiling[scene],
+                                    filter=filter) * 1e3 if n else np.nan)
                 out[scene, dtype] = (rgb, mask, ms)
         finally:
             r.release()
@@ -78,13 +92,14 @@ def render_models(ctx: RunContext) -> RenderResult:
     scenes = cfg.get("scenes", ["sphere", "torus"])
     size = int(cfg.get("size", 128))
     frames = int(cfg.get("frames", 5))
+    texels = _texels(cfg)
     rows, f16_bad, ms_by_model = [], {}, {}
     for mname, btf in ctx.materials.items():
         entries = [e for e in ctx.entries if e.material == mname]
         fig, axes = plt.subplots(len(scenes), len(entries), figsize=(1.9 * len(entries), 2.0 * len(scenes)),
                                  squeeze=False)
         for c, e in enumerate(entries):
-            images = _render_scenes(e.fit, scenes, camera, lights, size, device, frames)
+            images = _render_scenes(e.fit, scenes, camera, lights, size, device, frames, texels=texels)
             for r, scene in enumerate(scenes):
                 rgb, mask, ms = images[scene, "f32"]
                 rgb16 = images[scene, "f16"][0]
@@ -125,7 +140,13 @@ def render_models(ctx: RunContext) -> RenderResult:
     dev_text = ("OpenGL (EGL) renderer" if device == "gl" else
                 "CPU reference renderer (no EGL context was available, so no GL frame times)")
     by_scene = ", ".join(f"{scene} {int(summary[f'f16_bad_pixels[{scene}]'].sum())}" for scene in scenes)
-    text = (f"Rendered with the {dev_text} at {size}x{size}; frame time = mean of {frames} draws of the "
+    shapes = dict.fromkeys((b.height, b.width) for b in ctx.materials.values())
+    reps = "; ".join(f"{h}x{w} texels: " + ", ".join("{} {:g} x {:g}".format(scene, *material_tiling(scene, (h, w),
+                                                                                                   texels[1]))
+                                                     for scene in scenes) for h, w in shapes)
+    text = (f"Rendered with the {dev_text} at {size}x{size}, the material tiled at {texels[1]:g} texels per unit "
+            f"(the unit sphere's radius; repetitions of the sample along u x v: {reps}) with the {texels[0]} "
+            f"texel filter; frame time = mean of {frames} draws of the "
             f"{scenes[0]} with glFinish, one directional light; float16 failures = pixels whose luminance moves "
             f"> 0.05 or flips to black/white vs float32 storage, summed over materials, one column per scene: "
             f"{by_scene}; {int(summary['f16_bad_pixels_total'].sum())} in total.")
@@ -144,11 +165,12 @@ def scene_choice(ctx: RunContext, budget: float) -> pd.DataFrame:
         raw = next((e for e in entries if e.spec.id == "raw"), None)
         if raw is None:
             continue
-        ref, mask, _ = _render(raw.fit, scene, camera, lights, size, "f32", device)
+        ref, mask, _ = _render(raw.fit, scene, camera, lights, size, "f32", device, texels=_texels(cfg))
         y_ref = luminance(ref)[mask]
         cands = []
         for e in entries:  # the raw entry's own render is the reference (drawn once)
-            rgb = ref if e is raw else _render(e.fit, scene, camera, lights, size, "f32", device)[0]
+            rgb = ref if e is raw else _render(e.fit, scene, camera, lights, size, "f32", device,
+                                               texels=_texels(cfg))[0]
             err = float(np.abs(luminance(rgb)[mask] - y_ref).mean())
             cands.append((e.bytes_per_texel, e.spec.label, err))
         ok = sorted(c for c in cands if c[2] <= budget and c[1] != "raw")

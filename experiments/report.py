@@ -215,9 +215,12 @@ def _pareto_section(ctx: RunContext) -> str:
     lines = ["## Speed and memory vs accuracy", "", _figs(ctx, "pareto"), ""]
     pf = ctx.results.pareto.table if ctx.results.pareto is not None else None
     if pf is not None and len(pf):
-        front = pf[(pf["pareto"]) & (pf["axis"] == "fit_seconds")].groupby("material")["model"].apply(list)
-        lines += ["Pareto-optimal (fit time vs error): " + "; ".join(f"{m}: {', '.join(v)}"
-                                                                      for m, v in front.items()) + ".", ""]
+        for err, what in (("mean_abs_luminance_error", "error"), ("flip_mean", "mean FLIP in image space")):
+            sel = pf[(pf["pareto"]) & (pf["axis"] == "fit_seconds") & (pf.get("error", err) == err)]
+            if len(sel):
+                front = sel.groupby("material", sort=False)["model"].apply(list)
+                lines += [f"Pareto-optimal (fit time vs {what}): " + "; ".join(f"{m}: {', '.join(v)}"
+                                                                               for m, v in front.items()) + ".", ""]
     return "\n".join(lines)
 
 
@@ -286,9 +289,11 @@ def _budget_section(ctx: RunContext) -> str:
     b = ctx.results.budget
     if b is None:
         return ""
+    flip = ("" if b.flip_budget is None else f", mean FLIP of the image-space evaluation's frames <= "
+            f"{b.flip_budget:g}")
     lines = ["## The cheapest model a scene needs", "",
              f"Budgets: mean luminance error <= {b.luminance_budget:g}, mean Delta E 2000 <= "
-             f"{b.delta_e_budget:g}.", "", _md(b.choice, ".4g"), ""]
+             f"{b.delta_e_budget:g}{flip}.", "", _md(b.choice, ".4g"), ""]
     if len(b.adaptive):
         lines += ["Per-texel adaptive klobe (smallest k meeting the luminance budget per texel):", "",
                   _md(b.adaptive, ".4g"), ""]

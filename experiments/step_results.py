@@ -92,13 +92,15 @@ class StabilityResult:
 
 @dataclass(frozen=True, eq=False)
 class BudgetResult:
-    """The cheapest model per error budget (``choice``), per texel (``adaptive``, klobe) and per scene."""
+    """The cheapest model per error budget (``choice``), per texel (``adaptive``, klobe) and per scene;
+    ``flip_budget``: the budget in FLIP units when the image-space evaluation ran (else None)."""
 
     choice: pd.DataFrame
     adaptive: pd.DataFrame
     scene: pd.DataFrame
     luminance_budget: float
     delta_e_budget: float
+    flip_budget: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

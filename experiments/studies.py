@@ -16,7 +16,7 @@ from btfbench.data.container import BTF
 from btfbench.data.io.rti import read_rti
 from btfbench.data.quality import photometric_outliers
 
-from btfbench.experiments import rendering, synthesis_study
+from btfbench.experiments import image_eval_study, rendering, synthesis_study
 from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.services import fit_model, prefit, score_fit, side_by_side
@@ -151,17 +151,32 @@ def _per_texel_error(fit, btf) -> np.ndarray:
     return total / btf.n_views
 
 
+#: Default ``[budget] flip``: the mean FLIP of the image-space evaluation a model must stay within.
+FLIP_BUDGET = 0.1
+
+
 def budget(ctx: RunContext) -> BudgetResult:
-    """The cheapest model that meets an error budget, per material, per texel (adaptive k) and per scene."""
+    """The cheapest model that meets an error budget, per material, per texel (adaptive k) and per scene.
+
+    When the image-space evaluation ran (:mod:`btfbench.experiments.image_eval_study`), a third budget is in FLIP
+    units: the mean FLIP of the rendered frames at unmeasured directions (``[budget] flip``)."""
     cfg = ctx.config.budget
     y_budget = float(cfg.get("mean_abs_luminance_error", 0.01))
     de_budget = float(cfg.get("delta_e2000", 1.0))
     df = ctx.results.table1.entries
+    crits = [("luminance", "mean_abs_luminance_error", y_budget), ("delta_e2000", "delta_e2000", de_budget)]
+    flip = image_eval_study.flip_errors(ctx)
+    flip_budget = None
+    if flip is not None:
+        flip_budget = float(cfg.get("flip", FLIP_BUDGET))
+        df = df.merge(flip[["material", "model", "flip_mean"]], on=["material", "model"], how="left")
+        crits.append(("flip", "flip_mean", flip_budget))
     choices = []
     for mname, sub in df.groupby("material", sort=False):
         sub = sub.sort_values("bytes_per_texel")
-        for crit, col, lim in (("luminance", "mean_abs_luminance_error", y_budget),
-                               ("delta_e2000", "delta_e2000", de_budget)):
+        for crit, col, lim in crits:
+            if not sub[col].notna().any():     # a material the image-space evaluation left out
+                continue
             ok = sub[sub[col] <= lim]
             best = ok.iloc[0] if len(ok) else None
             raw = sub[sub["model_id"] == "raw"]
@@ -216,7 +231,7 @@ def budget(ctx: RunContext) -> BudgetResult:
     if len(scene_df):
         write_table(scene_df, ctx.out, "budget_scene", floatfmt=".4g", latex=False)
     return BudgetResult(choice=choice_df, adaptive=adaptive_df, scene=scene_df, luminance_budget=y_budget,
-                        delta_e_budget=de_budget)
+                        delta_e_budget=de_budget, flip_budget=flip_budget)
 
 
 def real_data(ctx: RunContext) -> RealDataResult:

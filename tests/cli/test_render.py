@@ -63,3 +63,36 @@ def test_render_with_an_index_file(tmp_path, fit_factory, gl):
     assert main(common + ["--index", str(tmp_path / "index.npz"), "-o", str(tmp_path / "b.png"),
                           "--raw", str(tmp_path / "b.npy")]) == 0
     np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))
+
+
+def test_render_filter_and_material_scale(tmp_path, fit_factory):
+    """``--filter nearest`` is the nearest-texel frame, the default blends; ``--material-scale`` tiles the sample
+    (or the index texture) as gpu.scene.material_tiling says."""
+    from btfbench.data.texsynth.indexfile import TextureIndex, save_index
+    from btfbench.gpu.reference import render_cpu
+    from btfbench.gpu.scene import Camera, Light, material_tiling
+
+    fit = fit_factory("klobe", smooth=True)
+    fit.save(tmp_path / "fit")
+    common = ["render", str(tmp_path / "fit"), "--scene", "sphere", "--size", "24", "--view", "40,20", "--light",
+              "30,0", "--device", "cpu"]
+
+    def frame(name, *extra):
+        assert main(common + [*extra, "-o", str(tmp_path / f"{name}.png"), "--raw", str(tmp_path / f"{name}.npy")]) == 0
+        return np.load(tmp_path / f"{name}.npy")
+
+    cam, lights = Camera(40, 20), [Light.directional(30, 0)]
+    for name, extra, kwargs in [("bilinear", (), {}), ("nearest", ("--filter", "nearest"), {"filter": "nearest"}),
+                                ("scaled", ("--material-scale",), {"tiling": material_tiling("sphere", (8, 8))})]:
+        expect, _ = render_cpu(fit, "sphere", cam, lights, size=24, **kwargs)
+        np.testing.assert_array_equal(frame(name, *extra), expect)
+    assert material_tiling("sphere", (8, 8)) == (31.0, 15.5)
+    ident = np.stack(np.mgrid[0:16, 0:16], -1).astype(np.int32) % 8       # a 16^2 texture of the 8^2 sample
+    save_index(TextureIndex(ident, (0, 0), 8), tmp_path / "index.npz")
+    expect, _ = render_cpu(fit, "sphere", cam, lights, size=24, tiling=material_tiling("sphere", (16, 16)),
+                           index=ident)
+    np.testing.assert_array_equal(frame("indexed", "--material-scale", "--index", str(tmp_path / "index.npz")),
+                                  expect)
+    with pytest.raises(SystemExit) as exc:                          # argparse refuses an unknown filter
+        main(common + ["--filter", "cubic", "-o", str(tmp_path / "x.png")])
+    assert exc.value.code == 2 and not (tmp_path / "x.png").exists()

@@ -72,6 +72,20 @@ def test_study_and_section_in_a_tiny_run(runs):
     assert text.index("## Renders through") < text.index("## Image-space") < text.index("## Speed and memory")
     errors = flip_errors(second)
     assert list(errors.columns) == ["material", "model", "flip_mean", "bytes_per_texel"]
+    # the budget and the speed/memory charts use the FLIP mean as a further error
+    b = second.results.budget
+    flip_rows = b.choice[b.choice["criterion"] == f"flip_mean <= {b.flip_budget:g}"]
+    assert b.flip_budget == 0.1 and len(flip_rows) == len(second.materials)
+    for row in flip_rows.itertuples():
+        ok = r.table[(r.table["material"] == row.material) & (r.table["flip_mean"] <= b.flip_budget)]
+        if len(ok):   # the cheapest model within the FLIP budget, by the table's bytes per texel
+            assert row.cheapest_model == ok.sort_values("bytes_per_texel")["model"].iloc[0]
+            assert math.isclose(row.error, float(ok.sort_values("bytes_per_texel")["flip_mean"].iloc[0]))
+        else:
+            assert pd.isna(row.cheapest_model)
+    assert "mean FLIP of the image-space evaluation's frames <= 0.1" in text
+    assert set(second.results.pareto.table["error"]) == {"mean_abs_luminance_error", "flip_mean"}
+    assert "Pareto-optimal (fit time vs mean FLIP in image space)" in text
 
 
 def test_no_section_without_the_study():
