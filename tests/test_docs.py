@@ -110,6 +110,14 @@ def test_readme_is_a_short_guide():
     assert len(_readme().splitlines()) <= 160
 
 
+def test_readme_links_point_at_files():
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", _readme())
+    relative = [link for link in links if "://" not in link]
+    assert relative
+    missing = [link for link in relative if not (ROOT / link).exists()]
+    assert not missing, missing
+
+
 def test_pages_as_a_module(tmp_path):
     run = subprocess.run([sys.executable, "-m", "btfbench.cli.reference_pages", str(tmp_path)], cwd=tmp_path,
                          capture_output=True, text=True, timeout=300)
