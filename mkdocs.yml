@@ -37,12 +37,12 @@ plugins:
             members_order: source
             heading_level: 2
 
-# Pages that other parts of the project add (image-space evaluation, Mitsuba materials, reliability, the generated
-# benchmarks page) are listed before they exist: a missing nav page is reported, not an error.  Broken links
-# inside pages stay errors.
+# A nav entry without its page, a page left out of the nav, a broken link or anchor, a missing API object:
+# each fails the strict build.
 validation:
   nav:
-    not_found: info
+    not_found: warn
+    omitted_files: warn
   links:
     not_found: warn
     anchors: warn
