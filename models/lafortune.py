@@ -53,6 +53,7 @@ import numpy as np
 
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model
+from btfbench.models.buckets import MIN_PROBLEMS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK, problem_bucket, row_bucket
 from btfbench.models.lobes import MAX_LOG
 from btfbench.models.lafortune_spec import SPEC
 from btfbench.models.registry import register
@@ -67,28 +68,13 @@ N_MAX = 512.0
 #: Smallest start value of rho_s relative to the texel's mean luminance: a start exactly on the bound 0 has a
 #: zero derivative and could never leave it.
 RHO_FLOOR = 1e-2
-#: Samples per chunk of the normal equations (3 Bonn views x 81 lights): chunks keep the Jacobian of a chunk in
-#: the caches, which makes an LM iteration faster than one pass over all 6561 samples.
-RESIDUAL_CHUNK = 243
-#: Fewest residual chunks a solve is compiled for (:func:`row_bucket`): 8 x 243 = 1,944 rows, more than the
-#: 1,529 merged rows of the 81 x 81 Bonn sampling (:func:`merge_equal_samples`), so a fit on any subset of it
-#: shares the full fit's programs.  Not more: the rows are copied into the LM lanes
-#: every iteration, so a larger bucket slows every fit down (``benchmarks/bench_fit.py --model lafortune``
-#: measures the rate).
-MIN_ROW_CHUNKS = 8
-#: The same for the coarse stage (:func:`coarse_rows`: 609 merged rows of the Bonn sampling, 3 chunks): the full
-#: stage's bucket, so that the coarse and the full solves of one parameter count run one compiled LM round (the
-#: lanes take ``tol`` and ``max_iter`` as traced values, :mod:`btfbench.fitting.solvers.lanes`): fewer compiles,
-#: and warm fits as fast as with a bucket of their own.
+#: :data:`btfbench.models.buckets.MIN_ROW_CHUNKS` for the coarse stage too (:func:`coarse_rows`: 609 merged rows
+#: of the Bonn sampling, 3 chunks): the full stage's bucket, so that the coarse and the full solves of one
+#: parameter count run one compiled LM round (the lanes take ``tol`` and ``max_iter`` as traced values,
+#: :mod:`btfbench.fitting.solvers.lanes`): fewer compiles, and warm fits as fast as with a bucket of their own.
 COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
 #: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
-#: The problems of one call are padded to a power of two, at least this many (:func:`problem_bucket`), with
-#: problems that are done after evaluating their start (:meth:`Lafortune._solve`): the gathers and scatters of
-#: the batched LM are compiled per problem count, and the counts of a fit are S x N for its start counts S (1, 2
-#: and 3 for k = 2) and N texels.  So the fits of an 8^2 crop (the stability and
-#: held-out-view studies) run the programs of a 16^2 fit (counts 256, 512, 1024) instead of compiling their own.
-MIN_PROBLEMS = 256
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
 #: (:func:`coarse_rows`, see ``Lafortune._solve_starts``).
 COARSE_MIN_SAMPLES = 2048
@@ -522,23 +508,6 @@ def merge_equal_samples(lum_m, q, weights):
     const = np.maximum(np.einsum("mn,mn->n", lum_m, lum_m) - np.einsum("gn,gn->n", lum_g, lum_g), 0.0)
     return (np.concatenate([lum_g, -np.sqrt(const)[None]]), np.concatenate([np.asarray(q, np.float64)[first],
             np.zeros((1, 3))]), np.concatenate([weight, [0.0]]))
-
-
-def problem_bucket(count: int) -> int:
-    """Problems of one LM call after padding: the next power of two, at least :data:`MIN_PROBLEMS` (a count of
-    at most :data:`BATCH_PROBLEMS`, a power of two, stays within it)."""
-    return max(MIN_PROBLEMS, 1 << int(np.ceil(np.log2(max(int(count), 1)))))
-
-
-def row_bucket(rows: int, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK) -> int:
-    """Rows the solves are compiled for, ``rows`` padded: ``chunk`` times the next power of two of the chunks
-    ``ceil(rows / chunk)``, at least ``min_chunks``.  The batched LM skips the chunks of padding
-    (``solve_batched``'s ``residual_rows``, a traced count), so every row count of one bucket runs one compiled
-    program: the Bonn sampling's 1,529 merged rows (7 chunks) and a fit on half its views or a third of its
-    lights have one shape (:data:`MIN_ROW_CHUNKS`), and so do the coarse stages of all of them (3-4 chunks,
-    :data:`COARSE_MIN_ROW_CHUNKS`), where each subset had compiled programs of its own."""
-    chunks = max(int(min_chunks), -(-int(rows) // int(chunk)))
-    return int(chunk) * (1 << (chunks - 1).bit_length())
 
 
 def pad_rows(lum_g, q_g, w_g, min_chunks: int = MIN_ROW_CHUNKS, chunk: int = RESIDUAL_CHUNK):

@@ -7,9 +7,9 @@ Per view, texel and measured light the RGB sample is stored: ``params["rgb"]`` `
 Measured light set: shared array ``params["light_dirs"]`` ``[V, L, 3]`` (float32 unit vectors, tangent frame,
 z = normal; the same set in every field).  It equals ``Fit.light_sampling`` unless the fit used a light mask,
 then it holds only the fitted lights.  :func:`btfbench.data.lightsets.light_sampling_of` turns it (or a whole
-fit) back into a :class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is recognised, so the interpolation is
-the ring-bilinear one; other sets use nearest4's inverse-angle rule); the GPU renderer builds its light
-cube maps from ``light_sampling_of(fit)``.
+fit) back into a :class:`btfbench.data.directions.Sampling` (the ring structure of UBO2003/UBO2014 is
+recognised, so the interpolation is the ring-bilinear one; other sets use nearest4's inverse-angle rule); the
+GPU renderer builds its light cube maps from ``light_sampling_of(fit)``.
 
 GPU layout (:meth:`Raw.gpu_layout`, hook ``gpu/shaders/models/raw.glsl``): the light dimension is a
 ``tiles_x x tiles_y`` atlas (``tiles_x = ceil(sqrt(L))``) of ``H x W`` tiles in each field's texture layer,

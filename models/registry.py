@@ -1,8 +1,9 @@
 """The model registry: model ids -> specs (:mod:`btfbench.models.spec`) and the classes loaded from them.
 
 Every model has a spec, read without importing the model: the built-ins' from ``models/<id>_spec.py``
-(:data:`btfbench.models.spec.BUILTIN`), registered when this module is imported; a model class is imported the first time it is
-needed (:func:`model_class`, from its spec's class path) and registers itself with :func:`register`.  Models
+(:data:`btfbench.models.spec.BUILTIN`), registered when this module is imported; a model class is imported the
+first time it is needed (:func:`model_class`, from its spec's class path) and registers itself with
+:func:`register`.  Models
 from other packages register through the ``btfbench.models`` entry-point group (a spec, or a class as before) or
 an explicit ``module:Class`` (:func:`btfbench.models.plugins.load_plugin`); a class registered without a spec
 gets one read from its dataclass fields (:func:`btfbench.models.spec.spec_from_class`).

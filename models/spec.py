@@ -228,8 +228,9 @@ def spec_from_class(cls: type) -> ModelSpec:
         nullable = f.default is None or isinstance(f.type, str) and "None" in f.type
         options.append(Option(f.name, kind, f.default, nullable=nullable))
     hook = getattr(cls, "glsl_hook", None)
-    return ModelSpec(id=cls.id, citation=getattr(cls, "citation", ""), class_path=f"{cls.__module__}:{cls.__qualname__}",
-                     per_view=bool(cls.per_view), layout="", options=tuple(options), shader=hook,
+    return ModelSpec(id=cls.id, citation=getattr(cls, "citation", ""),
+                     class_path=f"{cls.__module__}:{cls.__qualname__}", per_view=bool(cls.per_view), layout="",
+                     options=tuple(options), shader=hook,
                      couples_texels=bool(getattr(cls, "couples_texels", False)),
                      lm_defaults=dict(getattr(cls, "lm_defaults", {})),
                      summary=(cls.__doc__ or "").strip().split("\n")[0])

@@ -109,18 +109,18 @@ def test_a_one_tile_klobe_fit_solves_its_batches_on_the_lent_threads(material, m
     """One tile (the default chunk holds all 64 texels): the driver lends its fit threads to klobe, which solves
     its batches (3 of 128 fields here) side by side, with the fit memo session of the calling thread; the fit is
     the one of one thread bit for bit."""
-    import btfbench.models.klobe as klobe
+    import btfbench.models.klobe_fit as klobe_fit
     from btfbench.fitting.memo import StageMemo
 
-    monkeypatch.setattr(klobe, "MAX_BATCH", 128)  # 384 fields: batches of 128
+    monkeypatch.setattr(klobe_fit, "MAX_BATCH", 128)  # 384 fields: batches of 128
     seen = set()
-    original = klobe._fit_batch
+    original = klobe_fit._fit_batch
 
     def spy(*args, **kwargs):
         seen.add(threading.current_thread().name)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(klobe, "_fit_batch", spy)
+    monkeypatch.setattr(klobe_fit, "_fit_batch", spy)
     lm = LMOptions(max_iter=30)
     one = fit_btf(get_model("klobe", lobes=2), material, FitOptions(lm=lm, threads=1))
     assert one.record["fit_threads"] == 1 and one.record["lent_threads"] == 1

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from btfbench.fitting.compile_clock import compile_clock
-from btfbench.models import klobe
+from btfbench.models import klobe, klobe_fit
 from btfbench.models.klobe import (LM_DEFAULTS, SMALL_FIELDS, PAD_LIGHT, SMALL_LIGHT_BUCKET, fit_fields,
                                    klobe_luminance, light_bucket, lobe_jacobian, lobe_residual)
 from btfbench.fitting.options import LMOptions
@@ -74,7 +74,7 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
 
     padded_lobes, padded = _fit(fields, all_lights)
     with monkeypatch.context() as m:
-        m.setattr(klobe, "light_bucket", _unpadded)
+        m.setattr(klobe_fit, "light_bucket", _unpadded)
         plain_lobes, plain = _fit(fields, all_lights)
     y_padded = np.asarray(klobe_luminance(padded_lobes[:, None], all_lights[None]))
     y_plain = np.asarray(klobe_luminance(plain_lobes[:, None], all_lights[None]))
@@ -98,7 +98,7 @@ def test_padded_fit_equals_unpadded_fit_and_compiles_less(rng, monkeypatch):
     with compile_clock() as bucketed:
         _fit(fields_35, lights_35)
     with monkeypatch.context() as m:
-        m.setattr(klobe, "light_bucket", _unpadded)
+        m.setattr(klobe_fit, "light_bucket", _unpadded)
         with compile_clock() as unbucketed:
             _fit(fields_33, lights_33)
     # Both compile the steps between the solves for their own light count; only the unbucketed one its two
@@ -178,7 +178,7 @@ def test_masked_light_fit_runs_the_full_fits_solves(monkeypatch):
         masked = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))
     assert lm_programs() == rounds  # no LM program of its own
     with monkeypatch.context() as m:
-        m.setattr(klobe, "SHARED_SHAPE_FIELDS", 0)
+        m.setattr(klobe_fit, "SHARED_SHAPE_FIELDS", 0)
         with compile_clock() as own:
             fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(29)))
         alone = fit_btf(model, btf, FitOptions(lm=lm, threads=1, light_mask=mask(27)))

@@ -131,11 +131,11 @@ def test_one_name_per_constant():
     """The exponent cap is ``btfbench.models.lobes.MAX_LOG`` for both lobe models; the dark threshold is the
     data core's ``DARK_LUMINANCE``."""
     from btfbench.data.chunks import DARK_LUMINANCE
-    from btfbench.models import klobe, lafortune, lobes
+    from btfbench.models import klobe, klobe_fit, lafortune, lobes
 
     assert klobe.MAX_LOG is lobes.MAX_LOG and lafortune.MAX_LOG is lobes.MAX_LOG and lobes.MAX_LOG == 80.0
     assert not hasattr(klobe, "DARK") and not hasattr(lafortune, "LOG_CAP")
-    assert klobe.DARK_LUMINANCE is DARK_LUMINANCE
+    assert klobe_fit.DARK_LUMINANCE is DARK_LUMINANCE  # where the klobe fit reads it
 
 
 def test_internal_to_pinned_preserves_the_function(rng):
