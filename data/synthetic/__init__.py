@@ -100,16 +100,15 @@ import numpy as np
 
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, get_sampling
+# The path-traced yarn materials (Mitsuba 3, the optional extra btfbench[mitsuba]): no Mitsuba import here.
+from btfbench.data.synthetic.pathtraced import PATH_TRACED_MATERIALS
 from btfbench.data.synthetic.analytic import klobe_luminance, klobe_truth, lafortune_luminance, lafortune_truth
 from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, march_step, visible_point_map
 from btfbench.data.synthetic.surfaces import DEPTH_MATERIALS, Surface, surface
 
-__all__ = ["MATERIALS", "DEPTH_MATERIALS", "PATH_TRACED_MATERIALS", "generate", "generate_to", "prepare", "scene_of", "SyntheticScene",
-           "heightfield", "visible_points", "RenderSettings", "Surface"]
+__all__ = ["MATERIALS", "DEPTH_MATERIALS", "PATH_TRACED_MATERIALS", "generate", "generate_to", "prepare", "scene_of",
+           "SyntheticScene", "heightfield", "visible_points", "RenderSettings", "Surface"]
 
-#: Path-traced yarn materials (Mitsuba 3, the optional extra ``btfbench[mitsuba]``):
-#: :mod:`btfbench.data.synthetic.pathtraced`.
-PATH_TRACED_MATERIALS = ("yarn_twill", "yarn_plain", "yarn_knit")
 
 #: Every material :func:`generate` knows.
 MATERIALS = ("corduroy", "knitted_wool", "proposte", "flat", "klobe", "lafortune") + PATH_TRACED_MATERIALS

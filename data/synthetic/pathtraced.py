@@ -22,11 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PATH_TRACED_MATERIALS", "DEFAULT_SPP", "path_settings", "prepare_pathtraced", "cache_path",
+__all__ = ["PATH_TRACED_MATERIALS", "YARN_OF", "DEFAULT_SPP", "path_settings", "prepare_pathtraced", "cache_path",
            "renderer_hash"]
 
 #: Material name -> yarn geometry (:data:`btfbench.data.synthetic.yarns.YARN_MATERIALS`).
-PATH_TRACED_MATERIALS = {"yarn_twill": "twill", "yarn_plain": "plain", "yarn_knit": "knit"}
+YARN_OF = {"yarn_twill": "twill", "yarn_plain": "plain", "yarn_knit": "knit"}
+
+#: The path-traced materials, in the order :data:`btfbench.data.synthetic.MATERIALS` lists them.
+PATH_TRACED_MATERIALS = tuple(YARN_OF)
 
 #: Camera paths per texel when none are asked for.
 DEFAULT_SPP = 64
@@ -74,7 +77,7 @@ def prepare_pathtraced(material: str, texels: int, views: np.ndarray, lights: np
     from btfbench.data.synthetic.pathtrace import PathTracer
     from btfbench.data.synthetic.yarns import yarn_geometry
 
-    geo = yarn_geometry(PATH_TRACED_MATERIALS[material], texels)
+    geo = yarn_geometry(YARN_OF[material], texels)
     record = variant_record()
     intersector = MeshIntersector(*geo.replicated())
     tracer = PathTracer(geo, lights, settings, intersector, seed=seed)
@@ -85,7 +88,7 @@ def prepare_pathtraced(material: str, texels: int, views: np.ndarray, lights: np
             return tracer.render_view(views[i], i)
 
     meta = {"pathtrace": {
-        "scene": {"material": material, "geometry": f"btfbench.data.synthetic.yarns:{PATH_TRACED_MATERIALS[material]}",
+        "scene": {"material": material, "geometry": f"btfbench.data.synthetic.yarns:{YARN_OF[material]}",
                   "geometry_hash": _geometry_hash(geo), "triangles": int(len(geo.faces)),
                   "replicas": int(geo.replicas)},
         **record,

@@ -180,21 +180,22 @@ def test_generate_small_tile_provenance_seed_and_cache(tmp_path):
     from btfbench.data.synthetic.pathtraced import cache_path, path_settings
 
     kw = dict(light_sampling=FEW, view_sampling=FEW, spp=4)
-    btf = generate("yarn_twill", 8, seed=3, **kw)
+    btf = generate("yarn_knit", 8, seed=3, **kw)
     assert btf.data.shape == (3, 3, 8, 8, 3) and np.isfinite(btf.data).all() and btf.data.mean() > 0.01
     pt = btf.meta["pathtrace"]
     assert pt["variant"] == mitsuba_backend.select_variant() and pt["spp"] == 4 and pt["seed"] == 3
-    assert pt["scene"]["material"] == "yarn_twill" and pt["scene"]["triangles"] > 1000
-    path = cache_path("yarn_twill", 8, FEW, FEW, 3, path_settings(4))
+    assert pt["scene"]["material"] == "yarn_knit" and pt["scene"]["triangles"] > 1000
+    path = cache_path("yarn_knit", 8, FEW, FEW, 3, path_settings(4))
     assert path.is_dir() and str(tmp_path) in str(path)
-    again = generate("yarn_twill", 8, seed=3, **kw)                  # from the cache
-    fresh = generate("yarn_twill", 8, seed=3, cache=False, **kw)     # rendered again
-    other = generate("yarn_twill", 8, seed=4, cache=False, **kw)
+    again = generate("yarn_knit", 8, seed=3, **kw)                  # from the cache
+    fresh = generate("yarn_knit", 8, seed=3, cache=False, **kw)     # rendered again
+    other = generate("yarn_knit", 8, seed=4, cache=False, **kw)
     assert np.array_equal(btf.data, again.data) and np.array_equal(btf.data, fresh.data)
     assert not np.array_equal(btf.data, other.data)
 
 
 @needs_mitsuba
+@pytest.mark.slow
 def test_cli_generate_writes_the_native_format(tmp_path):
     from btfbench.cli import main
     from btfbench.data.io import load_native
@@ -250,3 +251,12 @@ def test_cross_check_direct_light_agrees_with_the_generator():
     assert c.mitsuba.shape == c.reference.shape == (3, 3, 16, 16, 3)
     assert c.abs_dy[0].mean() < 0.005 and c.mean_abs_dy < 0.02, (c.abs_dy[0].mean(), c.mean_abs_dy)
     assert c.mean_y > 0.1
+
+
+def test_pathtraced_config_validates():
+    """experiments/pathtraced.toml (Table 1 on the yarn materials) passes the config checks and names them."""
+    from btfbench.experiments.config import load_config
+
+    cfg = load_config("pathtraced")
+    synthetic = {m.synthetic for m in cfg.materials}
+    assert {"yarn_twill", "yarn_knit"} <= synthetic and {"corduroy", "knitted_wool", "proposte"} <= synthetic
