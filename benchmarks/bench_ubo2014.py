@@ -9,7 +9,8 @@ distribution's shape), then, each step optional:
   loss and the peak RSS of the process at that point (the fit runs first, so ``ru_maxrss`` is the fit's);
   ``--fit-reference`` also fits the decoded values (chunked texel rows, the path every non-linear file takes)
   and prints both losses and the time ratio;
-* the decode of every view into one reused buffer (no store): the decode's own cost;
+* the decode of every view into one reused buffer (no store; one BLAS thread, as in the store pipeline): the
+  decode's own cost;
 * the decode into a native store (:func:`btfbench.data.io.ubo2014.stream_to_native`: decode, finiteness check,
   hash and write, pipelined), unless ``--no-store``.
 
@@ -187,8 +188,10 @@ def _fit_steps(args, btf, fields: int) -> None:
 
 def _decode_steps(args, src, scratch: Path, fields: int, read_ubo2014, stream_to_native) -> None:
     rows = []
+    from btfbench.data.blas import one_blas_thread
+
     btf = read_ubo2014(src)
-    with AnonPeak() as anon:
+    with AnonPeak() as anon, one_blas_thread():  # as in the store pipeline, for both decoders
         times, err = _decode_only(btf, args.reference)
     for which, t in times.items():
         rows.append([which, "decode (no store)", t, fields / t / 1e6, anon.peak / 1024])

@@ -541,7 +541,7 @@ class UBO2014Array:
             return h.colour_model in _LINEAR_MODELS
         return not h.dynamic_range_reduction
 
-    def _mix_matrix(self) -> np.ndarray:
+    def _mix_matrix(self) -> tuple:
         """``rgb = channels @ M + offset`` of the (linear part of the) inverse colour model: ``(M [3, 3], offset)``."""
         h = self.header
         m = h.colour_model if h.format == "DFMF" else 0
