@@ -36,6 +36,23 @@ LOWER_IS_BETTER = {"flip": True, "flip_hdr": True, "ssim": False, "psnr": False,
                    "delta_e2000": True}
 #: FLIP's viewing condition, pixels per degree of visual angle (the package default, about 67).
 FLIP_PPD = 67.02064514160156
+#: OpenMP threads of FLIP (``flip-evaluator``) unless ``OMP_NUM_THREADS`` says otherwise: its default team spins
+#: against the renderer's and jax's threads on a busy machine.  On a loaded 2-core machine one 64^2 LDR-FLIP took
+#: 0.115 s with 2 threads and 0.017 s with 1; ``btfbench evaluate`` of 5 fits on 12 frames of 64^2 spent 115 s in
+#: its metrics with 2 threads and 18 s with 1 (``info["timings"]["metrics_s"]``).
+FLIP_THREADS = 1
+
+
+def _flip_threads():
+    """The thread limit FLIP runs under (a context manager)."""
+    import contextlib
+    import os
+
+    if os.environ.get("OMP_NUM_THREADS"):
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=FLIP_THREADS, user_api="openmp")
 
 
 def flip_map(reference, test, hdr: bool = False, exposure: float = 1.0) -> np.ndarray:
@@ -49,10 +66,11 @@ def flip_map(reference, test, hdr: bool = False, exposure: float = 1.0) -> np.nd
         mode = "HDR"
     else:
         ref, tst, mode = tone_map(reference, exposure), tone_map(test, exposure), "LDR"
-    error, _mean, _params = flip_evaluator.evaluate(np.ascontiguousarray(ref, np.float32),
-                                                    np.ascontiguousarray(tst, np.float32), mode,
-                                                    applyMagma=False, computeMeanError=False,
-                                                    parameters={"ppd": FLIP_PPD})
+    with _flip_threads():
+        error, _mean, _params = flip_evaluator.evaluate(np.ascontiguousarray(ref, np.float32),
+                                                        np.ascontiguousarray(tst, np.float32), mode,
+                                                        applyMagma=False, computeMeanError=False,
+                                                        parameters={"ppd": FLIP_PPD})
     return np.asarray(error, np.float32).reshape(np.shape(reference)[:2])
 
 
