@@ -153,6 +153,23 @@ def setup_plugin(function):
 
 
 @contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored (``SIG_IGN``, which the processes started meanwhile keep across their exec) while the block
+    runs, when this is the main thread; a Ctrl-C in these seconds of the cluster's start is lost."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None, dashboard: bool = False,
             timeout: float = 5.0, worker_setup=None):
     """``with connect(...) as client:`` a Dask client on an existing scheduler (``scheduler``, an address such as
@@ -176,7 +193,11 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
         # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers; a fixed trim threshold switches off
         # glibc's adaptive mmap threshold and halved the fit rate here (1 core: 19.1k -> 10.3k fields/s on
         # klobe k = 2), so the workers of a cluster we start keep glibc's default (None unsets the variable).
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        # The worker processes ignore SIGINT (inherited across their exec; Python then installs no handler): a
+        # terminal's Ctrl-C reaches the whole process group, and only this process should act on it -- it closes
+        # the cluster -- instead of every worker printing its traceback.
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+                _sigint_ignored():
             cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
                                    # ":0": a free port for the scheduler's HTTP server, never the fixed 8787 another
                                    # cluster (or a parallel test run) may hold; None would still bind 8787
@@ -187,10 +208,31 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
         if worker_setup is not None:
             client.register_plugin(setup_plugin(worker_setup))
         yield client
-    finally:
-        client.close()
+    except BaseException as exc:
+        if isinstance(exc, (Exception, SystemExit, GeneratorExit)):
+            _close(client, cluster)
+            raise
+        # Ctrl-C or SIGTERM: the worker processes of our cluster go at once, not after their tasks, and closing
+        # may not fail louder than the interrupt itself
         if cluster is not None:
-            cluster.close()
+            import multiprocessing
+
+            for child in multiprocessing.active_children():
+                child.kill()
+        with contextlib.suppress(Exception):
+            _close(client, cluster, timeout=2)
+        raise
+    else:
+        _close(client, cluster)
+
+
+def _close(client, cluster, timeout=None) -> None:
+    kwargs = {} if timeout is None else {"timeout": timeout}
+    try:
+        client.close(**kwargs)
+    finally:
+        if cluster is not None:
+            cluster.close(**kwargs)
 
 
 def fit_tiled(model, source, options: FitOptions | None = None, *, client=None, parts=None, btf=None,

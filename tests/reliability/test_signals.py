@@ -92,3 +92,43 @@ def test_sigterm_stops_a_klobe_fit_within_seconds(tmp_path, tiny_native):
     assert seconds < GRACE_S + 3, seconds
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "btfbench fit: error: interrupted"
     assert not out.exists() and leftovers(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_the_process_group_of_a_dask_fit_is_one_line(tmp_path):
+    """A terminal's Ctrl-C reaches every process of the group: the workers ignore it, this process closes them."""
+    import os
+
+    import numpy as np
+
+    from btfbench.data.container import BTF
+    from btfbench.data.directions import ubo2003
+    from btfbench.data.io import save_native
+
+    s = ubo2003()
+    views = s.__class__(name="v3", theta=s.theta[[0, 4, 20]], phi=s.phi[[0, 4, 20]])
+    data = np.random.default_rng(0).uniform(0.2, 0.8, (3, 81, 16, 16, 3)).astype(np.float32)
+    store = save_native(BTF(data, views, s, name="d"), tmp_path / "d.btfn")
+    out = tmp_path / "fit"
+    proc = subprocess.Popen([sys.executable, "-m", "btfbench.cli", "fit", str(store), "--model", "klobe", "--lobes",
+                             "3", "--max-iter", "1000", "--tol", "1e-12", "--workers", "2", "--chunk-texels", "16",
+                             "-o", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=child_env(), cwd=REPO, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not (tmp_path / "fit.parts").exists():          # the cluster is up and the tiles are being fitted
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"no tiles started (exit {proc.poll()}): {proc.communicate()[1]}")
+            time.sleep(0.05)
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=GRACE_S + 30)
+        seconds = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130 and seconds < GRACE_S + 3, (seconds, err)
+    assert_one_error(err, "fit", "interrupted")
+    assert not out.exists() and (tmp_path / "fit.parts").is_dir()         # finished tiles kept for a resume
