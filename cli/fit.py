@@ -223,6 +223,8 @@ def run(args) -> int:
         raise ValueError(f"--chunk-texels must be >= 1, got {args.chunk_texels}")
     if args.threads < 0:
         raise ValueError(f"--threads must be >= 0 (0: one per CPU core), got {args.threads}")
+    if args.threads > 1024:  # one thread each: more would only exhaust the process's threads
+        raise ValueError(f"--threads must be <= 1024, got {args.threads}")
     options = FitOptions(lm=LMOptions(**lm_kwargs), light_mask=light_mask, seed=args.seed, progress=not args.quiet,
                          threads=args.threads, **chunk)
     parts = None

@@ -21,6 +21,7 @@ from .conftest import assert_one_error, leftovers, run_cli
     ("--workers", "0", "outside [1, 1024]"),
     ("--scheduler", "tcp://host:99999", "not a scheduler address"),
     ("--scheduler", "not an address", "not a scheduler address"),
+    ("--threads", "100000", "--threads must be <= 1024"),
 ])
 def test_fit_options(tmp_path, capsys, tiny_native, flag, value, fragment):
     out = tmp_path / "f"
