@@ -601,6 +601,18 @@ class UBO2014Array:
         return LinearFactors(shape=self.shape, mix=self._mix_rows(), direction=self._direction_rows,
                              texel=self._texel_cols, dtype=np.dtype(self._work))
 
+    def value_bound(self) -> float:
+        """An upper bound of ``|value|`` over the whole array for a linear file (``inf`` for others):
+        ``max_r sum_j |direction[r, j]| max_x |texel[x, j]| max_ch |mix[j, ch]|``.  Below the float32 range,
+        no decoded value can overflow, so a finiteness pass over the decoded values finds nothing (the factors
+        themselves are checked finite when the file is opened)."""
+        if not self.linear:
+            return float("inf")
+        d = np.abs(self._direction_rows(np.arange(self.shape[0] * self.shape[1])).astype(np.float64))
+        t = np.abs(self._texel_cols(None)).max(axis=0).astype(np.float64)
+        bound = float((d @ (t * np.abs(self._mix_rows()).max(axis=1))).max())
+        return bound * (1.0 + 1e-3)  # the products' own rounding
+
     def _rgb_texels(self, cols: np.ndarray) -> np.ndarray:
         """``B [K, c * 3]``, ``B[j, x * 3 + ch] = mix[j, ch] * texel[x, j]``: one product ``direction @ B`` decodes
         rows x texels x channels in the stored layout.  Cached for all texels while it fits the cache budget."""
@@ -845,10 +857,14 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     fast = isinstance(data, UBO2014Array)
     idx = [np.arange(n) for n in shape[1:4]]
 
+    # a linear file whose values are bounded below the float32 range cannot decode to NaN/Inf: no check pass
+    check = not (fast and data.value_bound() < float(np.finfo(np.float32).max) / 2)
+
     def write(w, v, block):
-        total = np.add.reduce(block.reshape(-1))  # finite unless a value is NaN/Inf (or the sum overflows)
-        if not np.isfinite(total) and not np.isfinite(block).all():
-            raise BTFFormatError(where, f"view {v} decodes to non-finite values")
+        if check:
+            total = np.add.reduce(block.reshape(-1))  # finite unless a value is NaN/Inf (or the sum overflows)
+            if not np.isfinite(total) and not np.isfinite(block).all():
+                raise BTFFormatError(where, f"view {v} decodes to non-finite values")
         w.write_view(v, block)
         if progress is not None:
             progress(v + 1, shape[0])

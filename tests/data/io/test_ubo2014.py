@@ -416,3 +416,14 @@ def test_stream_to_native_stops_on_a_non_finite_view(tmp_path, rng):
         stream_to_native(btf, tmp_path / "o.btfn")
     assert not (tmp_path / "o.btfn").exists()
     assert not any(p.name.startswith(".o.btfn") for p in tmp_path.iterdir())
+
+
+def test_value_bound_bounds_every_value(tmp_path, rng):
+    data, views, lights = small_dense(rng)
+    for model in (0, 1, 3, 4):
+        a = read_ubo2014(write_ubo2014(tmp_path / f"b{model}.btf", data, views, lights, colour_model=model,
+                                       scalar_size=2, cosine_in_data=False)).data
+        bound = a.value_bound()
+        assert np.abs(np.asarray(a)).max() <= bound < 50 * np.abs(data).max()
+    log = read_ubo2014(write_ubo2014(tmp_path / "l.btf", data, views, lights, colour_model=12, scalar_size=4)).data
+    assert log.value_bound() == float("inf")
