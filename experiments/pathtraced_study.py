@@ -1,0 +1,62 @@
+"""The report's section on path-traced materials: the Table 1 ratios of the Mitsuba yarn materials beside the
+height-field fabrics and beside the paper's real cloth.
+
+The section is written when a run has a path-traced material (``synthetic = "yarn_twill"`` etc.,
+:mod:`btfbench.data.synthetic.pathtraced`; ``experiments/pathtraced.toml``) and Table 1 has k-lobe (k = 2), PTM and
+Lafortune (2 lobes) on it.  The paper's ranges are computed from its Table 1 (:data:`btfbench.experiments.tables.
+PAPER_TABLE1`); a material's provenance (Mitsuba variant, spp) comes from its store's metadata.
+"""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from btfbench.experiments.context import RunContext
+from btfbench.experiments.tables import PAPER_TABLE1
+
+__all__ = ["pathtraced_section", "ratio_table"]
+
+_K2, _PTM, _LAF = "klobe(lobes=2)", "ptm", "lafortune(lobes=2)"
+
+
+def ratio_table(ctx: RunContext) -> pd.DataFrame | None:
+    """Per material of the run: its kind (``path traced`` or ``height field``/``other``), the Mitsuba variant and
+    spp of a path-traced one, k-lobe/PTM and Lafortune/PTM of Table 1; None without a path-traced material or
+    without Table 1."""
+    t1 = ctx.results.table1
+    traced = {name: (btf.meta or {}).get("pathtrace") for name, btf in ctx.materials.items()}
+    if t1 is None or not any(traced.values()):
+        return None
+    rows = []
+    for name, sub in t1.entries.groupby("material", sort=False):
+        err = dict(zip(sub["model"], sub["mean_abs_luminance_error"]))
+        if not all(m in err for m in (_K2, _PTM, _LAF)):
+            continue
+        pt = traced.get(name)
+        rows.append({"material": name, "kind": "path traced" if pt else "height field / other",
+                     "variant": pt["variant"] if pt else "", "spp": pt["spp"] if pt else None,
+                     "klobe/PTM": err[_K2] / err[_PTM], "Lafortune/PTM": err[_LAF] / err[_PTM]})
+    return pd.DataFrame(rows) if rows else None
+
+
+def pathtraced_section(ctx: RunContext) -> str:
+    """The section's markdown ("" when the run has no path-traced material with the three Table 1 models)."""
+    df = ratio_table(ctx)
+    if df is None or not (df["kind"] == "path traced").any():
+        return ""
+    k_paper = [p[_K2] / p[_PTM] for p in PAPER_TABLE1.values()]
+    l_paper = [p[_LAF] / p[_PTM] for p in PAPER_TABLE1.values()]
+    lo_k, hi_k, lo_l, hi_l = min(k_paper), max(k_paper), min(l_paper), max(l_paper)
+    lines = ["## Path-traced materials", "",
+             "Materials path traced from 3D yarn geometry with Mitsuba 3 (translucent yarns, interreflection, an "
+             "anisotropic fibre highlight; `docs/guide/mitsuba.md`) beside the height-field fabrics: Table 1's "
+             "error ratios to PTM.", "",
+             df.to_markdown(index=False, floatfmt=".3f"), "",
+             f"The paper's real cloth: k-lobe/PTM {lo_k:.2f}-{hi_k:.2f}, Lafortune/PTM {lo_l:.2f}-{hi_l:.2f}.", ""]
+    for kind, sub in df.groupby("kind", sort=False):
+        k, lf = sub["klobe/PTM"], sub["Lafortune/PTM"]
+        k_in = int(((k >= lo_k) & (k <= hi_k)).sum())
+        l_in = int(((lf >= lo_l) & (lf <= hi_l)).sum())
+        lines.append(f"**{kind}.** k-lobe/PTM {k.min():.2f}-{k.max():.2f} ({k_in} of {len(sub)} in the paper's "
+                     f"range), Lafortune/PTM {lf.min():.2f}-{lf.max():.2f} ({l_in} of {len(sub)} in its range).")
+    return "\n".join(lines) + "\n"
