@@ -288,7 +288,8 @@ def image_eval_section(ctx: RunContext) -> str:
               "(linear luminance) and Delta E 2000.", ""]
     show = r.table.drop(columns=["model_id", "view_interpolated"])
     lines += [show.to_markdown(index=False, floatfmt=".4g"), ""]
-    lines += _findings(r.table) + [""]
+    for paragraph in _findings(r.table):
+        lines += [paragraph, ""]
     grids = ctx.figures.get("image_eval", [])
     if grids:
         lines += ["Per material, the frame with the most grazing view and the most frontal one: the truth, then "
