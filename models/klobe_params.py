@@ -25,7 +25,7 @@ Bounds (:func:`bounds`), so that a lobe cannot blow up between the fitted lights
   lobe's axis, so the lobe cannot rise far above what the samples around it show: a broad lobe 1.11x the
   brightest sample (n = 1, Bonn sampling), a lobe at the exponent bound 2.2x (``cos(d / 2)^n = 1/2`` there);
 * **exponent**: ``n`` in [:data:`N_MIN`, :func:`lobe_exponent_bound`]: at most
-  :func:`btfbench.models.lafortune.exponent_bound` of the fitted lights (the largest exponent whose full width
+  :func:`btfbench.models.lafortune_terms.exponent_bound` of the fitted lights (the largest exponent whose full width
   at half maximum is at least the mean nearest-neighbour light spacing; 84 for the Bonn sampling), never above
   :data:`N_MAX`.  A klobe lobe is ``s cos(angle)^n``, the lobe shape that bound is derived for.
 
@@ -42,7 +42,7 @@ import numpy as np
 
 from btfbench.fitting.transfer import to_device
 from btfbench.models.klobe_spec import N_MIN, PEAK_MAX, PEAK_REFERENCES
-from btfbench.models.lafortune import exponent_bound
+from btfbench.models.lafortune_terms import exponent_bound
 from btfbench.models.lobes import MAX_LOG
 
 __all__ = ["klobe_luminance", "lobe_residual", "lobe_jacobian", "internal_to_pinned", "bounds", "lobes_used",
