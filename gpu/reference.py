@@ -131,8 +131,8 @@ def bilinear_stencil(uv, tiling: float, texels: tuple[int, int], index=None):
     """The 4 texels around surface ``uv`` and their bilinear weights, wrapping at the sample's edges.
 
     ``uv`` ``[P, 2]`` (u -> column, v -> row, untiled; any real values), ``tiling``: repetitions of the sample
-    over the unit uv square, one number or ``(along u, along v)``, ``texels``: ``(H, W)`` of the sample.  Returns ``(rows, cols, weights)``, each
-    ``[P, 4]``: rows/cols int64 sample texels in the order (r0, c0), (r0, c1), (r1, c0), (r1, c1) and float32
+    over the unit uv square, one number or ``(along u, along v)``, ``texels``: ``(H, W)`` of the sample.
+    Returns ``(rows, cols, weights)``, each ``[P, 4]``: rows/cols int64 sample texels in the order (r0, c0), (r0, c1), (r1, c0), (r1, c1) and float32
     weights ``(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy`` (non-negative, summing to 1), where texel i's centre
     sits at tiled coordinate (i + 0.5) / n, so a pixel at a texel centre has weight 1 on that texel alone.
     Computed in float32 like the shader's ``texel_taps`` (``gpu/shaders/frame.glsl``).

@@ -189,7 +189,8 @@ class GLRenderer:
 
         ``size``: int (square) or ``(width, height)``; the plane scene is stretched to fill any aspect;
         ``tiling``: repetitions of the sample over the uv square, one number or ``(along u, along v)``
-        (:func:`btfbench.gpu.scene.material_tiling` gives square texels at a fixed density); ``filter``: texel filter, ``"bilinear"`` | ``"nearest"`` (module docstring).
+        (:func:`btfbench.gpu.scene.material_tiling` gives square texels at a fixed density); ``filter``: texel
+        filter, ``"bilinear"`` | ``"nearest"`` (module docstring).
         """
         import moderngl
 

@@ -6,7 +6,8 @@ On a mismatch the actual, reference and (x8 amplified) difference images are wri
     BTFBENCH_REGEN_GOLDEN=1 python -m pytest tests/gpu/test_golden.py
 
 The renders use the nearest-texel filter (the bilinear filter's parity with the CPU reference is in
-test_renderer.py).  Tolerance, in 8-bit sRGB counts: mean |diff| <= 0.5 and at most 1 % of the pixels off by more than 3.  That
+test_renderer.py).  Tolerance, in 8-bit sRGB counts: mean |diff| <= 0.5 and at most 1 % of the pixels off by
+more than 3.  That
 absorbs what legitimately differs between llvmpipe and a vendor GPU -- fast exp/log approximations,
 silhouette coverage at sub-pixel precision, a cube-map texel chosen on the other side of an exact border --
 while any change of the equation, a model hook, a frame convention or the interpolation shows up as a
