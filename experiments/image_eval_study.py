@@ -202,7 +202,7 @@ def image_eval(ctx: RunContext) -> ImageEvalResult:
                          "view_interpolated": bool(get_model(spec.id, **spec.options).per_view),
                          **{c: s.get(c, np.nan) for c in SUMMARY_COLUMNS},
                          "worst_frame": s.get("worst_frame"), "bytes_per_texel": s.get("bytes_per_texel"),
-                         "frame_ms": 1e3 * s["frame_time_s"] if s.get("frame_time_s") is not None else np.nan})
+                         "ms_per_frame": 1e3 * s["frame_time_s"] if s.get("frame_time_s") is not None else np.nan})
         frame_rows += [{"material": mname, **r} for r in value["per_frame"]]
         info[mname] = {**value["info"], "grid": value["grid"], "frames": value["frames"]}
         _figure(ctx, mname, value, grid, labels)
