@@ -49,7 +49,7 @@ def add_arguments(p) -> None:
     p.add_argument("--filter", default="bilinear", choices=["bilinear", "nearest"],
                    help="texel filter: the model's outputs at the 4 nearest texels blended bilinearly (default), or "
                         "the one nearest texel")
-    p.add_argument("--dtype", default="f32", choices=["f32", "f16"])
+    p.add_argument("--dtype", default="f32", choices=["f32", "f16", "u8"])
     p.add_argument("--device", default="gl", choices=["gl", "cpu"])
     p.add_argument("--index", default=None, help="index texture from `btfbench synthesize`")
     p.add_argument("-o", "--output", required=True)

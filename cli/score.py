@@ -6,7 +6,9 @@ FIT is a fit folder (:func:`btfbench.models.load_fit`) or a ``.ptm`` file
 Besides the mean |dY| it holds the tail errors over the same samples: ``p99_abs_luminance_error``,
 ``max_abs_luminance_error`` and ``frac_abs_luminance_error_over_0.1``.
 ``--lights heldout`` scores the lights a fit made with ``btfbench fit --holdout`` (:mod:`btfbench.cli.fit`)
-held out.  Bad input raises exactly one error that :func:`btfbench.cli.main` prints
+held out.  ``--precision f16|u8`` scores what the shader sees at that texture storage
+(:func:`btfbench.gpu.storage.stored_fit`: half floats, or 8-bit codes with a scale and offset per channel); the
+output's ``precision`` says which was scored.  Bad input raises exactly one error that :func:`btfbench.cli.main` prints
 (BTFFormatError / ValueError / FileExistsError / FileNotFoundError).  A native store's content hash is checked
 first (:func:`btfbench.cli.checks.open_data`; ``--no-verify`` skips it), so changed data is an error, not a
 silently different score.
@@ -28,6 +30,11 @@ def add_arguments(p) -> None:
                    help="which lights to score (a fit made with --holdout records its held-out lights)")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
+    from btfbench.models.spec import PRECISIONS
+
+    p.add_argument("--precision", default="f32", choices=list(PRECISIONS),
+                   help="score the parameters as the shader stores them: f32 (as fitted), f16 or u8 (8-bit with a "
+                        "scale and offset per channel, where the model supports it)")
     from btfbench.cli.checks import add_allow_subset
 
     add_allow_subset(p)
@@ -57,8 +64,15 @@ def run(args) -> int:
     from btfbench.fitting.evaluation import score
 
     fit = load_fit(args.fit)
+    if args.precision != "f32":
+        from btfbench.gpu.storage import check_precision, stored_fit
+        from btfbench.models import model_of
+
+        check_precision(model_of(fit), args.precision)   # before the data is read
     btf = open_data(args.data, verify=not args.no_verify, allow_subset=args.allow_subset)
-    result = json_safe(score(btf, fit, lights=args.lights))
+    if args.precision != "f32":
+        fit = stored_fit(fit, args.precision)
+    result = json_safe(dict(score(btf, fit, lights=args.lights), precision=args.precision))
     if args.json:
         print(json.dumps(result, indent=1))
         return 0

@@ -56,7 +56,7 @@ def add_arguments(p) -> None:
     p.add_argument("--exposure", type=float_range(0.0, 1e6), default=1.0, help="linear scale before the sRGB encoding")
     p.add_argument("--tiling", type=float_range(0.0, MAX_TILING), default=1.0,
                    help=f"texture repeats across the object, in (0, {MAX_TILING:g}]")
-    p.add_argument("--dtype", default="f32", choices=["f32", "f16"], help="parameter texture storage")
+    p.add_argument("--dtype", default="f32", choices=["f32", "f16", "u8"], help="parameter texture storage")
     p.add_argument("--diff", type=int_range(1, 1 << 20), default=None, metavar="K",
                    help="heat map of every other panel's sRGB difference against the K-th FIT (1-based)")
     p.add_argument("--heat-range", type=positive_float, default=0.1,

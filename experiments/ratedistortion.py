@@ -5,8 +5,9 @@ A model's size is what a renderer must hold for it, split into what grows with t
 * per-texel parameters (per texel and field for per-view models, the average colour included), stored at a
   precision: ``float32`` (4 bytes), ``float16`` (2 bytes) or ``uint8`` (1 byte: 8-bit textures with a scale and
   an offset per parameter channel, the paper's 8-bit storage);
-* everything shared by the texels: bases, decoders, per-view tables (stored at the same precision), and for
-  ``uint8`` the quantisation tables (a float32 scale and offset per parameter channel and field).
+* everything shared by the texels: bases, decoders, per-view tables (stored at the same precision, float16 for
+  ``uint8``: :mod:`btfbench.gpu.storage` keeps them half), and for ``uint8`` the quantisation tables (a float32
+  scale and offset per parameter channel and field).
 
 The shared part is amortised over the texels of the texture it serves, so the same fit costs fewer bytes per
 texel on a larger texture; :func:`storage_bytes` gives the figure at the material's own size and at 256 x 256
@@ -83,7 +84,7 @@ def storage_bytes(model, height: int, width: int, n_views: int, n_lights: int,
     channels = int(model.param_count(n_lights))
     per_texel = float(channels * fields * item)
     shared_values = sum(int(np.prod(s)) for s in model.shared_shapes(n_lights).values()) * fields
-    shared = float(shared_values * item)
+    shared = float(shared_values * (PRECISIONS["float16"] if precision == "uint8" else item))
     if precision == "uint8":
         shared += float(channels * fields * _QUANT_ENTRY)
     texels = int(height) * int(width)

@@ -160,19 +160,35 @@ def bytes_per_texel(spec: ModelSpec, btf) -> float:
     return model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights) / (btf.height * btf.width)
 
 
-def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag=""):
+def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, lights=None, tag="",
+              precision: str = "f32"):
     """:func:`btfbench.fitting.evaluation.score` of ``fit`` on ``btf`` (on the ``lights`` mask if given), cached.
 
+    ``precision``: the texture storage scored (``f32``, ``f16``, ``u8``): the fit as the shader stores it
+    (:func:`btfbench.gpu.storage.stored_fit`); part of the cache key except for ``f32``.
     Its record in ``records.jsonl`` carries the metric values (:data:`btfbench.fitting.evaluation.METRIC_KEYS`).
     """
     from btfbench.fitting.evaluation import METRIC_KEYS, score  # lazy: imports jax
 
     lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
+    if precision != "f32":
+        from btfbench.gpu.storage import check_precision
+        from btfbench.models import model_of
+
+        check_precision(model_of(fit), precision)
 
     def compute():
-        return dict(score(btf, fit, lights=None if lights is None else np.flatnonzero(lights)))
+        scored = fit
+        if precision != "f32":
+            from btfbench.gpu.storage import stored_fit
 
-    res = ctx.store.step("score", {"fit": key, "lights": lights_key}, compute,
+            scored = stored_fit(fit, precision)
+        return dict(score(btf, scored, lights=None if lights is None else np.flatnonzero(lights)))
+
+    step_key = {"fit": key, "lights": lights_key}
+    if precision != "f32":
+        step_key["precision"] = precision
+    res = ctx.store.step("score", step_key, compute,
                          labels={"material": material, "model": fit.model_id, "label": label, "tag": tag,
                                  "data_hash": btf.content_hash}, record_keys=METRIC_KEYS)
     if res.get("error"):

@@ -28,7 +28,8 @@ import numpy as np
 from btfbench.data.directions import nearest4
 
 from btfbench.gpu.cubemap import cube_lookup, interpolation_cubemaps
-from btfbench.gpu.packing import render_model, to_storage
+from btfbench.gpu.packing import render_model
+from btfbench.gpu.storage import stored_fit
 from btfbench.gpu.scene import (TORUS_RADII, Camera, Light, image_size, sphere_position, tiling_pair,
                                 torus_position)
 from btfbench.data.lightsets import light_sampling_of
@@ -281,8 +282,9 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     (:func:`btfbench.gpu.cubemap.cube_lookup`, a CPU model of the NEAREST sampler), which isolates the shader's
     arithmetic from the cube-map discretisation in parity tests.
 
-    ``dtype``: parameters are rounded to the texture storage precision first (f16 renders compare with the
-    GL f16 textures); arithmetic is float64.
+    ``dtype``: the storage precision (``f32`` | ``f16`` | ``u8``): the fit is first turned into what the
+    shader's textures hold (:func:`btfbench.gpu.storage.stored_fit`: rounded to half, or dequantised from its
+    8-bit codes exactly as the shader does); arithmetic is float64.
     """
     model = render_model(fit)
     evaluate = _EVALUATE.get(fit.model_id, _luminance_model)
@@ -290,7 +292,8 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
     out = np.zeros(mask.shape + (3,), np.float32)
     if not mask.any():
         return out
-    p = {k: to_storage(a, dtype).astype(np.float64) for k, a in fit.params.items() if k != "light_dirs"}
+    stored = stored_fit(fit, dtype)                                     # what the shader's textures hold
+    p = {k: np.asarray(a, np.float64) for k, a in stored.params.items() if k != "light_dirs"}
     pos = np.asarray(gbuffer["position"], np.float64)[mask]
     n = _unit(np.asarray(gbuffer["normal"], np.float64)[mask])
     t = np.asarray(gbuffer["tangent"], np.float64)[mask]
@@ -327,7 +330,7 @@ def shade(fit, gbuffer: dict, camera: Camera, lights: list[Light], tiling: float
         ids, wv = _neighbours(fit.view_sampling, v, cube_resolution)                       # [P, 4]
     else:
         ids, wv = np.zeros((len(pos), 1), np.int64), np.ones((len(pos), 1))
-    colour = None if model.rgb_native else to_storage(fit.colour, dtype).astype(np.float64)
+    colour = None if model.rgb_native else np.asarray(stored.colour, np.float64)
     radiance = np.zeros((len(pos), 3))
     for k in range(rows.shape[1]):                                       # the model's radiance per texel tap
         row, col = rows[:, k], cols[:, k]

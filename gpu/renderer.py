@@ -33,7 +33,10 @@ FILTERS = {"nearest": 0, "bilinear": 1}
 
 # Texture units of the shading program.
 _UNITS = {"u_params": 0, "u_colour": 1, "u_view_a": 2, "u_view_b": 3, "u_light_a": 4, "u_light_b": 5,
-          "u_shared": 6, "u_index": 7}
+          "u_shared": 6, "u_index": 7, "u_quant": 8}
+
+#: moderngl texture dtype of each stored numpy dtype (uint8: UNORM, read as code / 255).
+_GL_DTYPES = {np.dtype(np.float32): "f4", np.dtype(np.float16): "f2", np.dtype(np.uint8): "f1"}
 
 
 def plane_view_projection() -> np.ndarray:
@@ -65,7 +68,8 @@ def check_filter(filter: str) -> str:
 class GLRenderer:
     """Textures and programs of one fit on the shared GL context.
 
-    ``fit``: a :class:`btfbench.data.fit.Fit` of a registered model; ``dtype``: texture storage ``f32`` | ``f16``;
+    ``fit``: a :class:`btfbench.data.fit.Fit` of a registered model; ``dtype``: texture storage ``f32`` | ``f16`` |
+    ``u8`` (:mod:`btfbench.gpu.storage`);
     ``cube_resolution``: texels per face of the view/light interpolation cube maps; ``index``: optional
     index texture ``[H', W', 2]`` (int, (row, column) into the sample) for synthesised textures.
     """
@@ -77,14 +81,16 @@ class GLRenderer:
         self.cube_resolution = int(cube_resolution)
         self.packed: PackedFit = pack_fit(fit, dtype)
         self._objects = []
-        dt = "f2" if dtype == "f16" else "f4"
         p = self.packed
-        self.textures = {"u_params": self._array(p.params, dt)}
+        self.textures = {"u_params": self._array(p.params, _GL_DTYPES[np.dtype(p.params.dtype)])}
         if p.colour is not None:
-            self.textures["u_colour"] = self._array(p.colour, dt)
+            self.textures["u_colour"] = self._array(p.colour, _GL_DTYPES[p.colour.dtype])
         if p.shared is not None:
             rows, cols, comps = p.shared.shape
-            self.textures["u_shared"] = self._texture((cols, rows), comps, p.shared, dt)
+            self.textures["u_shared"] = self._texture((cols, rows), comps, p.shared, _GL_DTYPES[p.shared.dtype])
+        if p.quant is not None:
+            rows, cols, comps = p.quant.shape
+            self.textures["u_quant"] = self._texture((cols, rows), comps, p.quant, "f4")
         view_maps = interpolation_cubemaps(fit.view_sampling, self.cube_resolution)
         self.textures["u_view_a"], self.textures["u_view_b"] = (self._cube(m) for m in view_maps)
         if p.defines.get("LIGHT_INTERP"):
@@ -97,7 +103,8 @@ class GLRenderer:
         self.texture_bytes = int(p.nbytes + sum(m.nbytes for m in view_maps)
                                  + (sum(m.nbytes for m in light_maps) if p.defines.get("LIGHT_INTERP") else 0)
                                  + (idx.nbytes if index is not None else 0))
-        """Bytes of all textures: parameters, colour, shared arrays, cube maps (float32), index."""
+        """Bytes of all textures: parameters, colour, shared arrays, quantisation table, cube maps (float32),
+        index."""
         self._programs = {}
         self.program = self._shading_program(1)
         self.gbuffer_program = self._keep(build_program(ctx, "btf.vert.glsl", "gbuffer.frag.glsl"))

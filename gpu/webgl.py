@@ -229,9 +229,10 @@ class _Blobs:
 
     def add(self, stem: str, array: np.ndarray) -> str:
         a = np.ascontiguousarray(array)
-        kind = {np.dtype(np.float32): "f32", np.dtype(np.float16): "f16", np.dtype(np.uint32): "u32"}.get(a.dtype)
+        kind = {np.dtype(np.float32): "f32", np.dtype(np.float16): "f16", np.dtype(np.uint32): "u32",
+                np.dtype(np.uint8): "u8"}.get(a.dtype)
         if kind is None:
-            raise TypeError(f"blob {stem}: dtype {a.dtype} is not float32, float16 or uint32")
+            raise TypeError(f"blob {stem}: dtype {a.dtype} is not float32, float16, uint32 or uint8")
         a = a.astype(a.dtype.newbyteorder("<"), copy=False)
         digest = hashlib.blake2b(a.tobytes(), digest_size=12).hexdigest() + kind + str(a.shape)
         if digest in self._by_hash:
@@ -252,6 +253,8 @@ def _fit_entry(fit, label: str, dtype: str, cube_resolution: int, blobs: _Blobs,
         textures["u_colour"] = {"kind": "array", "blob": blobs.add(f"fit{index}-colour", packed.colour)}
     if packed.shared is not None:
         textures["u_shared"] = {"kind": "2d", "blob": blobs.add(f"fit{index}-shared", packed.shared)}
+    if packed.quant is not None:            # u8 storage: the scale/offset table (gpu/storage.py)
+        textures["u_quant"] = {"kind": "2d", "blob": blobs.add(f"fit{index}-quant", packed.quant)}
     views = blobs.add("cube-views", interpolation_cubemaps(fit.view_sampling, cube_resolution))
     textures["u_view_a"] = {"kind": "cube", "blob": views, "map": 0}
     textures["u_view_b"] = {"kind": "cube", "blob": views, "map": 1}
@@ -275,7 +278,7 @@ def build_page(fits, out_dir, *, labels=None, dtype: str = "f32", cube_resolutio
                state: ViewState | None = None, title: str = "btfbench viewer", filter: str = "bilinear") -> Path:
     """Write the viewer page of ``fits`` (:class:`btfbench.data.fit.Fit` s) into the existing folder ``out_dir``.
 
-    ``labels``: one name per fit (default: the model ids); ``dtype``: parameter texture storage ``f32`` | ``f16``;
+    ``labels``: one name per fit (default: the model ids); ``dtype``: parameter texture storage ``f32`` | ``f16`` | ``u8``;
     ``cube_resolution``: texels per cube-map face (the desktop renderer's default 128, so frames match
     ``btfbench render``); ``embed``: blobs as base64 scripts (works from ``file://``), else ``.bin`` files for
     :func:`serve`; ``state``: the initial frame (default: the fits side by side, up to :data:`MAX_PANELS`);

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from btfbench.models.spec import ModelSpec, Option
+from btfbench.models.spec import PRECISIONS, ModelSpec, Option
 
 __all__ = ["SPEC", "LM_DEFAULTS", "PEAK_MAX", "PEAK_REFERENCES", "CV_FOLDS", "SELECTIONS", "N_MIN"]
 
@@ -21,6 +21,8 @@ LM_DEFAULTS = {"solver": "batched", "tol": 1e-4, "damping": 1e-4, "refill": "dev
 
 SPEC = ModelSpec(
     id="klobe",
+    precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
+    log_storage={"lobes": (3,)},  # the lobe exponents n: log2 at u8
     summary="sum of k cosine-power lobes per reflectance field and texel (the paper's model)",
     citation=("J. Meseth, G. Mueller, R. Klein, 'Preserving Realism in Real-Time Rendering of "
               "Bidirectional Texture Functions', OpenSG Symposium 2003, eq. 1"),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from btfbench.models.spec import ModelSpec, Option
+from btfbench.models.spec import PRECISIONS, ModelSpec, Option
 
 __all__ = ["SPEC", "MAX_LOBES"]
 
@@ -11,6 +11,8 @@ MAX_LOBES = 7
 
 SPEC = ModelSpec(
     id="lafortune",
+    precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
+    log_storage={"lobes": (4,)},  # the lobe exponents n: log2 at u8
     summary="generalized cosine lobes plus a diffuse term, one set per texel for all views and lights",
     citation=("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial Bi-directional "
               "Reflectance Distribution Functions', Graphics Hardware 2002; E. P. F. Lafortune, S.-C. Foo, "

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from btfbench.models.spec import ModelSpec, Option
+from btfbench.models.spec import PRECISIONS, ModelSpec, Option
 
 __all__ = ["SPEC"]
 
 SPEC = ModelSpec(
     id="neural",
+    precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
     summary="per-texel latent codes and one ReLU decoder shared by the material",
     citation=("G. Rainer, W. Jakob, A. Ghosh, T. Weyrich, 'Neural BTF Compression and Interpolation', Computer "
               "Graphics Forum (Eurographics) 38(2), 2019 (per-texel latent code, one decoder MLP shared by the "

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from btfbench.models.spec import ModelSpec, Option
+from btfbench.models.spec import PRECISIONS, ModelSpec, Option
 
 __all__ = ["SPEC"]
 
 SPEC = ModelSpec(
     id="pca",
+    precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
     summary="per-view principal component basis of the luminance reflectance field",
     citation=("M. Sattler, R. Sarlette, R. Klein, 'Efficient and Realistic Visualization of Cloth', "
               "Eurographics Symposium on Rendering 2003 (per-view PCA of the BTF)"),

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from btfbench.models.spec import ModelSpec
+from btfbench.models.spec import PRECISIONS, ModelSpec
 
 __all__ = ["SPEC"]
 
 SPEC = ModelSpec(
     id="ptm",
+    precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
     summary="polynomial texture map per view: biquadratic in the projected light direction (no size knob)",
     citation="T. Malzbender, D. Gelb, H. Wolters, 'Polynomial Texture Maps', SIGGRAPH 2001, pp. 519-528",
     class_path="btfbench.models.ptm:PTM",

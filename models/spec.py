@@ -23,15 +23,18 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["BUILTIN", "KINDS", "PRECISIONS", "ModelSpec", "Option", "builtin_specs", "spec_from_class"]
+__all__ = ["BUILTIN", "KINDS", "PRECISIONS", "FLOAT_PRECISIONS", "ModelSpec", "Option", "builtin_specs", "spec_from_class"]
 
 #: The built-in models, in registration order: each has ``btfbench.models.<id>_spec.SPEC``.
 BUILTIN = ("klobe", "lafortune", "neural", "pca", "ptm", "raw")
 
 #: Option kinds and the Python values each accepts (``bool`` is no ``int`` here; ``any``: not checked).
 KINDS = ("int", "float", "bool", "str", "any")
-#: Texture storage precisions of the renderers (:func:`btfbench.gpu.packing.numpy_dtype`).
-PRECISIONS = ("f32", "f16")
+#: Texture storage precisions of the renderers (:mod:`btfbench.gpu.storage`): float32, float16 and 8-bit (a scale
+#: and offset per parameter channel; a model's hook must read parameters through ``param_fetch``).
+PRECISIONS = ("f32", "f16", "u8")
+#: The precisions a spec supports unless it lists its own.
+FLOAT_PRECISIONS = ("f32", "f16")
 
 
 def _is_int(value) -> bool:
@@ -143,11 +146,14 @@ class ModelSpec:
     per_view: bool
     layout: str
     options: tuple[Option, ...] = ()
-    precisions: tuple[str, ...] = PRECISIONS
+    precisions: tuple[str, ...] = FLOAT_PRECISIONS
     shader: Any = None
     couples_texels: bool = False
     lm_defaults: dict = field(default_factory=dict)
     summary: str = ""
+    #: ``u8`` storage: per-texel array -> indices along its last axis quantised as log2 (exponents spanning
+    #: decades, :mod:`btfbench.gpu.storage`), e.g. ``{"lobes": (3,)}``.
+    log_storage: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if not self.id:

@@ -16,6 +16,7 @@
 //
 // Build-time defines (gpu/packing.py): MODEL (hook file models/{MODEL}.glsl), PER_VIEW, PARAM_GROUPS,
 // N_LIGHT_SAMPLES, LIGHT_INTERP, RGB_NATIVE, USE_INDEX, N_LIGHTS and the hook's own (LOBES, COMPONENTS...);
+// PARAM_QUANT, QUANT_COLOUR (8-bit storage: hooks read parameters through param_fetch, which dequantises);
 // TEXEL_FILTER (frame.glsl: 0 nearest texel, 1 the model's outputs at the 4 nearest texels blended bilinearly).
 // N_LIGHTS is compiled in (one program per light count): a loop bounded by a uniform runs ~4x slower
 // on llvmpipe than the unrolled constant loop.
@@ -27,6 +28,9 @@
 #endif
 #ifndef USE_INDEX
 #define USE_INDEX 0
+#endif
+#ifndef PARAM_QUANT
+#define PARAM_QUANT 0
 #endif
 
 in vec3 f_position;
@@ -51,6 +55,38 @@ uniform vec3 u_view_dir;
 uniform vec3 u_eye;
 uniform vec4 u_light_pos[N_LIGHTS];   // w = 0: direction towards the light; w = 1: position
 uniform vec3 u_light_rgb[N_LIGHTS];
+
+#if PARAM_QUANT
+// 8-bit storage (gpu/storage.py): UNORM codes c / 255, value = code * |scale| + offset, then exp2 where the
+// scale is negative (a channel stored as log2).  Column = parameter layer, or QUANT_COLOUR + field for the
+// colour; row 0 the scale, row 1 the offset.
+uniform sampler2D u_quant;
+
+vec4 dequantise(vec4 code, int column) {
+    vec4 scale = texelFetch(u_quant, ivec2(column, 0), 0);
+    vec4 x = code * abs(scale) + texelFetch(u_quant, ivec2(column, 1), 0);
+    return mix(x, exp2(x), lessThan(scale, vec4(0.0)));
+}
+#endif
+
+// A parameter texel as the model's hook reads it (layer = field * PARAM_GROUPS + g), in every precision.
+vec4 param_fetch(ivec3 c) {
+#if PARAM_QUANT
+    return dequantise(texelFetch(u_params, c, 0), c.z);
+#else
+    return texelFetch(u_params, c, 0);
+#endif
+}
+
+#if !RGB_NATIVE
+vec3 colour_fetch(ivec3 c) {
+#if PARAM_QUANT
+    return dequantise(texelFetch(u_colour, c, 0), QUANT_COLOUR + c.z).rgb;
+#else
+    return texelFetch(u_colour, c, 0).rgb;
+#endif
+}
+#endif
 
 #include "frame.glsl"
 #include "view_interp.glsl"
@@ -119,7 +155,7 @@ void main() {
 #endif
             }
 #if !RGB_NATIVE
-            tap_sum *= texelFetch(u_colour, ivec3(taps[t], field), 0).rgb;
+            tap_sum *= colour_fetch(ivec3(taps[t], field));
 #endif
             field_sum += tap_w[t] * tap_sum;
         }

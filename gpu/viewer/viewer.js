@@ -160,7 +160,7 @@
     return bytes.buffer;
   }
 
-  const TYPED = { f32: Float32Array, f16: Uint16Array, u32: Uint32Array };
+  const TYPED = { f32: Float32Array, f16: Uint16Array, u32: Uint32Array, u8: Uint8Array };
   const blobCache = new Map();
 
   async function blob(name) {
@@ -204,10 +204,11 @@
   }
 
   function makeTexture(spec, data, mapIndex) {
-    const f16 = spec.dtype === 'f16';
-    const type = f16 ? gl.HALF_FLOAT : gl.FLOAT;
+    const f16 = spec.dtype === 'f16', u8 = spec.dtype === 'u8';   // u8: UNORM, read as code / 255
+    const type = f16 ? gl.HALF_FLOAT : u8 ? gl.UNSIGNED_BYTE : gl.FLOAT;
     const formats = [null, gl.RED, gl.RG, gl.RGB, gl.RGBA];
-    const internals = f16 ? [null, gl.R16F, gl.RG16F, gl.RGB16F, gl.RGBA16F] : [null, gl.R32F, gl.RG32F, gl.RGB32F, gl.RGBA32F];
+    const internals = f16 ? [null, gl.R16F, gl.RG16F, gl.RGB16F, gl.RGBA16F]
+      : u8 ? [null, gl.R8, gl.RG8, gl.RGB8, gl.RGBA8] : [null, gl.R32F, gl.RG32F, gl.RGB32F, gl.RGBA32F];
     const tex = gl.createTexture();
     let target;
     if (spec.kind === 'array') {     // [layers, h, w, C]

@@ -5,7 +5,7 @@
 vec4 klobe_lobes[LOBES];
 
 void model_load(int field, ivec2 texel) {
-    for (int i = 0; i < LOBES; ++i) klobe_lobes[i] = texelFetch(u_params, ivec3(texel, field * LOBES + i), 0);
+    for (int i = 0; i < LOBES; ++i) klobe_lobes[i] = param_fetch(ivec3(texel, field * LOBES + i));
 }
 
 float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {

@@ -13,7 +13,7 @@ vec4 laf_groups[PARAM_GROUPS];
 float laf_param(int f) { return laf_groups[f >> 2][f & 3]; }
 
 void model_load(int field, ivec2 texel) {
-    for (int g = 0; g < PARAM_GROUPS; ++g) laf_groups[g] = texelFetch(u_params, ivec3(texel, g), 0);
+    for (int g = 0; g < PARAM_GROUPS; ++g) laf_groups[g] = param_fetch(ivec3(texel, g));
 }
 
 float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {

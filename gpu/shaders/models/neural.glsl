@@ -18,7 +18,7 @@ vec4 nn_w(int row, int g) { return texelFetch(u_shared, ivec2(g, row), 0); }
 
 void model_load(int field, ivec2 texel) {
     vec4 z[PARAM_GROUPS];
-    for (int q = 0; q < PARAM_GROUPS; ++q) z[q] = texelFetch(u_params, ivec3(texel, field * PARAM_GROUPS + q), 0);
+    for (int q = 0; q < PARAM_GROUPS; ++q) z[q] = param_fetch(ivec3(texel, field * PARAM_GROUPS + q));
     for (int g = 0; g < HIDDEN_GROUPS; ++g) {
         vec4 acc = nn_w(NN_FIRST_BIAS, g);
         for (int i = 0; i < LATENT; ++i) acc += z[i >> 2][i & 3] * nn_w(i, g);

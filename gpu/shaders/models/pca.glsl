@@ -10,7 +10,7 @@ int pca_field;
 void model_load(int field, ivec2 texel) {
     pca_field = field;
     for (int g = 0; g < PARAM_GROUPS; ++g)
-        pca_weights[g] = texelFetch(u_params, ivec3(texel, field * PARAM_GROUPS + g), 0);
+        pca_weights[g] = param_fetch(ivec3(texel, field * PARAM_GROUPS + g));
 }
 
 float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {

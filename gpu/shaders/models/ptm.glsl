@@ -4,8 +4,8 @@ vec4 ptm_a;
 vec2 ptm_b;
 
 void model_load(int field, ivec2 texel) {
-    ptm_a = texelFetch(u_params, ivec3(texel, field * 2), 0);
-    ptm_b = texelFetch(u_params, ivec3(texel, field * 2 + 1), 0).xy;
+    ptm_a = param_fetch(ivec3(texel, field * 2));
+    ptm_b = param_fetch(ivec3(texel, field * 2 + 1)).xy;
 }
 
 float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {

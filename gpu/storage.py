@@ -1,0 +1,196 @@
+"""Storage precisions of a fit's textures, and the fit the shader sees at each (what every score is taken on).
+
+The precisions (:data:`btfbench.models.spec.PRECISIONS`):
+
+* ``f32``: float32 textures, the fit as it is.
+* ``f16``: float16 textures; every stored array rounded to half (clipped to +-65504 first).
+* ``u8``: 8-bit UNORM textures for the per-texel parameters and the average colour, with a float32 scale and
+  offset per *parameter channel*: one scalar of a per-texel array's trailing shape, per field of a per-view
+  model (``klobe``: lobe i's a, b, c and n, each in every view), and per colour channel and field.  Per channel
+  with ``lo``, ``hi`` its minimum and maximum over the texels (float64)::
+
+      scale  = float32(hi - lo),   offset = float32(lo)
+      code   = rint((x - offset) / scale * 255)  clipped to 0..255 (round half to even; 0 where scale = 0)
+      value  = float32(code) / 255 * scale + offset      (float32, as the shader's UNORM fetch times scale plus offset)
+
+  so a value comes back within half a step, ``scale / 510``, plus float32 rounding.  The channels a model lists
+  in its spec's :attr:`~btfbench.models.spec.ModelSpec.log_storage` (lobe exponents, which span decades and whose error matters
+  relative to their size: a lobe ``d^n`` moves by at most ``dn / (e n)``) are quantised as ``log2 x`` and read
+  back as ``exp2(value)`` -- when every value of the channel is > 0 and not all equal, else linearly.  The
+  table holds two float32 per channel, the offset and the scale, the scale stored negated for a log2 channel
+  (a constant channel, scale 0, is always linear); these 8 bytes per channel and field are what
+  :func:`btfbench.experiments.ratedistortion.storage_bytes` counts as shared bytes.  Shared arrays (a PCA basis and mean, a neural decoder, per-view tables) are not
+  channels of a texel and stay float16 at ``u8``: a decoder's weights have no per-channel range to share.
+
+A model supports ``u8`` when its spec lists it (:attr:`btfbench.models.spec.ModelSpec.precisions`): its GLSL hook
+reads parameters through ``param_fetch`` (``gpu/shaders/btf.frag.glsl`` dequantises there, the one place) and
+its :meth:`~btfbench.models.base.Model.gpu_layout` puts each parameter scalar in one texture channel, so the
+tables follow the parameters through it.  ``raw`` (a light atlas, many lights per channel) stays float.
+
+:func:`stored_fit` is the fit of what the shader sees at a precision, in the fit's own layout: the CPU reference
+(:mod:`btfbench.gpu.reference`) renders it and ``btfbench score --precision`` scores it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from btfbench.data.lightsets import light_sampling_of
+from btfbench.models import model_of
+from btfbench.models.spec import PRECISIONS
+
+__all__ = ["PRECISIONS", "Quantised", "QuantisedFit", "check_precision", "quantise", "quantise_fit",
+           "stored_fit", "half"]
+
+#: Largest code of an 8-bit UNORM texel (the shader's fetch returns ``code / 255``).
+CODE_MAX = 255
+
+
+def half(a) -> np.ndarray:
+    """``a`` rounded to float16, clipped to +-65504 first (an out-of-range value becomes the largest half float,
+    not Inf, which would turn a lobe into NaN)."""
+    return np.clip(np.asarray(a, np.float32), -65504.0, 65504.0).astype(np.float16)
+
+
+@dataclass(frozen=True)
+class Quantised:
+    """The 8-bit form of one per-texel array (module docstring).
+
+    ``codes``: uint8 ``[F, H, W, *shape]`` (F fields; 1 for a per-texel model); ``scale``, ``offset``: float32
+    ``[F, *shape]``; ``log``: bool ``[F, *shape]``, True where the channel is stored as log2.
+    """
+
+    codes: np.ndarray
+    scale: np.ndarray
+    offset: np.ndarray
+    log: np.ndarray
+
+    def values(self) -> np.ndarray:
+        """The dequantised values ``[F, H, W, *shape]`` float32, exactly as the shader computes them."""
+        t = self.codes.astype(np.float32) / np.float32(CODE_MAX)
+        x = t * self.scale[:, None, None] + self.offset[:, None, None]
+        with np.errstate(over="ignore"):
+            return np.where(self.log[:, None, None], np.exp2(x), x).astype(np.float32)
+
+    def table(self) -> np.ndarray:
+        """``[2, F, *shape]`` float32 as the shader reads it: the scale (negated for a log2 channel) and the
+        offset."""
+        return np.stack([np.where(self.log, -self.scale, self.scale), self.offset]).astype(np.float32)
+
+
+def quantise(a, log=None, name: str = "array") -> Quantised:
+    """Quantise ``a`` ``[F, H, W, *shape]`` to 8 bits per channel (one channel per field and trailing index).
+
+    ``log``: bool ``[*shape]`` (or None): channels to quantise as log2 where all their values are > 0.
+    ``ValueError`` naming ``name`` for a non-finite value.
+    """
+    x = np.asarray(a, np.float64)
+    if x.ndim < 3:
+        raise ValueError(f"cannot quantise {name}: need [fields, H, W, ...], got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"cannot quantise {name}: it holds non-finite values")
+    want = np.zeros(x.shape[3:], bool) if log is None else np.broadcast_to(np.asarray(log, bool), x.shape[3:])
+    use_log = want[None] & (x.min(axis=(1, 2)) > 0) & (x.max(axis=(1, 2)) > x.min(axis=(1, 2)))   # [F, *shape]
+    with np.errstate(divide="ignore"):
+        y = np.where(use_log[:, None, None], np.log2(np.where(x > 0, x, 1.0)), x)
+    lo, hi = y.min(axis=(1, 2)), y.max(axis=(1, 2))
+    scale = (hi - lo).astype(np.float32)
+    offset = lo.astype(np.float32)
+    s = scale.astype(np.float64)[:, None, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(s > 0, (y - offset.astype(np.float64)[:, None, None]) / np.where(s > 0, s, 1.0), 0.0)
+    codes = np.clip(np.rint(t * CODE_MAX), 0, CODE_MAX).astype(np.uint8)
+    return Quantised(codes, scale, offset, use_log)
+
+
+def check_precision(model, precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS` and ``model`` (a model instance) supports it; else one
+    ``ValueError`` naming the model and what it supports."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown storage precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    spec = getattr(model, "spec", None)
+    supported = tuple(spec.precisions) if spec is not None else ("f32", "f16")
+    if precision not in supported:
+        raise ValueError(f"model {model.id} has no {precision} storage; it stores {', '.join(supported)}")
+    return precision
+
+
+@dataclass(frozen=True)
+class QuantisedFit:
+    """The 8-bit form of a fit: :class:`Quantised` per per-texel array (``params``, fit order) and for the
+    colour (``None`` for RGB-native models); ``fields``: F; ``per_view``: the fit's layout."""
+
+    params: dict
+    colour: Quantised | None
+    fields: int
+    per_view: bool
+
+    def fit_layout(self, q: np.ndarray) -> np.ndarray:
+        """An ``[F, H, W, ...]`` array of this form in the fit's layout (per-texel models drop F)."""
+        return q if self.per_view else q[0]
+
+    @property
+    def table_bytes(self) -> int:
+        """Bytes of the quantisation tables (2 float32 per channel and field)."""
+        return int(sum(2 * 4 * p.scale.size for p in self.parts()))
+
+    def parts(self) -> list:
+        """The :class:`Quantised` arrays: the parameters, then the colour."""
+        return list(self.params.values()) + ([self.colour] if self.colour is not None else [])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the 8-bit form: the codes (one byte per value) and the tables."""
+        return int(sum(p.codes.nbytes for p in self.parts())) + self.table_bytes
+
+
+def _per_texel_names(model, fit) -> list[str]:
+    return list(model.param_shapes(len(light_sampling_of(fit))))
+
+
+def quantise_fit(fit) -> QuantisedFit:
+    """The ``u8`` form of ``fit`` (module docstring); ``ValueError`` when its model has no ``u8`` storage."""
+    model = model_of(fit)
+    check_precision(model, "u8")
+    per_view = bool(fit.per_view)
+    lead = (lambda a: a) if per_view else (lambda a: a[None])
+    log_channels = dict(getattr(model.spec, "log_storage", None) or {})
+    params = {}
+    for name in _per_texel_names(model, fit):
+        a = lead(np.asarray(fit.params[name], np.float32))
+        mask = np.zeros(a.shape[3:], bool)
+        for index in log_channels.get(name, ()):
+            mask[..., index] = True
+        params[name] = quantise(a, mask, f"{fit.model_id} parameter {name!r}")
+    colour = None if fit.colour is None or model.rgb_native else quantise(
+        lead(np.asarray(fit.colour, np.float32)), None, f"{fit.model_id} colour")
+    return QuantisedFit(params, colour, int(fit.n_fields), per_view)
+
+
+def stored_fit(fit, precision: str = "f32"):
+    """The fit of what the shader sees at ``precision`` (a :class:`btfbench.data.fit.Fit` in the same layout,
+    float32 arrays): ``f32`` the fit itself, ``f16`` every array rounded to half, ``u8`` the per-texel
+    parameters and colour dequantised from their 8-bit codes (:func:`quantise_fit`) and the shared arrays
+    rounded to half.  ``light_dirs`` (a sampling, not a texture) is kept."""
+    model = model_of(fit)
+    check_precision(model, precision)
+    if precision == "f32":
+        return fit
+    shared_value = lambda a: half(a).astype(np.float32)  # noqa: E731  (f16 and the shared arrays at u8)
+    if precision == "f16":
+        params = {k: (v if k == "light_dirs" else shared_value(v)) for k, v in fit.params.items()}
+        colour = None if fit.colour is None else shared_value(fit.colour)
+    else:
+        q = quantise_fit(fit)
+        params = {}
+        for k, v in fit.params.items():
+            if k in q.params:
+                params[k] = q.fit_layout(q.params[k].values())
+            else:
+                params[k] = v if k == "light_dirs" else shared_value(v)
+        colour = fit.colour if q.colour is None else q.fit_layout(q.colour.values())
+    record = dict(fit.record, storage=precision)
+    return dataclasses.replace(fit, params=params, colour=colour, record=record)
