@@ -34,7 +34,7 @@ def ratio_table(ctx: RunContext) -> pd.DataFrame | None:
             continue
         pt = traced.get(name)
         rows.append({"material": name, "kind": "path traced" if pt else "height field / other",
-                     "variant": pt["variant"] if pt else "", "spp": pt["spp"] if pt else None,
+                     "variant": pt["variant"] if pt else "", "spp": str(pt["spp"]) if pt else "",
                      "klobe/PTM": err[_K2] / err[_PTM], "Lafortune/PTM": err[_LAF] / err[_PTM]})
     return pd.DataFrame(rows) if rows else None
 

@@ -24,7 +24,7 @@ def test_section_gives_the_ratios_and_the_paper_ranges():
     df = ratio_table(_ctx(True)).set_index("material")
     assert abs(df.loc["yarn_twill", "klobe/PTM"] - 0.6) < 1e-12 and abs(df.loc["corduroy", "klobe/PTM"] - 0.4) < 1e-12
     assert abs(df.loc["yarn_twill", "Lafortune/PTM"] - 2.6) < 1e-12
-    assert df.loc["yarn_twill", "kind"] == "path traced" and df.loc["yarn_twill", "spp"] == 64
+    assert df.loc["yarn_twill", "kind"] == "path traced" and df.loc["yarn_twill", "spp"] == "64"
     text = pathtraced_section(_ctx(True))
     # The paper's Table 1: k-lobe/PTM 0.64 (knitted_wool) .. 0.88 (proposte), Lafortune/PTM 1.58 .. 1.89.
     assert text.startswith("## Path-traced materials") and "k-lobe/PTM 0.64-0.88" in text
