@@ -49,7 +49,7 @@ def test_models_json_without_jax():
     assert klobe["knobs"] == ["lobes", "select"] and klobe["per_view"] is True
     lobes = next(o for o in klobe["options"] if o["name"] == "lobes")
     assert lobes["range"] == [1, 4] and lobes["sweep"] == [1, 4] and lobes["default"] == 2
-    assert klobe["precisions"] == ["f32", "f16"] and klobe["shader"].endswith("gpu/shaders/models/klobe.glsl")
+    assert klobe["precisions"] == ["f32", "f16", "u8"] and klobe["shader"].endswith("gpu/shaders/models/klobe.glsl")
     assert klobe["lm_defaults"]["solver"] == "batched"
 
 

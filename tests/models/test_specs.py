@@ -26,7 +26,7 @@ def test_spec_agrees_with_its_class(model_id):
     assert fields == spec.defaults()                       # every option, with the class's default, in order
     assert list(fields) == [o.name for o in spec.options]
     assert spec.shader_file().is_file() and spec.shader_file().name == f"{model_id}.glsl"
-    assert set(spec.precisions) <= {"f32", "f16"} and spec.precisions
+    assert set(spec.precisions) <= {"f32", "f16", "u8"} and {"f32", "f16"} <= set(spec.precisions)
     assert spec.check(spec.defaults()) == spec.defaults()
     cls(**spec.defaults())                                 # the defaults build the model
 
