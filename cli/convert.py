@@ -40,19 +40,13 @@ _SCALARS = {"half": 2, "float": 4, "double": 8}
 _COLOUR_MODELS = {"rgb": 0, "yuv": 1}
 
 
-def _positive_int(text: str) -> int:
-    from btfbench.cli.checks import int_range
-
-    return int_range(1, 1 << 20)(text)
-
-
 def add_arguments(p) -> None:
     p.add_argument("src", help="any data source btfbench reads (UBO2014 .btf, native store, UBO2003 folder, ...)")
     p.add_argument("-o", "--output", required=True, help="DST: a .npy file or a folder")
     p.add_argument("--layout", choices=["native", "npy", "ubo2003", "btf"], default=None,
                    help="output layout (default: npy for a DST ending in .npy, btf (UBO2014 DFMF) for .btf, "
                         "else a native store)")
-    p.add_argument("--components", type=_positive_int, default=None,
+    p.add_argument("--components", type=int, default=None,
                    help="UBO2014 sources: use at most K components; a .btf DST: K components per channel "
                         f"(default {BTF_DEFAULT_COMPONENTS} or the rank)")
     p.add_argument("--colour-model", choices=list(_COLOUR_MODELS), default="yuv", help=".btf DST: colour model")

@@ -63,7 +63,7 @@ def test_render_and_view_number_ranges(tmp_path, capsys, tiny_native, command, f
 def test_convert_components_must_be_positive(tmp_path, capsys, tiny_native):
     code, _, err = run_cli(capsys, "convert", tiny_native, "-o", tmp_path / "x.btf", "--components", "-2")
     assert code == 2
-    assert_one_error(err, "convert", "--components", "outside [1,")
+    assert_one_error(err, "convert", "--components must be >= 1")
 
 
 def test_solver_choices_are_the_fitting_layers():
