@@ -39,6 +39,14 @@ def ratio_table(ctx: RunContext) -> pd.DataFrame | None:
     return pd.DataFrame(rows) if rows else None
 
 
+def _display(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with the ratios as 3-decimal text (the markdown table then shows no ``nan`` for a blank spp)."""
+    out = df.copy()
+    for col in ("klobe/PTM", "Lafortune/PTM"):
+        out[col] = [f"{x:.3f}" for x in df[col]]
+    return out
+
+
 def pathtraced_section(ctx: RunContext) -> str:
     """The section's markdown ("" when the run has no path-traced material with the three Table 1 models)."""
     df = ratio_table(ctx)
@@ -51,7 +59,7 @@ def pathtraced_section(ctx: RunContext) -> str:
              "Materials path traced from 3D yarn geometry with Mitsuba 3 (translucent yarns, interreflection, an "
              "anisotropic fibre highlight; `docs/guide/mitsuba.md`) beside the height-field fabrics: Table 1's "
              "error ratios to PTM.", "",
-             df.to_markdown(index=False, floatfmt=".3f"), "",
+             _display(df).to_markdown(index=False, disable_numparse=True), "",
              f"The paper's real cloth: k-lobe/PTM {lo_k:.2f}-{hi_k:.2f}, Lafortune/PTM {lo_l:.2f}-{hi_l:.2f}.", ""]
     for kind, sub in df.groupby("kind", sort=False):
         k, lf = sub["klobe/PTM"], sub["Lafortune/PTM"]
