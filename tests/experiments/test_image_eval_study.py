@@ -109,3 +109,25 @@ def test_findings_state_the_ordering_and_what_sets_the_error():
     assert "Evaluated at the exact view instead (no view interpolation): lafortune(lobes=2) 0.1200." in text
     text = _findings(_table({"klobe(lobes=2)": 0.09, "ptm": 0.08, "lafortune(lobes=2)": 0.12, "raw": 0.01}))[0]
     assert "does NOT hold" in text and "none lies within 10 % of it" in text
+
+
+def test_measured_capture_is_refitted_on_the_training_split(tmp_path):
+    """A measured-like capture has no truth off its grid: its models are fitted again without the protocol's
+    held-out samples and scored on plane frames at held-out (view, light) pairs."""
+    import json
+
+    from btfbench.experiments.runner import run
+
+    path = tmp_path / "m.toml"
+    path.write_text('name = "m"\n[materials.flat_measured]\nsynthetic = "flat"\ntexels = 8\nmeasured = true\n'
+                    '[[models]]\nid = "ptm"\n[[models]]\nid = "raw"\n[fit]\nmax_iter = 5\n'
+                    '[image_eval]\nframes = 2\nsize = 12\n')
+    ctx = run(path, out=tmp_path / "out", sections=("table1", "image_eval"))
+    r = ctx.results.image_eval
+    info = r.info["flat_measured"]
+    assert info["data"]["truth"] == "measured" and {f["scene"] for f in info["frames"]} == {"plane"}
+    assert list(r.table["model"]) == ["ptm", "raw"] and np.all(r.table["flip_mean"] > 0)
+    records = [json.loads(x) for x in (tmp_path / "out" / "records.jsonl").read_text().splitlines()]
+    material = ctx.materials["flat_measured"].content_hash
+    train = {x["label"]: x["data_hash"] for x in records if x.get("tag") == "image_eval-train"}
+    assert set(train) == {"ptm", "raw"} and material not in train.values()
