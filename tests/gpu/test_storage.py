@@ -178,13 +178,15 @@ def test_score_precision_scores_what_the_shader_sees(tmp_path, capsys):
 # --- GL ---------------------------------------------------------------------------------------------------
 
 @pytest.mark.gl
-@pytest.mark.parametrize("model_id", U8_MODELS)
+@pytest.mark.parametrize("model_id", U8_MODELS + ("hsh",))
 def test_u8_gl_matches_the_cpu_reference(gl, model_id):
+    """Every model with u8 storage, the example plugin (its own hook, the jax reference) included."""
     from btfbench.gpu.reference import shade
     from btfbench.gpu.renderer import GLRenderer
     from btfbench.gpu.scene import Camera, Light
 
     fit = small_fit(model_id, texels=8)
+    assert "u8" in spec_of(model_id).precisions
     lights = [Light.directional(40.0, 200.0), Light.point([1.07, 2.13, 3.01], 14.0)]
     cam = Camera(50.0, 100.0)
     images = {}

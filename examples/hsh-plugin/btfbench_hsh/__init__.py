@@ -26,6 +26,7 @@ SPEC = ModelSpec(
     options=(Option("order", "int", 3, "HSH order (order^2 coefficients)", choices=(2, 3), knob=True,
                     sweep=(2, 3)),),
     shader=Path(__file__).with_name("hsh.glsl"),
+    precisions=("f32", "f16", "u8"),   # u8: the hook reads its coefficients through param_fetch
 )
 
 

@@ -5,7 +5,7 @@ vec4 hsh_c[3];
 
 void model_load(int field, ivec2 texel) {
     for (int g = 0; g < PARAM_GROUPS; ++g) {
-        hsh_c[g] = texelFetch(u_params, ivec3(texel, field * PARAM_GROUPS + g), 0);
+        hsh_c[g] = param_fetch(ivec3(texel, field * PARAM_GROUPS + g));   // any storage precision
     }
 }
 
