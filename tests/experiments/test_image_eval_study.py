@@ -13,7 +13,10 @@ from btfbench.experiments.image_eval_study import SUMMARY_COLUMNS, _findings, fl
 
 @pytest.mark.parametrize("name, frames, size", [("quick", 4, 64), ("table1", 12, 256), ("paper", 12, 256)])
 def test_shipped_configs_run_the_study(name, frames, size):
-    assert load_config(name).image_eval == {"frames": frames, "size": size}
+    cfg = load_config(name).image_eval
+    assert (cfg["frames"], cfg["size"]) == (frames, size)
+    if name == "table1":   # the clean renderings only
+        assert cfg["materials"] == ["corduroy", "knitted_wool", "proposte"]
 
 
 _MINIMAL = """name = "c"
