@@ -137,21 +137,18 @@ def _parse_direction(text: str, theta_max: float, closed: bool) -> tuple[float, 
 
 
 def direction(theta_max: float = 90.0, closed: bool = False):
-    """argparse ``type=``: ``"THETA,PHI"`` -> the same text, checked (finite, ``0 <= theta < theta_max``, or
-    ``<=`` when ``closed``).  The text is returned so the handler parses it as before."""
-    def parse(text: str) -> str:
-        _parse_direction(text, theta_max, closed)
-        return text
+    """argparse ``type=``: ``"THETA,PHI"`` (degrees) -> ``(theta, phi)``, checked (finite, ``0 <= theta <
+    theta_max``, or ``<=`` when ``closed``): the one parse of a direction; handlers receive the value."""
+    def parse(text: str) -> tuple[float, float]:
+        return _parse_direction(text, theta_max, closed)
     parse.__name__ = "direction"
     return parse
 
 
 def direction_list(theta_max: float = 90.0, closed: bool = True):
-    """argparse ``type=``: ``"T,P;T,P;..."``, each checked as :func:`direction`."""
-    def parse(text: str) -> str:
-        for part in text.split(";"):
-            _parse_direction(part.strip(), theta_max, closed)
-        return text
+    """argparse ``type=``: ``"T,P;T,P;..."`` -> ``((theta, phi), ...)``, each checked as :func:`direction`."""
+    def parse(text: str) -> tuple[tuple[float, float], ...]:
+        return tuple(_parse_direction(part.strip(), theta_max, closed) for part in text.split(";"))
     parse.__name__ = "direction list"
     return parse
 

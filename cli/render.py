@@ -100,7 +100,7 @@ def run(args) -> int:
     import numpy as np
 
     from btfbench.gpu.render import render
-    from btfbench.gpu.scene import Camera, parse_direction, parse_lights
+    from btfbench.gpu.scene import Camera, lights_from_directions
 
     from btfbench.cli.checks import check_output
     from btfbench.data.files import atomic_file
@@ -111,8 +111,8 @@ def run(args) -> int:
         check_output(args.raw, inputs=[args.fit, args.output], force=args.force, flag="--raw",
                      create_parents=False, allow_inside=True, replaces="npy")
     fit = load_renderable(args.fit, verify=not args.no_verify)
-    theta, phi = parse_direction(args.view)
-    lights = parse_lights(args.light, point=args.point_light)
+    theta, phi = args.view
+    lights = lights_from_directions(args.light, point=args.point_light)
     index = None
     if args.index:
         from btfbench.data.texsynth.indexfile import load_index

@@ -71,15 +71,13 @@ def add_arguments(p) -> None:
 
 
 def _state(args, n_fits: int):
-    from btfbench.gpu.scene import parse_direction
     from btfbench.gpu.webgl import MAX_PANELS, ViewState
 
     if args.diff is not None and args.diff > n_fits:
         raise ValueError(f"--diff {args.diff}: there are only {n_fits} FIT arguments")
     if args.screenshot and n_fits > MAX_PANELS:
         raise ValueError(f"--screenshot shows at most {MAX_PANELS} fits side by side, got {n_fits}")
-    lights = [parse_direction(part.strip()) for part in args.light.split(";")]
-    return ViewState(scene=args.scene, view=parse_direction(args.view), lights=lights, point=args.point_light,
+    return ViewState(scene=args.scene, view=args.view, lights=list(args.light), point=args.point_light,
                      size=args.size, panels=list(range(min(n_fits, MAX_PANELS))),
                      diff=None if args.diff is None else args.diff - 1, heat_range=args.heat_range,
                      exposure=args.exposure, tiling=args.tiling, target=args.target).check(n_fits)

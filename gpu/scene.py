@@ -23,7 +23,7 @@ import numpy as np
 from btfbench.data.directions import sph_to_vec
 
 __all__ = ["image_size", "Mesh", "Camera", "Light", "SCENES", "make_mesh", "plane_mesh", "sphere_mesh", "torus_mesh",
-           "TORUS_RADII", "parse_direction", "parse_lights", "tiling_pair", "material_tiling",
+           "TORUS_RADII", "lights_from_directions", "tiling_pair", "material_tiling",
            "SURFACE_EXTENT", "MATERIAL_DENSITY"]
 
 TORUS_RADII = (1.0, 0.4)
@@ -240,21 +240,12 @@ class Light:
         return np.append(self.direction, 0.0), np.asarray(self.intensity, float)
 
 
-def parse_direction(text: str) -> tuple[float, float]:
-    """``"THETA,PHI"`` (degrees) -> ``(theta, phi)``; raises ``ValueError`` naming the text."""
-    try:
-        theta, phi = (float(x) for x in text.split(","))
-    except ValueError:
-        raise ValueError(f"direction {text!r} is not THETA,PHI in degrees") from None
-    return theta, phi
-
-
-def parse_lights(text: str, point: bool = False, distance: float = 3.0) -> list[Light]:
-    """``"T,P;T,P"`` -> lights of intensity 1.  Point lights sit at ``distance`` in that direction with
-    intensity ``distance^2`` so that the irradiance at the origin is 1, as for a directional light."""
+def lights_from_directions(directions, point: bool = False, distance: float = 3.0) -> list[Light]:
+    """``((theta, phi), ...)`` (degrees, tangent frame of the scene: z up) -> lights of intensity 1.  Point lights
+    sit at ``distance`` in that direction with intensity ``distance^2`` so that the irradiance at the origin is
+    1, as for a directional light.  The command line parses the directions (``btfbench.cli.checks.direction_list``)."""
     out = []
-    for part in text.split(";"):
-        theta, phi = parse_direction(part.strip())
+    for theta, phi in directions:
         if point:
             out.append(Light.point(distance * sph_to_vec(theta, phi), distance ** 2))
         else:

@@ -1,9 +1,12 @@
 """Meshes, frames, cameras and light parsing."""
 
+import argparse
+
 import numpy as np
 import pytest
 
-from btfbench.gpu.scene import Camera, image_size, make_mesh, parse_direction, parse_lights
+from btfbench.cli.checks import direction, direction_list
+from btfbench.gpu.scene import Camera, image_size, lights_from_directions, make_mesh
 
 
 @pytest.mark.parametrize("scene", ["plane", "sphere", "torus"])
@@ -41,10 +44,11 @@ def test_parsing():
     assert image_size(512) == (512, 512) and image_size("1920x1080") == (1920, 1080)
     with pytest.raises(ValueError, match="not N or WxH"):
         image_size("big")
-    assert parse_direction("30,45") == (30.0, 45.0)
-    with pytest.raises(ValueError, match="THETA,PHI"):
-        parse_direction("30")
-    lights = parse_lights("0,0;45,90", point=True, distance=2.0)
+    assert direction()("30,45") == (30.0, 45.0)  # parsed once, at the command line
+    with pytest.raises(argparse.ArgumentTypeError, match="THETA,PHI"):
+        direction()("30")
+    assert direction_list()("0,0; 45,90") == ((0.0, 0.0), (45.0, 90.0))
+    lights = lights_from_directions(direction_list()("0,0;45,90"), point=True, distance=2.0)
     np.testing.assert_allclose(lights[0].position, [0, 0, 2], atol=1e-12)
     np.testing.assert_allclose(lights[1].intensity, 4.0)
 
