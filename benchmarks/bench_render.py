@@ -11,6 +11,8 @@ Renders the sphere (or ``--scene``) filling most of the frame with random parame
 (llvmpipe renders on the CPU) the numbers are noisy; run it twice, and compare with the ``bare-klobe``
 calibration line of the same run.  ``--scene plane`` (the full frame at one view: coherent fetches) runs
 faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
+Texels: ``--filter nearest`` (the default, the paper's one texel per pixel) or ``bilinear`` (the renderer's own
+default: the model evaluated at the 4 texels around each pixel and blended).
 """
 
 from __future__ import annotations
@@ -113,11 +115,14 @@ def main(argv=None) -> int:
     p.add_argument("--cube", type=int, default=128, help="cube-map texels per face")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--filter", default="nearest", choices=["nearest", "bilinear"],
+                   help="texel filter: nearest (one texel per pixel, the paper's lookup; the default) or bilinear "
+                        "(the model evaluated at 4 texels per pixel and blended)")
     a = p.parse_args(argv)
     size = image_size(a.size)
     ctx = get_context()
     print(f"GL: {ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']}); {size[0]}x{size[1]} {a.scene}, "
-          f"{a.lights} light(s), cube {a.cube}, {a.frames} frames after {a.warmup} warm-up")
+          f"{a.lights} light(s), cube {a.cube}, {a.frames} frames after {a.warmup} warm-up, {a.filter} texels")
     camera = Camera(50.0, 30.0, distance=2.9)   # the sphere covers ~ 70 % of a square frame
     lights = [Light.directional(30.0 + 10 * i, 40.0 * i) for i in range(a.lights)]
     print(f"{'model':<16}{'dtype':<7}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'texture bytes':>16}")
@@ -133,7 +138,7 @@ def main(argv=None) -> int:
                  "pca": f"pca(c={a.components})"}.get(model_id, model_id)
         for dtype in a.dtypes.split(","):
             r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
-            sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup)
+            sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup, filter=a.filter)
             print(f"{label:<16}{dtype:<7}{texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{r.texture_bytes:>16,}")
             r.release()
     return 0
