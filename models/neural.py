@@ -304,11 +304,31 @@ class Neural(Model):
                 bar.close()
 
         decoder = {k: np.array(v, np.float32) for k, v in decoder.items()}
+        loss, refit_steps, refit_s = self._final_pass(btf, options, kept, decoder, latent, views, lights,
+                                                      lights_idx, n_chunks, n_pad, rng)
+        train_s += refit_s
+        bad_latent = ~np.isfinite(latent).all(axis=-1)
+        latent[bad_latent] = 0.0
+        fallback = bad_input | bad_latent
+        loss = np.where(np.isfinite(loss) & ~bad_latent, loss, np.inf).astype(np.float32)
+        record = self._training_record(losses, loss, total_steps, refit_steps, n_chunks, epochs, per_visit,
+                                       options.seed, skipped, train_s)
+        stats = {"converged": (np.isfinite(loss) & ~fallback).reshape(h, w),
+                 "iterations": np.full((h, w), per_visit * epochs, np.int32),
+                 "loss": loss.reshape(h, w), "fallback": fallback.reshape(h, w)}
+        params = {"latent": latent.reshape(h, w, c), **decoder}
+        return StreamFit(params, stats, colour, nonfinite, record)
+
+    def _final_pass(self, btf, options, kept, decoder, latent, views, lights, lights_idx, n_chunks, n_pad, rng):
+        """The per-texel training loss over every fitted sample, ``(loss [H * W], refit steps per chunk, seconds
+        of refitting)``.  With several chunks the decoder kept changing after a chunk's last visit, so that
+        chunk's latents (``latent``, updated in place) are first refitted to the final ``decoder`` (latents only,
+        decoder frozen: no chunk can pull the decoder away from another)."""
+        import optax
+
+        w = btf.width
         dec_j = {k: to_device(v) for k, v in decoder.items()}
-        # Last pass: the per-texel training loss over every fitted sample.  With several chunks the decoder
-        # kept changing after a chunk's last visit, so that chunk's latents are first refitted to the final
-        # decoder (latents only, decoder frozen: no chunk can pull the decoder away from another).
-        loss = np.zeros(n_total, np.float32)
+        loss = np.zeros(btf.height * w, np.float32)
         refit_steps = 0 if n_chunks == 1 else -(-self.steps // n_chunks)
         refit_schedule = _schedule(self.learning_rate, refit_steps) if refit_steps else None
         ts = time.perf_counter()
@@ -326,22 +346,22 @@ class Neural(Model):
                     lat, opt = _refit_block(self.layers)(dec_j, lat, opt, *batch, to_device(lr))
                 latent[rows] = np.asarray(lat)[:n]
             loss[rows] = _texel_mse(dec_j, latent[rows], chunk, views, lights, self.layers)
-        if refit_steps:
-            train_s += time.perf_counter() - ts
-        bad_latent = ~np.isfinite(latent).all(axis=-1)
-        latent[bad_latent] = 0.0
-        fallback = bad_input | bad_latent
-        loss = np.where(np.isfinite(loss) & ~bad_latent, loss, np.inf).astype(np.float32)
+        return loss, refit_steps, (time.perf_counter() - ts) if refit_steps else 0.0
+
+    def _training_record(self, losses, loss, total_steps, refit_steps, n_chunks, epochs, per_visit, seed, skipped,
+                         train_s) -> dict:
+        """The fit record's ``training`` entry: optimiser, schedule, steps, the loss curve (at most
+        :data:`LOSS_CURVE_POINTS` window means of the per-step ``losses``), timing."""
         curve = np.concatenate(losses)
         every = max(1, -(-len(curve) // LOSS_CURVE_POINTS))
         windows = [curve[i:i + every] for i in range(0, len(curve), every)]
         samples = (total_steps + refit_steps * n_chunks) * self.batch
-        record = {"training": {
+        return {"training": {
             "optimizer": "optax.scale_by_adam, step -lr * update", **ADAM,
             "schedule": "optax.warmup_cosine_decay_schedule over the steps",
             "peak_learning_rate": float(self.learning_rate),
             "warmup_steps": _warmup(total_steps), "end_learning_rate": float(self.learning_rate * END_LR_FRACTION),
-            "steps": int(total_steps), "batch": int(self.batch), "seed": int(options.seed),
+            "steps": int(total_steps), "batch": int(self.batch), "seed": int(seed),
             "chunks": int(n_chunks), "epochs": int(epochs), "steps_per_visit": int(per_visit),
             "latent_refit_steps_per_chunk": int(refit_steps),
             "loss": "mean squared luminance error over the fitted samples (non-finite samples left out)",
@@ -351,8 +371,3 @@ class Neural(Model):
             "skipped_steps": int(skipped), "train_seconds": float(train_s),
             "samples": int(samples), "samples_per_s": float(samples / train_s) if train_s > 0 else None,
         }}
-        stats = {"converged": (np.isfinite(loss) & ~fallback).reshape(h, w),
-                 "iterations": np.full((h, w), per_visit * epochs, np.int32),
-                 "loss": loss.reshape(h, w), "fallback": fallback.reshape(h, w)}
-        params = {"latent": latent.reshape(h, w, c), **decoder}
-        return StreamFit(params, stats, colour, nonfinite, record)
