@@ -32,7 +32,8 @@ CLASSES = {
                    "run folder, marked incomplete until done, started clean when it held another run"),
     "test_signals": ("signals",
                      "SIGINT/SIGTERM stop a jitted loop, an XLA compile and a klobe fit within the grace period; "
-                     "a second signal at once; exit 130/143, one line, temporaries removed"),
+                     "a second signal at once; Ctrl-C to a Dask fit's process group (slow); exit 130/143, one "
+                     "line, temporaries removed"),
     "test_interrupt": ("signals during writes", "Ctrl-C and SIGTERM during a store's write leave nothing behind"),
     "test_nonfinite": ("non-finite and degenerate input",
                        "NaN/Inf data refused at load by fit, score, convert, synthesize and render (with or without "
@@ -82,8 +83,8 @@ def _module(nodeid: str) -> str:
     return Path(nodeid.split("::", 1)[0]).stem
 
 
-def render(outcomes: dict[str, str], exit_code: int) -> str:
-    """The page's markdown from the outcomes ``{nodeid: passed|failed|skipped}``."""
+def render(outcomes: dict[str, str], exit_code: int, command: str = COMMAND) -> str:
+    """The page's markdown from the outcomes ``{nodeid: passed|failed|skipped}`` of ``command``."""
     per = collections.defaultdict(collections.Counter)
     for node, outcome in outcomes.items():
         per[_module(node)][outcome] += 1
@@ -135,7 +136,7 @@ def render(outcomes: dict[str, str], exit_code: int) -> str:
         "",
         f"## Cases per class",
         "",
-        f"Produced by `{COMMAND}` (Python {platform.python_version()}, {platform.system()} {platform.machine()}, "
+        f"Produced by `{command}` (Python {platform.python_version()}, {platform.system()} {platform.machine()}, "
         f"{os.cpu_count()} CPUs); pytest exit code {exit_code}.",
         "",
         "| class | module | cases | passed | failed | skipped | what the cases check |",
@@ -144,7 +145,8 @@ def render(outcomes: dict[str, str], exit_code: int) -> str:
         f"| **all** | | **{sum(total.values())}** | **{total['passed']}** | **{total['failed']}** | "
         f"**{total['skipped']}** | |",
         "",
-        "A skipped case needs something this machine lacked (a non-root user for a read-only folder, say).",
+        "A skipped case needs something this machine lacked (a non-root user for a read-only folder, say). The "
+        "slow cases (a Dask cluster) run only when selected, as above with `-- -m \"slow or not slow\"`.",
         "",
     ]
     return "\n".join(lines)
@@ -165,7 +167,10 @@ def main(argv=None) -> int:
         return code or 1
     from btfbench.data.files import atomic_write_text
 
-    atomic_write_text(args.out, render(collector.outcomes, code))
+    import shlex
+
+    command = " ".join([COMMAND, *(["--", *map(shlex.quote, args.pytest_args)] if args.pytest_args else [])])
+    atomic_write_text(args.out, render(collector.outcomes, code, command))
     print(f"wrote {args.out}: {len(collector.outcomes)} cases")
     return code
 
