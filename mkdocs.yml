@@ -61,6 +61,7 @@ nav:
       - Models: reference/models.md
       - Model options: reference/model-options.md
       - Metrics: reference/metrics.md
+      - Storage precisions: reference/storage.md
       - Image-space evaluation: reference/evaluation.md
       - File formats: reference/formats.md
       - Config schema: reference/config.md

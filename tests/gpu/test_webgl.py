@@ -143,13 +143,13 @@ def _desktop_srgb(fit, state: ViewState, dtype="f32") -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def pages(tmp_path_factory, fit_factory):
-    """Embedded viewer pages by name: ``pca`` (f32), ``pca16`` (f16 parameters), ``pair`` (klobe, ptm),
-    ``same`` (klobe twice)."""
+    """Embedded viewer pages by name: ``pca`` (f32), ``pca16`` (f16 parameters), ``pca8`` (8-bit parameters),
+    ``pair`` (klobe, ptm), ``same`` (klobe twice)."""
     root = tmp_path_factory.mktemp("pages")
     fits = {m: fit_factory(m, smooth=True) for m in ("klobe", "ptm", "pca")}
     out = {}
-    for name, members, dtype in (("pca", ["pca"], "f32"), ("pca16", ["pca"], "f16"), ("pair", ["klobe", "ptm"], "f32"),
-                                 ("same", ["klobe", "klobe"], "f32")):
+    for name, members, dtype in (("pca", ["pca"], "f32"), ("pca16", ["pca"], "f16"), ("pca8", ["pca"], "u8"),
+                                 ("pair", ["klobe", "ptm"], "f32"), ("same", ["klobe", "klobe"], "f32")):
         folder = root / name
         folder.mkdir()
         out[name] = build_page([fits[m] for m in members], folder, labels=members, dtype=dtype)
@@ -158,11 +158,13 @@ def pages(tmp_path_factory, fit_factory):
 
 
 @pytest.mark.gl
-@pytest.mark.parametrize("target, dtype", [("float32", "f32"), ("float16", "f32"), ("rgba8", "f32"), ("auto", "f16")])
+@pytest.mark.parametrize("target, dtype", [("float32", "f32"), ("float16", "f32"), ("rgba8", "f32"), ("auto", "f16"),
+                                           ("auto", "u8")])
 def test_render_targets_and_half_float_parameters_match_the_desktop(chromium, pages, gl, tmp_path, target, dtype):
     state = ViewState(scene="torus", view=(55.0, 35.0), lights=[(40.0, 200.0), (20.0, 10.0)], size=64,
                       exposure=0.8, target=target)
-    png, info = capture_frame(pages["pca16" if dtype == "f16" else "pca"], state.to_json(), browser=chromium)
+    page = pages[{"f32": "pca", "f16": "pca16", "u8": "pca8"}[dtype]]
+    png, info = capture_frame(page, state.to_json(), browser=chromium)
     assert info["target"] == ("float32" if target == "auto" else target)
     shot, ref = srgb_of(png), _desktop_srgb(pages["fits"]["pca"], state, dtype)
     assert (ref.max(-1) > 0).mean() > 0.3, "the reference frame is mostly empty"
