@@ -41,7 +41,8 @@ __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 CONFIG_DIR = Path(__file__).resolve().parent
 
 _TOP_KEYS = {"name", "description", "materials", "models", "fit", "figures", "renders", "stability", "budget",
-             "real_data", "synthesis", "table1_models", "paper", "plugins", "image_eval"}
+             "real_data", "synthesis", "table1_models", "paper", "plugins", "image_eval",
+             "rate_distortion"}
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,8 @@ class Config:
     plugins: list[str] = field(default_factory=list)
     #: ``[image_eval]``: the image-space evaluation study (:mod:`btfbench.experiments.image_eval_study`); empty: off.
     image_eval: dict[str, Any] = field(default_factory=dict)
+    #: ``[rate_distortion]``: the rate-distortion study (:mod:`btfbench.experiments.rd_study`); empty: off.
+    rate_distortion: dict[str, Any] = field(default_factory=dict)
 
 
 def _err(path, msg):
@@ -165,6 +168,8 @@ def load_config(name_or_path) -> Config:
         unknown = [x for x in image_eval.get(key, []) if x not in known]
         if unknown:
             raise _err(p, f"[image_eval] {key}: {unknown} not among the config's {key} ({', '.join(known)})")
+    rate_distortion = raw.get("rate_distortion", {})
+    _check_rate_distortion(p, rate_distortion, [m.name for m in materials])
     return Config(
         name=raw.get("name", p.stem),
         description=raw.get("description", ""),
@@ -182,6 +187,7 @@ def load_config(name_or_path) -> Config:
         source=p,
         plugins=plugins,
         image_eval=image_eval,
+        rate_distortion=rate_distortion,
     )
 
 
@@ -200,3 +206,26 @@ def _check_models(path, plugins, models) -> None:
             get_model(spec.id, **spec.options)
         except (TypeError, ValueError) as exc:
             raise _err(path, f"model {spec.label}: {exc}") from None
+
+
+def _check_rate_distortion(path, section: dict, material_names) -> None:
+    """``[rate_distortion]``: its materials among the config's, every family a known model and every knob value
+    one the model's spec allows (:func:`btfbench.experiments.ratedistortion.check_knobs`), before any work."""
+    from btfbench.experiments.ratedistortion import check_knobs
+    from btfbench.models.registry import spec_of
+
+    unknown = [x for x in section.get("materials", []) if x not in material_names]
+    if unknown:
+        raise _err(path, f"[rate_distortion] materials: {unknown} not among the config's materials "
+                         f"({', '.join(material_names)})")
+    knobs = section.get("knobs", {})
+    for family in list(section.get("families", [])) + list(knobs):
+        try:
+            spec_of(family)
+        except ValueError as exc:
+            raise _err(path, f"[rate_distortion] {exc}") from None
+    for family, table in knobs.items():
+        try:
+            check_knobs(family, table)
+        except ValueError as exc:
+            raise _err(path, f"[rate_distortion] knobs: {exc}") from None

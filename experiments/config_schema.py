@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from btfbench.data.errors import BTFFormatError
+from btfbench.models.spec import PRECISIONS
 
 __all__ = ["SECTIONS", "MATERIAL_KEYS", "check_config", "check_value"]
 
@@ -46,7 +47,7 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]] | None] = {
     "stability": {"texels": ("int", (1, 256)), "noise": ("floats", (0.0, None)), "sparse_lights": ("int", (1, None)),
                   "models": ("strs", None)},
     "budget": {"mean_abs_luminance_error": ("float", (0.0, None)), "delta_e2000": ("float", (0.0, None)),
-               "flip": ("float", (0.0, None))},
+               "flip": ("float", (0.0, None)), "psnr_db": ("float", (None, None))},
     "real_data": {"enabled": ("bool", None), "root": ("str", None), "holdout": ("float", (0.0, 0.99)),
                   "max_size": ("int", (1, None)), "models": ("models", None),
                   "reject_outliers": ("bool", None)},
@@ -54,6 +55,11 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]] | None] = {
                   "textons": ("int", (1, None))},
     "image_eval": {"enabled": ("bool", None), "frames": ("int", (1, 1000)), "size": ("int", (8, 4096)),
                    "models": ("strs", None), "materials": ("strs", None), "device": ("str", ("auto", "gl", "cpu"))},
+    "rate_distortion": {"enabled": ("bool", None), "families": ("strs", None), "knobs": ("table", None),
+                        "combine": ("str", ("axes", "grid")), "precisions": ("strs", PRECISIONS),
+                        "frames": ("int", (1, 1000)), "size": ("int", (8, 4096)), "holdout": ("float", (0.01, 0.9)),
+                        "materials": ("strs", None), "texels": ("int", (4, 4096)),
+                        "device": ("str", ("auto", "gl", "cpu"))},
     "paper": None,  # free-form
 }
 
@@ -66,7 +72,8 @@ MATERIAL_KEYS = {"synthetic": ("str", None), "path": ("str", None), "texels": ("
 _KIND_TEXT = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
               "direction": "[THETA, PHI] in degrees", "light": "[THETA, PHI] in degrees",
               "directions": "a list of [THETA, PHI]", "floats": "a list of numbers", "strs": "a list of strings",
-              "models": "a list of {id = ...} tables", "measured": "true, false or a table of capture settings"}
+              "models": "a list of {id = ...} tables", "table": "a table",
+              "measured": "true, false or a table of capture settings"}
 
 
 def _is_int(v) -> bool:
@@ -134,6 +141,8 @@ def check_value(kind: str, spec, value) -> str | None:
                                                 for v in value)):
             return want
         return None
+    if kind == "table":
+        return None if isinstance(value, dict) else want
     if kind == "measured":
         if not isinstance(value, (bool, dict)):
             return want

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PRECISIONS", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate"]
+__all__ = ["PRECISIONS", "STORAGE_OF", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate",
+           "knob_values", "sweep_options", "check_knobs", "stored_fit", "COMBINES"]
 
 #: Bytes per stored value of each storage precision.
 PRECISIONS = {"float32": 4, "float16": 2, "uint8": 1}
@@ -193,3 +194,124 @@ def bd_rate(ref_rate, ref_quality, test_rate, test_quality) -> float:
     else:
         diff = (_integral(lt, qt, lo, hi) - _integral(lr, qr, lo, hi)) / (hi - lo)
     return float(100.0 * (10.0 ** diff - 1.0))
+
+
+#: The renderers' texture precisions (:data:`btfbench.models.spec.PRECISIONS`) -> the storage precision of
+#: :func:`storage_bytes`.
+STORAGE_OF = {"f32": "float32", "f16": "float16", "u8": "uint8"}
+
+#: How a family's knobs are combined into operating points (:func:`sweep_options`).
+COMBINES = ("axes", "grid")
+
+#: An integer sweep of at most this many values is taken whole; a longer one by doubling (:func:`knob_values`).
+_WHOLE_SWEEP = 4
+
+
+def knob_values(option) -> list:
+    """The values a rate-distortion study tries for a size knob (:class:`btfbench.models.spec.Option`) by default.
+
+    A sweep of choices (``("fixed", "cv")``) is tried whole; an integer range ``(lo, hi)`` whole when it holds at
+    most 4 values (klobe's lobes 1..4), else by doubling from ``lo`` with ``hi`` last (pca's components 1..32:
+    1, 2, 4, 8, 16, 32; the neural decoder's width 4..128: 4, 8, ..., 128).  A knob without a sweep: its default.
+    """
+    sweep = option.sweep
+    if sweep is None:
+        return [option.default]
+    if option.kind != "int" or option.choices is not None or len(sweep) != 2 or isinstance(sweep[0], str):
+        return list(sweep)
+    lo, hi = int(sweep[0]), int(sweep[1])
+    if hi - lo + 1 <= _WHOLE_SWEEP:
+        return list(range(lo, hi + 1))
+    values, v = [], max(lo, 1)
+    while v < hi:
+        values.append(v)
+        v *= 2
+    return values + [hi]
+
+
+def check_knobs(model_id: str, knobs: dict) -> dict:
+    """``knobs`` (knob name -> list of values) checked against the spec of ``model_id``: every name a size knob
+    of the model and every value one the knob allows.  One ``ValueError`` naming the model, the knob and the
+    allowed range, e.g. ``klobe lobes: 9 is not allowed (an integer in 1..4)``."""
+    from btfbench.models.registry import spec_of  # the specs import no model
+
+    spec = spec_of(model_id)
+    known = ", ".join(f"{o.name} ({o.allowed()})" for o in spec.knobs) or "none"
+    if not isinstance(knobs, dict):
+        raise ValueError(f"{model_id}: expected a table of knob = [values], got {knobs!r}")
+    for name, values in knobs.items():
+        option = spec.option(name)
+        if option is None or not option.knob:
+            raise ValueError(f"{model_id} has no size knob {name!r} (its knobs: {known})")
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"{model_id} {name}: expected a non-empty list of values, got {values!r}")
+        for value in values:
+            problem = option.problem(value)
+            if problem:
+                raise ValueError(f"{model_id} {name}: {value!r} is not allowed ({problem})")
+    return knobs
+
+
+def sweep_options(spec, base: dict | None = None, knobs: dict | None = None, combine: str = "axes") -> list[dict]:
+    """The option sets of one family's operating points.
+
+    Arguments:
+        spec: the family's :class:`btfbench.models.spec.ModelSpec`.
+        base: options every point shares (its non-knob options, e.g. a neural training schedule); a knob given
+            here is its value on the axes of the other knobs.
+        knobs: knob name -> values, replacing :func:`knob_values` for those knobs.
+        combine: ``"axes"``: each knob swept alone, the others at their base value (or default); ``"grid"``:
+            every combination.
+
+    Returns:
+        Option dicts (``base`` plus the knobs that differ from the model's defaults), in sweep order, each once.
+        A family without knobs (PTM) has one point, ``base``.
+    """
+    if combine not in COMBINES:
+        raise ValueError(f"combine must be one of {COMBINES}, got {combine!r}")
+    base = dict(base or {})
+    names = [o.name for o in spec.knobs]
+    values = {o.name: list((knobs or {}).get(o.name, knob_values(o))) for o in spec.knobs}
+    centre = {o.name: base.get(o.name, o.default) for o in spec.knobs}
+    if combine == "grid":
+        import itertools
+
+        combos = [dict(zip(names, vs)) for vs in itertools.product(*(values[n] for n in names))]
+    else:
+        combos = [dict(centre, **{n: v}) for n in names for v in values[n]] or [centre]
+    defaults = {o.name: o.default for o in spec.knobs}
+    out, seen = [], set()
+    for combo in combos:
+        options = {k: v for k, v in base.items() if k not in defaults}
+        options.update({k: v for k, v in combo.items() if v != defaults[k] or k in base})
+        ident = tuple(sorted(options.items()))
+        if ident not in seen:
+            seen.add(ident)
+            out.append(options)
+    return out
+
+
+def stored_fit(fit, precision: str):
+    """``fit`` as the shader sees it at ``precision`` (``f32``, ``f16``, ``u8`` where the model supports it): the
+    texture values rounded (or quantised) to the storage type and read back as float32, so that scoring it
+    scores what is rendered (:func:`btfbench.gpu.storage.stored_fit`).  ``f32``: ``fit`` itself."""
+    try:
+        from btfbench.gpu.storage import stored_fit as shader_fit  # lazy: the GL layer
+    except ImportError:  # renderers with float storage only
+        shader_fit = None
+    if shader_fit is not None:
+        return shader_fit(fit, precision)
+    import dataclasses
+
+    from btfbench.gpu.packing import numpy_dtype, to_storage
+
+    if precision == "f32":
+        return fit
+    numpy_dtype(precision)  # ValueError naming an unknown storage type
+
+    def rounded(a):
+        return None if a is None else to_storage(a, precision).astype(np.float32)
+
+    params = {k: (np.asarray(v) if k == "light_dirs" else rounded(v)) for k, v in fit.params.items()}
+    return dataclasses.replace(fit, params=params, colour=rounded(fit.colour),
+                               record=dict(fit.record or {}, storage=precision))

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from btfbench.data.files import read_marker, write_marker
-from btfbench.experiments import figures, generalisation, image_eval_study, report, studies, tables
+from btfbench.experiments import figures, generalisation, image_eval_study, rd_study, report, studies, tables
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
@@ -66,7 +66,7 @@ def select_materials(cfg, materials) -> tuple[str, ...] | None:
 
 
 SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "image_eval", "pareto", "stability",
-            "view_holdout", "budget", "real_data", "synthesis")
+            "view_holdout", "budget", "rate_distortion", "real_data", "synthesis")
 
 
 def _view_holdout(ctx: RunContext):
@@ -90,6 +90,7 @@ SECTION_STEPS = {
     "stability": studies.stability,
     "view_holdout": _view_holdout,
     "budget": studies.budget,
+    "rate_distortion": rd_study.rate_distortion,
     "real_data": studies.real_data,
     "synthesis": studies.synthesis,
 }

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import pandas as pd
 
 __all__ = ["Table1Result", "ViewHoldoutResult", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
-           "BudgetResult", "RealDataResult", "SynthesisResult", "ImageEvalResult", "RunResults"]
+           "BudgetResult", "RealDataResult", "SynthesisResult", "ImageEvalResult",
+           "RateDistortionResult", "RunResults"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,6 +137,26 @@ class ImageEvalResult:
     info: dict | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class RateDistortionResult:
+    """The rate-distortion study (:mod:`btfbench.experiments.rd_study`): ``table`` one row per (material,
+    operating point, precision) with its hull marks (``rd.csv``), ``bd_rate`` per (material, family) against PTM
+    (``rd_bd_rate.csv``), ``budget`` the cheapest hull points per budget (``rd_budget.csv``); ``table`` is None
+    (and ``note`` says why) when the config has no ``[rate_distortion]``."""
+
+    table: pd.DataFrame | None
+    bd_rate: pd.DataFrame | None
+    budget: pd.DataFrame | None
+    note: str | None = None
+    device: str | None = None
+    frames: int | None = None
+    size: int | None = None
+    holdout: float | None = None
+    precisions: list | None = None
+    flip_budget: float | None = None
+    psnr_budget: float | None = None
+
+
 @dataclass(slots=True)
 class RunResults:
     """The results of the sections that ran (``slots``: a misspelt section cannot be stored).
@@ -154,4 +175,5 @@ class RunResults:
     real_data: RealDataResult | None = None
     synthesis: SynthesisResult | None = None
     image_eval: ImageEvalResult | None = None
+    rate_distortion: RateDistortionResult | None = None
     total_seconds: float | None = None

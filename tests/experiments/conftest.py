@@ -13,6 +13,9 @@ OVERRIDES = {
     "real_data": {"max_size": 6, "models": [{"id": "ptm"}, {"id": "pca", "components": 4}]},
     "synthesis": {"sample": 8, "size": 16},
     "image_eval": {"size": 16, "frames": 2},
+    "rate_distortion": {"materials": ["corduroy"], "frames": 2, "size": 16,
+                        "knobs": {"klobe": {"lobes": [1, 2], "select": ["fixed"]}, "pca": {"components": [2, 4]},
+                                  "lafortune": {"lobes": [1]}}},
 }
 
 # The paper's three models, one more klobe and a PCA (the slow test runs every model of quick.toml).

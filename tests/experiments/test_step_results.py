@@ -8,13 +8,15 @@ import pytest
 from btfbench.experiments.report import write_report
 from btfbench.experiments.runner import SECTIONS
 from btfbench.experiments.step_results import (AsymmetryResult, BudgetResult, Figure4Result, ImageEvalResult,
-                                               ParetoResult, RealDataResult, RenderResult, RunResults,
+                                               ParetoResult, RateDistortionResult, RealDataResult, RenderResult,
+                                               RunResults,
                                                StabilityResult, SynthesisResult, Table1Result, ViewHoldoutResult)
 
 TYPES = {"table1": Table1Result, "figure3": AsymmetryResult, "figure4": Figure4Result, "renders": RenderResult,
          "pareto": ParetoResult, "stability": StabilityResult, "view_holdout": ViewHoldoutResult,
          "budget": BudgetResult,
-         "real_data": RealDataResult, "synthesis": SynthesisResult, "image_eval": ImageEvalResult}
+         "real_data": RealDataResult, "synthesis": SynthesisResult, "image_eval": ImageEvalResult,
+         "rate_distortion": RateDistortionResult}
 
 
 # runs[3] is the second (cached) run, the one whose files are on disk.
