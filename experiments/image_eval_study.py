@@ -264,6 +264,20 @@ def _findings(table: pd.DataFrame) -> list[str]:
     return out
 
 
+def _texel_text(info: dict) -> str:
+    """How the frames show the material: the repetitions per scene and the texel filter, from the frames."""
+    frames = [f for i in info.values() for f in i["frames"]]
+    tiling = {}
+    for f in frames:
+        t = f.get("tiling", 1.0)
+        tiling.setdefault(f["scene"], " x ".join(f"{x:g}" for x in np.broadcast_to(np.asarray(t, float), (2,))))
+    filters = sorted({f.get("filter", "nearest") for f in frames})
+    how = {"bilinear": "the model's outputs at the 4 nearest texels blended bilinearly",
+           "nearest": "the nearest texel"}
+    return ("the sample repeated " + ", ".join(f"{v} times (u x v) on the {k}" for k, v in tiling.items())
+            + "; texels: " + "; ".join(how.get(x, x) for x in filters))
+
+
 def image_eval_section(ctx: RunContext) -> str:
     """``## Image-space evaluation``: the protocol in one paragraph, the table, findings and the picture grids."""
     r = getattr(ctx.results, "image_eval", None)
@@ -279,8 +293,8 @@ def image_eval_section(ctx: RunContext) -> str:
     lines += [f"Protocol `{PROTOCOL}`: {r.frames} frames per material at {r.size}x{r.size} pixels "
               f"({'OpenGL' if r.device == 'gl' else 'CPU reference'} renderer), directions off the measurement "
               "grid drawn from the data's content hash, at least a quarter with the light at theta >= 70 degrees "
-              "and a quarter with the view at theta >= 60; the material tiled and filtered (the model's outputs at "
-              "the 4 nearest texels blended bilinearly), the truth rendered the same way. Synthetic truth: the "
+              f"and a quarter with the view at theta >= 60; {_texel_text(r.info)}, the truth rendered the same "
+              "way. Synthetic truth: the "
               "generator at each pixel's exact view and light; measured truth: held-out measured images on the "
               "plane, each model fitted without them. One exposure per material maps the truth's 99th "
               f"percentile of luminance to 1 before sRGB ({kinds}). Metrics over the covered pixels: LDR-FLIP "
