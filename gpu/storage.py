@@ -85,24 +85,31 @@ def quantise(a, log=None, name: str = "array") -> Quantised:
     """Quantise ``a`` ``[F, H, W, *shape]`` to 8 bits per channel (one channel per field and trailing index).
 
     ``log``: bool ``[*shape]`` (or None): channels to quantise as log2 where all their values are > 0.
-    ``ValueError`` naming ``name`` for a non-finite value.
+    ``ValueError`` naming ``name`` for a non-finite value.  Works one field at a time (float64 copies of one
+    field only).
     """
-    x = np.asarray(a, np.float64)
-    if x.ndim < 3:
-        raise ValueError(f"cannot quantise {name}: need [fields, H, W, ...], got shape {x.shape}")
-    if not np.isfinite(x).all():
-        raise ValueError(f"cannot quantise {name}: it holds non-finite values")
-    want = np.zeros(x.shape[3:], bool) if log is None else np.broadcast_to(np.asarray(log, bool), x.shape[3:])
-    use_log = want[None] & (x.min(axis=(1, 2)) > 0) & (x.max(axis=(1, 2)) > x.min(axis=(1, 2)))   # [F, *shape]
-    with np.errstate(divide="ignore"):
-        y = np.where(use_log[:, None, None], np.log2(np.where(x > 0, x, 1.0)), x)
-    lo, hi = y.min(axis=(1, 2)), y.max(axis=(1, 2))
-    scale = (hi - lo).astype(np.float32)
-    offset = lo.astype(np.float32)
-    s = scale.astype(np.float64)[:, None, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(s > 0, (y - offset.astype(np.float64)[:, None, None]) / np.where(s > 0, s, 1.0), 0.0)
-    codes = np.clip(np.rint(t * CODE_MAX), 0, CODE_MAX).astype(np.uint8)
+    a = np.asarray(a)
+    if a.ndim < 3:
+        raise ValueError(f"cannot quantise {name}: need [fields, H, W, ...], got shape {a.shape}")
+    want = np.zeros(a.shape[3:], bool) if log is None else np.broadcast_to(np.asarray(log, bool), a.shape[3:])
+    codes = np.empty(a.shape, np.uint8)
+    scale = np.empty((a.shape[0],) + a.shape[3:], np.float32)
+    offset = np.empty_like(scale)
+    use_log = np.empty(scale.shape, bool)
+    for f in range(a.shape[0]):
+        x = np.asarray(a[f], np.float64)                                    # [H, W, *shape]
+        if not np.isfinite(x).all():
+            raise ValueError(f"cannot quantise {name}: it holds non-finite values")
+        xmin, xmax = x.min(axis=(0, 1)), x.max(axis=(0, 1))
+        use_log[f] = want & (xmin > 0) & (xmax > xmin)
+        with np.errstate(divide="ignore"):
+            y = np.where(use_log[f], np.log2(np.where(x > 0, x, 1.0)), x)
+        lo, hi = y.min(axis=(0, 1)), y.max(axis=(0, 1))
+        scale[f], offset[f] = hi - lo, lo
+        s = scale[f].astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(s > 0, (y - offset[f].astype(np.float64)) / np.where(s > 0, s, 1.0), 0.0)
+        codes[f] = np.clip(np.rint(t * CODE_MAX), 0, CODE_MAX)
     return Quantised(codes, scale, offset, use_log)
 
 
