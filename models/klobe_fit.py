@@ -1,7 +1,7 @@
 """Fitting ``klobe``: starts, the staged fit, the per-field choice of k by cross-validation, compiled shapes.
 
 :func:`fit_fields` fits ``k`` lobes to reflectance fields (luminance ``[B, L]`` at the fitted lights) by
-Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`, in the internal parametrisation
+Levenberg-Marquardt (:func:`btfbench.fitting.solvers.problem.least_squares`), in the internal parametrisation
 of :mod:`btfbench.models.klobe_params`, staged so that more lobes never fit worse:
 
 1. one lobe, from two candidates fitted side by side, the better kept: the broad lobe on the axis of the field's
@@ -66,7 +66,8 @@ from btfbench.fitting import memo
 from btfbench.fitting import threads as fit_threads
 from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.options import LMOptions
-from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult, solve_batched
+from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult
+from btfbench.fitting.solvers.problem import LeastSquares, least_squares, solver_for
 from btfbench.fitting.transfer import to_device
 from btfbench.models.buckets import light_bucket, pow2_bucket
 from btfbench.models.klobe_params import (N_MAX, _axis_to_pq, _inside, _Limits, _model, _null_where, _pad_null,
@@ -80,7 +81,7 @@ __all__ = ["fit_fields", "initial_theta", "cv_folds", "START_PEAK", "MAX_BATCH",
 #: A new lobe starts at most at this fraction of ``peak_max``: a start on the bound would stay there under the
 #: MINUIT reparametrisation of the jaxopt and optimistix backends (zero derivative at the bound).
 START_PEAK = 0.9
-#: Largest batch handed to one solve_batched call; smaller chunks are padded to a power of two, so only a few
+#: Largest batch handed to one LM solve; smaller chunks are padded to a power of two, so only a few
 #: shapes are ever compiled.
 MAX_BATCH = 8192
 #: A padded light: below the horizon of every lobe axis (which has z > 0), so every lobe is 0 there.
@@ -167,8 +168,9 @@ def _solve(theta0, target, lights_padded, options, limits: _Limits):
     comparisons between solves of the same fields read)."""
     lower, upper = bounds(theta0.shape[1] // 4, limits.peak_max, limits.n_max)
     shared = (lights_padded, jnp.asarray(limits.kappa, jnp.float32))
-    return solve_batched(lobe_residual, theta0, target, options, jacobian_fn=lobe_jacobian, lower=lower,
-                         upper=upper, shared=shared, broadcasting=True)
+    problem = LeastSquares(lobe_residual, target, jacobian=lobe_jacobian, shared=shared, lower=lower, upper=upper,
+                           broadcasting=True)
+    return least_squares(problem, solver_for(options), theta0)
 
 
 # The steps between the LM solves, each one jitted function (compiled once per shape; run op by op they
