@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["PRECISIONS", "STORAGE_OF", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate",
-           "knob_values", "sweep_options", "check_knobs", "stored_fit", "COMBINES"]
+           "knob_values", "sweep_options", "check_knobs", "COMBINES"]
 
 #: Bytes per stored value of each storage precision.
 PRECISIONS = {"float32": 4, "float16": 2, "uint8": 1}
@@ -289,29 +289,3 @@ def sweep_options(spec, base: dict | None = None, knobs: dict | None = None, com
             seen.add(ident)
             out.append(options)
     return out
-
-
-def stored_fit(fit, precision: str):
-    """``fit`` as the shader sees it at ``precision`` (``f32``, ``f16``, ``u8`` where the model supports it): the
-    texture values rounded (or quantised) to the storage type and read back as float32, so that scoring it
-    scores what is rendered (:func:`btfbench.gpu.storage.stored_fit`).  ``f32``: ``fit`` itself."""
-    try:
-        from btfbench.gpu.storage import stored_fit as shader_fit  # lazy: the GL layer
-    except ImportError:  # renderers with float storage only
-        shader_fit = None
-    if shader_fit is not None:
-        return shader_fit(fit, precision)
-    import dataclasses
-
-    from btfbench.gpu.packing import numpy_dtype, to_storage
-
-    if precision == "f32":
-        return fit
-    numpy_dtype(precision)  # ValueError naming an unknown storage type
-
-    def rounded(a):
-        return None if a is None else to_storage(a, precision).astype(np.float32)
-
-    params = {k: (np.asarray(v) if k == "light_dirs" else rounded(v)) for k, v in fit.params.items()}
-    return dataclasses.replace(fit, params=params, colour=rounded(fit.colour),
-                               record=dict(fit.record or {}, storage=precision))

@@ -4,7 +4,7 @@ storage precisions, bytes per texel against quality.
 Per material, every family (the run's model ids, or ``families``) is fitted at each operating point of its size
 knobs (:func:`btfbench.experiments.ratedistortion.sweep_options`: the knobs' sweeps from the model specs, or the
 values in ``knobs``) on the material with some lights held out, and each fit is stored at each precision
-(:func:`btfbench.experiments.ratedistortion.stored_fit`: the texture values rounded as the shader reads them).
+(:func:`btfbench.gpu.storage.stored_fit`: the texture values rounded or quantised as the shader reads them).
 Every stored fit is scored three ways, all at directions it never saw:
 
 * image space: the evaluation protocol's frames (:mod:`btfbench.experiments.imageeval`, ``frames`` of ``size``
@@ -32,9 +32,10 @@ every score is a cached step.
 Keys (all optional; the study runs when the config has ``[rate_distortion]`` and ``enabled`` is not false):
 ``enabled`` (true), ``families`` (model ids; default the run's, ``raw`` left out), ``knobs`` (a table per model
 id of knob = [values], replacing the spec's sweep), ``combine`` (``axes``: one knob at a time around the
-defaults; ``grid``: every combination), ``precisions`` (default ``["f32", "f16"]``), ``frames`` (4), ``size``
-(64), ``holdout`` (0.2), ``materials`` (names; default every material), ``texels`` (a centred crop of at most
-this many texels a side; default the whole material), ``device`` (``auto`` | ``gl`` | ``cpu``).
+defaults; ``grid``: every combination), ``precisions`` (default ``["f32", "f16", "u8"]``; each family at
+those its spec supports), ``frames`` (4), ``size`` (64), ``holdout`` (0.2), ``materials`` (names; default
+every material), ``texels`` (a centred crop of at most this many texels a side; default the whole material),
+``device`` (``auto`` | ``gl`` | ``cpu``).
 """
 
 from __future__ import annotations
@@ -46,8 +47,7 @@ from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.image_eval_study import _device, _f  # one 'auto' device rule, one number format
 from btfbench.experiments.plotting import plt, save_figure
-from btfbench.experiments.ratedistortion import (STORAGE_OF, bd_rate, pareto_mask, rd_hull, storage_bytes,
-                                                 stored_fit, sweep_options)
+from btfbench.experiments.ratedistortion import STORAGE_OF, bd_rate, pareto_mask, rd_hull, storage_bytes, sweep_options
 from btfbench.experiments.services import fit_model, prefit, score_fit
 from btfbench.experiments.step_results import RateDistortionResult
 from btfbench.experiments.tables import write_table
@@ -56,16 +56,16 @@ __all__ = ["rate_distortion", "rate_distortion_section", "QUALITIES", "REFERENCE
            "DEFAULTS"]
 
 #: The study's defaults (module docstring).
-DEFAULTS = {"combine": "axes", "precisions": ["f32", "f16"], "frames": 4, "size": 64, "holdout": 0.2,
+DEFAULTS = {"combine": "axes", "precisions": ["f32", "f16", "u8"], "frames": 4, "size": 64, "holdout": 0.2,
             "device": "auto"}
 #: The family every BD-rate is measured against.
 REFERENCE_FAMILY = "ptm"
 #: Default ``[budget] psnr_db``: the held-out PSNR (dB) the cheapest model must reach.
 PSNR_BUDGET_DB = 30.0
 #: The quality columns: column -> (axis label, higher is better).
-QUALITIES = {"flip_mean": ("mean FLIP (frames at unseen directions)", False),
-             "image_psnr_db": ("image PSNR (dB, frames at unseen directions)", True),
-             "heldout_psnr_db": ("held-out-light PSNR (dB, BTF space)", True)}
+QUALITIES = {"flip_mean": ("mean FLIP, unseen directions", False),
+             "image_psnr_db": ("image PSNR (dB), unseen directions", True),
+             "heldout_psnr_db": ("held-out-light PSNR (dB), BTF space", True)}
 _STYLE = {"f32": "-", "f16": "--", "u8": ":"}
 _HOLDOUT_SEED = 0
 
@@ -142,6 +142,7 @@ def _image_scores(ctx: RunContext, mname: str, btf, stored, keys, labels, settin
 
 
 def _material_rows(ctx: RunContext, mname: str, btf, specs, settings, device) -> list[dict]:
+    from btfbench.gpu.storage import stored_fit  # lazy: the GL layer; the fit each precision's shader sees
     from btfbench.models import get_model  # lazy: the models import jax
     from btfbench.models.registry import spec_of
 
@@ -155,14 +156,12 @@ def _material_rows(ctx: RunContext, mname: str, btf, specs, settings, device) ->
         n_lights = len((fit.record or {}).get("fitted_lights") or range(int(fitted.sum())))
         supported = spec_of(spec.id).precisions
         for precision in [p for p in settings["precisions"] if p in supported]:  # e.g. raw has no 8-bit form
-            sfit = stored_fit(fit, precision)
             label = f"{_point_name(spec)}@{precision}"
-            pkey = dict(key, precision=precision)
-            sc = score_fit(ctx, mname, btf, sfit, pkey, label, lights=held, tag=f"{tag}-heldout")
+            sc = score_fit(ctx, mname, btf, fit, key, label, lights=held, tag=f"{tag}-heldout", precision=precision)
             size = storage_bytes(model, btf.height, btf.width, len(fit.view_sampling), n_lights,
                                  STORAGE_OF[precision])
-            stored.append(sfit)
-            keys.append(pkey)
+            stored.append(stored_fit(fit, precision))
+            keys.append(dict(key, precision=precision))
             labels.append(label)
             rows.append({"material": mname, "family": spec.id, "model": _point_name(spec),
                          "precision": precision, "bytes_per_texel": size.bytes_per_texel,
@@ -365,8 +364,9 @@ def rate_distortion_section(ctx: RunContext) -> str:
         return "\n".join(lines + ["No material was studied (see the notes).", ""])
     n_points = r.table.groupby("material", sort=False).size()
     lines += [f"Every family over its size knobs (the model specs' sweeps unless the config names values) and "
-              f"storage precisions ({', '.join(r.precisions)}: every texture value rounded to the precision, so the "
-              f"scores are of what the shader reads); {int(n_points.iloc[0])} operating points per material. "
+              f"storage precisions ({', '.join(r.precisions)}: the texture values rounded to half or quantised to "
+              "8 bits with a scale and offset per parameter channel, so the scores are of what the shader reads); "
+              f"{int(n_points.iloc[0])} rows (operating points x precisions) per material. "
               f"Each fit leaves lights out: a seeded {int(round(100 * r.holdout))} % on synthetic materials, the "
               "evaluation protocol's held-out views and lights on measured-like ones. Quality: the image-space "
               f"evaluation's mean FLIP and PSNR over {r.frames} frames of {r.size}x{r.size} pixels at unseen "

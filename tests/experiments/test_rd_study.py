@@ -7,7 +7,7 @@ import pytest
 
 from btfbench.data.errors import BTFFormatError
 from btfbench.experiments.config import load_config
-from btfbench.experiments.ratedistortion import knob_values, stored_fit, sweep_options
+from btfbench.experiments.ratedistortion import knob_values, sweep_options
 from btfbench.experiments.rd_study import _bd_rates, _budget_choice, _mark_hulls
 from btfbench.models.registry import spec_of
 from tests.experiments.test_image_eval_study import _MINIMAL  # one minimal config
@@ -73,24 +73,6 @@ def test_shipped_configs_run_the_study(tmp_path):
         load_config(path)
 
 
-def test_stored_fit_rounds_every_texture_value_to_half():
-    from btfbench.data.synthetic import generate
-    from btfbench.fitting.driver import fit_btf
-    from btfbench.fitting.options import FitOptions
-    from btfbench.models import get_model
-
-    btf = generate("flat", texels=8, seed=0)
-    fit = fit_btf(get_model("ptm"), btf, FitOptions(progress=False))
-    assert stored_fit(fit, "f32") is fit
-    half = stored_fit(fit, "f16")
-    for name, value in fit.params.items():
-        np.testing.assert_array_equal(half.params[name], np.asarray(value, np.float32).astype(np.float16)
-                                      .astype(np.float32))
-    assert np.max(np.abs(half.params["coeffs"] - fit.params["coeffs"])) > 0      # something was rounded
-    np.testing.assert_allclose(half.params["coeffs"], fit.params["coeffs"], rtol=2 ** -10, atol=1e-7)
-    assert half.record["storage"] == "f16"
-
-
 def _table():
     """Two materials' points: PTM at 1000 B (f32) and 500 B (f16), both at 30 dB, so its curve is one point;
     klobe and pca through 30 dB at 2x and 0.5x PTM's bytes."""
@@ -130,16 +112,21 @@ def test_study_chart_and_section_in_a_tiny_run(runs):
     out, first, _, second, records = runs
     r = second.results.rate_distortion
     t = r.table
-    assert set(t["material"]) == {"corduroy"} and set(t["precision"]) == {"f32", "f16"}
+    assert set(t["material"]) == {"corduroy"} and set(t["precision"]) == {"f32", "f16", "u8"}
     assert set(t["family"]) == {"lafortune", "ptm", "klobe", "pca"}
-    # 1 lafortune + 1 ptm + 2 klobe + 2 pca points, each at two precisions
-    assert len(t) == 12 and r.frames == 2 and r.size == 16
+    # 1 lafortune + 1 ptm + 2 klobe + 2 pca points, each at three precisions
+    assert len(t) == 18 and r.frames == 2 and r.size == 16
     for col in ("flip_mean", "image_psnr_db", "heldout_psnr_db"):
         assert np.isfinite(t[col]).all() and t[f"hull_{col}"].any()
     assert np.all((t["flip_mean"] >= 0) & (t["flip_mean"] <= 1))
-    # float16 halves the stored bytes; the amortised figures shrink towards the per-texel part with the texels
-    f32, f16 = (t[t["precision"] == p].set_index("model") for p in ("f32", "f16"))
+    # float16 halves the stored bytes, 8 bits quarter the per-texel part (plus tables); the amortised figures
+    # shrink towards the per-texel part with the texels
+    f32, f16, u8 = (t[t["precision"] == p].set_index("model") for p in ("f32", "f16", "u8"))
     np.testing.assert_allclose(f16["bytes_per_texel"], f32["bytes_per_texel"] / 2)
+    np.testing.assert_allclose(u8["per_texel_bytes"], f32["per_texel_bytes"] / 4)
+    assert np.all(u8["shared_bytes"] > 0) and np.all(u8["bytes_per_texel_1024"] < f16["bytes_per_texel_1024"])
+    # rounding costs quality, a little at half precision
+    assert np.all(np.abs(f16["heldout_psnr_db"] - f32["heldout_psnr_db"]) < 0.5)
     for larger, smaller in (("bytes_per_texel", "bytes_per_texel_256"), ("bytes_per_texel_256", "bytes_per_texel_1024"),
                             ("bytes_per_texel_1024", "per_texel_bytes")):
         assert np.all(t[larger] >= t[smaller])
