@@ -6,7 +6,9 @@ model's declared shapes uses :func:`btfbench.models.load_fit`.
 
 On disk a fit is a folder::
 
-    params.npz   param__NAME (parameter arrays), stat__NAME (per-texel statistics), colour (optional)
+    params.npz   param__NAME (parameter arrays), stat__NAME (per-texel statistics), colour (optional);
+                 a fit saved in 8-bit storage holds q8__NAME / q8table__NAME instead of param__NAME (and
+                 q8__colour / q8table__colour): codes and tables, read back by :func:`dequantise_u8`
     fit.json     {"format": "btfbench-fit", "version": 2, "model", "options", "per_view", "shared",
                   "view_sampling", "light_sampling", "record"}
 
@@ -28,12 +30,31 @@ from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import atomic_folder, check_readable, has_sidecar, json_default, read_sidecar
 
-__all__ = ["Fit", "FIT_FORMAT", "FIT_VERSION", "STAT_NAMES"]
+__all__ = ["Fit", "FIT_FORMAT", "FIT_VERSION", "STAT_NAMES", "dequantise_u8"]
 
 FIT_FORMAT = "btfbench-fit"
 FIT_VERSION = 2
 #: Per-texel statistics every fit carries (``[V, H, W]`` or ``[H, W]``).
 STAT_NAMES = ("converged", "iterations", "loss", "fallback")
+
+
+def dequantise_u8(codes, table, per_view: bool = True) -> np.ndarray:
+    """The values of 8-bit codes (the ``u8`` storage of :mod:`btfbench.gpu.storage`, which the shader reads the
+    same way): ``code / 255 * |scale| + offset`` in float32, then ``exp2`` where the scale is negative (a channel
+    stored as log2).
+
+    ``codes``: uint8 ``[F, H, W, *shape]`` (``per_view``) or ``[H, W, *shape]``; ``table``: float32
+    ``[2, F, *shape]`` (row 0 the signed scale, row 1 the offset; F = 1 for a per-texel array).  Returns float32
+    in the layout of ``codes``.
+    """
+    c = np.asarray(codes)
+    c = c if per_view else c[None]
+    table = np.asarray(table, np.float32)
+    scale, offset = table[0][:, None, None], table[1][:, None, None]
+    x = c.astype(np.float32) / np.float32(255) * np.abs(scale) + offset
+    with np.errstate(over="ignore"):
+        x = np.where(scale < 0, np.exp2(x), x).astype(np.float32)
+    return x if per_view else x[0]
 
 
 @dataclass
@@ -96,8 +117,14 @@ class Fit:
         return {k: v[view] for k, v in self.params.items()}
 
     # --- persistence -----------------------------------------------------------------------------------
-    def save(self, path, overwrite: bool = False) -> Path:
-        """Write to folder ``path`` (``params.npz`` + ``fit.json``), atomically."""
+    def save(self, path, overwrite: bool = False, quantised: dict | None = None) -> Path:
+        """Write to folder ``path`` (``params.npz`` + ``fit.json``), atomically.
+
+        ``quantised``: array name (a parameter, or ``"colour"``) -> ``(codes, table)`` of its 8-bit form
+        (:func:`btfbench.gpu.storage.save_stored` makes them), stored instead of the float array; the record
+        then says ``storage: u8``.
+        """
+        quantised = dict(quantised or {})
         path = Path(path)
         if self.per_view is None:
             raise ValueError(f"{path}: fit has no layout (per_view); refusing to save")
@@ -105,10 +132,13 @@ class Fit:
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{path}: parameter {name!r} holds non-finite values; refusing to save")
         with atomic_folder(path, overwrite=overwrite) as tmp:
-            arrays = {f"param__{k}": v for k, v in self.params.items()}
+            arrays = {f"param__{k}": v for k, v in self.params.items() if k not in quantised}
             arrays.update({f"stat__{k}": v for k, v in self.stats.items()})
-            if self.colour is not None:
+            if self.colour is not None and "colour" not in quantised:
                 arrays["colour"] = self.colour
+            for name, (codes, table) in quantised.items():
+                arrays[f"q8__{name}"] = np.asarray(codes, np.uint8)
+                arrays[f"q8table__{name}"] = np.asarray(table, np.float32)
             np.savez(tmp / "params.npz", **arrays)
             meta = {
                 "format": FIT_FORMAT,
@@ -119,7 +149,7 @@ class Fit:
                 "shared": list(self.shared),
                 "view_sampling": self.view_sampling.to_json(),
                 "light_sampling": self.light_sampling.to_json(),
-                "record": self.record,
+                "record": dict(self.record, storage="u8") if quantised else self.record,
             }
             (tmp / "fit.json").write_text(json.dumps(meta, indent=1, default=json_default))
         return path
@@ -148,6 +178,15 @@ class Fit:
                 params = {k[len("param__"):]: z[k] for k in z.files if k.startswith("param__")}
                 stats = {k[len("stat__"):]: z[k] for k in z.files if k.startswith("stat__")}
                 colour = z["colour"] if "colour" in z.files else None
+                per_view_meta = bool(meta.get("per_view", True))
+                for k in z.files:   # 8-bit storage: codes and tables, read back as float32
+                    if k.startswith("q8__"):
+                        name = k[len("q8__"):]
+                        value = dequantise_u8(z[k], z[f"q8table__{name}"], per_view_meta)
+                        if name == "colour":
+                            colour = value
+                        else:
+                            params[name] = value
         except FileNotFoundError:
             raise BTFFormatError(npz, "missing") from None
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:

@@ -28,7 +28,9 @@ its :meth:`~btfbench.models.base.Model.gpu_layout` puts each parameter scalar in
 tables follow the parameters through it.  ``raw`` (a light atlas, many lights per channel) stays float.
 
 :func:`stored_fit` is the fit of what the shader sees at a precision, in the fit's own layout: the CPU reference
-(:mod:`btfbench.gpu.reference`) renders it and ``btfbench score --precision`` scores it.
+(:mod:`btfbench.gpu.reference`) renders it and ``btfbench score --precision`` scores it.  :func:`save_stored`
+writes a fit in its 8-bit form (codes and tables in ``params.npz``, :class:`btfbench.data.fit.Fit`); read back, it
+is that stored fit, and packing it at ``u8`` again gives the same codes.
 """
 
 from __future__ import annotations
@@ -38,12 +40,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from btfbench.data.fit import dequantise_u8
 from btfbench.data.lightsets import light_sampling_of
 from btfbench.models import model_of
 from btfbench.models.spec import PRECISIONS
 
 __all__ = ["PRECISIONS", "Quantised", "QuantisedFit", "check_precision", "quantise", "quantise_fit",
-           "stored_fit", "half"]
+           "stored_fit", "save_stored", "half"]
 
 #: Largest code of an 8-bit UNORM texel (the shader's fetch returns ``code / 255``).
 CODE_MAX = 255
@@ -69,11 +72,9 @@ class Quantised:
     log: np.ndarray
 
     def values(self) -> np.ndarray:
-        """The dequantised values ``[F, H, W, *shape]`` float32, exactly as the shader computes them."""
-        t = self.codes.astype(np.float32) / np.float32(CODE_MAX)
-        x = t * self.scale[:, None, None] + self.offset[:, None, None]
-        with np.errstate(over="ignore"):
-            return np.where(self.log[:, None, None], np.exp2(x), x).astype(np.float32)
+        """The dequantised values ``[F, H, W, *shape]`` float32, exactly as the shader computes them
+        (:func:`btfbench.data.fit.dequantise_u8`, which reads a fit saved in this form)."""
+        return dequantise_u8(self.codes, self.table(), per_view=True)
 
     def table(self) -> np.ndarray:
         """``[2, F, *shape]`` float32 as the shader reads it: the scale (negated for a log2 channel) and the
@@ -201,3 +202,17 @@ def stored_fit(fit, precision: str = "f32"):
         colour = fit.colour if q.colour is None else q.fit_layout(q.colour.values())
     record = dict(fit.record, storage=precision)
     return dataclasses.replace(fit, params=params, colour=colour, record=record)
+
+
+def save_stored(fit, path, precision: str = "u8", overwrite: bool = False):
+    """Save ``fit`` as stored at ``precision``: ``u8`` writes the per-texel parameters and colour as 8-bit codes
+    with their tables (a quarter of the float32 bytes) and the shared arrays rounded to half; ``f16`` / ``f32``
+    write :func:`stored_fit` as float arrays.  Returns the path (:meth:`btfbench.data.fit.Fit.save`)."""
+    stored = stored_fit(fit, precision)
+    if precision != "u8":
+        return stored.save(path, overwrite=overwrite)
+    q = quantise_fit(fit)
+    arrays = {name: (q.fit_layout(a.codes), a.table()) for name, a in q.params.items()}
+    if q.colour is not None:
+        arrays["colour"] = (q.fit_layout(q.colour.codes), q.colour.table())
+    return stored.save(path, overwrite=overwrite, quantised=arrays)

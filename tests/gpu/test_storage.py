@@ -204,3 +204,27 @@ def test_u8_gl_matches_the_cpu_reference(gl, model_id):
         assert np.mean(np.abs(img - ref).max(-1) > 1e-4 * scale) < 0.005, dtype
     moved = np.abs(images["u8"] - images["f32"]).mean()
     assert moved > 1e-4 * max(1.0, float(np.abs(images["f32"]).max()))   # quantisation visible, far above parity
+
+
+@pytest.mark.parametrize("model_id", U8_MODELS)
+def test_a_fit_saved_in_8bit_storage_reads_back_as_the_stored_fit(tmp_path, model_id):
+    """``save_stored(fit, path, "u8")`` writes codes and tables; read back it is ``stored_fit(fit, "u8")``
+    exactly, re-packed at u8 it gives the same codes, and its parameters take about a quarter of the bytes."""
+    from btfbench.gpu.storage import save_stored
+    from btfbench.models import load_fit
+
+    fit = small_fit(model_id, texels=8)
+    fit.save(tmp_path / "f32.fit")
+    save_stored(fit, tmp_path / "u8.fit", "u8")
+    back, expected = load_fit(tmp_path / "u8.fit"), stored_fit(fit, "u8")
+    assert back.record["storage"] == "u8"
+    for name, a in expected.params.items():
+        np.testing.assert_array_equal(back.params[name], a)
+    np.testing.assert_array_equal(back.colour, expected.colour)
+    np.testing.assert_array_equal(pack_fit(back, "u8").params, pack_fit(fit, "u8").params)
+    np.testing.assert_allclose(pack_fit(back, "u8").quant, pack_fit(fit, "u8").quant, rtol=1e-6, atol=1e-7)
+    with np.load(tmp_path / "f32.fit" / "params.npz") as z32, np.load(tmp_path / "u8.fit" / "params.npz") as z8:
+        def nbytes(z, prefixes):
+            return sum(z[k].nbytes for k in z.files if k.startswith(prefixes))
+        per_texel = tuple(f"param__{k}" for k in quantise_fit(fit).params) + ("colour",)
+        assert nbytes(z8, ("q8__",)) * 4 == nbytes(z32, per_texel)
