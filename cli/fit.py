@@ -1,4 +1,4 @@
-"""``btfbench fit DATA --model ID [--lobes K] [--components C] [--model-option KEY=VALUE] [--holdout F --seed S] -o FIT``.
+"""``btfbench fit DATA --model ID [--lobes K] [--components C] [--model-option KEY=VALUE] [--holdout F] -o FIT``.
 
 Fits any data source :func:`btfbench.data.io.open_btf` reads and writes a fit folder
 (:meth:`btfbench.data.fit.Fit.save`); refuses to overwrite without ``--force`` (checked before fitting).
@@ -16,8 +16,12 @@ from its finished tiles; the folder is removed once the fit is saved.
 Checked before the fit (:mod:`btfbench.cli.checks`): ``-o`` is not the input, not inside it and does not hold
 it (``fit X -o X --force`` is refused), its folder is writable (not under a file, not read-only); the model and
 its options, against the model's spec (:meth:`btfbench.models.spec.ModelSpec.check`: one line naming the model,
-the option and what it allows); a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves at least as many
-fitted lights as the model has parameters per texel and field (the average colour not counted).
+the option and what it allows); a native store's content hash (``--no-verify`` skips it); ``--holdout`` leaves
+at least as many fitted lights as the model has parameters per texel and field (the average colour not counted).
+
+The per-model flags (``--lobes``, ``--components``, ``--latent``, ``--hidden``, ``--layers``) are the options the
+built-in models' specs mark as flags (:func:`model_flags`); every option of any model, a plugin's too, is
+``--model-option KEY=VALUE``.
 """
 
 from __future__ import annotations

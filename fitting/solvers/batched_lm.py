@@ -11,20 +11,12 @@ with the seam's ``bounds="transform"``, LM runs in the MINUIT coordinates of
 ``broadcasting=True`` the model's residual and Jacobian are called once on the whole batch; otherwise they are
 vmapped.  Called outside ``jit`` the seam runs this LM in refilled lanes (:mod:`btfbench.fitting.solvers.lanes`);
 inside a caller's ``jit`` (or with ``compact_every=0``) as one while loop over the batch (:func:`solve`).
-Measured on klobe k = 2 (benchmarks/bench_fit.py, 2-core CPU): 34,084 fits/s against 5,537 for vmapped jaxopt
-at the same settings and 184 for a scipy loop.  On the ill-conditioned Lafortune fits it needs more iterations
-than jaxopt, so jaxopt stays the default there (``solver="auto"``).
-
-What was measured on the way (per fit and iteration, B = 2048, k = 2): the batch-first layout with batched
-einsums for ``J^T J`` and LAPACK Cholesky calls cost about 6.5 us; batch last, 1.9 us, almost all of it the
-residual, Jacobian and reductions (a GEMM over light monomials, variadic reductions, scans over lights and
-tree sums were all as slow or slower in XLA on CPU).
+``benchmarks/bench_fit.py`` measures its rate against vmapped jaxopt and a scipy loop.
 
 Everything here is "batch last" (structure of arrays): parameters ``[P, B]``, residuals ``[M, B]``, Jacobians
 ``[M, P, B]``, normal matrices ``[P, P, B]``, per-problem scalars ``[B]``.  On CPU, XLA then vectorises every
-elementwise operation and every reduction over the residuals across problems; the batched-matrix layout
-``[B, P, P]`` with batched einsums and LAPACK Cholesky calls was measured 2-3x slower per iteration for the
-normal equations and 13x slower for the 8 x 8 solves (P = 8, B = 8192, 2-core CPU).
+elementwise operation and every reduction over the residuals across problems, which is faster than the
+batched-matrix layout ``[B, P, P]`` with batched einsums and LAPACK Cholesky calls.
 """
 
 from __future__ import annotations
@@ -126,8 +118,8 @@ def _normal_terms(residual_fn, jacobian_fn, layout, x, data, shared):
 #: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).
 UNROLLED_MAX_PARAMS = 16
 #: Above this many residuals per problem the damped systems go to LAPACK even for small ``P``: forming the normal
-#: equations then dominates an iteration (lafortune, M = 6561, P = 11: LAPACK's 4.4 us per solve against ~150 us
-#: for the sums), while the unrolled Cholesky's P^3 code cost 3.4 s of compile time (2-core CPU).
+#: equations then dominates an iteration (lafortune, M = 6561, P = 11), while the unrolled Cholesky's P^3 code
+#: costs seconds of compile time.
 UNROLLED_MAX_RESIDUALS = 1024
 
 

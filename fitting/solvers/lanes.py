@@ -16,48 +16,26 @@ Two schedules (``LMOptions.refill``):
   between rounds; once no problem waits and at most a quarter of the lanes run, the host runs the rest at that
   width (one :func:`_lm_lanes` call).  The loop is compiled per batch size (klobe pads its batches to powers of
   two, and each parameter count comes with one batch size in a fit), and a smaller batch runs a loop compiled
-  for up to 4x its size, padded (:data:`SHARE_BATCH_FACTOR`).  Measured on klobe k = 2, one 1024-texel
-  chunk of 64^2 corduroy (82,944 fields, warm, one fit thread; scratch ``/tmp/s27/ab3.py``, the two alternated
-  in one process, 2-core CPU): 0.88x the host schedule's time (median of 6 paired runs; 0.83x in a prototype's
-  10), the same mean iterations (16.73), mean losses within 3e-6 relative, 1.6 % of the fields differing in
-  their last bits or beyond.  Where the time went with the host's rounds (scratch ``/tmp/s27/rounds.py``, the
-  same chunk): stage-1 problems need 5.2 iterations and stage-2 ones 10.8 on average, so rounds of 4 left
-  about 1.5 lane iterations per problem idle, and the gathers, scatters and host refills between the 730
-  rounds took 1.5 s beside the rounds' 6.6 s.
+  for up to 4x its size, padded (:data:`SHARE_BATCH_FACTOR`).  Against the host schedule it saves the idle lane
+  iterations at the end of each round and the gathers, scatters and host refills between the rounds, at the same
+  mean iterations and mean losses within float round-off.
 
 Compiled shapes of the host's rounds: the LM state of all ``B`` problems is stored batch first between rounds;
-each round gathers
-its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterations on them (:func:`_lm_lanes`)
-and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled per ``B``; the
-expensive one, the iterations, is compiled per lane width, parameter count and data shape of one problem, so a
-fit of another texel count (another ``B``) reuses it.  The tail runs at two widths at most (:func:`_bucket`).
-The problems start *fresh* (``batched_lm.fresh_state_host``, on the host): a problem's first iteration in the lanes
-evaluates the normal equations at its start (``batched_lm._lm_iterate``), so no initialisation that evaluates the
-model is compiled per ``B`` (it was, until a 16^2 Lafortune k = 2 fit compiled its four, one per parameter count
-and problem count, in 3.2 s of its 8.4 s of compile time and klobe k = 1..4 its four in 1.9 s of 16.5 s; with the
-evaluation in the lanes: 5.8 s and 15.1 s, the rounds' own compile time +5 %, scratch measurements).  Warm fits
-took about as long (scratch: Lafortune at 16^2 0.89 s either way, klobe k = 2 at 32^2 2.73 s instead of 2.92 s)
-to 2-7 % longer (``benchmarks/bench_fit.py --model lafortune``, corduroy; probably because a problem's first
-round spends one of its iterations on the start).  The small gathers and scatters are compiled per ``B``; the
-preparation and the finalisation (:func:`_finish`) run in numpy (a 16^2 Lafortune fit then compiled 4.0-4.8 s
-instead of 5.8-5.9 s, scratch).
-
-Measured (2-core CPU, no persistent cache), against the rounds that gathered and scattered inside their jit with
-a tail shrinking by 4 down to 16 lanes: klobe k = 1..4 on 16^2 texels in one process compiled 23 s instead of
-47 s (load 0.8-1.7; 8 rounds, 0.7 s at P = 4 to 3.5 s at P = 16, plus 16 gathers and scatters of about 0.15 s,
-instead of 16 rounds); Lafortune k = 2 on 16^2 texels then 8^2 compiled 30 s instead of 81 s (load 2.6-3.3),
-no round for 8^2.  The price is run time: the gathers and scatters run apart from the iterations and the tail
-runs wider; klobe k = 2 on 32^2 texels, warm, fitted in 4.57 s instead of 4.37 s (medians of 4 interleaved
-fits, load 2.1-2.9).
+each round gathers its lanes' rows of state, data and bounds (:func:`_gather`), runs the LM iterations on them
+(:func:`_lm_lanes`) and writes the rows back in place (:func:`_scatter`).  Only the two small jits are compiled
+per ``B``; the expensive one, the iterations, is compiled per lane width, parameter count and data shape of one
+problem, so a fit of another texel count (another ``B``) reuses it.  The tail runs at two widths at most
+(:func:`_bucket`).  The problems start *fresh* (``batched_lm.fresh_state_host``, on the host): a problem's first
+iteration in the lanes evaluates the normal equations at its start (``batched_lm._lm_iterate``), so no
+initialisation that evaluates the model is compiled per ``B``; the preparation and the finalisation
+(:func:`_finish`) run in numpy.  The price is a little run time: the gathers and scatters run apart from the
+iterations, a problem's first round spends one of its iterations on the start, and the tail runs wider.
 
 Each problem's result depends on the batch width and the fusion it was computed in, in the last bits (XLA's code
-rounds differently: on klobe k = 1, initialised in blocks of 1024 instead of all 16384 problems at once, 26 % of
-the costs differed in the last bits; the evaluation of the starts in the lanes moved klobe's and Lafortune's mean
-losses on 16^2 and 32^2 corduroy by at most 0.04 %).  ``x(z)`` of the MINUIT transform stays a jit of its own
-(:func:`_to_x_jit`).  At the same widths the rounds give bit for bit the result
-of rounds that gather and scatter inside their own jit (tests/fitting/test_lanes.py); with the earlier tail
-(shrinking by 4 down to 16 lanes) the fits were bit for bit those of that earlier scheduler (klobe k = 1..4,
-Lafortune k = 2, 16^2 texels).  The two-width tail changes them in the last bits (:data:`SHRINK`).
+rounds differently from one width to another).  ``x(z)`` of the MINUIT transform stays a jit of its own
+(:func:`_to_x_jit`).  At the same widths the rounds give bit for bit the result of rounds that gather and
+scatter inside their own jit (tests/fitting/test_lanes.py).  The two-width tail changes results in the last bits
+(:data:`SHRINK`).
 """
 
 from __future__ import annotations
@@ -80,15 +58,9 @@ __all__: list[str] = []
 #: Fewest lanes run side by side (a smaller ``LMOptions.lanes`` is raised to it).
 MIN_LANES = 16
 #: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width, if
-#: it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64 (1024 and 256
-#: when this was measured), Lafortune's 64 at 64 only, two compiled widths at most.  Against the earlier tail
-#: (shrinking by 4 down to 16: 1024, 256, 64, 16) this halved klobe's compiled rounds (k = 1..4 at 16^2 texels: 8
-#: instead of 16) and Lafortune's (k = 2 at 16^2: 16.0 s of compile time instead of 32.6 s, load 2.2-2.4, for 1.60 s
-#: instead of 1.49 s per fit, warm).  The narrow widths had run few, cheap rounds (klobe k = 2 at 32^2 texels, P =
-#: 8: 43 rounds at 16 lanes and 23 at 64, 0.04 s each in all; a tail at 1024 and 64 instead fitted in 4.70 s, this
-#: one in 4.57 s, warm medians).  Widths change results in the last bits (module docstring): on klobe k = 1..4 at
-#: 16^2 texels 0-0.5 % of the fields' losses changed, the mean loss by less than 1e-6 relative (one field of 20,736
-#: by 3 %).
+#: it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64, Lafortune's 64
+#: at 64 only, two compiled widths at most (fewer compiled rounds than a tail shrinking further, whose narrow
+#: widths run few, cheap rounds).  Widths change results in the last bits (module docstring).
 SHRINK = 4
 TAIL_MIN_LANES = 64
 
@@ -228,8 +200,8 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
 
 def _residual_count(residual_fn, x0, data, shared) -> int:
     """Residuals per problem, from the shapes of the first problem (traced, not run), remembered per residual
-    function, shapes and dtypes (:data:`_RESIDUAL_COUNTS`): traced in every solve it had cost 3-16 ms each, 0.5 s
-    of a 64^2 ``btfbench fit`` of klobe k = 2.  A leaf that cannot be hashed is traced every time."""
+    function, shapes and dtypes (:data:`_RESIDUAL_COUNTS`), so that it is not traced in every solve.  A leaf that
+    cannot be hashed is traced every time."""
 
     key = _shapes_key(residual_fn, (x0, data), shared)
     try:

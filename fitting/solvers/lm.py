@@ -126,8 +126,8 @@ def solve_batched(residual_fn: Callable, x0, data, options: LMOptions, jacobian_
     always use the one-problem signature.
     residual_chunk: with ``broadcasting``, the batched backend forms ``J^T J`` and ``J^T r`` over chunks of this
     many residuals (a ``lax.scan``, then the remainder) instead of all ``M`` at once, so that a chunk's Jacobian
-    ``[c, P, B]`` stays in cache: for problems with many residuals (``lafortune``: ``M = V x L = 6561``) this was
-    1.9x faster per iteration than one pass (2-core CPU, B = 128-512, c = 243).  It requires every leaf of
+    ``[c, P, B]`` stays in cache: faster per iteration than one pass for problems with many residuals
+    (``lafortune``: ``M = V x L = 6561``).  It requires every leaf of
     ``data`` to have the residual axis right after the batch axis (``[B, M, ...]``) and every leaf of ``shared``
     to have it first (``[M, ...]``), so that rows of data and shared can be sliced together.  ``None``: one pass.
     The other backends ignore it.
