@@ -22,7 +22,7 @@ sampling resolves: :func:`exponent_bound` allows a full width at half maximum do
 of the fitted lights (``n <= ln(1/2) / ln(cos(spacing / 2))``: 80 for the 15-degree Bonn sampling), never above
 :data:`N_MAX`.
 
-Fit: Levenberg-Marquardt through :func:`btfbench.fitting.solvers.lm.solve_batched`, by default on the batched
+Fit: Levenberg-Marquardt (:func:`btfbench.fitting.solvers.problem.least_squares`), by default on the batched
 backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian`); residual and Jacobian
 broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
 :data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
@@ -54,7 +54,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.fitting.solvers.lm import solve_batched
+from btfbench.fitting.solvers.problem import LeastSquares, least_squares, solver_for
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model, smooth_map
 from btfbench.models.buckets import MIN_PROBLEMS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK, problem_bucket, row_bucket
@@ -347,6 +347,7 @@ class Lafortune(Model):
             lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES),
                                      compact_every=min(int(lm.compact_every), COMPACT_EVERY))
         shared = (to_device(q, jnp.float32), to_device(w, jnp.float32))
+        solver = solver_for(lm, bounds=BOUNDS)
         out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
                np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
         block = max(1, BATCH_PROBLEMS // n_starts)  # texels per call; all their starts together
@@ -364,10 +365,10 @@ class Lafortune(Model):
             x0[count:] = pad
             data = np.zeros((size, lum_t.shape[1]), lum_t.dtype)
             data[:count].reshape(n_starts, width, -1)[:] = lum_t[b0:b1]  # each start's copy of the texels' rows
-            res = solve_batched(lafortune_residual, to_device(x0), to_device(data), lm, jacobian_fn=jac,
-                                lower=to_device(lower), upper=to_device(upper), shared=shared,
-                                broadcasting=True, residual_chunk=RESIDUAL_CHUNK, bounds=BOUNDS,
-                                residual_rows=rows)
+            problem = LeastSquares(lafortune_residual, to_device(data), jacobian=jac, shared=shared,
+                                   lower=to_device(lower), upper=to_device(upper), broadcasting=True,
+                                   residual_chunk=RESIDUAL_CHUNK, residual_rows=rows)
+            res = least_squares(problem, solver, to_device(x0))
             xs = np.asarray(res.params)[:count].reshape(n_starts, width, n_params)
             loss = np.asarray(res.loss, np.float64)[:count].reshape(n_starts, width)  # mean squared residual
             fb = np.asarray(res.fallback)[:count].reshape(n_starts, width)

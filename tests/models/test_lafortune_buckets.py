@@ -13,7 +13,7 @@ from btfbench.data.synthetic import generate
 from btfbench.fitting.compile_clock import compile_clock
 from btfbench.fitting.driver import fit_btf
 from btfbench.fitting.options import FitOptions, LMOptions
-from btfbench.models import get_model, lafortune
+from btfbench.models import buckets, get_model, lafortune_terms
 from btfbench.fitting.solvers import lanes
 from btfbench.models.lafortune import (COARSE_MIN_ROW_CHUNKS, MIN_PROBLEMS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK,
                                        problem_bucket, row_bucket)
@@ -50,7 +50,7 @@ def test_padded_rows_fit_equals_unpadded_fit(btf, monkeypatch):
     model = get_model("lafortune", lobes=1)
     padded = fit_btf(model, btf, OPTIONS)
     with monkeypatch.context() as m:
-        m.setattr(lafortune, "row_bucket", _exact)
+        m.setattr(lafortune_terms, "row_bucket", _exact)  # where pad_rows looks it up
         plain = fit_btf(model, btf, OPTIONS)
     np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
     np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
@@ -70,7 +70,7 @@ def test_padded_problems_fit_equals_unpadded_fit_and_other_sizes_share_its_progr
     model = get_model("lafortune", lobes=1)
     padded = fit_btf(model, btf, OPTIONS)
     with monkeypatch.context() as m:
-        m.setattr(lafortune, "MIN_PROBLEMS", 1)
+        m.setattr(buckets, "MIN_PROBLEMS", 1)  # where problem_bucket looks it up
         plain = fit_btf(model, btf, OPTIONS)
     np.testing.assert_allclose(padded.stats["loss"], plain.stats["loss"], rtol=1e-2, atol=1e-9)
     np.testing.assert_allclose(np.mean(padded.stats["loss"]), np.mean(plain.stats["loss"]), rtol=1e-3)
@@ -93,7 +93,7 @@ def test_light_and_view_subsets_reuse_the_full_fits_programs(btf, monkeypatch):
     with compile_clock() as bucketed:
         fit_btf(model, btf, FitOptions(lm=OPTIONS.lm, threads=1, light_mask=_mask(27)))
     with monkeypatch.context() as m:
-        m.setattr(lafortune, "row_bucket", _exact)
+        m.setattr(lafortune_terms, "row_bucket", _exact)  # where pad_rows looks it up
         with compile_clock() as exact:
             fit_btf(model, btf, FitOptions(lm=OPTIONS.lm, threads=1, light_mask=_mask(29)))
     assert bucketed.compiles + 3 <= exact.compiles, (bucketed.compiles, exact.compiles)
