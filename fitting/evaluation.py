@@ -418,6 +418,30 @@ def _ring_table(sum_abs: dict, count: dict) -> dict:
     return {f"{k:g}": float(sum_abs[k] / count[k]) for k in sorted(sum_abs)}
 
 
+def _scored_view(btf, v: int, li: np.ndarray, all_lights: bool) -> np.ndarray:
+    """View ``v`` of the data at the scored lights ``li``, ``[L', H, W, 3]`` float32, non-finite samples as 0
+    (no copy where nothing changes)."""
+    data = np.asarray(btf.data[v], np.float32)
+    if not all_lights:
+        data = data[li]
+    finite = np.isfinite(data)
+    if not finite.all():
+        data = np.where(finite, data, np.float32(0))
+    return data
+
+
+def _finite_prediction(y_pred, rgb_pred):
+    """``(y_pred, rgb_pred, n_bad)``: a sample whose luminance or any colour channel is not finite predicts 0
+    (counted in ``n_bad``, reported as ``nan_count``); unchanged arrays where every sample is finite."""
+    rgb_finite = np.isfinite(rgb_pred)
+    bad = ~np.isfinite(y_pred) | ~(rgb_finite[..., 0] & rgb_finite[..., 1] & rgb_finite[..., 2])
+    n_bad = int(np.count_nonzero(bad))
+    if n_bad:
+        y_pred = np.where(bad, 0.0, y_pred)
+        rgb_pred = np.where(bad[..., None], 0.0, rgb_pred)
+    return y_pred, rgb_pred, n_bad
+
+
 def score(btf, fit, lights=None) -> dict:
     """Errors of ``fit`` against ``btf`` at the measured (view, light) pairs, streamed view by view.
 
@@ -462,20 +486,10 @@ def score(btf, fit, lights=None) -> dict:
     # The loop skips copies that change nothing (all lights: no light gather; no non-finite value: no
     # replacement): the values, and every sum's order, are those of the plain formulas.
     for v, (y_pred, rgb_pred) in enumerate(iter_reconstruction(fit, btf.views, light_vecs)):
-        data = np.asarray(btf.data[v], np.float32)  # [L', H, W, 3]
-        if not all_lights:
-            data = data[li]
-        finite = np.isfinite(data)
-        if not finite.all():
-            data = np.where(finite, data, np.float32(0))
+        data = _scored_view(btf, v, li, all_lights)
         y_data = luminance(data)
-        rgb_finite = np.isfinite(rgb_pred)
-        bad = ~np.isfinite(y_pred) | ~(rgb_finite[..., 0] & rgb_finite[..., 1] & rgb_finite[..., 2])
-        n_bad = int(np.count_nonzero(bad))
+        y_pred, rgb_pred, n_bad = _finite_prediction(y_pred, rgb_pred)
         nan_count += n_bad
-        if n_bad:
-            y_pred = np.where(bad, 0.0, y_pred)
-            rgb_pred = np.where(bad[..., None], 0.0, rgb_pred)
         err = np.abs(y_pred.astype(np.float64) - y_data)
         err_sum = float(err.sum())
         abs_sum += err_sum
