@@ -143,9 +143,36 @@ def error_message(exc: BaseException) -> str:
         text = "no space left on device"
     else:
         text = str(exc) or type(exc).__name__
-    if exit_code_for(exc) == EXIT_CODES["internal"]:
+    plugin = _plugin_raising(exc)
+    if plugin is not None:
+        model_id, module = plugin
+        text = (f"plugin model {model_id!r} ({module}) raised {type(exc).__name__}: {text} (an error in the "
+                f"plugin; rerun with --debug for the traceback)")
+    elif exit_code_for(exc) == EXIT_CODES["internal"]:
         text = f"internal error: {type(exc).__name__}: {text} (rerun with --debug for the traceback)"
     return " ".join(text.split())
+
+
+def _plugin_raising(exc: BaseException):
+    """``(model id, module)`` of the plugin model whose code raised ``exc`` (the innermost traceback frame in a
+    module of a registered model class from outside btfbench), else None."""
+    registry = sys.modules.get("btfbench.models.registry")
+    if registry is None:
+        return None
+    plugins = {cls.__module__: model_id for model_id, cls in registry.MODELS.items()
+               if not cls.__module__.startswith("btfbench.")}
+    if not plugins:
+        return None
+    # a frame counts when its module is the class's module or lies in the same top-level package
+    packages = {name.split(".", 1)[0]: model_id for name, model_id in plugins.items()}
+    found, tb = None, exc.__traceback__
+    while tb is not None:
+        module = tb.tb_frame.f_globals.get("__name__", "")
+        model_id = plugins.get(module, packages.get(module.split(".", 1)[0]))
+        if model_id is not None:
+            found = (model_id, module)
+        tb = tb.tb_next
+    return found
 
 
 class _ClosedStdout:

@@ -78,3 +78,35 @@ def test_a_closed_stdout_is_named(tiny_native):
                           capture_output=False, stderr=subprocess.PIPE, text=True, env=child_env(), timeout=120)
     assert proc.returncode == 3, proc.stderr
     assert_one_error(proc.stderr, "info", "standard output is closed")
+
+
+BOOM_PLUGIN = '''from dataclasses import dataclass
+
+from btfbench.models.ptm import PTM
+
+
+@dataclass(frozen=True)
+class Boom(PTM):
+    id = "boom"
+
+    def fit_chunk(self, *args, **kwargs):
+        raise RuntimeError("the fit exploded")
+'''
+
+
+def test_a_plugin_that_raises_while_fitting_is_named(tmp_path, capsys, tiny_native, plugin_dir):
+    (plugin_dir / "boom_plugin.py").write_text(BOOM_PLUGIN)
+    try:
+        code, _, err = run_cli(capsys, "fit", tiny_native, "--model", "boom", "--plugin", "boom_plugin:Boom",
+                               "-o", tmp_path / "f", "--quiet")
+    finally:
+        sys.modules.pop("boom_plugin", None)
+        from btfbench.models.registry import MODELS, SPECS
+
+        MODELS.pop("boom", None)
+        SPECS.pop("boom", None)
+    assert code == 1
+    assert_one_error(err, "fit", "plugin model 'boom' (boom_plugin) raised RuntimeError: the fit exploded",
+                     "an error in the plugin")
+    assert "internal error" not in err
+    assert not (tmp_path / "f").exists()
