@@ -62,9 +62,11 @@ def test_bad_rate_distortion_settings_are_one_clear_error(tmp_path, section, fra
 def test_shipped_configs_run_the_study(tmp_path):
     quick = load_config("quick").rate_distortion
     assert quick["frames"] == 2 and quick["size"] == 32 and quick["texels"] == 8
-    for name in ("table1", "paper"):
-        cfg = load_config(name).rate_distortion
-        assert cfg["frames"] == 4 and cfg["size"] == 64 and "texels" not in cfg
+    table1 = load_config("table1").rate_distortion
+    assert table1["frames"] == 4 and table1["size"] == 64
+    assert table1["materials"] == ["corduroy"] and table1["texels"] == 32
+    paper = load_config("paper").rate_distortion
+    assert paper["frames"] == 4 and paper["size"] == 64 and "texels" not in paper
     path = tmp_path / "c.toml"
     path.write_text(_MINIMAL + "[budget]\npsnr_db = 32.5\n")
     assert load_config(path).budget == {"psnr_db": 32.5}
