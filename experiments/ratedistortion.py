@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from btfbench.experiments.analysis import pareto_front
+
 __all__ = ["PRECISIONS", "STORAGE_OF", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate",
            "knob_values", "sweep_options", "check_knobs", "COMBINES"]
 
@@ -99,10 +101,8 @@ def pareto_mask(rate, quality) -> np.ndarray:
     rate = np.asarray(rate, float)
     quality = np.asarray(quality, float)
     ok = np.isfinite(rate) & np.isfinite(quality)
-    keep = ok.copy()
-    for i in np.flatnonzero(ok):
-        beats = ok & (rate <= rate[i]) & (quality >= quality[i]) & ((rate < rate[i]) | (quality > quality[i]))
-        keep[i] = not beats.any()
+    keep = np.zeros(len(rate), bool)
+    keep[ok] = pareto_front(rate[ok], -quality[ok])
     return keep
 
 
