@@ -188,6 +188,18 @@ class _ClosedStdout:
         pass
 
 
+def _remove_half_written() -> None:
+    """Remove the atomic writers' temporaries still on disk when a command ends on an error or a signal: a
+    signal that lands between a temporary's creation and its writer's ``with`` (no cleanup of its own runs
+    then) leaves nothing behind either."""
+    from btfbench.data.files import remove_live_temporaries
+
+    try:
+        remove_live_temporaries()
+    except OSError:
+        pass
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if sys.stdout is None:
@@ -231,6 +243,7 @@ def main(argv=None) -> int:
 
             traceback.print_exc()
         announce(args.command)
+        _remove_half_written()
         return exit_code_for(exc)
     except Exception as exc:
         if debug:
@@ -238,6 +251,7 @@ def main(argv=None) -> int:
 
             traceback.print_exc()
         print(f"btfbench {args.command}: error: {error_message(exc)}", file=sys.stderr)
+        _remove_half_written()
         return exit_code_for(exc)
     finally:
         unwatch()

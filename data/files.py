@@ -356,8 +356,8 @@ def atomic_folder(path, overwrite: bool = False) -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(path)
     tmp = tmp_sibling(path)
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         yield tmp
         replace_path(tmp, path)
     except BaseException:

@@ -93,12 +93,12 @@ class NativeWriter:
             self.data = np.lib.format.open_memmap(self._tmp / "data.npy", mode="w+", dtype=dtype,
                                                   shape=self.shape)
             reserve_blocks(self._tmp / "data.npy")
-        except BaseException:
+            self._hasher = content_hasher(self.shape, dtype, view_sampling.vectors, light_sampling.vectors)
+            self._hashed_views = 0
+            self._sequential = None  # SequentialWriter of the views written in order (write_view)
+        except BaseException:  # a Ctrl-C before ``with`` is entered: no __exit__ would remove the folder
             self._discard()
             raise
-        self._hasher = content_hasher(self.shape, dtype, view_sampling.vectors, light_sampling.vectors)
-        self._hashed_views = 0
-        self._sequential = None  # SequentialWriter of the views written in order (write_view)
 
     def write_view(self, v: int, block) -> None:
         """``data[v] = block`` (``[L, H, W, 3]``).  While views arrive in order 0, 1, ... each is hashed on the way,
