@@ -29,7 +29,7 @@ import numpy as np
 from btfbench.experiments.analysis import pareto_front
 
 __all__ = ["PRECISIONS", "STORAGE_OF", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate",
-           "knob_values", "sweep_options", "check_knobs", "COMBINES"]
+           "pareto_range", "knob_values", "sweep_options", "check_knobs", "COMBINES"]
 
 #: Bytes per stored value of each storage precision.
 PRECISIONS = {"float32": 4, "float16": 2, "uint8": 1}
@@ -166,6 +166,17 @@ def _at(logr, q, x) -> float:
     from scipy.interpolate import PchipInterpolator
 
     return float(PchipInterpolator(q, logr)(x))
+
+
+def pareto_range(rate, quality) -> tuple[float, float]:
+    """``(lowest, highest)`` quality of the curve's Pareto points (:func:`pareto_mask`): the range :func:`bd_rate`
+    compares over.  A point that costs more bytes than another and scores worse is not on it; ``(nan, nan)``
+    where no point is finite."""
+    keep = pareto_mask(rate, quality)
+    if not keep.any():
+        return float("nan"), float("nan")
+    q = np.asarray(quality, float)[keep]
+    return float(q.min()), float(q.max())
 
 
 def bd_rate(ref_rate, ref_quality, test_rate, test_quality) -> float:

@@ -47,7 +47,8 @@ from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.image_eval_study import _device, _f  # one 'auto' device rule, one number format
 from btfbench.experiments.plotting import plt, save_figure
-from btfbench.experiments.ratedistortion import STORAGE_OF, bd_rate, pareto_mask, rd_hull, storage_bytes, sweep_options
+from btfbench.experiments.ratedistortion import (STORAGE_OF, bd_rate, pareto_mask, pareto_range, rd_hull,
+                                                storage_bytes, sweep_options)
 from btfbench.experiments.services import fit_model, prefit, score_fit
 from btfbench.experiments.step_results import RateDistortionResult
 from btfbench.experiments.tables import write_table
@@ -194,8 +195,10 @@ def _mark_hulls(df: pd.DataFrame) -> pd.DataFrame:
 
 def _bd_rates(df: pd.DataFrame) -> pd.DataFrame:
     """Per material and family, the Bjontegaard delta rate against :data:`REFERENCE_FAMILY` in percent (bytes at
-    equal PSNR over the range both cover; all the family's points, every precision), at the material's size and
-    at 1024 x 1024, for the held-out and the image PSNR."""
+    equal PSNR over the range both cover; all the family's points, every precision, reduced to their Pareto
+    points), at the material's size and at 1024 x 1024, for the held-out and the image PSNR.
+    ``family_heldout_psnr_range_db`` / ``ptm_heldout_psnr_range_db``: the held-out PSNR range of each curve's
+    Pareto points at the material's size (:func:`pareto_range`), the ranges the BD-rate needs to overlap."""
     rows = []
     for mname, sub in df.groupby("material", sort=False):
         ref = sub[sub["family"] == REFERENCE_FAMILY]
@@ -219,8 +222,11 @@ def _bd_rates(df: pd.DataFrame) -> pd.DataFrame:
             ptm_bytes = float(ref.loc[rq >= best, "bytes_per_texel"].min())
             reach = fam.loc[fq >= best, "bytes_per_texel"]
             row["bytes_to_reach_ptm_pct"] = 100.0 * (float(reach.min()) / ptm_bytes - 1.0) if len(reach) else np.nan
-            row["family_heldout_psnr_range_db"] = f"{np.nanmin(fq):.2f}..{np.nanmax(fq):.2f}"
-            row["ptm_heldout_psnr_range_db"] = f"{np.nanmin(rq):.2f}..{np.nanmax(rq):.2f}"
+            # The held-out PSNR ranges the BD-rate compares: those of each curve's Pareto points.
+            for who, curve in (("family", fam), ("ptm", ref)):
+                lo, hi = pareto_range(curve["bytes_per_texel"].to_numpy(float),
+                                      curve["heldout_psnr_db"].to_numpy(float))
+                row[f"{who}_heldout_psnr_range_db"] = f"{lo:.2f}..{hi:.2f}"
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -376,8 +382,10 @@ def rate_distortion_section(ctx: RunContext) -> str:
               "`rd.csv` also gives the figure for 256x256 and 1024x1024 textures. The hull is the upper convex "
               "hull of (log bytes, quality) over every family and precision; BD-rate (Bjontegaard, PCHIP) is the "
               "mean bytes difference against PTM at equal PSNR over the PSNR range both cover (negative: fewer "
-              "bytes; n/a where the ranges do not overlap); `bytes_to_reach_ptm_pct`: the bytes of the family's "
-              "cheapest point at or above PTM's best held-out PSNR against PTM's cheapest point there.", ""]
+              "bytes; n/a where the ranges do not overlap; the `*_psnr_range_db` columns give the held-out PSNR "
+              "range of each curve's Pareto points, the points the BD-rate compares); `bytes_to_reach_ptm_pct`: "
+              "the bytes of the family's cheapest point at or above PTM's best held-out PSNR against PTM's "
+              "cheapest point there.", ""]
     hull_cols = [f"hull_{c}" for c in QUALITIES]
     on_hull = r.table[r.table[hull_cols].any(axis=1)]
     show = on_hull[["material", "model", "precision", "bytes_per_texel", "bytes_per_texel_1024", "flip_mean",

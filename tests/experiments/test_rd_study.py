@@ -7,7 +7,7 @@ import pytest
 
 from btfbench.data.errors import BTFFormatError
 from btfbench.experiments.config import load_config
-from btfbench.experiments.ratedistortion import knob_values, sweep_options
+from btfbench.experiments.ratedistortion import knob_values, pareto_range, sweep_options
 from btfbench.experiments.rd_study import _bd_rates, _budget_choice, _mark_hulls
 from btfbench.models.registry import spec_of
 from tests.experiments.test_image_eval_study import _MINIMAL  # one minimal config
@@ -108,6 +108,30 @@ def test_bd_rate_against_ptm_and_budget_from_the_hull():
     assert a.loc["flip_mean <= 0.1", "hull_choice"] == "pca(2)@f32"
     none = _budget_choice(df, flip_budget=0.01, psnr_budget=40.0)
     assert none["hull_choice"].isna().all() and none["bytes_per_texel"].isna().all()
+
+
+def test_pareto_range_leaves_out_dominated_points():
+    # 25 dB at 90 B is beaten by 26 dB at 80 B, and -377 dB at 120 B by everything cheaper
+    lo, hi = pareto_range([80.0, 90.0, 120.0, 400.0, 1000.0], [26.0, 25.0, -377.0, 30.0, 31.5])
+    assert (lo, hi) == (26.0, 31.5)
+    assert pareto_range([10.0, 20.0], [np.nan, np.inf]) == pytest.approx((np.nan, np.nan), nan_ok=True)
+
+
+def test_bd_rate_table_ranges_are_those_of_the_pareto_points():
+    df = _table()
+    # a quantised klobe point that blew up (-377 dB at 600 B) and one beaten by a cheaper one (24 dB at 800 B)
+    extra = [{"material": m, "family": "klobe", "model": f"klobe({k})", "precision": "u8", "bytes_per_texel": b,
+              "bytes_per_texel_1024": b, "heldout_psnr_db": q, "image_psnr_db": q, "flip_mean": 0.3}
+             for m in ("a", "b") for k, b, q in ((3, 600.0, -377.0), (4, 800.0, 24.0))]
+    bd = _bd_rates(_mark_hulls(pd.concat([df.drop(columns=[c for c in df if c.startswith("hull_")]),
+                                          pd.DataFrame(extra)], ignore_index=True)))
+    klobe = bd[bd["family"] == "klobe"]
+    # klobe's Pareto points are 25, 30 and 33 dB at 500, 1000 and 2000 B; PTM's one point is 30 dB
+    assert list(klobe["family_heldout_psnr_range_db"]) == ["25.00..33.00", "25.00..33.00"]
+    assert list(bd["ptm_heldout_psnr_range_db"]) == ["30.00..30.00"] * 4
+    assert list(bd.loc[bd["family"] == "pca", "family_heldout_psnr_range_db"]) == ["25.00..33.00"] * 2
+    # the dominated points change neither the BD-rate nor the range it is taken over
+    np.testing.assert_allclose(klobe["bd_rate_heldout_psnr_pct"], [100.0, 100.0], rtol=1e-9)
 
 
 def test_study_chart_and_section_in_a_tiny_run(runs):
