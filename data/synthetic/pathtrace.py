@@ -87,10 +87,12 @@ class ShadePoint:
     normal, ``albedo`` ``[P, 3]`` linear RGB, ``tau`` ``[P]`` translucency, ``ks`` ``[P]`` specular strength,
     ``expo`` ``[P]`` lobe exponent, ``tangent`` ``[P, 3]`` unit fibre direction (fibre BSDF) or None
     (Blinn-Phong).  ``corners``: None, or the heightfield generator's interpolated diffuse term, ``(weights [P, 4],
-    normals [P, 4, 3], albedo [P, 4, 3])`` of the four texel centres around each point: the diffuse radiance is
-    then ``sum_i w_i rho_i max(n_i . l, 0)`` (the generator interpolates its per-texel irradiance maps) instead of
-    ``rho max(n . l, 0)``, and the shading normal is used as it is (one-sided, as the generator's); the numpy
-    path only."""
+    normals [P, 4, 3], albedo [P, 4, 3], visibility)`` of the four texel centres around each point: the diffuse
+    radiance is then ``sum_i w_i V_i rho_i max(n_i . l, 0)`` (the generator interpolates its per-texel irradiance
+    maps) instead of ``V rho max(n . l, 0)``, and the shading normal is used as it is (one-sided, as the
+    generator's); the numpy path only.  ``visibility``: None (``V``, ``V_i``: the shadow ray from the point
+    itself), or ``[P, 4, L]`` 0/1, whether each texel centre sees each light (the generator's cast-shadow model:
+    no shadow ray from the point; the lobe is weighted by ``sum_i w_i V_i``)."""
 
     n: np.ndarray
     ng: np.ndarray
@@ -276,12 +278,21 @@ class PathTracer:
             weight = colour * np.abs(cos_l)[..., None] * throughput[:, None, :]      # [P, L, 3]
             consistent = (geo_side > 0) == (cos_l > 0)
         else:
-            w, normals, albedo = sp.corners
-            ndl = np.maximum(np.einsum("pkc,lc->plk", normals, lights), 0.0)        # [P, L, 4]
-            diffuse = np.einsum("plk,pk,pkc->plc", ndl, w, albedo)
+            w, normals, albedo, corner_vis = sp.corners
+            ndl = np.maximum(np.matmul(normals, lights.T), 0.0)                       # [P, 4, L]
             spec = (colour - (1.0 - sp.tau)[:, None, None] * sp.albedo[:, None, :]) * np.maximum(cos_l, 0)[..., None]
+            if corner_vis is not None:                                                # the generator's shadows
+                wv = corner_vis * w[:, :, None]                                       # [P, 4, L]
+                diffuse = np.matmul((wv * ndl).transpose(0, 2, 1), albedo)            # [P, L, 3]
+                spec *= wv.sum(axis=1)[..., None]
+                acc[alive] += (diffuse + spec) * throughput[:, None, :]
+                return
+            diffuse = np.matmul((ndl * w[:, :, None]).transpose(0, 2, 1), albedo)
             weight = (diffuse + spec) * throughput[:, None, :]
-            consistent = geo_side > 0
+            # Under a heightfield lies solid material: a shadow ray towards a light behind the hit face starts
+            # below it and meets the surface, so the ray alone decides (a test of the face's normal would misjudge
+            # points on the mesh's creases, such as the texel centres the sharp camera hits at the normal view).
+            consistent = np.ones_like(geo_side, dtype=bool)
         pi, li = np.nonzero(consistent & (weight.max(axis=-1) > 0))
         if pi.size:
             o = point[pi] + _EPS * sp.ng[pi] * np.sign(geo_side[pi, li])[:, None] + _EPS_RAY * lights[li]

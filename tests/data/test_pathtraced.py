@@ -241,15 +241,15 @@ def test_scalar_variant_gives_the_same_values():
 
 @needs_mitsuba
 def test_cross_check_direct_light_agrees_with_the_generator():
-    """corduroy at 16^2, a few directions: Mitsuba (exact mesh intersections and shadow rays) and btfbench's renderer
-    (ray marching, interpolated shadow maps), direct light only, agree to a mean |dY| of 0.005 at normal view
-    (these inputs give 0.0014) and 0.02 over all (0.0096); the exposure left out (1 instead of 1.4) would be off by
-    0.06."""
+    """corduroy at 16^2, a few directions: Mitsuba (exact mesh intersections, exact shadow rays from the texel
+    centres interpolated as the generator does) and btfbench's renderer (ray marching, interpolated shadow maps),
+    direct light only, agree to a mean |dY| of 0.002 at normal view (these inputs give 0.0003) and 0.006 over all
+    (0.0027); the exposure left out (1 instead of 1.4) would be off by 0.06."""
     from btfbench.data.synthetic.crosscheck import cross_check
 
     c = cross_check("corduroy", 16, FEW.vectors, FEW.vectors)
     assert c.mitsuba.shape == c.reference.shape == (3, 3, 16, 16, 3)
-    assert c.abs_dy[0].mean() < 0.005 and c.mean_abs_dy < 0.02, (c.abs_dy[0].mean(), c.mean_abs_dy)
+    assert c.abs_dy[0].mean() < 0.002 and c.mean_abs_dy < 0.006, (c.abs_dy[0].mean(), c.mean_abs_dy)
     assert c.mean_y > 0.1
 
 
