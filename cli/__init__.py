@@ -37,8 +37,17 @@ if not __name__.startswith("btfbench."):
 import argparse
 import errno
 import importlib
+import os
 import signal
 import sys
+import traceback
+
+from btfbench.cli.jaxcache import enable_compilation_cache
+from btfbench.cli.signals import Terminated, announce, install
+from btfbench.data.errors import BTFFormatError
+
+# btfbench.data.files and btfbench.models.plugins (numpy) are imported inside the functions that need them:
+# `btfbench --help` imports neither numpy nor jax.
 
 __all__ = ["COMMANDS", "PLUGIN_COMMANDS", "EXIT_CODES", "build_parser", "command_module", "exit_code_for", "main"]
 
@@ -108,17 +117,12 @@ def build_parser(*with_arguments: str) -> argparse.ArgumentParser:
     return p
 
 
-from btfbench.cli.signals import Terminated  # noqa: E402  (raised in the main thread on SIGTERM)
-
-
 def _on_sigterm(signum, frame):
     raise Terminated()
 
 
 def exit_code_for(exc: BaseException) -> int:
     """The exit code of :func:`main` for ``exc`` (:data:`EXIT_CODES`)."""
-    from btfbench.data.errors import BTFFormatError
-
     if isinstance(exc, KeyboardInterrupt):
         return EXIT_CODES["interrupted"]
     if isinstance(exc, Terminated):
@@ -216,14 +220,10 @@ def main(argv=None) -> int:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (main() called from a thread): leave SIGTERM alone
         pass
-    from btfbench.cli.signals import announce, install
-
     unwatch = install(args.command)  # ends the process if the main thread cannot unwind in time
     try:
         module = command_module(args.command)
         if getattr(module, "USES_JAX", False):
-            from btfbench.cli.jaxcache import enable_compilation_cache
-
             enable_compilation_cache()
         if getattr(args, "plugin", None):
             from btfbench.models.plugins import load_plugins
@@ -233,22 +233,16 @@ def main(argv=None) -> int:
         sys.stdout.flush()  # a closed pipe shows up here, inside the handlers below
         return code
     except BrokenPipeError:  # the reader of stdout went away (`btfbench score ... | head`): quiet, as Unix tools are
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_CODES["broken_pipe"]
     except (KeyboardInterrupt, Terminated) as exc:
         if debug:
-            import traceback
-
             traceback.print_exc()
         announce(args.command)
         _remove_half_written()
         return exit_code_for(exc)
     except Exception as exc:
         if debug:
-            import traceback
-
             traceback.print_exc()
         print(f"btfbench {args.command}: error: {error_message(exc)}", file=sys.stderr)
         _remove_half_written()

@@ -22,6 +22,11 @@ import re
 import tempfile
 from pathlib import Path
 
+from btfbench.data.errors import BTFFormatError
+
+# btfbench.data.files and btfbench.data.io (numpy) are imported inside the functions that need them: the
+# subcommands' argument parsing (`btfbench <cmd> --help`) imports no numpy.
+
 __all__ = ["check_output", "check_replaceable", "direction", "direction_list", "int_range", "positive_float",
            "float_range", "scheduler_address", "MAX_TILING", "allow_negative_values",
            "open_data", "add_allow_subset"]
@@ -228,7 +233,6 @@ def open_data(path, verify: bool = True, allow_subset: bool = False, **kwargs):
     reads data makes (``fit``, ``score``, ``convert``, ``synthesize``, ``render`` and ``view`` of a data source,
     ``evaluate``)."""
     from btfbench.data.container import NonFiniteScan
-    from btfbench.data.errors import BTFFormatError
     from btfbench.data.files import check_readable
     from btfbench.data.io import detect_layout, open_btf
     from btfbench.data.io.native import verify_content

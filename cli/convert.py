@@ -26,6 +26,14 @@ refused unless ``--force``.
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
+from btfbench.cli.checks import check_output, open_data
+
+# numpy and btfbench.data are imported inside the functions that need them: `btfbench convert --help` imports no
+# numpy.
+
 HELP = "convert a data source (e.g. a UBO2014 .btf) to .npy, a native store, a UBO2003 folder or a UBO2014 .btf"
 
 __all__ = ["HELP", "add_arguments", "run", "NPY_LIMIT_BYTES", "BTF_LIMIT_BYTES", "BTF_DEFAULT_COMPONENTS"]
@@ -62,12 +70,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import time
-    from pathlib import Path
-
     import numpy as np
 
-    from btfbench.cli.checks import check_output, open_data
     from btfbench.data.files import atomic_file
     from btfbench.data.io import detect_layout
 

@@ -6,14 +6,18 @@ from __future__ import annotations
 
 import contextlib
 
+from btfbench.cli.checks import int_range, scheduler_address
+from btfbench.cli.jaxcache import enable_compilation_cache
+
+# btfbench.fitting.distributed (dask, jax) and tqdm are imported inside the functions that need them:
+# `btfbench run --help` imports neither.
+
 __all__ = ["add_cluster_arguments", "cluster_client", "task_bar"]
 
 
 def add_cluster_arguments(p, what: str, sees: str) -> None:
     """``--workers`` / ``--scheduler`` (exclusive) and ``--dashboard``; ``what`` the command does on the cluster,
     ``sees`` what its workers must see under the same paths (for the help)."""
-    from btfbench.cli.checks import int_range, scheduler_address
-
     cluster = p.add_mutually_exclusive_group()
     cluster.add_argument("--workers", type=int_range(1, 1024), default=None, metavar="N",
                          help=f"{what} on a Dask LocalCluster of N single-threaded worker processes (127.0.0.1)")
@@ -28,7 +32,6 @@ def cluster_client(args, quiet: bool = False):
     """``with cluster_client(args) as client:`` the client of ``--workers`` / ``--scheduler`` (arguments checked
     first); prints the cluster and, when the dashboard is on, its address.  Every worker process enables the jax
     compilation cache when it starts, restarted workers included."""
-    from btfbench.cli.jaxcache import enable_compilation_cache
     from btfbench.fitting.distributed import connect
 
     if args.workers is not None and args.workers < 1:

@@ -12,6 +12,10 @@ defaults are :class:`btfbench.data.synthetic.measured.MeasuredSettings`'s, and t
 
 from __future__ import annotations
 
+from btfbench.cli.checks import check_output, int_range
+
+# btfbench.data (numpy) is imported inside the functions that need it: `btfbench generate --help` imports no numpy.
+
 HELP = "render a synthetic BTF material"
 
 
@@ -19,8 +23,6 @@ def add_arguments(p) -> None:
     p.add_argument("material", help="corduroy, knitted_wool, proposte, flat, klobe, lafortune, or path traced "
                                     "with Mitsuba 3 (btfbench[mitsuba]): yarn_twill, yarn_plain, yarn_knit")
     p.add_argument("-o", "--output", required=True)
-    from btfbench.cli.checks import int_range
-
     p.add_argument("--texels", type=int, default=64, help="texels per side (8..256)")
     p.add_argument("--sampling", default="ubo2003", choices=["ubo2003", "ubo2014"])
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
@@ -92,8 +94,6 @@ def spp_check(args) -> None:
 def run(args) -> int:
     from btfbench.data.io import save_native
     from btfbench.data.synthetic import generate
-
-    from btfbench.cli.checks import check_output
 
     measured = measured_from_args(args)
     spp_check(args)

@@ -14,6 +14,13 @@ leaves out.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+from btfbench.cli.checks import add_allow_subset
+
+# btfbench.data (numpy) is imported inside run(): `btfbench info --help` imports no numpy.
+
 HELP = "describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm)"
 
 
@@ -21,8 +28,6 @@ def add_arguments(p) -> None:
     p.add_argument("path")
     p.add_argument("--json", action="store_true", help="print a JSON object")
     p.add_argument("--verify", action="store_true", help="recompute a native store's content hash and check it")
-    from btfbench.cli.checks import add_allow_subset
-
     add_allow_subset(p)
 
 
@@ -33,9 +38,6 @@ def _dir_size(path) -> int:
 
 
 def run(args) -> int:
-    import json
-    from pathlib import Path
-
     from btfbench.data.files import stale_siblings
     from btfbench.data.io import detect_layout, open_btf
 

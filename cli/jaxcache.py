@@ -17,6 +17,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+# jax is imported inside enable_compilation_cache(): `btfbench --help` imports no jax.
+
 __all__ = ["enable_compilation_cache"]
 
 _enabled: str | None = None

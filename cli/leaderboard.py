@@ -10,6 +10,13 @@ two of the files, and nothing is written.
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from btfbench.cli.checks import check_output
+
+# btfbench.data.files and btfbench.experiments (numpy) are imported inside run(): `btfbench leaderboard --help`
+# imports no numpy.
+
 HELP = "merge image-space result files into one table per dataset, sorted by FLIP"
 
 __all__ = ["HELP", "add_arguments", "run"]
@@ -22,9 +29,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from btfbench.cli.checks import check_output
     from btfbench.data.files import atomic_write_text
     from btfbench.experiments.imageeval.leaderboard import (leaderboard_tables, read_results, render_html,
                                                             render_markdown)

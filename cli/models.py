@@ -9,6 +9,10 @@ list (:meth:`btfbench.models.spec.ModelSpec.describe`).  Installed plugins are l
 
 from __future__ import annotations
 
+import json
+
+# btfbench.models.registry (numpy) is imported inside run(): `btfbench models --help` imports no numpy.
+
 HELP = "list the models with their size knobs, options, storage precisions and citations (no jax needed)"
 
 __all__ = ["HELP", "add_arguments", "run", "model_text"]
@@ -52,8 +56,6 @@ def model_text(spec) -> str:
 
 
 def run(args) -> int:
-    import json
-
     from btfbench.models.registry import all_specs, spec_of
 
     specs = [spec_of(i) for i in args.ids] if args.ids else list(all_specs().values())

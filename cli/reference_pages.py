@@ -26,6 +26,11 @@ from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
 
+from btfbench.cli import COMMANDS, EXIT_CODES, PLUGIN_COMMANDS, build_parser
+from btfbench.data.files import atomic_file
+from btfbench.experiments import config_schema
+from btfbench.models.spec import builtin_specs
+
 __all__ = ["PAGES", "cli_page", "config_page", "write_pages"]
 
 #: Width of the usage lines in the CLI page (argparse wraps at the terminal width otherwise).
@@ -94,8 +99,6 @@ def cli_page() -> str:
     Returns:
         The page text, generated from :func:`btfbench.cli.build_parser` with every subcommand's arguments.
     """
-    from btfbench.cli import COMMANDS, EXIT_CODES, PLUGIN_COMMANDS, build_parser
-
     with _columns(_WIDTH):
         parser = build_parser(*COMMANDS)
         subs = _subparsers(parser)
@@ -143,11 +146,9 @@ def _range_text(kind: str, spec) -> str:
 
 def _schema_table(schema: dict) -> list[str]:
     """A Markdown table of a schema section (key -> ``(kind, spec)``): key, value kind, allowed values."""
-    from btfbench.experiments.config_schema import _KIND_TEXT
-
     rows = ["| key | value | allowed |", "|---|---|---|"]
     for key, (kind, spec) in schema.items():
-        rows.append(f"| `{key}` | {_cell(_KIND_TEXT[kind])} | {_cell(_range_text(kind, spec))} |")
+        rows.append(f"| `{key}` | {_cell(config_schema._KIND_TEXT[kind])} | {_cell(_range_text(kind, spec))} |")
     return rows
 
 
@@ -158,8 +159,6 @@ def config_page() -> str:
         The page text, generated from :mod:`btfbench.experiments.config_schema` (sections, keys, kinds,
         ranges and choices) with ``experiments/quick.toml`` as the example.
     """
-    from btfbench.experiments import config_schema as schema
-
     lines = [
         "# Config schema",
         "",
@@ -176,17 +175,17 @@ def config_page() -> str:
         "## Top level",
         "",
     ]
-    lines += _schema_table(schema._TOP_SCALARS)
+    lines += _schema_table(config_schema._TOP_SCALARS)
     lines += ["", "## `[materials.NAME]`", "",
               "One table per material; give exactly one of `synthetic` (a built-in material) or `path` (any data "
               "source btfbench reads; a relative path is taken from the working folder). `measured` (true or a "
               "table of capture settings) makes a measured-like capture of a synthetic material.", ""]
-    lines += _schema_table(schema.MATERIAL_KEYS)
+    lines += _schema_table(config_schema.MATERIAL_KEYS)
     lines += ["", "## `[[models]]`", "",
               "An array of tables, one per model to fit: `id` (a registered model, `btfbench models` lists them) "
               "and the model's options as further keys (e.g. `lobes = 2`); ids and options are checked against "
               "the model's own declaration when the config is loaded."]
-    for section, table in schema.SECTIONS.items():
+    for section, table in config_schema.SECTIONS.items():
         lines += ["", f"## `[{section}]`", ""]
         if table is None:
             lines.append("Free-form: any keys, not read by the runner.")
@@ -206,8 +205,6 @@ def model_options_page() -> str:
         allowed values and help, the size knobs and the texture precisions.  Plugins are left out, so the page
         does not depend on what is installed (``btfbench models`` lists them).
     """
-    from btfbench.models.spec import builtin_specs
-
     lines = [
         "# Model options",
         "",
@@ -256,8 +253,6 @@ def write_pages(folder) -> list[Path]:
     Returns:
         The paths written.
     """
-    from btfbench.data.files import atomic_file
-
     written = []
     for rel, make in PAGES.items():
         path = Path(folder) / rel

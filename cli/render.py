@@ -18,6 +18,12 @@ both appear or neither does.
 
 from __future__ import annotations
 
+from btfbench.cli.checks import (MAX_TILING, allow_negative_values, check_output, direction, direction_list,
+                                 float_range, int_range, open_data)
+
+# numpy, PIL and the btfbench modules that import numpy are imported inside the functions that need them:
+# `btfbench render --help` imports no numpy.
+
 HELP = "render a fit (or a data source, as the raw model) on a scene"
 USES_JAX = True
 
@@ -29,8 +35,6 @@ MAX_SIZE = 8192
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import MAX_TILING, allow_negative_values, direction, direction_list, float_range, int_range
-
     allow_negative_values(p)
     p.add_argument("fit")
     p.add_argument("--scene", default="plane", choices=["plane", "sphere", "torus"])
@@ -69,7 +73,6 @@ def load_renderable(path, verify: bool = True):
         from btfbench.models import load_fit
 
         return load_fit(path)
-    from btfbench.cli.checks import open_data
     from btfbench.data.io import detect_layout
 
     if detect_layout(path) == "ptm":  # a PTM file is already a fitted model (one view)
@@ -95,14 +98,11 @@ def save_png(rgb, path) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     import numpy as np
 
     from btfbench.gpu.render import render
     from btfbench.gpu.scene import Camera, lights_from_directions
 
-    from btfbench.cli.checks import check_output
     from btfbench.data.files import atomic_file
 
     out = check_output(args.output, inputs=[args.fit], force=args.force, create_parents=False, allow_inside=True,

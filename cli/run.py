@@ -12,6 +12,13 @@ those of a run without them, apart from wall-clock times.
 
 from __future__ import annotations
 
+import functools
+
+from btfbench.cli.dask_options import add_cluster_arguments, cluster_client, task_bar
+
+# btfbench.experiments, btfbench.fitting and btfbench.models (numpy, jax) are imported inside run():
+# `btfbench run --help` imports no numpy.
+
 HELP = "run an experiment config (TOML) and write tables, figures and a report"
 USES_JAX = True
 
@@ -23,8 +30,6 @@ def add_arguments(p) -> None:
     p.add_argument("--quick", action="store_true", help="small materials, finishes in minutes")
     p.add_argument("--materials", default=None, metavar="A,B",
                    help="run only these materials of the config (comma-separated names of its [materials])")
-    from btfbench.cli.dask_options import add_cluster_arguments
-
     add_cluster_arguments(p, what="run the steps (fits, scores, sections)", sees="the output folder and every "
                                                                                "material path")
 
@@ -47,9 +52,6 @@ def run(args) -> int:
     if args.workers is None and args.scheduler is None:
         runner.run(args.config, out=args.out, force=args.force, quick=args.quick, materials=materials)
         return 0
-    import functools
-
-    from btfbench.cli.dask_options import cluster_client, task_bar
     from btfbench.fitting.distributed import setup_plugin
     from btfbench.models.plugins import load_plugins
 

@@ -16,6 +16,15 @@ silently different score.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+from btfbench.cli.checks import add_allow_subset, open_data
+from btfbench.models.spec import PRECISIONS
+
+# btfbench.data, btfbench.fitting, btfbench.gpu and btfbench.models (numpy, jax) are imported inside the functions
+# that need them: `btfbench score --help` imports no numpy.
+
 HELP = "score a fit against data"
 USES_JAX = True
 
@@ -30,20 +39,14 @@ def add_arguments(p) -> None:
                    help="which lights to score (a fit made with --holdout records its held-out lights)")
     p.add_argument("--no-verify", action="store_true",
                    help="skip the content-hash check of a native store (trust the hash its sidecar records)")
-    from btfbench.models.spec import PRECISIONS
-
     p.add_argument("--precision", default="f32", choices=list(PRECISIONS),
                    help="score the parameters as the shader stores them: f32 (as fitted), f16 or u8 (8-bit with a "
                         "scale and offset per channel, where the model supports it)")
-    from btfbench.cli.checks import add_allow_subset
-
     add_allow_subset(p)
 
 
 def load_fit(path):
     """A fit folder, or a ``.ptm`` file through :func:`btfbench.data.io.ptm.load_ptm`."""
-    from pathlib import Path
-
     from btfbench.models import load_fit as load_checked
 
     p = Path(path)
@@ -57,9 +60,6 @@ def load_fit(path):
 
 
 def run(args) -> int:
-    import json
-
-    from btfbench.cli.checks import open_data
     from btfbench.data.files import json_safe
     from btfbench.fitting.evaluation import score
 

@@ -18,11 +18,15 @@ of jax, a ``__del__``) is not printed: the signal is delivered to the main threa
 
 from __future__ import annotations
 
+import _thread
 import os
 import select
 import signal
 import sys
 import threading
+import time
+
+# btfbench.data.files (numpy) is imported inside _end(), which needs it: `btfbench --help` imports no numpy.
 
 __all__ = ["GRACE_S", "Terminated", "install", "announce"]
 
@@ -72,8 +76,6 @@ def _watch(read_fd: int, command: str | None) -> None:
 
 
 def _wait(read_fd: int, command: str | None) -> None:
-    import time
-
     first, deadline = None, None
     while True:
         timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -106,8 +108,6 @@ def _unraisable(hook):
     can stop the command.  Anything else goes to ``hook``."""
     def on_unraisable(info):
         if isinstance(info.exc_value, (KeyboardInterrupt, Terminated)):
-            import _thread
-
             # from another thread and a moment later: the main thread is out of this hook (and the callback)
             # when it runs the handler again
             signum = signal.SIGTERM if isinstance(info.exc_value, Terminated) else signal.SIGINT

@@ -8,12 +8,16 @@ overwrite without ``--force``.
 
 from __future__ import annotations
 
+import argparse
+
+from btfbench.cli.checks import check_output, int_range, open_data
+
+# btfbench.data.texsynth (numpy) is imported inside run(): `btfbench synthesize --help` imports no numpy.
+
 HELP = "BTF texture synthesis (Tong et al. 2002): write an index texture"
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import int_range
-
     p.add_argument("data")
     p.add_argument("--sample", type=int_range(2, 4096), default=64, help="side of the sample crop in texels")
     p.add_argument("--size", type=int_range(1, 16384), default=256, help="side of the synthesised index texture")
@@ -30,8 +34,6 @@ def add_arguments(p) -> None:
 
 def _origin(text: str) -> str:
     """argparse ``type=``: ``Y,X``, two integers >= 0."""
-    import argparse
-
     parts = text.split(",")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise argparse.ArgumentTypeError(f"{text!r} is not Y,X (two integers >= 0)")
@@ -40,8 +42,6 @@ def _origin(text: str) -> str:
 
 def run(args) -> int:
     from btfbench.data.texsynth import save_index, synthesize
-
-    from btfbench.cli.checks import check_output, open_data
 
     out = check_output(args.output, inputs=[args.data], force=args.force, replaces="npz")
     btf = open_data(args.data, verify=not args.no_verify)

@@ -8,6 +8,14 @@ error line and exit code 2 (:mod:`btfbench.cli`).  Only native stores record a h
 
 from __future__ import annotations
 
+import json
+import time
+from pathlib import Path
+
+from btfbench.data.errors import BTFFormatError
+
+# btfbench.data.io (numpy) is imported inside run(): `btfbench verify --help` imports no numpy.
+
 HELP = "check a native store's data against its recorded content hash"
 
 __all__ = ["HELP", "add_arguments", "run"]
@@ -19,11 +27,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import json
-    import time
-    from pathlib import Path
-
-    from btfbench.data.errors import BTFFormatError
     from btfbench.data.io import detect_layout
     from btfbench.data.io.native import load_native, recorded_hash, verify_content
 

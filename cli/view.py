@@ -24,6 +24,19 @@ Exit codes as everywhere (:mod:`btfbench.cli`): no Chromium, or a frame beyond t
 
 from __future__ import annotations
 
+import io
+import tempfile
+import time
+from pathlib import Path
+
+from btfbench.cli.checks import (MAX_TILING, allow_negative_values, check_output, direction, direction_list,
+                                 float_range, int_range, positive_float)
+from btfbench.gpu.browser import (BrowserError, BrowserUnavailableError, INSTALL_HINT, PageError, capture_frame,
+                                  find_chromium)
+
+# btfbench.cli.render (another subcommand), PIL and the btfbench modules that import numpy are imported inside the
+# functions that need them: `btfbench view --help` imports no numpy and no other subcommand.
+
 HELP = "view fits in a browser (WebGL2): serve the viewer, write it as a static page, or take a screenshot"
 
 __all__ = ["HELP", "add_arguments", "run", "MAX_SIZE", "DEFAULT_PORT"]
@@ -34,9 +47,6 @@ DEFAULT_PORT = 8765
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import (MAX_TILING, allow_negative_values, direction, direction_list, float_range,
-                                     int_range, positive_float)
-
     allow_negative_values(p)
     p.add_argument("fit", nargs="+", help="fit folder, .ptm file or data source (shown as the raw model)")
     p.add_argument("--port", type=int_range(0, 65535), default=DEFAULT_PORT,
@@ -84,18 +94,11 @@ def _state(args, n_fits: int):
 
 
 def _labels(paths, fits) -> list[str]:
-    from pathlib import Path
-
     return [f"{fit.model_id} ({Path(p).name})" for p, fit in zip(paths, fits)]
 
 
 def run(args) -> int:
-    import tempfile
-    from pathlib import Path
-
-    from btfbench.cli.checks import check_output
     from btfbench.cli.render import load_renderable
-    from btfbench.gpu.browser import BrowserUnavailableError, INSTALL_HINT, find_chromium
     from btfbench.gpu.webgl import ViewState, build_page
 
     for path in args.fit:
@@ -133,12 +136,9 @@ def run(args) -> int:
 
 
 def _screenshot(index_html, state, shot, args) -> None:
-    import io
-
     from PIL import Image
 
     from btfbench.data.files import atomic_write_bytes
-    from btfbench.gpu.browser import BrowserError, PageError, capture_frame
 
     try:
         png, info = capture_frame(index_html, state.to_json(), timeout=args.timeout)
@@ -159,9 +159,6 @@ def _screenshot(index_html, state, shot, args) -> None:
 
 
 def _serve(fits, build, args) -> None:
-    import tempfile
-    import time
-
     from btfbench.gpu.webgl import build_page, serve
 
     with tempfile.TemporaryDirectory(prefix="btfbench-view-") as tmp:
