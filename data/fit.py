@@ -41,7 +41,7 @@ STAT_NAMES = ("converged", "iterations", "loss", "fallback")
 def dequantise_u8(codes, table, per_view: bool = True) -> np.ndarray:
     """The values of 8-bit codes (the ``u8`` storage of :mod:`btfbench.gpu.storage`, which the shader reads the
     same way): ``code / 255 * |scale| + offset`` in float32, then ``exp2`` where the scale is negative (a channel
-    stored as log2).
+    stored as log2, whose code 0 is exactly 0).
 
     ``codes``: uint8 ``[F, H, W, *shape]`` (``per_view``) or ``[H, W, *shape]``; ``table``: float32
     ``[2, F, *shape]`` (row 0 the signed scale, row 1 the offset; F = 1 for a per-texel array).  Returns float32
@@ -53,7 +53,7 @@ def dequantise_u8(codes, table, per_view: bool = True) -> np.ndarray:
     scale, offset = table[0][:, None, None], table[1][:, None, None]
     x = c.astype(np.float32) / np.float32(255) * np.abs(scale) + offset
     with np.errstate(over="ignore"):
-        x = np.where(scale < 0, np.exp2(x), x).astype(np.float32)
+        x = np.where(scale < 0, np.where(c > 0, np.exp2(x), np.float32(0)), x).astype(np.float32)
     return x if per_view else x[0]
 
 

@@ -16,7 +16,11 @@ The precisions (:data:`btfbench.models.spec.PRECISIONS`):
   so a value comes back within half a step, ``scale / 510``, plus float32 rounding.  The channels a model lists
   in its spec's :attr:`~btfbench.models.spec.ModelSpec.log_storage` (lobe exponents, which span decades and whose error matters
   relative to their size: a lobe ``d^n`` moves by at most ``dn / (e n)``) are quantised as ``log2 x`` and read
-  back as ``exp2(value)`` -- when every value of the channel is > 0 and not all equal, else linearly.  The
+  back as ``exp2(value)``, code 0 being exactly 0 and codes 1..255 spanning the positive values -- when every
+  value of the channel is >= 0 and the positive ones not all equal, else linearly.  The lobes a spec lists in
+  :attr:`~btfbench.models.spec.ModelSpec.unit_lobes` (Lafortune's) are first rewritten as the same lobes with
+  the largest axis component 1 (:func:`unit_lobes`), so that no lobe holds a tiny ``rho_s`` against a huge
+  ``|C| ** n``, which 8-bit rounding of ``C`` would blow up.  The
   table holds two float32 per channel, the offset and the scale, the scale stored negated for a log2 channel
   (a constant channel, scale 0, is always linear); these 8 bytes per channel and field are what
   :func:`btfbench.experiments.ratedistortion.storage_bytes` counts as shared bytes.  Shared arrays (a PCA basis and mean, a neural decoder, per-view tables) are not
@@ -45,11 +49,15 @@ from btfbench.data.lightsets import light_sampling_of
 from btfbench.models import model_of
 from btfbench.models.spec import PRECISIONS
 
-__all__ = ["PRECISIONS", "Quantised", "QuantisedFit", "check_precision", "quantise", "quantise_fit",
-           "stored_fit", "save_stored", "half"]
+__all__ = ["PRECISIONS", "Quantised", "QuantisedFit", "check_precision", "quantise", "quantise_fit", "unit_lobes",
+           "stored_fit", "save_stored", "half", "UNIT_PEAK_MAX", "UNIT_TOLERANCE"]
 
 #: Largest code of an 8-bit UNORM texel (the shader's fetch returns ``code / 255``).
 CODE_MAX = 255
+#: Largest peak :func:`unit_lobes` gives a lobe (2^32: far above any reflectance, well inside float32).
+UNIT_PEAK_MAX = 2.0 ** 32
+#: :func:`unit_lobes` keeps a lobe whose largest axis component lies within this factor of 1 (2^(1/16), 4.4 %).
+UNIT_TOLERANCE = 2.0 ** (1.0 / 16.0)
 
 
 def half(a) -> np.ndarray:
@@ -85,7 +93,8 @@ class Quantised:
 def quantise(a, log=None, name: str = "array") -> Quantised:
     """Quantise ``a`` ``[F, H, W, *shape]`` to 8 bits per channel (one channel per field and trailing index).
 
-    ``log``: bool ``[*shape]`` (or None): channels to quantise as log2 where all their values are > 0.
+    ``log``: bool ``[*shape]`` (or None): channels to quantise as log2 where all their values are >= 0 and the
+    positive ones not all equal (code 0 is then exactly 0, codes 1..255 span the positive values' log2 range).
     ``ValueError`` naming ``name`` for a non-finite value.  Works one field at a time (float64 copies of one
     field only).
     """
@@ -101,17 +110,52 @@ def quantise(a, log=None, name: str = "array") -> Quantised:
         x = np.asarray(a[f], np.float64)                                    # [H, W, *shape]
         if not np.isfinite(x).all():
             raise ValueError(f"cannot quantise {name}: it holds non-finite values")
-        xmin, xmax = x.min(axis=(0, 1)), x.max(axis=(0, 1))
-        use_log[f] = want & (xmin > 0) & (xmax > xmin)
+        positive = x > 0
         with np.errstate(divide="ignore"):
-            y = np.where(use_log[f], np.log2(np.where(x > 0, x, 1.0)), x)
-        lo, hi = y.min(axis=(0, 1)), y.max(axis=(0, 1))
-        scale[f], offset[f] = hi - lo, lo
+            y = np.log2(np.where(positive, x, 1.0))
+        pos_min = np.where(positive, y, np.inf).min(axis=(0, 1))
+        pos_max = np.where(positive, y, -np.inf).max(axis=(0, 1))
+        use_log[f] = want & (x.min(axis=(0, 1)) >= 0) & (pos_max > pos_min)
+        lo = np.where(use_log[f], pos_min, x.min(axis=(0, 1)))
+        hi = np.where(use_log[f], pos_max, x.max(axis=(0, 1)))
+        # a log2 channel maps its smallest positive value to code 1 (code 0 is 0): scale 255/254 of the span
+        span = np.where(use_log[f], (hi - lo) * CODE_MAX / (CODE_MAX - 1), hi - lo)
+        scale[f] = span
+        offset[f] = np.where(use_log[f], lo - span / CODE_MAX, lo)
         s = scale[f].astype(np.float64)
+        v = np.where(use_log[f], y, x)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(s > 0, (y - offset[f].astype(np.float64)) / np.where(s > 0, s, 1.0), 0.0)
-        codes[f] = np.clip(np.rint(t * CODE_MAX), 0, CODE_MAX)
+            t = np.where(s > 0, (v - offset[f].astype(np.float64)) / np.where(s > 0, s, 1.0), 0.0)
+        c = np.clip(np.rint(t * CODE_MAX), 0, CODE_MAX)
+        codes[f] = np.where(use_log[f], np.where(positive, np.maximum(c, 1), 0), c)
     return Quantised(codes, scale, offset, use_log)
+
+
+def unit_lobes(a, peak: int, axis, exponent: int) -> np.ndarray:
+    """Lobes ``peak * max(sum_i axis_i w_i, 0) ** exponent`` rewritten with the largest ``|axis_i|`` 1 (at most
+    :data:`UNIT_PEAK_MAX` for the peak): ``a`` ``[..., m]`` float -> ``[..., m]`` float32, the same lobes.
+
+    With ``t = max_i |axis_i|``: ``axis / t`` and ``peak * t ** exponent``.  For a Lafortune lobe (``w`` the
+    products ``l_i v_i`` of unit directions, ``sum_i |l_i v_i| <= 1``) the new peak is the lobe's largest value
+    over the hemisphere, so it stays near the data: the stored ``peak`` and ``|C|`` of a fit can be 1e-20 and
+    795 for a lobe of exponent 83, whose value the rounding of 8-bit ``C`` would move by a factor 1e5.  Where
+    ``peak * t ** exponent`` would exceed :data:`UNIT_PEAK_MAX`, ``t`` is lowered to meet it (some
+    ``|axis_i|`` then stay above 1).  A lobe with ``t`` within :data:`UNIT_TOLERANCE` of 1 (one read back from
+    8-bit storage) is kept as it is, so quantising it again gives the same codes.
+    """
+    x = np.asarray(a, np.float64).copy()
+    axis = list(axis)
+    rho, n = x[..., peak], x[..., exponent]
+    t = np.max(np.abs(x[..., axis]), axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        log_rho = np.log2(np.where(rho > 0, rho, 1.0))
+        room = np.where((rho > 0) & (n > 0), (np.log2(UNIT_PEAK_MAX) - log_rho) / np.where(n > 0, n, 1.0), np.inf)
+        t = np.minimum(t, np.exp2(room))
+        log_t = np.log2(np.where(t > 0, t, 1.0))
+    rescale = (t > 0) & (np.abs(log_t) > np.log2(UNIT_TOLERANCE))
+    x[..., axis] = np.where(rescale[..., None], x[..., axis] / np.where(rescale, t, 1.0)[..., None], x[..., axis])
+    x[..., peak] = np.where(rescale & (rho > 0), np.exp2(log_rho + n * log_t), rho)
+    return x.astype(np.float32)
 
 
 def check_precision(model, precision: str) -> str:
@@ -166,9 +210,12 @@ def quantise_fit(fit) -> QuantisedFit:
     per_view = bool(fit.per_view)
     lead = (lambda a: a) if per_view else (lambda a: a[None])
     log_channels = dict(getattr(model.spec, "log_storage", None) or {})
+    lobe_forms = dict(getattr(model.spec, "unit_lobes", None) or {})
     params = {}
     for name in _per_texel_names(model, fit):
         a = lead(np.asarray(fit.params[name], np.float32))
+        if name in lobe_forms:
+            a = unit_lobes(a, *lobe_forms[name])
         mask = np.zeros(a.shape[3:], bool)
         for index in log_channels.get(name, ()):
             mask[..., index] = True

@@ -12,7 +12,10 @@ MAX_LOBES = 7
 SPEC = ModelSpec(
     id="lafortune",
     precisions=PRECISIONS,  # f32, f16 and u8 (btfbench.gpu.storage)
-    log_storage={"lobes": (4,)},  # the lobe exponents n: log2 at u8
+    # u8: each lobe rewritten with max |C_i| = 1 (rho_s then its largest value over the hemisphere), rho_s and the
+    # exponents n stored as log2 (btfbench.gpu.storage)
+    log_storage={"lobes": (0, 4)},
+    unit_lobes={"lobes": (0, (1, 2, 3), 4)},
     summary="generalized cosine lobes plus a diffuse term, one set per texel for all views and lights",
     citation=("D. K. McAllister, A. Lastra, W. Heidrich, 'Efficient Rendering of Spatial Bi-directional "
               "Reflectance Distribution Functions', Graphics Hardware 2002; E. P. F. Lafortune, S.-C. Foo, "

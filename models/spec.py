@@ -154,6 +154,10 @@ class ModelSpec:
     #: ``u8`` storage: per-texel array -> indices along its last axis quantised as log2 (exponents spanning
     #: decades, :mod:`btfbench.gpu.storage`), e.g. ``{"lobes": (3,)}``.
     log_storage: dict = field(default_factory=dict)
+    #: ``u8`` storage: per-texel array -> ``(peak, (axis indices), exponent)`` along its last axis of lobes
+    #: ``peak * max(sum_i axis_i w_i, 0) ** exponent`` (one lobe per index of the second-last axis), stored
+    #: rewritten with the largest ``|axis_i|`` 1 (:mod:`btfbench.gpu.storage`), e.g. ``{"lobes": (0, (1, 2, 3), 4)}``.
+    unit_lobes: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if not self.id:

@@ -58,14 +58,16 @@ uniform vec3 u_light_rgb[N_LIGHTS];
 
 #if PARAM_QUANT
 // 8-bit storage (gpu/storage.py): UNORM codes c / 255, value = code * |scale| + offset, then exp2 where the
-// scale is negative (a channel stored as log2).  Column = parameter layer, or QUANT_COLOUR + field for the
+// scale is negative (a channel stored as log2, code 0 exactly 0).  Column = parameter layer, or QUANT_COLOUR + field for the
 // colour; row 0 the scale, row 1 the offset.
 uniform sampler2D u_quant;
 
 vec4 dequantise(vec4 code, int column) {
     vec4 scale = texelFetch(u_quant, ivec2(column, 0), 0);
     vec4 x = code * abs(scale) + texelFetch(u_quant, ivec2(column, 1), 0);
-    return mix(x, exp2(x), lessThan(scale, vec4(0.0)));
+    // a log2 channel (negative scale): exp2, and code 0 is exactly 0 (a null lobe)
+    vec4 e = mix(vec4(0.0), exp2(x), greaterThan(code, vec4(0.0)));
+    return mix(x, e, lessThan(scale, vec4(0.0)));
 }
 #endif
 

@@ -16,7 +16,7 @@ import pytest
 
 from btfbench.data.directions import ubo2003
 from btfbench.gpu.packing import pack_fit
-from btfbench.gpu.storage import quantise, quantise_fit, stored_fit
+from btfbench.gpu.storage import quantise, quantise_fit, stored_fit, unit_lobes
 from btfbench.models import MODELS
 from btfbench.models.registry import spec_of
 from btfbench.models.testing import model_options, random_fit
@@ -62,7 +62,7 @@ def test_quantise_known_values_and_round_trip_within_half_a_step(rng):
     n = np.exp(rng.uniform(np.log(0.5), np.log(200.0), (2, 8, 8, 1)))
     q = quantise(n, log=np.array([True]))
     assert q.log.all()
-    log_half_step = (np.log2(n).max(axis=(1, 2)) - np.log2(n).min(axis=(1, 2))) / 510.0
+    log_half_step = (np.log2(n).max(axis=(1, 2)) - np.log2(n).min(axis=(1, 2))) / 508.0
     assert np.all(np.abs(np.log2(q.values()) - np.log2(n)) <= log_half_step[:, None, None] + 1e-6)
     # a channel with a value <= 0 falls back to linear
     assert not quantise(n - 1.0, log=np.array([True])).log.any()
@@ -100,13 +100,13 @@ def test_storage_bytes_count_what_the_8bit_form_holds(model_id):
 
 @pytest.mark.parametrize("model_id", U8_MODELS)
 def test_stored_fit_is_the_dequantised_parameters(model_id):
-    """The u8 fit holds per-texel values within half a step of the fit's (log2 channels: relative), shared
-    arrays rounded to half; f16 rounds everything to half."""
+    """The u8 fit holds per-texel values within half a step of the fit's (log2 channels: relative; lobes of a
+    spec's ``unit_lobes`` in their rewritten form), shared arrays rounded to half; f16 rounds everything to half."""
     fit = small_fit(model_id)
     q8, q16 = stored_fit(fit, "u8"), stored_fit(fit, "f16")
     model = MODELS[model_id](**fit.options)
     per_texel = set(model.param_shapes(len(fit.light_sampling)))
-    log = spec_of(model_id).log_storage
+    log, forms = spec_of(model_id).log_storage, spec_of(model_id).unit_lobes
     axes = (1, 2) if fit.per_view else (0, 1)
     for name, a in fit.params.items():
         a = np.asarray(a, np.float64)
@@ -118,13 +118,16 @@ def test_stored_fit_is_the_dequantised_parameters(model_id):
             np.testing.assert_array_equal(q8.params[name], np.float16(a).astype(np.float32))
             continue
         value = np.asarray(q8.params[name], np.float64)
+        if name in forms:
+            a = unit_lobes(a, *forms[name]).astype(np.float64)
         lin = np.ones(a.shape[-1], bool)
         lin[list(log.get(name, ()))] = False
         step = (a.max(axis=axes, keepdims=True) - a.min(axis=axes, keepdims=True)) / 510.0
         assert np.all((np.abs(value - a) <= step + 1e-6 * np.abs(a))[..., lin]), name
         if not lin.all():
             la = np.log2(a[..., ~lin])
-            lstep = (la.max(axis=axes, keepdims=True) - la.min(axis=axes, keepdims=True)) / 510.0
+            # codes 1..255 span the log2 range (code 0 is 0): half a step is range / 508
+            lstep = (la.max(axis=axes, keepdims=True) - la.min(axis=axes, keepdims=True)) / 508.0
             assert np.all(np.abs(np.log2(value[..., ~lin]) - la) <= lstep + 1e-6)
         assert not np.array_equal(value, a)
     step = (fit.colour.max(axis=axes, keepdims=True) - fit.colour.min(axis=axes, keepdims=True)) / 510.0
@@ -228,3 +231,93 @@ def test_a_fit_saved_in_8bit_storage_reads_back_as_the_stored_fit(tmp_path, mode
             return sum(z[k].nbytes for k in z.files if k.startswith(prefixes))
         per_texel = tuple(f"param__{k}" for k in quantise_fit(fit).params) + ("colour",)
         assert nbytes(z8, ("q8__",)) * 4 == nbytes(z32, per_texel)
+
+
+def test_a_log2_channel_stores_zero_exactly():
+    # null lobes (0) beside positive values spanning decades: code 0 is 0, the rest within half a log2 step
+    x = np.array([0.0, 1e-6, 1e-3, 0.5, 0.0, 4.0, 300.0, 2.0]).reshape(1, 2, 4, 1)
+    q = quantise(x, log=np.array([True]))
+    assert q.log.all()
+    codes = q.codes.ravel()
+    assert codes[0] == codes[4] == 0 and codes[1] == 1 and codes[6] == 255
+    v = q.values()
+    assert v.ravel()[0] == 0.0 and v.ravel()[4] == 0.0
+    pos = x > 0
+    half_step = (np.log2(300.0) - np.log2(1e-6)) / 508.0
+    assert np.all(np.abs(np.log2(v[pos]) - np.log2(x[pos])) <= half_step + 1e-6)
+    # a negative value: linear
+    assert not quantise(x - 0.1, log=np.array([True])).log.any()
+
+
+def test_unit_lobes_rewrites_lobes_exactly(rng):
+    """Lafortune lobes rho_s * max(C . w, 0)^n with C scaled to max |C_i| = 1 have the same values (float32
+    rounding), rho_s then the largest value over the hemisphere; peaks are capped at UNIT_PEAK_MAX by leaving
+    |C| above 1; a lobe within UNIT_TOLERANCE of the form is left alone; rho_s = 0 stays 0."""
+    from btfbench.gpu.storage import UNIT_PEAK_MAX
+
+    n = rng.uniform(0.5, 8.0, (4, 5))
+    lobes = np.concatenate([rng.uniform(0.01, 1.0, (4, 5, 1)), rng.normal(0.0, 1.5, (4, 5, 3)), n[..., None]], -1)
+    lobes[0, 0] = (1e-30, 900.0, -900.0, 850.0, 80.0)        # peak 1e-30 * 900^80 ~ 2e206: capped
+    lobes[0, 1] = (0.0, 5.0, 1.0, 1.0, 2.0)                  # a null lobe
+    lobes[0, 2] = (0.3, 0.2, -1.01, 0.5, 30.0)               # already (nearly) in the form: kept
+    out = unit_lobes(lobes, 0, (1, 2, 3), 4).astype(np.float64)
+    np.testing.assert_array_equal(out[0, 2], np.float32(lobes[0, 2]))
+    assert out[0, 1, 0] == 0.0 and np.max(np.abs(out[0, 1, 1:4])) == pytest.approx(1.0)
+    assert out[0, 0, 0] == pytest.approx(UNIT_PEAK_MAX, rel=1e-5) and np.max(np.abs(out[0, 0, 1:4])) > 1.0
+    free = np.ones((4, 5), bool)
+    free[0, :3] = False
+    np.testing.assert_allclose(np.max(np.abs(out[..., 1:4]), -1)[free], 1.0, rtol=1e-6)
+    w = rng.uniform(-1.0, 1.0, (50, 3)) / 3.0                 # sum |w_i| <= 1, as for products l_i v_i
+    def value(p):
+        d = np.einsum("pc,...c->p...", w, p[..., 1:4])
+        return p[..., 0] * np.where(d > 0, np.abs(d) ** p[..., 4], 0.0)
+    before, after = value(lobes), value(out)
+    ok = before < 1e30
+    np.testing.assert_allclose(after[ok], before[ok], rtol=1e-4, atol=1e-30)
+    assert np.all(after[:, free] <= out[..., 0][free] * (1 + 1e-6))  # max |C_i| = 1: at most the peak
+
+
+def _extreme_lafortune(texels: int = 8, seed: int = 5):
+    """A Lafortune fit of 2 lobes with exponents 20..84, each lobe's C scaled by t in [0.8, 1.12] and rho_s by
+    t^-n: the same lobes as peak * (axis . w)^n (peak 0.2..1), stored with rho_s over 1e-4..1.5e7."""
+    rng = np.random.default_rng(seed)
+    fit = random_fit("lafortune", ubo2003(), texels, texels, rng, lobes=2)
+    shape = fit.params["lobes"].shape[:3]
+    n = rng.uniform(20.0, 84.0, shape)
+    peak = rng.uniform(0.2, 1.0, shape)
+    axis = np.array([-1.0, -1.0, 1.0]) + rng.normal(0.0, 0.05, shape + (3,))
+    axis /= np.abs(axis).max(-1, keepdims=True)
+    t = np.exp(rng.uniform(np.log(0.8), np.log(1.12), shape))
+    lobes = np.concatenate([(peak / t ** n)[..., None], axis * t[..., None], n[..., None]], -1)
+    params = dict(fit.params, lobes=lobes.astype(np.float32), rho_d=np.full(fit.params["rho_d"].shape, 0.05,
+                                                                              np.float32))
+    return dataclasses.replace(fit, params=params)
+
+
+def _lafortune_luminance(fit) -> np.ndarray:
+    """Luminance ``[P, H, W]`` at every (view, light) pair of the fit's sampling, by the hook's formula
+    (``models/lafortune.glsl``: the power capped at e^11, times the light's cosine), float64."""
+    v, l = fit.view_sampling.vectors, fit.light_sampling.vectors
+    w = (l[None, :, :] * v[:, None, :]).reshape(-1, 3)
+    lobes = np.asarray(fit.params["lobes"], np.float64)
+    d = np.einsum("pc,hwkc->phwk", w, lobes[..., 1:4])
+    with np.errstate(divide="ignore"):
+        power = np.where(d > 0, np.exp(np.minimum(lobes[..., 4] * np.log(np.where(d > 0, d, 1.0)), 11.0)), 0.0)
+    y = np.asarray(fit.params["rho_d"], np.float64)[..., 0] + np.sum(lobes[..., 0] * power, -1)
+    cosine = np.maximum(np.tile(l[:, 2], len(v)), 0.0)
+    return y * cosine[:, None, None]
+
+
+def test_u8_lafortune_with_extreme_exponents_stays_close():
+    """8-bit storage of lobes whose rho_s spans 11 decades (|C| up to 1.12, n up to 84): at every sampled
+    (view, light) pair the stored fit's luminance is within 1 % of the fit's on average and 5 % of its largest
+    value everywhere (rho_s and C quantised as they were fitted: 16 % and 97 %)."""
+    fit = _extreme_lafortune()
+    assert fit.params["lobes"][..., 0].max() / fit.params["lobes"][..., 0].min() > 1e10
+    y32, y8 = _lafortune_luminance(fit), _lafortune_luminance(stored_fit(fit, "u8"))
+    err = np.abs(y8 - y32)
+    assert err.mean() <= 0.01 * y32.mean()
+    assert err.max() <= 0.05 * y32.max()
+    # the shader reads the same stored lobes: a fit saved at u8 re-packs to the same codes
+    back = stored_fit(fit, "u8")
+    np.testing.assert_array_equal(pack_fit(back, "u8").params, pack_fit(fit, "u8").params)
