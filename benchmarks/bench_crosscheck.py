@@ -113,7 +113,7 @@ def _figure(path, results, rings, s, views) -> None:
     c = results[first][0]
     d = c.abs_dy.mean(axis=(2, 3))
     vi, li = np.unravel_index(d.argmax(), d.shape)
-    fig, ax = plt.subplots(1, 4, figsize=(15, 3.6))
+    fig, ax = plt.subplots(1, 4, figsize=(17, 3.6))
     y_m, y_r = luminance(c.mitsuba[vi, li]), luminance(c.reference[vi, li])
     vmax = float(max(y_m.max(), y_r.max()))
     panels = ((ax[0], y_m, "Mitsuba (mesh, exact texel-centre shadows)"), (ax[1], y_r, "btfbench renderer"))
@@ -133,7 +133,7 @@ def _figure(path, results, rings, s, views) -> None:
     ax[3].axhline(0.01, color="gray", lw=0.8, ls="--")
     ax[3].set_xlabel("view theta (deg)")
     ax[3].set_ylabel("mean |dY|")
-    ax[3].legend(fontsize=8)
+    ax[3].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"{first}: direct light with texel-centre shadows, Mitsuba vs btfbench ({c.mitsuba.shape[2]}^2 "
                  "texels)",
                  fontsize=10)
