@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from btfbench.data.colour import luminance
+from btfbench.data.synthetic.mitsuba_backend import MeshIntersector
 from btfbench.data.synthetic.pathtrace import _CENTRE_NUDGE, PathSettings, PathTracer, ShadePoint, TileGeometry
 from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, _bilinear, _corners, _normals
 from btfbench.data.synthetic.surfaces import Surface, surface
@@ -152,8 +153,6 @@ def cross_check(material: str, texels: int, views: np.ndarray, lights: np.ndarra
     reference's ray-march step (:class:`RenderSettings`, texels of a 64^2 tile); ``shadows``: ``"texel"`` or
     ``"point"``; ``spp`` camera rays per texel, jittered over the texel when ``footprint`` (seeded by
     ``path_seed``), all through the texel centre otherwise."""
-    from btfbench.data.synthetic.mitsuba_backend import MeshIntersector
-
     if shadows not in SHADOWS:
         raise ValueError(f"shadows must be one of {SHADOWS}, got {shadows!r}")
     lights = np.asarray(lights, dtype=np.float64)

@@ -29,6 +29,9 @@ import numpy as np
 __all__ = ["MitsubaUnavailable", "select_variant", "mitsuba_reason", "llvm_library", "MeshIntersector",
            "VARIANTS"]
 
+# mitsuba and drjit (the optional extra btfbench[mitsuba]) are imported inside the functions that need them:
+# without the extra everything else, and the reason it is missing, still works.
+
 #: Variants the tracer can use, fastest first.
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 

@@ -45,6 +45,9 @@ import numpy as np
 
 __all__ = ["PathSettings", "ShadePoint", "TileGeometry", "PathTracer", "bsdf_eval"]
 
+# drjit and mitsuba (the optional extra btfbench[mitsuba]) are imported inside the fused kernel's constructor: the
+# numpy path, the shading and the geometry types work without them.
+
 #: Ray-origin offsets, texel units: along the geometric normal (to the ray's side) and along the ray itself.  The
 #: offset along the ray keeps a ray leaving a concave crease (a vertex shared by a steeper face) from starting
 #: under the neighbouring face.

@@ -18,9 +18,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from btfbench.data.synthetic.mitsuba_backend import MeshIntersector, variant_record
+from btfbench.data.synthetic.pathtrace import PathSettings, PathTracer
+from btfbench.data.synthetic.yarns import yarn_geometry
 
 __all__ = ["PATH_TRACED_MATERIALS", "YARN_OF", "DEFAULT_SPP", "path_settings", "prepare_pathtraced", "cache_path",
            "renderer_hash"]
@@ -40,10 +46,6 @@ _SOURCES = ("pathtrace.py", "yarns.py", "mitsuba_backend.py", "pathtraced.py")
 def path_settings(spp: int | None = None, settings=None):
     """The :class:`~btfbench.data.synthetic.pathtrace.PathSettings` of a request: ``settings`` (a PathSettings)
     with ``spp`` replaced when given, else the defaults with ``spp`` (default :data:`DEFAULT_SPP`)."""
-    from dataclasses import replace
-
-    from btfbench.data.synthetic.pathtrace import PathSettings
-
     if settings is not None and not isinstance(settings, PathSettings):
         raise ValueError(f"path-traced materials take PathSettings, got {type(settings).__name__}")
     base = settings if settings is not None else PathSettings(spp=DEFAULT_SPP)
@@ -71,12 +73,6 @@ def prepare_pathtraced(material: str, texels: int, views: np.ndarray, lights: np
     """``(render_view, meta)`` of a path-traced material: ``render_view(i)`` -> ``RF_v`` ``[L, N, N, 3]``
     float32 of view ``views[i]``; ``meta["pathtrace"]`` the provenance.  Raises
     :class:`~btfbench.data.synthetic.mitsuba_backend.MitsubaUnavailable` without Mitsuba."""
-    import threading
-
-    from btfbench.data.synthetic.mitsuba_backend import MeshIntersector, variant_record
-    from btfbench.data.synthetic.pathtrace import PathTracer
-    from btfbench.data.synthetic.yarns import yarn_geometry
-
     geo = yarn_geometry(YARN_OF[material], texels)
     record = variant_record()
     intersector = MeshIntersector(*geo.replicated())
@@ -103,8 +99,6 @@ def cache_path(material: str, texels: int, light_sampling, view_sampling, seed: 
     root = os.environ.get("BTFBENCH_PATHTRACED_CACHE", "")
     if root.lower() == "off":
         return None
-    from btfbench.data.synthetic.mitsuba_backend import variant_record
-
     base = Path(root) if root else Path.home() / ".cache" / "btfbench" / "pathtraced"
     key = {"material": material, "texels": int(texels), "seed": int(seed),
            "lights": hashlib.sha256(np.ascontiguousarray(light_sampling.vectors).tobytes()).hexdigest(),
