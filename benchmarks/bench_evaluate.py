@@ -10,8 +10,11 @@ evaluation; the fits are kept under ``--cache`` so a rerun starts at the evaluat
 ``--device``: GL when an EGL context exists, else the CPU reference) and scores them; the stages are the
 evaluation's own clock (``info["timings"]``: the truth frames, every model's renders, the metrics), next to the
 wall time of the whole call.  Prints one line per stage and one per model (mean FLIP, worst FLIP, ms per frame).
-``--flip-threads N`` sets ``OMP_NUM_THREADS`` before anything is imported: the OpenMP threads of FLIP
-(``flip-evaluator``), which dominate the metrics stage on a busy 2-core machine.
+``--check`` then scores every (frame, model) pair again with the ``flip-evaluator`` package itself (the metrics'
+``backend="flip-evaluator"``, one package call per pair and FLIP kind: the slow way) and prints the largest
+difference of each metric and of the FLIP maps from the evaluation's own values, and the time that took.
+``--flip-threads N`` sets ``OMP_NUM_THREADS`` before anything is imported: the OpenMP threads of the package in
+``--check``.
 """
 
 from __future__ import annotations
@@ -72,7 +75,9 @@ def main(argv=None) -> int:
     p.add_argument("--models", default=None, help="comma-separated table1 labels (default: all of them)")
     p.add_argument("--cache", default="/tmp/btfbench-bench-evaluate", help="folder the fits are kept in")
     p.add_argument("--flip-threads", type=int, default=None,
-                   help="OMP_NUM_THREADS for FLIP's OpenMP (default: the environment's)")
+                   help="OMP_NUM_THREADS for flip-evaluator's OpenMP in --check (default: the environment's)")
+    p.add_argument("--check", action="store_true",
+                   help="score every pair again with the flip-evaluator package and print the largest differences")
     a = p.parse_args(argv)
 
     from btfbench.data.synthetic import generate
@@ -106,7 +111,37 @@ def main(argv=None) -> int:
         print(f"{r.model:<48}{r.flip_mean:>10.4f}{r.flip_worst:>11.4f}{ms:>10.1f}")
         model_rows.append([r.model, round(r.flip_mean, 4), round(r.flip_worst, 4), round(ms, 1)])
     harness.table("models", ["model", "FLIP mean", "FLIP worst", "ms/frame"], model_rows)
+    if a.check:
+        _check(result)
     return 0
+
+
+def _check(result) -> None:
+    """Every (frame, model) pair scored again with the flip-evaluator backend; the largest differences."""
+    import numpy as np
+
+    from btfbench.experiments.imageeval.metrics import METRICS, FrameScorer
+
+    t0 = time.perf_counter()
+    worst = dict.fromkeys(METRICS, 0.0)
+    worst_map = 0.0
+    pf = result.per_frame.set_index(["model", "frame"])
+    for j, (f, truth, mask) in enumerate(zip(result.frames, result.truth, result.masks)):
+        scorer = FrameScorer(truth, mask, result.info["exposure"], hdr=result.info["data"]["hdr"],
+                             backend="flip-evaluator")
+        for label in result.labels:
+            values, fmap = scorer.score(result.renders[label][j])
+            for m in METRICS:
+                mine = float(pf.loc[(label, f.index), m])
+                if np.isfinite(mine) or np.isfinite(values[m]):
+                    worst[m] = max(worst[m], abs(mine - values[m]))
+            worst_map = max(worst_map, float(np.abs(fmap - result.flip_maps[label][j]).max()))
+    seconds = time.perf_counter() - t0
+    print(f"\ncheck against flip-evaluator ({len(result.frames) * len(result.labels)} pairs, {seconds:.1f} s): "
+          f"largest |difference| " + ", ".join(f"{m} {v:.2g}" for m, v in worst.items()) +
+          f"; FLIP maps {worst_map:.2g} per pixel")
+    harness.table("check against flip-evaluator", ["metric", "largest |difference|"],
+                  [[m, float(f"{v:.3g}")] for m, v in worst.items()] + [["flip map (per pixel)", float(f"{worst_map:.3g}")]])
 
 
 if __name__ == "__main__":

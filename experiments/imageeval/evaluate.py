@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from btfbench.experiments.imageeval.metrics import METRICS, frame_metrics
+from btfbench.experiments.imageeval.metrics import METRICS, FrameScorer
 from btfbench.experiments.imageeval.protocol import (DEFAULT_FRAMES, DEFAULT_SIZE, PROTOCOL, SCENES, Frame,
                                                      exposure_of, frame_set, heldout_split, measured_frame_set)
 from btfbench.experiments.imageeval.truth import SyntheticTruth, measured_truth, truth_kind
@@ -261,16 +261,19 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
     finally:
         renderers.release()
     t2 = time.perf_counter()
+    scored = {label: [] for label in labels}
+    for j, (f, truth, mask) in enumerate(zip(frame_list, truths, masks)):
+        scorer = FrameScorer(truth, mask, exposure, hdr=hdr)       # the truth's side once, for every model
+        for label in labels:
+            scored[label].append(scorer.score(renders[label][j]))
+        say(f"scored frame {f.index} ({f.scene})")
     rows, flip_maps = [], {}
     for label in labels:
-        flip_maps[label] = []
-        for f, truth, mask, rgb in zip(frame_list, truths, masks, renders[label]):
-            values, fmap = frame_metrics(truth, rgb, mask, exposure, hdr=hdr)
-            flip_maps[label].append(fmap)
+        flip_maps[label] = [fmap for _, fmap in scored[label]]
+        for f, mask, (values, _) in zip(frame_list, masks, scored[label]):
             rows.append({"model": label, "frame": f.index, "scene": f.scene, "view_theta": f.view[0],
                          "view_phi": f.view[1], "light_theta": f.light[0], "light_phi": f.light[1],
                          "covered": int(mask.sum()), **values})
-        say(f"scored {label}")
     timings["metrics_s"] = time.perf_counter() - t2
     per_frame = pd.DataFrame(rows)
     models = {}
