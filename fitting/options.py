@@ -1,7 +1,9 @@
 """Fitting options, set explicitly (never rely on a solver's defaults: jaxopt's LM default is CG).
 
-``LMOptions`` configure the one Levenberg-Marquardt seam (:mod:`btfbench.fitting.solvers.lm`, which takes them
-resolved only); ``FitOptions`` configure the streaming driver (:mod:`btfbench.fitting.driver`) that feeds chunks
+``LMOptions`` are the user-facing Levenberg-Marquardt settings (config files, ``btfbench fit`` flags, fit records),
+one flat record for every backend; once resolved, :func:`btfbench.fitting.solvers.problem.solver_for` turns them into
+the solver object of their backend, which holds only the fields that apply to it (the models do so at the start of a
+fit).  ``FitOptions`` configure the streaming driver (:mod:`btfbench.fitting.driver`) that feeds chunks
 of texels to a model's ``fit_chunk``.
 """
 
@@ -24,8 +26,8 @@ class LMOptions:
 
     ``"auto"`` / ``None`` fields mean the model's preference (``btfbench.models.base.Model.lm_defaults``), else
     :data:`GENERIC_LM`.  They are resolved once, by :func:`btfbench.fitting.driver.resolved_fit_options` (which
-    calls :meth:`resolved`; the fit record stores the resolved values); the seam
-    (:func:`btfbench.fitting.solvers.lm.solve_batched`) refuses unresolved options with ``ValueError``.
+    calls :meth:`resolved`; the fit record stores the resolved values);
+    :func:`btfbench.fitting.solvers.problem.solver_for` refuses unresolved options with ``ValueError``.
 
     solver: ``"auto"`` (default: the model's preferred backend, ``Model.lm_defaults`` -- ``"batched"`` for
         ``klobe`` and ``lafortune``, :data:`GENERIC_LM`'s ``"jaxopt"`` for the others), ``"jaxopt"``
@@ -49,8 +51,8 @@ class LMOptions:
         jaxopt and optimistix backends always damp with ``mu I``.
     compact_every: ``"batched"`` only: every this many iterations, finished problems leave their lanes and
         waiting ones take them (with ``refill="host"``; with ``"device"`` any value > 0 refills after every
-        iteration).  0: never; one while loop over the whole batch (also what happens when ``solve_batched`` is
-        called inside a caller's ``jit``).
+        iteration).  0: never; one while loop over the whole batch (also what happens when the solve is called
+        inside a caller's ``jit``).
     lanes: ``"batched"`` with ``compact_every > 0`` only: problems iterated side by side (the compiled batch
         width).  256: the lanes' Jacobians ``[81, P, lanes]`` stay in the caches, which made warm klobe fits
         faster than wider lanes (and their cold compiles shorter) at the same mean losses to 1e-4 relative.

@@ -1,1 +1,1 @@
-"""Least-squares solvers below the models: the Levenberg-Marquardt seam and its backends."""
+"""Least-squares solvers below the models: problems and Levenberg-Marquardt solvers as values, and their backends."""

@@ -6,12 +6,14 @@ XLA vectorises it; the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separ
 residuals, and the damped ``P x P`` systems are solved by a Cholesky factorisation unrolled over ``P``
 (:func:`_cholesky_solve`).  Per-problem damping (Nielsen's update, as jaxopt), per-problem convergence masks and
 per-problem iteration caps.  Bounds are projected (clipped), coordinates whose bound is active are fixed (or,
-with the seam's ``bounds="transform"``, LM runs in the MINUIT coordinates of
-:mod:`btfbench.fitting.solvers.bounds`).  With
-``broadcasting=True`` the model's residual and Jacobian are called once on the whole batch; otherwise they are
-vmapped.  Called outside ``jit`` the seam runs this LM in refilled lanes (:mod:`btfbench.fitting.solvers.lanes`);
-inside a caller's ``jit`` (or with ``compact_every=0``) as one while loop over the batch (:func:`solve`).
-``benchmarks/bench_fit.py`` measures its rate against vmapped jaxopt and a scipy loop.
+with ``BatchedLM(bounds="transform")``, LM runs in the MINUIT coordinates of
+:mod:`btfbench.fitting.solvers.bounds`).  With ``LeastSquares.broadcasting`` the model's residual and Jacobian are
+called once on the whole batch; otherwise they are vmapped.  The functions here take the
+:class:`btfbench.fitting.solvers.problem.BatchedLM` solver (its LM settings) as a static argument.  Its entry,
+:func:`btfbench.fitting.solvers.lanes.solve`, runs this LM in refilled lanes (:mod:`btfbench.fitting.solvers.lanes`)
+when called outside ``jit``, and inside a caller's ``jit`` (or with ``compact_every=0``) as one while loop over the
+batch (:func:`solve_loop`).  ``benchmarks/bench_fit.py`` measures its rate against vmapped jaxopt and a scipy
+loop.
 
 Everything here is "batch last" (structure of arrays): parameters ``[P, B]``, residuals ``[M, B]``, Jacobians
 ``[M, P, B]``, normal matrices ``[P, P, B]``, per-problem scalars ``[B]``.  On CPU, XLA then vectorises every
@@ -30,7 +32,7 @@ import numpy as np
 from btfbench.fitting.solvers.bounds import _step_converged, _to_x, _to_z
 from btfbench.fitting.solvers.lm import make_jacobian
 
-__all__ = ["solve", "UNROLLED_MAX_PARAMS"]
+__all__ = ["solve_loop", "UNROLLED_MAX_PARAMS"]
 
 
 def _batch_fns(residual_fn, jacobian_fn, broadcasting):
@@ -56,12 +58,12 @@ def _normal_equations(residual_fn, jacobian_fn, layout, x, data, shared, box=Non
     Residual and Jacobian are traced into one computation (XLA shares their common subexpressions, e.g. the
     lobe values); the ``P (P + 1) / 2`` distinct entries of ``J^T J`` are separate reductions over the
     residual axis, each vectorised across the batch (faster on CPU than any batched contraction tried).
-    ``layout`` (see :func:`btfbench.fitting.solvers.lm.solve_batched`): 0 vmapped, 1 broadcasting, ``c >= 2``
+    ``layout`` (:class:`btfbench.fitting.solvers.lm.Prepared`): 0 vmapped, 1 broadcasting, ``c >= 2``
     broadcasting with the sums accumulated over chunks of ``c`` residuals (data leaves ``[M, ..., B]``, shared
     leaves ``[M, ...]``): a loop over the full chunks plus one pass over the remainder.  ``row_chunks`` (int32
     scalar, traced; chunked layouts only): the loop runs over the first ``row_chunks`` chunks only, the rows after
-    them being padding whose residual and Jacobian are 0 (:func:`btfbench.fitting.solvers.lm.solve_batched`'s
-    ``residual_rows``), so one compiled program serves every row count up to ``M``.
+    them being padding whose residual and Jacobian are 0 (``LeastSquares.residual_rows``), so one compiled program
+    serves every row count up to ``M``.
     """
     if box is not None:
         x, dxdz = _to_x(x, box[0], box[1])
@@ -205,23 +207,23 @@ def _diag_max(jtj):
     return jnp.max(jnp.diagonal(jtj, axis1=0, axis2=1), axis=-1)
 
 
-def _lm_init(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, box=None, row_chunks=None,
+def _lm_init(residual_fn, jacobian_fn, broadcasting, solver, x0, data, shared, box=None, row_chunks=None,
              tol=None) -> _LMState:
     """The LM state at ``x0 [P, B]`` (with ``box``, ``x0`` holds ``z``; ``row_chunks``: see
-    :func:`_normal_equations`; ``tol``: a traced tolerance in place of ``options.tol``)."""
+    :func:`_normal_equations`; ``tol``: a traced tolerance in place of ``solver.tol``)."""
     n_batch = x0.shape[-1]
     cost, jtj, grad = _normal_equations(residual_fn, jacobian_fn, broadcasting, x0, data, shared, box, row_chunks)
-    mu, done, stationary = _start(options, cost, jtj, grad, options.tol if tol is None else tol)
+    mu, done, stationary = _start(solver, cost, jtj, grad, solver.tol if tol is None else tol)
     return _LMState(x=x0, cost=cost, jtj=jtj, grad=grad, mu=mu, nu=jnp.full((n_batch,), 2.0, x0.dtype),
                     done=done, converged=stationary, iters=jnp.zeros((n_batch,), jnp.int32),
                     fresh=jnp.zeros((n_batch,), bool), cost0=cost)
 
 
-def _start(options, cost, jtj, grad, tol):
+def _start(solver, cost, jtj, grad, tol):
     """``(mu, done, converged)`` of problems evaluated at their start (``cost [B]``, ``J^T J [P, P, B]``,
     ``J^T r [P, B]``): the initial damping, and done when not finite or already stationary (a dark texel, a padded
     row: converged before the first step).  Shared by :func:`_lm_init` and a fresh problem's first iteration."""
-    mu = options.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(jtj.dtype).tiny)
+    mu = solver.damping * jnp.maximum(_diag_max(jtj), jnp.finfo(jtj.dtype).tiny)
     finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=0)
     stationary = finite & (jnp.max(jnp.abs(grad), axis=0) <= tol)
     return mu, ~finite | stationary, stationary
@@ -245,11 +247,11 @@ def fresh_state_host(x0, xp=np) -> _LMState:
                     cost0=zeros())
 
 
-def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState, n_iter, data, shared, lower,
+def _lm_iterate(residual_fn, jacobian_fn, broadcasting, solver, state: _LMState, n_iter, data, shared, lower,
                 upper, transform=False, row_chunks=None, tol=None, max_iter=None):
     """Up to ``n_iter`` LM iterations on every problem not yet done (Madsen & Nielsen 2004, alg. 3.16, as
     jaxopt): solve ``(J^T J + mu D) h = -J^T r`` on the free coordinates (``D`` = I or Marquardt's diagonal,
-    ``options.scaling``, :func:`_damping_scale`), ``x_new = clip(x + h)``, gain ratio
+    ``solver.scaling``, :func:`_damping_scale`), ``x_new = clip(x + h)``, gain ratio
     ``rho = (F(x) - F(x_new)) / (L(0) - L(h))``; accept when ``rho > 0`` and ``F(x_new)`` finite, then
     ``mu *= max(1/3, 1 - (2 rho - 1)^3), nu = 2``, else ``mu *= nu, nu *= 2``.  A problem is done when a
     step passes the Madsen-Nielsen test, an accepted step passes MINPACK's ftol test (relative cost decrease
@@ -261,7 +263,7 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
     projection a step that overshoots a bound lands on it, and a coordinate pinned there with its gradient
     pointing outward stays pinned (a Lafortune lobe switched off for good by ``rho_s = 0``).  ``row_chunks``: the
     residual chunks to sum (:func:`_normal_equations`).  ``tol``, ``max_iter``: traced values in place of
-    ``options.tol`` and ``options.max_iter`` (the lanes pass them so that one compiled round serves fits that
+    ``solver.tol`` and ``solver.max_iter`` (the lanes pass them so that one compiled round serves fits that
     differ only in them).
 
     A ``fresh`` problem (:func:`fresh_state_host`) spends its first iteration on the evaluation at its start: its
@@ -276,24 +278,24 @@ def _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state: _LMState
 
     def body(carry):
         it, st = carry
-        return it + 1, _lm_step(residual_fn, jacobian_fn, broadcasting, options, st, data, shared, lower, upper,
+        return it + 1, _lm_step(residual_fn, jacobian_fn, broadcasting, solver, st, data, shared, lower, upper,
                                 transform, row_chunks, tol, max_iter)
 
     return jax.lax.while_loop(cond, body, (jnp.asarray(0), state))[1]
 
 
-def _lm_step(residual_fn, jacobian_fn, broadcasting, options, st: _LMState, data, shared, lower, upper,
+def _lm_step(residual_fn, jacobian_fn, broadcasting, solver, st: _LMState, data, shared, lower, upper,
              transform=False, row_chunks=None, tol=None, max_iter=None) -> _LMState:
     """One LM iteration of :func:`_lm_iterate` on every problem of ``st`` not yet done (all arrays batch last;
     with ``transform`` a fresh problem's ``x`` must already hold its ``z``)."""
     n_params = st.x.shape[0]
     n_res = jax.tree.leaves(data)[0].shape[0]  # batch-last data: the residual axis first
     eye = jnp.eye(n_params, dtype=st.x.dtype)[:, :, None]
-    tol = options.tol if tol is None else tol
-    max_iter = options.max_iter if max_iter is None else max_iter
+    tol = solver.tol if tol is None else tol
+    max_iter = solver.max_iter if max_iter is None else max_iter
 
     x, cost, jtj, grad, mu, nu, done = st.x, st.cost, st.jtj, st.grad, st.mu, st.nu, st.done
-    scale = _damping_scale(jtj, options.scaling)  # [P, B]
+    scale = _damping_scale(jtj, solver.scaling)  # [P, B]
     if transform:
         free = jnp.ones_like(x)
         a = jtj + mu * eye * scale[None, :, :]
@@ -302,7 +304,7 @@ def _lm_step(residual_fn, jacobian_fn, broadcasting, options, st: _LMState, data
         active = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
         free = (~active).astype(x.dtype)  # [P, B]
         a = jtj * free[:, None] * free[None, :] + eye * (1.0 - free)[None, :] + mu * eye * scale[None, :, :]
-    step = _linear_solve(a, -grad * free, options.linear_solver, n_res)
+    step = _linear_solve(a, -grad * free, solver.linear_solver, n_res)
     x_new = x + step if transform else jnp.clip(x + step, lower, upper)
     fresh = st.fresh
     x_new = jnp.where(fresh, x, x_new)  # a fresh problem is evaluated at its start
@@ -331,7 +333,7 @@ def _lm_step(residual_fn, jacobian_fn, broadcasting, options, st: _LMState, data
     done = done | small | stalled | capped
     converged = st.converged | small | stalled
     # A fresh problem takes what _lm_init computes at x0 (x_new = x for it).
-    mu0, done0, stationary0 = _start(options, cost_new, jtj_new, grad_new, tol)
+    mu0, done0, stationary0 = _start(solver, cost_new, jtj_new, grad_new, tol)
     return _LMState(x=x, cost=jnp.where(fresh, cost_new, cost), jtj=jnp.where(fresh, jtj_new, jtj),
                     grad=jnp.where(fresh, grad_new, grad), mu=jnp.where(fresh, mu0, mu), nu=jnp.where(fresh, 2.0, nu),
                     done=jnp.where(fresh, done0, done), converged=jnp.where(fresh, stationary0, converged),
@@ -343,17 +345,17 @@ def _to_batch_last(tree):
     return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), tree)
 
 
-def solve(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper, transform=False,
-          row_chunks=None):
-    """The batched LM inside one jit: a single while loop over all problems (no compaction); inputs and
-    outputs batch first, as :func:`btfbench.fitting.solvers.lm.solve_batched`: ``(x [B, P], iterations [B],
-    converged [B])``.  ``transform``: bounds by reparametrisation, not projection (:func:`_lm_iterate`);
-    ``row_chunks``: the residual chunks to sum (:func:`_normal_equations`)."""
+def solve_loop(residual_fn, jacobian_fn, broadcasting, solver, x0, data, shared, lower, upper, transform=False,
+               row_chunks=None):
+    """The batched LM inside one jit (:func:`btfbench.fitting.solvers.lm.solve_in_jit`): a single while loop over
+    all problems (no lanes); inputs and outputs batch first: ``(x [B, P], iterations [B], converged [B])``.
+    ``transform``: bounds by reparametrisation, not projection (:func:`_lm_iterate`); ``row_chunks``: the residual
+    chunks to sum (:func:`_normal_equations`)."""
     data_t, lower_t, upper_t = _to_batch_last((data, lower, upper))
     box = (lower_t, upper_t) if transform else None
     z0 = _to_z(x0.T, lower_t, upper_t) if transform else x0.T
-    state = _lm_init(residual_fn, jacobian_fn, broadcasting, options, z0, data_t, shared, box, row_chunks)
-    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, state, options.max_iter, data_t, shared,
+    state = _lm_init(residual_fn, jacobian_fn, broadcasting, solver, z0, data_t, shared, box, row_chunks)
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, solver, state, solver.max_iter, data_t, shared,
                         lower_t, upper_t, transform, row_chunks)
     x = _to_x(state.x, lower_t, upper_t)[0] if transform else state.x
     return x.T, state.iters, state.converged

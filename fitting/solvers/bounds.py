@@ -1,7 +1,7 @@
 """Box bounds for the LM backends that have none, and the stopping test they share.
 
 Box bounds ``lower <= x <= upper`` (``-inf``/``inf`` for free coordinates): jaxopt and optimistix have none, so
-the seam reparametrises (MINUIT's transforms: ``x = lo + (hi - lo) (1 + sin z) / 2`` for two-sided bounds,
+their backends reparametrise (MINUIT's transforms: ``x = lo + (hi - lo) (1 + sin z) / 2`` for two-sided bounds,
 ``x = lo - 1 + sqrt(z^2 + 1)`` / ``x = hi + 1 - sqrt(z^2 + 1)`` for one-sided ones, chain rule applied to the
 Jacobian); the batched backend (:mod:`btfbench.fitting.solvers.batched_lm`) projects (clips) and fixes
 coordinates whose bound is active.

@@ -1,12 +1,14 @@
-"""The refilled-lanes scheduler of the ``"batched"`` LM backend (concrete inputs only, outside ``jit``).
+"""The ``"batched"`` LM backend's entry (:func:`solve`) and its refilled-lanes scheduler.
 
-Called outside ``jit`` with ``LMOptions.compact_every > 0``, the seam runs the batched LM
-(:mod:`btfbench.fitting.solvers.batched_lm`) in a fixed number of *lanes* (``LMOptions.lanes``) that are refilled
-every ``LMOptions.compact_every`` iterations: finished problems leave, waiting ones enter
+:func:`solve` runs a :class:`btfbench.fitting.solvers.problem.BatchedLM`: inside a caller's ``jit``, or with
+``compact_every=0``, as one while loop over the whole batch (``batched_lm.solve_loop``); otherwise (concrete inputs,
+``compact_every > 0``) the batched LM (:mod:`btfbench.fitting.solvers.batched_lm`) runs in a fixed number of
+*lanes* (``BatchedLM.lanes``) that are refilled every ``BatchedLM.compact_every`` iterations: finished problems
+leave, waiting ones enter
 (:func:`_solve_lm_compacted`), so the iterations computed are close to the iterations the problems need,
 whatever their spread (vmapped jaxopt's while loop runs every problem until the slowest one stops).
 
-Two schedules (``LMOptions.refill``):
+Two schedules (``BatchedLM.refill``):
 
 * ``"host"`` (:func:`_solve_lm_compacted`): rounds of ``compact_every`` iterations, the lanes refilled by the host
   between them (below);
@@ -48,14 +50,37 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.fitting.codegen import fast_compile_jit
-from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_step, _to_batch_last, fresh_state_host
+from btfbench.fitting.solvers.batched_lm import _lm_iterate, _lm_step, _to_batch_last, fresh_state_host, solve_loop
 from btfbench.fitting.solvers.bounds import _to_x, _to_z
-from btfbench.fitting.solvers.lm import LMResult, _finalise
+from btfbench.fitting.solvers.lm import LMResult, _finalise, finish, prepare, solve_in_jit
+from btfbench.fitting.solvers.problem import BatchedLM, LeastSquares
 from btfbench.fitting.transfer import pad_rows, to_device
 
-__all__: list[str] = []
+__all__ = ["solve"]
 
-#: Fewest lanes run side by side (a smaller ``LMOptions.lanes`` is raised to it).
+def solve(problem: LeastSquares, solver: BatchedLM, x0) -> LMResult:
+    """Solve ``problem`` from ``x0 [B, P]`` with the batched LM (what
+    :func:`btfbench.fitting.solvers.problem.least_squares` runs for a ``BatchedLM``): the shared preparation and
+    finalisation of :mod:`btfbench.fitting.solvers.lm` around the refilled lanes (concrete inputs,
+    ``compact_every > 0``; ``refill`` picks :func:`_solve_lm_device` or :func:`_solve_lm_compacted`) or one jitted
+    while loop (``batched_lm.solve_loop``: inside a caller's ``jit``, or ``compact_every=0``).
+    ``solver.bounds = "transform"``: LM in the MINUIT coordinates; ``problem.residual_rows``: the loops sum only
+    the residual chunks up to the last real row."""
+    p = prepare(problem, solver, x0)
+    transform = solver.bounds == "transform"
+    row_chunks = None if p.rows is None else jnp.asarray(-(-p.rows // p.layout), jnp.int32)
+    if solver.compact_every > 0 and not p.traced():
+        schedule = _solve_lm_device if solver.refill == "device" else _solve_lm_compacted
+        result = schedule(p.residual, p.jacobian, p.layout, solver, p.x0, p.data, p.shared, p.lower, p.upper,
+                          transform, row_chunks)
+    else:
+        # Concrete inputs: compiled like the lanes (the same fits up to their schedules); a caller's jit takes no
+        # compiler options.
+        result = solve_in_jit(solve_loop, p, solver, transform, row_chunks, fast=not p.traced())
+    return finish(p, result)
+
+
+#: Fewest lanes run side by side (a smaller ``BatchedLM.lanes`` is raised to it).
 MIN_LANES = 16
 #: Once no problem waits and at most ``1 / SHRINK`` of the lanes are busy, the tail runs at that narrower width, if
 #: it has at least :data:`TAIL_MIN_LANES` lanes (:func:`_bucket`): klobe's 256 lanes at 256 and 64, Lafortune's 64
@@ -65,28 +90,28 @@ SHRINK = 4
 TAIL_MIN_LANES = 64
 
 
-def _static_options(options):
-    """``(options without tol, max_iter and compact_every, (tol, max_iter, compact_every) as arrays)``: the jits
+def _static_options(solver):
+    """``(solver without tol, max_iter and compact_every, (tol, max_iter, compact_every) as arrays)``: the jits
     below take the three as traced values, so fits that differ only in them (Lafortune's coarse and full stages,
     its small and large calls) share their programs.  The tolerance is the float32 the state is compared in
     either way.  ``narrow_tail`` and ``refill`` choose the schedule (:func:`_refill`, :func:`_solve_lm_device`),
     not the iterations, so they are dropped too (a width the device loop stops at is its own static argument)."""
-    static = dataclasses.replace(options, tol=0.0, max_iter=0, compact_every=1, narrow_tail=True, refill="host")
-    return static, (jnp.asarray(options.tol, jnp.float32), jnp.asarray(options.max_iter, jnp.int32),
-                    jnp.asarray(options.compact_every, jnp.int32))
+    static = dataclasses.replace(solver, tol=0.0, max_iter=0, compact_every=1, narrow_tail=True, refill="host")
+    return static, (jnp.asarray(solver.tol, jnp.float32), jnp.asarray(solver.max_iter, jnp.int32),
+                    jnp.asarray(solver.compact_every, jnp.int32))
 
 
 @fast_compile_jit(static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
-def _lm_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, state, data, shared, lower, upper,
+def _lm_lanes(residual_fn, jacobian_fn, broadcasting, solver, transform, state, data, shared, lower, upper,
               row_chunks=None, limits=None):
-    """One round of :func:`_solve_lm_compacted`: ``options.compact_every`` LM iterations on the ``W`` lanes'
+    """One round of :func:`_solve_lm_compacted`: ``solver.compact_every`` LM iterations on the ``W`` lanes'
     ``state``, batch first in and out (data leaves ``[W, ...]``, bounds ``[W, P]``), iterated batch last.
     ``transform``: bounds by reparametrisation (``state.x`` holds ``z``), as in ``_lm_iterate``; ``row_chunks``: the
     residual chunks summed (``batched_lm._normal_equations``); ``limits``: ``(tol, max_iter, compact_every)``
     traced (:func:`_static_options`).  Compiled with :func:`btfbench.fitting.codegen.fast_compile_jit`'s options
     (about half the compile time at the same run time)."""
-    tol, max_iter, n_iter = (None, None, options.compact_every) if limits is None else limits
-    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, options, _to_batch_last(state),
+    tol, max_iter, n_iter = (None, None, solver.compact_every) if limits is None else limits
+    state = _lm_iterate(residual_fn, jacobian_fn, broadcasting, solver, _to_batch_last(state),
                         n_iter, _to_batch_last(data), shared, lower.T, upper.T, transform, row_chunks,
                         tol=tol, max_iter=max_iter)
     return _to_batch_first(state)
@@ -163,12 +188,12 @@ def _refill(done, width, run_round, narrow_tail=True):
         running = current[~lane_done]
 
 
-def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower,
+def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, solver, x0, data, shared, lower,
                         upper, transform=False, row_chunks=None) -> LMResult:
     """The batched LM over a fixed number of lanes, refilled as problems finish (concrete inputs only).
 
-    All ``B`` problems start fresh (evaluated at ``x0`` in their first lane iteration); ``min(B, options.lanes)``
-    of them run in the lanes for ``options.compact_every`` iterations at a time, after which every finished lane
+    All ``B`` problems start fresh (evaluated at ``x0`` in their first lane iteration); ``min(B, solver.lanes)``
+    of them run in the lanes for ``solver.compact_every`` iterations at a time, after which every finished lane
     is written back and refilled with the next waiting problem (:func:`_refill`).  So the iterations computed are
     the iterations the problems need (plus at most ``compact_every - 1`` idle ones per problem), whatever their
     spread, with one compiled lane shape; once no problem waits, the lanes shrink (:func:`_bucket`) as the last
@@ -176,7 +201,7 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
     one of a single while loop over the batch.  ``transform``: bounds by reparametrisation instead of projection
     (``batched_lm._lm_iterate``); ``row_chunks``: the residual chunks summed (``batched_lm._normal_equations``).
     """
-    static_options, limits = _static_options(options)
+    static_options, limits = _static_options(solver)
     statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform)
     n_res = _residual_count(residual_fn, x0, data, shared)
     # Every problem starts fresh, its state built on the host: its first lane iteration evaluates it at x0.
@@ -191,8 +216,8 @@ def _solve_lm_compacted(residual_fn, jacobian_fn, broadcasting, options, x0, dat
         state["full"] = _scatter(state["full"], index, lanes)
         return lanes.done
 
-    _refill(np.zeros(x0.shape[0], bool), min(x0.shape[0], max(int(options.lanes), MIN_LANES)), run_round,
-            bool(options.narrow_tail))
+    _refill(np.zeros(x0.shape[0], bool), min(x0.shape[0], max(int(solver.lanes), MIN_LANES)), run_round,
+            bool(solver.narrow_tail))
     full = jax.tree.map(np.asarray, state["full"])
     x = np.asarray(_to_x_jit(full.x, lower, upper)) if transform else full.x
     return _finish(n_res, x0, x, full.iters, full.converged, lower_h, upper_h, full.cost, full.cost0)
@@ -242,7 +267,7 @@ def _fresh_lanes(x0, index):
 
 
 @fast_compile_jit(static_argnums=(0, 1, 2, 3, 4, 5, 6))
-def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, width, stop_active, x0, data, shared,
+def _device_lanes(residual_fn, jacobian_fn, broadcasting, solver, transform, width, stop_active, x0, data, shared,
                   lower, upper, row_chunks, limits, n_problems):
     """The LM over ``width`` lanes refilled after every iteration, in one while loop (:func:`_solve_lm_device`).
 
@@ -278,7 +303,7 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
         lanes, ids, waiting, out, lane_data, lane_lower, lane_upper = carry
         if transform:  # a fresh problem holds its start x0; the iterations run in its z
             lanes = lanes._replace(x=jnp.where(lanes.fresh, _to_z(lanes.x, lane_lower, lane_upper), lanes.x))
-        lanes = _lm_step(residual_fn, jacobian_fn, broadcasting, options, lanes, lane_data, shared, lane_lower,
+        lanes = _lm_step(residual_fn, jacobian_fn, broadcasting, solver, lanes, lane_data, shared, lane_lower,
                          lane_upper, transform, row_chunks, tol, max_iter)
         finished = lanes.done & (ids < n_batch)
         written = jnp.where(finished, ids, n_rows)  # out of range: dropped
@@ -304,10 +329,10 @@ def _device_lanes(residual_fn, jacobian_fn, broadcasting, options, transform, wi
     return lanes, ids, out
 
 
-def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, shared, lower, upper,
+def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, solver, x0, data, shared, lower, upper,
                      transform=False, row_chunks=None) -> LMResult:
-    """The batched LM over ``options.lanes`` lanes refilled on the device after every iteration
-    (``LMOptions.refill = "device"``; concrete inputs only).
+    """The batched LM over ``solver.lanes`` lanes refilled on the device after every iteration
+    (``BatchedLM.refill = "device"``; concrete inputs only).
 
     Against :func:`_solve_lm_compacted` (rounds of ``compact_every`` iterations, refilled by the host): no lane sits
     idle until a round ends, and no round trip to the host, gather or scatter runs between rounds; the price is that
@@ -318,13 +343,13 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
     :data:`TAIL_MIN_LANES`: the loop runs to the end), in one :func:`_lm_lanes` call until they are all done.  Each
     problem's iterations are those of a single while loop over the batch (``batched_lm._lm_step``), computed in
     other lanes and fusions (the last bits may differ, as between lane widths)."""
-    static_options, limits = _static_options(options)
+    static_options, limits = _static_options(solver)
     n_res = _residual_count(residual_fn, x0, data, shared)
     lower_h, upper_h = np.asarray(lower), np.asarray(upper)
     x0 = np.clip(np.asarray(x0), lower_h, upper_h)
     n_batch = x0.shape[0]
-    width = min(n_batch, max(int(options.lanes), MIN_LANES))
-    tail = _bucket(width // SHRINK, width, bool(options.narrow_tail))
+    width = min(n_batch, max(int(solver.lanes), MIN_LANES))
+    tail = _bucket(width // SHRINK, width, bool(solver.narrow_tail))
     stop_active = tail if tail < width else 0
     statics = (residual_fn, jacobian_fn, broadcasting, static_options, transform, width, stop_active)
     n_rows = _shared_rows(statics, x0, data, shared, lower, row_chunks)
@@ -359,7 +384,7 @@ def _solve_lm_device(residual_fn, jacobian_fn, broadcasting, options, x0, data, 
 
 
 #: A call of :func:`_solve_lm_device` runs a device loop compiled for up to this many times its problem count
-#: when one exists (the same program in all else: residual, options, lane widths, the shapes of one problem's
+#: when one exists (the same program in all else: residual, solver, lane widths, the shapes of one problem's
 #: data): its problems are padded to that batch with copies of the last one, which never enter a lane
 #: (``_device_lanes(..., n_problems=)``), so the fits of other sizes in one process share the loop the first
 #: compiled (in a quick run: Lafortune's 256-problem solves after the 1024 and 512 of its batched starts, klobe's

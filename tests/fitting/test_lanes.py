@@ -17,6 +17,7 @@ from btfbench.fitting.options import LMOptions
 from btfbench.fitting.solvers import lanes
 from btfbench.fitting.solvers.batched_lm import _lm_iterate, fresh_state_host
 from btfbench.fitting.solvers.lm import solve_batched
+from btfbench.fitting.solvers.problem import BatchedLM, LeastSquares, least_squares, solver_for
 from btfbench.models.klobe import LM_DEFAULTS, bounds, lobe_jacobian, lobe_residual
 
 T = jnp.linspace(0.0, 2.0, 24, dtype=jnp.float32)
@@ -94,7 +95,7 @@ def test_rounds_equal_rounds_inside_one_jit_vmapped(rng, n_lanes, every, transfo
     """One-problem (vmapped) functions, projected and transformed bounds, refills (and with 256 lanes the tail at
     64): bit for bit the reference."""
     x0, y = _decay(rng, 300)
-    options = LMOptions(solver="batched", max_iter=40, compact_every=every, lanes=n_lanes).resolved()
+    options = BatchedLM(max_iter=40, compact_every=every, lanes=n_lanes)
     lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
     upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
     args = (decay_residual, None, 0, options, jnp.asarray(x0), jnp.asarray(y), T, lower, upper, transform)
@@ -108,16 +109,16 @@ def test_rounds_equal_rounds_inside_one_jit_klobe(rng):
     """klobe's broadcasting residual and Jacobian (k = 2, P = 8), refills and the shrinking tail: bit for bit the
     reference, and the same result through the seam with ``refill="host"``."""
     x0, fields, shared, lower, upper = _klobe(rng, 600)
-    options = LMOptions(max_iter=50, compact_every=4, lanes=256).resolved(**LM_DEFAULTS)
+    options = solver_for(LMOptions(max_iter=50, compact_every=4, lanes=256).resolved(**LM_DEFAULTS))
     lower_b, upper_b = jnp.broadcast_to(lower, x0.shape), jnp.broadcast_to(upper, x0.shape)
     args = (lobe_residual, lobe_jacobian, 1, options, jnp.asarray(x0), jnp.asarray(fields), shared, lower_b,
             upper_b, False)
     result = lanes._solve_lm_compacted(*args)
     assert np.ptp(np.asarray(result.iterations)) > 4
     _assert_identical(result, _reference(*args))
-    seam = solve_batched(lobe_residual, x0, fields, dataclasses.replace(options, refill="host"),
-                         jacobian_fn=lobe_jacobian, lower=lower, upper=upper, shared=shared, broadcasting=True)
-    _assert_identical(result, seam)
+    problem = LeastSquares(lobe_residual, fields, jacobian=lobe_jacobian, shared=shared, lower=lower, upper=upper,
+                           broadcasting=True)
+    _assert_identical(result, least_squares(problem, dataclasses.replace(options, refill="host"), x0))
 
 
 def test_tail_widths():
@@ -136,7 +137,7 @@ def test_without_narrow_tail_one_width_runs_and_no_program_is_added(rng, monkeyp
     x0, y = _decay(rng, 700)
     lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
     upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
-    base = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=256).resolved()
+    base = BatchedLM(max_iter=40, compact_every=2, lanes=256)
     widths = []
     real = lanes._lm_lanes
 
@@ -167,10 +168,10 @@ def test_without_narrow_tail_one_width_runs_and_no_program_is_added(rng, monkeyp
 def test_rounds_compile_once_per_lane_width_whatever_the_batch(rng):
     """A second solve of another batch size (same parameters and data shape per problem) compiles no round: the
     rounds are compiled per lane width, not per batch size."""
-    options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64, refill="host").resolved()
+    options = BatchedLM(max_iter=40, compact_every=2, lanes=64, refill="host")
     for n in (200, 300):
         x0, y = _decay(rng, n)
-        solve_batched(decay_residual, x0, y, options, shared=T)
+        least_squares(LeastSquares(decay_residual, y, shared=T), options, x0)
         if n == 200:
             compiled = lanes._lm_lanes._cache_size()
     assert lanes._lm_lanes._cache_size() == compiled
@@ -183,7 +184,7 @@ def test_rounds_take_tol_max_iter_and_compact_every_as_traced_values(rng):
     x0, y = _decay(rng, 300)
     lower = jnp.broadcast_to(jnp.zeros(3, jnp.float32), x0.shape)
     upper = jnp.broadcast_to(jnp.full(3, 5.0, jnp.float32), x0.shape)
-    base = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=64).resolved()
+    base = BatchedLM(max_iter=40, compact_every=2, lanes=64)
     runs = []
     for i, (max_iter, tol, every) in enumerate([(40, 1e-6, 2), (7, 1e-3, 3), (25, 1e-4, 1), (40, 1e-6, 5)]):
         options = dataclasses.replace(base, max_iter=max_iter, tol=tol, compact_every=every)
@@ -204,7 +205,7 @@ def test_rounds_take_tol_max_iter_and_compact_every_as_traced_values(rng):
     _assert_identical(results[0], results[3])
 
 
-# --- lanes refilled on the device (LMOptions.refill = "device") --------------------------------------------------
+# --- lanes refilled on the device (BatchedLM.refill = "device") -------------------------------------------------
 
 
 def _decay_args(rng, n, options, transform, stationary=()):
@@ -242,7 +243,7 @@ def test_device_refill_solves_every_problem_as_the_host_rounds(rng, monkeypatch,
     their start (in the first lanes, a refilled lane and the last problem) finish at their first evaluation,
     with 0 iterations (projected bounds)."""
     stationary = (0, 1, n // 2, n - 1)
-    host_options = LMOptions(solver="batched", max_iter=40, compact_every=2, lanes=n_lanes).resolved()
+    host_options = BatchedLM(max_iter=40, compact_every=2, lanes=n_lanes)
     device_options = dataclasses.replace(host_options, refill="device")
     host = lanes._solve_lm_compacted(*_decay_args(np.random.default_rng(5), n, host_options, transform, stationary))
     widths = []
@@ -297,12 +298,12 @@ def test_device_refill_compiles_once_per_batch_size_with_traced_limits(rng):
     """The device loop is compiled per batch size (it holds every problem): a second solve of the same size with
     another tolerance and iteration cap compiles nothing (both traced; the cap reaches the solve), a third of
     another size compiles once more."""
-    base = LMOptions(solver="batched", max_iter=40, lanes=16, refill="device").resolved()
+    base = BatchedLM(max_iter=40, lanes=16, refill="device")
     runs = []
     for n, max_iter, tol in ((200, 40, 1e-6), (200, 6, 1e-3), (300, 40, 1e-6)):
         options = dataclasses.replace(base, max_iter=max_iter, tol=tol)
         x0, y = _decay(np.random.default_rng(1), n)
-        runs.append(solve_batched(decay_residual, x0, y, options, shared=T))
+        runs.append(least_squares(LeastSquares(decay_residual, y, shared=T), options, x0))
         if len(runs) == 1:
             compiled = lanes._device_lanes._cache_size()
         if len(runs) == 2:
@@ -318,7 +319,7 @@ def test_device_refill_pads_to_a_compiled_batch_bit_for_bit(rng, monkeypatch, tr
     theirs), its problems padded: no new loop is compiled, and each problem's result is the one of the solve
     compiled for its own count, bit for bit (refills, a narrow tail on the host, stationary problems); with
     the sharing off (factor 1) the smaller count compiles a loop of its own."""
-    options = dataclasses.replace(LMOptions(solver="batched", max_iter=40, lanes=256).resolved(), refill="device")
+    options = dataclasses.replace(BatchedLM(max_iter=40, lanes=256), refill="device")
     small = _decay_args(np.random.default_rng(3), 700, options, transform, stationary=(0, 350))
     monkeypatch.setattr(lanes, "_BATCH_ROWS", {})
     monkeypatch.setattr(lanes, "SHARE_BATCH_FACTOR", 1)
@@ -343,9 +344,12 @@ def test_device_refill_pads_to_a_compiled_batch_bit_for_bit(rng, monkeypatch, tr
 
 
 def test_refill_must_be_resolved():
-    """An unresolved or unknown ``refill`` is refused by the seam with ValueError naming it."""
+    """An unresolved or unknown ``refill`` is refused with ValueError naming it, by the solver and by
+    ``solve_batched``'s ``LMOptions``, before any solve."""
     x0, y = _decay(np.random.default_rng(0), 8)
     for bad in ("auto", "gpu"):
+        with pytest.raises(ValueError, match="refill"):
+            BatchedLM(refill=bad)
         options = dataclasses.replace(LMOptions(solver="batched").resolved(), refill=bad)
         with pytest.raises(ValueError, match="refill"):
             solve_batched(decay_residual, x0, y, options, shared=T)
