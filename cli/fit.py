@@ -4,7 +4,11 @@ Fits any data source :func:`btfbench.data.io.open_btf` reads and writes a fit fo
 (:meth:`btfbench.data.fit.Fit.save`); refuses to overwrite without ``--force`` (checked before fitting).
 ``--holdout F`` fits on a random ``1 - F`` of the lights (seeded by ``--seed``; the held-out indices are
 recorded in the fit) so that ``btfbench score --lights heldout`` (:mod:`btfbench.cli.score`) measures
-interpolation to unseen lights (the ``-E`` idea of the ``relight`` RTI tools).  Bad input raises exactly one
+interpolation to unseen lights (the ``-E`` idea of the ``relight`` RTI tools).  ``--holdout eval`` fits on the
+training split of the image-space evaluation protocol (:func:`btfbench.experiments.imageeval.fit_for_protocol`):
+on measured data the protocol's held-out views and lights are left out, and the fit records the split
+(``record["eval_split"]``), so that ``btfbench evaluate DATA FIT`` accepts it; on a clean synthetic rendering
+nothing is held out (its truth is rendered off the grid).  Bad input raises exactly one
 error that :func:`btfbench.cli.main` prints (BTFFormatError / ValueError / FileExistsError / FileNotFoundError).
 
 ``--workers N`` (a LocalCluster of N single-threaded worker processes on 127.0.0.1, dashboard with
@@ -26,6 +30,7 @@ built-in models' specs mark as flags (:func:`model_flags`); every option of any 
 
 from __future__ import annotations
 
+import argparse
 import json
 
 from btfbench.cli.checks import add_allow_subset
@@ -35,7 +40,8 @@ from btfbench.models.spec import builtin_specs
 HELP = "fit a model to a data source"
 USES_JAX = True
 
-__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "holdout_mask", "model_from_args", "model_flags",
+__all__ = ["HELP", "USES_JAX", "add_arguments", "run", "holdout_mask", "holdout_value", "EVAL_SPLIT",
+           "model_from_args", "model_flags",
            "option_value", "SOLVER_CHOICES"]
 
 #: ``--solver`` values: ``auto`` and :data:`btfbench.fitting.solvers.lm.SOLVERS` (spelled out: no jax import here).
@@ -77,7 +83,10 @@ def add_arguments(p) -> None:
                         "when it parses, else as a string; `btfbench models` lists every model's options)")
     from btfbench.cli.checks import int_range
 
-    p.add_argument("--holdout", type=float, default=0.0, help="fraction of lights held out from the fit, in [0, 1)")
+    p.add_argument("--holdout", type=holdout_value, default=0.0, metavar="F|eval",
+                   help="fraction of lights held out from the fit, in [0, 1) (random, --seed); or 'eval': the "
+                        "held-out views and lights of the image-space evaluation protocol, so that btfbench "
+                        "evaluate accepts the fit of measured data")
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="seed of the held-out light choice")
     p.add_argument("--max-iter", type=int_range(1, 1_000_000), default=None)
     p.add_argument("--tol", type=float, default=None,
@@ -98,6 +107,20 @@ def add_arguments(p) -> None:
                         "independent-texel models only; never changes the result)")
     add_cluster_arguments(p, what="fit the tiles", sees="DATA and the output folder")
     add_allow_subset(p)
+
+
+#: ``--holdout`` value of the evaluation protocol's training split.
+EVAL_SPLIT = "eval"
+
+
+def holdout_value(text: str):
+    """``--holdout``: a fraction (float) or :data:`EVAL_SPLIT`."""
+    if text.strip().lower() == EVAL_SPLIT:
+        return EVAL_SPLIT
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1) or {EVAL_SPLIT!r}, got {text!r}") from None
 
 
 def holdout_mask(n_lights: int, fraction: float, seed: int) -> tuple[bool, ...] | None:
@@ -211,7 +234,16 @@ def run(args) -> int:
         lm_kwargs["tol"] = args.tol
     if args.solver is not None:
         lm_kwargs["solver"] = args.solver
-    light_mask = holdout_mask(btf.n_lights, args.holdout, args.seed)
+    full, split = btf, None
+    if args.holdout == EVAL_SPLIT:
+        if args.workers is not None or args.scheduler is not None:
+            raise ValueError("--holdout eval fits in this process: not with --workers or --scheduler")
+        from btfbench.experiments.imageeval import split_record, training_data
+
+        btf, light_mask = training_data(full)
+        split = split_record(full)
+    else:
+        light_mask = holdout_mask(btf.n_lights, args.holdout, args.seed)
     check_holdout(model, btf.n_lights, light_mask)
     # The fit's size is known up front (parameters + per-texel convergence): a full disk fails now, not after it.
     from btfbench.data.io.native import check_free_space
@@ -236,8 +268,12 @@ def run(args) -> int:
         fit, parts = _fit_on_cluster(args, model, btf, options, out)
     else:
         fit = fit_btf(model, btf, options)
-    fit.record["holdout_fraction"] = float(args.holdout)
-    fit.record["holdout_seed"] = int(args.seed)
+    if split is not None:
+        fit.record["eval_split"] = split
+        fit.record["holdout_fraction"] = len(fit.record["heldout_lights"]) / btf.n_lights
+    else:
+        fit.record["holdout_fraction"] = float(args.holdout)
+        fit.record["holdout_seed"] = int(args.seed)
     fit.record["source"] = str(args.data)
     fit.save(out, overwrite=args.force)
     if parts is not None:
@@ -246,8 +282,12 @@ def run(args) -> int:
         shutil.rmtree(parts, ignore_errors=True)
     conv = fit.record["convergence"]
     if not args.quiet:
+        held = f"{len(fit.record['heldout_lights'])} lights held out"
+        if split is not None:
+            held = (f"the {split['protocol']} training split: {full.n_views - btf.n_views} views and "
+                    f"{len(split['heldout_lights'])} lights held out")
         print(f"wrote {out}: {model.label} on {btf.name} ({btf.n_views} views x {btf.n_lights} lights x "
-              f"{btf.height}x{btf.width} texels, {len(fit.record['heldout_lights'])} lights held out) in "
+              f"{btf.height}x{btf.width} texels, {held}) in "
               f"{fit.record['fit_wall_s']:.1f} s; converged {conv['converged_fraction']:.3f}, "
               f"fallbacks {conv['fallback_count']}")
     return 0

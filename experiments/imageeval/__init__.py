@@ -13,7 +13,7 @@ The protocol (:data:`PROTOCOL`, ``btfbench-eval/1``; reference page ``docs/refer
 """
 
 from btfbench.experiments.imageeval.evaluate import (EvaluationResult, check_fit, evaluate, fit_for_protocol,
-                                                     frames_of, model_label, training_data)
+                                                     frames_of, model_label, split_record, training_data)
 from btfbench.experiments.imageeval.metrics import METRICS, frame_metrics
 from btfbench.experiments.imageeval.protocol import (PROTOCOL, Frame, exposure_of, frame_set, heldout_split,
                                                      measured_frame_set, tone_map)
@@ -21,4 +21,4 @@ from btfbench.experiments.imageeval.results import load_result, result_record, s
 
 __all__ = ["PROTOCOL", "Frame", "frame_set", "measured_frame_set", "heldout_split", "exposure_of", "tone_map",
            "METRICS", "frame_metrics", "EvaluationResult", "evaluate", "check_fit", "fit_for_protocol", "frames_of",
-           "model_label", "training_data", "load_result", "result_record", "save_evaluation"]
+           "model_label", "split_record", "training_data", "load_result", "result_record", "save_evaluation"]

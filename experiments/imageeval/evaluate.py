@@ -21,8 +21,11 @@ from btfbench.experiments.imageeval.protocol import (DEFAULT_FRAMES, DEFAULT_SIZ
                                                      exposure_of, frame_set, heldout_split, measured_frame_set)
 from btfbench.experiments.imageeval.truth import SyntheticTruth, measured_truth, truth_kind
 
-__all__ = ["EvaluationResult", "evaluate", "check_fit", "training_data", "fit_for_protocol", "model_label",
-           "frames_of"]
+__all__ = ["EvaluationResult", "evaluate", "check_fit", "training_data", "fit_for_protocol", "split_record",
+           "model_label", "frames_of", "FIT_COMMAND"]
+
+#: The command line that fits a model the way the protocol needs (named in refusals).
+FIT_COMMAND = "btfbench fit DATA --model ID --holdout eval"
 
 
 def training_data(btf):
@@ -46,9 +49,25 @@ def training_data(btf):
     return train, tuple(bool(x) for x in mask)
 
 
+def split_record(btf) -> dict:
+    """What a fit made for the protocol records as ``record["eval_split"]``: the protocol, the full data's content
+    hash, its truth kind and the held-out views and lights (index lists into ``btf``'s samplings; empty for
+    synthetic data, whose truth needs no held-out samples)."""
+    kind = truth_kind(btf)
+    hv, hl = [], []
+    if kind != "synthetic":
+        fv, hv, _, hl = heldout_split(btf.view_sampling, btf.light_sampling)
+        hv = [] if len(fv) == btf.n_views else hv.tolist()
+        hl = hl.tolist()
+    return {"protocol": PROTOCOL, "data_hash": btf.content_hash, "truth": kind, "heldout_views": hv,
+            "heldout_lights": hl}
+
+
 def fit_for_protocol(btf, model, options=None):
     """Fit ``model`` (a :class:`btfbench.models.base.Model`) as the protocol allows on ``btf``: on all of it
-    (synthetic) or on :func:`training_data` (measured).  ``options``: :class:`btfbench.fitting.options.FitOptions`."""
+    (synthetic) or on :func:`training_data` (measured).  ``options``: :class:`btfbench.fitting.options.FitOptions`
+    (on measured data its ``light_mask`` is the protocol's).  The fit's record gets ``eval_split``
+    (:func:`split_record`); ``btfbench fit DATA --holdout eval`` makes the same fit."""
     from dataclasses import replace
 
     from btfbench.fitting.driver import fit_btf
@@ -58,7 +77,9 @@ def fit_for_protocol(btf, model, options=None):
     options = options or FitOptions()
     if mask is not None:
         options = replace(options, light_mask=mask)
-    return fit_btf(model, train, options)
+    fit = fit_btf(model, train, options)
+    fit.record["eval_split"] = split_record(btf)
+    return fit
 
 
 def check_fit(btf, fit, name: str = "fit") -> None:
@@ -73,17 +94,25 @@ def check_fit(btf, fit, name: str = "fit") -> None:
             raise ValueError(f"{name}: fitted to another BTF (data hash {str(fit_hash)[:12]}..., "
                              f"{btf.name!r} is {btf.content_hash[:12]}...)")
         return
+    split = (fit.record or {}).get("eval_split")
+    if isinstance(split, dict):
+        if split.get("protocol") != PROTOCOL:
+            raise ValueError(f"{name}: fitted on the training split of protocol {split.get('protocol')!r}; this "
+                             f"btfbench evaluates {PROTOCOL} (fit it again: {FIT_COMMAND})")
+        if split.get("data_hash") != btf.content_hash:
+            raise ValueError(f"{name}: fitted on the training split of another BTF (data hash "
+                             f"{str(split.get('data_hash'))[:12]}..., {btf.name!r} is {btf.content_hash[:12]}...)")
     train, mask = training_data(btf)
     if fit_hash is not None and fit_hash == btf.content_hash and len(train.view_sampling) < btf.n_views:
         raise ValueError(f"{name}: fitted on every view of {btf.name!r}, the protocol's held-out views included; "
-                         f"fit it on the training views (btfbench.experiments.imageeval.fit_for_protocol)")
+                         f"fit it on the training split ({FIT_COMMAND})")
     if fit_hash is not None and fit_hash not in (train.content_hash, btf.content_hash):
         raise ValueError(f"{name}: fitted to another BTF (data hash {str(fit_hash)[:12]}...), not to {btf.name!r} "
                          f"or its training views")
     heldout = set(np.flatnonzero(~np.asarray(mask)).tolist())
     if "heldout_lights" in (fit.record or {}) and not heldout <= set(fit.record["heldout_lights"]):
         raise ValueError(f"{name}: fitted on the protocol's held-out lights of {btf.name!r}; fit it with those "
-                         f"lights masked (btfbench.experiments.imageeval.fit_for_protocol)")
+                         f"lights held out ({FIT_COMMAND})")
 
 
 def model_label(fit) -> str:
