@@ -41,6 +41,9 @@ from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material, loaded_line, open_material
 from btfbench.experiments.services import bytes_per_texel, cached_fit, fit_model, score_fit
 from btfbench.experiments.store import Store, code_version, stable_hash
+from btfbench.models import load_plugins
+
+# distributed and tqdm are imported inside the functions that need them: a run without a cluster imports neither.
 
 __all__ = ["run_steps", "check_workers", "RunPlan"]
 
@@ -68,8 +71,6 @@ class StepDone:
 
 # --- on the workers ------------------------------------------------------------------------------------------
 def _context(plan: RunPlan) -> RunContext:
-    from btfbench.models import load_plugins  # lazy: the models import jax
-
     load_plugins(plan.config.plugins)  # a worker process has not loaded the config (its plugins unregistered)
     store = Store(Path(plan.out), force=plan.force, version=plan.version)
     return RunContext(config=plan.config, store=store, out=Path(plan.out), quick=plan.quick)

@@ -35,6 +35,12 @@ from typing import Any
 
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable, safe_name
+from btfbench.experiments.config_schema import check_config
+from btfbench.models import check_options, get_model, load_plugins
+from btfbench.models.registry import spec_of
+
+# btfbench.data.synthetic (colour-science, scipy) and btfbench.experiments.ratedistortion (colour-science) are imported
+# inside the functions that need them: reading and checking a config stays light.
 
 __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 
@@ -135,8 +141,6 @@ def load_config(name_or_path) -> Config:
     unknown = set(raw) - _TOP_KEYS
     if unknown:
         raise _err(p, f"unknown top-level keys {sorted(unknown)}")
-    from btfbench.experiments.config_schema import check_config
-
     check_config(p, raw)
     materials = []
     for mname, m in raw.get("materials", {}).items():
@@ -194,8 +198,6 @@ def load_config(name_or_path) -> Config:
 def _check_models(path, plugins, models) -> None:
     """Register the config's plugins and check every model id and option against the model's spec (then the
     model's own checks), before any work."""
-    from btfbench.models import check_options, get_model, load_plugins
-
     try:
         load_plugins(plugins)
     except ValueError as exc:
@@ -212,7 +214,6 @@ def _check_rate_distortion(path, section: dict, material_names) -> None:
     """``[rate_distortion]``: its materials among the config's, every family a known model and every knob value
     one the model's spec allows (:func:`btfbench.experiments.ratedistortion.check_knobs`), before any work."""
     from btfbench.experiments.ratedistortion import check_knobs
-    from btfbench.models.registry import spec_of
 
     unknown = [x for x in section.get("materials", []) if x not in material_names]
     if unknown:

@@ -14,6 +14,7 @@ from btfbench.data.directions import sph_to_vec
 from btfbench.experiments import rendering
 from btfbench.experiments.analysis import biquadratic_slice_error, energy_series, pareto_front, ring_discontinuity
 from btfbench.experiments.context import RunContext
+from btfbench.experiments.image_eval_study import flip_errors
 from btfbench.experiments.plotting import plt, save_figure
 from btfbench.experiments.step_results import AsymmetryResult, Figure4Result, ParetoResult, RenderResult
 from btfbench.experiments.tables import write_table
@@ -191,8 +192,6 @@ def renders(ctx: RunContext) -> RenderResult:
 def pareto(ctx: RunContext) -> ParetoResult:
     """Accuracy vs fit time (and GL frame time where measured) per material, with the Pareto front; a second
     row with the image-space evaluation's mean FLIP as the error when that study ran (``error`` column)."""
-    from btfbench.experiments.image_eval_study import flip_errors
-
     df = ctx.results.table1.entries.copy()
     render_ms = ctx.results.renders.render_ms if ctx.results.renders is not None else {}
     df["render_ms"] = [render_ms.get(m, np.nan) for m in df["model"]]

@@ -18,6 +18,10 @@ from btfbench.experiments.services import fit_options
 from btfbench.experiments.studies import crop
 from btfbench.experiments.tables import write_table
 from btfbench.fitting.driver import resolved_fit_options
+from btfbench.models import get_model
+
+# btfbench.fitting.evaluation and view_holdout (jax) are imported inside the functions that need them: importing the
+# study (the runner, the config checker) loads no jax.
 
 __all__ = ["view_holdout_study", "VIEW_HOLDOUT_COLUMNS"]
 
@@ -50,7 +54,6 @@ def view_holdout_study(ctx: RunContext, models=None, every: int = 2, texels: int
     """
     from btfbench.fitting.evaluation import METRIC_KEYS  # lazy: jax
     from btfbench.fitting.view_holdout import view_holdout
-    from btfbench.models import get_model
 
     specs = [ModelSpec("raw")] + _specs(ctx, models)
     options = fit_options(ctx, progress=False)

@@ -31,6 +31,11 @@ from btfbench.experiments.plotting import plt, save_figure
 from btfbench.experiments.step_results import ImageEvalResult
 from btfbench.experiments.store import stable_hash
 from btfbench.experiments.tables import write_table
+from btfbench.gpu.context import gl_available
+from btfbench.models import get_model
+
+# btfbench.experiments.imageeval and services (colour-science, scipy) are imported inside the functions that need them:
+# importing the study (the runner, the report) stays light.
 
 __all__ = ["image_eval", "image_eval_section", "flip_errors", "SUMMARY_COLUMNS"]
 
@@ -53,8 +58,6 @@ def _settings(ctx: RunContext) -> dict | None:
 def _device(requested: str) -> str:
     if requested != "auto":
         return requested
-    from btfbench.gpu.context import gl_available
-
     return "gl" if gl_available() else "cpu"
 
 
@@ -195,8 +198,6 @@ def image_eval(ctx: RunContext) -> ImageEvalResult:
         if value is None:
             continue
         labels = [spec.label for spec in specs]
-        from btfbench.models import get_model  # lazy: the models import jax
-
         for spec, s in zip(specs, value["summary"]):
             rows.append({"material": mname, "model": s["model"], "model_id": spec.id,
                          "view_interpolated": bool(get_model(spec.id, **spec.options).per_view),

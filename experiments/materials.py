@@ -19,6 +19,9 @@ from btfbench.experiments.config import MaterialSpec
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.store import stable_hash
 
+# btfbench.data.synthetic (scipy) is imported inside the function that needs it: opening a material from a path loads
+# no scipy.
+
 __all__ = ["load_material", "open_material", "synthetic_path"]
 
 

@@ -16,12 +16,15 @@ material, a fit, a score and a section each one task, in the same cache and with
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import sys
 import time
 from pathlib import Path
 
 from btfbench.data.files import read_marker, write_marker
 from btfbench.experiments import figures, generalisation, image_eval_study, rd_study, report, studies, tables
+from btfbench.experiments.cluster import run_steps
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
@@ -153,8 +156,6 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
                 setattr(ctx.results, s, result)
             say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
     else:
-        from btfbench.experiments.cluster import run_steps  # lazy: imports dask.distributed
-
         run_steps(ctx, client, sections, steps=SECTION_STEPS, needs=SECTION_NEEDS, on_step=on_step)
     ctx.results.total_seconds = time.perf_counter() - t0
     report.write_report(ctx)
@@ -171,9 +172,6 @@ _RUN_OUTPUT_SUFFIXES = (".png", ".csv", ".md", ".tex", ".jsonl")
 def run_identity(cfg, quick, sections, overrides, models_filter) -> str:
     """A digest of what a run computes (the resolved config, ``quick``, sections, overrides): two runs with the
     same identity write the same outputs, so one may resume the other."""
-    import hashlib
-    import json
-
     body = json.dumps([dataclasses.asdict(cfg), bool(quick), list(sections), overrides, models_filter],
                       sort_keys=True, default=str)
     return hashlib.sha256(body.encode()).hexdigest()[:16]

@@ -6,8 +6,10 @@ scores a fit (a cached JSON step keyed by the fit key and the scored lights).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -16,6 +18,11 @@ from btfbench.experiments.config import ModelSpec
 from btfbench.experiments.context import RunContext
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
+from btfbench.fitting.threads import available_cores, capped
+from btfbench.gpu.storage import check_precision, stored_fit
+from btfbench.models import get_model, load_fit, model_of
+
+# btfbench.fitting.evaluation (jax) is imported inside score_fit(): importing the services loads no jax.
 
 __all__ = ["fit_options", "fit_key", "fit_model", "prefit", "cached_fit", "bytes_per_texel", "score_fit",
            "PREFIT_THREADS", "side_by_side"]
@@ -48,8 +55,6 @@ def fit_key(btf, spec: ModelSpec, model, options: FitOptions, tag: str = "") -> 
 def fit_model(ctx: RunContext, material: str, btf, spec: ModelSpec, light_mask=None, tag: str = "",
               record: bool = True):
     """Fit (or load from cache) one model; returns ``(fit, key, seconds, cached)``."""
-    from btfbench.models import get_model, load_fit  # lazy: the models import jax
-
     model = get_model(spec.id, **spec.options)
     options = fit_options(ctx, light_mask=None if light_mask is None else tuple(bool(b) for b in light_mask))
     key = fit_key(btf, spec, model, options, tag)
@@ -90,8 +95,6 @@ def prefit(ctx: RunContext, jobs, threads: int | None = None) -> None:
     studies that report no fit time: a fit's wall time with another beside it is not its own, and its record
     says so (``"side_by_side": true``).  Fits already cached, and ``raw``, are skipped; an error is raised here
     as ``fit_model`` would raise it."""
-    from btfbench.models import get_model  # lazy: the models import jax
-
     threads = PREFIT_THREADS if threads is None else int(threads)
     todo = []
     for btf, spec, light_mask, tag in jobs:
@@ -120,11 +123,6 @@ def side_by_side(ctx: RunContext, fn, jobs, threads: int | None = None) -> list:
     add in that order.  Only for steps whose time no table reports (a score beside another is slower than
     alone); the first error is raised, as a loop would raise it.  Each job's fits use at most its share of the
     cores (:func:`btfbench.fitting.threads.capped`)."""
-    import contextlib
-    from concurrent.futures import ThreadPoolExecutor
-
-    from btfbench.fitting.threads import available_cores, capped
-
     def one(job, cores=None):
         with ctx.store.buffered_records() as records, (contextlib.nullcontext() if cores is None
                                                        else capped(cores)):
@@ -145,8 +143,6 @@ def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):
     """The fit :func:`fit_model` returned for ``key`` in this run, without fitting again: loaded from the fit
     cache (``raw`` is never cached: its "fit" is the data itself, taken again); for a step of this run that runs
     in another process than the fit (a Dask task)."""
-    from btfbench.models import get_model, load_fit  # lazy: the models import jax
-
     if spec.id == "raw":
         return fit_btf(get_model(spec.id, **spec.options), btf, fit_options(ctx))
     return load_fit(ctx.store.fit_path(key))
@@ -154,8 +150,6 @@ def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):
 
 def bytes_per_texel(spec: ModelSpec, btf) -> float:
     """Stored bytes per texel of ``spec`` on ``btf`` (shared bases amortised over the texels)."""
-    from btfbench.models import get_model  # lazy: the models import jax
-
     model = get_model(spec.id, **spec.options)
     return model.memory_bytes(btf.height, btf.width, btf.n_views, btf.n_lights) / (btf.height * btf.width)
 
@@ -172,16 +166,11 @@ def score_fit(ctx: RunContext, material: str, btf, fit, key: dict, label: str, l
 
     lights_key = None if lights is None else [int(i) for i in np.flatnonzero(lights)]
     if precision != "f32":
-        from btfbench.gpu.storage import check_precision
-        from btfbench.models import model_of
-
         check_precision(model_of(fit), precision)
 
     def compute():
         scored = fit
         if precision != "f32":
-            from btfbench.gpu.storage import stored_fit
-
             scored = stored_fit(fit, precision)
         return dict(score(btf, scored, lights=None if lights is None else np.flatnonzero(lights)))
 

@@ -22,6 +22,9 @@ from btfbench.experiments.context import RunContext
 from btfbench.experiments.services import fit_model, prefit, score_fit, side_by_side
 from btfbench.experiments.step_results import BudgetResult, RealDataResult, StabilityResult, SynthesisResult
 from btfbench.experiments.tables import write_table
+from btfbench.models import get_model, model_of
+
+# btfbench.fitting.evaluation (jax) is imported inside the function that needs it: importing the studies loads no jax.
 
 __all__ = ["stability", "budget", "real_data", "synthesis", "crop", "robust_choice", "lobe_criterion", "COLLAPSE_DB",
            "TAIL_GUARD", "LOBE_TOLERANCE_DB"]
@@ -203,8 +206,6 @@ def budget(ctx: RunContext) -> BudgetResult:
         meets = errs <= y_budget
         chosen_idx = np.where(meets.any(0), meets.argmax(0), len(ks) - 1)
         chosen_k = np.asarray(ks)[chosen_idx]
-        from btfbench.models import model_of  # lazy: the models import jax
-
         # floats per texel and field of each k (the model's param_count: lobes + average colour)
         floats = np.asarray([model_of(fit).param_count(len(fit.light_sampling)) for _, fit in fits])
         per_field = floats[chosen_idx]
@@ -254,8 +255,6 @@ def real_data(ctx: RunContext) -> RealDataResult:
     specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
              for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
                                          {"id": "klobe", "lobes": 3}, {"id": "pca", "components": 8}])]
-    from btfbench.models import get_model  # lazy: the models import jax
-
     rows = []
     for folder in folders:
         name = folder.relative_to(root).as_posix()

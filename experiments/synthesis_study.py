@@ -9,11 +9,14 @@ texture memory of every model with and without synthesis, at the run's sizes and
 
 from __future__ import annotations
 
-import numpy as np
 import pandas as pd
 
 from btfbench.experiments.step_results import SynthesisResult
 from btfbench.experiments.tables import write_table
+from btfbench.models import get_model
+
+# btfbench.data.texsynth (colour-science, scipy) and the figure (matplotlib) are imported inside the function that
+# needs them: importing the study loads none of them.
 
 __all__ = ["run"]
 
@@ -26,8 +29,6 @@ def run(ctx) -> SynthesisResult:
     size = int(cfg.get("size", 128))
     seed = int(cfg.get("seed", 0))
     quality_rows, mem_rows = [], []
-    from btfbench.models import get_model  # lazy: the models import jax
-
     for mname, btf in ctx.materials.items():
         sample = min(int(cfg.get("sample", 32)), btf.height, btf.width)
         tindex = synthesize(btf, sample=sample, size=size, seed=seed,

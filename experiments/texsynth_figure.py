@@ -12,6 +12,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from btfbench.data.colour import luminance, srgb_encode
+from btfbench.data.files import atomic_file
 from btfbench.data.texsynth.indexfile import _as_index, lookup
 
 __all__ = ["figure6"]
@@ -47,8 +48,6 @@ def figure6(btf, index, views, path, sample_origin=(0, 0), title: str | None = N
     if title:
         fig.suptitle(title)
     path = Path(path)
-    from btfbench.data.files import atomic_file
-
     with atomic_file(path) as tmp:  # a figure is complete or absent, never half-written
         fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
     return path
