@@ -12,13 +12,13 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+from threadpoolctl import threadpool_limits
+
 __all__ = ["one_blas_thread"]
 
 
 @contextmanager
 def one_blas_thread():
     """Limit numpy's BLAS (and LAPACK) to one thread inside the ``with`` block, restored on the way out."""
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(limits=1, user_api="blas"):
         yield

@@ -20,6 +20,8 @@ import numpy as np
 
 from btfbench.data.colour import luminance
 
+# tqdm is imported inside the function that shows the progress bar: reading a BTF in chunks without one loads no tqdm.
+
 __all__ = ["Chunk", "iter_chunks", "prefetch", "light_indices", "rows_per_chunk", "tile_bounds", "field_colour",
            "DARK_LUMINANCE"]
 

@@ -15,6 +15,8 @@ from typing import Callable, NamedTuple
 import colour
 import numpy as np
 
+# jax is imported inside the Delta E kernel that needs it: the data core loads no jax.
+
 __all__ = ["LUMINANCE_WEIGHTS", "luminance", "srgb_decode", "srgb_encode", "delta_e2000", "delta_e2000_sum",
            "delta_e2000_lab", "delta_e2000_reference", "lab_reference", "DELTA_E_BLOCK"]
 

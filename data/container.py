@@ -200,8 +200,6 @@ class BTF:
 
     def subset(self, views=None, lights=None, y=None, x=None) -> "BTF":
         """A smaller in-memory BTF (float32 copy) from index arrays/slices; truth arrays are not carried."""
-        from btfbench.data.directions import Sampling as _S
-
         vi = np.arange(self.n_views) if views is None else np.asarray(views)
         li = np.arange(self.n_lights) if lights is None else np.asarray(lights)
         ys = slice(None) if y is None else y
@@ -215,7 +213,7 @@ class BTF:
         def sub(s: Sampling, idx, full):
             if len(idx) == full and np.array_equal(idx, np.arange(full)):
                 return s
-            return _S(name=f"{s.name}[subset]", theta=s.theta[idx], phi=s.phi[idx])
+            return Sampling(name=f"{s.name}[subset]", theta=s.theta[idx], phi=s.phi[idx])
 
         return BTF(
             data=data,

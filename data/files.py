@@ -22,6 +22,7 @@ JSON: :func:`json_default` serialises numpy scalars and arrays, paths and object
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import json
 import math
@@ -29,6 +30,7 @@ import os
 import re
 import shutil
 import socket
+import stat
 import sys
 import time
 import uuid
@@ -36,6 +38,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+
+from btfbench.data.errors import BTFFormatError
 
 __all__ = ["read_sidecar", "has_sidecar", "tmp_sibling", "stale_siblings", "clean_stale", "STALE_AGE_S", "atomic_file", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
            "replace_path", "json_default", "to_json", "json_safe", "refuse_existing", "OUTPUT_MARKER",
@@ -147,8 +151,6 @@ def _exchange(a: Path, b: Path) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     try:
-        import ctypes
-
         libc = ctypes.CDLL(None, use_errno=True)
         renameat2 = libc.renameat2
     except (OSError, AttributeError):
@@ -186,8 +188,6 @@ _FOLDER_SIDECARS = {"store": ("meta.json", "btfbench-native"), "fit": ("fit.json
 def _special_kind(path) -> str | None:
     """``"FIFO"``, ``"character device"``, ``"block device"`` or ``"socket"`` for such a ``path`` (followed
     through symlinks), else None (a regular file, a folder, a missing path)."""
-    import stat
-
     try:
         mode = os.stat(path).st_mode
     except OSError:
@@ -205,8 +205,6 @@ def check_readable(path, what: str = "data") -> Path:
     caller reports it)."""
     kind = _special_kind(path)
     if kind is not None:
-        from btfbench.data.errors import BTFFormatError
-
         raise BTFFormatError(path, f"is a {kind}, not a regular file or folder ({what} must be one)")
     return Path(path)
 
@@ -308,8 +306,6 @@ def safe_name(name, what: str, where=None) -> str:
     BTFFormatError` naming ``where`` (the config or data file the name comes from)."""
     text = str(name)
     if not _SAFE_NAME.match(text) or ".." in text:
-        from btfbench.data.errors import BTFFormatError
-
         raise BTFFormatError(where, f"{what} {text!r} cannot be used in file names (letters, digits and . _ + - "
                                     f"only, not starting with '.' or '-', no '..', at most 100 characters)")
     return text
@@ -380,8 +376,6 @@ def atomic_write_text(path, text: str, overwrite: bool = True) -> Path:
 def read_sidecar(path, fmt: str, missing: str) -> dict:
     """The JSON object in ``path`` whose ``"format"`` is ``fmt``; a missing file (``missing`` says what it means),
     unreadable JSON or another format raises :class:`btfbench.data.errors.BTFFormatError` naming ``path``."""
-    from btfbench.data.errors import BTFFormatError
-
     path = Path(path)
     check_readable(path, "a sidecar")
     try:

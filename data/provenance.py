@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import subprocess
+import tomllib
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 __all__ = ["code_version", "source_hash"]
@@ -34,8 +36,6 @@ def source_hash() -> str:
 def code_version() -> dict:
     """``{"package": version, "git": describe, "source": source_hash()}`` (git only inside a git checkout)."""
     try:
-        from importlib.metadata import PackageNotFoundError, version
-
         try:
             pkg = version("btfbench")
         except PackageNotFoundError:
@@ -43,8 +43,6 @@ def code_version() -> dict:
     except ImportError:  # pragma: no cover
         pkg = None
     if pkg is None:
-        import tomllib
-
         pyproject = PACKAGE_ROOT / "pyproject.toml"
         try:
             pkg = tomllib.loads(pyproject.read_text())["project"]["version"]

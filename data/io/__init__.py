@@ -9,7 +9,12 @@ from pathlib import Path
 
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable
+from btfbench.data.io import ubo2003, ubo2014, utia
 from btfbench.data.io.native import is_native, load_native, save_native
+from btfbench.data.io.rti import read_rti
+from btfbench.data.io.ubo2003 import read_ubo2003
+from btfbench.data.io.ubo2014 import read_ubo2014
+from btfbench.data.io.utia import read_utia
 
 __all__ = ["open_btf", "detect_layout", "load_native", "save_native"]
 
@@ -24,8 +29,6 @@ def detect_layout(path) -> str:
             return "ptm"
         if p.name.lower().endswith(".lp"):
             return "rti"
-        from btfbench.data.io import ubo2014
-
         if ubo2014.looks_like(p):
             return "ubo2014"
         if p.suffix.lower() == ".btf":
@@ -37,8 +40,6 @@ def detect_layout(path) -> str:
         return "rti"
     subdirs = [d.name for d in p.iterdir() if d.is_dir()]
     if any(d.startswith("tv") and "_pv" in d for d in subdirs):
-        from btfbench.data.io import ubo2003, utia
-
         for d in sorted(subdirs):
             if not (d.startswith("tv") and "_pv" in d):
                 continue
@@ -57,19 +58,11 @@ def open_btf(path, **kwargs):
     if layout == "native":
         return load_native(path, **kwargs)
     if layout == "ubo2003":
-        from btfbench.data.io.ubo2003 import read_ubo2003
-
         return read_ubo2003(path, **kwargs)
     if layout == "utia":
-        from btfbench.data.io.utia import read_utia
-
         return read_utia(path, **kwargs)
     if layout == "rti":
-        from btfbench.data.io.rti import read_rti
-
         return read_rti(path, **kwargs)
     if layout == "ubo2014":
-        from btfbench.data.io.ubo2014 import read_ubo2014
-
         return read_ubo2014(path, **kwargs)
     raise BTFFormatError(path, "a .ptm file is a fitted PTM model, not a BTF: load it with btfbench.data.io.ptm.load_ptm")

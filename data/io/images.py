@@ -20,10 +20,16 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from btfbench.data.colour import srgb_decode, srgb_encode
+from btfbench.data.container import BTF
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable
+from btfbench.data.io.native import NativeWriter, load_native
+
+# OpenEXR (optional, not a dependency) is imported inside the functions that read and write .exr files: every other
+# format works without it.
 
 __all__ = ["read_linear_rgb", "write_srgb", "decode_lut", "quantise_srgb", "quantisation_error_bound", "box_downsample",
            "ArraySink", "exr_available"]
@@ -237,8 +243,6 @@ def read_linear_rgb(path) -> np.ndarray:
         codes = _read_png16(path)
         bits = 16
     else:
-        from PIL import Image, UnidentifiedImageError
-
         try:
             with warnings.catch_warnings():
                 # Our own bound (check_image_size) comes first; PIL's warning would be an error under -W error.
@@ -276,8 +280,6 @@ def write_srgb(path, linear: np.ndarray, bits: int = 8, quality: int = 95) -> No
             raise ValueError(f"{path}: 16-bit output needs .png")
         write_png16(path, quantise_srgb(linear, 16))
         return
-    from PIL import Image
-
     img = Image.fromarray(quantise_srgb(linear, 8), mode="RGB")
     if suffix in (".jpg", ".jpeg"):
         img.save(path, quality=quality, subsampling=0)
@@ -311,8 +313,6 @@ class ArraySink:
             self.writer = None
             self.data = np.empty(shape, np.float32)
         else:
-            from btfbench.data.io.native import NativeWriter
-
             self.writer = NativeWriter(out, shape, view_sampling, light_sampling, name, dtype=dtype,
                                        source=source, meta=meta, overwrite=overwrite)
             self.data = self.writer.data
@@ -322,9 +322,6 @@ class ArraySink:
             self.writer.__exit__(RuntimeError, None, None)
 
     def finish(self):
-        from btfbench.data.container import BTF
-        from btfbench.data.io.native import load_native
-
         if self.writer is None:
             return BTF(data=self.data, **self.args)
         self.writer.close()

@@ -22,6 +22,7 @@ one core, on top of reading the file.
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import shutil
@@ -30,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from btfbench.data.container import BTF, content_hash, content_hasher
+from btfbench.data.container import BTF, NonFiniteScan, content_hash, content_hasher
 from btfbench.data.directions import Sampling
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable, clean_stale, has_sidecar, read_sidecar, replace_path, tmp_sibling
+from btfbench.data.io.sequential import SequentialWriter
 
 __all__ = ["FORMAT", "is_native", "load_native", "save_native", "NativeWriter", "verify_content", "recorded_hash",
            "check_free_space", "reserve_blocks"]
@@ -108,8 +110,6 @@ class NativeWriter:
         (later views go through the memory map, :meth:`close` hashes the whole array); so does writing into
         ``data`` directly, which this cannot see: mix the two only with ``data`` writes of views not yet written
         through this method, or none."""
-        from btfbench.data.io.sequential import SequentialWriter
-
         values = np.ascontiguousarray(block, dtype=self.dtype)
         if values.shape != self.shape[1:]:
             raise ValueError(f"write_view: view {v} has shape {values.shape}, the store's views are {self.shape[1:]}")
@@ -227,8 +227,6 @@ def metadata_hash(sidecar: dict) -> str:
     ``meta`` with its seed, texels and generator settings, and the content hash), as canonical JSON: recorded as
     ``meta_hash``, so an edited sidecar fails :func:`verify_content` as changed data does.  Stores written
     before it was recorded have none and are verified on their content hash alone."""
-    import hashlib
-
     body = {k: sidecar.get(k) for k in _HASHED_ENTRIES}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, default=str)
     return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
@@ -245,8 +243,6 @@ def verify_content(btf: BTF, finite: bool = False) -> str:
     ``meta_hash`` it recorded (:func:`metadata_hash`: the sidecar was edited).  Afterwards ``btf.content_hash``
     is the verified value, so caches keyed on it never serve a result for changed data.  A BTF not read from a
     native store is hashed from its data.  ``finite``: also refuse NaN/Inf values, checked in the same pass."""
-    from btfbench.data.container import NonFiniteScan
-
     scan = NonFiniteScan(btf.data.shape) if finite else None
     actual = content_hash(btf.data, btf.views, btf.lights, on_chunk=scan)
     btf._hash = actual

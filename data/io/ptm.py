@@ -58,12 +58,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from btfbench.data.colour import LUMINANCE_WEIGHTS, srgb_decode
-from btfbench.data.directions import Sampling
+from btfbench.data.directions import Sampling, ubo2003
 from btfbench.data.files import atomic_write_bytes, check_readable
 from btfbench.data.fit import Fit
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.io.images import decode_lut
 
 __all__ = ["PTMFile", "read_ptm", "load_ptm", "write_ptm_lrgb", "write_ptm_rgb", "write_ptm_jpeg_lrgb",
            "write_ptm_jpeg_rgb", "PTM_VIEW", "PTM_LIGHTS", "FORMATS"]
@@ -164,8 +166,6 @@ class _Reader:
 
 
 def _decode_jpeg_planes(path: Path, r: _Reader, n: int, width: int, height: int) -> tuple[list, dict]:
-    from PIL import Image, UnidentifiedImageError
-
     quality = int(r.numbers(1, int, "compression quality")[0])
     arrays = {name: r.numbers(n, int, name) for name in
               ("transform", "motion_x", "motion_y", "order", "reference", "compressed_size", "side_info_size")}
@@ -290,8 +290,6 @@ def _display_linear(ptm: PTMFile, lights: np.ndarray, rows: slice) -> np.ndarray
 
     The display value is decoded via the 16-bit sRGB table (error below 2e-5, far under 8-bit steps).
     """
-    from btfbench.data.io.images import decode_lut
-
     u, v = lights[:, 0], lights[:, 1]
     basis = np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)  # [L, 6]
     poly = ptm.coefficients()[:, rows] @ basis.T / 255.0  # [C, h, W, L]
@@ -357,8 +355,6 @@ def load_ptm(path, mapping: str = "reference", refit_lights=None):
     if ptm.header:
         record["jpeg_header"] = ptm.header
     if mapping == "refit":
-        from btfbench.data.directions import ubo2003
-
         lights = ubo2003().vectors if refit_lights is None else np.asarray(refit_lights, dtype=np.float64)
         if lights.ndim != 2 or lights.shape[1] != 3 or len(lights) < 6:
             raise ValueError(f"refit_lights must be [L >= 6, 3], got {lights.shape}")
@@ -461,8 +457,6 @@ def _write_jpeg(path, fmt: str, planes: list, scale, bias, quality: int, predict
     (``ref`` = ``255 - plane_ref`` when ``invert``: PLANE_INVERSION), clipped, with the reference taken from
     the *decoded* reference plane so errors do not accumulate; the decode order puts every reference first.
     """
-    from PIL import Image
-
     n = len(planes)
     h, w = planes[0].shape
     targets = [np.asarray(p)[::-1].astype(np.int32) for p in planes]

@@ -39,8 +39,8 @@ import numpy as np
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, from_vectors
 from btfbench.data.errors import BTFFormatError
-from btfbench.data.files import check_readable
-from btfbench.data.io.images import ArraySink, box_downsample, read_linear_rgb
+from btfbench.data.files import atomic_folder, check_readable
+from btfbench.data.io.images import ArraySink, box_downsample, read_linear_rgb, write_srgb
 
 __all__ = ["RTIWarning", "LightList", "read_lp", "read_rti", "write_rti", "find_lp", "VIEW_SAMPLING_NAME"]
 
@@ -231,9 +231,6 @@ def write_rti(btf: BTF, path, view: int = 0, overwrite: bool = False, fmt: str =
 
     For tests and export; atomic.  ``subdir`` puts the images in a sub-folder (as rti-loewenkopf64 does).
     """
-    from btfbench.data.files import atomic_folder
-    from btfbench.data.io.images import write_srgb
-
     with atomic_folder(path, overwrite) as tmp:
         folder = tmp / subdir if subdir else tmp
         folder.mkdir(parents=True, exist_ok=True)

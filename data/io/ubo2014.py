@@ -58,14 +58,19 @@ import hashlib
 import mmap
 import os
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from btfbench.data.blas import one_blas_thread
 from btfbench.data.container import BTF
 from btfbench.data.directions import Sampling, from_vectors, sph_to_vec, ubo2014, vec_to_sph
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.io.native import NativeWriter
+from btfbench.data.io.sequential import BLOCK, aligned_array
+from btfbench.data.lowrank import LinearFactors
 
 __all__ = ["SIGNATURES", "COLOUR_MODELS", "DRR_EPS", "UBO2014Array", "Header", "Factors", "looks_like",
            "read_signature", "read_header", "read_ubo2014", "stream_to_native", "describe_header",
@@ -594,8 +599,6 @@ class UBO2014Array:
     def linear_factors(self):
         """:class:`btfbench.data.lowrank.LinearFactors` of this file when its decode is linear (DFMF with colour
         model RGB, YUV, PCA or YCoCg; FMF without dynamic-range reduction), else None."""
-        from btfbench.data.lowrank import LinearFactors
-
         if not self.linear:
             return None
         return LinearFactors(shape=self.shape, mix=self._mix_rows(), direction=self._direction_rows,
@@ -844,12 +847,6 @@ def stream_to_native(btf: BTF, path, dtype="float32", overwrite: bool = False, p
     ``exp`` overflow) stops the write with nothing left behind.  ``progress``: optional callable
     ``(views_done, views_total)``.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
-    from btfbench.data.blas import one_blas_thread
-    from btfbench.data.io.native import NativeWriter
-    from btfbench.data.io.sequential import BLOCK, aligned_array
-
     meta = dict(btf.meta)
     where = meta.get("path", btf.name)
     data = btf.data

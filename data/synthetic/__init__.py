@@ -92,6 +92,7 @@ into :class:`btfbench.data.io.native.NativeWriter` (any size, 256^2 is 5 GB); :f
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -99,12 +100,16 @@ from typing import Callable
 import numpy as np
 
 from btfbench.data.container import BTF
-from btfbench.data.directions import Sampling, get_sampling
+from btfbench.data.directions import Sampling, get_sampling, sph_to_vec
+from btfbench.data.io.native import NativeWriter, is_native, load_native, save_native
 # The path-traced yarn materials (Mitsuba 3, the optional extra btfbench[mitsuba]): no Mitsuba import here.
-from btfbench.data.synthetic.pathtraced import PATH_TRACED_MATERIALS
+from btfbench.data.synthetic.pathtraced import PATH_TRACED_MATERIALS, cache_path, path_settings, prepare_pathtraced
 from btfbench.data.synthetic.analytic import klobe_luminance, klobe_truth, lafortune_luminance, lafortune_truth
+from btfbench.data.synthetic.measured import measure_view, measured_meta
 from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings, march_step, visible_point_map
 from btfbench.data.synthetic.surfaces import DEPTH_MATERIALS, Surface, surface
+
+# tqdm is imported inside the function that shows the progress bar: generating without one loads no tqdm.
 
 __all__ = ["MATERIALS", "DEPTH_MATERIALS", "PATH_TRACED_MATERIALS", "generate", "generate_to", "prepare", "scene_of",
            "SyntheticScene", "heightfield", "visible_points", "RenderSettings", "Surface"]
@@ -127,8 +132,6 @@ def visible_points(material: str, view, texels: int = 64, seed: int = 0) -> np.n
     for a view: a unit vector ``[3]`` or ``(theta_deg, phi_deg)``.  Identity at theta = 0 and for ``flat``."""
     v = np.asarray(view, dtype=np.float64)
     if v.shape == (2,):
-        from btfbench.data.directions import sph_to_vec
-
         v = sph_to_vec(v[0], v[1])
     return visible_point_map(surface(material, texels, seed).height, v, step=march_step(RenderSettings(), texels))
 
@@ -177,8 +180,6 @@ def prepare(material: str, texels: int = 64, sampling: str | Sampling = "ubo2003
         raise ValueError(f"spp applies to the path-traced materials ({', '.join(PATH_TRACED_MATERIALS)}), "
                          f"not {material!r}")
     if material in PATH_TRACED_MATERIALS:
-        from btfbench.data.synthetic.pathtraced import path_settings, prepare_pathtraced
-
         st = path_settings(spp, settings)
         render, extra = prepare_pathtraced(material, texels, views, lights, int(seed), st)
         meta.update(extra, source=f"btfbench path-traced {material} (Mitsuba {extra['pathtrace']['mitsuba']}, "
@@ -302,9 +303,6 @@ def _cached_pathtraced(material, texels, sampling, seed, progress, light_samplin
     """The clean rendering of a path-traced material from the cache of
     :func:`btfbench.data.synthetic.pathtraced.cache_path` (rendered and stored there when missing; a cache that
     cannot be written is skipped)."""
-    from btfbench.data.io.native import is_native, load_native, save_native
-    from btfbench.data.synthetic.pathtraced import cache_path, path_settings
-
     st = path_settings(spp, settings)
     ls = _as_sampling(light_sampling if light_sampling is not None else sampling)
     vs = _as_sampling(view_sampling if view_sampling is not None else sampling)
@@ -334,8 +332,6 @@ def _captured_views(scene, capture, progress: bool, desc: str):
     values do not depend on the threads: a view is rendered from the scene alone and captured from its own
     seeded stream (:func:`btfbench.data.synthetic.measured.measure_view`); its capture info is recorded in view
     order."""
-    from concurrent.futures import ThreadPoolExecutor
-
     n = scene.shape[0]
 
     def one(i):
@@ -369,8 +365,6 @@ class _Capture:
         """``(captured rf, info)`` of view ``view`` (thread-safe: reads only the settings and the seed)."""
         if self.settings is None:
             return rf, None
-        from btfbench.data.synthetic.measured import measure_view
-
         return measure_view(rf, view, self.settings, self.seed)
 
     def record(self, info) -> None:
@@ -385,8 +379,6 @@ class _Capture:
     def meta(self, meta: dict, values: int) -> dict:
         if self.settings is None:
             return meta
-        from btfbench.data.synthetic.measured import measured_meta
-
         return dict(meta, measured=measured_meta(self.settings, self.seed, self.clipped, values),
                     source=meta["source"] + " (measured-like capture)")
 
@@ -404,8 +396,6 @@ def generate_to(path, material: str, texels: int = 64, sampling: str | Sampling 
     """Render straight into a native BTF folder at ``path``, one reflectance field at a time (atomic,
     never holds more than one view in RAM; 256^2 x 81 x 81 is 5 GB on disk in float32).  ``measured``: as in
     :func:`generate` (the same values: each view's capture draws from its own seeded stream)."""
-    from btfbench.data.io.native import NativeWriter
-
     scene = prepare(material, texels, sampling, seed, light_sampling=light_sampling,
                     view_sampling=view_sampling, lobes=lobes, settings=settings, spp=spp)
     capture = _Capture(measured, seed)

@@ -53,6 +53,11 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from PIL import Image
+from scipy import ndimage
+
+from btfbench.data.container import BTF
+from btfbench.data.io.images import decode_lut, quantise_srgb
 
 __all__ = ["MeasuredSettings", "MEASURED_KEYS", "STREAM", "measured_settings", "measured_meta", "measure_view",
            "apply", "sensor_noise", "noise_variance", "register", "draw_shifts", "jpeg_roundtrip"]
@@ -172,8 +177,6 @@ def register(images, shifts) -> np.ndarray:
     Resampled one ``[H, W]`` plane at a time: the same values as ``scipy.ndimage.shift`` of the whole array
     with zero shifts along the image and channel axes (those axes' weights are exactly 1 and 0), about 4x
     faster (64^2 x 81 lights: 108 -> 27 ms, 2-core CPU)."""
-    from scipy import ndimage  # lazy: only measured-like captures need it here
-
     imgs = np.asarray(images, np.float64)
     s = np.asarray(shifts, np.float64)
     if s.shape == (2,):
@@ -192,8 +195,6 @@ def jpeg_roundtrip(codes, quality: int, subsampling: str = "4:2:0") -> np.ndarra
 
     ``quality`` 1..100 (IJG scale); 0 returns the codes unchanged.  Returns uint8 of the same shape.
     """
-    from PIL import Image
-
     codes = np.asarray(codes)
     if codes.dtype != np.uint8:
         raise ValueError(f"jpeg_roundtrip needs uint8 codes, got {codes.dtype}")
@@ -218,8 +219,6 @@ def measure_view(reflectance_field, view: int, settings: MeasuredSettings, seed:
     ``rf`` float32 ``[L, H, W, 3]`` linear RGB in the input's units; ``info``: ``shift_px`` (``[2]`` or
     ``[L, 2]``, ``(dy, dx)`` texels) and ``clipped`` (channel values at or above full scale before clipping).
     """
-    from btfbench.data.io.images import decode_lut, quantise_srgb  # lazy: data.io imports the loaders
-
     rf = np.asarray(reflectance_field)
     if rf.ndim != 4 or rf.shape[-1] != 3:
         raise ValueError(f"reflectance_field must be [L, H, W, 3], got shape {rf.shape}")
@@ -243,8 +242,6 @@ def apply(btf, settings: MeasuredSettings, seed: int = 0):
     The result keeps the samplings and the clean ``truth``, adds ``truth["registration_shift_px"]`` and records
     the settings, the seed and the clipped fraction in ``meta["measured"]``; its name gets ``-measured``.
     """
-    from btfbench.data.container import BTF
-
     data = np.empty(btf.data.shape, np.float32)
     shifts, clipped = [], 0
     for v in range(btf.n_views):

@@ -29,8 +29,10 @@ in texel units on the reference plane: texel ``(row, col)`` is the point ``(x, y
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from scipy.ndimage import map_coordinates
 
 from btfbench.data.directions import Sampling, get_sampling, nearest4
 from btfbench.data.synthetic.render import (HeightfieldRenderer, RenderSettings, _bilinear, _corners, _lookup,
@@ -54,8 +56,6 @@ _TAN_MAX = float(np.tan(np.deg2rad(89.0)))
 def _heights(height: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The bilinear, periodic heightfield at ``x, y`` ``[P]`` in the marches (scipy's ``map_coordinates``, 1.8x
     the speed of the generator's lookup; the same values to 1e-14 texels)."""
-    from scipy.ndimage import map_coordinates
-
     return map_coordinates(height, [y, x], order=1, mode="grid-wrap", prefilter=False)
 
 
@@ -258,8 +258,6 @@ class PointwiseRenderer:
             for sl in chunks:
                 one(sl)
             return out
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(max_workers=min(THREADS, len(chunks)), thread_name_prefix="btfbench-truth") as pool:
             list(pool.map(one, chunks))
         return out

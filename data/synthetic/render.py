@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from btfbench.data.directions import sph_to_vec
 from btfbench.data.synthetic.surfaces import Surface
 
 __all__ = ["RenderSettings", "HeightfieldRenderer", "visible_point_map", "light_visibility", "march_step"]
@@ -206,8 +207,6 @@ def _disk_directions(centre: np.ndarray, radius_deg: float, count: int) -> np.nd
 
 #: Fixed direction set for the sky openness (pole + 3 rings of 8), independent of the BTF sampling.
 def _openness_dirs() -> np.ndarray:
-    from btfbench.data.directions import sph_to_vec
-
     th = np.concatenate([[0.0], np.repeat([25.0, 50.0, 72.0], 8)])
     ph = np.concatenate([[0.0], np.tile(np.arange(8) * 45.0 + 22.5, 3)])
     return sph_to_vec(th, ph)

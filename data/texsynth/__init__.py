@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from btfbench.data.colour import luminance
 from btfbench.data.texsynth.analysis import TextonAnalysis, analyse_sample, kmeans, streamed_pca
 from btfbench.data.texsynth.indexfile import INDEX_FORMAT, TextureIndex, load_index, lookup, save_index
 from btfbench.data.texsynth.memory import INDEX_BYTES_PER_TEXEL, memory_report
@@ -100,8 +101,6 @@ def quality_report(btf, tindex: TextureIndex, pairs=None) -> dict:
     Orientation numbers are given for the sample and the synthesis side by side (``*_sample``, ``*_synth``),
     ``angle_change_deg`` is the mean size of the dominant-orientation change, ``orientation`` lists each pair.
     """
-    from btfbench.data.colour import luminance
-
     pairs = default_pairs(btf) if pairs is None else list(pairs)
     y0, x0 = tindex.sample_origin
     s = tindex.sample_size
