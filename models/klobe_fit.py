@@ -30,27 +30,21 @@ shader); :func:`btfbench.models.klobe_params.lobes_used` counts them.
 Compiled shapes (a compile of one LM solve costs more than a small fit itself): each solve is compiled per
 (parameter count, light count, batch), so
 
-* the LM solves of a small fit (at most :data:`SMALL_FIELDS` fields: an RTI capture at 32 px) see the light
-  axis padded to the next power of two, at least :data:`btfbench.models.buckets.SMALL_LIGHT_BUCKET`
-  (:func:`btfbench.models.buckets.light_bucket`), with :data:`PAD_LIGHT` lights, below the horizon of every
-  lobe axis, and data 0: every lobe is exactly 0 there, so the padded residual and Jacobian rows are exactly 0
-  and the fit equals the unpadded one up to float round-off;
-* a chunk of more than :data:`SMALL_FIELDS` and at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some
-  of the BTF's lights (held-out or sparse lights) is padded the same way to all its lights, and the CV folds of
-  ``select="cv"`` of a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields to the fit's light bucket, so they
-  run the programs compiled for the full fit instead of their own;
+* a small fit's solves (at most :data:`SMALL_FIELDS` fields: an RTI capture at 32 px) see the light axis
+  padded to :func:`btfbench.models.buckets.light_bucket` with :data:`PAD_LIGHT` lights (below the horizon of
+  every lobe axis) and data 0, where the residual and Jacobian rows are exactly 0 (equal up to round-off);
+* a chunk of at most :data:`SHARED_SHAPE_FIELDS` fields fitted on some of the BTF's lights is padded the same
+  way to all its lights, and its CV folds (``select="cv"``) to the fit's: they run the full fit's programs;
 * fields are solved in batches padded to a power of two (at most :data:`MAX_BATCH`; a small fit's to at least
-  :data:`SMALL_BATCH`, the lane width); padded rows and dark fields start on null lobes, where they are
-  stationary, so the LM is done with them after evaluating their start;
+  :data:`SMALL_BATCH`); padded and dark fields start on null lobes, stationary: done after their start;
 * the LM rounds of the refilled lanes are compiled per parameter count, light count and lane width, not per
   batch (:mod:`btfbench.fitting.solvers.lanes`), so small fits of any pixel count share them;
 * a fit of at most :data:`ONE_WIDTH_FIELDS` fields runs its lanes at one width (its tails stay at the full
   width), one compiled round per parameter count instead of two;
-* the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions, a few
-  compiles instead of about a hundred small op-by-op ones per shape.
+* the steps between the solves (initialisation, the stage choices, the pinned form) are jitted functions.
 
 LM settings arrive resolved (:func:`btfbench.fitting.driver.resolved_fit_options` fills ``"auto"`` / ``None``
-from :data:`btfbench.models.klobe_spec.LM_DEFAULTS`); the fit never resolves them itself.
+from :data:`btfbench.models.klobe_spec.LM_DEFAULTS`); :func:`fit_fields` turns them into their solver once.
 """
 
 from __future__ import annotations
@@ -67,7 +61,7 @@ from btfbench.fitting import threads as fit_threads
 from btfbench.fitting.codegen import fast_compile_jit
 from btfbench.fitting.options import LMOptions
 from btfbench.fitting.solvers.lm import LOSS_NONFINITE, LMResult
-from btfbench.fitting.solvers.problem import LeastSquares, least_squares, solver_for
+from btfbench.fitting.solvers.problem import BatchedLM, LeastSquares, Solver, least_squares, solver_for
 from btfbench.fitting.transfer import to_device
 from btfbench.models.buckets import light_bucket, pow2_bucket
 from btfbench.models.klobe_params import (N_MAX, _axis_to_pq, _inside, _Limits, _model, _null_where, _pad_null,
@@ -92,22 +86,19 @@ PAD_LIGHT = (0.0, 0.0, -1.0)
 #: to at least :data:`SMALL_BATCH`, so that small fits of other pixel and light counts share their compiled
 #: programs (the lanes' rounds are compiled per parameter count, light bucket and lane width only).
 SMALL_FIELDS = 2048
-#: Smallest batch of a small fit (:data:`SMALL_FIELDS`): at least the default lane width (``LMOptions.lanes``), so
-#: that every small fit runs its lanes at that one width, and all small fits of up to 1024 fields share one batch
-#: size (the lanes refilled on the device are compiled per batch size).  The padding fields are dark:
-#: the lanes are done with them after evaluating their start.
+#: Smallest batch of a small fit (:data:`SMALL_FIELDS`): at least the default lane width (``BatchedLM.lanes``), so
+#: that every small fit runs its lanes at that one width and all of up to 1024 fields share one batch size (the
+#: device-refilled lanes are compiled per batch size); the dark padding fields are done after their start.
 SMALL_BATCH = 1024
-#: A :func:`fit_fields` call of at most this many fields runs its LM lanes at one width
-#: (``LMOptions.narrow_tail = False``: the tail stays at the full width), one compiled round per parameter count
-#: instead of two: less compile for a little more compute.  A default chunk (1024 texels x 81 views = 82,944
-#: fields) keeps the narrow tail: a larger fit runs many tails on the same two programs.
+#: A :func:`fit_fields` call of at most this many fields runs its LM lanes at one width (without
+#: ``BatchedLM.narrow_tail``), one compiled round per parameter count instead of two: less compile for a little
+#: more compute.  A default chunk (1024 texels x 81 views = 82,944 fields) keeps the narrow tail.
 ONE_WIDTH_FIELDS = 65536
 #: A chunk of at most this many fields (and more than SMALL_FIELDS) fitted on some of a BTF's lights
 #: (``FitOptions.light_mask``: held-out lights, sparse-light studies) is solved with its light axis padded to
 #: the bucket of all the BTF's lights (a CV fold of a chunk this small: to the fit's), so it runs the programs
 #: compiled for the full-light fit (a 16^2 x 81 fit on 27 of the 81 Bonn lights: 81, not 27).  The padding
-#: costs compute in every iteration (3x at 27 of 81), so a larger chunk (a default chunk of 1024 texels x 81
-#: views has 82,944 fields) keeps its own shapes.
+#: costs compute in every iteration (3x at 27 of 81), so a larger chunk (a default one: 82,944 fields) keeps its own.
 SHARED_SHAPE_FIELDS = 65536
 
 
@@ -152,8 +143,7 @@ def initial_theta(normalised, lights, k: int):
 def _pad_lights(lights, n_padded: int) -> np.ndarray:
     """``lights [L, 3]`` followed by copies of :data:`PAD_LIGHT` -> ``[n_padded, 3]`` float32."""
     lights = np.asarray(lights, np.float32)
-    extra = np.tile(np.asarray(PAD_LIGHT, np.float32), (n_padded - lights.shape[0], 1))
-    return np.concatenate([lights, extra], axis=0)
+    return np.concatenate([lights, np.tile(np.asarray(PAD_LIGHT, np.float32), (n_padded - len(lights), 1))])
 
 
 def _pad_axis(fields, n_padded: int):
@@ -161,7 +151,7 @@ def _pad_axis(fields, n_padded: int):
     return jnp.pad(fields, ((0, 0), (0, n_padded - fields.shape[1])))
 
 
-def _solve(theta0, target, lights_padded, options, limits: _Limits):
+def _solve(theta0, target, lights_padded, solver, limits: _Limits):
     """One LM solve of internal ``theta0 [B, 4k]`` (``(p, q, h, n)``) on normalised fields ``target [B, Lp]`` at
     ``lights_padded [Lp, 3]``, padded on the light axis to :func:`light_bucket` (module docstring: the padded
     residual and Jacobian rows are exactly 0; the returned loss is the mean over all ``Lp`` rows, which only the
@@ -170,12 +160,11 @@ def _solve(theta0, target, lights_padded, options, limits: _Limits):
     shared = (lights_padded, jnp.asarray(limits.kappa, jnp.float32))
     problem = LeastSquares(lobe_residual, target, jacobian=lobe_jacobian, shared=shared, lower=lower, upper=upper,
                            broadcasting=True)
-    return least_squares(problem, solver_for(options), theta0)
+    return least_squares(problem, solver, theta0)
 
 
-# The steps between the LM solves, each one jitted function (compiled once per shape; run op by op they
-# would cost about a hundred small compilations per light count).  The solves themselves stay outside
-# jit, so that the batched backend can compact its active set between rounds.
+# The steps between the LM solves are jitted (op by op: about a hundred small compilations per light count);
+# the solves stay outside jit, so that the batched backend can refill its lanes.
 
 
 @fast_compile_jit(static_argnames=("n_padded",))
@@ -221,7 +210,7 @@ def _keep_better(stage: LMResult, theta, loss, converged, iterations, fallback):
             fallback | stage.fallback)
 
 
-def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_padded):
+def _fit_normalised(fields, dark, lights, k, solver, lowpass, init, limits, n_padded):
     """Staged (or, ``init="fixed"``, single) fit of normalised fields ``[B, L]`` (``dark [B]``: all-zero or dark
     fields, started on null lobes) at ``lights [L, 3]``, the light axis of the solves padded to ``n_padded >= L``
     (:func:`light_bucket`).
@@ -240,13 +229,13 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
         # A data-independent guess: all lobes at the normal, exponents 1, 10, 20, 30, equal peaks.
         guess = np.concatenate([[0.0, 0.0, np.log(0.5 / k), 1.0 + 10.0 * i] for i in range(k)]).astype(np.float32)
         start = _null_where(_inside(jnp.broadcast_to(jnp.asarray(guess), (b, 4 * k)), kappa, h_cap), dark)
-        result = _solve(start, _pad_axis(fields, n_padded), lights_padded, options, limits)
+        result = _solve(start, _pad_axis(fields, n_padded), lights_padded, solver, limits)
         return [(result.params, result.converged)], result.iterations, result.fallback
     session = memo.active()
     key = None
     if session is not None:
         key = memo.content_key("klobe-stages", np.asarray(fields), np.asarray(dark), lights_host, np.asarray(lowpass),
-                               n_padded, options, limits)
+                               n_padded, solver, limits)
     stored = [] if key is None else session.stages(key, k)
     if stored:  # stages 1..J of an earlier fit on exactly these fields and settings (fitting/memo.py)
         theta, loss, converged, iterations, fallback = (to_device(x) for x in stored[-1])
@@ -255,14 +244,14 @@ def _fit_normalised(fields, dark, lights, k, options, lowpass, init, limits, n_p
     else:
         starts, target2 = _first_starts(fields, dark, lights, lowpass, kappa, h_cap, n_padded)
         theta, loss, converged, iterations, fallback = _better_candidate(
-            _solve(starts, target2, lights_padded, options, limits))
+            _solve(starts, target2, lights_padded, solver, limits))
         target = target2[:b]
         stages = [(theta, converged)]
         if key is not None:
             session.put(key, 1, (theta, loss, converged, iterations, fallback))
     for j in range(len(stages) + 1, k + 1):
         start = _next_start(theta, fields, dark, lights, lowpass, kappa, h_cap)
-        stage = _solve(start, target, lights_padded, options, limits)
+        stage = _solve(start, target, lights_padded, solver, limits)
         theta, loss, converged, iterations, fallback = _keep_better(stage, theta, loss, converged, iterations,
                                                                     fallback)
         stages.append((theta, converged))
@@ -282,9 +271,10 @@ def cv_folds(n_lights: int, folds: int, seed: int = 0) -> np.ndarray:
     return fold_of
 
 
-def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principal", peak_max: float = PEAK_MAX,
-               exponent_max: float | None = None, select: str = "fixed", folds: int = CV_FOLDS, seed: int = 0,
-               peak_reference: str = "half_spacing", all_lights: int | None = None):
+def fit_fields(fields, lights, k: int, options: LMOptions | Solver, init: str = "principal",
+               peak_max: float = PEAK_MAX, exponent_max: float | None = None, select: str = "fixed",
+               folds: int = CV_FOLDS, seed: int = 0, peak_reference: str = "half_spacing",
+               all_lights: int | None = None):
     """Fit k lobes to reflectance fields ``fields`` ``[B, L]`` (luminance) at ``lights`` ``[L, 3]`` (unit, tangent
     frame, z = normal; the fitted lights).
 
@@ -303,11 +293,13 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     (every LM iteration spent on the field, CV folds included), ``loss`` (mean squared luminance residual of the
     pinned parameters), ``fallback`` and ``lobes_used`` (:func:`lobes_used`) -> ``[B]`` numpy arrays.
 
-    ``options`` must be resolved LM settings (no ``"auto"`` / ``None``; the seam raises ``ValueError``
-    otherwise): ``btfbench.fitting.driver.resolved_fit_options(KLobe(k), FitOptions(lm=...)).lm``, or
-    ``LMOptions.resolved(**LM_DEFAULTS)`` for klobe's preferences.  Fields whose maximum is at most
-    :data:`btfbench.data.chunks.DARK_LUMINANCE` are dark (null lobes, not fitted).
+    ``options``: resolved LM settings (no ``"auto"`` / ``None``; else ``ValueError`` before any work):
+    ``btfbench.fitting.driver.resolved_fit_options(KLobe(k), FitOptions(lm=...)).lm``, or
+    ``LMOptions.resolved(**LM_DEFAULTS)`` for klobe's preferences, turned into their solver here
+    (:func:`btfbench.fitting.solvers.problem.solver_for`); or a solver object itself.  Fields whose maximum is at
+    most :data:`btfbench.data.chunks.DARK_LUMINANCE` are dark (null lobes, not fitted).
     """
+    solver = solver_for(options) if isinstance(options, LMOptions) else options
     if select not in SELECTIONS:
         raise ValueError(f"select must be one of {SELECTIONS}, got {select!r}")
     if select == "cv" and init != "principal":
@@ -334,8 +326,8 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
     def n_padded(count: int) -> int:
         return light_bucket(max(int(count), shared_count), small)
 
-    if n_fields <= ONE_WIDTH_FIELDS and options.narrow_tail:
-        options = dataclasses.replace(options, narrow_tail=False)
+    if n_fields <= ONE_WIDTH_FIELDS and isinstance(solver, BatchedLM) and solver.narrow_tail:
+        solver = dataclasses.replace(solver, narrow_tail=False)
     out_lobes = np.empty((n_fields, k, 4), np.float32)
     out = {"converged": np.empty(n_fields, bool), "iterations": np.empty(n_fields, np.int32),
            "loss": np.empty(n_fields, np.float32), "fallback": np.empty(n_fields, bool)}
@@ -344,7 +336,7 @@ def fit_fields(fields, lights, k: int, options: LMOptions, init: str = "principa
         m = part.shape[0]
         if m < batch:
             part = np.concatenate([part, np.zeros((batch - m, part.shape[1]), np.float32)], axis=0)
-        lobes, stats = _fit_batch(to_device(part), lights, k, options, to_device(lowpass), init, limits, cv,
+        lobes, stats = _fit_batch(to_device(part), lights, k, solver, to_device(lowpass), init, limits, cv,
                                   n_padded)
         out_lobes[start:start + m] = np.asarray(lobes)[:m]
         for name, value in stats.items():
@@ -369,7 +361,7 @@ def _normalise(fields):
     return clean, clean / scale[:, None], scale, dark, bad
 
 
-def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
+def _cv_choice(clean, dark, lights, k, solver, limits, cv, n_padded):
     """Per field the index ``j - 1`` ``[B]`` of the chosen stage j in 1..k, by the one-standard-error rule on
     the folds ``cv`` (``[(train mask [L], lowpass of the training lights)]``): the smallest j whose validation
     squared error, summed over all fitted lights, is at most the smallest one plus its standard error
@@ -385,7 +377,7 @@ def _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded):
     for train, lowpass in cv:
         train_idx, test_idx = to_device(np.flatnonzero(train)), to_device(np.flatnonzero(~train))
         normalised, truth = _fold_split(clean, scale, train_idx, test_idx)
-        stages, its, _ = _fit_normalised(normalised, dark, to_device(lights[train]), k, options, lowpass,
+        stages, its, _ = _fit_normalised(normalised, dark, to_device(lights[train]), k, solver, lowpass,
                                          "principal", limits, n_padded(int(train.sum())))
         iterations = iterations + its
         fold_sse, fold_sq_sq = _fold_errors(tuple(theta for theta, _ in stages), scale, to_device(lights[~train]),
@@ -440,17 +432,17 @@ def _finish(theta, converged, iterations, fallback, clean, scale, dark, bad, lig
     return lobes, stats
 
 
-def _fit_batch(fields, lights, k, options, lowpass, init, limits, cv, n_padded):
+def _fit_batch(fields, lights, k, solver, lowpass, init, limits, cv, n_padded):
     """``n_padded(L) ->`` the light bucket of the solves of a fit on ``L`` of the lights (:func:`fit_fields`)."""
     # Not jitted as a whole: each LM solve is, and staying outside jit lets the batched backend compact its
     # active set between rounds (it needs concrete convergence flags).
     clean, normalised, scale, dark, bad = _normalise(fields)
-    stages, iterations, fallback = _fit_normalised(normalised, dark, lights, k, options, lowpass, init, limits,
+    stages, iterations, fallback = _fit_normalised(normalised, dark, lights, k, solver, lowpass, init, limits,
                                                    n_padded(len(lights)))
     if cv is None:
         theta, converged = stages[-1]
     else:
-        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, options, limits, cv, n_padded)
+        chosen, cv_iterations = _cv_choice(clean, dark, lights, k, solver, limits, cv, n_padded)
         iterations = iterations + cv_iterations
         every = jnp.stack([_pad_null(t, k) for t, _ in stages])  # [k, B, 4k]
         theta = jnp.take_along_axis(every, chosen[None, :, None], axis=0)[0]

@@ -25,11 +25,11 @@ of the fitted lights (``n <= ln(1/2) / ln(cos(spacing / 2))``: 80 for the 15-deg
 Fit: Levenberg-Marquardt (:func:`btfbench.fitting.solvers.problem.least_squares`), by default on the batched
 backend (``lm_defaults``), with the analytic Jacobian (:func:`lafortune_jacobian`); residual and Jacobian
 broadcast over a trailing batch axis, and the normal equations are accumulated over chunks of
-:data:`RESIDUAL_CHUNK` of the ``V x L`` samples (the seam's ``residual_chunk``), which keeps each chunk's
+:data:`RESIDUAL_CHUNK` of the ``V x L`` samples (``LeastSquares.residual_chunk``), which keeps each chunk's
 Jacobian in cache.  Samples with equal ``l * v`` in float32 (on the Bonn sampling, ``(v, l)``, ``(l, v)`` and
 their mirror images) are merged into one row first (:func:`merge_equal_samples`, exact in the solver's float32:
 6561 samples -> 1464-1529 rows), padded with rows of weight 0 to a bucket (:func:`row_bucket`).  Bounds ``rho_s >= 0``,
-``0 <= n <= exponent_bound``, kept by the MINUIT reparametrisation (the seam's ``bounds="transform"``, see
+``0 <= n <= exponent_bound``, kept by the MINUIT reparametrisation (``BatchedLM(bounds="transform")``, see
 :data:`BOUNDS`), so a lobe can leave ``rho_s = 0`` again.  Initialisation is data-driven: for each
 combination of ``k`` standard lobe shapes (forward scattering ``Cx = Cy < 0``, retro-reflection ``Cx = Cy > 0``,
 normal-centred ``Cx = Cy = 0``; a few exponents) the linear coefficients ``rho_d, rho_s`` are solved by
@@ -54,7 +54,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.fitting.solvers.problem import LeastSquares, least_squares, solver_for
+from btfbench.fitting.solvers.problem import BatchedLM, LeastSquares, least_squares, solver_for
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model, smooth_map
 from btfbench.models.buckets import MIN_PROBLEMS, MIN_ROW_CHUNKS, RESIDUAL_CHUNK, problem_bucket, row_bucket
@@ -78,7 +78,7 @@ RHO_FLOOR = 1e-2
 #: parameter count run one compiled LM round (the lanes take ``tol`` and ``max_iter`` as traced values,
 #: :mod:`btfbench.fitting.solvers.lanes`): fewer compiles, and warm fits as fast as with a bucket of their own.
 COARSE_MIN_ROW_CHUNKS = MIN_ROW_CHUNKS
-#: Problems (texel x start) per call of the LM seam: bounds the memory of one call (the data is ``[B, M]``).
+#: Problems (texel x start) per LM solve: bounds the memory of one call (the data is ``[B, M]``).
 BATCH_PROBLEMS = 8192
 #: Below this many samples per texel every start runs on all samples; from it on, first on a quarter
 #: (:func:`coarse_rows`, see ``Lafortune._solve_starts``).
@@ -101,7 +101,7 @@ COMPACT_EVERY = 2
 COARSE_MAX_ITER = 20
 COARSE_TOL = 1e-4
 
-#: Bounds of the LM (the seam's ``bounds``): ``"transform"``, LM in MINUIT coordinates, so that a lobe whose rho_s
+#: Bounds of the LM (``BatchedLM.bounds``): ``"transform"``, LM in MINUIT coordinates, so that a lobe whose rho_s
 #: approaches 0 can come back (projected, corduroy lost a lobe for good on 2 of 3 texels: loss 1.19x scipy's).
 BOUNDS = "transform"
 #: A lobe (rho_s, Cx, Cy, Cz, n) appended to a (k-1)-lobe solution as a start for k lobes; its rho_s is set to
@@ -307,25 +307,25 @@ class Lafortune(Model):
         lum_g, q_g, w_g = merge_equal_samples(lum_m, q, w)
         rows = len(q_g)
         lum_t, q_g, w_g = pad_rows(lum_g, q_g, w_g, MIN_ROW_CHUNKS)  # [N, R]: R >= G + 1 rows, padding of weight 0
+        solver = _solver(options.lm)
         if coarse is None:
-            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, options, rows)
+            xs, loss, conv, iters, bad = self._solve(x0_all, lum_t, q_g, w_g, n_max, solver, rows)
             coarse_iters = np.zeros(n, np.int32)
         else:
             # The coarse pattern is symmetric in (view, light), so it keeps or drops the samples of a group together.
             lum_c, q_c, w_c = merge_equal_samples(lum_m[coarse], q[coarse], w[coarse])
             rows_c = len(q_c)
             lum_c, q_c, w_c = pad_rows(lum_c, q_c, w_c, COARSE_MIN_ROW_CHUNKS)
-            coarse_lm = dataclasses.replace(options.lm, max_iter=min(int(options.lm.max_iter), COARSE_MAX_ITER),
-                                            tol=max(float(options.lm.tol), COARSE_TOL))
-            xc, _, _, iters_c, _ = self._solve(x0_all, lum_c, q_c, w_c, n_max,
-                                               dataclasses.replace(options, lm=coarse_lm), rows_c)
+            coarse_solver = dataclasses.replace(solver, max_iter=min(int(solver.max_iter), COARSE_MAX_ITER),
+                                                tol=max(float(solver.tol), COARSE_TOL))
+            xc, _, _, iters_c, _ = self._solve(x0_all, lum_c, q_c, w_c, n_max, coarse_solver, rows_c)
             # Chosen on all samples, not on the coarse ones: on corduroy the coarse loss preferred narrow lobes
             # that fit the quarter and missed the rest (1.18x scipy's loss against 1.00x).
             candidates = np.concatenate([x0_all, xc], axis=0)  # [2S, N, P]
             pick = np.argmin(_losses(candidates, lum_t, q_g, w_g), axis=0)  # the same padding for all: argmin
             cols = np.arange(n)
             coarse_iters = np.concatenate([np.zeros_like(iters_c), iters_c], axis=0)[pick, cols]
-            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q_g, w_g, n_max, options,
+            xs, loss, conv, iters, bad = self._solve(candidates[pick, cols][None], lum_t, q_g, w_g, n_max, solver,
                                                      rows)
         win = np.argmin(loss, axis=0)  # [N]; the first start wins ties
         cols = np.arange(n)
@@ -334,20 +334,14 @@ class Lafortune(Model):
         return (best_x.astype(np.float32), best_loss, conv[win, cols], coarse_iters + iters[win, cols],
                 ~np.isfinite(best_loss))
 
-    def _solve(self, x0_all, lum_t, q, w, n_max, options, rows=None):
-        """One batched LM solve of every start: ``x0_all [S, N, P]``, ``lum_t [N, M]``, ``q [M, 3]``,
-        ``w [M]`` (of which the first ``rows`` are real, the rest padding of weight 0: :func:`pad_rows`) ->
-        ``(x [S, N, P], loss [S, N] (mean over the real rows, inf where not finite), converged, iterations,
-        fallback)``."""
+    def _solve(self, x0_all, lum_t, q, w, n_max, solver, rows=None):
+        """One batched LM solve of every start by ``solver`` (:func:`_solver`): ``x0_all [S, N, P]``,
+        ``lum_t [N, M]``, ``q [M, 3]``, ``w [M]`` (of which the first ``rows`` are real, the rest padding of weight
+        0: :func:`pad_rows`) -> ``(x [S, N, P], loss [S, N] (mean over the real rows, inf where not finite),
+        converged, iterations, fallback)``."""
         n_starts, n, n_params = x0_all.shape
         lower, upper = self.bounds(n_max)
-        jac = lafortune_jacobian if options.lm.jacobian == "analytic" else None
-        lm = options.lm
-        if lm.solver == "batched":
-            lm = dataclasses.replace(lm, lanes=min(int(lm.lanes), LANES),
-                                     compact_every=min(int(lm.compact_every), COMPACT_EVERY))
         shared = (to_device(q, jnp.float32), to_device(w, jnp.float32))
-        solver = solver_for(lm, bounds=BOUNDS)
         out = [np.zeros((n_starts, n, n_params), np.float32), np.full((n_starts, n), np.inf),
                np.zeros((n_starts, n), bool), np.zeros((n_starts, n), np.int32), np.ones((n_starts, n), bool)]
         block = max(1, BATCH_PROBLEMS // n_starts)  # texels per call; all their starts together
@@ -365,7 +359,7 @@ class Lafortune(Model):
             x0[count:] = pad
             data = np.zeros((size, lum_t.shape[1]), lum_t.dtype)
             data[:count].reshape(n_starts, width, -1)[:] = lum_t[b0:b1]  # each start's copy of the texels' rows
-            problem = LeastSquares(lafortune_residual, to_device(data), jacobian=jac, shared=shared,
+            problem = LeastSquares(lafortune_residual, to_device(data), jacobian=lafortune_jacobian, shared=shared,
                                    lower=to_device(lower), upper=to_device(upper), broadcasting=True,
                                    residual_chunk=RESIDUAL_CHUNK, residual_rows=rows)
             res = least_squares(problem, solver, to_device(x0))
@@ -380,3 +374,13 @@ class Lafortune(Model):
             out[4][:, b0:b1] = ~finite
         return tuple(out)
 
+
+def _solver(lm):
+    """The solver of the resolved settings ``lm`` (:func:`btfbench.fitting.solvers.problem.solver_for`, the batched
+    backend's bounds :data:`BOUNDS`), the batched backend's lanes capped at :data:`LANES` and its rounds at
+    :data:`COMPACT_EVERY`."""
+    solver = solver_for(lm, bounds=BOUNDS)
+    if isinstance(solver, BatchedLM):
+        solver = dataclasses.replace(solver, lanes=min(int(solver.lanes), LANES),
+                                     compact_every=min(int(solver.compact_every), COMPACT_EVERY))
+    return solver

@@ -1,6 +1,6 @@
-"""The Levenberg-Marquardt seam: backends agree, batching changes nothing, bounds hold, bad problems stay
-isolated, the analytic Jacobian is really used by jaxopt, unresolved settings are refused, backends are
-imported only when they run."""
+"""Levenberg-Marquardt solves through ``solve_batched`` (``least_squares`` with resolved ``LMOptions``): backends
+agree, batching changes nothing, bounds hold, bad problems stay isolated, the analytic Jacobian is really used by
+jaxopt, unresolved settings are refused, backends are imported only when they run."""
 
 from __future__ import annotations
 

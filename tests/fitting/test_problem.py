@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -131,3 +132,15 @@ def test_solve_batched_passes_the_residual_rows(rng):
     all_rows = least_squares(dataclasses.replace(problem, residual_rows=None), solver_for(options), x0)
     # The loss is the mean over the 17 real rows, not over all 40.
     np.testing.assert_allclose(np.asarray(got.loss), np.asarray(all_rows.loss) * 40 / 17, rtol=1e-5)
+
+
+def test_batched_solve_inside_a_callers_jit(rng):
+    """Inside a caller's ``jit`` the batched backend runs its one while loop (no lanes, no compiler options of its
+    own): the fit of the concrete one-loop solve up to float round-off."""
+    problem, x0 = _klobe(rng, n=16)
+    solver = BatchedLM(max_iter=30, tol=1e-4, damping=1e-4)
+    traced = jax.jit(lambda start: least_squares(problem, solver, start))(x0)
+    loop = least_squares(problem, dataclasses.replace(solver, compact_every=0), x0)
+    np.testing.assert_allclose(np.asarray(traced.loss), np.asarray(loop.loss), rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(traced.params), np.asarray(loop.params), atol=1e-3)
+    assert np.asarray(traced.converged).mean() > 0.9
