@@ -17,6 +17,8 @@ import contextlib
 import threading
 import time
 
+# jax.monitoring is imported inside the function that registers the listener: importing the clock loads no jax.
+
 __all__ = ["CompileClock", "compile_clock", "counting_into", "open_clocks", "COMPILE_EVENTS", "BACKEND_COMPILE_EVENT"]
 
 #: The ``jax.monitoring`` duration events that make up a compilation (jax 0.4.30 - 0.10).

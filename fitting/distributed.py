@@ -34,8 +34,11 @@ import contextlib
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
+import signal
 import socket
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -45,10 +48,13 @@ import numpy as np
 from btfbench.data.chunks import tile_bounds
 from btfbench.data.files import atomic_file, json_safe, to_json
 from btfbench.data.fit import Fit
+from btfbench.data.io import open_btf
 from btfbench.data.provenance import code_version
 from btfbench.fitting.driver import (assemble_fit, empty_fit_arrays, fit_btf, fit_tile, fitted_lights, place_tile,
                                      resolved_fit_options)
 from btfbench.fitting.options import FitOptions
+
+# dask and distributed are imported inside the functions that start or use a cluster: a fit without one loads neither.
 
 __all__ = ["fit_tiled", "connect", "setup_plugin", "parts_folder", "tile_key", "save_part", "load_part", "PART_VERSION"]
 
@@ -101,8 +107,6 @@ def load_part(path, key: str):
 
 
 def _open_on_worker(source: str, open_kwargs: dict, expect_shape):
-    from btfbench.data.io import open_btf
-
     if not os.path.exists(source):
         raise FileNotFoundError(f"{source}: not found on worker {socket.gethostname()} (pid {os.getpid()}); "
                                 f"every Dask worker must see the data path")
@@ -156,9 +160,6 @@ def setup_plugin(function):
 def _sigint_ignored():
     """SIGINT ignored (``SIG_IGN``, which the processes started meanwhile keep across their exec) while the block
     runs, when this is the main thread; a Ctrl-C in these seconds of the cluster's start is lost."""
-    import signal
-    import threading
-
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -215,8 +216,6 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
         # Ctrl-C or SIGTERM: the worker processes of our cluster go at once, not after their tasks, and closing
         # may not fail louder than the interrupt itself
         if cluster is not None:
-            import multiprocessing
-
             for child in multiprocessing.active_children():
                 child.kill()
         with contextlib.suppress(Exception):
@@ -249,8 +248,6 @@ def fit_tiled(model, source, options: FitOptions | None = None, *, client=None, 
     The record is :func:`btfbench.fitting.driver.make_record`'s plus ``"tiles"``: count, resumed, fitted,
     workers (None in one process).  The parts stay behind; remove them once the fit is saved.
     """
-    from btfbench.data.io import open_btf
-
     open_kwargs = dict(open_kwargs or {})
     source = str(Path(source).resolve())
     if not os.path.exists(source):

@@ -36,6 +36,8 @@ from btfbench.fitting.memo import StageMemo, using
 from btfbench.fitting.threads import available_cores, lending
 from btfbench.fitting.options import INDEPENDENT_CHUNK_TEXELS, MAX_FIT_THREADS, STREAM_CHUNK_TEXELS, FitOptions
 
+# tqdm is imported inside the function that shows the progress bar: a quiet fit loads no tqdm.
+
 __all__ = ["fit_btf", "assemble_fit", "fit_tile", "place_tile", "empty_fit_arrays", "fitted_lights",
            "resolved_fit_options", "fit_threads", "make_record", "sanitize_params", "convergence_summary"]
 

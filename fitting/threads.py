@@ -16,6 +16,10 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
+
+from btfbench.fitting.compile_clock import counting_into, open_clocks
+from btfbench.fitting.memo import active, using
 
 __all__ = ["available_cores", "capped", "lent", "lending", "map_ordered"]
 
@@ -69,11 +73,6 @@ def map_ordered(fn, items, threads: int) -> list:
     threads = max(1, min(int(threads), len(items)))
     if threads == 1:
         return [fn(item) for item in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    from btfbench.fitting.compile_clock import counting_into, open_clocks
-    from btfbench.fitting.memo import active, using
-
     clocks, session = open_clocks(), active()
 
     def one(item):

@@ -8,6 +8,8 @@ because creating EGL contexts repeatedly leaks driver resources and is slow.
 
 from __future__ import annotations
 
+# moderngl is imported inside get_context(): importing btfbench.gpu needs no OpenGL.
+
 __all__ = ["GLUnavailableError", "get_context", "gl_available", "REQUIRED_GL"]
 
 REQUIRED_GL = 450

@@ -35,6 +35,8 @@ from btfbench.gpu.scene import (TORUS_RADII, Camera, Light, image_size, sphere_p
 from btfbench.data.lightsets import light_sampling_of
 from btfbench.models.registry import model_of
 
+# jax is imported inside the function that evaluates a plugin model: the numpy ray caster and shading load no jax.
+
 __all__ = ["LOBE_MAX_LOG", "FILTERS", "safe_pow", "raycast_gbuffer", "shade", "render_cpu", "texel_coordinates",
            "bilinear_stencil", "texel_stencil"]
 

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 from btfbench.gpu.scene import Camera, Light
 from btfbench.fitting.driver import fit_btf
+from btfbench.gpu.reference import render_cpu
+from btfbench.gpu.renderer import GLRenderer, check_filter, check_index
+from btfbench.models import get_model
 
 __all__ = ["render", "raw_fit_from_btf"]
 
@@ -18,8 +21,6 @@ def raw_fit_from_btf(btf):
 
     ``params["rgb"]`` ``[V, H, W, L, 3]`` float32, ``params["light_dirs"]`` ``[V, L, 3]``; ``colour`` None.
     """
-    from btfbench.models import get_model
-
     return fit_btf(get_model("raw"), btf)
 
 
@@ -33,23 +34,16 @@ def render(fit, scene: str = "plane", camera: Camera | None = None, lights: list
     ``filter``: texel filter, ``"bilinear"`` (the model's radiance at the 4 nearest texels, blended) or
     ``"nearest"``.  Defaults: camera and one light of intensity 1 at the pole.
     """
-    from btfbench.gpu.renderer import check_filter
-
     check_filter(filter)
     camera = camera or Camera()
     lights = lights or [Light.directional(0.0, 0.0)]
     if device == "gl":
-        from btfbench.gpu.renderer import GLRenderer
-
         r = GLRenderer(fit, dtype=dtype, cube_resolution=cube_resolution, index=index)
         try:
             return r.render(scene, camera, lights, size, tiling, filter)
         finally:
             r.release()
     if device == "cpu":
-        from btfbench.gpu.reference import render_cpu
-        from btfbench.gpu.renderer import check_index
-
         idx = None if index is None else check_index(index, fit.texel_shape)
         return render_cpu(fit, scene, camera, lights, size, tiling, dtype, idx, filter=filter)
     raise ValueError(f"unknown device {device!r}; use gl or cpu")

@@ -15,6 +15,8 @@ comes from the model (``glsl_hook``, :func:`btfbench.gpu.program.model_hook`).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from btfbench.gpu.context import get_context
@@ -24,6 +26,9 @@ from btfbench.gpu.program import build_program
 from btfbench.gpu.scene import Camera, Light, image_size, make_mesh, tiling_pair
 from btfbench.models.base import TextureLayers
 from btfbench.data.lightsets import light_sampling_of
+
+# moderngl is imported inside the methods that need it: the module's checks (check_filter, check_index) import
+# without OpenGL.
 
 __all__ = ["GLRenderer", "MAX_LIGHTS", "FILTERS", "plane_view_projection", "check_index", "check_filter"]
 
@@ -259,8 +264,6 @@ class GLRenderer:
     def time_frames(self, scene: str, camera: Camera, lights: list[Light], size, frames: int = 60,
                     warmup: int = 5, tiling: float = 1.0, filter: str = "bilinear") -> float:
         """Seconds per frame: ``warmup`` draws, then ``frames`` draws timed up to one glFinish."""
-        import time
-
         for _ in range(warmup):
             self.draw(scene, camera, lights, size, tiling, filter)
         self.finish()

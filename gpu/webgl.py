@@ -38,10 +38,13 @@ scene meshes of :mod:`btfbench.gpu.scene` as ``[N, 11]`` float32 vertices (posit
 from __future__ import annotations
 
 import base64
+import functools
 import hashlib
 import html
+import http.server
 import json
 import re
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -334,10 +337,6 @@ def serve(folder, host: str = "127.0.0.1", port: int = 0):
     """A started ``http.server.ThreadingHTTPServer`` serving only ``folder`` on ``host:port`` (0: a free port),
     quiet; call ``shutdown()`` and ``server_close()`` to stop it.  ``OSError`` naming the address when it
     cannot listen."""
-    import functools
-    import http.server
-    import threading
-
     class Handler(http.server.SimpleHTTPRequestHandler):
         extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map, ".js": "text/javascript",
                           ".bin": "application/octet-stream"}

@@ -37,6 +37,8 @@ from btfbench.data.colour import LUMINANCE_WEIGHTS
 from btfbench.data.lowrank import LinearFactors
 from btfbench.models.base import StreamFit
 
+# optax and tqdm are imported inside the functions that fit the factors: importing the module loads neither.
+
 __all__ = ["pca_from_factors", "raw_from_factors", "TEXEL_BLOCK"]
 
 #: Texels per block of the per-texel products (bounds the temporaries to a few MB).

@@ -26,7 +26,7 @@ import numpy as np
 
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices
 from btfbench.data.lowrank import linear_factors
-from btfbench.models.base import Model, StreamFit
+from btfbench.models.base import Model, StreamFit, smooth_map
 from btfbench.models.factor_fits import pca_from_factors
 from btfbench.models.pca_spec import SPEC
 from btfbench.models.registry import register
@@ -77,8 +77,6 @@ class PCA(Model):
     def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
         """Weights ~ N(0, 0.3), basis ~ N(0, 1/sqrt(L)), mean ``0.3 + 0.2 lz`` + U(0, 0.1); smooth: the weights a
         smooth map, basis and mean those of field 0 in every field."""
-        from btfbench.models.base import smooth_map
-
         c, h, w = int(self.components), height, width
         lights = np.asarray(lights, np.float64)
         v_n, l_n = len(views), len(lights)

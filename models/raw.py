@@ -36,7 +36,7 @@ from btfbench.data.lightsets import SNAP_DEGREES, light_sampling_of, light_weigh
 
 from btfbench.data.chunks import iter_chunks, light_indices
 from btfbench.data.lowrank import linear_factors
-from btfbench.models.base import Model, StreamFit, TextureLayers
+from btfbench.models.base import Model, StreamFit, TextureLayers, smooth_map
 from btfbench.models.factor_fits import raw_from_factors
 from btfbench.models.raw_spec import SPEC
 from btfbench.models.registry import register
@@ -144,8 +144,6 @@ class Raw(Model):
 
     def random_params(self, rng, views, lights, height, width, smooth_base=None, colour=None):
         """RGB ~ U(0, 1); smooth: luminance ``0.2 + 0.5 lz (0.5 + 0.5 vz)`` times a smooth map and ``colour``."""
-        from btfbench.models.base import smooth_map
-
         views, lights = np.asarray(views, np.float64), np.asarray(lights, np.float64)
         v_n, l_n, h, w = len(views), len(lights), height, width
         if smooth_base is not None:
