@@ -40,7 +40,7 @@ def _problems(rng, n):
 
 
 def _solve(x0, y, **kw):
-    """Solve with ``kw`` over the generic settings (the seam takes resolved options only)."""
+    """Solve with ``kw`` over the generic settings (``solve_batched`` takes resolved options only)."""
     options = LMOptions(**{"max_iter": 100, **kw}).resolved()
     return solve_batched(decay_residual, x0, y, options, jacobian_fn=decay_jacobian, shared=T)
 
@@ -243,7 +243,7 @@ def test_analytic_jacobian_is_used_by_jaxopt_and_agrees_with_forward(rng):
 
 
 def test_jaxopt_jac_fun_fix():
-    """jaxopt 0.8.5 drops ``jac_fun`` when ``materialize_jac=True``; the seam's subclass keeps it."""
+    """jaxopt 0.8.5 drops ``jac_fun`` when ``materialize_jac=True``; the backend's subclass keeps it."""
     solver = jaxopt_lm._JaxoptLM(residual_fun=decay_residual, jac_fun=decay_jacobian, materialize_jac=True,
                                  solver="cholesky")
     assert solver._jac_fun is decay_jacobian
@@ -271,7 +271,7 @@ def test_rejects_unknown_solver():
                                      LMOptions(solver="batched", tol=1e-6)],
                          ids=["default", "auto", "tol-none", "damping-none"])
 def test_refuses_unresolved_settings(options):
-    """The seam resolves nothing: ``"auto"`` / ``None`` settings are the driver's to resolve."""
+    """Solving resolves nothing: ``"auto"`` / ``None`` settings are the driver's to resolve."""
     with pytest.raises(ValueError, match="LM settings must be resolved by btfbench.fitting.driver"):
         solve_batched(decay_residual, np.zeros((1, 3), np.float32), np.zeros((1, 24), np.float32), options,
                       shared=T)
@@ -304,7 +304,7 @@ _LAZY_IMPORTS = textwrap.dedent("""
 
 
 def test_backends_are_imported_only_when_they_run():
-    """Importing the seam and running the batched backend loads neither jaxopt nor optimistix; running
+    """Importing ``solve_batched`` and running the batched backend loads neither jaxopt nor optimistix; running
     ``solver="jaxopt"`` loads jaxopt (and still not optimistix).  A fresh interpreter, so nothing else loaded
     them first."""
     proc = subprocess.run([sys.executable, "-c", _LAZY_IMPORTS], capture_output=True, text=True, timeout=600)
