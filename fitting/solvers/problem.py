@@ -200,7 +200,8 @@ def solver_for(options: LMOptions, bounds: str = "project") -> Solver:
 
 
 def least_squares(problem: LeastSquares, solver: Solver, x0):
-    """Solve ``problem`` with ``solver`` from ``x0 [B, P]``.
+    """Solve ``problem`` with ``solver`` from ``x0 [B, P]``: ``solve(problem, solver, x0)`` of the module the
+    solver's class names (``backend``), so a new backend is a solver class and its module.
 
     Returns :class:`btfbench.fitting.solvers.lm.LMResult` (params ``[B, P]``, converged, iterations, loss: the
     mean squared residual, fallback).  Never raises for a bad problem: one whose parameters or loss end
@@ -208,8 +209,8 @@ def least_squares(problem: LeastSquares, solver: Solver, x0):
     independent of the others.  ``ValueError`` for a malformed call (``x0`` not ``[B, P]``, a bad layout)."""
     if not isinstance(problem, LeastSquares):
         raise TypeError(f"least_squares takes a LeastSquares problem, not {type(problem).__name__}")
-    if not isinstance(solver, tuple(_SOLVER_OF.values())):
-        raise TypeError(f"least_squares takes a solver ({', '.join(c.__name__ for c in _SOLVER_OF.values())}), "
-                        f"not {type(solver).__name__}")
+    if not isinstance(getattr(type(solver), "backend", None), str):
+        raise TypeError(f"least_squares takes a solver ({', '.join(c.__name__ for c in _SOLVER_OF.values())}, or "
+                        f"a class naming its backend module), not {type(solver).__name__}")
     # The backend's module, imported when it first runs (keeps jaxopt and optimistix off the others' path).
     return importlib.import_module(solver.backend).solve(problem, solver, x0)
