@@ -7,14 +7,15 @@ lights drawn by ``numpy.random.default_rng(0)``).  Each model is fitted on the o
 held-out lights by :func:`btfbench.fitting.evaluation.score`: PTM, klobe k = 1, 2, 3 with the old bounds
 (``btfbench.models.klobe.LEGACY_BOUNDS``: peak <= e^4 x the field maximum, exponents <= 256), with the new
 defaults (a lobe's value half a light spacing off its axis <= 1.1 x the field maximum, exponents <= the
-light-spacing bound) and klobe with the per-field k <= 2 or 3 chosen by cross-validation inside the fitted
-lights (``select="cv"``).
+light-spacing bound), both with fixed k (``select="fixed"``), and klobe with the per-field k <= 2 or 3
+chosen by cross-validation inside the fitted lights (``select="cv"``).
 
 Part 2, synthetic (``--synthetic``): the fitted-light (Table 1) error of klobe k = 2 on the three synthetic
 materials at ``--texels`` texels, 81 x 81 Bonn sampling, old bounds against new ones.
 
     python benchmarks/bench_generalisation.py                       # real captures at 16 px
     python benchmarks/bench_generalisation.py --size 32 --csv out.csv
+    python benchmarks/bench_generalisation.py --capture rti-loewenkopf64     # one capture
     python benchmarks/bench_generalisation.py --no-real --synthetic --texels 8
 
 Prints tables; no assertions.  Fit times are wall seconds on whatever the machine is doing (shared here), and
@@ -44,8 +45,9 @@ ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 #: (label, model id, options) of part 1.
 REAL_MODELS = [("ptm", "ptm", {})]
-REAL_MODELS += [(f"klobe k={k} old bounds", "klobe", {"lobes": k, **LEGACY_BOUNDS}) for k in (1, 2, 3)]
-REAL_MODELS += [(f"klobe k={k}", "klobe", {"lobes": k}) for k in (1, 2, 3)]
+REAL_MODELS += [(f"klobe k={k} old bounds", "klobe", {"lobes": k, "select": "fixed", **LEGACY_BOUNDS})
+                for k in (1, 2, 3)]
+REAL_MODELS += [(f"klobe k={k}", "klobe", {"lobes": k, "select": "fixed"}) for k in (1, 2, 3)]
 REAL_MODELS += [(f"klobe k<={k} cv", "klobe", {"lobes": k, "select": "cv"}) for k in (2, 3)]
 
 
@@ -58,13 +60,16 @@ def heldout_mask(n_lights: int, holdout: float = 0.2, seed: int = 0) -> np.ndarr
     return mask
 
 
-def captures(root: Path) -> list[Path]:
-    return sorted({p.parent for p in root.glob("**/dirs.lp")}) if root.is_dir() else []
+def captures(root: Path, only: str | None = None) -> list[Path]:
+    """The RTI capture folders under ``root`` (``only``: those whose path relative to ``root`` matches it as a
+    glob, e.g. ``rti-loewenkopf64``)."""
+    found = sorted({p.parent for p in root.glob("**/dirs.lp")}) if root.is_dir() else []
+    return [f for f in found if only is None or f.relative_to(root).match(only)]
 
 
-def real_table(root: Path, size: int, max_iter: int, models=REAL_MODELS) -> pd.DataFrame:
+def real_table(root: Path, size: int, max_iter: int, models=REAL_MODELS, only: str | None = None) -> pd.DataFrame:
     rows = []
-    for folder in captures(root):
+    for folder in captures(root, only):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             btf = read_rti(folder, max_size=size)
@@ -95,7 +100,8 @@ def synthetic_table(texels: int, max_iter: int) -> pd.DataFrame:
     rows = []
     for name in ("corduroy", "knitted_wool", "proposte"):
         btf = generate(name, texels=texels, seed=0)
-        for label, opts in (("klobe k=2 old bounds", {"lobes": 2, **LEGACY_BOUNDS}), ("klobe k=2", {"lobes": 2})):
+        for label, opts in (("klobe k=2 old bounds", {"lobes": 2, "select": "fixed", **LEGACY_BOUNDS}),
+                            ("klobe k=2", {"lobes": 2, "select": "fixed"})):
             t0 = time.perf_counter()
             fit = fit_btf(get_model("klobe", **opts), btf, FitOptions(lm=LMOptions(max_iter=max_iter)))
             seconds = time.perf_counter() - t0
@@ -112,6 +118,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--root", type=Path, default=ROOT)
     ap.add_argument("--size", type=int, default=16, help="longer side of each capture after downsampling")
+    ap.add_argument("--capture", default=None, help="only the captures whose path under --root matches this glob")
     ap.add_argument("--max-iter", type=int, default=50)
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--synthetic", action="store_true", help="also part 2 (fitted-light errors, synthetic)")
@@ -121,7 +128,7 @@ def main(argv=None) -> None:
     pd.set_option("display.width", 200)
     pd.set_option("display.max_columns", 20)
     if not args.no_real:
-        real = real_table(args.root, args.size, args.max_iter)
+        real = real_table(args.root, args.size, args.max_iter, only=args.capture)
         if len(real):
             print(real.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
             wide = real.pivot(index="capture", columns="model", values="heldout_psnr_db")

@@ -3,7 +3,7 @@
     python benchmarks/bench_storage.py                          # corduroy, 16^2 texels, ubo2003 81 x 81
     python benchmarks/bench_storage.py --material proposte --texels 32
 
-Each model is fitted with ``btfbench fit`` (klobe k = 2, ptm, lafortune k = 2, pca c = 8, neural at its
+Each model is fitted with ``btfbench fit`` (klobe k = 2 fixed, ptm, lafortune k = 2, pca c = 8, neural at its
 defaults) and scored on all lights at each precision (:func:`btfbench.gpu.storage.stored_fit`, what the shader
 sees; the same as ``btfbench score --precision``).  For klobe, the u8 loss is split by channel group (lobe axes
 a, b, c; exponents n; colour: one group at 8 bits, the rest float32) and the exponents stored linearly instead
@@ -21,8 +21,8 @@ import numpy as np
 
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
-MODELS = (("klobe", ["--lobes", "2"]), ("ptm", []), ("lafortune", ["--lobes", "2"]), ("pca", ["--components", "8"]),
-          ("neural", []))
+MODELS = (("klobe", ["--lobes", "2", "--select", "fixed"]), ("ptm", []), ("lafortune", ["--lobes", "2"]),
+          ("pca", ["--components", "8"]), ("neural", []))
 PRECISIONS = ("f32", "f16", "u8")
 
 

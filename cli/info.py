@@ -1,8 +1,11 @@
-"""``btfbench info PATH [--json]``: describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm).
+"""``btfbench info PATH [--json]``: describe a BTF data source (native, UBO2003, UBO2014 .btf, UTIA, RTI folder, .ptm)
+or a fit folder.
 
 Prints one ``key  value`` line per field of :meth:`btfbench.data.container.BTF.describe` (plus ``layout``,
 ``content_hash`` and ``size_on_disk_bytes``), or one JSON object with ``--json``; a ``.ptm`` file is described
-from its fit (``model``, ``ptm_format``, ``lights`` None).
+from its fit (``model``, ``ptm_format``, ``lights`` None).  A fit folder (``btfbench fit -o``) is described by its
+model, label, options, layout and storage; a klobe fit also by its lobe choice (``select``: ``cv``, the count per
+field chosen by cross-validation, or ``fixed``) and the record's ``lobes_used``.
 
 A native store's ``content_hash`` is the one its sidecar records (``content_hash_verified`` false); ``--verify``
 recomputes it first and fails on a mismatch (as ``btfbench verify``).  ``stale_partial_output`` lists hidden
@@ -37,6 +40,27 @@ def _dir_size(path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
+def _fit_info(path) -> dict:
+    """A fit folder: its model, label and every option as stored (missing ones as the model reads them), a
+    per-field choice (klobe's ``select``) spelt out, its layout, storage and the record's ``lobes_used``."""
+    from btfbench.models import load_fit, model_of
+
+    fit = load_fit(path)
+    model = model_of(fit)
+    options = model.options()
+    info = {"layout": "fit", "model": fit.model_id, "label": model.label, "options": options,
+            "views": len(fit.view_sampling), "lights": len(fit.record.get("fitted_lights") or fit.light_sampling),
+            "height": fit.height, "width": fit.width, "per_view": bool(fit.per_view),
+            "storage": fit.record.get("storage", "f32")}
+    if "select" in options:
+        info["select"] = (f"cv: per field at most {options.get('lobes')} lobes, the count chosen by "
+                          f"{options.get('folds')}-fold cross-validation on the fitted lights"
+                          if options["select"] == "cv" else f"fixed: {options.get('lobes')} lobes in every field")
+    if "lobes_used" in fit.record:
+        info["lobes_used"] = fit.record["lobes_used"]
+    return info
+
+
 def run(args) -> int:
     from btfbench.data.files import stale_siblings
     from btfbench.data.io import detect_layout, open_btf
@@ -46,8 +70,12 @@ def run(args) -> int:
     if not path.exists():
         found = f" (stale partial output of a killed writer: {', '.join(p.name for p in stale)})" if stale else ""
         raise FileNotFoundError(f"{path}: does not exist{found}")
-    layout = detect_layout(path)
-    if layout == "ptm":
+    from btfbench.data.fit import Fit
+
+    layout = "fit" if Fit.is_fit(path) else detect_layout(path)
+    if layout == "fit":
+        info = _fit_info(path)
+    elif layout == "ptm":
         from btfbench.data.io.ptm import load_ptm
 
         fit = load_ptm(path)

@@ -85,9 +85,16 @@ class ModelSpec:
 
     @property
     def label(self) -> str:
-        if not self.options:
+        """``id(k=v,...)``: the options as given, sorted, except those whose spec names the values a label leaves
+        out (:meth:`btfbench.models.spec.ModelSpec.label_options`), shown by their value, the default included:
+        klobe ``{lobes = 2}`` is ``klobe(lobes=2,select=cv)``, ``{lobes = 2, select = "fixed"}`` ``klobe(lobes=2)``."""
+        try:
+            options = spec_of(self.id).label_options(self.options)
+        except ValueError:  # an unknown model: the config check names it
+            options = self.options
+        if not options:
             return self.id
-        return self.id + "(" + ",".join(f"{k}={v}" for k, v in sorted(self.options.items())) + ")"
+        return self.id + "(" + ",".join(f"{k}={v}" for k, v in sorted(options.items())) + ")"
 
 
 @dataclass
@@ -230,3 +237,9 @@ def _check_rate_distortion(path, section: dict, material_names) -> None:
             check_knobs(family, table)
         except ValueError as exc:
             raise _err(path, f"[rate_distortion] knobs: {exc}") from None
+    for family, table in section.get("centre", {}).items():
+        try:
+            spec_of(family)
+            check_knobs(family, {k: [v] for k, v in table.items()} if isinstance(table, dict) else table)
+        except ValueError as exc:
+            raise _err(path, f"[rate_distortion] centre: {exc}") from None

@@ -59,6 +59,7 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]] | None] = {
     "image_eval": {"enabled": ("bool", None), "frames": ("int", (1, 1000)), "size": ("int", (8, 4096)),
                    "models": ("strs", None), "materials": ("strs", None), "device": ("str", ("auto", "gl", "cpu"))},
     "rate_distortion": {"enabled": ("bool", None), "families": ("strs", None), "knobs": ("table", None),
+                        "centre": ("table", None),
                         "combine": ("str", ("axes", "grid")), "precisions": ("strs", PRECISIONS),
                         "frames": ("int", (1, 1000)), "size": ("int", (8, 4096)), "holdout": ("float", (0.01, 0.9)),
                         "materials": ("strs", None), "texels": ("int", (4, 4096)),

@@ -31,7 +31,9 @@ every score is a cached step.
 
 Keys (all optional; the study runs when the config has ``[rate_distortion]`` and ``enabled`` is not false):
 ``enabled`` (true), ``families`` (model ids; default the run's, ``raw`` left out), ``knobs`` (a table per model
-id of knob = [values], replacing the spec's sweep), ``combine`` (``axes``: one knob at a time around the
+id of knob = [values], replacing the spec's sweep), ``centre`` (a table per model id of knob = value: each
+knob's value on the other knobs' axes, default the model's; the paper's configs set klobe's ``select =
+"fixed"``, so its lobe axis is the paper's fixed k), ``combine`` (``axes``: one knob at a time around the
 defaults; ``grid``: every combination), ``precisions`` (default ``["f32", "f16", "u8"]``; each family at
 those its spec supports), ``frames`` (4), ``size`` (64), ``holdout`` (0.2), ``materials`` (names; default
 every material), ``texels`` (a centred crop of at most this many texels a side; default the whole material),
@@ -79,12 +81,14 @@ def _settings(ctx: RunContext) -> dict | None:
     ids = list(dict.fromkeys(m.id for m in ctx.config.models if m.id != "raw"))
     out["families"] = list(cfg.get("families", ids))
     out["knobs"] = dict(cfg.get("knobs", {}))
+    out["centre"] = dict(cfg.get("centre", {}))
     return out
 
 
 def _points(ctx: RunContext, settings: dict) -> list[ModelSpec]:
     """Every family's operating points: the spec's knob sweeps (or ``knobs``) over the non-knob options of the
-    run's first model of that family (e.g. a shorter neural schedule), in family order."""
+    run's first model of that family (e.g. a shorter neural schedule), each knob swept around ``centre``'s value
+    (else its default), in family order."""
     from btfbench.models.registry import spec_of
 
     specs = []
@@ -93,6 +97,7 @@ def _points(ctx: RunContext, settings: dict) -> list[ModelSpec]:
         knob_names = {o.name for o in spec.knobs}
         run_model = next((m for m in ctx.config.models if m.id == family), None)
         base = {k: v for k, v in (run_model.options if run_model else {}).items() if k not in knob_names}
+        base.update(settings["centre"].get(family, {}))
         for options in sweep_options(spec, base, settings["knobs"].get(family), settings["combine"]):
             specs.append(ModelSpec(family, options))
     return specs

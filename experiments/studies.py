@@ -253,8 +253,9 @@ def real_data(ctx: RunContext) -> RealDataResult:
     reject = bool(cfg.get("reject_outliers", True))
     max_size = int(cfg.get("max_size", 48 if not ctx.quick else 16))
     specs = [ModelSpec(m["id"], {k: v for k, v in m.items() if k != "id"})
-             for m in cfg.get("models", [{"id": "ptm"}, {"id": "klobe", "lobes": 1}, {"id": "klobe", "lobes": 2},
-                                         {"id": "klobe", "lobes": 3}, {"id": "pca", "components": 8}])]
+             for m in cfg.get("models", [{"id": "ptm"},
+                                         *({"id": "klobe", "lobes": k, "select": "fixed"} for k in (1, 2, 3)),
+                                         {"id": "pca", "components": 8}])]
     rows = []
     for folder in folders:
         name = folder.relative_to(root).as_posix()

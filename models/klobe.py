@@ -53,16 +53,18 @@ class KLobe(Model):
 
     ``peak_max``: largest value of a lobe at ``peak_reference`` (``"half_spacing"``: half the mean fitted-light
     spacing off its axis; ``"axis"``: its peak), relative to the field's largest fitted sample; ``exponent_max``:
-    largest exponent (``None``: :func:`lobe_exponent_bound` of the fitted lights); ``select``: ``"fixed"``
-    (``lobes`` lobes, the staged fit) or ``"cv"`` (per field the k <= ``lobes`` chosen by cross-validation on
-    ``folds`` folds of the fitted lights; :mod:`btfbench.models.klobe_fit`).  ``LEGACY_BOUNDS`` gives wider bounds.
+    largest exponent (``None``: :func:`lobe_exponent_bound` of the fitted lights); ``select``: ``"cv"`` (the
+    default: per field the k <= ``lobes`` chosen by cross-validation on ``folds`` folds of the fitted lights;
+    :mod:`btfbench.models.klobe_fit`) or ``"fixed"`` (``lobes`` lobes everywhere, the staged fit: the paper's
+    model, which its configs state).  With fixed k, more lobes can lose held-out accuracy against k = 1 on real
+    captures; the per-field choice does not (``docs/reference/models.md``).  ``LEGACY_BOUNDS`` gives wider bounds.
     """
 
     lobes: int = 2
     peak_max: float = PEAK_MAX
     peak_reference: str = "half_spacing"
     exponent_max: float | None = None
-    select: str = "fixed"
+    select: str = "cv"
     folds: int = CV_FOLDS
 
     spec: ClassVar[ModelSpec] = SPEC
@@ -81,13 +83,19 @@ class KLobe(Model):
         if not 2 <= int(self.folds) <= 20:
             raise ValueError(f"klobe folds must lie in 2..20, got {self.folds}")
 
+    @classmethod
+    def legacy_options(cls, options: dict) -> dict:
+        """A fit stored before ``select`` existed used fixed k."""
+        return {"select": "fixed", **options}
+
     @property
     def label(self) -> str:
-        """``klobe(lobes=k)`` plus the options that differ from their defaults (``options()`` keeps them all):
-        a fit with every other option at its default is labelled ``klobe(lobes=k)``."""
+        """``klobe(lobes=k)`` plus the options that differ from their defaults (``options()`` keeps them all),
+        ``select`` shown when it is ``cv`` (:meth:`~btfbench.models.spec.ModelSpec.label_options`): the paper's
+        fixed k is ``klobe(lobes=k)``, the default per-field choice ``klobe(lobes=k,select=cv)``."""
         defaults = {f.name: f.default for f in dataclasses.fields(self)}
-        opts = {k: v for k, v in self.options().items() if k == "lobes" or v != defaults[k]}
-        return "klobe(" + ",".join(f"{k}={v}" for k, v in opts.items()) + ")"
+        given = {k: v for k, v in self.options().items() if k in ("lobes", "select") or v != defaults[k]}
+        return "klobe(" + ",".join(f"{k}={v}" for k, v in self.spec.label_options(given).items()) + ")"
 
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"lobes": (int(self.lobes), 4)}

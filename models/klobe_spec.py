@@ -30,15 +30,18 @@ SPEC = ModelSpec(
     per_view=True,
     layout="lobes [k, 4]: (a, b, c, n) per lobe, per view and texel",
     options=(
-        Option("lobes", "int", 2, "lobes k (the largest k with select = cv)", range=(1, 4), knob=True, sweep=(1, 4),
+        Option("lobes", "int", 2, "lobes k (with select = cv, the most per field)", range=(1, 4), knob=True, sweep=(1, 4),
                flag=True),
         Option("peak_max", "float", PEAK_MAX, "largest lobe value at peak_reference, relative to the field's "
                "largest fitted sample", positive=True),
         Option("peak_reference", "str", "half_spacing", "where peak_max bounds a lobe", choices=PEAK_REFERENCES),
         Option("exponent_max", "float", None, "largest lobe exponent (null: from the fitted lights' spacing)",
                range=(N_MIN, None), nullable=True),
-        Option("select", "str", "fixed", "fixed: k lobes; cv: per field the k <= lobes chosen by cross-validation",
-               choices=SELECTIONS, knob=True, sweep=SELECTIONS),
+        # cv by default: with fixed k, more lobes can lose held-out accuracy against k = 1 on real captures; the
+        # paper's configs state select = "fixed".  Labels name fixed k as before (klobe(lobes=2)) and show cv.
+        Option("select", "str", "cv", "cv: per field the k <= lobes chosen by cross-validation on the fitted "
+               "lights; fixed: k lobes everywhere (the paper's model)", choices=SELECTIONS, knob=True,
+               sweep=SELECTIONS, flag=True, label_omits=("fixed",)),
         Option("folds", "int", CV_FOLDS, "cross-validation folds of the fitted lights (select = cv)", range=(2, 20)),
     ),
     lm_defaults=LM_DEFAULTS,

@@ -83,6 +83,9 @@ class Option:
     knob: bool = False
     sweep: tuple | None = None
     flag: bool = False
+    #: Values a label leaves out (:meth:`ModelSpec.label_options`); ``None``: the default.  An option whose
+    #: default changed keeps its old default here, so a label names the same model as before.
+    label_omits: tuple | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -176,6 +179,18 @@ class ModelSpec:
 
     def defaults(self) -> dict:
         return {o.name: o.default for o in self.options}
+
+    def label_options(self, options: dict) -> dict:
+        """``options`` as a label shows them: for an option with :attr:`Option.label_omits`, its value (the
+        default where it is not given) unless it is one of those, e.g. klobe's ``select`` shown when it is
+        ``cv``, also by default, and left out when it is ``fixed``; every other option as given."""
+        out = dict(options)
+        for o in self.options:
+            if o.label_omits is not None:
+                value = out.pop(o.name, o.default)
+                if value not in o.label_omits:
+                    out[o.name] = value
+        return out
 
     def check(self, options: dict) -> dict:
         """``options`` when every key is an option of this model and every value one it allows; else one

@@ -17,7 +17,7 @@ def test_view_holdout_study_rows_floor_and_cache(tmp_path):
     cfg = load_config("quick")
     ctx = RunContext(config=cfg, store=Store(tmp_path), out=tmp_path, quick=True)
     ctx.materials["corduroy"] = generate("corduroy", texels=8, seed=0)
-    models = [{"id": "ptm"}, {"id": "klobe", "lobes": 1}]
+    models = [{"id": "ptm"}, {"id": "klobe", "lobes": 1, "select": "fixed"}]
     df = view_holdout_study(ctx, models=models, texels=4)
     assert list(df["model"]) == ["raw", "ptm", "klobe(lobes=1)"]
     assert (df["views_fitted"] == 41).all() and (df["views_heldout"] == 40).all()

@@ -22,11 +22,15 @@ def test_knob_values_from_the_spec_sweeps():
 
 
 def test_sweep_options_axes_and_grid():
-    # axes: each knob alone around the defaults (lobes 2, fixed); the default point once, as {}
-    assert sweep_options(spec_of("klobe")) == [{"lobes": 1}, {}, {"lobes": 3}, {"lobes": 4}, {"select": "cv"}]
+    # axes: each knob alone around the defaults (lobes 2, cv); the default point once, as {}
+    assert sweep_options(spec_of("klobe")) == [{"lobes": 1}, {}, {"lobes": 3}, {"lobes": 4}, {"select": "fixed"}]
     assert sweep_options(spec_of("ptm")) == [{}]
     grid = sweep_options(spec_of("klobe"), knobs={"lobes": [1, 3], "select": ["fixed", "cv"]}, combine="grid")
-    assert grid == [{"lobes": 1}, {"lobes": 1, "select": "cv"}, {"lobes": 3}, {"lobes": 3, "select": "cv"}]
+    assert grid == [{"lobes": 1, "select": "fixed"}, {"lobes": 1}, {"lobes": 3, "select": "fixed"}, {"lobes": 3}]
+    # a knob in base is the centre of the others' axes: the paper's fixed k
+    fixed = sweep_options(spec_of("klobe"), base={"select": "fixed"})
+    assert fixed == [{"select": "fixed", "lobes": 1}, {"select": "fixed"}, {"select": "fixed", "lobes": 3},
+                     {"select": "fixed", "lobes": 4}, {"select": "cv"}]
     # non-knob options are kept on every point
     pts = sweep_options(spec_of("neural"), base={"steps": 300}, knobs={"latent": [4, 8], "hidden": [32],
                                                                        "layers": [2]})
@@ -50,6 +54,9 @@ def test_sweep_options_axes_and_grid():
     ("holdout = 0.95", "[rate_distortion] holdout: 0.95 lies outside"),
     ("materials = ['velvet']", "[rate_distortion] materials: ['velvet'] not among the config's materials"),
     ("speed = 2", "[rate_distortion]: unknown keys ['speed']"),
+    ("centre = { klobe = { select = 'aic' } }", "[rate_distortion] centre: klobe select: 'aic' is not allowed"),
+    ("centre = { klobe = { folds = 3 } }", "[rate_distortion] centre: klobe has no size knob 'folds'"),
+    ("centre = { velvet = { k = 1 } }", "[rate_distortion] centre: unknown model 'velvet'"),
 ])
 def test_bad_rate_distortion_settings_are_one_clear_error(tmp_path, section, fragment):
     path = tmp_path / "c.toml"
@@ -67,6 +74,9 @@ def test_shipped_configs_run_the_study(tmp_path):
     assert table1["materials"] == ["corduroy"] and table1["texels"] == 32
     paper = load_config("paper").rate_distortion
     assert paper["frames"] == 4 and paper["size"] == 64 and "texels" not in paper
+    # the paper's configs sweep klobe's lobes at fixed k
+    assert all(load_config(n).rate_distortion["centre"] == {"klobe": {"select": "fixed"}}
+               for n in ("quick", "table1", "paper"))
     path = tmp_path / "c.toml"
     path.write_text(_MINIMAL + "[budget]\npsnr_db = 32.5\n")
     assert load_config(path).budget == {"psnr_db": 32.5}

@@ -176,7 +176,7 @@ def test_fit_chunk_on_synthetic_klobe_material():
     views = [0, 10, 30]
     btf = synthetic.generate("klobe", texels=8, seed=1)
     lum = np.stack([luminance(btf.data[v]).reshape(len(LIGHTS), -1) for v in views]).astype(np.float32)
-    params, stats = KLobe(2).fit_chunk(lum, btf.view_sampling.vectors[views], btf.light_sampling.vectors,
+    params, stats = KLobe(2, select="fixed").fit_chunk(lum, btf.view_sampling.vectors[views], btf.light_sampling.vectors,
                                       FitOptions(lm=OPTIONS))
     assert params["lobes"].shape == (3, 64, 2, 4)
     truth = btf.truth["lobes"][views].reshape(3, 64, 2, 4)

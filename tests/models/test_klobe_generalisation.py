@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from btfbench.data.directions import Sampling, sph_to_vec, ubo2003
+from btfbench.data.fit import Fit
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models.klobe import (LEGACY_BOUNDS, PEAK_MAX, KLobe, cv_folds, fit_fields, internal_to_pinned,
@@ -148,13 +149,34 @@ def test_real_sparse_capture_k3_stays_within_bound_of_k1(shared_data, capture, l
     options = FitOptions(lm=LMOptions(max_iter=50, compact_every=0), light_mask=tuple(bool(b) for b in mask))
 
     def rmse(**kw):
-        return score(btf, fit_btf(KLobe(**kw), btf, options), lights="heldout")["rmse"]
+        return score(btf, fit_btf(KLobe(select="fixed", **kw), btf, options), lights="heldout")["rmse"]
 
     k1, k3 = rmse(lobes=1), rmse(lobes=3)
     if legacy_fails:
         old_k1, old_k3 = rmse(lobes=1, **LEGACY_BOUNDS), rmse(lobes=3, **LEGACY_BOUNDS)
         assert old_k3 > 1.5 * old_k1, (old_k3, old_k1)
     assert k3 <= HELDOUT_RATIO * k1, (k3, k1)
+
+
+@pytest.mark.slow  # about 17 s of CPU (45 s wall on the shared 2-core machine), most of it compiling the CV solves
+def test_real_capture_default_lobe_choice_keeps_k1_where_fixed_k_loses(shared_data):
+    """rti-realrti/item7 (47 lights, the real-data study's held-out 20 %, 16 px): fixed k = 3 loses more than
+    1 dB of held-out PSNR against k = 1 (36.10 against 38.99 dB in benchmarks/bench_generalisation.py), the
+    default per-field choice of at most 3 lobes keeps k = 1's within 0.1 dB."""
+    from btfbench.fitting.evaluation import score
+
+    btf = _rti(shared_data, "rti-realrti/item7")
+    rng = np.random.default_rng(0)  # as btfbench.experiments.studies.real_data draws the held-out lights
+    mask = np.ones(btf.n_lights, dtype=bool)
+    mask[rng.choice(btf.n_lights, size=max(1, int(round(0.2 * btf.n_lights))), replace=False)] = False
+    options = FitOptions(lm=LMOptions(max_iter=50), light_mask=tuple(bool(b) for b in mask))
+
+    def psnr(model):
+        return score(btf, fit_btf(model, btf, options), lights="heldout")["psnr"]
+
+    k1, fixed3, default3 = psnr(KLobe(1)), psnr(KLobe(3, select="fixed")), psnr(KLobe(3))
+    assert fixed3 < k1 - 1.0, (fixed3, k1)
+    assert default3 >= k1 - 0.1, (default3, k1)
 
 
 def test_cv_folds_are_seeded_and_balanced():
@@ -209,11 +231,41 @@ def test_cv_choice_is_recorded_in_the_fit():
 
 
 def test_options_are_checked():
-    assert KLobe(2).label == "klobe(lobes=2)"  # default fits keep their label; the options are all recorded
-    assert KLobe(3, select="cv").label == "klobe(lobes=3,select=cv)"
+    # the default is the per-field choice; the paper's fixed k keeps its label, and the options are all recorded
+    assert KLobe(2).select == "cv" and KLobe(2).label == "klobe(lobes=2,select=cv)"
+    assert KLobe(2, select="fixed").label == "klobe(lobes=2)"
+    assert KLobe(3, select="cv", folds=5).label == "klobe(lobes=3,folds=5,select=cv)"
+    assert KLobe(2).options()["select"] == "cv"
     assert KLobe(2).options()["peak_max"] == PEAK_MAX
     for bad in ({"peak_max": 0.0}, {"exponent_max": 0.1}, {"select": "aic"}, {"folds": 1}):
         with pytest.raises(ValueError):
             KLobe(**bad)
     with pytest.raises(ValueError, match="init='principal'"):
         fit_fields(np.ones((2, 81), np.float32), ubo2003().vectors, 2, OPTIONS, init="fixed", select="cv")
+
+
+def test_default_is_the_per_field_choice_everywhere_a_user_asks_for_k_lobes():
+    """get_model, the spec (CLI flags, ``btfbench models``) and the command line's ``--lobes K`` give
+    ``select="cv"`` with its staged principal-direction start; ``--select fixed`` the paper's fixed k; a fit
+    stored before ``select`` existed reads as fixed k."""
+    import argparse
+
+    from btfbench.cli.fit import add_arguments, model_from_args
+    from btfbench.models import get_model, spec_of
+    from btfbench.models.registry import model_of
+
+    assert get_model("klobe", lobes=3).select == "cv"
+    assert spec_of("klobe").option("select").default == "cv" and spec_of("klobe").option("select").flag
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    model = model_from_args(parser.parse_args(["data", "--model", "klobe", "--lobes", "3", "-o", "x.fit"]))
+    assert (model.lobes, model.select) == (3, "cv")
+    fixed = model_from_args(parser.parse_args(["data", "--model", "klobe", "--lobes", "3", "--select", "fixed",
+                                               "-o", "x.fit"]))
+    assert (fixed.lobes, fixed.select, fixed.label) == (3, "fixed", "klobe(lobes=3)")
+    # the default combination is valid: cv scores the stages of the staged (principal-direction) fit
+    lights = ubo2003().vectors
+    lobes, stats = fit_fields(np.ones((2, 81), np.float32), lights, 2, OPTIONS, select=model.select)
+    assert lobes.shape == (2, 2, 4) and np.all(np.isfinite(lobes))
+    old = Fit("klobe", {"lobes": 2, "peak_max": PEAK_MAX}, {}, None, ubo2003(), ubo2003(), True)
+    assert model_of(old).select == "fixed"
