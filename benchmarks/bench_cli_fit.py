@@ -7,8 +7,9 @@ What is measured, all in this run on this machine:
 
 * **start-up**: a child process that imports what ``btfbench fit`` imports (the CLI, the driver, the model, jax)
   and exits -- the part of a CLI run no fit rate can hide;
-* **CLI**: ``python -m btfbench.cli fit DATA --model klobe --lobes 2`` in a child process, ``--runs`` times (the
-  first run fills the persistent jax compile cache, later runs load from it, as a user's second fit does), with
+* **CLI**: ``python -m btfbench.cli fit DATA --model klobe --lobes 2 --select fixed`` (the paper's fixed k) in a
+  child process, ``--runs`` times (the first run fills the persistent jax compile cache, later runs load from it,
+  as a user's second fit does), with
   its default fit threads (one per core), then once more with ``--threads 1``;
   per run: process wall, the driver's ``fit_wall_s`` and ``compile_s`` from the fit record, and the rate
   ``fields / (wall - start-up)`` ("after start-up");
@@ -68,7 +69,7 @@ def main() -> None:
     print(f"start-up (imports of btfbench fit, fastest of 2): {startup:.2f} s")
 
     cmd = [sys.executable, "-m", "btfbench.cli", "fit", str(data), "--model", "klobe", "--lobes", str(args.lobes),
-           "-o", str(out), "--force", "--quiet"]
+           "--select", "fixed", "-o", str(out), "--force", "--quiet"]
     cli_rates = []
     for run in range(args.runs + 1):
         single = run == args.runs  # the last run: one fit thread, for the threads' gain in the same run
@@ -94,7 +95,7 @@ def main() -> None:
     from btfbench.models import get_model
 
     btf = load_native(data)
-    model = get_model("klobe", lobes=args.lobes)
+    model = get_model("klobe", lobes=args.lobes, select="fixed")
     options = resolved_fit_options(model, FitOptions())
     views = np.asarray(btf.views, dtype=np.float32)
     lights = np.asarray(btf.lights, dtype=np.float32)

@@ -69,7 +69,8 @@ from btfbench.fitting.options import FitOptions
 from btfbench.models import get_model
 data, lobes, chunk, y0, y1 = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 btf = open_btf(data).subset(y=slice(y0, y1))
-model, options = get_model("klobe", lobes=lobes), FitOptions(chunk_texels=chunk, progress=False, threads=1)
+model = get_model("klobe", lobes=lobes, select="fixed")
+options = FitOptions(chunk_texels=chunk, progress=False, threads=1)
 fit_tile(model, btf, resolved_fit_options(model, options), 0, chunk // btf.width)  # jax tracing, executables loaded
 print("ready", flush=True)
 sys.stdin.readline()
@@ -141,7 +142,7 @@ def main() -> None:
     else:
         data = Path(args.data)
     btf = open_btf(data)
-    model = get_model("klobe", lobes=args.lobes)
+    model = get_model("klobe", lobes=args.lobes, select="fixed")
     fields = btf.n_views * btf.height * btf.width
     print(f"data {data}: {btf.n_views} views x {btf.n_lights} lights x {btf.height}x{btf.width} texels = {fields} "
           f"fields; {model.label}; cores {os.cpu_count()}, load {_load()}")

@@ -54,7 +54,7 @@ def main() -> None:
 
     def chain(memo_factory):
         memo = memo_factory()
-        return {k: fit_btf(get_model("klobe", lobes=k), btf, options, memo=memo) for k in ks}
+        return {k: fit_btf(get_model("klobe", lobes=k, select="fixed"), btf, options, memo=memo) for k in ks}
 
     chain(StageMemo)  # warm-up: compiles every program both passes run
     passes = {"scratch": [], "memo": []}

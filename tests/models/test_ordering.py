@@ -38,7 +38,10 @@ def _check_ordering(btf, lobes=(1, 2)):
     options = FitOptions(lm=LMOptions(max_iter=50))
     errors = {}
     losses = {}
-    for model_id, opts in [("ptm", {})] + [(m, {"lobes": k}) for m in ("klobe", "lafortune") for k in lobes]:
+    # klobe at the paper's fixed k (select="fixed"): the ordering and "more lobes never fit worse" are its claims
+    fixed = {"klobe": {"select": "fixed"}, "lafortune": {}}
+    for model_id, opts in [("ptm", {})] + [(m, {"lobes": k, **fixed[m]}) for m in ("klobe", "lafortune")
+                                           for k in lobes]:
         fit = fit_btf(get_model(model_id, **opts), btf, options)
         errors[(model_id, opts.get("lobes"))] = score(btf, fit)["mean_abs_luminance_error"]
         losses[(model_id, opts.get("lobes"))] = fit.stats["loss"]
