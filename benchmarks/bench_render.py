@@ -12,12 +12,23 @@ Renders the sphere (or ``--scene``) filling most of the frame with random parame
 calibration line of the same run.  ``--scene plane`` (the full frame at one view: coherent fetches) runs
 faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
 Texels: ``--filter nearest`` (the default, the paper's one texel per pixel) or ``bilinear`` (the renderer's own
-default: the model evaluated at the 4 texels around each pixel and blended).
+default: the model evaluated at the 4 texels around each pixel and blended); ``--filter nearest,bilinear``
+measures both.
+
+Every model's frame time is also given as a ratio to klobe(k=``--lobes``) of the same dtype and filter in the
+same run (column ``vs klobe``), the baseline the neural frame-time goal is stated against.  ``neural`` is timed
+on the hook's default path (the decoder written out with its weights as literals,
+:mod:`btfbench.models.neural_glsl`) and, as ``neural[loops]``, on its loops over the decoder texture (the path
+of decoders too large to write out), unless ``--no-neural-loops``.
+
+    python benchmarks/bench_render.py --size 256 --models klobe,neural --dtypes f32 --filter nearest,bilinear
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,6 +41,7 @@ from btfbench.data.directions import ubo2003  # noqa: E402
 from btfbench.gpu.context import get_context  # noqa: E402
 from btfbench.gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
 from btfbench.gpu.scene import Camera, Light, image_size  # noqa: E402
+from btfbench.models import neural_glsl  # noqa: E402
 from btfbench.models.testing import model_options, random_fit  # noqa: E402
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
@@ -101,10 +113,21 @@ def bench_bare(renderer: GLRenderer, scene: str, camera: Camera, size, frames: i
     return sec
 
 
+@contextlib.contextmanager
+def neural_loops():
+    """Renderers made inside read the neural decoder from its texture in loops (the written code off)."""
+    limit = neural_glsl.MAX_WRITTEN_WEIGHTS
+    neural_glsl.MAX_WRITTEN_WEIGHTS = 0
+    try:
+        yield
+    finally:
+        neural_glsl.MAX_WRITTEN_WEIGHTS = limit
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--size", default="512", help="N or WxH")
-    p.add_argument("--models", default="klobe,ptm,lafortune,pca,raw")
+    p.add_argument("--models", default="klobe,ptm,lafortune,pca,raw,neural")
     p.add_argument("--dtypes", default="f32,f16")
     p.add_argument("--scene", default="sphere", choices=["plane", "sphere", "torus"])
     p.add_argument("--texels", type=int, default=64, help="BTF texels per side (raw uses --raw-texels)")
@@ -115,32 +138,64 @@ def main(argv=None) -> int:
     p.add_argument("--cube", type=int, default=128, help="cube-map texels per face")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--filter", default="nearest", choices=["nearest", "bilinear"],
-                   help="texel filter: nearest (one texel per pixel, the paper's lookup; the default) or bilinear "
-                        "(the model evaluated at 4 texels per pixel and blended)")
+    p.add_argument("--filter", default="nearest",
+                   help="texel filter(s), comma separated: nearest (one texel per pixel, the paper's lookup; the "
+                        "default) or bilinear (the model evaluated at 4 texels per pixel and blended)")
+    p.add_argument("--no-neural-loops", action="store_true",
+                   help="time neural on its default path only (not also on the texture loops)")
     a = p.parse_args(argv)
+    filters = a.filter.split(",")
+    for f in filters:
+        if f not in ("nearest", "bilinear"):
+            p.error(f"unknown --filter {f!r}; known: nearest, bilinear")
+    models = a.models.split(",")
     size = image_size(a.size)
     ctx = get_context()
     print(f"GL: {ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']}); {size[0]}x{size[1]} {a.scene}, "
-          f"{a.lights} light(s), cube {a.cube}, {a.frames} frames after {a.warmup} warm-up, {a.filter} texels")
+          f"{a.lights} light(s), cube {a.cube}, {a.frames} frames after {a.warmup} warm-up, "
+          f"{' and '.join(filters)} texels")
     camera = Camera(50.0, 30.0, distance=2.9)   # the sphere covers ~ 70 % of a square frame
     lights = [Light.directional(30.0 + 10 * i, 40.0 * i) for i in range(a.lights)]
-    print(f"{'model':<16}{'dtype':<7}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'texture bytes':>16}")
-    if a.lobes == 2 and "klobe" in a.models.split(","):
+    columns = ["model", "dtype", "filter", "texels", "ms/frame", "fps", "vs klobe", "texture bytes"]
+    print(f"{'model':<16}{'dtype':<7}{'filter':<10}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'vs klobe':>10}"
+          f"{'texture bytes':>16}")
+    rows = []
+    if a.lobes == 2 and "klobe" in models:
         r = GLRenderer(bench_fit("klobe", a.texels, 2, a.components), dtype="f16", cube_resolution=a.cube)
         sec = bench_bare(r, a.scene, camera, size, a.frames, a.warmup)
-        print(f"{'bare-klobe(k=2)':<16}{'f16':<7}{a.texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{'(calibration)':>16}")
+        print(f"{'bare-klobe(k=2)':<16}{'f16':<7}{'nearest':<10}{a.texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}"
+              f"{'':>10}{'(calibration)':>16}")
+        rows.append(["bare-klobe(k=2)", "f16", "nearest", a.texels, sec * 1e3, 1.0 / sec, None, None])
         r.release()
-    for model_id in a.models.split(","):
+    # klobe first: the ratios of the other models are to its time in the same dtype and filter
+    order = (["klobe"] if "klobe" in models else []) + [m for m in models if m != "klobe"]
+    klobe_ms = {}
+    for model_id in order:
         texels = a.raw_texels if model_id == "raw" else a.texels
         fit = bench_fit(model_id, texels, a.lobes, a.components)
         label = {"klobe": f"klobe(k={a.lobes})", "lafortune": f"lafortune(k={a.lobes})",
                  "pca": f"pca(c={a.components})"}.get(model_id, model_id)
-        for dtype in a.dtypes.split(","):
-            r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
-            sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup, filter=a.filter)
-            print(f"{label:<16}{dtype:<7}{texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}{r.texture_bytes:>16,}")
-            r.release()
+        variants = [(label, contextlib.nullcontext)]
+        if model_id == "neural" and not a.no_neural_loops:
+            variants.append(("neural[loops]", neural_loops))
+        for name, paths in variants:
+            for dtype in a.dtypes.split(","):
+                for filter in filters:
+                    with paths():
+                        r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
+                    sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup, filter=filter)
+                    ms = sec * 1e3
+                    if model_id == "klobe":
+                        klobe_ms[dtype, filter] = ms
+                    ratio = ms / klobe_ms[dtype, filter] if (dtype, filter) in klobe_ms else None
+                    shown = "" if ratio is None else f"{ratio:.2f}x"
+                    print(f"{name:<16}{dtype:<7}{filter:<10}{texels:>7}{ms:>10.2f}{1.0 / sec:>9.1f}{shown:>10}"
+                          f"{r.texture_bytes:>16,}", flush=True)
+                    rows.append([name, dtype, filter, texels, ms, 1.0 / sec, ratio, r.texture_bytes])
+                    r.release()
+    print(f"load average now {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
+    harness.table(f"frame time, {size[0]}x{size[1]} {a.scene}; vs klobe = ms / klobe(k={a.lobes})'s ms of the "
+                  f"same dtype and filter in this run", columns, rows)
     return 0
 
 

@@ -134,6 +134,8 @@ def pack_fit(fit, dtype: str = "f32") -> PackedFit:
                          f"{'per view' if model.per_view else 'per texel'}")
     n_lights = len(light_sampling_of(fit))
     p = {k: np.asarray(v, np.float32) for k, v in fit.params.items() if k != "light_dirs"}
+    if dtype != "f32":  # the shared arrays as stored (half), for a hook that writes them into its defines (neural)
+        p.update({k: half(p[k]).astype(np.float32) for k in model.shared_shapes(n_lights) if k in p})
     texels, shared, hook_defines = model.gpu_layout(p, n_lights)
     defines = {"MODEL": fit.model_id, "PER_VIEW": int(per_view), **hook_defines}
     if "PARAM_GROUPS" in hook_defines:      # already texture layers (module docstring)

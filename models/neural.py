@@ -84,6 +84,7 @@ import numpy as np
 from btfbench.data.chunks import field_colour, iter_chunks, light_indices, rows_per_chunk, tile_bounds
 from btfbench.fitting.transfer import to_device
 from btfbench.models.base import Model, StreamFit, smooth_map
+from btfbench.models.neural_glsl import decoder_defines
 from btfbench.models.neural_spec import SPEC
 from btfbench.models.neural_train import (ADAM, BLOCK_STEPS, END_LR_FRACTION, _bar, _block_rates, _bucket, _draw,
                                           _pad_rows, _refit_block, _schedule, _texel_mse, _train_block, _warmup,
@@ -177,9 +178,11 @@ class Neural(Model):
 
     def gpu_layout(self, params: dict, n_lights: int):
         """Hook ``models/neural.glsl``: texels = ``latent`` (``ceil(c / 4)`` RGBA groups, one field); shared =
-        :meth:`decoder_rows`."""
+        :meth:`decoder_rows`; defines: the decoder written out with its weights as literals
+        (:func:`btfbench.models.neural_glsl.decoder_defines`, ``NN_FIRST`` / ``NN_DECODE``) where it is small
+        enough, which the hook runs instead of its loops over ``u_shared``."""
         texels, _, defines = super().gpu_layout(params, n_lights)
-        return texels, self.decoder_rows(params), defines
+        return texels, self.decoder_rows(params), {**defines, **decoder_defines(self, params)}
 
     # --- evaluation -----------------------------------------------------------------------------------
     def evaluate(self, params: dict, light, view):

@@ -6,13 +6,28 @@
 // (Neural.decoder_rows): rows 0..LATENT+5 = W0 (latent, l xyz, v xyz), row LATENT+6 = b0; per hidden layer
 // k >= 1: HIDDEN rows of W_k and one of b_k; then w_out (one row) and b_out (column 0, .x) in the last row.
 // The latent part of the first layer does not depend on l or v: model_load folds it into nn_first once per
-// pixel, so each light costs 6 + HIDDEN * (HIDDEN_LAYERS - 1) + 1 rows of HIDDEN_GROUPS fetches.
+// texel tap, so each light costs 6 + HIDDEN * (HIDDEN_LAYERS - 1) + 1 rows of HIDDEN_GROUPS fetches.
+// Build defines NN_FIRST and NN_DECODE (models/neural_glsl.py, for decoders up to its MAX_WRITTEN_WEIGHTS and
+// MAX_WRITTEN_LAYERS): the same network written out as straight-line code with the weights as literals, used
+// instead of the texture loops below (several times faster on llvmpipe, which neither unrolls these loops nor
+// folds their reads into constants).
+vec4 nn_first[HIDDEN_GROUPS];
+
+#if defined(NN_FIRST) && defined(NN_DECODE)
+void model_load(int field, ivec2 texel) {
+    vec4 z[PARAM_GROUPS];
+    for (int q = 0; q < PARAM_GROUPS; ++q) z[q] = param_fetch(ivec3(texel, field * PARAM_GROUPS + q));
+    NN_FIRST
+}
+
+float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
+    NN_DECODE
+}
+#else
 uniform sampler2D u_shared;
 
 const int NN_FIRST_BIAS = LATENT + 6;
 const int NN_OUT_ROW = LATENT + 7 + (HIDDEN_LAYERS - 1) * (HIDDEN + 1);
-
-vec4 nn_first[HIDDEN_GROUPS];
 
 vec4 nn_w(int row, int g) { return texelFetch(u_shared, ivec2(g, row), 0); }
 
@@ -48,3 +63,4 @@ float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
     for (int g = 0; g < HIDDEN_GROUPS; ++g) y += dot(h[g], nn_w(NN_OUT_ROW, g));
     return y;
 }
+#endif
