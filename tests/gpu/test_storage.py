@@ -321,3 +321,25 @@ def test_u8_lafortune_with_extreme_exponents_stays_close():
     # the shader reads the same stored lobes: a fit saved at u8 re-packs to the same codes
     back = stored_fit(fit, "u8")
     np.testing.assert_array_equal(pack_fit(back, "u8").params, pack_fit(fit, "u8").params)
+
+
+@pytest.mark.gl
+def test_u8_lafortune_with_extreme_exponents_gl_matches_the_cpu_reference(gl):
+    """The rewritten lobes reach the shader through the same codes and tables: GL = CPU reference at u8."""
+    from btfbench.gpu.reference import shade
+    from btfbench.gpu.renderer import GLRenderer
+    from btfbench.gpu.scene import Camera, Light
+
+    fit = _extreme_lafortune()
+    lights = [Light.directional(40.0, 200.0), Light.point([1.07, 2.13, 3.01], 14.0)]
+    cam = Camera(50.0, 100.0)
+    r = GLRenderer(fit, dtype="u8", cube_resolution=CUBE)
+    try:
+        img, mask = r.render("sphere", cam, lights, size=40)
+        ref = shade(fit, r.gbuffer("sphere", cam, 40), cam, lights, dtype="u8", cube_resolution=CUBE)
+    finally:
+        r.release()
+    scale = max(1.0, float(np.abs(ref).max()))
+    assert np.all(np.isfinite(img)) and mask.mean() > 0.3
+    assert np.abs(img - ref).mean() < 2e-5 * scale
+    assert np.mean(np.abs(img - ref).max(-1) > 1e-4 * scale) < 0.005
