@@ -19,7 +19,8 @@ Every model's frame time is also given as a ratio to klobe(k=``--lobes``) of the
 same run (column ``vs klobe``), the baseline the neural frame-time goal is stated against.  ``neural`` is timed
 on the hook's default path (the decoder written out with its weights as literals,
 :mod:`btfbench.models.neural_glsl`) and, as ``neural[loops]``, on its loops over the decoder texture (the path
-of decoders too large to write out), unless ``--no-neural-loops``.
+of decoders too large to write out), unless ``--no-neural-loops``; its frames are compared with the CPU reference
+(:func:`btfbench.gpu.reference.shade`, float64) and with each other (max absolute difference).
 
     python benchmarks/bench_render.py --size 256 --models klobe,neural --dtypes f32 --filter nearest,bilinear
 """
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from btfbench.data.directions import ubo2003  # noqa: E402
 from btfbench.gpu.context import get_context  # noqa: E402
+from btfbench.gpu.reference import shade  # noqa: E402
 from btfbench.gpu.renderer import GLRenderer, plane_view_projection  # noqa: E402
 from btfbench.gpu.scene import Camera, Light, image_size  # noqa: E402
 from btfbench.models import neural_glsl  # noqa: E402
@@ -170,6 +172,7 @@ def main(argv=None) -> int:
     # klobe first: the ratios of the other models are to its time in the same dtype and filter
     order = (["klobe"] if "klobe" in models else []) + [m for m in models if m != "klobe"]
     klobe_ms = {}
+    frames, references = {}, {}     # neural's frames per path, the CPU reference's (gpu/reference.py)
     for model_id in order:
         texels = a.raw_texels if model_id == "raw" else a.texels
         fit = bench_fit(model_id, texels, a.lobes, a.components)
@@ -192,7 +195,19 @@ def main(argv=None) -> int:
                     print(f"{name:<16}{dtype:<7}{filter:<10}{texels:>7}{ms:>10.2f}{1.0 / sec:>9.1f}{shown:>10}"
                           f"{r.texture_bytes:>16,}", flush=True)
                     rows.append([name, dtype, filter, texels, ms, 1.0 / sec, ratio, r.texture_bytes])
+                    if model_id == "neural":
+                        frames[name, dtype, filter] = r.render(a.scene, camera, lights, size, filter=filter)[0]
+                        if name == label:
+                            references[dtype, filter] = shade(fit, r.gbuffer(a.scene, camera, size), camera, lights,
+                                                              dtype=dtype, cube_resolution=a.cube, filter=filter)
                     r.release()
+    for (dtype, filter), ref in references.items():
+        written = frames["neural", dtype, filter]
+        line = (f"neural {dtype} {filter}: max |GL - CPU reference| {np.abs(written - ref).max():.2e} "
+                f"(radiance up to {np.abs(ref).max():.2f})")
+        if ("neural[loops]", dtype, filter) in frames:
+            line += f"; max |written - loops| {np.abs(written - frames['neural[loops]', dtype, filter]).max():.2e}"
+        print(line)
     print(f"load average now {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
     harness.table(f"frame time, {size[0]}x{size[1]} {a.scene}; vs klobe = ms / klobe(k={a.lobes})'s ms of the "
                   f"same dtype and filter in this run", columns, rows)
