@@ -137,11 +137,15 @@ def _check(result) -> None:
                     worst[m] = max(worst[m], abs(mine - values[m]))
             worst_map = max(worst_map, float(np.abs(fmap - result.flip_maps[label][j]).max()))
     seconds = time.perf_counter() - t0
-    print(f"\ncheck against flip-evaluator ({len(result.frames) * len(result.labels)} pairs, {seconds:.1f} s): "
-          f"largest |difference| " + ", ".join(f"{m} {v:.2g}" for m, v in worst.items()) +
-          f"; FLIP maps {worst_map:.2g} per pixel")
+    ours = result.info["timings"]["metrics_s"]
+    print(f"\ncheck against flip-evaluator ({len(result.frames) * len(result.labels)} pairs): largest |difference| "
+          + ", ".join(f"{m} {v:.2g}" for m, v in worst.items()) + f"; FLIP maps {worst_map:.2g} per pixel")
+    print(f"  metrics with flip-evaluator, one call per pair and FLIP kind: {seconds:.1f} s; this evaluation's "
+          f"metrics stage: {ours:.1f} s (ratio {seconds / ours:.2f})")
     harness.table("check against flip-evaluator", ["metric", "largest |difference|"],
                   [[m, float(f"{v:.3g}")] for m, v in worst.items()] + [["flip map (per pixel)", float(f"{worst_map:.3g}")]])
+    harness.table("metrics stage, same run", ["FLIP", "seconds"],
+                  [["flip-evaluator per pair (--check)", round(seconds, 1)], ["btfbench (evaluate)", round(ours, 1)]])
 
 
 if __name__ == "__main__":
