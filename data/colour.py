@@ -12,19 +12,38 @@ from __future__ import annotations
 import functools
 from typing import Callable, NamedTuple
 
-import colour
 import numpy as np
 
-# jax is imported inside the Delta E kernel that needs it: the data core loads no jax.
+# colour-science (1.1 s to import) and jax are imported inside the functions that need them: importing the data
+# core loads neither.
 
-__all__ = ["LUMINANCE_WEIGHTS", "luminance", "srgb_decode", "srgb_encode", "delta_e2000", "delta_e2000_sum",
-           "delta_e2000_lab", "delta_e2000_reference", "lab_reference", "DELTA_E_BLOCK"]
+__all__ = ["LUMINANCE_WEIGHTS", "luminance_weights", "luminance", "srgb_decode", "srgb_encode", "delta_e2000",
+           "delta_e2000_sum", "delta_e2000_lab", "delta_e2000_reference", "lab_reference", "DELTA_E_BLOCK"]
 
-_SRGB = colour.RGB_COLOURSPACES["sRGB"]
 
-#: Y row of the Rec.709 (D65) RGB -> XYZ matrix from colour-science: Y = w . rgb.  Exported for jax and
-#: GLSL code, which cannot call colour-science; ``luminance`` is the function every score uses.
-LUMINANCE_WEIGHTS = np.asarray(_SRGB.matrix_RGB_to_XYZ[1], dtype=np.float64)
+@functools.lru_cache(maxsize=1)
+def _srgb():
+    """colour-science's sRGB colourspace (Rec.709 primaries, D65), imported on first use."""
+    import colour
+
+    return colour.RGB_COLOURSPACES["sRGB"]
+
+
+@functools.lru_cache(maxsize=1)
+def luminance_weights() -> np.ndarray:
+    """Y row ``[3]`` float64 of the Rec.709 (D65) RGB -> XYZ matrix from colour-science: Y = w . rgb.
+
+    For jax and GLSL code, which cannot call colour-science (also as :data:`LUMINANCE_WEIGHTS`);
+    :func:`luminance` is the function every score uses.
+    """
+    return np.asarray(_srgb().matrix_RGB_to_XYZ[1], dtype=np.float64)
+
+
+def __getattr__(name):
+    """``LUMINANCE_WEIGHTS``: :func:`luminance_weights`, computed on first use."""
+    if name == "LUMINANCE_WEIGHTS":
+        return luminance_weights()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def luminance(rgb) -> np.ndarray:
@@ -43,16 +62,20 @@ def luminance(rgb) -> np.ndarray:
     rgb = np.asarray(rgb)
     if rgb.shape[-1] != 3:
         raise ValueError(f"luminance needs [..., 3] RGB, got shape {rgb.shape}")
-    return rgb.astype(np.float32, copy=False) @ LUMINANCE_WEIGHTS.astype(np.float32)
+    return rgb.astype(np.float32, copy=False) @ luminance_weights().astype(np.float32)
 
 
 def srgb_decode(encoded) -> np.ndarray:
     """Exact sRGB EOTF (IEC 61966-2-1, piecewise, not a 2.2 power): encoded [0, 1] -> linear."""
+    import colour
+
     return np.asarray(colour.cctf_decoding(np.asarray(encoded, dtype=np.float64), function="sRGB"))
 
 
 def srgb_encode(linear) -> np.ndarray:
     """Exact inverse sRGB transfer: linear -> encoded [0, 1] (values are clipped to [0, 1] first)."""
+    import colour
+
     lin = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
     return np.asarray(colour.cctf_encoding(lin, function="sRGB"))
 
@@ -61,8 +84,13 @@ def srgb_encode(linear) -> np.ndarray:
 #: serves every array size.
 DELTA_E_BLOCK = 1 << 13
 
-_RGB_TO_XYZ = np.asarray(_SRGB.matrix_RGB_to_XYZ, dtype=np.float64)
-_WHITE_XYZ = np.asarray(colour.xyY_to_XYZ(colour.xy_to_xyY(_SRGB.whitepoint)), dtype=np.float64)
+def _rgb_to_xyz_and_white() -> tuple[np.ndarray, np.ndarray]:
+    """colour-science's Rec.709 RGB -> XYZ matrix ``[3, 3]`` and its D65 white XYZ ``[3]`` (Y = 1), float64."""
+    import colour
+
+    srgb = _srgb()
+    white = colour.xyY_to_XYZ(colour.xy_to_xyY(srgb.whitepoint))
+    return np.asarray(srgb.matrix_RGB_to_XYZ, dtype=np.float64), np.asarray(white, dtype=np.float64)
 
 
 def lab_reference(rgb) -> np.ndarray:
@@ -70,8 +98,10 @@ def lab_reference(rgb) -> np.ndarray:
 
     Negative RGB is clipped to 0 first, as in :func:`delta_e2000`.
     """
-    xyz = colour.RGB_to_XYZ(np.maximum(np.asarray(rgb, dtype=np.float64), 0.0), _SRGB, apply_cctf_decoding=False)
-    return colour.XYZ_to_Lab(xyz, _SRGB.whitepoint)
+    import colour
+
+    xyz = colour.RGB_to_XYZ(np.maximum(np.asarray(rgb, dtype=np.float64), 0.0), _srgb(), apply_cctf_decoding=False)
+    return colour.XYZ_to_Lab(xyz, _srgb().whitepoint)
 
 
 def delta_e2000_reference(rgb_a, rgb_b) -> np.ndarray:
@@ -80,6 +110,8 @@ def delta_e2000_reference(rgb_a, rgb_b) -> np.ndarray:
     The definition :func:`delta_e2000` is tested against; about 1.5e6 samples/s here, which made it the
     largest single cost of scoring (1.1 s of 1.4 s for a 16^2 x 81 x 81 BTF).
     """
+    import colour
+
     return np.asarray(colour.delta_E(lab_reference(rgb_a), lab_reference(rgb_b), method="CIE 2000"))
 
 
@@ -104,7 +136,8 @@ def _delta_e2000_kernel() -> _Kernels:
     import jax.numpy as jnp
 
     # XYZ / white as three linear combinations of R, G, B (colour-science's matrix and D65 white).
-    rows = [[float(v) for v in _RGB_TO_XYZ[i] / _WHITE_XYZ[i]] for i in range(3)]
+    rgb_to_xyz, white = _rgb_to_xyz_and_white()
+    rows = [[float(v) for v in rgb_to_xyz[i] / white[i]] for i in range(3)]
     eps = (24.0 / 116.0) ** 3
 
     def lab(rgb):  # [3, n] -> L, a, b, each [n]

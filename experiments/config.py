@@ -36,11 +36,12 @@ from typing import Any
 from btfbench.data.errors import BTFFormatError
 from btfbench.data.files import check_readable, safe_name
 from btfbench.experiments.config_schema import check_config
+from btfbench.experiments.ratedistortion import check_knobs
 from btfbench.models import check_options, get_model, load_plugins
 from btfbench.models.registry import spec_of
 
-# btfbench.data.synthetic (colour-science, scipy) and btfbench.experiments.ratedistortion (colour-science) are imported
-# inside the functions that need them: reading and checking a config stays light.
+# btfbench.data.synthetic (scipy) is imported inside the function that needs it: reading and checking a config
+# stays light.
 
 __all__ = ["Config", "MaterialSpec", "ModelSpec", "load_config", "CONFIG_DIR"]
 
@@ -220,8 +221,6 @@ def _check_models(path, plugins, models) -> None:
 def _check_rate_distortion(path, section: dict, material_names) -> None:
     """``[rate_distortion]``: its materials among the config's, every family a known model and every knob value
     one the model's spec allows (:func:`btfbench.experiments.ratedistortion.check_knobs`), before any work."""
-    from btfbench.experiments.ratedistortion import check_knobs
-
     unknown = [x for x in section.get("materials", []) if x not in material_names]
     if unknown:
         raise _err(path, f"[rate_distortion] materials: {unknown} not among the config's materials "

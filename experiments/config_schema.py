@@ -23,8 +23,7 @@ from typing import Any
 from btfbench.data.errors import BTFFormatError
 from btfbench.models.spec import PRECISIONS
 
-# btfbench.data.synthetic (colour-science, scipy) is imported inside the functions that need it: checking a config
-# stays light.
+# btfbench.data.synthetic (scipy) is imported inside the functions that need it: checking a config stays light.
 
 __all__ = ["SECTIONS", "MATERIAL_KEYS", "check_config", "check_value"]
 

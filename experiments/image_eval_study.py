@@ -28,14 +28,15 @@ import pandas as pd
 from btfbench.data.files import atomic_file
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.plotting import plt, save_figure
+from btfbench.experiments.services import fit_model
 from btfbench.experiments.step_results import ImageEvalResult
 from btfbench.experiments.store import stable_hash
 from btfbench.experiments.tables import write_table
 from btfbench.gpu.context import gl_available
 from btfbench.models import get_model
 
-# btfbench.experiments.imageeval and services (colour-science, scipy) are imported inside the functions that need them:
-# importing the study (the runner, the report) stays light.
+# btfbench.experiments.imageeval (scipy) is imported inside the functions that need it: importing the study (the
+# runner, the report) stays light.
 
 __all__ = ["image_eval", "image_eval_section", "flip_errors", "SUMMARY_COLUMNS"]
 
@@ -66,7 +67,6 @@ def _fits(ctx: RunContext, mname: str, btf, specs):
     training split otherwise (held-out views and lights left out; cached as every fit)."""
     from btfbench.experiments.imageeval import training_data
     from btfbench.experiments.imageeval.truth import truth_kind
-    from btfbench.experiments.services import fit_model
 
     if truth_kind(btf) == "synthetic":
         entries = [ctx.entry(mname, spec.label) for spec in specs]

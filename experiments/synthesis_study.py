@@ -15,8 +15,8 @@ from btfbench.experiments.step_results import SynthesisResult
 from btfbench.experiments.tables import write_table
 from btfbench.models import get_model
 
-# btfbench.data.texsynth (colour-science, scipy) and the figure (matplotlib) are imported inside the function that
-# needs them: importing the study loads none of them.
+# btfbench.data.texsynth (scipy) and the figure (matplotlib) are imported inside the function that needs them:
+# importing the study loads neither.
 
 __all__ = ["run"]
 

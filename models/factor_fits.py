@@ -33,7 +33,7 @@ import numpy as np
 
 from btfbench.data.blas import one_blas_thread
 from btfbench.data.chunks import DARK_LUMINANCE, light_indices
-from btfbench.data.colour import LUMINANCE_WEIGHTS
+from btfbench.data.colour import luminance_weights
 from btfbench.data.lowrank import LinearFactors
 from btfbench.models.base import StreamFit
 
@@ -80,7 +80,7 @@ def _pca_from_factors(components: int, btf, lf: LinearFactors, options) -> Strea
         tc = t[i:i + TEXEL_BLOCK] - tbar
         gram += tc.T @ tc
     gram /= n
-    w_y = lf.mix @ LUMINANCE_WEIGHTS  # [K]: luminance of the mixed channels
+    w_y = lf.mix @ luminance_weights()  # [K]: luminance of the mixed channels
     weights = np.zeros((v_n, h, w, c), np.float32)
     colour = np.zeros((v_n, h, w, 3), np.float32)
     loss = np.zeros((v_n, h, w), np.float32)
@@ -104,7 +104,7 @@ def _pca_from_factors(components: int, btf, lf: LinearFactors, options) -> Strea
             wv[i:i + TEXEL_BLOCK] = tc @ proj.T
             lv[i:i + TEXEL_BLOCK] = np.maximum(np.einsum("nk,nk->n", tc @ quad, tc), 0.0)
             mean_rgb = tb @ rgb_mix  # [n, 3]
-            mean_y = (mean_rgb @ LUMINANCE_WEIGHTS)[:, None]
+            mean_y = (mean_rgb @ luminance_weights())[:, None]
             dark = mean_y <= DARK_LUMINANCE
             cv[i:i + TEXEL_BLOCK] = np.where(dark, 1.0, mean_rgb / np.where(dark, 1.0, mean_y))
         basis_all[v], mean_all[v] = basis, mean

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from btfbench.data.colour import LUMINANCE_WEIGHTS
+from btfbench.data.colour import luminance_weights
 from btfbench.data.lightsets import SNAP_DEGREES, light_sampling_of, light_weights_host
 
 from btfbench.data.chunks import iter_chunks, light_indices
@@ -163,9 +163,9 @@ class Raw(Model):
         return interpolate_lights(params["rgb"], ids, w)
 
     def evaluate(self, params: dict, light, view):
-        """Luminance ``[...]`` of :meth:`evaluate_rgb` (Rec.709 weights of :data:`btfbench.data.colour.LUMINANCE_WEIGHTS`)."""
+        """Luminance ``[...]`` of :meth:`evaluate_rgb` (Rec.709 weights of :func:`btfbench.data.colour.luminance_weights`)."""
         rgb = self.evaluate_rgb(params, None, light, view)
-        return rgb @ jnp.asarray(LUMINANCE_WEIGHTS, dtype=jnp.float32)
+        return rgb @ jnp.asarray(luminance_weights(), dtype=jnp.float32)
 
     def fit_chunk(self, lum, views, lights, options):
         raise NotImplementedError("raw stores RGB: it fits by fit_stream (it streams the data itself)")

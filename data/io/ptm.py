@@ -36,7 +36,7 @@ an approximation, because the sRGB transfer does not commute with the polynomial
   display gamma of L is ignored (L ** 2.2 would not be a polynomial).
 * RGB: each channel is linearised about its value at normal incidence ``e0 = a5 / 255`` by the factor
   ``g = srgb_decode(e0) / e0`` (``1 / 12.92`` when ``e0 <= 1e-4``), giving a luminance polynomial
-  ``coeffs = sum_c w_c g_c a_c / 255`` (``w`` = :data:`btfbench.data.colour.LUMINANCE_WEIGHTS`) and ``colour`` the
+  ``coeffs = sum_c w_c g_c a_c / 255`` (``w`` = :func:`btfbench.data.colour.luminance_weights`) and ``colour`` the
   linear chroma at normal incidence.  (LRGB is the same rule with the reference at L = 1.)
 * ``mapping="refit"`` (optional): a per-texel least-squares PTM of the linear luminance of the *displayed*
   values at the 81 UBO2003 light directions, colour = mean(RGB) / mean(Y) over them.  On tablet1.ptm the
@@ -60,7 +60,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from btfbench.data.colour import LUMINANCE_WEIGHTS, srgb_decode
+from btfbench.data.colour import luminance_weights, srgb_decode
 from btfbench.data.directions import Sampling, ubo2003
 from btfbench.data.files import atomic_write_bytes, check_readable
 from btfbench.data.fit import Fit
@@ -314,7 +314,7 @@ def _refit(ptm: PTMFile, lights: np.ndarray, chunk_rows: int = 32):
     for y0 in range(0, ptm.height, chunk_rows):
         rows = slice(y0, min(ptm.height, y0 + chunk_rows))
         lin = _display_linear(ptm, lights, rows).astype(np.float64)  # [h, W, L, 3]
-        lum = lin @ LUMINANCE_WEIGHTS  # [h, W, L]
+        lum = lin @ luminance_weights()  # [h, W, L]
         c = lum @ pinv.T
         coeffs[rows] = c
         sq += float(np.sum((c @ design.T - lum) ** 2))
@@ -363,7 +363,7 @@ def load_ptm(path, mapping: str = "reference", refit_lights=None):
         record["refit_rms_luminance"] = rms
     elif mapping == "reference":
         a = ptm.coefficients() / 255.0  # [C, H, W, 6], display units: 1 = full scale
-        w = LUMINANCE_WEIGHTS
+        w = luminance_weights()
         if ptm.rgb is not None:
             rho = srgb_decode(ptm.rgb / 255.0)  # [H, W, 3] linear albedo
             coeffs = a[0] * (rho @ w)[..., None]
