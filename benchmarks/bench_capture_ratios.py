@@ -1,15 +1,15 @@
-"""Table 1's ratios to PTM on a synthetic material, clean and through measured-like captures with sub-texel misregistration.
+"""Table 1's ratios to PTM on a synthetic material, clean and through measured-like captures with misregistration.
 
 Renders ``--material`` once (clean), then applies the measured-like capture
 (:mod:`btfbench.data.synthetic.measured`: sensor noise, clipping, misregistration, 8-bit sRGB JPEG) with each
 ``--registration`` length (texels) per view (one shift per view, shared by its lights) and per image (one shift
 per view and light, as when every (view, light) image is rectified on its own), fits Lafortune (2 lobes), PTM and
-k-lobe (k = 2) to each (``max_iter`` 50, as the Table 1 configs) and prints each model's mean |dY| against the data
-it was fitted to, klobe/PTM and Lafortune/PTM beside the paper's range on real cloth, and the mean |dY| the capture
-adds to the clean data.  A per-view error can be absorbed by the per-view models (PTM, k-lobe: one fit per view);
-a per-image one cannot be absorbed by any of them.
+k-lobe (k = 2 fixed, the paper's) to each (``max_iter`` 50, as the Table 1 configs) and prints each model's mean
+|dY| against the data it was fitted to, klobe/PTM and Lafortune/PTM beside the paper's range on real cloth, and
+the mean |dY| the capture adds to the clean data.  A per-view error can be absorbed by the per-view models (PTM,
+k-lobe: one fit per view); a per-image one cannot be absorbed by any of them.
 
-    python benchmarks/bench_capture_ratios.py --material yarn_twill --texels 16 --spp 64 --registration 0.5,1
+    python benchmarks/bench_capture_ratios.py --material yarn_twill --texels 16 --spp 64 --registration 0.5,0.75,1
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from btfbench.fitting.options import FitOptions, LMOptions  # noqa: E402
 from btfbench.models.registry import get_model  # noqa: E402
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
-MODELS = (("lafortune", {"lobes": 2}), ("ptm", {}), ("klobe", {"lobes": 2}))
+MODELS = (("lafortune", {"lobes": 2}), ("ptm", {}), ("klobe", {"lobes": 2, "select": "fixed"}))
 
 
 def _paper_range() -> str:

@@ -2,9 +2,9 @@
 
 Renders ``--material`` twice with the same seed and spp: with the path tracer's default depth (interreflection
 between and inside the translucent yarns) and with ``max_depth = 1`` (direct light with shadows only), fits
-Lafortune (2 lobes), PTM and k-lobe (k = 2) to each (``max_iter`` 50, as the Table 1 configs) and prints each
-model's mean |dY|, the change, and the two ratios to PTM.  The mean |dY| between the two renderings says how
-much light the bounces add.
+Lafortune (2 lobes), PTM and k-lobe (k = 2 fixed, the paper's) to each (``max_iter`` 50, as the Table 1 configs)
+and prints each model's mean |dY|, the change, and the two ratios to PTM.  The mean |dY| between the two
+renderings says how much light the bounces add.
 
     python benchmarks/bench_interreflection.py --material yarn_twill --texels 16 --spp 64
 """
@@ -25,7 +25,7 @@ from btfbench.data.colour import luminance  # noqa: E402
 from btfbench.data.synthetic import PATH_TRACED_MATERIALS, generate  # noqa: E402
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
 
-MODELS = (("lafortune", {"lobes": 2}), ("ptm", {}), ("klobe", {"lobes": 2}))
+MODELS = (("lafortune", {"lobes": 2}), ("ptm", {}), ("klobe", {"lobes": 2, "select": "fixed"}))
 
 
 def main() -> None:
