@@ -66,7 +66,9 @@ def _table1_findings(t1: Table1Result) -> list[str]:
                      f"{_f(paper['ptm'] / paper['klobe(lobes=2)'], '.2f')}x and "
                      f"{_f(paper['lafortune(lobes=2)'] / paper['klobe(lobes=2)'], '.2f')}x); our material is a "
                      f"synthetic stand-in, so only orderings and ratios are comparable, not absolute values.")
-        ks = sorted((int(m.split("=")[1].rstrip(")")), e) for m, e in err.items() if m.startswith("klobe(lobes="))
+        # the paper's fixed k only (klobe(lobes=K)); a per-field choice (select=cv) or other options are not a k
+        ks = sorted((int(m[len("klobe(lobes="):-1]), e) for m, e in err.items()
+                    if m.startswith("klobe(lobes=") and m.endswith(")") and m[len("klobe(lobes="):-1].isdigit())
         if len(ks) > 1:
             mono = all(b[1] <= a[1] + 1e-9 for a, b in zip(ks, ks[1:]))
             text += (" klobe error by lobe count: " + ", ".join(f"k={k}: {_f(e)}" for k, e in ks)
