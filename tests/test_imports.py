@@ -21,7 +21,10 @@ from __future__ import annotations
 
 import ast
 import functools
+import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -304,3 +307,15 @@ def test_an_import_that_would_close_a_circle_may_stay():
     extra = {"btfbench.data.fake_a": "import btfbench.data.fake_b\n",
              "btfbench.data.fake_b": "def f():\n    import btfbench.data.fake_a\n"}
     assert _package(extra).problems("btfbench.data.fake_b") == []
+
+
+def test_the_data_core_and_the_fit_driver_import_light():
+    """``import btfbench.data.io`` (every loader) and the fit driver load none of the heavy libraries: colour-science
+    comes with the first colour conversion, jax with the first model."""
+    code = ("import json, sys\n"
+            "import btfbench.data.io, btfbench.fitting.driver\n"
+            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    loaded = set(json.loads(proc.stdout.strip().splitlines()[-1]))
+    assert sorted(loaded & HEAVY) == []
