@@ -9,7 +9,7 @@ import contextlib
 from btfbench.cli.checks import int_range, scheduler_address
 from btfbench.cli.jaxcache import enable_compilation_cache
 
-# btfbench.fitting.distributed (dask, jax) and tqdm are imported inside the functions that need them:
+# btfbench.fitting.distributed (numpy) and tqdm are imported inside the functions that need them:
 # `btfbench run --help` imports neither.
 
 __all__ = ["add_cluster_arguments", "cluster_client", "task_bar"]
