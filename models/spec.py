@@ -18,9 +18,11 @@ This module imports nothing beyond the standard library.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import numbers
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 __all__ = ["BUILTIN", "KINDS", "PRECISIONS", "FLOAT_PRECISIONS", "ModelSpec", "Option", "builtin_specs", "spec_from_class"]
@@ -222,8 +224,6 @@ class ModelSpec:
     def shader_file(self):
         """The GLSL hook as a path (or Traversable): a built-in's resolved inside the btfbench package."""
         if self.shader is None or isinstance(self.shader, str) and not self.shader.startswith("/"):
-            from pathlib import Path
-
             return Path(__file__).resolve().parent.parent / (self.shader or f"gpu/shaders/models/{self.id}.glsl")
         return self.shader
 
@@ -244,8 +244,6 @@ def spec_from_class(cls: type) -> ModelSpec:
     """A spec read from a model class that has none (a plugin class registered as ``module:Class``): its
     dataclass fields as options (kind from the annotation where it is a plain ``int`` / ``float`` / ``bool`` /
     ``str``, else from the default; no ranges: the class checks its own values)."""
-    import dataclasses
-
     options = []
     for f in dataclasses.fields(cls) if dataclasses.is_dataclass(cls) else ():
         annotation = f.type if not isinstance(f.type, str) else f.type.split("|")[0].strip()

@@ -56,7 +56,7 @@ PENDING = frozenset({
     "btfbench.experiments.imageeval.metrics", "btfbench.experiments.imageeval.protocol",
     "btfbench.experiments.imageeval.results", "btfbench.experiments.imageeval.truth",
     "btfbench.experiments.ratedistortion", "btfbench.experiments.rd_study",
-    "btfbench.models.neural", "btfbench.models.neural_train", "btfbench.models.spec",
+    "btfbench.models.neural", "btfbench.models.neural_train",
 })
 
 
