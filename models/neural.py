@@ -23,8 +23,9 @@ Decisions (and why):
   not from how they store chroma.  An RGB head would only change the last layer (3 outputs), but it would
   also make the neural column the only one whose colour varies with direction.
 * **Decoder size.**  Two hidden layers of 32 ReLU units (``layers = 2``, ``hidden = 32``, ``latent = 8``): 1,569
-  floats (6.3 KB) of which the latent rows of ``w0`` are folded by the GLSL hook into a per-pixel constant in
-  ``model_load``, leaving 6 + 32 + 1 rows per light.  A wider or deeper decoder fits the synthetic fabrics only
+  floats (6.3 KB) of which the latent rows of ``w0`` are folded by the GLSL hook into a constant per texel tap in
+  ``model_load``, leaving 6 + 32 + 1 rows per light; the hook runs the decoder as straight-line code with the
+  weights as literals (:mod:`btfbench.models.neural_glsl`) up to a size, from a texture beyond it.  A wider or deeper decoder fits the synthetic fabrics only
   slightly better and is slower to train and to render; softplus and SiLU fitted worse than ReLU, which is also
   exact to evaluate in GLSL and numpy alike.
 * **Optimiser.**  optax Adam (``optax.scale_by_adam``: b1 0.9, b2 0.999, eps 1e-8; the step is
