@@ -58,6 +58,12 @@ _A1, _B1 = (F(1.0), F(1.0), F(34.1)), (F(0.0047), F(0.0053), F(0.04))
 _A2, _B2 = (F(0.0), F(0.0), F(13.5)), (F(1.0e-5), F(1.0e-5), F(0.025))
 
 
+def _clamp01(v):
+    """``min(max(v, 0), 1)`` as the package evaluates it (``x > y ? x : y``): NaN becomes 0."""
+    v = np.where(v > F(0.0), v, F(0.0))
+    return np.where(v > F(1.0), F(1.0), v).astype(F, copy=False)
+
+
 def _mat(m, c0, c1, c2):
     """``m @ (c0, c1, c2)`` channel by channel, float32, summed left to right as the package does."""
     return tuple(m[i][0] * c0 + m[i][1] * c1 + m[i][2] * c2 for i in range(3))
@@ -162,7 +168,7 @@ def _prepare(linear, k: _Kernels):
     fy_, fcx, fcz = sep(big_y, k_y), sep(cx, k_cx), sep(cz, k_cz1) + sep(cz, k_cz2)
     yn = (fy_ + F(16.0)) / F(116.0)
     x, y, z = (yn + fcx / F(500.0)) * _ILLUM[0], yn * _ILLUM[1], (yn - fcz / F(200.0)) * _ILLUM[2]
-    rgb = [np.clip(c, F(0.0), F(1.0)) for c in _mat(_XYZ_TO_RGB, x, y, z)]
+    rgb = [_clamp01(c) for c in _mat(_XYZ_TO_RGB, x, y, z)]
     x, y, z = _mat(_RGB_TO_XYZ, *rgb)
     fx, fy, fz = _lab_f(x * _INV_ILLUM[0]), _lab_f(y * _INV_ILLUM[1]), _lab_f(z * _INV_ILLUM[2])
     lum = F(116.0) * fy - F(16.0)
@@ -249,8 +255,9 @@ class FlipReference:
     def _ldr(self, img):
         """The linear [0, 1] images FLIP compares: ``[H, W, 3]`` (LDR) or ``[E, H, W, 3]`` (HDR, one per exposure)."""
         if not self.hdr:
-            return np.clip(_srgb_to_linear(img), F(0.0), F(1.0))
-        return np.clip(_aces(img[None] * self._scales[:, None, None, None]), F(0.0), F(1.0))
+            return _clamp01(_srgb_to_linear(img))
+        with np.errstate(over="ignore", invalid="ignore"):     # inf / inf -> NaN -> 0, as the package clamps it
+            return _clamp01(_aces(img[None] * self._scales[:, None, None, None]))
 
     def error_map(self, test) -> np.ndarray:
         """The FLIP error map ``[H, W]`` float32 in [0, 1] of ``test`` (same shape and encoding as the reference)."""

@@ -8,7 +8,12 @@ mask ``[S, S]`` and the material's exposure (:func:`btfbench.experiments.imageev
                 package's default viewing condition), mean of the error map over the covered pixels; 0 = identical,
                 1 = maximal.
 ``flip_hdr``    HDR-FLIP of the exposure-scaled linear frames (the package's exposure range, computed from the
-                truth, ACES tone mapper), the same mean; only where the data are HDR (else NaN).
+                truth, ACES tone mapper), the same mean; only where the data are HDR (else NaN; NaN also for a
+                black truth frame, which has no exposure range).
+
+Both FLIP maps are the package's, computed by :mod:`btfbench.experiments.imageeval.flip` (the package's algorithm
+in numpy, each truth frame's half once for every model and exposure; equal within float32 rounding) unless a
+``backend="flip-evaluator"`` asks for the package itself.
 ``ssim``        SSIM (scikit-image ``structural_similarity``, 7 x 7 uniform window, data range 1, K1 0.01,
                 K2 0.03) of the sRGB-encoded luminance ``srgb_encode(clip(exposure Y, 0, 1))``, mean of its map over
                 the covered pixels; 1 = identical.  Frames smaller than 7 pixels use the largest odd window that fits;

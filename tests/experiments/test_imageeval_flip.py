@@ -102,6 +102,16 @@ def test_frame_scorer_equals_the_package_backend_on_every_metric():
         assert one == a                                                # the one-pair function is the scorer
 
 
+def test_overflowing_test_pixels_clamp_as_in_the_package():
+    ref = _scene(24).astype(np.float32)
+    test = ref.copy()
+    test[5, 5] = np.finfo(np.float32).max                       # exposed to inf: ACES gives NaN, clamped to 0
+    test[10, 10, 1] = 1e30
+    mine = FlipReference(ref, hdr=True, ppd=FLIP_PPD).error_map(test)
+    theirs, _ = _package(ref, test, True)
+    assert np.isfinite(mine).all() and float(np.abs(mine - theirs).max()) <= MAP_ATOL
+
+
 def test_black_truth_has_no_hdr_flip_and_no_exposure_range():
     truth = np.zeros((16, 16, 3))
     test = np.full((16, 16, 3), 0.2)
