@@ -238,7 +238,7 @@ def test_measured_frames_are_heldout_pairs_and_truth_is_the_measured_image():
 def test_corduroy_raw_above_zero_and_klobe_below_lafortune(corduroy):
     from btfbench.fitting.driver import fit_btf
 
-    fits = [raw_fit_from_btf(corduroy), fit_btf(get_model("klobe", lobes=2), corduroy),
+    fits = [raw_fit_from_btf(corduroy), fit_btf(get_model("klobe", lobes=2, select="fixed"), corduroy),
             fit_btf(get_model("lafortune", lobes=2), corduroy)]
     result = evaluate(corduroy, fits, frames=4, size=32, device="cpu")
     flip = dict(zip(result.summary.model, result.summary.flip_mean))

@@ -122,13 +122,13 @@ def test_a_one_tile_klobe_fit_solves_its_batches_on_the_lent_threads(material, m
 
     monkeypatch.setattr(klobe_fit, "_fit_batch", spy)
     lm = LMOptions(max_iter=30)
-    one = fit_btf(get_model("klobe", lobes=2), material, FitOptions(lm=lm, threads=1))
+    one = fit_btf(get_model("klobe", lobes=2, select="fixed"), material, FitOptions(lm=lm, threads=1))
     assert one.record["fit_threads"] == 1 and one.record["lent_threads"] == 1
     assert seen == {threading.current_thread().name}
     seen.clear()
     memo = StageMemo()
-    fit_btf(get_model("klobe", lobes=1), material, FitOptions(lm=lm, threads=2), memo=memo)
-    two = fit_btf(get_model("klobe", lobes=2), material, FitOptions(lm=lm, threads=2), memo=memo)
+    fit_btf(get_model("klobe", lobes=1, select="fixed"), material, FitOptions(lm=lm, threads=2), memo=memo)
+    two = fit_btf(get_model("klobe", lobes=2, select="fixed"), material, FitOptions(lm=lm, threads=2), memo=memo)
     assert two.record["fit_threads"] == 1 and two.record["lent_threads"] == 2
     assert len(seen) == 2 and all(name.startswith("btfbench-batch") for name in seen)
     assert [s["label"] for s in two.record["continued_from"]] == ["klobe(lobes=1)"]  # the session reached them
