@@ -12,6 +12,7 @@ for the metrics.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,10 @@ from btfbench.experiments.imageeval.truth import SyntheticTruth, measured_truth,
 
 __all__ = ["EvaluationResult", "evaluate", "check_fit", "training_data", "fit_for_protocol", "split_record",
            "model_label", "frames_of", "FIT_COMMAND"]
+
+#: Truth frames scored side by side, one thread each (scipy's filters and numpy's array work release the GIL, so
+#: two threads use two cores); the values do not depend on it.
+METRIC_THREADS = 2
 
 #: The command line that fits a model the way the protocol needs (named in refusals).
 FIT_COMMAND = "btfbench fit DATA --model ID --holdout eval"
@@ -235,6 +240,12 @@ def _unique_labels(fits, labels) -> list[str]:
     return out
 
 
+def _score_frame(truth, mask, tests, exposure: float, hdr: bool) -> list[tuple[dict, np.ndarray]]:
+    """:meth:`FrameScorer.score` of every test frame against one truth frame (the truth's side computed once)."""
+    scorer = FrameScorer(truth, mask, exposure, hdr=hdr)
+    return [scorer.score(test) for test in tests]
+
+
 def _bytes_per_texel(fit) -> float:
     from btfbench.models.registry import model_of
 
@@ -291,11 +302,14 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
         renderers.release()
     t2 = time.perf_counter()
     scored = {label: [] for label in labels}
-    for j, (f, truth, mask) in enumerate(zip(frame_list, truths, masks)):
-        scorer = FrameScorer(truth, mask, exposure, hdr=hdr)       # the truth's side once, for every model
-        for label in labels:
-            scored[label].append(scorer.score(renders[label][j]))
-        say(f"scored frame {f.index} ({f.scene})")
+    jobs = [(truth, mask, [renders[label][j] for label in labels]) for j, (truth, mask) in enumerate(zip(truths, masks))]
+    with ThreadPoolExecutor(max_workers=max(1, min(METRIC_THREADS, len(jobs))),
+                            thread_name_prefix="btfbench-metrics") as pool:
+        done = pool.map(lambda job: _score_frame(*job, exposure=exposure, hdr=hdr), jobs)
+        for f, per_model in zip(frame_list, done):
+            for label, value in zip(labels, per_model):
+                scored[label].append(value)
+            say(f"scored frame {f.index} ({f.scene})")
     rows, flip_maps = [], {}
     for label in labels:
         flip_maps[label] = [fmap for _, fmap in scored[label]]

@@ -124,3 +124,21 @@ def test_unknown_backend_and_shape_mismatch_are_refused():
         FrameScorer(np.zeros((8, 8, 3)), np.ones((8, 8), bool), 1.0, backend="gpu")
     with pytest.raises(ValueError, match="differs from the reference"):
         FlipReference(np.zeros((8, 8, 3))).error_map(np.zeros((8, 9, 3)))
+
+
+def test_metric_threads_do_not_change_the_values(monkeypatch):
+    import importlib
+
+    from btfbench.data.synthetic import generate
+    from btfbench.experiments.imageeval import evaluate
+    from btfbench.gpu.render import raw_fit_from_btf
+
+    module = importlib.import_module("btfbench.experiments.imageeval.evaluate")
+    btf = generate("flat", 8, seed=0)
+    fits = [raw_fit_from_btf(btf)]
+    tables = []
+    for threads in (1, 2):
+        monkeypatch.setattr(module, "METRIC_THREADS", threads)
+        result = evaluate(btf, fits, frames=4, size=16, device="cpu")
+        tables.append(result.per_frame)
+    assert tables[0].equals(tables[1]) and len(tables[0]) == 4
