@@ -222,6 +222,8 @@ def run(args) -> int:
         raise FileNotFoundError(f"{args.data}: does not exist")
     out = check_output(args.output, inputs=[args.data], force=args.force, replaces="fit")
     model = model_from_args(args)
+    if args.holdout == EVAL_SPLIT and (args.workers is not None or args.scheduler is not None):
+        raise ValueError("--holdout eval fits in this process: not with --workers or --scheduler")
     btf = open_data(args.data, verify=not args.no_verify, allow_subset=args.allow_subset)
     lm_kwargs = {}
     if args.max_iter is not None:
@@ -236,8 +238,6 @@ def run(args) -> int:
         lm_kwargs["solver"] = args.solver
     full, split = btf, None
     if args.holdout == EVAL_SPLIT:
-        if args.workers is not None or args.scheduler is not None:
-            raise ValueError("--holdout eval fits in this process: not with --workers or --scheduler")
         from btfbench.experiments.imageeval import split_record, training_data
 
         btf, light_mask = training_data(full)
