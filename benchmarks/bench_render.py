@@ -6,8 +6,10 @@
 Renders the sphere (or ``--scene``) filling most of the frame with random parameters of each model
 (:func:`btfbench.models.testing.random_fit`; the cost does not depend on the values), ``--lights`` directional lights, the view/light cube maps at
 ``--cube`` texels per face.  Timing: ``--warmup`` frames first (shader compilation, texture upload), then
-``--frames`` draws followed by one glFinish; ms/frame = elapsed / frames.  Prints one line per
-(model, dtype) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
+``--frames`` draws followed by one glFinish; ms/frame = elapsed / frames; with ``--repeat R`` every
+(model, dtype, filter) is timed in R rounds over all of them in turn and ms/frame is its fastest round (each
+round's time is listed), which keeps a change of the machine's load from falling on one model only.  Prints one
+line per (model, dtype, filter) with ms/frame, frames/s and the texture memory in bytes.  On a machine shared with other jobs
 (llvmpipe renders on the CPU) the numbers are noisy; run it twice, and compare with the ``bare-klobe``
 calibration line of the same run.  ``--scene plane`` (the full frame at one view: coherent fetches) runs
 faster per frame on llvmpipe than the sphere (view ids and texture layers change from pixel to pixel).
@@ -22,7 +24,7 @@ on the hook's default path (the decoder written out with its weights as literals
 of decoders too large to write out), unless ``--no-neural-loops``; its frames are compared with the CPU reference
 (:func:`btfbench.gpu.reference.shade`, float64) and with each other (max absolute difference).
 
-    python benchmarks/bench_render.py --size 256 --models klobe,neural --dtypes f32 --filter nearest,bilinear
+    python benchmarks/bench_render.py --size 256 --models klobe,neural --dtypes f32 --filter nearest,bilinear --repeat 3
 """
 
 from __future__ import annotations
@@ -140,6 +142,8 @@ def main(argv=None) -> int:
     p.add_argument("--cube", type=int, default=128, help="cube-map texels per face")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--repeat", type=int, default=1,
+                   help="timing rounds over every (model, dtype, filter) in turn; ms/frame is the fastest round")
     p.add_argument("--filter", default="nearest",
                    help="texel filter(s), comma separated: nearest (one texel per pixel, the paper's lookup; the "
                         "default) or bilinear (the model evaluated at 4 texels per pixel and blended)")
@@ -158,7 +162,7 @@ def main(argv=None) -> int:
           f"{' and '.join(filters)} texels")
     camera = Camera(50.0, 30.0, distance=2.9)   # the sphere covers ~ 70 % of a square frame
     lights = [Light.directional(30.0 + 10 * i, 40.0 * i) for i in range(a.lights)]
-    columns = ["model", "dtype", "filter", "texels", "ms/frame", "fps", "vs klobe", "texture bytes"]
+    columns = ["model", "dtype", "filter", "texels", "ms/frame", "fps", "vs klobe", "texture bytes", "rounds (ms)"]
     print(f"{'model':<16}{'dtype':<7}{'filter':<10}{'texels':>7}{'ms/frame':>10}{'fps':>9}{'vs klobe':>10}"
           f"{'texture bytes':>16}")
     rows = []
@@ -167,11 +171,11 @@ def main(argv=None) -> int:
         sec = bench_bare(r, a.scene, camera, size, a.frames, a.warmup)
         print(f"{'bare-klobe(k=2)':<16}{'f16':<7}{'nearest':<10}{a.texels:>7}{sec * 1e3:>10.2f}{1.0 / sec:>9.1f}"
               f"{'':>10}{'(calibration)':>16}")
-        rows.append(["bare-klobe(k=2)", "f16", "nearest", a.texels, sec * 1e3, 1.0 / sec, None, None])
+        rows.append(["bare-klobe(k=2)", "f16", "nearest", a.texels, sec * 1e3, 1.0 / sec, None, None, None])
         r.release()
     # klobe first: the ratios of the other models are to its time in the same dtype and filter
     order = (["klobe"] if "klobe" in models else []) + [m for m in models if m != "klobe"]
-    klobe_ms = {}
+    entries = []                    # (name, model id, dtype, filter, texels, renderer)
     frames, references = {}, {}     # neural's frames per path, the CPU reference's (gpu/reference.py)
     for model_id in order:
         texels = a.raw_texels if model_id == "raw" else a.texels
@@ -186,21 +190,27 @@ def main(argv=None) -> int:
                 for filter in filters:
                     with paths():
                         r = GLRenderer(fit, dtype=dtype, cube_resolution=a.cube)
-                    sec = r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup, filter=filter)
-                    ms = sec * 1e3
-                    if model_id == "klobe":
-                        klobe_ms[dtype, filter] = ms
-                    ratio = ms / klobe_ms[dtype, filter] if (dtype, filter) in klobe_ms else None
-                    shown = "" if ratio is None else f"{ratio:.2f}x"
-                    print(f"{name:<16}{dtype:<7}{filter:<10}{texels:>7}{ms:>10.2f}{1.0 / sec:>9.1f}{shown:>10}"
-                          f"{r.texture_bytes:>16,}", flush=True)
-                    rows.append([name, dtype, filter, texels, ms, 1.0 / sec, ratio, r.texture_bytes])
+                    entries.append((name, model_id, dtype, filter, texels, r))
                     if model_id == "neural":
                         frames[name, dtype, filter] = r.render(a.scene, camera, lights, size, filter=filter)[0]
                         if name == label:
                             references[dtype, filter] = shade(fit, r.gbuffer(a.scene, camera, size), camera, lights,
                                                               dtype=dtype, cube_resolution=a.cube, filter=filter)
-                    r.release()
+    # rounds over every entry in turn, so that a change of the machine's load reaches all of them alike
+    times = [[] for _ in entries]
+    for _ in range(a.repeat):
+        for e, (_, _, _, filter, _, r) in enumerate(entries):
+            times[e].append(1e3 * r.time_frames(a.scene, camera, lights, size, a.frames, a.warmup, filter=filter))
+    klobe_ms = {(dtype, filter): min(t) for (_, m, dtype, filter, _, _), t in zip(entries, times) if m == "klobe"}
+    for (name, _, dtype, filter, texels, r), t in zip(entries, times):
+        ms = min(t)
+        ratio = ms / klobe_ms[dtype, filter] if (dtype, filter) in klobe_ms else None
+        shown = "" if ratio is None else f"{ratio:.2f}x"
+        rounds = ", ".join(f"{x:.1f}" for x in t)
+        print(f"{name:<16}{dtype:<7}{filter:<10}{texels:>7}{ms:>10.2f}{1e3 / ms:>9.1f}{shown:>10}"
+              f"{r.texture_bytes:>16,}  {rounds if a.repeat > 1 else ''}", flush=True)
+        rows.append([name, dtype, filter, texels, ms, 1e3 / ms, ratio, r.texture_bytes, rounds])
+        r.release()
     for (dtype, filter), ref in references.items():
         written = frames["neural", dtype, filter]
         line = (f"neural {dtype} {filter}: max |GL - CPU reference| {np.abs(written - ref).max():.2e} "
@@ -209,8 +219,8 @@ def main(argv=None) -> int:
             line += f"; max |written - loops| {np.abs(written - frames['neural[loops]', dtype, filter]).max():.2e}"
         print(line)
     print(f"load average now {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
-    harness.table(f"frame time, {size[0]}x{size[1]} {a.scene}; vs klobe = ms / klobe(k={a.lobes})'s ms of the "
-                  f"same dtype and filter in this run", columns, rows)
+    harness.table(f"frame time, {size[0]}x{size[1]} {a.scene}; ms/frame: the fastest of {a.repeat} round(s); vs klobe "
+                  f"= ms / klobe(k={a.lobes})'s ms of the same dtype and filter in this run", columns, rows)
     return 0
 
 
