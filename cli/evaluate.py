@@ -9,7 +9,9 @@ one JSON object instead.
 Each FIT is what ``btfbench render`` takes: a fit folder, a ``.ptm`` file, or a data source, which evaluates as
 the ``raw`` model (the data themselves, interpolated between measured views; of the training views and lights
 where DATA is measured, so that the held-out frames stay unseen).  A fit of another BTF is refused before any
-rendering.
+rendering.  On measured data every fit must be made on the protocol's training split
+(``btfbench fit DATA --model ID --holdout eval``); a fit that saw a held-out view or light is refused, one line
+naming it.
 
 ``--out DIR`` writes, atomically, the per-frame metrics (CSV and JSON), the summary, one result file per model
 (``results/*.json``, the input of ``btfbench leaderboard``), the frames' scene and directions (``frames.json``)
