@@ -52,11 +52,8 @@ _BY_SUBMODULE = frozenset({"scipy", "skimage", "matplotlib"})
 #: sake, and a module that already keeps the rule is refused here (:func:`test_pending_modules_still_break_it`).
 PENDING = frozenset({
     "btfbench.cli.evaluate", "btfbench.cli.fit",
-    "btfbench.experiments.imageeval.evaluate", "btfbench.experiments.imageeval.leaderboard",
-    "btfbench.experiments.imageeval.metrics", "btfbench.experiments.imageeval.protocol",
-    "btfbench.experiments.imageeval.results", "btfbench.experiments.imageeval.truth",
+    "btfbench.experiments.imageeval.evaluate", "btfbench.experiments.imageeval.truth",
     "btfbench.experiments.ratedistortion", "btfbench.experiments.rd_study",
-    "btfbench.models.neural", "btfbench.models.neural_train",
 })
 
 

@@ -10,6 +10,7 @@ per result file.
 
 from __future__ import annotations
 
+from html import escape
 from pathlib import Path
 
 from btfbench.experiments.imageeval.results import load_result, read_record
@@ -137,8 +138,6 @@ def render_markdown(tables) -> str:
 
 def render_html(tables) -> str:
     """The tables as one self-contained HTML page."""
-    from html import escape
-
     parts = ["<!DOCTYPE html>", "<html><head><meta charset=\"utf-8\"><title>btfbench leaderboard</title>",
              "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}td:first-child,th:first-child"

@@ -27,11 +27,18 @@ in numpy, each truth frame's half once for every model and exposure; equal withi
 
 from __future__ import annotations
 
+import contextlib
+import os
+
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from btfbench.data.colour import delta_e2000, luminance, srgb_encode
 from btfbench.experiments.imageeval.flip import FlipReference
 from btfbench.experiments.imageeval.protocol import tone_map
+
+# flip_evaluator (only the "flip-evaluator" backend) and skimage (only ssim) are imported inside the functions
+# that use them: `import btfbench.experiments.imageeval.metrics` loads neither.
 
 __all__ = ["METRICS", "LOWER_IS_BETTER", "frame_metrics", "FrameScorer", "flip_map", "FLIP_PPD", "FLIP_BACKENDS"]
 
@@ -54,13 +61,8 @@ FLIP_THREADS = 1
 
 def _flip_threads():
     """The thread limit the ``flip-evaluator`` backend runs under (a context manager)."""
-    import contextlib
-    import os
-
     if os.environ.get("OMP_NUM_THREADS"):
         return contextlib.nullcontext()
-    from threadpoolctl import threadpool_limits
-
     return threadpool_limits(limits=FLIP_THREADS, user_api="openmp")
 
 

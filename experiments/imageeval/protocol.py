@@ -30,6 +30,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from btfbench.data.colour import luminance, srgb_encode
+from btfbench.gpu.scene import Camera, Light, material_tiling
+
+# btfbench.fitting.view_holdout (jax, through btfbench.fitting.evaluation) is imported inside heldout_split:
+# `import btfbench.experiments.imageeval.protocol` loads no jax.
+
 __all__ = ["PROTOCOL", "SCENES", "tiling_of", "DEFAULT_FRAMES", "DEFAULT_SIZE", "FILTER", "Frame", "frame_seed",
            "frame_set", "heldout_split", "measured_frame_set", "exposure_of", "tone_map", "EXPOSURE_PERCENTILE"]
 
@@ -80,15 +86,11 @@ class Frame:
     @property
     def camera(self):
         """The :class:`btfbench.gpu.scene.Camera` of this frame."""
-        from btfbench.gpu.scene import Camera
-
         return Camera(float(self.view[0]), float(self.view[1]))
 
     @property
     def lights(self):
         """``[Light]``: the frame's one directional light, unit irradiance at normal incidence."""
-        from btfbench.gpu.scene import Light
-
         return [Light.directional(float(self.light[0]), float(self.light[1]))]
 
 
@@ -102,8 +104,6 @@ def _check(n: int, size: int) -> None:
 def tiling_of(scene: str, texels: tuple[int, int]) -> tuple[float, float]:
     """``(along u, along v)`` repetitions of an ``(H, W)`` sample on ``scene``
     (:func:`btfbench.gpu.scene.material_tiling`: ``(1, 1)`` on the plane)."""
-    from btfbench.gpu.scene import material_tiling
-
     return tuple(float(t) for t in material_tiling(scene, (int(texels[0]), int(texels[1]))))
 
 
@@ -198,8 +198,6 @@ def measured_frame_set(data_hash: str, view_sampling, light_sampling, n: int = D
 def exposure_of(truths, masks) -> float:
     """The material's exposure: ``1 / p99`` of the linear luminance of the truth frames ``[S, S, 3]`` over their
     covered pixels (``masks`` ``[S, S]`` bool); 1 when nothing is lit."""
-    from btfbench.data.colour import luminance
-
     values = [luminance(t[m]) for t, m in zip(truths, masks) if m.any()]
     if not values:
         return 1.0
@@ -209,7 +207,5 @@ def exposure_of(truths, masks) -> float:
 
 def tone_map(rgb, exposure: float) -> np.ndarray:
     """sRGB-encoded ``[S, S, 3]`` float32 in [0, 1]: ``srgb_encode(clip(exposure * rgb, 0, 1))``."""
-    from btfbench.data.colour import srgb_encode
-
     lin = np.clip(np.nan_to_num(np.asarray(rgb, np.float64) * exposure, nan=0.0), 0.0, 1.0)
     return np.asarray(srgb_encode(lin), np.float32)

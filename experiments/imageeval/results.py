@@ -34,13 +34,20 @@ from __future__ import annotations
 import json
 import platform
 import re
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from btfbench.data.errors import BTFFormatError
+from btfbench.data.files import atomic_folder, json_safe, write_marker
+from btfbench.data.provenance import code_version
 from btfbench.experiments.imageeval.metrics import METRICS
 from btfbench.experiments.imageeval.protocol import PROTOCOL, tone_map
+from btfbench.gpu.context import get_context
+
+# matplotlib is imported inside _magma, which colours the error maps: reading and merging result files loads none.
 
 __all__ = ["RESULT_FORMAT", "RESULT_VERSION", "result_record", "load_result", "save_evaluation", "versions",
            "result_name", "slug", "read_record", "OUTPUT_KIND"]
@@ -53,10 +60,6 @@ RESULT_VERSION = 1
 
 def versions(device: str | None = None) -> dict:
     """btfbench's code version and the versions of the libraries the evaluation ran on."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    from btfbench.data.provenance import code_version
-
     out = {"btfbench": code_version(), "python": platform.python_version()}
     for dist in ("numpy", "flip-evaluator", "scikit-image", "colour-science", "moderngl"):
         try:
@@ -65,8 +68,6 @@ def versions(device: str | None = None) -> dict:
             out[dist] = None
     if device == "gl":
         try:
-            from btfbench.gpu.context import get_context
-
             out["gl_renderer"] = get_context().info.get("GL_RENDERER")
         except Exception:  # the context is optional information here, never a reason to fail
             out["gl_renderer"] = None
@@ -82,8 +83,6 @@ def slug(text: str) -> str:
 def result_record(result, label: str) -> dict:
     """The result file's object for model ``label`` of an
     :class:`~btfbench.experiments.imageeval.evaluate.EvaluationResult`."""
-    from btfbench.data.files import json_safe
-
     sub = result.per_frame[result.per_frame.model == label]
     info = result.models[label]
     metrics = {}
@@ -153,8 +152,6 @@ def load_result(path) -> dict:
 
 
 def _png(rgb_srgb, path) -> None:
-    from PIL import Image
-
     arr = np.round(np.clip(np.asarray(rgb_srgb, np.float64), 0, 1) * 255.0).astype(np.uint8)
     Image.fromarray(arr).save(path, format="PNG")
 
@@ -173,8 +170,6 @@ def _npy(array, path) -> None:
 def save_evaluation(result, out, overwrite: bool = False) -> Path:
     """Write the ``--out`` folder of ``result`` (layout in the module docstring), atomically: the folder
     appears complete or not at all.  Returns its path."""
-    from btfbench.data.files import atomic_folder, json_safe, write_marker
-
     names = {label: slug(label) for label in result.labels}
     if len(set(names.values())) != len(names):
         raise ValueError(f"model labels {sorted(names)} give the same file names; pass distinct labels")
