@@ -93,6 +93,9 @@ from btfbench.models.neural_train import (ADAM, BLOCK_STEPS, END_LR_FRACTION, _b
 from btfbench.models.registry import register
 from btfbench.models.spec import ModelSpec
 
+# optax (the optimiser, a jax library) is imported inside the training functions that use it: a fitted neural model
+# renders and scores without loading it.
+
 __all__ = ["Neural", "decode", "decoder_names", "LOSS_CURVE_POINTS"]
 
 #: At most this many points of the loss curve are stored in the fit record.

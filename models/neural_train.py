@@ -16,6 +16,9 @@ import numpy as np
 
 from btfbench.fitting.transfer import to_device
 
+# optax (the optimiser) and tqdm (the progress bar) are imported inside the functions that use them: evaluating a
+# trained decoder loads neither.
+
 __all__ = ["decode", "decoder_names", "ADAM", "END_LR_FRACTION", "BLOCK_STEPS", "EVAL_SAMPLES"]
 
 #: Adam's moment decay rates and epsilon (optax.scale_by_adam).
