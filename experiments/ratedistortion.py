@@ -22,11 +22,16 @@ the bytes of the reference for the same quality; ``-50 %``, half.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
 
 from btfbench.experiments.analysis import pareto_front
+from btfbench.models.registry import spec_of  # the specs import no model
+
+# scipy.interpolate is imported inside the functions that interpolate curves of three or more points:
+# `import btfbench.experiments.ratedistortion` loads no scipy.
 
 __all__ = ["PRECISIONS", "STORAGE_OF", "StorageBytes", "storage_bytes", "pareto_mask", "rd_hull", "bd_rate",
            "pareto_range", "knob_values", "sweep_options", "check_knobs", "COMBINES"]
@@ -153,7 +158,7 @@ def _integral(logr, q, lo, hi) -> float:
     if len(q) == 2:
         ends = np.interp([lo, hi], q, logr)  # a straight segment: its integral is exact
         return float((hi - lo) * (ends[0] + ends[1]) / 2)
-    from scipy.interpolate import PchipInterpolator  # lazy: only where curves have three or more points
+    from scipy.interpolate import PchipInterpolator
 
     return float(PchipInterpolator(q, logr).integrate(lo, hi))
 
@@ -244,8 +249,6 @@ def check_knobs(model_id: str, knobs: dict) -> dict:
     """``knobs`` (knob name -> list of values) checked against the spec of ``model_id``: every name a size knob
     of the model and every value one the knob allows.  One ``ValueError`` naming the model, the knob and the
     allowed range, e.g. ``klobe lobes: 9 is not allowed (an integer in 1..4)``."""
-    from btfbench.models.registry import spec_of  # the specs import no model
-
     spec = spec_of(model_id)
     known = ", ".join(f"{o.name} ({o.allowed()})" for o in spec.knobs) or "none"
     if not isinstance(knobs, dict):
@@ -285,8 +288,6 @@ def sweep_options(spec, base: dict | None = None, knobs: dict | None = None, com
     values = {o.name: list((knobs or {}).get(o.name, knob_values(o))) for o in spec.knobs}
     centre = {o.name: base.get(o.name, o.default) for o in spec.knobs}
     if combine == "grid":
-        import itertools
-
         combos = [dict(zip(names, vs)) for vs in itertools.product(*(values[n] for n in names))]
     else:
         combos = [dict(centre, **{n: v}) for n in names for v in values[n]] or [centre]

@@ -53,7 +53,14 @@ from btfbench.experiments.ratedistortion import (STORAGE_OF, bd_rate, pareto_mas
                                                 storage_bytes, sweep_options)
 from btfbench.experiments.services import fit_model, prefit, score_fit
 from btfbench.experiments.step_results import RateDistortionResult
+from btfbench.experiments.studies import FLIP_BUDGET, crop
 from btfbench.experiments.tables import write_table
+from btfbench.gpu.storage import stored_fit  # the fit each precision's shader sees
+from btfbench.models import get_model
+from btfbench.models.registry import spec_of
+
+# btfbench.experiments.imageeval (scipy.ndimage) is imported inside the functions that split measured data and
+# score images: `import btfbench.experiments.rd_study` loads no scipy.
 
 __all__ = ["rate_distortion", "rate_distortion_section", "QUALITIES", "REFERENCE_FAMILY", "PSNR_BUDGET_DB",
            "DEFAULTS"]
@@ -89,8 +96,6 @@ def _points(ctx: RunContext, settings: dict) -> list[ModelSpec]:
     """Every family's operating points: the spec's knob sweeps (or ``knobs``) over the non-knob options of the
     run's first model of that family (e.g. a shorter neural schedule), each knob swept around ``centre``'s value
     (else its default), in family order."""
-    from btfbench.models.registry import spec_of
-
     specs = []
     for family in settings["families"]:
         spec = spec_of(family)
@@ -121,8 +126,6 @@ def _split(btf, holdout: float):
 def _point_name(spec: ModelSpec) -> str:
     """The operating point by its family and every knob's value, e.g. ``klobe(lobes=2,select=fixed)``; ``ptm``
     for a family without knobs (the fit's other options are in its cache record)."""
-    from btfbench.models.registry import spec_of
-
     knobs = ",".join(f"{o.name}={spec.options.get(o.name, o.default)}" for o in spec_of(spec.id).knobs)
     return f"{spec.id}({knobs})" if knobs else spec.id
 
@@ -148,10 +151,6 @@ def _image_scores(ctx: RunContext, mname: str, btf, stored, keys, labels, settin
 
 
 def _material_rows(ctx: RunContext, mname: str, btf, specs, settings, device) -> list[dict]:
-    from btfbench.gpu.storage import stored_fit  # lazy: the GL layer; the fit each precision's shader sees
-    from btfbench.models import get_model  # lazy: the models import jax
-    from btfbench.models.registry import spec_of
-
     train, fitted, held = _split(btf, float(settings["holdout"]))
     tag = "rate_distortion"
     prefit(ctx, [(train, spec, fitted, tag) for spec in specs])
@@ -302,8 +301,6 @@ def rate_distortion(ctx: RunContext) -> RateDistortionResult:
     if settings is None:
         return RateDistortionResult(table=None, bd_rate=None, budget=None,
                                     note="not configured (no [rate_distortion] section)")
-    from btfbench.experiments.studies import FLIP_BUDGET, crop
-
     device = _device(settings["device"])
     specs = _points(ctx, settings)
     rows = []

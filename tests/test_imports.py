@@ -53,7 +53,6 @@ _BY_SUBMODULE = frozenset({"scipy", "skimage", "matplotlib"})
 PENDING = frozenset({
     "btfbench.cli.evaluate", "btfbench.cli.fit",
     "btfbench.experiments.imageeval.evaluate", "btfbench.experiments.imageeval.truth",
-    "btfbench.experiments.ratedistortion", "btfbench.experiments.rd_study",
 })
 
 
