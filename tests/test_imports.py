@@ -52,7 +52,6 @@ _BY_SUBMODULE = frozenset({"scipy", "skimage", "matplotlib"})
 #: sake, and a module that already keeps the rule is refused here (:func:`test_pending_modules_still_break_it`).
 PENDING = frozenset({
     "btfbench.cli.evaluate", "btfbench.cli.fit",
-    "btfbench.experiments.imageeval.evaluate", "btfbench.experiments.imageeval.truth",
 })
 
 

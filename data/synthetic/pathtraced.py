@@ -29,7 +29,7 @@ from btfbench.data.synthetic.pathtrace import PathSettings, PathTracer
 from btfbench.data.synthetic.yarns import yarn_geometry
 
 __all__ = ["PATH_TRACED_MATERIALS", "YARN_OF", "DEFAULT_SPP", "path_settings", "prepare_pathtraced", "cache_path",
-           "renderer_hash"]
+           "renderer_hash", "geometry_hash"]
 
 #: Material name -> yarn geometry (:data:`btfbench.data.synthetic.yarns.YARN_MATERIALS`).
 YARN_OF = {"yarn_twill": "twill", "yarn_plain": "plain", "yarn_knit": "knit"}
@@ -62,7 +62,9 @@ def renderer_hash() -> str:
     return h.hexdigest()[:16]
 
 
-def _geometry_hash(geo) -> str:
+def geometry_hash(geo) -> str:
+    """SHA-256 (16 hex digits) of a :class:`~btfbench.data.synthetic.pathtrace.TileGeometry`'s vertices and faces
+    (recorded as ``meta["pathtrace"]["scene"]["geometry_hash"]``)."""
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(geo.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(geo.faces, dtype=np.int64).tobytes())
@@ -85,7 +87,7 @@ def prepare_pathtraced(material: str, texels: int, views: np.ndarray, lights: np
 
     meta = {"pathtrace": {
         "scene": {"material": material, "geometry": f"btfbench.data.synthetic.yarns:{YARN_OF[material]}",
-                  "geometry_hash": _geometry_hash(geo), "triangles": int(len(geo.faces)),
+                  "geometry_hash": geometry_hash(geo), "triangles": int(len(geo.faces)),
                   "replicas": int(geo.replicas)},
         **record,
         "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},

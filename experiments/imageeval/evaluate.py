@@ -13,14 +13,26 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from btfbench.data.container import BTF
 from btfbench.experiments.imageeval.metrics import METRICS, FrameScorer
 from btfbench.experiments.imageeval.protocol import (DEFAULT_FRAMES, DEFAULT_SIZE, PROTOCOL, SCENES, Frame,
                                                      exposure_of, frame_set, heldout_split, measured_frame_set)
-from btfbench.experiments.imageeval.truth import SyntheticTruth, measured_truth, truth_kind
+from btfbench.experiments.imageeval.results import result_record, save_evaluation
+from btfbench.experiments.imageeval.truth import (PATHTRACED_SCENES, RENDERED_KINDS, PathTracedTruth, SyntheticTruth,
+                                                  measured_truth, truth_kind)
+from btfbench.fitting.driver import fit_btf
+from btfbench.fitting.options import FitOptions
+from btfbench.gpu.context import gl_available
+from btfbench.gpu.reference import raycast_gbuffer, shade
+from btfbench.gpu.renderer import GLRenderer
+from btfbench.models.registry import model_of
+
+# pandas (inside evaluate(), the one function that tabulates) and btfbench.fitting.view_holdout (jax, through
+# btfbench.fitting.evaluation; inside training_data()) are imported inside the functions that need them.
 
 __all__ = ["EvaluationResult", "evaluate", "check_fit", "training_data", "fit_for_protocol", "split_record",
            "model_label", "frames_of", "FIT_COMMAND"]
@@ -36,10 +48,9 @@ FIT_COMMAND = "btfbench fit DATA --model ID --holdout eval"
 def training_data(btf):
     """``(train_btf, light_mask)``: what a model may be fitted on for measured-data frames (the fitted views of
     :func:`~btfbench.experiments.imageeval.protocol.heldout_split`, with the held-out lights masked out).
-    Synthetic data have no held-out samples: ``(btf, None)``."""
-    if truth_kind(btf) == "synthetic":
+    Synthetic and path-traced data have no held-out samples: ``(btf, None)``."""
+    if truth_kind(btf) in RENDERED_KINDS:
         return btf, None
-    from btfbench.data.container import BTF
     from btfbench.fitting.view_holdout import view_split
 
     fv, _, fl, _ = heldout_split(btf.view_sampling, btf.light_sampling)
@@ -57,10 +68,10 @@ def training_data(btf):
 def split_record(btf) -> dict:
     """What a fit made for the protocol records as ``record["eval_split"]``: the protocol, the full data's content
     hash, its truth kind and the held-out views and lights (index lists into ``btf``'s samplings; empty for
-    synthetic data, whose truth needs no held-out samples)."""
+    synthetic and path-traced data, whose truth needs no held-out samples)."""
     kind = truth_kind(btf)
     hv, hl = [], []
-    if kind != "synthetic":
+    if kind not in RENDERED_KINDS:
         fv, hv, _, hl = heldout_split(btf.view_sampling, btf.light_sampling)
         hv = [] if len(fv) == btf.n_views else hv.tolist()
         hl = hl.tolist()
@@ -70,14 +81,9 @@ def split_record(btf) -> dict:
 
 def fit_for_protocol(btf, model, options=None):
     """Fit ``model`` (a :class:`btfbench.models.base.Model`) as the protocol allows on ``btf``: on all of it
-    (synthetic) or on :func:`training_data` (measured).  ``options``: :class:`btfbench.fitting.options.FitOptions`
+    (synthetic, path-traced) or on :func:`training_data` (measured).  ``options``: :class:`btfbench.fitting.options.FitOptions`
     (on measured data its ``light_mask`` is the protocol's).  The fit's record gets ``eval_split``
     (:func:`split_record`); ``btfbench fit DATA --holdout eval`` makes the same fit."""
-    from dataclasses import replace
-
-    from btfbench.fitting.driver import fit_btf
-    from btfbench.fitting.options import FitOptions
-
     train, mask = training_data(btf)
     options = options or FitOptions()
     if mask is not None:
@@ -94,7 +100,7 @@ def check_fit(btf, fit, name: str = "fit") -> None:
         raise ValueError(f"{name}: a fit of {fit.texel_shape[0]}x{fit.texel_shape[1]} texels, the data "
                          f"{btf.name!r} has {btf.height}x{btf.width}")
     fit_hash = (fit.record or {}).get("data_hash")
-    if truth_kind(btf) == "synthetic":
+    if truth_kind(btf) in RENDERED_KINDS:
         if fit_hash is not None and fit_hash != btf.content_hash:
             raise ValueError(f"{name}: fitted to another BTF (data hash {str(fit_hash)[:12]}..., "
                              f"{btf.name!r} is {btf.content_hash[:12]}...)")
@@ -130,8 +136,13 @@ def model_label(fit) -> str:
 
 
 def frames_of(btf, n: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, scenes=SCENES) -> list[Frame]:
-    """The protocol's frames of ``btf``: :func:`frame_set` (synthetic) or :func:`measured_frame_set`."""
-    if truth_kind(btf) == "synthetic":
+    """The protocol's frames of ``btf``: :func:`frame_set` (synthetic: ``scenes`` cycled; path-traced: on
+    :data:`~btfbench.experiments.imageeval.truth.PATHTRACED_SCENES` whatever ``scenes`` says) or
+    :func:`measured_frame_set`."""
+    kind = truth_kind(btf)
+    if kind == "pathtraced":
+        return frame_set(btf.content_hash, n, size, PATHTRACED_SCENES, texels=(btf.height, btf.width))
+    if kind == "synthetic":
         return frame_set(btf.content_hash, n, size, scenes, texels=(btf.height, btf.width))
     return measured_frame_set(btf.content_hash, btf.view_sampling, btf.light_sampling, n, size)
 
@@ -147,7 +158,9 @@ class EvaluationResult:
     metric of :data:`METRICS`; ``summary``: one row per model, ``<metric>_mean`` and ``<metric>_worst`` (the
     worst frame's value) plus ``worst_frame`` (by FLIP), ``bytes_per_texel``, ``fit_time_s``, ``frame_time_s`` (GL:
     seconds per frame drawn up to glFinish, :meth:`_Renderers.frame_time`; CPU: wall seconds per rendered frame);
-    ``info``: protocol, data (name, hash, shape, truth kind, HDR), exposure, device, stage timings.
+    ``info``: protocol, data (name, hash, shape, truth kind, HDR; on path-traced data ``truth_renderer``, what
+    rendered the truth: :attr:`~btfbench.experiments.imageeval.truth.PathTracedTruth.info`), exposure, device,
+    stage timings.
     """
 
     frames: list[Frame]
@@ -166,15 +179,11 @@ class EvaluationResult:
 
     def records(self) -> list[dict]:
         """One result record per model (:func:`btfbench.experiments.imageeval.results.result_record`)."""
-        from btfbench.experiments.imageeval.results import result_record
-
         return [result_record(self, label) for label in self.labels]
 
     def save(self, out, overwrite: bool = False):
         """Write everything into folder ``out`` atomically
         (:func:`btfbench.experiments.imageeval.results.save_evaluation`)."""
-        from btfbench.experiments.imageeval.results import save_evaluation
-
         return save_evaluation(self, out, overwrite=overwrite)
 
 
@@ -185,15 +194,11 @@ class _Renderers:
         self.fits, self.device = fits, device
         self.gl = []
         if device == "gl":
-            from btfbench.gpu.renderer import GLRenderer
-
             self.gl = [GLRenderer(f, dtype="f32") for f in fits]
 
     def gbuffer(self, frame: Frame) -> dict:
         if self.gl:
             return self.gl[0].gbuffer(frame.scene, frame.camera, frame.size)
-        from btfbench.gpu.reference import raycast_gbuffer
-
         return raycast_gbuffer(frame.scene, frame.camera, frame.size)
 
     def render(self, i: int, frame: Frame, gbuffer: dict) -> np.ndarray:
@@ -201,8 +206,6 @@ class _Renderers:
             rgb, _ = self.gl[i].render(frame.scene, frame.camera, frame.lights, frame.size, frame.tiling,
                                        filter=frame.filter)
             return rgb
-        from btfbench.gpu.reference import shade
-
         return shade(self.fits[i], gbuffer, frame.camera, frame.lights, frame.tiling, filter=frame.filter)
 
     def frame_time(self, i: int, frames: list[Frame]) -> float | None:
@@ -226,8 +229,6 @@ def _device(device: str) -> str:
         raise ValueError(f"unknown device {device!r}; use auto, gl or cpu")
     if device != "auto":
         return device
-    from btfbench.gpu.context import gl_available
-
     return "gl" if gl_available() else "cpu"
 
 
@@ -247,8 +248,6 @@ def _score_frame(truth, mask, tests, exposure: float, hdr: bool) -> list[tuple[d
 
 
 def _bytes_per_texel(fit) -> float:
-    from btfbench.models.registry import model_of
-
     n_lights = len(fit.record.get("fitted_lights", range(len(fit.light_sampling))))
     memory = model_of(fit).memory_bytes(fit.height, fit.width, len(fit.view_sampling), n_lights)
     return float(memory) / (fit.height * fit.width)
@@ -276,11 +275,12 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
     labels = _unique_labels(fits, labels)
     say = progress or (lambda line: None)
     timings = {}
+    t0 = time.perf_counter()
+    maker = {"synthetic": SyntheticTruth, "pathtraced": PathTracedTruth}.get(kind)
+    maker = maker(btf) if maker is not None else None        # before any rendering: refuses bad provenance
     renderers = _Renderers(fits, device)
     try:
-        t0 = time.perf_counter()
         gbuffers = [renderers.gbuffer(f) for f in frame_list]
-        maker = SyntheticTruth(btf) if kind == "synthetic" else None
         truths, masks = [], []
         for f, gb in zip(frame_list, gbuffers):
             truths.append(maker.render(f, gb) if maker is not None else measured_truth(btf, f, gb))
@@ -288,7 +288,7 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
             say(f"truth frame {f.index} ({f.scene})")
         timings["truth_s"] = time.perf_counter() - t0
         exposure = exposure_of(truths, masks)
-        hdr = kind == "synthetic" or bool(max(float(t.max()) for t in truths) > 1.0)
+        hdr = kind in RENDERED_KINDS or bool(max(float(t.max()) for t in truths) > 1.0)
         renders, frame_times = {}, {}
         for i, label in enumerate(labels):
             t1 = time.perf_counter()
@@ -341,7 +341,8 @@ def evaluate(btf, fits, frames: int = DEFAULT_FRAMES, size: int = DEFAULT_SIZE, 
     summary = pd.DataFrame(summary_rows)
     info = {"protocol": PROTOCOL, "data": {"name": btf.name, "hash": btf.content_hash,
                                            "shape": [btf.n_views, btf.n_lights, btf.height, btf.width],
-                                           "truth": kind, "hdr": hdr},
+                                           "truth": kind, "hdr": hdr,
+                                           **({"truth_renderer": maker.info} if kind == "pathtraced" else {})},
             "exposure": exposure, "device": device, "frames": len(frame_list), "size": int(size),
             "timings": timings}
     return EvaluationResult(frame_list, truths, masks, renders, flip_maps, per_frame, summary, info, models)

@@ -7,6 +7,12 @@
   the view ray, cast shadows towards the light, the material's BRDF; ``albedo * l_z`` for ``flat``; the
   Lafortune lobes for ``lafortune``).  The exact values at the texels of the frame's texel stencil are blended
   with the stencil's weights, the same filter and tiling the renders use.
+* **Path-traced** data (a clean rendering of ``yarn_twill``, ``yarn_plain`` or ``yarn_knit`` whose meta records its
+  ``pathtrace`` provenance): the frames are orthographic planes only (:data:`PATHTRACED_SCENES`), and the truth of
+  a frame is the path tracer (:mod:`btfbench.data.synthetic.pathtrace`) rendering the tile again at the frame's
+  exact view and light, with the recorded geometry, path settings (spp included) and seed, its paths drawn from
+  stream :func:`truth_stream` (independent of the stored views' streams), then filtered like the renders
+  (:class:`PathTracedTruth`).  It needs Mitsuba (``btfbench[mitsuba]``).
 * **Measured** data (everything else, measured-like synthetic captures and the per-view ``klobe`` material
   included): a plane frame at a held-out (view, light) pair shows the measured image, filtered the same way.
 
@@ -17,34 +23,60 @@ interpolated normal and tangent, view folded above the horizon.
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
-from btfbench.data.synthetic import DEPTH_MATERIALS
-from btfbench.data.synthetic.render import RenderSettings
+from btfbench.data.synthetic import DEPTH_MATERIALS, PATH_TRACED_MATERIALS
+from btfbench.data.synthetic.mitsuba_backend import MeshIntersector, variant_record
+from btfbench.data.synthetic.pathtrace import PathSettings, PathTracer
+from btfbench.data.synthetic.pathtraced import YARN_OF, geometry_hash, renderer_hash
+from btfbench.data.synthetic.pointwise import PointwiseRenderer
+from btfbench.data.synthetic.render import HeightfieldRenderer, RenderSettings
 from btfbench.data.synthetic.surfaces import surface
+from btfbench.data.synthetic.yarns import yarn_geometry
+from btfbench.gpu.reference import texel_stencil as renderer_stencil
 
-__all__ = ["truth_kind", "pixel_directions", "texel_stencil", "SyntheticTruth", "measured_truth"]
+__all__ = ["truth_kind", "RENDERED_KINDS", "PATHTRACED_SCENES", "pixel_directions", "texel_stencil",
+           "SyntheticTruth", "PathTracedTruth", "truth_stream", "measured_truth"]
 
 #: Synthetic materials whose truth the generator renders at any direction.
 ANY_DIRECTION = DEPTH_MATERIALS + ("flat", "lafortune")
 
+#: Truth kinds rendered at the frames' own (off-grid) directions: nothing is held out of the fits.
+RENDERED_KINDS = ("synthetic", "pathtraced")
+
+#: The scenes of path-traced data's frames: the orthographic plane, where every pixel shares one view and one
+#: light, so one path-traced pass of the tile is the frame's truth (a curved frame would need one pass per pixel).
+PATHTRACED_SCENES = ("plane",)
+
+#: Path-tracer streams of the truth frames: frame ``i`` draws its paths from stream ``TRUTH_STREAM + i`` (the
+#: stored views use streams ``0 .. V - 1``).
+TRUTH_STREAM = 1 << 20
+
 
 def truth_kind(btf) -> str:
     """``"synthetic"`` when ``btf`` is a clean synthetic rendering of a material the generator renders at any
-    direction, at its full texel count; otherwise ``"measured"``."""
+    direction, ``"pathtraced"`` when it is a clean rendering of a path-traced material with its ``pathtrace``
+    provenance, both at their full texel count; otherwise ``"measured"``."""
     meta = btf.meta or {}
-    if (meta.get("generator") == "btfbench.data.synthetic" and "measured" not in meta
-            and meta.get("material") in ANY_DIRECTION
-            and (btf.height, btf.width) == (int(meta.get("texels", -1)),) * 2):
+    clean = (meta.get("generator") == "btfbench.data.synthetic" and "measured" not in meta
+             and (btf.height, btf.width) == (int(meta.get("texels", -1)),) * 2)
+    if clean and meta.get("material") in ANY_DIRECTION:
         return "synthetic"
+    if clean and meta.get("material") in PATH_TRACED_MATERIALS and isinstance(meta.get("pathtrace"), dict):
+        return "pathtraced"
     return "measured"
+
+
+def truth_stream(frame) -> int:
+    """The path-tracer stream (``view_index`` of :meth:`PathTracer.render_view`) of ``frame``'s truth."""
+    return TRUTH_STREAM + int(frame.index)
 
 
 def texel_stencil(uv, tiling, texels: tuple[int, int], filter: str):
     """``(rows, cols, weights)`` ``[P, K]`` of the renderers' texel filter
     (:func:`btfbench.gpu.reference.texel_stencil`; ``tiling`` one number or ``(along u, along v)``)."""
-    from btfbench.gpu.reference import texel_stencil as renderer_stencil
-
     return renderer_stencil(uv, tiling, texels, None, filter)
 
 
@@ -94,8 +126,6 @@ class SyntheticTruth:
                                  f"at {self.texels}^2 (provenance does not regenerate it)")
             self.albedo = surf.albedo
             if self.material != "flat":
-                from btfbench.data.synthetic.pointwise import PointwiseRenderer
-
                 known = RenderSettings.__dataclass_fields__
                 settings = RenderSettings(**{k: v for k, v in (meta.get("render_settings") or {}).items()
                                              if k in known})
@@ -132,13 +162,64 @@ class SyntheticTruth:
         k = rows.shape[1]
         if self.renderer is not None and gbuffer.get("orthographic") and light.position is None:
             # One view and one light for every pixel: the generator's own reflectance field at that pair.
-            from btfbench.data.synthetic.render import HeightfieldRenderer
-
             field = HeightfieldRenderer(self.renderer.surface, l[:1], self.renderer.settings).render_view(v[0])[0]
             values = field[rows.ravel(), cols.ravel()]
         else:
             values = self.texel_values(rows.ravel(), cols.ravel(), np.repeat(v, k, axis=0), np.repeat(l, k, axis=0))
         out[mask] = np.einsum("pk,pkc->pc", weights.astype(np.float64), values.reshape(len(v), k, 3))
+        return out
+
+
+class PathTracedTruth:
+    """The path tracer's truth frames of a clean path-traced BTF (see the module docstring).
+
+    ``btf``: a :class:`btfbench.data.container.BTF` with :func:`truth_kind` ``"pathtraced"``.  The tile is
+    rebuilt from the recorded material and texel count and must have the recorded geometry hash; the path
+    settings (spp, depths, exposure, jitter) and the seed are the recorded ones.  Raises ``ValueError`` naming
+    the data when the provenance does not regenerate it, and
+    :class:`~btfbench.data.synthetic.mitsuba_backend.MitsubaUnavailable` (a ``ValueError``) without Mitsuba.
+    ``info``: what rendered the truth (Mitsuba variant and versions, spp, seed, renderer hash, and whether that
+    hash is the one the data recorded).
+    """
+
+    def __init__(self, btf):
+        meta = btf.meta or {}
+        if truth_kind(btf) != "pathtraced":
+            raise ValueError(f"{btf.name}: not a clean path-traced rendering with its pathtrace provenance")
+        pt = meta["pathtrace"]
+        self.material, self.texels, self.seed = meta["material"], int(meta["texels"]), int(pt.get("seed", 0))
+        self.shape = (btf.height, btf.width)
+        known = {f.name for f in fields(PathSettings)}
+        self.settings = PathSettings(**{k: v for k, v in (pt.get("settings") or {}).items() if k in known})
+        from_meta = (pt.get("scene") or {}).get("geometry_hash")
+        self.geometry = yarn_geometry(YARN_OF[self.material], self.texels)
+        if from_meta is not None and geometry_hash(self.geometry) != from_meta:
+            raise ValueError(f"{btf.name}: its recorded yarn geometry ({from_meta}) is not that of {self.material} at "
+                             f"{self.texels}^2 (provenance does not regenerate it)")
+        self.intersector = MeshIntersector(*self.geometry.replicated())
+        self.info = {**variant_record(), "spp": int(self.settings.spp), "seed": self.seed,
+                     "renderer": renderer_hash(), "renderer_recorded": pt.get("renderer"),
+                     "stream": f"{TRUTH_STREAM} + frame index"}
+
+    def texel_field(self, view, light, stream: int) -> np.ndarray:
+        """The tile's BTF values ``[N, N, 3]`` float32 (rows y, columns x) at unit tangent ``view`` and ``light``
+        ``[3]``, the paths drawn from stream ``stream`` (a stored view ``i`` used stream ``i``)."""
+        tracer = PathTracer(self.geometry, np.asarray(light, np.float64)[None], self.settings, self.intersector,
+                            seed=self.seed)
+        return tracer.render_view(np.asarray(view, np.float64), int(stream))[0]
+
+    def render(self, frame, gbuffer: dict) -> np.ndarray:
+        """The truth ``[S, S, 3]`` float32 linear of plane ``frame`` on ``gbuffer`` (0 outside its mask)."""
+        if not gbuffer.get("orthographic") or frame.scene not in PATHTRACED_SCENES:
+            raise ValueError(f"path-traced truth is rendered on the orthographic plane only, not on {frame.scene!r}")
+        mask = gbuffer["mask"]
+        out = np.zeros(mask.shape + (3,), np.float32)
+        if not mask.any():
+            return out
+        v, l, uv = pixel_directions(gbuffer, frame.camera, frame.lights[0])     # one view, one light: the plane
+        field = np.asarray(self.texel_field(v[0], l[0], truth_stream(frame)), np.float64)
+        rows, cols, weights = texel_stencil(uv, frame.tiling, self.shape, frame.filter)
+        out[mask] = np.einsum("pk,pkc->pc", weights.astype(np.float64), field[rows, cols])
         return out
 
 
