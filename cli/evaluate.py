@@ -21,6 +21,14 @@ each model's FLIP map (:mod:`btfbench.experiments.imageeval.results` lists the f
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+from btfbench.cli.checks import check_output, int_range, open_data
+
+# btfbench.data, btfbench.experiments.imageeval and btfbench.models (numpy, PIL, scipy) are imported inside the
+# functions that need them: `btfbench evaluate --help` imports no numpy.
+
 HELP = "render fits at unmeasured directions and score them against the truth (FLIP, SSIM, PSNR, |dY|, Delta E)"
 USES_JAX = True
 
@@ -33,8 +41,6 @@ MAX_FRAMES = 1000
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import int_range
-
     p.add_argument("data", help="the data source the fits were made of")
     p.add_argument("fit", nargs="+", help="fit folder, .ptm file or data source (evaluated as the raw model)")
     p.add_argument("--frames", type=int_range(1, MAX_FRAMES), default=12, help="frames per material (default 12)")
@@ -63,9 +69,6 @@ def _load(path, btf, data_path):
         from btfbench.data.io.ptm import load_ptm
 
         return load_ptm(path)
-    from pathlib import Path
-
-    from btfbench.cli.checks import open_data
     from btfbench.experiments.imageeval import fit_for_protocol
     from btfbench.models import get_model
 
@@ -91,10 +94,6 @@ def _print_table(result) -> None:
 
 
 def run(args) -> int:
-    import json
-    from pathlib import Path
-
-    from btfbench.cli.checks import check_output, open_data
     from btfbench.data.files import json_safe
     from btfbench.experiments.imageeval import check_fit, evaluate
 

@@ -32,10 +32,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import shutil
+from pathlib import Path
 
-from btfbench.cli.checks import add_allow_subset
-from btfbench.cli.dask_options import add_cluster_arguments
+from btfbench.cli.checks import add_allow_subset, allow_negative_values, check_output, int_range, open_data
+from btfbench.cli.dask_options import add_cluster_arguments, cluster_client, task_bar
+from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.models.spec import builtin_specs
+
+# numpy, btfbench.data, btfbench.experiments.imageeval, btfbench.fitting's driver and btfbench.models (numpy, PIL,
+# jax) are imported inside the functions that need them: `btfbench fit --help` imports no numpy.
 
 HELP = "fit a model to a data source"
 USES_JAX = True
@@ -69,8 +76,6 @@ def option_value(text: str):
 
 
 def add_arguments(p) -> None:
-    from btfbench.cli.checks import allow_negative_values
-
     allow_negative_values(p)  # "--tol -1e-3" is a (refused) value, not an unknown option
     p.add_argument("data")
     p.add_argument("--model", required=True)
@@ -81,8 +86,6 @@ def add_arguments(p) -> None:
     p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
                    help="any option of the model, e.g. --model-option order=2 (repeatable; VALUE is read as JSON "
                         "when it parses, else as a string; `btfbench models` lists every model's options)")
-    from btfbench.cli.checks import int_range
-
     p.add_argument("--holdout", type=holdout_value, default=0.0, metavar="F|eval",
                    help="fraction of lights held out from the fit, in [0, 1) (random, --seed); or 'eval': the "
                         "held-out views and lights of the image-space evaluation protocol, so that btfbench "
@@ -196,7 +199,6 @@ def _fit_on_cluster(args, model, btf, options, out):
     """The tiled fit of :mod:`btfbench.fitting.distributed` on ``--workers N`` / ``--scheduler ADDRESS``, with a
     progress bar over tiles; returns ``(fit, parts folder)`` (the parts are removed once the fit is saved; an
     interrupted fit resumes from them)."""
-    from btfbench.cli.dask_options import cluster_client, task_bar
     from btfbench.data.io import detect_layout
     from btfbench.fitting.distributed import fit_tiled, parts_folder
 
@@ -211,12 +213,7 @@ def _fit_on_cluster(args, model, btf, options, out):
 
 
 def run(args) -> int:
-    import math
-    from pathlib import Path
-
-    from btfbench.cli.checks import check_output, open_data
     from btfbench.fitting.driver import fit_btf
-    from btfbench.fitting.options import FitOptions, LMOptions
 
     if not Path(args.data).exists():
         raise FileNotFoundError(f"{args.data}: does not exist")
@@ -277,8 +274,6 @@ def run(args) -> int:
     fit.record["source"] = str(args.data)
     fit.save(out, overwrite=args.force)
     if parts is not None:
-        import shutil
-
         shutil.rmtree(parts, ignore_errors=True)
     conv = fit.record["convergence"]
     if not args.quiet:

@@ -50,9 +50,7 @@ _BY_SUBMODULE = frozenset({"scipy", "skimage", "matplotlib"})
 #: Modules not yet brought under the rule: their light function-level imports are still to be moved to the
 #: top and their comment written.  This set only shrinks; a module in it is still parsed for the others'
 #: sake, and a module that already keeps the rule is refused here (:func:`test_pending_modules_still_break_it`).
-PENDING = frozenset({
-    "btfbench.cli.evaluate", "btfbench.cli.fit",
-})
+PENDING: frozenset[str] = frozenset()
 
 
 def _module_paths(root: Path = REPO) -> dict[str, Path]:
