@@ -47,11 +47,6 @@ CLI_HEAVY = HEAVY | {"numpy", "PIL"}
 #: Libraries whose submodules load separately (``import scipy`` is 20 ms, ``scipy.ndimage`` 0.2 s more).
 _BY_SUBMODULE = frozenset({"scipy", "skimage", "matplotlib"})
 
-#: Modules not yet brought under the rule: their light function-level imports are still to be moved to the
-#: top and their comment written.  This set only shrinks; a module in it is still parsed for the others'
-#: sake, and a module that already keeps the rule is refused here (:func:`test_pending_modules_still_break_it`).
-PENDING: frozenset[str] = frozenset()
-
 
 def _module_paths(root: Path = REPO) -> dict[str, Path]:
     out = {}
@@ -256,13 +251,8 @@ def package() -> Package:
 
 
 def test_function_level_imports_keep_a_heavy_library_off(package):
-    problems = [line for m in sorted(package.sources) if m not in PENDING for line in package.problems(m)]
+    problems = [line for m in sorted(package.sources) for line in package.problems(m)]
     assert problems == [], "\n".join(problems)
-
-
-def test_pending_modules_still_break_it(package):
-    assert sorted(PENDING - set(package.sources)) == []
-    assert sorted(m for m in PENDING if not package.problems(m)) == []
 
 
 def test_the_heavy_set_is_computed_through_modules(package):
