@@ -63,12 +63,12 @@ def _device(requested: str) -> str:
 
 
 def _fits(ctx: RunContext, mname: str, btf, specs):
-    """``(fits, keys)`` to evaluate on ``btf``: the run's own fits on synthetic data, fits on the protocol's
-    training split otherwise (held-out views and lights left out; cached as every fit)."""
+    """``(fits, keys)`` to evaluate on ``btf``: the run's own fits on synthetic and path-traced data, fits on the
+    protocol's training split otherwise (held-out views and lights left out; cached as every fit)."""
     from btfbench.experiments.imageeval import training_data
-    from btfbench.experiments.imageeval.truth import truth_kind
+    from btfbench.experiments.imageeval.truth import RENDERED_KINDS, truth_kind
 
-    if truth_kind(btf) == "synthetic":
+    if truth_kind(btf) in RENDERED_KINDS:
         entries = [ctx.entry(mname, spec.label) for spec in specs]
         return [e.fit for e in entries], [e.key for e in entries]
     train, mask = training_data(btf)
