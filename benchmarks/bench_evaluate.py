@@ -2,6 +2,7 @@
 
     python benchmarks/bench_evaluate.py                      # corduroy 64^2, table1's models, 12 frames of 256^2
     python benchmarks/bench_evaluate.py --frames 4 --size 64 --texels 16     # a quick look
+    python benchmarks/bench_evaluate.py --material yarn_twill --texels 16 --spp 16   # path-traced (btfbench[mitsuba])
 
 The material is generated (:func:`btfbench.data.synthetic.generate`, ``--material``, ``--texels``) and every model
 of ``experiments/table1.toml`` is fitted once with that config's ``[fit]`` settings (not timed as part of the
@@ -69,6 +70,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--material", default="corduroy")
     p.add_argument("--texels", type=int, default=64)
+    p.add_argument("--spp", type=int, default=None,
+                   help="camera paths per texel of a path-traced material (yarn_*; default the generator's)")
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--device", default="auto", choices=["auto", "gl", "cpu"])
@@ -84,7 +87,7 @@ def main(argv=None) -> int:
     from btfbench.experiments.imageeval import PROTOCOL, evaluate
 
     t0 = time.perf_counter()
-    btf = generate(a.material, a.texels)
+    btf = generate(a.material, a.texels, spp=a.spp)
     print(f"{a.material} {a.texels}x{a.texels} ({btf.n_views} views x {btf.n_lights} lights) generated in "
           f"{time.perf_counter() - t0:.1f} s; fits (table1.toml models and [fit]):", flush=True)
     cache = Path(a.cache)
