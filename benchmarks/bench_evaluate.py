@@ -114,9 +114,33 @@ def main(argv=None) -> int:
         print(f"{r.model:<48}{r.flip_mean:>10.4f}{r.flip_worst:>11.4f}{ms:>10.1f}")
         model_rows.append([r.model, round(r.flip_mean, 4), round(r.flip_worst, 4), round(ms, 1)])
     harness.table("models", ["model", "FLIP mean", "FLIP worst", "ms/frame"], model_rows)
+    if result.info["data"]["truth"] == "pathtraced":
+        _noise_floor(btf, result)
     if a.check:
         _check(result)
     return 0
+
+
+def _noise_floor(btf, result) -> None:
+    """Path-traced truth: FLIP between each frame's truth and the same frame path-traced from other streams (frame
+    index + 1000), at the evaluation's exposure: what the truth's own noise costs a perfect model, roughly."""
+    import dataclasses
+
+    import numpy as np
+
+    from btfbench.experiments.imageeval.metrics import FrameScorer
+    from btfbench.experiments.imageeval.truth import PathTracedTruth
+    from btfbench.gpu.reference import raycast_gbuffer
+
+    maker, flips = PathTracedTruth(btf), []
+    for f in result.frames:
+        gb = raycast_gbuffer(f.scene, f.camera, f.size)
+        a, b = maker.render(f, gb), maker.render(dataclasses.replace(f, index=f.index + 1000), gb)
+        flips.append(FrameScorer(a, gb["mask"], result.info["exposure"], hdr=True).score(b)[0]["flip"])
+    print(f"\ntruth noise floor (truth vs the truth from other path-tracer streams): FLIP mean {np.mean(flips):.4f}, "
+          f"worst {np.max(flips):.4f}")
+    harness.table("truth noise floor", ["FLIP mean", "FLIP worst"], [[round(float(np.mean(flips)), 4),
+                                                                       round(float(np.max(flips)), 4)]])
 
 
 def _check(result) -> None:
