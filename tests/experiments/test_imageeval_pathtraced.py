@@ -1,16 +1,18 @@
 """Image-space evaluation of the path-traced yarn materials: truth kind, the path tracer's truth at the frames'
-exact directions, plane-only frames, and `evaluate` end to end.  Every test needs Mitsuba and skips with the
+exact directions, plane-only frames, and `evaluate` end to end.  Every test that needs Mitsuba skips with the
 reason when it is not installed."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 
 import numpy as np
 import pytest
 
 from btfbench.data.container import BTF
+from btfbench.data.directions import get_sampling
 from btfbench.data.synthetic import generate, mitsuba_backend
 from btfbench.experiments.imageeval import evaluate
 from btfbench.experiments.imageeval.evaluate import frames_of, split_record, training_data
@@ -20,7 +22,7 @@ from btfbench.gpu.reference import raycast_gbuffer
 from btfbench.gpu.render import raw_fit_from_btf
 
 REASON = mitsuba_backend.mitsuba_reason()
-pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
+needs_mitsuba = pytest.mark.skipif(REASON is not None, reason=REASON or "")
 
 TEXELS, SPP = 8, 4
 
@@ -36,6 +38,7 @@ def twill(tmp_path_factory):
         mp.undo()
 
 
+@needs_mitsuba
 def test_a_clean_pathtraced_rendering_has_its_own_truth_kind_and_holds_nothing_out(twill):
     assert truth_kind(twill) == "pathtraced"
     assert training_data(twill) == (twill, None)
@@ -47,6 +50,7 @@ def test_a_clean_pathtraced_rendering_has_its_own_truth_kind_and_holds_nothing_o
     assert truth_kind(crop) == "measured"
 
 
+@needs_mitsuba
 def test_truth_at_a_grid_pair_with_the_view_stream_is_the_stored_btf(twill):
     """The same geometry, settings, seed and stream give the stored values: at (view i, light j), stream i."""
     truth = PathTracedTruth(twill)
@@ -57,6 +61,7 @@ def test_truth_at_a_grid_pair_with_the_view_stream_is_the_stored_btf(twill):
         np.testing.assert_array_equal(field, twill.data[view, light])
 
 
+@needs_mitsuba
 def test_truth_frame_at_a_grid_pair_agrees_with_the_stored_btf_within_noise(twill):
     """A plane frame at a grid pair, one pixel per texel, nearest filter: the frame's own stream gives other paths,
     so the truth and the stored image differ by path-tracing noise only (a 4-spp estimate per texel)."""
@@ -76,6 +81,7 @@ def test_truth_frame_at_a_grid_pair_agrees_with_the_stored_btf_within_noise(twil
         truth.render(sphere, raycast_gbuffer("sphere", sphere.camera, TEXELS))
 
 
+@needs_mitsuba
 def test_frames_are_planes_off_the_grid_and_a_pure_function_of_the_data(twill):
     frames = frames_of(twill, 8, 16)
     assert frames == frames_of(twill, 8, 16) and frames[:3] == frames_of(twill, 3, 16)
@@ -88,6 +94,7 @@ def test_frames_are_planes_off_the_grid_and_a_pure_function_of_the_data(twill):
     assert sum(f.light[0] >= 70 for f in frames) >= 2 and sum(f.view[0] >= 60 for f in frames) >= 2
 
 
+@needs_mitsuba
 def test_evaluate_end_to_end_raw_errs_off_the_grid(twill, tmp_path):
     result = evaluate(twill, [raw_fit_from_btf(twill)], frames=2, size=16, device="cpu")
     assert result.info["data"]["truth"] == "pathtraced" and result.info["data"]["hdr"] is True
@@ -104,6 +111,7 @@ def test_evaluate_end_to_end_raw_errs_off_the_grid(twill, tmp_path):
     assert record["data"]["truth"] == "pathtraced" and record["data"]["truth_renderer"]["seed"] == 0
 
 
+@needs_mitsuba
 def test_provenance_that_does_not_regenerate_the_tile_is_refused(twill):
     meta = json.loads(json.dumps(twill.meta))
     meta["pathtrace"]["scene"]["geometry_hash"] = "0" * 16
@@ -111,3 +119,18 @@ def test_provenance_that_does_not_regenerate_the_tile_is_refused(twill):
                 name="tampered", meta=meta)
     with pytest.raises(ValueError, match="tampered: its recorded yarn geometry"):
         PathTracedTruth(other)
+
+
+def test_without_mitsuba_evaluate_stops_before_rendering(monkeypatch):
+    """A path-traced store's truth needs Mitsuba: without it, the one-line reason naming the extra, before any
+    frame is rendered."""
+    monkeypatch.setitem(sys.modules, "mitsuba", None)                  # import mitsuba raises ImportError
+    monkeypatch.setattr(mitsuba_backend, "_chosen", {})                # no variant chosen yet in this process
+    bonn = get_sampling("ubo2003")
+    meta = {"generator": "btfbench.data.synthetic", "material": "yarn_twill", "texels": 4, "seed": 0,
+            "pathtrace": {"settings": {"spp": 2}, "seed": 0}}
+    btf = BTF(data=np.full((len(bonn), len(bonn), 4, 4, 3), 0.2, np.float32), view_sampling=bonn,
+              light_sampling=bonn, name="fake-twill", meta=meta)
+    assert truth_kind(btf) == "pathtraced"
+    with pytest.raises(mitsuba_backend.MitsubaUnavailable, match=r"mitsuba is not importable.*\.\[mitsuba\]"):
+        evaluate(btf, [raw_fit_from_btf(btf)], frames=1, size=8, device="cpu")
