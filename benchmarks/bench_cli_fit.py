@@ -18,7 +18,16 @@ What is measured, all in this run on this machine:
   should match;
 * **refill**: the same model passes with the LM lanes refilled by the host between rounds
   (``LMOptions.refill = "host"``) and on the device (klobe's default), alternated ``--refill-runs`` times each:
-  the best pass of each and their ratio.
+  the best pass of each and their ratio;
+* **stages** (``--stage-lobes``, default ``2,3,4``; ``""``: skip): where a field's time goes.  ``fit_fields`` (the
+  staged fit under ``fit_chunk``, select="fixed") on the first ``--stage-fields`` fields of the first chunk, one
+  thread, warm, each k timed ``--stage-runs`` times in alternating order; per k the best pass, its share spent in
+  the LM solves and outside them (starts, stage choices, pinned form, transfers), and per solve (stage 1's two
+  candidates side by side: ``2B`` problems of 4 parameters; stage j: ``B`` problems of ``4j``) its time, mean and
+  largest iterations, the share stopped by the iteration cap, and problem-iterations per second; the time per
+  field of each k as a ratio to k = 2's.  The stages of one k are timed by wrapping the solve of
+  ``btfbench.models.klobe_fit`` (the wrapper waits for each result, which the fit does anyway before the next
+  stage).
 
 The ratio CLI / model is the share of the model's rate that loading, validation, initialisation and writing
 leave.  The machine may be shared: the load average is printed with the numbers.
@@ -52,6 +61,9 @@ def main() -> None:
     ap.add_argument("--lobes", type=int, default=2)
     ap.add_argument("--runs", type=int, default=2, help="CLI runs (the first one compiles)")
     ap.add_argument("--refill-runs", type=int, default=2, help="model passes per LM refill schedule (0: skip)")
+    ap.add_argument("--stage-lobes", default="2,3,4", help="lobe counts of the stage profile ('': skip)")
+    ap.add_argument("--stage-fields", type=int, default=16384, help="fields of the stage profile")
+    ap.add_argument("--stage-runs", type=int, default=2, help="timed passes per lobe count of the stage profile")
     ap.add_argument("--workdir", default="/tmp/btfbench-cli-fit")
     args = ap.parse_args()
 
@@ -130,6 +142,60 @@ def main() -> None:
                   f"{fields / min(times):,.0f} fields/s")
         print(f"refilled on the device / on the host: {min(passes['device']) / min(passes['host']):.2f} of the time "
               f"(load {os.getloadavg()[0]:.2f})")
+
+    lobe_counts = [int(k) for k in args.stage_lobes.split(",") if k.strip()]
+    if lobe_counts:
+        _stage_profile(chunks[0], lights, options.lm, lobe_counts, args.stage_fields, args.stage_runs)
+
+
+def _stage_profile(lum, lights, lm, lobe_counts, n_fields, runs) -> None:
+    """The stage profile of the module docstring on the fields of ``lum [V, L, N]`` (the first ``n_fields``)."""
+    import jax
+    import numpy as np
+
+    from btfbench.models import klobe_fit
+
+    fields = np.ascontiguousarray(np.moveaxis(lum, 1, -1).reshape(-1, lum.shape[1])[:n_fields], np.float32)
+    solves: list[tuple] = []
+    plain = klobe_fit._solve
+
+    def timed(theta0, *rest):
+        t0 = time.perf_counter()
+        result = plain(theta0, *rest)
+        jax.block_until_ready(result.params)
+        iters = np.asarray(result.iterations)
+        solves.append((theta0.shape[1], theta0.shape[0], time.perf_counter() - t0, iters.mean(), iters.max(),
+                       float(np.mean(iters >= lm.max_iter))))
+        return result
+
+    klobe_fit._solve = timed
+    try:
+        for k in lobe_counts:  # warm-up: compile every stage's shapes
+            klobe_fit.fit_fields(fields, lights, k, lm)
+        best: dict[int, tuple] = {}
+        for run in range(runs):
+            for k in (lobe_counts if run % 2 == 0 else lobe_counts[::-1]):
+                solves.clear()
+                t0 = time.perf_counter()
+                _, stats = klobe_fit.fit_fields(fields, lights, k, lm)
+                wall = time.perf_counter() - t0
+                if k not in best or wall < best[k][0]:
+                    best[k] = (wall, list(solves), float(np.mean(stats["loss"])))
+    finally:
+        klobe_fit._solve = plain
+    n = len(fields)
+    print(f"stages: fit_fields, {n} fields x {fields.shape[1]} lights, select=fixed, 1 thread, best of {runs} "
+          f"(load {os.getloadavg()[0]:.2f})")
+    for k in lobe_counts:
+        wall, parts, loss = best[k]
+        in_solves = sum(part[2] for part in parts)
+        ratio = f", {wall / best[2][0]:.2f}x k=2's time per field" if 2 in best else ""
+        print(f"  k={k}: {wall:.3f} s, {n / wall:,.0f} fields/s{ratio}; LM solves {in_solves / wall:.0%}, "
+              f"outside them {1 - in_solves / wall:.0%}; mean loss {loss:.5e}")
+        for n_params, problems, seconds, mean_it, max_it, capped in parts:
+            print(f"    {n_params:2d} params x {problems:5d} problems: {seconds:.3f} s ({seconds / wall:.0%}), "
+                  f"iterations mean {mean_it:.1f} max {max_it}, capped {capped:.1%}, "
+                  f"{problems * mean_it / seconds:,.0f} problem-iterations/s")
 
 
 if __name__ == "__main__":

@@ -163,10 +163,10 @@ def test_broadcasting_functions_match_vmapped(rng, every):
     np.testing.assert_allclose(np.asarray(fwd.loss), np.asarray(ref.loss), rtol=1e-4)
 
 
-@pytest.mark.parametrize("n", [1, 3, 8, 16, 17])
+@pytest.mark.parametrize("n", [1, 3, 8, 12, 13, 16, 17])
 def test_linear_solve_batch_last(rng, n):
-    """The unrolled Cholesky (n <= 16) and the LAPACK path (n > 16, or LU) solve ``a [n, n, B] x = b [n, B]``;
-    an indefinite matrix gives NaN (a rejected step), not an exception."""
+    """The unrolled Cholesky (n <= UNROLLED_MAX_PARAMS) and the LAPACK path (larger n, or LU) solve
+    ``a [n, n, B] x = b [n, B]``; an indefinite matrix gives NaN (a rejected step), not an exception."""
     m = rng.normal(size=(5, n, n)).astype(np.float32)
     a = np.einsum("bij,bkj->bik", m, m) + n * np.eye(n, dtype=np.float32)
     b = rng.normal(size=(5, n)).astype(np.float32)
