@@ -111,9 +111,9 @@ def _points(ctx: RunContext, settings: dict) -> list[ModelSpec]:
 def _split(btf, holdout: float):
     """``(train_btf, fitted light mask, held-out light mask)`` of ``btf`` (module docstring)."""
     from btfbench.experiments.imageeval import training_data
-    from btfbench.experiments.imageeval.truth import truth_kind
+    from btfbench.experiments.imageeval.truth import RENDERED_KINDS, truth_kind
 
-    if truth_kind(btf) != "synthetic":
+    if truth_kind(btf) not in RENDERED_KINDS:  # measured data: the protocol's training split
         train, mask = training_data(btf)
         fitted = np.asarray(mask, bool)
         return train, fitted, ~fitted

@@ -71,7 +71,8 @@ def leaderboard_tables(records) -> list[dict]:
     """One table per dataset from ``[(path, record)]``: ``[{"dataset", "hash", "protocol", "frames", "size",
     "truth", "rows": [[cell, ...], ...], "columns": [title, ...]}]`` sorted by dataset name, rows by mean FLIP.
 
-    Raises ``ValueError`` naming two files when one dataset's results carry different data hashes or protocols.
+    Raises ``ValueError`` naming two files when one dataset's results carry different data hashes, protocols
+    or kinds of truth (``synthetic``, ``pathtraced``, ``measured``).
     """
     groups: dict[str, list] = {}
     for path, r in records:
@@ -88,6 +89,9 @@ def leaderboard_tables(records) -> list[dict]:
                 raise ValueError(f"dataset {name!r}: {first_path} and {path} evaluated different data (hashes "
                                  f"{first['data']['hash'][:19]}... and {r['data']['hash'][:19]}...); one table "
                                  f"holds one data hash")
+            if r["data"].get("truth") != first["data"].get("truth"):
+                raise ValueError(f"dataset {name!r}: {first_path} has {first['data'].get('truth')} truth, {path} "
+                                 f"has {r['data'].get('truth')} truth; one table holds one kind of truth")
         rows = [[_cell(get(r), fmt) for _title, get, fmt in COLUMNS] for _p, r in sorted(items, key=_by_flip)]
         frames = first.get("frames", {})
         tables.append({"dataset": name, "hash": first["data"]["hash"], "protocol": first["protocol"],

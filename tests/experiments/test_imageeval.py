@@ -211,6 +211,9 @@ def test_leaderboard_refuses_mixed_protocols_and_hashes(flat_result, tmp_path):
     other_hash = _copy_result(src, tmp_path / "h.json", **{"data.hash": "sha256:" + "0" * 64})
     with pytest.raises(ValueError, match="one data hash"):
         leaderboard_tables(read_results([src, other_hash]))
+    other_truth = _copy_result(src, tmp_path / "t.json", **{"data.truth": "measured"})
+    with pytest.raises(ValueError, match="one kind of truth"):
+        leaderboard_tables(read_results([src, other_truth]))
 
 
 # --- measured data -----------------------------------------------------------------------------------
