@@ -118,9 +118,9 @@ def _normal_terms(residual_fn, jacobian_fn, layout, x, data, shared):
 
 
 #: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).  At P = 16
-#: (klobe k = 4's last stage) batched LAPACK costs less per iteration than the unrolled code, which also compiles
-#: for seconds; at P = 12 (k = 3) the unrolled one is as fast or faster (``benchmarks/bench_cli_fit.py`` prints
-#: the problem-iterations per second of each stage).
+#: (klobe k = 4's last stage) batched LAPACK is at least as fast on CPU as the unrolled code, whose P^3 lines of
+#: code XLA must compile; at P = 12 (k = 3) the unrolled one is as fast or faster (``benchmarks/bench_cli_fit.py``
+#: prints the problem-iterations per second of each stage).
 UNROLLED_MAX_PARAMS = 12
 #: Above this many residuals per problem the damped systems go to LAPACK even for small ``P``: forming the normal
 #: equations then dominates an iteration (lafortune, M = 6561, P = 11), while the unrolled Cholesky's P^3 code
