@@ -61,6 +61,9 @@ size = 16
 #: Record fields and table columns that hold wall-clock times (the only values allowed to differ).
 TIMING = ("seconds", "ms_per_frame")
 
+#: Report lines derived from wall-clock times (which models are Pareto-optimal in fit time): blanked as well.
+TIMING_LINES = ("Pareto-optimal (fit time vs ",)
+
 
 def _timing(name: str) -> bool:
     return any(t in name for t in TIMING)
@@ -101,6 +104,8 @@ def _without_timings(markdown: str, folder) -> list[str]:
     lines, columns = [], None
     text = markdown.replace(str(folder), "OUT")
     for line in text.splitlines():
+        if line.startswith(TIMING_LINES):
+            line = line.split(":", 1)[0] + ":"
         cells = line.split("|")
         if not line.startswith("|"):
             columns = None
