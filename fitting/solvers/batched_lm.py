@@ -117,11 +117,12 @@ def _normal_terms(residual_fn, jacobian_fn, layout, x, data, shared):
     return 0.5 * jnp.sum(r * r, axis=0), jtj, grad
 
 
-#: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond).  At P = 16
-#: (klobe k = 4's last stage) batched LAPACK is at least as fast on CPU as the unrolled code, whose P^3 lines of
-#: code XLA must compile; at P = 12 (k = 3) the unrolled one is as fast or faster (``benchmarks/bench_cli_fit.py``
-#: prints the problem-iterations per second of each stage).
-UNROLLED_MAX_PARAMS = 12
+#: Largest parameter count solved by the unrolled Cholesky (its code grows as P^3; LAPACK beyond): klobe up to
+#: k = 4 (P = 16) stays unrolled.  Batched LAPACK at P = 16 is no faster beyond this machine's run-to-run spread
+#: (``benchmarks/bench_cli_fit.py`` prints the problem-iterations per second of each stage), and LAPACK solves
+#: running in two fit threads at once have stopped a fit (every thread waiting), so klobe's threaded batches keep
+#: to the unrolled code.
+UNROLLED_MAX_PARAMS = 16
 #: Above this many residuals per problem the damped systems go to LAPACK even for small ``P``: forming the normal
 #: equations then dominates an iteration (lafortune, M = 6561, P = 11), while the unrolled Cholesky's P^3 code
 #: costs seconds of compile time.
