@@ -20,9 +20,10 @@ _K2, _PTM, _LAF = "klobe(lobes=2)", "ptm", "lafortune(lobes=2)"
 
 
 def ratio_table(ctx: RunContext) -> pd.DataFrame | None:
-    """Per material of the run: its kind (``path traced`` or ``height field``/``other``), the Mitsuba variant and
-    spp of a path-traced one, k-lobe/PTM and Lafortune/PTM of Table 1; None without a path-traced material or
-    without Table 1."""
+    """Per material of the run: its kind (``path traced``, ``path traced, measured-like capture`` or ``height
+    field / other``), the Mitsuba variant and spp of a path-traced one, the capture's misregistration of a
+    measured-like one, k-lobe/PTM and Lafortune/PTM of Table 1; None without a path-traced material or without
+    Table 1."""
     t1 = ctx.results.table1
     traced = {name: (btf.meta or {}).get("pathtrace") for name, btf in ctx.materials.items()}
     if t1 is None or not any(traced.values()):
@@ -33,10 +34,26 @@ def ratio_table(ctx: RunContext) -> pd.DataFrame | None:
         if not all(m in err for m in (_K2, _PTM, _LAF)):
             continue
         pt = traced.get(name)
-        rows.append({"material": name, "kind": "path traced" if pt else "height field / other",
+        rows.append({"material": name, "kind": _kind(ctx.materials[name].meta or {}),
                      "variant": pt["variant"] if pt else "", "spp": str(pt["spp"]) if pt else "",
+                     "misregistration": _misregistration(ctx.materials[name].meta or {}),
                      "klobe/PTM": err[_K2] / err[_PTM], "Lafortune/PTM": err[_LAF] / err[_PTM]})
     return pd.DataFrame(rows) if rows else None
+
+
+def _kind(meta: dict) -> str:
+    """The material's kind for the section: path traced (clean or a measured-like capture) or not."""
+    if not meta.get("pathtrace"):
+        return "height field / other"
+    return "path traced, measured-like capture" if meta.get("measured") else "path traced"
+
+
+def _misregistration(meta: dict) -> str:
+    """A measured-like capture's registration error in words (``up to 0.75 texel per image``), else ""."""
+    settings = meta.get("measured") or {}
+    if "registration_px" not in settings:
+        return ""
+    return f"up to {float(settings.get('registration_px', 0)):g} texel per {settings.get('registration_per')}"
 
 
 def _display(df: pd.DataFrame) -> pd.DataFrame:
@@ -65,6 +82,16 @@ def pathtraced_section(ctx: RunContext) -> str:
         k, lf = sub["klobe/PTM"], sub["Lafortune/PTM"]
         k_in = int(((k >= lo_k) & (k <= hi_k)).sum())
         l_in = int(((lf >= lo_l) & (lf <= hi_l)).sum())
+        both = int(((k >= lo_k) & (k <= hi_k) & (lf >= lo_l) & (lf <= hi_l)).sum())
         lines.append(f"**{kind}.** k-lobe/PTM {k.min():.2f}-{k.max():.2f} ({k_in} of {len(sub)} in the paper's "
-                     f"range), Lafortune/PTM {lf.min():.2f}-{lf.max():.2f} ({l_in} of {len(sub)} in its range).")
+                     f"range), Lafortune/PTM {lf.min():.2f}-{lf.max():.2f} ({l_in} of {len(sub)} in its range); "
+                     f"both ratios in the paper's ranges: {both} of {len(sub)}.")
+    if (df["kind"] == "path traced, measured-like capture").any():
+        lines += ["", "A measured-like capture adds an error to the data that no model fits: each (view, light) "
+                  "image is shifted on its own (`misregistration`), as when every image of a measurement is "
+                  "rectified onto the sample plane separately, so a texel's samples come from slightly different "
+                  "surface points. It adds to every model's error alike and so pulls both ratios towards 1; the "
+                  "table on clean and measured-like data in the Table 1 section and Figure 4 (error images per "
+                  "view) show it per model. Interreflection does not: `benchmarks/bench_interreflection.py` "
+                  "renders a material with direct light only (`docs/guide/mitsuba.md`)."]
     return "\n".join(lines) + "\n"
