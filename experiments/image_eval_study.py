@@ -254,7 +254,8 @@ def _findings(table: pd.DataFrame) -> list[str]:
             text += (f" The raw data, interpolated between measured views (and lights) by the same shader, reach "
                      f"{_f(raw)}: what view interpolation alone costs. Of the {len(interp)} models interpolated "
                      f"between measured views the same way, "
-                     + (f"{len(near)} lie within 10 % of it or below ({', '.join(near['model'])}): for them the "
+                     + (f"{len(near)} {'lies' if len(near) == 1 else 'lie'} within 10 % of it or below "
+                        f"({', '.join(near['model'])}): for them the "
                         "view interpolation, not the model, sets the error." if len(near) else
                         "none lies within 10 % of it: the model, not the view interpolation, sets their error."))
             cont = sub[~sub["view_interpolated"]]

@@ -108,7 +108,7 @@ def _table(flips: dict, interpolated=("klobe(lobes=2)", "ptm")):
 def test_findings_state_the_ordering_and_what_sets_the_error():
     text = _findings(_table({"klobe(lobes=2)": 0.05, "ptm": 0.08, "lafortune(lobes=2)": 0.12, "raw": 0.048}))[0]
     assert "Lowest mean FLIP: raw (0.0480" in text and "klobe < PTM < Lafortune holds in image space" in text
-    assert "1 lie within 10 % of it or below (klobe(lobes=2))" in text
+    assert "1 lies within 10 % of it or below (klobe(lobes=2))" in text
     assert "Evaluated at the exact view instead (no view interpolation): lafortune(lobes=2) 0.1200." in text
     text = _findings(_table({"klobe(lobes=2)": 0.09, "ptm": 0.08, "lafortune(lobes=2)": 0.12, "raw": 0.01}))[0]
     assert "does NOT hold" in text and "none lies within 10 % of it" in text
