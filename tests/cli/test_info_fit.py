@@ -49,4 +49,4 @@ def test_info_on_other_fits_has_no_lobe_choice(tmp_path, capsys):
     fit = random_fit("ptm", _small(), 3, 4, np.random.default_rng(3))
     fit.save(tmp_path / "ptm.fit")
     out = _info(tmp_path / "ptm.fit", capsys, "--json")
-    assert out["model"] == "ptm" and out["label"] == "ptm" and "select" not in out and out["options"] == {}
+    assert out["model"] == "ptm" and out["label"] == "ptm" and "select" not in out and out["options"] == {"order": 2}

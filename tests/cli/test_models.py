@@ -56,7 +56,9 @@ def test_models_json_without_jax():
 def test_models_by_id_and_unknown_id(capsys):
     assert main(["models", "ptm"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("ptm: ") and "klobe" not in out and "options:    none" in out
+    assert out.startswith("ptm: ") and "klobe" not in out and "knobs:      order 1..4" in out
+    assert main(["models", "raw"]) == 0
+    assert "options:    none" in capsys.readouterr().out
     assert main(["models", "nonesuch"]) == 2
     assert "unknown model 'nonesuch'" in capsys.readouterr().err
 

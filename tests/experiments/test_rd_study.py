@@ -24,7 +24,7 @@ def test_knob_values_from_the_spec_sweeps():
 def test_sweep_options_axes_and_grid():
     # axes: each knob alone around the defaults (lobes 2, cv); the default point once, as {}
     assert sweep_options(spec_of("klobe")) == [{"lobes": 1}, {}, {"lobes": 3}, {"lobes": 4}, {"select": "fixed"}]
-    assert sweep_options(spec_of("ptm")) == [{}]
+    assert sweep_options(spec_of("ptm")) == [{"order": 1}, {}, {"order": 3}, {"order": 4}]
     grid = sweep_options(spec_of("klobe"), knobs={"lobes": [1, 3], "select": ["fixed", "cv"]}, combine="grid")
     assert grid == [{"lobes": 1, "select": "fixed"}, {"lobes": 1}, {"lobes": 3, "select": "fixed"}, {"lobes": 3}]
     # a knob in base is the centre of the others' axes: the paper's fixed k
@@ -150,8 +150,9 @@ def test_study_chart_and_section_in_a_tiny_run(runs):
     t = r.table
     assert set(t["material"]) == {"corduroy"} and set(t["precision"]) == {"f32", "f16", "u8"}
     assert set(t["family"]) == {"lafortune", "ptm", "klobe", "pca"}
-    # 1 lafortune + 1 ptm + 2 klobe + 2 pca points, each at three precisions
-    assert len(t) == 18 and r.frames == 2 and r.size == 16
+    # 1 lafortune + 4 ptm (orders 1..4) + 2 klobe + 2 pca points, each at three precisions
+    assert len(t) == 27 and r.frames == 2 and r.size == 16
+    assert sorted(t[t["family"] == "ptm"]["model"].unique()) == [f"ptm(order={o})" for o in (1, 2, 3, 4)]
     for col in ("flip_mean", "image_psnr_db", "heldout_psnr_db"):
         assert np.isfinite(t[col]).all() and t[f"hull_{col}"].any()
     assert np.all((t["flip_mean"] >= 0) & (t["flip_mean"] <= 1))

@@ -180,16 +180,13 @@ def test_score_precision_scores_what_the_shader_sees(tmp_path, capsys):
 
 # --- GL ---------------------------------------------------------------------------------------------------
 
-@pytest.mark.gl
-@pytest.mark.parametrize("model_id", U8_MODELS + ("hsh",))
-def test_u8_gl_matches_the_cpu_reference(gl, model_id):
-    """Every model with u8 storage, the example plugin (its own hook, the jax reference) included."""
+def _gl_matches_the_reference(fit) -> dict:
+    """Renders ``fit`` on a sphere (GL) at f32 and u8 storage, checks each against the CPU reference of the same
+    storage and returns the GL images by storage."""
     from btfbench.gpu.reference import shade
     from btfbench.gpu.renderer import GLRenderer
     from btfbench.gpu.scene import Camera, Light
 
-    fit = small_fit(model_id, texels=8)
-    assert "u8" in spec_of(model_id).precisions
     lights = [Light.directional(40.0, 200.0), Light.point([1.07, 2.13, 3.01], 14.0)]
     cam = Camera(50.0, 100.0)
     images = {}
@@ -205,8 +202,27 @@ def test_u8_gl_matches_the_cpu_reference(gl, model_id):
         assert np.all(np.isfinite(img)) and mask.mean() > 0.3
         assert np.abs(img - ref).mean() < 2e-5 * scale, dtype
         assert np.mean(np.abs(img - ref).max(-1) > 1e-4 * scale) < 0.005, dtype
+    return images
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("model_id", U8_MODELS + ("hsh",))
+def test_u8_gl_matches_the_cpu_reference(gl, model_id):
+    """Every model with u8 storage, the example plugin (its own hook, the jax reference) included."""
+    assert "u8" in spec_of(model_id).precisions
+    images = _gl_matches_the_reference(small_fit(model_id, texels=8))
     moved = np.abs(images["u8"] - images["f32"]).mean()
     assert moved > 1e-4 * max(1.0, float(np.abs(images["f32"]).max()))   # quantisation visible, far above parity
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("order", (1, 3, 4))
+def test_ptm_of_every_order_renders_with_gl_equal_to_the_cpu_reference(gl, order):
+    """PTM's hook at orders other than the paper's 2 (PARAM_GROUPS layers per view, the generic polynomial)
+    equals the CPU reference between measured views, at f32 and through 8-bit storage."""
+    fit = random_fit("ptm", ubo2003(), 8, 8, np.random.default_rng(order), order=order)
+    assert fit.params["coeffs"].shape[-1] == (order + 1) * (order + 2) // 2
+    _gl_matches_the_reference(fit)
 
 
 @pytest.mark.parametrize("model_id", U8_MODELS)

@@ -63,7 +63,7 @@ def test_size_knobs_for_the_rate_distortion_study():
     knobs = {mid: {o.name: o.sweep for o in s.knobs} for mid, s in SPECS.items() if mid in BUILTIN}
     assert knobs == {"klobe": {"lobes": (1, 4), "select": ("fixed", "cv")}, "lafortune": {"lobes": (1, 3)},
                      "neural": {"latent": (1, 32), "hidden": (4, 128), "layers": (1, 4)},
-                     "pca": {"components": (1, 32)}, "ptm": {}, "raw": {}}
+                     "pca": {"components": (1, 32)}, "ptm": {"order": (1, 4)}, "raw": {}}
 
 
 @pytest.mark.parametrize("options, message", [
@@ -85,8 +85,10 @@ def test_bad_options_give_one_line_naming_model_option_and_range(options, messag
 def test_good_options_pass_unchanged():
     opts = {"lobes": 3, "select": "cv", "exponent_max": None, "peak_max": 2}
     assert check_options("klobe", opts) == opts
-    assert check_options("ptm", {}) == {}
-    with pytest.raises(ValueError, match="ptm has no option 'lobes' \\(it has no options\\)"):
+    assert check_options("ptm", {}) == {} and check_options("ptm", {"order": 3}) == {"order": 3}
+    with pytest.raises(ValueError, match="raw has no option 'lobes' \\(it has no options\\)"):
+        check_options("raw", {"lobes": 2})
+    with pytest.raises(ValueError, match="ptm has no option 'lobes' \\(its options: order \\(an integer in 1..4\\)\\)"):
         check_options("ptm", {"lobes": 2})
     with pytest.raises(ValueError, match="unknown model 'nonesuch'"):
         spec_of("nonesuch")
