@@ -14,6 +14,7 @@ import pandas as pd
 from btfbench.data.files import atomic_write_text
 from btfbench.experiments.context import RunContext
 from btfbench.experiments.image_eval_study import image_eval_section
+from btfbench.experiments.neural_training import neural_training_section
 from btfbench.experiments.rd_study import rate_distortion_section
 from btfbench.experiments.pathtraced_study import pathtraced_section
 from btfbench.experiments.step_results import Table1Result
@@ -395,7 +396,7 @@ def _notes_section(ctx: RunContext) -> str:
 #: The report's sections in order: each renderer takes the run context and returns its markdown ("" when the
 #: section did not run). A section is one renderer added here.
 SECTIONS = (_header, _table1_section, pathtraced_section, _figure3_section, _figure4_section, _figure5_section,
-            _renders_section, image_eval_section,
+            neural_training_section, _renders_section, image_eval_section,
             _pareto_section, _view_holdout_section, _stability_section, _budget_section,
             rate_distortion_section, _real_data_section,
             _synthesis_section, _notes_section)

@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 
 from btfbench.data.files import read_marker, write_marker
-from btfbench.experiments import figures, generalisation, image_eval_study, rd_study, report, studies, tables
+from btfbench.experiments import (figures, generalisation, image_eval_study, neural_training, rd_study, report,
+                                  studies, tables)
 from btfbench.experiments.cluster import run_steps
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
@@ -68,8 +69,8 @@ def select_materials(cfg, materials) -> tuple[str, ...] | None:
     return chosen
 
 
-SECTIONS = ("table1", "figure3", "figure4", "figure5", "renders", "image_eval", "pareto", "stability",
-            "view_holdout", "budget", "rate_distortion", "real_data", "synthesis")
+SECTIONS = ("table1", "figure3", "figure4", "figure5", "neural_training", "renders", "image_eval", "pareto",
+            "stability", "view_holdout", "budget", "rate_distortion", "real_data", "synthesis")
 
 
 def _view_holdout(ctx: RunContext):
@@ -87,6 +88,7 @@ SECTION_STEPS = {
     "figure3": figures.figure3,
     "figure4": figures.figure4,
     "figure5": figures.figure5,
+    "neural_training": neural_training.neural_training,
     "renders": figures.renders,
     "image_eval": image_eval_study.image_eval,
     "pareto": figures.pareto,

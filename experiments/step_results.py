@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-__all__ = ["Table1Result", "ViewHoldoutResult", "AsymmetryResult", "Figure4Result", "RenderResult", "ParetoResult", "StabilityResult",
+__all__ = ["Table1Result", "ViewHoldoutResult", "AsymmetryResult", "Figure4Result", "NeuralTrainingResult",
+           "RenderResult", "ParetoResult", "StabilityResult",
            "BudgetResult", "RealDataResult", "SynthesisResult", "ImageEvalResult",
            "RateDistortionResult", "RunResults"]
 
@@ -54,6 +55,14 @@ class Figure4Result:
     """Figure 4: mean |dY| of every shown image (material, model, view_theta)."""
 
     summary: pd.DataFrame
+
+
+@dataclass(frozen=True, eq=False)
+class NeuralTrainingResult:
+    """Neural training curves (:mod:`btfbench.experiments.neural_training`): one row per neural fit of the run
+    (``neural_training.csv``), or None when the run has none with a recorded curve."""
+
+    table: pd.DataFrame | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,6 +176,7 @@ class RunResults:
     table1: Table1Result | None = None
     figure3: AsymmetryResult | None = None
     figure4: Figure4Result | None = None
+    neural_training: NeuralTrainingResult | None = None
     renders: RenderResult | None = None
     pareto: ParetoResult | None = None
     stability: StabilityResult | None = None

@@ -8,7 +8,7 @@ import pytest
 from btfbench.experiments.report import write_report
 from btfbench.experiments.runner import SECTIONS
 from btfbench.experiments.step_results import (AsymmetryResult, BudgetResult, Figure4Result, ImageEvalResult,
-                                               ParetoResult, RateDistortionResult, RealDataResult, RenderResult,
+                                               NeuralTrainingResult, ParetoResult, RateDistortionResult, RealDataResult, RenderResult,
                                                RunResults,
                                                StabilityResult, SynthesisResult, Table1Result, ViewHoldoutResult)
 
@@ -16,7 +16,7 @@ TYPES = {"table1": Table1Result, "figure3": AsymmetryResult, "figure4": Figure4R
          "pareto": ParetoResult, "stability": StabilityResult, "view_holdout": ViewHoldoutResult,
          "budget": BudgetResult,
          "real_data": RealDataResult, "synthesis": SynthesisResult, "image_eval": ImageEvalResult,
-         "rate_distortion": RateDistortionResult}
+         "rate_distortion": RateDistortionResult, "neural_training": NeuralTrainingResult}
 
 
 # runs[3] is the second (cached) run, the one whose files are on disk.
