@@ -59,6 +59,7 @@ def neural_training(ctx: RunContext) -> NeuralTrainingResult:
     ax.set_ylabel("minibatch MSE (luminance)")
     ax.set_title("neural training curves", fontsize=10)
     ax.legend(fontsize=6)
+    fig.tight_layout()
     path = ctx.out / "neural_training.png"
     save_figure(fig, path)
     ctx.add_figure("neural_training", path)
