@@ -1,26 +1,12 @@
 // ptm hook: Malzbender et al. 2001, a polynomial of degree PTM_ORDER in (u, v) = (lx, ly) per view and texel.
-// PTM_ORDER 2 (the paper's biquadratic): L = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5, u_params layers
-// field * 2 + {0, 1} = (a0, a1, a2, a3), (a4, a5, -, -) (pinned layout coeffs [V, H, W, 6]).
-// Other orders: coeffs [V, H, W, (PTM_ORDER + 1)(PTM_ORDER + 2) / 2] in PARAM_GROUPS RGBA layers per field,
-// highest degree first; degree d holds u^d, v^d, u^(d-1) v, ..., u v^(d-1) (btfbench.models.ptm.ptm_basis).
+// coeffs [V, H, W, (PTM_ORDER + 1)(PTM_ORDER + 2) / 2] in PARAM_GROUPS RGBA layers per field (layer
+// field * PARAM_GROUPS + g), highest degree first; degree d holds u^d, v^d, u^(d-1) v, ..., u v^(d-1)
+// (btfbench.models.ptm.ptm_basis).  PTM_ORDER 2, the paper's biquadratic (the pinned layout coeffs [V, H, W, 6]):
+// L = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5 in layers (a0, a1, a2, a3), (a4, a5, -, -).
 #ifndef PTM_ORDER
 #define PTM_ORDER 2
 #endif
 
-#if PTM_ORDER == 2
-vec4 ptm_a;
-vec2 ptm_b;
-
-void model_load(int field, ivec2 texel) {
-    ptm_a = param_fetch(ivec3(texel, field * 2));
-    ptm_b = param_fetch(ivec3(texel, field * 2 + 1)).xy;
-}
-
-float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
-    float u = l.x, w = l.y;
-    return dot(ptm_a, vec4(u * u, w * w, u * w, u)) + ptm_b.x * w + ptm_b.y;
-}
-#else
 vec4 ptm_c[PARAM_GROUPS];
 
 void model_load(int field, ivec2 texel) {
@@ -45,6 +31,9 @@ float ptm_coeff(int i) {
 
 float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
     float u = l.x, w = l.y;
+#if PTM_ORDER == 2
+    return dot(ptm_c[0], vec4(u * u, w * w, u * w, u)) + ptm_c[1].x * w + ptm_c[1].y;
+#else
     float y = 0.0;
     int i = 0;
     for (int d = PTM_ORDER; d >= 1; --d) {
@@ -56,5 +45,5 @@ float model_luminance(vec3 l, vec3 v, ivec4 light_ids, vec4 light_w) {
         }
     }
     return y + ptm_coeff(i);
-}
 #endif
+}
