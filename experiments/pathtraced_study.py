@@ -86,12 +86,15 @@ def pathtraced_section(ctx: RunContext) -> str:
         lines.append(f"**{kind}.** k-lobe/PTM {k.min():.2f}-{k.max():.2f} ({k_in} of {len(sub)} in the paper's "
                      f"range), Lafortune/PTM {lf.min():.2f}-{lf.max():.2f} ({l_in} of {len(sub)} in its range); "
                      f"both ratios in the paper's ranges: {both} of {len(sub)}.")
-    if (df["kind"] == "path traced, measured-like capture").any():
-        lines += ["", "A measured-like capture adds an error to the data that no model fits: each (view, light) "
-                  "image is shifted on its own (`misregistration`), as when every image of a measurement is "
-                  "rectified onto the sample plane separately, so a texel's samples come from slightly different "
-                  "surface points. It adds to every model's error alike and so pulls both ratios towards 1; the "
-                  "table on clean and measured-like data in the Table 1 section and Figure 4 (error images per "
-                  "view) show it per model. Interreflection does not: `benchmarks/bench_interreflection.py` "
-                  "renders a material with direct light only (`docs/guide/mitsuba.md`)."]
+    captured = df[df["kind"] == "path traced, measured-like capture"]
+    if len(captured):
+        shifts = "; ".join(f"{r.material}: {r.misregistration or 'none'}" for r in captured.itertuples())
+        lines += ["", f"A measured-like capture shifts its images by a registration error ({shifts}). A shift per "
+                  "image, as when every (view, light) image of a measurement is rectified onto the sample plane "
+                  "separately, makes a texel's samples come from slightly different surface points: an error in "
+                  "the data that no model fits (a shift per view the per-view models absorb). It adds to every "
+                  "model's error alike and so pulls both ratios towards 1; the table of clean and measured-like "
+                  "captures in the Table 1 section and Figure 4 (error images per view) show it per model. "
+                  "Interreflection does not: `benchmarks/bench_interreflection.py` renders a material with "
+                  "direct light only (`docs/guide/mitsuba.md`)."]
     return "\n".join(lines) + "\n"

@@ -46,7 +46,7 @@ def test_a_measured_like_capture_of_a_path_traced_material_is_its_own_kind():
     # 0.0291 / 0.0338 = 0.861 and 0.0604 / 0.0338 = 1.787: both inside the paper's ranges.
     assert ("**path traced, measured-like capture.** k-lobe/PTM 0.86-0.86 (1 of 1 in the paper's range), "
             "Lafortune/PTM 1.79-1.79 (1 of 1 in its range); both ratios in the paper's ranges: 1 of 1.") in text
-    assert "pulls both ratios towards 1" in text
+    assert "pulls both ratios towards 1" in text and "(yarn_twill_measured: up to 0.75 texel per image)" in text
 
 
 def test_section_left_out_without_a_path_traced_material():
