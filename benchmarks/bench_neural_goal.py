@@ -21,12 +21,14 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
 
+import numpy as np  # noqa: E402
+
 import harness  # noqa: E402  (machine, versions, peak RSS, --json)
+from bench_neural import _fit, _material  # noqa: E402  (the same rendering cache and fit call)
 
 MATERIALS = ("corduroy", "knitted_wool", "proposte")
 DEFAULT_CONFIGS = ("latent=8,hidden=32", "latent=16,hidden=64,steps=8000",
@@ -49,28 +51,11 @@ def _parse_configs(text: str) -> list[dict]:
     return out
 
 
-def _material(name: str, texels: int, workdir: Path):
-    """The clean synthetic material, rendered once into ``workdir`` and memory-mapped from there."""
-    from btfbench.data import synthetic
-    from btfbench.data.io import load_native, save_native
-
-    path = workdir / f"{name}-{texels}.btfn"
-    if not path.exists():
-        save_native(synthetic.generate(name, texels=texels, seed=0), path)
-    return load_native(path)
-
-
 def _fit_and_score(model, btf, fitted, held):
     """``(fit, held-out score, fit seconds)`` of ``model`` fitted on the ``fitted`` lights of ``btf``."""
-    from btfbench.fitting.driver import fit_btf
     from btfbench.fitting.evaluation import score
-    from btfbench.fitting.options import FitOptions
 
-    t0 = time.perf_counter()
-    fit = fit_btf(model, btf, FitOptions(light_mask=tuple(bool(m) for m in fitted)))
-    seconds = time.perf_counter() - t0
-    import numpy as np
-
+    fit, seconds = _fit(model, btf, fitted)
     return fit, score(btf, fit, lights=np.flatnonzero(held)), seconds
 
 

@@ -33,7 +33,7 @@ from btfbench.gpu.storage import stored_fit
 from btfbench.gpu.scene import (TORUS_RADII, Camera, Light, image_size, sphere_position, tiling_pair,
                                 torus_position)
 from btfbench.data.lightsets import light_sampling_of
-from btfbench.models.ptm_spec import ptm_exponents
+from btfbench.models.ptm_spec import ptm_terms
 from btfbench.models.registry import model_of
 
 # jax is imported inside the function that evaluates a plugin model: the numpy ray caster and shading load no jax.
@@ -187,8 +187,7 @@ def _luminance_klobe(p, ids, row, col, l, v, fit, cube):
 
 def _luminance_ptm(p, ids, row, col, l, v, fit, cube):
     a = p["coeffs"][ids, row[:, None], col[:, None]]                     # [P, 4, T]
-    u, w = l[..., 0], l[..., 1]
-    terms = np.stack([u ** i * w ** j for i, j in ptm_exponents(model_of(fit).order)], -1)   # [P, nl, T]
+    terms = np.stack(ptm_terms(l[..., 0], l[..., 1], model_of(fit).order), -1)   # [P, nl, T]
     return np.einsum("pvc,plc->pvl", a, terms)
 
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from btfbench.models.base import Model
-from btfbench.models.ptm_spec import SPEC, ptm_exponents, term_count
+from btfbench.models.ptm_spec import SPEC, ptm_exponents, ptm_terms, term_count
 from btfbench.models.registry import register
 from btfbench.models.spec import ModelSpec
 
@@ -38,10 +38,7 @@ def ptm_basis(lights, order: int = 2):
     """Polynomial basis ``[..., (order + 1)(order + 2) / 2]`` of light vectors ``[..., 3]`` (numpy or jax); order
     2: (u^2, v^2, uv, u, v, 1)."""
     xp = jnp if isinstance(lights, jnp.ndarray) else np
-    u, v = lights[..., 0], lights[..., 1]
-    if int(order) == 2:
-        return xp.stack([u * u, v * v, u * v, u, v, xp.ones_like(u)], axis=-1)
-    return xp.stack([u ** i * v ** j for i, j in ptm_exponents(order)], axis=-1)
+    return xp.stack(ptm_terms(lights[..., 0], lights[..., 1], order), axis=-1)
 
 
 @register

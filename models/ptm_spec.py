@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from btfbench.models.spec import PRECISIONS, ModelSpec, Option
 
-__all__ = ["SPEC", "MAX_ORDER", "term_count", "ptm_exponents"]
+__all__ = ["SPEC", "MAX_ORDER", "term_count", "ptm_exponents", "ptm_terms"]
 
 #: Highest polynomial degree of a PTM (15 coefficients per view and texel).
 MAX_ORDER = 4
@@ -22,6 +22,13 @@ def ptm_exponents(order: int = 2) -> list[tuple[int, int]]:
     for d in range(int(order), 0, -1):
         out += [(d, 0), (0, d)] + [(d - j, j) for j in range(1, d)]
     return out + [(0, 0)]
+
+
+
+def ptm_terms(u, v, order: int = 2) -> list:
+    """The monomials ``u^i v^j`` of :func:`ptm_exponents` for arrays ``u``, ``v`` (numpy or jax, any shape), in
+    coefficient order: order 2 gives u^2, v^2, uv, u, v, 1 (the constant as ``u ** 0``, u's shape)."""
+    return [u ** i * v ** j for i, j in ptm_exponents(order)]
 
 
 SPEC = ModelSpec(
