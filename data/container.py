@@ -9,12 +9,15 @@ Meseth, Mueller, Klein (2003) section 3.1:
 
 Values are linear RGB (Rec.709/sRGB primaries, D65), float32 in memory.  ``data`` may be a read-only
 ``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return float32 copies of just the
-requested slice so a 5 GB BTF is never read whole.
+requested slice so a 5 GB BTF is never read whole.  Memory: the pages a slice read from a memmap are handed
+back to the page cache once the copy is made (:func:`release_pages`), so streaming a BTF far larger than the
+memory it may use keeps the process's resident set at one slice, not the file.
 """
 
 from __future__ import annotations
 
 import hashlib
+import mmap
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,7 +26,25 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan"]
+__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "release_pages"]
+
+
+def release_pages(array) -> None:
+    """Drop the pages of the memory-mapped ``array`` (a ``numpy.memmap`` or a view of one) from this process's
+    resident set; no-op for an in-memory array or where ``madvise`` is unavailable.
+
+    The file's pages stay in the kernel's page cache (a later read of them is a minor fault, no disk read) and,
+    for a writable shared map, written values stay in it too: ``MADV_DONTNEED`` only unmaps them from the
+    process.  Without it every page a streamed fit has read counts in its resident set until the process ends:
+    a full pass over a 256^2 x 81 x 81 float32 BTF would show 5 GB of RSS for a 320 MB working set."""
+    mm = getattr(array, "_mmap", None)
+    advise = getattr(mm, "madvise", None)
+    if advise is None or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    try:
+        advise(mmap.MADV_DONTNEED)
+    except (OSError, ValueError):  # a closed map or a kernel without the advice: the pages just stay
+        pass
 
 
 class NonFiniteScan:
@@ -92,6 +113,7 @@ def content_hash(data: np.ndarray, views: np.ndarray, lights: np.ndarray, chunk_
         h.update(memoryview(chunk).cast("B"))  # no extra copy
         if on_chunk is not None:
             on_chunk(start, chunk)
+        release_pages(data)  # a streamed hash of a memmap holds one chunk's pages, not the file's
     return "sha256:" + h.hexdigest()
 
 
@@ -155,22 +177,30 @@ class BTF:
         """``[L, 3]`` unit light vectors."""
         return self.light_sampling.vectors
 
+    def _copy(self, values) -> np.ndarray:
+        """``values`` (a slice of ``data``) as float32; from a memmap a copy, the map's pages released after it."""
+        if getattr(self.data, "_mmap", None) is None:
+            return np.asarray(values, dtype=np.float32)
+        out = np.array(values, dtype=np.float32)
+        release_pages(self.data)
+        return out
+
     # --- the paper's slices ----------------------------------------------------------------------------
     def reflectance_field(self, view: int) -> np.ndarray:
         """``RF_v(x, l)``: ``[L, H, W, 3]`` float32 for measured view index ``view``."""
-        return np.asarray(self.data[view], dtype=np.float32)
+        return self._copy(self.data[view])
 
     def light_field(self, light: int) -> np.ndarray:
         """``LF_l(x, v)``: ``[V, H, W, 3]`` float32 for measured light index ``light``."""
-        return np.asarray(self.data[:, light], dtype=np.float32)
+        return self._copy(self.data[:, light])
 
     def texel_brdf(self, y: int, x: int) -> np.ndarray:
         """The texel's apparent 4D BRDF: ``[V, L, 3]`` float32."""
-        return np.asarray(self.data[:, :, y, x], dtype=np.float32)
+        return self._copy(self.data[:, :, y, x])
 
     def texels(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of all texels: ``[V, L, y1 - y0, W, 3]`` float32 (the chunk unit for streaming fits)."""
-        return np.asarray(self.data[:, :, y0:y1], dtype=np.float32)
+        return self._copy(self.data[:, :, y0:y1])
 
     def luminance(self) -> np.ndarray:
         """``[V, L, H, W]`` luminance Y (reads everything: use on small BTFs or per slice)."""

@@ -40,6 +40,7 @@ from btfbench.experiments.config import Config, MaterialSpec, ModelSpec
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material, loaded_line, open_material
 from btfbench.experiments.services import bytes_per_texel, cached_fit, fit_model, score_fit
+from btfbench.experiments.stages import StageClock, StageTime
 from btfbench.experiments.store import Store, code_version, stable_hash
 from btfbench.models import load_plugins
 
@@ -67,6 +68,8 @@ class StepDone:
     records: list[dict]
     seconds: float
     value: dict = field(default_factory=dict)
+    #: The step's time and the peak RSS of its worker process during it (:mod:`btfbench.experiments.stages`).
+    stage: StageTime | None = None
 
 
 # --- on the workers ------------------------------------------------------------------------------------------
@@ -98,10 +101,11 @@ def _material_task(plan: RunPlan, spec: MaterialSpec, after=None) -> StepDone:
     """``after``: the task of an earlier material with the same spec (the same cache file), waited for."""
     ctx = _context(plan)
     t0 = time.perf_counter()
-    with _quiet():
+    with _quiet(), ctx.clock.stage("data", spec.name):
         btf = load_material(ctx, spec)
     _opened[(str(ctx.out), spec.name, btf.content_hash)] = btf
-    return StepDone(ctx.store.records, time.perf_counter() - t0, {"data_hash": btf.content_hash})
+    return StepDone(ctx.store.records, time.perf_counter() - t0, {"data_hash": btf.content_hash},
+                    ctx.clock.times[-1])
 
 
 def _fit_task(plan: RunPlan, spec: MaterialSpec, material: StepDone, model: ModelSpec, after=None) -> StepDone:
@@ -109,19 +113,20 @@ def _fit_task(plan: RunPlan, spec: MaterialSpec, material: StepDone, model: Mode
     ctx = _context(plan)
     btf = _material(ctx, spec, material.value["data_hash"])
     t0 = time.perf_counter()
-    with _quiet():
+    with _quiet(), ctx.clock.stage("fit", f"{spec.name} {model.label}"):
         _, key, seconds, cached = fit_model(ctx, spec.name, btf, model)
-    return StepDone(ctx.store.records, time.perf_counter() - t0, {"key": key, "seconds": seconds, "cached": cached})
+    return StepDone(ctx.store.records, time.perf_counter() - t0, {"key": key, "seconds": seconds, "cached": cached},
+                    ctx.clock.times[-1])
 
 
 def _score_task(plan: RunPlan, spec: MaterialSpec, material: StepDone, model: ModelSpec, fitted: StepDone) -> StepDone:
     ctx = _context(plan)
     btf = _material(ctx, spec, material.value["data_hash"])
     t0 = time.perf_counter()
-    with _quiet():
+    with _quiet(), ctx.clock.stage("score", f"{spec.name} {model.label}"):
         fit = cached_fit(ctx, btf, model, fitted.value["key"])
         score = score_fit(ctx, spec.name, btf, fit, fitted.value["key"], model.label)
-    return StepDone(ctx.store.records, time.perf_counter() - t0, {"score": score})
+    return StepDone(ctx.store.records, time.perf_counter() - t0, {"score": score}, ctx.clock.times[-1])
 
 
 def _section_task(plan: RunPlan, name: str, step, materials: list, entries: list, needs: dict) -> StepDone:
@@ -140,9 +145,10 @@ def _section_task(plan: RunPlan, name: str, step, materials: list, entries: list
         for section, done in needs.items():
             setattr(ctx.results, section, done.value["result"])
         t0 = time.perf_counter()
-        result = step(ctx)
+        with ctx.clock.stage(name):
+            result = step(ctx)
     return StepDone(ctx.store.records, time.perf_counter() - t0,
-                    {"result": result, "figures": ctx.figures, "notes": ctx.notes})
+                    {"result": result, "figures": ctx.figures, "notes": ctx.notes}, ctx.clock.times[-1])
 
 
 def _probe(probe: str, token: str, paths: list[str]) -> str | None:
@@ -207,6 +213,7 @@ def run_steps(ctx: RunContext, client, sections, steps: dict, needs: dict, on_st
     plan = RunPlan(config=cfg, out=str(ctx.out.resolve()), force=ctx.store.force, quick=ctx.quick,
                    version=ctx.store.version)
     check_workers(client, ctx.out, [m.path for m in cfg.materials if m.path is not None], version=plan.version)
+    ctx.clock.workers = True
     run = uuid.uuid4().hex[:8]
 
     def submit(fn, label, *args):
@@ -247,6 +254,7 @@ def run_steps(ctx: RunContext, client, sections, steps: dict, needs: dict, on_st
         for spec, future in materials:
             material = future.result()
             ctx.store.records.extend(material.records)
+            ctx.clock.times.append(material.stage)
             btf = ctx.materials[spec.name] = open_material(ctx, spec, material.value["data_hash"])
             if spec.path is None:
                 record = material.records[-1]
@@ -254,6 +262,7 @@ def run_steps(ctx: RunContext, client, sections, steps: dict, needs: dict, on_st
         for spec, model, fitted, scored in fits:
             fit_done, score_done = fitted.result(), scored.result()
             ctx.store.records.extend(fit_done.records + score_done.records)
+            ctx.clock.times += [fit_done.stage, score_done.stage]
             btf = ctx.materials[spec.name]
             key = fit_done.value["key"]
             entry = FitEntry(spec.name, model, cached_fit(ctx, btf, model, key), key, score_done.value["score"],
@@ -263,6 +272,7 @@ def run_steps(ctx: RunContext, client, sections, steps: dict, needs: dict, on_st
         for name, future in done_sections.items():
             section = future.result()
             ctx.store.records.extend(section.records)
+            ctx.clock.times.append(section.stage)
             if section.value["result"] is not None:
                 setattr(ctx.results, name, section.value["result"])
             for kind, paths in section.value["figures"].items():

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from btfbench.experiments.config import Config, ModelSpec
+from btfbench.experiments.stages import StageClock
 from btfbench.experiments.step_results import RunResults
 from btfbench.experiments.store import Store
 from btfbench.fitting.memo import StageMemo
@@ -50,6 +51,8 @@ class RunContext:
     #: Intermediate fit states shared by this run's fits (:mod:`btfbench.fitting.memo`: klobe's k = 1..4 fits on
     #: one BTF solve each stage once).
     stage_memo: StageMemo = field(default_factory=StageMemo)
+    #: Time and peak memory of the run's stages (the report's last table).
+    clock: StageClock = field(default_factory=StageClock)
 
     def entry(self, material: str, label: str) -> FitEntry | None:
         for e in self.entries:

@@ -17,6 +17,7 @@ from btfbench.experiments.image_eval_study import image_eval_section
 from btfbench.experiments.neural_training import neural_training_section
 from btfbench.experiments.rd_study import rate_distortion_section
 from btfbench.experiments.pathtraced_study import pathtraced_section
+from btfbench.experiments.stages import stage_table
 from btfbench.experiments.step_results import Table1Result
 from btfbench.data.quality import OUTLIER_RATIO, OUTLIER_Z
 from btfbench.experiments.studies import COLLAPSE_DB, LOBE_TOLERANCE_DB, TAIL_GUARD, lobe_criterion
@@ -393,13 +394,30 @@ def _notes_section(ctx: RunContext) -> str:
     return "\n".join(line for note in ctx.notes for line in (f"> {note}", ""))
 
 
+def _stages_section(ctx: RunContext) -> str:
+    """The time and peak memory of every stage of the run, with a total row (:mod:`btfbench.experiments.stages`)."""
+    clock = ctx.clock
+    if not clock.times:
+        return ""
+    df = stage_table(clock.times, ctx.results.total_seconds)
+    where = ("each step's peak in the worker process that ran it" if clock.workers
+             else "the peak resident set of this process during the stage")
+    how = "" if clock.per_stage else (" (this OS gives no per-stage peak: each figure is the process's peak up to "
+                                      "the stage's end)")
+    text = (f"Wall time of every stage in seconds (fits and scores summed over their steps) and peak memory in GiB: "
+            f"{where}{how}, memory-mapped data counted only while a slice of it is being read.  The total row is "
+            f"the run's wall time before this report was written and the largest peak of all stages.")
+    return "\n".join(["## Time and memory per stage", "", text, "",
+                      _md(df, ".3g"), ""])
+
+
 #: The report's sections in order: each renderer takes the run context and returns its markdown ("" when the
 #: section did not run). A section is one renderer added here.
 SECTIONS = (_header, _table1_section, pathtraced_section, _figure3_section, _figure4_section, _figure5_section,
             neural_training_section, _renders_section, image_eval_section,
             _pareto_section, _view_holdout_section, _stability_section, _budget_section,
             rate_distortion_section, _real_data_section,
-            _synthesis_section, _notes_section)
+            _synthesis_section, _notes_section, _stages_section)
 
 
 def render_report(ctx: RunContext) -> str:

@@ -30,6 +30,7 @@ from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
 from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit
+from btfbench.experiments.stages import StageClock
 from btfbench.experiments.step_results import ViewHoldoutResult
 from btfbench.experiments.store import Store
 
@@ -42,10 +43,13 @@ def say(msg: str) -> None:
 
 # --- fits ------------------------------------------------------------------------------------------------
 def run_fits(ctx: RunContext) -> None:
+    clock = ctx.clock
     for mname, btf in ctx.materials.items():
         for spec in ctx.config.models:
-            fit, key, seconds, cached = fit_model(ctx, mname, btf, spec)
-            sc = score_fit(ctx, mname, btf, fit, key, spec.label)
+            with clock.stage("fit", f"{mname} {spec.label}"):
+                fit, key, seconds, cached = fit_model(ctx, mname, btf, spec)
+            with clock.stage("score", f"{mname} {spec.label}"):
+                sc = score_fit(ctx, mname, btf, fit, key, spec.label)
             entry = FitEntry(mname, spec, fit, key, sc, seconds, cached, bytes_per_texel(spec, btf))
             ctx.entries.append(entry)
             say(entry.summary())
@@ -147,19 +151,25 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     store = Store(out, force=force)
     ctx = RunContext(config=cfg, store=store, out=out, quick=quick, materials_filter=chosen)
     t0 = time.perf_counter()
+    clock = ctx.clock = StageClock()
     if client is None:
         for m in cfg.materials:
-            ctx.materials[m.name] = load_material(ctx, m)
+            with clock.stage("data", m.name):
+                ctx.materials[m.name] = load_material(ctx, m)
         run_fits(ctx)
         for s in sections:
             ts = time.perf_counter()
-            result = SECTION_STEPS[s](ctx)
+            with clock.stage(s):
+                result = SECTION_STEPS[s](ctx)
             if result is not None:  # figure5 writes figures only
                 setattr(ctx.results, s, result)
             say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
     else:
         run_steps(ctx, client, sections, steps=SECTION_STEPS, needs=SECTION_NEEDS, on_step=on_step)
     ctx.results.total_seconds = time.perf_counter() - t0
+    # one record per timed stage ("cached": None -- a stage is a measurement of this run, never a cache entry)
+    ctx.store.records.extend({"kind": "stage", "stage": t.stage, "item": t.item, "seconds": t.seconds,
+                              "peak_rss_bytes": t.peak_bytes, "cached": None} for t in clock.times)
     report.write_report(ctx)
     store.write_records()
     write_marker(out, "run", complete=True, identity=identity)

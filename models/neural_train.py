@@ -41,10 +41,14 @@ def decode(weights: dict, latent, light, view, layers: int):
     Leading dimensions broadcast against each other; ``weights`` holds the arrays of :func:`decoder_names`.
     """
     latent, light, view = (jnp.asarray(a, jnp.float32) for a in (latent, light, view))
-    lead = jnp.broadcast_shapes(latent.shape[:-1], light.shape[:-1], view.shape[:-1])
-    x = jnp.concatenate([jnp.broadcast_to(latent, lead + latent.shape[-1:]),
-                         jnp.broadcast_to(light, lead + (3,)), jnp.broadcast_to(view, lead + (3,))], axis=-1)
-    for k in range(int(layers)):
+    c = latent.shape[-1]
+    w0 = weights["w0"]
+    # The first layer by its parts, as the GLSL hook evaluates it: the latent's term (with the bias) does not
+    # depend on the directions, so it is computed once per texel and broadcast over the texel's lights and
+    # views instead of multiplying a concatenated (latent, l, v) row per sample.
+    x = (latent @ w0[:c] + weights["b0"]) + light @ w0[c:c + 3] + view @ w0[c + 3:c + 6]
+    x = jax.nn.relu(x)
+    for k in range(1, int(layers)):
         x = jax.nn.relu(x @ weights[f"w{k}"] + weights[f"b{k}"])
     return x @ weights["w_out"] + weights["b_out"][0]
 

@@ -271,7 +271,7 @@ def save_native(btf: BTF, path, dtype="float32", overwrite: bool = False) -> Pat
                       source=btf.meta.get("source", ""), meta=btf.meta, truth=btf.truth,
                       overwrite=overwrite) as w:
         for v in range(btf.n_views):
-            w.data[v] = np.asarray(btf.data[v], dtype=dtype)
+            w.write_view(v, btf.data[v])  # in order: hashed on the way
     return Path(path)
 
 

@@ -124,5 +124,10 @@ class SequentialWriter:
                 os.close(self._fd)
                 self._fd = None
             if self._buf is not None:
-                self._buf.close()
-                self._buf = None
+                buf, self._buf = self._buf, None
+                try:
+                    buf.close()
+                except BufferError:
+                    # a view of it is still alive: the frame of a write that an exception (Ctrl-C) left, kept by
+                    # its traceback.  The map is freed with the last view; the descriptors are closed already.
+                    pass

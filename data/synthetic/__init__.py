@@ -404,7 +404,7 @@ def generate_to(path, material: str, texels: int = 64, sampling: str | Sampling 
                       truth=scene.truth, overwrite=overwrite) as w:
         with contextlib.closing(_captured_views(scene, capture, progress, material)) as views:
             for i, rf in enumerate(views):
-                w.data[i] = rf.astype(dtype)
+                w.write_view(i, rf)  # in order: hashed on the way, written past the page cache
         # The writer reads meta and truth when it closes: the capture's shifts and clipped count are known now.
         w.meta = capture.meta(scene.meta, int(np.prod(scene.shape)))
         w.truth = capture.truth(scene.truth)

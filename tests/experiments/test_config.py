@@ -7,14 +7,16 @@ from btfbench.experiments.config import CONFIG_DIR, load_config
 @pytest.mark.parametrize("name", ["quick", "table1", "paper"])
 def test_shipped_configs_load(name):
     cfg = load_config(name)
-    if name == "paper":  # the paper's size, otherwise table1
+    if name == "paper":  # the paper's three materials at its size, its models plus PCA-8 and neural
         assert {m.texels for m in cfg.materials} == {256}
-        assert [m.label for m in cfg.models] == [m.label for m in load_config("table1").models]
+        assert [m.label for m in cfg.models] == ["lafortune(lobes=2)", "ptm", "klobe(lobes=2)", "pca(components=8)",
+                                                 "neural(hidden=64,latent=32,steps=24000)"]
+        assert cfg.table1_models == load_config("table1").table1_models
     clean = {"corduroy", "knitted_wool", "proposte"}
     assert {m.name for m in cfg.materials if not m.measured} == clean
     measured = {m.name: m for m in cfg.materials if m.measured}
-    if name == "quick":
-        assert measured == {}  # quick stays fast
+    if name in ("quick", "paper"):
+        assert measured == {}  # quick stays fast; paper leaves the captures to table1 (64^2)
     else:  # Table 1 side by side: every material also as a measured-like capture of the same rendering
         assert {m.synthetic for m in measured.values()} == clean
         for m in measured.values():
@@ -22,7 +24,7 @@ def test_shipped_configs_load(name):
             assert (m.texels, m.seed, m.sampling) == (twin.texels, twin.seed, twin.sampling)
             assert m.measured_settings() is not None and m.key() != twin.key()
     labels = [m.label for m in cfg.models]
-    for required in ("lafortune(lobes=2)", "ptm", "klobe(lobes=2)", "raw"):
+    for required in ("lafortune(lobes=2)", "ptm", "klobe(lobes=2)") + (() if name == "paper" else ("raw",)):
         assert required in labels
     assert len(set(labels)) == len(labels)
 

@@ -72,11 +72,10 @@ def test_shipped_configs_run_the_study(tmp_path):
     table1 = load_config("table1").rate_distortion
     assert table1["frames"] == 4 and table1["size"] == 64
     assert table1["materials"] == ["corduroy"] and table1["texels"] == 32
-    paper = load_config("paper").rate_distortion
-    assert paper["frames"] == 4 and paper["size"] == 64 and "texels" not in paper
+    assert load_config("paper").rate_distortion == {"enabled": False}  # table1's study (64^2), not at 256^2
     # the paper's configs sweep klobe's lobes at fixed k
     assert all(load_config(n).rate_distortion["centre"] == {"klobe": {"select": "fixed"}}
-               for n in ("quick", "table1", "paper"))
+               for n in ("quick", "table1"))
     path = tmp_path / "c.toml"
     path.write_text(_MINIMAL + "[budget]\npsnr_db = 32.5\n")
     assert load_config(path).budget == {"psnr_db": 32.5}

@@ -58,11 +58,12 @@ sample = 8
 size = 16
 """
 
-#: Record fields and table columns that hold wall-clock times (the only values allowed to differ).
-TIMING = ("seconds", "ms_per_frame")
+#: Record fields and table columns that hold wall-clock times and peak memory (the only values allowed to differ).
+TIMING = ("seconds", "ms_per_frame", "peak_rss", "peak_gib")
 
-#: Report lines derived from wall-clock times (which models are Pareto-optimal in fit time): blanked as well.
-TIMING_LINES = ("Pareto-optimal (fit time vs ",)
+#: Report lines derived from wall-clock times (which models are Pareto-optimal in fit time) or saying where memory
+#: was measured (this process, or each step's worker): blanked after their first colon.
+TIMING_LINES = ("Pareto-optimal (fit time vs ", "Wall time of every stage ")
 
 
 def _timing(name: str) -> bool:

@@ -1,5 +1,6 @@
 """The quick config end to end (small sizes): every output file, parseable tables, valid PNGs, cache hits."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,17 @@ def test_full_quick_config(tmp_path):
     t1 = pd.read_csv(tmp_path / "table1.csv")
     assert len(t1) == 3 * len(ctx.config.models)
     assert (tmp_path / "REPORT.md").is_file()
+
+
+def test_report_ends_with_the_time_and_memory_of_every_stage(runs):
+    out = runs[0]
+    text = (out / "REPORT.md").read_text()
+    section = text[text.index("## Time and memory per stage"):]
+    assert "## " not in section[3:], "the stage table is the report's last section"
+    rows = {line.split("|")[1].strip(): line for line in section.splitlines() if line.startswith("| ")}
+    for stage in ("data", "fit", "score", "table1", "total"):
+        assert stage in rows, stage
+    stages = [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()]
+    stages = [r for r in stages if r["kind"] == "stage"]
+    assert {r["stage"] for r in stages} >= {"data", "fit", "score", "table1"}
+    assert all(r["seconds"] >= 0 and r["peak_rss_bytes"] > 0 for r in stages)

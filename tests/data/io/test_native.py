@@ -54,3 +54,29 @@ def test_bad_sidecar_names_file(tmp_path):
     (d / "meta.json").write_text("{not json")
     with pytest.raises(BTFFormatError, match="meta.json"):
         load_native(d)
+
+
+def _rss_kib() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="needs Linux's /proc RSS")
+def test_streamed_slices_of_a_memmap_do_not_stay_resident(tmp_path, rng):
+    """A pass over a memory-mapped store through the slice helpers keeps one slice resident, not the file, and
+    reads the same values as the array."""
+    s = ubo2003()
+    data = rng.uniform(0, 1, (81, 81, 32, 32, 3)).astype(np.float32)  # 75.7 MiB
+    out = save_native(BTF(data=data, view_sampling=s, light_sampling=s, name="big"), tmp_path / "big.btfn")
+    back = load_native(out)
+    before = _rss_kib()
+    for y in range(0, 32, 4):
+        np.testing.assert_array_equal(back.texels(y, y + 4), data[:, :, y:y + 4])
+    for v in range(0, 81, 10):
+        np.testing.assert_array_equal(back.reflectance_field(v), data[v])
+    grown = (_rss_kib() - before) * 1024
+    assert grown < data.nbytes / 4, f"RSS grew by {grown / 2**20:.1f} MiB over a {data.nbytes / 2**20:.1f} MiB file"
+    assert back.content_hash == load_native(out, verify=True).content_hash

@@ -88,3 +88,25 @@ def test_aligned_array_writes_without_the_bounce_buffer(tmp_path, rng):
         assert path.read_bytes()[offset:] == arr.tobytes()
     with pytest.raises(ValueError, match="do not fit"):
         sequential.aligned_array(raw, (10 * BLOCK,), np.float32, offset)
+
+
+def test_an_interrupted_direct_write_still_closes_and_the_store_is_discarded(tmp_path, rng, monkeypatch):
+    """Ctrl-C inside a direct write leaves a view of the bounce buffer in the traceback's frame: closing the
+    writer (and so discarding the store's temporary) must not fail on it."""
+    real_pwrite = sequential.os.pwrite
+    calls = []
+
+    def interrupted(fd, data, pos):
+        calls.append(pos)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_pwrite(fd, data, pos)
+
+    monkeypatch.setattr(sequential.os, "pwrite", interrupted)
+    views, lights = _sampling(3, "v3"), _sampling(4, "l4")
+    out = tmp_path / "s.btfn"
+    with pytest.raises(KeyboardInterrupt):
+        with NativeWriter(out, (3, 4, 64, 64, 3), views, lights, "x") as w:
+            for v in range(3):
+                w.write_view(v, rng.uniform(0, 1, (4, 64, 64, 3)))
+    assert len(calls) == 2 and not out.exists() and list(tmp_path.iterdir()) == []
