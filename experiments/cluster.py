@@ -39,7 +39,7 @@ from btfbench.data.files import atomic_write_text
 from btfbench.experiments.config import Config, MaterialSpec, ModelSpec
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material, loaded_line, open_material
-from btfbench.experiments.services import bytes_per_texel, cached_fit, fit_model, score_fit
+from btfbench.experiments.services import bytes_per_texel, cached_fit, fit_model, score_fit, spill_large
 from btfbench.experiments.stages import StageClock, StageTime
 from btfbench.experiments.store import Store, code_version, stable_hash
 from btfbench.models import load_plugins
@@ -139,9 +139,11 @@ def _section_task(plan: RunPlan, name: str, step, materials: list, entries: list
     with _quiet():
         for spec, model, fitted, scored in entries:
             btf = ctx.materials[spec.name]
-            ctx.entries.append(FitEntry(spec.name, model, cached_fit(ctx, btf, model, fitted.value["key"]),
-                                        fitted.value["key"], scored.value["score"], fitted.value["seconds"],
-                                        fitted.value["cached"], bytes_per_texel(model, btf)))
+            entry = FitEntry(spec.name, model, cached_fit(ctx, btf, model, fitted.value["key"]),
+                             fitted.value["key"], scored.value["score"], fitted.value["seconds"],
+                             fitted.value["cached"], bytes_per_texel(model, btf))
+            spill_large(ctx, entry)
+            ctx.entries.append(entry)
         for section, done in needs.items():
             setattr(ctx.results, section, done.value["result"])
         t0 = time.perf_counter()
@@ -267,6 +269,7 @@ def run_steps(ctx: RunContext, client, sections, steps: dict, needs: dict, on_st
             key = fit_done.value["key"]
             entry = FitEntry(spec.name, model, cached_fit(ctx, btf, model, key), key, score_done.value["score"],
                              fit_done.value["seconds"], fit_done.value["cached"], bytes_per_texel(model, btf))
+            spill_large(ctx, entry)
             ctx.entries.append(entry)
             say(entry.summary())
         for name, future in done_sections.items():

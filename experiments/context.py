@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from collections import OrderedDict
+from typing import Any, Callable
 
 from btfbench.experiments.config import Config, ModelSpec
 from btfbench.experiments.stages import StageClock
@@ -12,24 +13,70 @@ from btfbench.experiments.step_results import RunResults
 from btfbench.experiments.store import Store
 from btfbench.fitting.memo import StageMemo
 
-__all__ = ["FitEntry", "RunContext"]
+__all__ = ["FitEntry", "FitCache", "RunContext", "fit_nbytes"]
+
+
+def fit_nbytes(fit) -> int:
+    """Bytes of a fit's arrays in memory (parameters, colour, statistics)."""
+    arrays = list(fit.params.values()) + list(fit.stats.values()) + ([fit.colour] if fit.colour is not None else [])
+    return int(sum(getattr(a, "nbytes", 0) for a in arrays))
+
+
+class FitCache:
+    """The fits a run reads back from its fit cache, the most recently used kept while their bytes stay within
+    ``budget`` (the rest read again when asked for)."""
+
+    def __init__(self, budget: int):
+        self.budget = int(budget)
+        self._fits: OrderedDict[str, tuple[Any, int]] = OrderedDict()
+
+    def get(self, name: str, load: Callable[[], Any]):
+        if name in self._fits:
+            self._fits.move_to_end(name)
+            return self._fits[name][0]
+        fit = load()
+        size = fit_nbytes(fit)
+        self._fits[name] = (fit, size)
+        while len(self._fits) > 1 and sum(n for _, n in self._fits.values()) > self.budget:
+            self._fits.popitem(last=False)
+        return fit
 
 
 @dataclass
 class FitEntry:
+    """One fitted (material, model) of a run.  ``fit`` is the fit itself, or after :meth:`spill` a loader that
+    reads it back from the run's fit cache when a section asks for it (:class:`FitCache`), so that a run of
+    large materials does not hold every fit in memory at once."""
+
     material: str
     spec: ModelSpec
-    fit: Any
+    _fit: Any
     key: dict
     score: dict
     fit_seconds: float
     cached: bool
     bytes_per_texel: float
+    _load: Callable[[], Any] | None = field(default=None, repr=False)
+
+    @property
+    def fit(self):
+        return self._fit if self._load is None else self._load()
+
+    def spill(self, load: Callable[[], Any]) -> None:
+        """Drop the fit from memory; ``load()`` returns it again (the same values: it is read from the cache)."""
+        self._fit, self._load = None, load
 
     def summary(self) -> str:
         """The runner's one-line progress message for this entry."""
         return (f"[fit] {self.material} {self.spec.label}: mean |dY| = {self.score['mean_abs_luminance_error']:.5f}, "
                 f"{self.bytes_per_texel:.0f} B/texel, {'cached' if self.cached else f'{self.fit_seconds:.1f} s'}")
+
+
+#: A fitted entry whose arrays take more than this is kept in the fit cache on disk, not in memory, once scored
+#: (a 256^2 per-view fit of klobe, PTM or PCA is 190-235 MB; every fit at 64^2 stays in memory).
+SPILL_BYTES = 64 << 20
+#: The bytes of spilled fits a run keeps loaded at a time (:class:`FitCache`): about one 256^2 material's fits.
+FIT_CACHE_BYTES = 768 << 20
 
 
 @dataclass
@@ -53,6 +100,8 @@ class RunContext:
     stage_memo: StageMemo = field(default_factory=StageMemo)
     #: Time and peak memory of the run's stages (the report's last table).
     clock: StageClock = field(default_factory=StageClock)
+    #: Fits of more than :data:`SPILL_BYTES` are dropped after their score and read back through this cache.
+    fit_cache: FitCache = field(default_factory=lambda: FitCache(FIT_CACHE_BYTES))
 
     def entry(self, material: str, label: str) -> FitEntry | None:
         for e in self.entries:

@@ -29,7 +29,7 @@ from btfbench.experiments.cluster import run_steps
 from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
-from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit
+from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit, spill_large
 from btfbench.experiments.stages import StageClock
 from btfbench.experiments.step_results import ViewHoldoutResult
 from btfbench.experiments.store import Store
@@ -51,6 +51,7 @@ def run_fits(ctx: RunContext) -> None:
             with clock.stage("score", f"{mname} {spec.label}"):
                 sc = score_fit(ctx, mname, btf, fit, key, spec.label)
             entry = FitEntry(mname, spec, fit, key, sc, seconds, cached, bytes_per_texel(spec, btf))
+            spill_large(ctx, entry)
             ctx.entries.append(entry)
             say(entry.summary())
 

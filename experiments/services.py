@@ -15,7 +15,7 @@ import numpy as np
 
 from btfbench.data.fit import Fit
 from btfbench.experiments.config import ModelSpec
-from btfbench.experiments.context import RunContext
+from btfbench.experiments.context import SPILL_BYTES, FitEntry, RunContext, fit_nbytes
 from btfbench.fitting.driver import fit_btf, resolved_fit_options
 from btfbench.fitting.options import FitOptions, LMOptions
 from btfbench.fitting.threads import available_cores, capped
@@ -25,7 +25,7 @@ from btfbench.models import get_model, load_fit, model_of
 # btfbench.fitting.evaluation (jax) is imported inside score_fit(): importing the services loads no jax.
 
 __all__ = ["fit_options", "fit_key", "fit_model", "prefit", "cached_fit", "bytes_per_texel", "score_fit",
-           "PREFIT_THREADS", "side_by_side"]
+           "PREFIT_THREADS", "side_by_side", "spill_large"]
 
 #: Fits :func:`prefit` runs side by side (each in its own thread; jax compiles and runs in the calling thread).
 PREFIT_THREADS = 2
@@ -146,6 +146,17 @@ def cached_fit(ctx: RunContext, btf, spec: ModelSpec, key: dict):
     if spec.id == "raw":
         return fit_btf(get_model(spec.id, **spec.options), btf, fit_options(ctx))
     return load_fit(ctx.store.fit_path(key))
+
+
+def spill_large(ctx: RunContext, entry: FitEntry) -> None:
+    """Keep ``entry``'s fit on disk instead of in memory when it is large (:data:`SPILL_BYTES`): sections then
+    read it back from the run's fit cache through ``ctx.fit_cache``.  ``raw`` (never cached) stays."""
+    if entry.spec.id == "raw" or fit_nbytes(entry.fit) <= SPILL_BYTES:
+        return
+    path = ctx.store.fit_path(entry.key)
+    if not Fit.is_fit(path):
+        return
+    entry.spill(lambda: ctx.fit_cache.get(str(path), lambda: load_fit(path)))
 
 
 def bytes_per_texel(spec: ModelSpec, btf) -> float:
