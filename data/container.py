@@ -9,9 +9,9 @@ Meseth, Mueller, Klein (2003) section 3.1:
 
 Values are linear RGB (Rec.709/sRGB primaries, D65), float32 in memory.  ``data`` may be a read-only
 ``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return float32 copies of just the
-requested slice so a 5 GB BTF is never read whole.  Memory: the pages a slice read from a memmap are handed
-back to the page cache once the copy is made (:func:`release_pages`), so streaming a BTF far larger than the
-memory it may use keeps the process's resident set at one slice, not the file.
+requested slice so a 5 GB BTF is never read whole.  Memory: before each slice of a memmap the pages of the
+slices read before are handed back to the page cache (:func:`release_pages`), so streaming a BTF far larger than
+the memory it may use keeps the process's resident set at the slices in use, not the file.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ def release_pages(array) -> None:
     a full pass over a 256^2 x 81 x 81 float32 BTF would show 5 GB of RSS for a 320 MB working set."""
     mm = getattr(array, "_mmap", None)
     advise = getattr(mm, "madvise", None)
-    if advise is None or not hasattr(mmap, "MADV_DONTNEED"):
-        return
+    if advise is None or not hasattr(mmap, "MADV_DONTNEED") or getattr(array, "mode", None) == "c":
+        return  # (a copy-on-write map would lose its written pages)
     try:
         advise(mmap.MADV_DONTNEED)
     except (OSError, ValueError):  # a closed map or a kernel without the advice: the pages just stay
@@ -178,12 +178,11 @@ class BTF:
         return self.light_sampling.vectors
 
     def _copy(self, values) -> np.ndarray:
-        """``values`` (a slice of ``data``) as float32; from a memmap a copy, the map's pages released after it."""
-        if getattr(self.data, "_mmap", None) is None:
-            return np.asarray(values, dtype=np.float32)
-        out = np.array(values, dtype=np.float32)
+        """``values`` (a slice of ``data``) as float32 (no copy of a float32 slice).  From a memmap, the pages of
+        the slices read before are released first: their readers fault them back from the page cache if they
+        still use them, so the resident set holds the slices in use, not every slice ever read."""
         release_pages(self.data)
-        return out
+        return np.asarray(values, dtype=np.float32)
 
     # --- the paper's slices ----------------------------------------------------------------------------
     def reflectance_field(self, view: int) -> np.ndarray:

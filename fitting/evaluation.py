@@ -421,7 +421,7 @@ def _ring_table(sum_abs: dict, count: dict) -> dict:
 def _scored_view(btf, v: int, li: np.ndarray, all_lights: bool) -> np.ndarray:
     """View ``v`` of the data at the scored lights ``li``, ``[L', H, W, 3]`` float32, non-finite samples as 0
     (no copy where nothing changes)."""
-    data = btf.reflectance_field(v)  # from a memmap: a copy, the map's pages handed back
+    data = btf.reflectance_field(v)  # from a memmap: the pages of the views read before handed back
     if not all_lights:
         data = data[li]
     finite = np.isfinite(data)

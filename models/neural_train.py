@@ -41,12 +41,18 @@ def decode(weights: dict, latent, light, view, layers: int):
     Leading dimensions broadcast against each other; ``weights`` holds the arrays of :func:`decoder_names`.
     """
     latent, light, view = (jnp.asarray(a, jnp.float32) for a in (latent, light, view))
+    lead = jnp.broadcast_shapes(latent.shape[:-1], light.shape[:-1], view.shape[:-1])
     c = latent.shape[-1]
     w0 = weights["w0"]
-    # The first layer by its parts, as the GLSL hook evaluates it: the latent's term (with the bias) does not
-    # depend on the directions, so it is computed once per texel and broadcast over the texel's lights and
-    # views instead of multiplying a concatenated (latent, l, v) row per sample.
-    x = (latent @ w0[:c] + weights["b0"]) + light @ w0[c:c + 3] + view @ w0[c + 3:c + 6]
+    if latent.shape[:-1] == lead:
+        # one latent per sample (training, the per-texel loss): one product of the concatenated (z, l, v) row
+        x = jnp.concatenate([latent, jnp.broadcast_to(light, lead + (3,)), jnp.broadcast_to(view, lead + (3,))],
+                            axis=-1) @ w0 + weights["b0"]
+    else:
+        # a latent shared by many samples (a texel at all its lights: evaluation): the first layer by its parts,
+        # as the GLSL hook evaluates it -- the latent's term does not depend on the directions, so it is
+        # computed once and broadcast instead of multiplied again in every sample's row
+        x = (latent @ w0[:c] + weights["b0"]) + light @ w0[c:c + 3] + view @ w0[c + 3:c + 6]
     x = jax.nn.relu(x)
     for k in range(1, int(layers)):
         x = jax.nn.relu(x @ weights[f"w{k}"] + weights[f"b{k}"])
