@@ -8,8 +8,8 @@ Meseth, Mueller, Klein (2003) section 3.1:
 * per-texel 4D BRDF (apparent BRDF):       ``data[:, :, y, x, :]``                 -> :meth:`BTF.texel_brdf`
 
 Values are linear RGB (Rec.709/sRGB primaries, D65), float32 in memory.  ``data`` may be a read-only
-``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return float32 copies of just the
-requested slice so a 5 GB BTF is never read whole.  Memory: before each slice of a memmap the pages of the
+``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return just the requested slice as
+float32 (a copy only where the stored dtype is not float32), so a 5 GB BTF is never read whole.  Memory: before each slice of a memmap the pages of the
 slices read before are handed back to the page cache (:func:`release_pages`), so streaming a BTF far larger than
 the memory it may use keeps the process's resident set at the slices in use, not the file.
 """
@@ -177,7 +177,7 @@ class BTF:
         """``[L, 3]`` unit light vectors."""
         return self.light_sampling.vectors
 
-    def _copy(self, values) -> np.ndarray:
+    def _slice(self, values) -> np.ndarray:
         """``values`` (a slice of ``data``) as float32 (no copy of a float32 slice).  From a memmap, the pages of
         the slices read before are released first: their readers fault them back from the page cache if they
         still use them, so the resident set holds the slices in use, not every slice ever read."""
@@ -187,19 +187,19 @@ class BTF:
     # --- the paper's slices ----------------------------------------------------------------------------
     def reflectance_field(self, view: int) -> np.ndarray:
         """``RF_v(x, l)``: ``[L, H, W, 3]`` float32 for measured view index ``view``."""
-        return self._copy(self.data[view])
+        return self._slice(self.data[view])
 
     def light_field(self, light: int) -> np.ndarray:
         """``LF_l(x, v)``: ``[V, H, W, 3]`` float32 for measured light index ``light``."""
-        return self._copy(self.data[:, light])
+        return self._slice(self.data[:, light])
 
     def texel_brdf(self, y: int, x: int) -> np.ndarray:
         """The texel's apparent 4D BRDF: ``[V, L, 3]`` float32."""
-        return self._copy(self.data[:, :, y, x])
+        return self._slice(self.data[:, :, y, x])
 
     def texels(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of all texels: ``[V, L, y1 - y0, W, 3]`` float32 (the chunk unit for streaming fits)."""
-        return self._copy(self.data[:, :, y0:y1])
+        return self._slice(self.data[:, :, y0:y1])
 
     def luminance(self) -> np.ndarray:
         """``[V, L, H, W]`` luminance Y (reads everything: use on small BTFs or per slice)."""

@@ -30,7 +30,6 @@ from btfbench.experiments.config import load_config
 from btfbench.experiments.context import FitEntry, RunContext
 from btfbench.experiments.materials import load_material
 from btfbench.experiments.services import bytes_per_texel, fit_model, score_fit, spill_large
-from btfbench.experiments.stages import StageClock
 from btfbench.experiments.step_results import ViewHoldoutResult
 from btfbench.experiments.store import Store
 
@@ -152,19 +151,18 @@ def run(config, out=None, force: bool = False, quick: bool = False, sections=SEC
     store = Store(out, force=force)
     ctx = RunContext(config=cfg, store=store, out=out, quick=quick, materials_filter=chosen)
     t0 = time.perf_counter()
-    clock = ctx.clock = StageClock()
+    clock = ctx.clock
     if client is None:
         for m in cfg.materials:
             with clock.stage("data", m.name):
                 ctx.materials[m.name] = load_material(ctx, m)
         run_fits(ctx)
         for s in sections:
-            ts = time.perf_counter()
             with clock.stage(s):
                 result = SECTION_STEPS[s](ctx)
             if result is not None:  # figure5 writes figures only
                 setattr(ctx.results, s, result)
-            say(f"[{s}] done in {time.perf_counter() - ts:.1f} s")
+            say(f"[{s}] done in {clock.times[-1].seconds:.1f} s")
     else:
         run_steps(ctx, client, sections, steps=SECTION_STEPS, needs=SECTION_NEEDS, on_step=on_step)
     ctx.results.total_seconds = time.perf_counter() - t0

@@ -80,7 +80,6 @@ class StageClock:
     per_stage: bool = True
     #: Whether the steps ran in Dask worker processes (each peak then that of the worker that ran the step).
     workers: bool = False
-    started: float = field(default_factory=time.perf_counter)
 
     @contextmanager
     def stage(self, stage: str, item: str = ""):
@@ -91,9 +90,6 @@ class StageClock:
             yield
         finally:
             self.times.append(StageTime(stage, item, time.perf_counter() - t0, peak_rss_bytes()))
-
-    def total_seconds(self) -> float:
-        return time.perf_counter() - self.started
 
 
 def stage_table(times: list[StageTime], total_seconds: float | None = None) -> pd.DataFrame:
