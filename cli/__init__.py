@@ -49,7 +49,7 @@ from btfbench.data.errors import BTFFormatError
 # btfbench.data.files and btfbench.models.plugins (numpy) are imported inside the functions that need them:
 # `btfbench --help` imports neither numpy nor jax.
 
-__all__ = ["COMMANDS", "PLUGIN_COMMANDS", "EXIT_CODES", "build_parser", "command_module", "exit_code_for", "main"]
+__all__ = ["COMMANDS", "PLUGIN_COMMANDS", "EXIT_CODES", "build_parser", "command_module", "entry", "exit_code_for", "main"]
 
 #: subcommand -> (module under btfbench.cli, one-line help); in the order ``btfbench --help`` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -251,3 +251,20 @@ def main(argv=None) -> int:
         unwatch()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def entry() -> None:
+    """The ``btfbench`` console script and ``python -m btfbench.cli``: :func:`main` on ``sys.argv``, then the exit.
+
+    After SIGINT/SIGTERM the process ends without the interpreter's shutdown (``os._exit``, streams flushed first):
+    fit threads may still be inside a jitted call, and tearing jax's runtime down under them can crash the process
+    (a segmentation fault instead of exit 130/143).  What is half-written has been removed by then."""
+    code = main()
+    if code in (EXIT_CODES["interrupted"], EXIT_CODES["terminated"]):
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (AttributeError, OSError, ValueError):
+                pass
+        os._exit(code)
+    sys.exit(code)

@@ -83,11 +83,13 @@ def test_a_second_signal_stops_at_once(tmp_path):
     assert leftovers(tmp_path) == []
 
 
-def test_sigterm_stops_a_klobe_fit_within_seconds(tmp_path, tiny_native):
+@pytest.mark.parametrize("settle", [2.0, 3.0, 4.0])  # importing, compiling or fitting (fit threads in jitted calls)
+def test_sigterm_stops_a_klobe_fit_within_seconds(tmp_path, tiny_native, settle):
+    """Exit 143 with the one line, never a crash of the runtime's shutdown under the fit threads."""
     out = tmp_path / "fit"
     argv = [sys.executable, "-m", "btfbench.cli", "fit", str(tiny_native), "--model", "klobe", "--lobes", "3",
             "--max-iter", "1000", "--tol", "1e-12", "-o", str(out)]
-    got, err, seconds = _signal_child(argv, tmp_path, [signal.SIGTERM], False, 4.0)  # compiling or fitting by now
+    got, err, seconds = _signal_child(argv, tmp_path, [signal.SIGTERM], False, settle)
     assert got == 143, err
     assert seconds < GRACE_S + 3, seconds
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "btfbench fit: error: interrupted"
