@@ -9,15 +9,18 @@ Meseth, Mueller, Klein (2003) section 3.1:
 
 Values are linear RGB (Rec.709/sRGB primaries, D65), float32 in memory.  ``data`` may be a read-only
 ``numpy.memmap`` (native format, possibly float16 on disk); slice helpers return just the requested slice as
-float32 (a copy only where the stored dtype is not float32), so a 5 GB BTF is never read whole.  Memory: before each slice of a memmap the pages of the
-slices read before are handed back to the page cache (:func:`release_pages`), so streaming a BTF far larger than
-the memory it may use keeps the process's resident set at the slices in use, not the file.
+float32, so a 5 GB BTF is never read whole.  Memory: a slice of a file-backed memmap is read with ``preadv``
+(:func:`read_region`), so the file's pages stay in the kernel's page cache and out of the process's resident set;
+for any other memmap the pages of the slices read before are handed back first (:func:`release_pages`).  Streaming
+a BTF far larger than the memory it may use keeps the resident set at the slices in use, not the file.
 """
 
 from __future__ import annotations
 
 import hashlib
 import mmap
+import operator
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +29,7 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "release_pages"]
+__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "read_region", "release_pages"]
 
 
 def release_pages(array) -> None:
@@ -45,6 +48,73 @@ def release_pages(array) -> None:
         advise(mmap.MADV_DONTNEED)
     except (OSError, ValueError):  # a closed map or a kernel without the advice: the pages just stay
         pass
+
+
+def _file_region(array):
+    """``(path, offset of element 0 in the file)`` when ``array`` is a whole C-contiguous ``numpy.memmap`` of a
+    file whose writes reach the file (modes ``r``, ``r+``, ``w+``), else None (an in-memory array, a view of a
+    memmap, a copy-on-write map, a lazily decoded source)."""
+    if (not isinstance(array, np.memmap) or not isinstance(array.base, mmap.mmap) or not array.flags.c_contiguous
+            or getattr(array, "mode", None) == "c" or not getattr(array, "filename", None)):
+        return None
+    return array.filename, int(array.offset)
+
+
+def read_region(array, views=None, lights=None, y: slice = slice(None), x: slice = slice(None)) -> np.ndarray:
+    """``array[views][:, lights][:, :, y, x]`` of a ``[V, L, H, W, C]`` array as a new array of its dtype.
+
+    ``views`` / ``lights``: index arrays or None (all); ``y``, ``x``: slices with step 1.  From a file-backed
+    memmap (:func:`_file_region`) the region is read with ``preadv`` straight into the result -- one read per
+    (view, light) image when ``x`` spans whole rows, else one per row -- instead of through the mapping: a
+    region that cuts across every image (a chunk of texel rows, one texel's 4D BRDF) is thousands of small
+    pieces spread over the whole file, and the kernel maps whole page-cache folios around each piece it faults
+    in, so reading 80 MB of texel rows through the mapping of a 5 GB store put 660 MB of it (and, read fresh
+    from disk, 2.5 GB) in the process's resident set.  Read with ``preadv``, the file's pages stay in the page
+    cache only and the resident set holds the result.  Anything else is indexed as usual."""
+    views = None if views is None else np.asarray(views, dtype=np.int64).reshape(-1)
+    lights = None if lights is None else np.asarray(lights, dtype=np.int64).reshape(-1)
+    region = _file_region(array)
+    if region is None or array.ndim != 5 or (y.step not in (None, 1)) or (x.step not in (None, 1)):
+        out = array if views is None else array[views]
+        out = out if lights is None else out[:, lights]
+        return np.array(out[:, :, y, x])
+    n_v, n_l, h, w, c = array.shape
+    y0, y1, _ = y.indices(h)
+    x0, x1, _ = x.indices(w)
+    y1, x1 = max(y0, y1), max(x0, x1)
+    vs = np.arange(n_v) if views is None else views
+    ls = np.arange(n_l) if lights is None else lights
+    out = np.empty((len(vs), len(ls), y1 - y0, x1 - x0, c), dtype=array.dtype)
+    if out.size == 0:
+        return out
+    item = array.dtype.itemsize
+    row, image = w * c * item, h * w * c * item
+    whole_rows = x0 == 0 and x1 == w
+    piece = ((y1 - y0) * row) if whole_rows else (x1 - x0) * c * item
+    flat = out.reshape(-1).view(np.uint8)
+    path, base = region
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        k = 0
+        for v in vs:
+            for li in ls:
+                start = base + (int(v) * n_l + int(li)) * image + y0 * row + x0 * c * item
+                for r in range(1 if whole_rows else y1 - y0):
+                    _pread_into(fd, flat[k:k + piece], start + r * row, path)
+                    k += piece
+    finally:
+        os.close(fd)
+    return out
+
+
+def _pread_into(fd: int, buffer: np.ndarray, offset: int, path) -> None:
+    done = 0
+    view = memoryview(buffer)
+    while done < len(view):
+        n = os.preadv(fd, [view[done:]], offset + done)
+        if n <= 0:
+            raise OSError(f"{path}: ends before byte {offset + len(view)} (truncated?)")
+        done += n
 
 
 class NonFiniteScan:
@@ -70,8 +140,12 @@ class NonFiniteScan:
         self.count += n
 
     def scan_all(self, data) -> "NonFiniteScan":
+        """Scan all of ``data`` view by view; from a memmap, the pages of the views scanned before are released
+        first (:func:`release_pages`), so the scan holds one view's pages, not the file's."""
         for v in range(self.shape[0]):
+            release_pages(data)
             self(v, np.asarray(data[v:v + 1]))
+        release_pages(data)
         return self
 
     def problem(self) -> str | None:
@@ -177,29 +251,46 @@ class BTF:
         """``[L, 3]`` unit light vectors."""
         return self.light_sampling.vectors
 
-    def _slice(self, values) -> np.ndarray:
-        """``values`` (a slice of ``data``) as float32 (no copy of a float32 slice).  From a memmap, the pages of
-        the slices read before are released first: their readers fault them back from the page cache if they
-        still use them, so the resident set holds the slices in use, not every slice ever read."""
+    def _read(self, index: tuple, shape: tuple, **region) -> np.ndarray:
+        """``data[index]`` (of shape ``shape``) as float32; ``region`` is the same selection in
+        :func:`read_region`'s terms.  A file-backed memmap is read with ``preadv`` (:func:`read_region`: its
+        pages never enter the resident set); any other memmap first hands back the pages of the slices read
+        before (:func:`release_pages`); an in-memory float32 array is sliced without a copy."""
+        if _file_region(self.data) is not None:
+            return read_region(self.data, **region).astype(np.float32, copy=False).reshape(shape)
         release_pages(self.data)
-        return np.asarray(values, dtype=np.float32)
+        return np.asarray(self.data[index], dtype=np.float32)
+
+    @staticmethod
+    def _index(i, n: int, what: str) -> int:
+        i = operator.index(i)
+        if not -n <= i < n:
+            raise IndexError(f"{what} {i} is out of bounds for {n} {what}s")
+        return i % n
 
     # --- the paper's slices ----------------------------------------------------------------------------
     def reflectance_field(self, view: int) -> np.ndarray:
         """``RF_v(x, l)``: ``[L, H, W, 3]`` float32 for measured view index ``view``."""
-        return self._slice(self.data[view])
+        v = self._index(view, self.n_views, "view")
+        return self._read((v,), self.data.shape[1:], views=[v])
 
     def light_field(self, light: int) -> np.ndarray:
         """``LF_l(x, v)``: ``[V, H, W, 3]`` float32 for measured light index ``light``."""
-        return self._slice(self.data[:, light])
+        li = self._index(light, self.n_lights, "light")
+        return self._read((slice(None), li), self.data.shape[:1] + self.data.shape[2:], lights=[li])
 
     def texel_brdf(self, y: int, x: int) -> np.ndarray:
         """The texel's apparent 4D BRDF: ``[V, L, 3]`` float32."""
-        return self._slice(self.data[:, :, y, x])
+        y, x = self._index(y, self.height, "row"), self._index(x, self.width, "column")
+        return self._read((slice(None), slice(None), y, x), self.data.shape[:2] + self.data.shape[4:],
+                          y=slice(y, y + 1), x=slice(x, x + 1))
 
     def texels(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of all texels: ``[V, L, y1 - y0, W, 3]`` float32 (the chunk unit for streaming fits)."""
-        return self._slice(self.data[:, :, y0:y1])
+        rows = slice(y0, y1)
+        n = len(range(*rows.indices(self.height)))
+        return self._read((slice(None), slice(None), rows), self.data.shape[:2] + (n,) + self.data.shape[3:],
+                          y=rows)
 
     def luminance(self) -> np.ndarray:
         """``[V, L, H, W]`` luminance Y (reads everything: use on small BTFs or per slice)."""
@@ -233,7 +324,11 @@ class BTF:
         li = np.arange(self.n_lights) if lights is None else np.asarray(lights)
         ys = slice(None) if y is None else y
         xs = slice(None) if x is None else x
-        if isinstance(ys, slice) and isinstance(xs, slice) and vi.ndim == 1 and li.ndim == 1:
+        plain = isinstance(ys, slice) and isinstance(xs, slice) and vi.ndim == 1 and li.ndim == 1
+        if plain and _file_region(self.data) is not None and ys.step in (None, 1) and xs.step in (None, 1):
+            vi, li = vi % self.n_views, li % self.n_lights  # (numpy's meaning of negative indices)
+            data = read_region(self.data, vi, li, ys, xs).astype(np.float32, copy=False)  # no pages kept
+        elif plain:
             # one outer index, so a memmap or a lazily decoded source (UBO2014) reads only the selection
             data = np.asarray(self.data[vi[:, None], li[None, :], ys, xs], dtype=np.float32)
         else:
