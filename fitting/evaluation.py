@@ -36,13 +36,18 @@ from btfbench.models.base import Model
 from btfbench.data.lightsets import light_weights_host
 
 __all__ = ["reconstruct", "iter_reconstruction", "fields_prediction", "score", "select_lights", "PSNR_PEAK",
-           "EVAL_TEXELS", "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS",
+           "EVAL_TEXELS", "EVAL_CALL_BYTES", "eval_rows", "DELTA_E_SAMPLES", "delta_e_subsample", "TAIL_THRESHOLD", "TAIL_PERCENTILE", "METRIC_KEYS",
            "EVAL_LIGHT_BUCKET"]
 
 #: Peak signal of the PSNR: linear luminance 1.0.
 PSNR_PEAK = 1.0
-#: Texels per jitted evaluation call (bounds the memory of one call).
+#: Texels per jitted evaluation call at most (bounds the memory of one call).
 EVAL_TEXELS = 4096
+#: Bytes of one intermediate array of an evaluation call (rows x padded lights x the model's ``eval_floats``
+#: floats) that :func:`eval_rows` aims at: within a CPU's last-level cache.  A 2 x 64 neural decoder at 4096
+#: rows x 96 lights holds 100 MB per intermediate and was 5.5x slower per sample than at 512 rows (12.6 MB) on a
+#: 32 MiB-L3 CPU; PTM and Lafortune were fastest at 4096 rows.
+EVAL_CALL_BYTES = 12 << 20
 #: At most this many (light, texel) samples per view enter the Delta E 2000 mean (:func:`delta_e_subsample`: a
 #: regular stride over the view's samples, shifted from view to view; all of them for BTFs of at most 101 texels
 #: at 81 lights).  Delta E 2000 costs far more per sample than the luminance errors, so the full 81 x 81 x 256^2
@@ -162,12 +167,23 @@ def _fields_prediction_per_field(fit, model, fields, view_vecs, light_vecs):
     return lum.reshape(n_f, h, w, n_lights).transpose(0, 3, 1, 2), rgb
 
 
+def eval_rows(model, n_lights: int) -> int:
+    """Rows (texels) per evaluation call for ``model`` at ``n_lights`` lights: the largest power of two in
+    ``[64, EVAL_TEXELS]`` whose intermediate arrays (rows x lights padded to :data:`EVAL_LIGHT_BUCKET` x
+    ``model.eval_floats`` float32) fit in :data:`EVAL_CALL_BYTES`.  Speed only: every row is evaluated on its
+    own, so the values do not depend on it."""
+    lights = -(-max(1, int(n_lights)) // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET
+    floats = max(1, int(getattr(model, "eval_floats", 4)))
+    rows = EVAL_CALL_BYTES // (lights * floats * 4)
+    return int(min(EVAL_TEXELS, max(64, 1 << max(0, int(rows).bit_length() - 1))))
+
+
 def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.ndarray, np.ndarray]:
     """Luminance ``[F, L, H, W]`` and RGB ``[F, L, H, W, 3]`` of ``F`` stored fields at once.
 
     ``fields``: ``F`` field indices of a per-view fit (``view_vecs`` then only sets ``F``: per-view models
     ignore the view), or ``None`` for a per-texel fit, evaluated at each of the ``F`` views ``view_vecs``
-    ``[F, 3]``.  The ``F x H x W`` rows are evaluated in calls of at most :data:`EVAL_TEXELS` rows, padded to a
+    ``[F, 3]``.  The ``F x H x W`` rows are evaluated in calls of at most :func:`eval_rows` rows, padded to a
     power of two by copies of the last row (sliced off); every row is evaluated on its own.  A model with
     per-field shared arrays (:func:`_shares_per_field`) stacks its fields along an axis of their own
     (:func:`_fields_prediction_per_field`).
@@ -211,9 +227,10 @@ def fields_prediction(fit, model, fields, view_vecs, light_vecs) -> tuple[np.nda
     rows = n_f * n
     rgb = np.empty((rows, n_lights, 3), np.float32)
     lum = None if model.rgb_native else np.empty((rows, n_lights), np.float32)
-    for t0 in range(0, rows, EVAL_TEXELS):
-        t1 = min(rows, t0 + EVAL_TEXELS)
-        size = min(EVAL_TEXELS, 1 << int(np.ceil(np.log2(t1 - t0))))
+    call = eval_rows(model, n_lights)
+    for t0 in range(0, rows, call):
+        t1 = min(rows, t0 + call)
+        size = min(call, 1 << int(np.ceil(np.log2(t1 - t0))))
         chunk = {k: to_device(pad_rows(v[t0:t1], size)) for k, v in flat.items()}
         rgb_part, lum_part = evaluate(chunk, shared, to_device(pad_rows(colour[t0:t1], size)), lights,
                                       to_device(pad_rows(views[t0:t1], size)))

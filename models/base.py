@@ -190,6 +190,14 @@ class Model(abc.ABC):
         """True when the model stores RGB itself (``raw``) instead of luminance times average colour."""
         return False
 
+    @property
+    def eval_floats(self) -> int:
+        """Floats per (texel, light) sample in the widest intermediate array of :meth:`evaluate` (a decoder's
+        hidden width, a lobe sum's terms).  Scoring sizes its evaluation calls by it
+        (:func:`btfbench.fitting.evaluation.eval_rows`), so that a call's intermediates stay in the CPU's cache;
+        the values do not depend on it."""
+        return 4
+
     def memory_bytes(self, height: int, width: int, n_views: int = 81, n_lights: int = 81,
                      dtype="float32") -> int:
         """Texture memory in bytes for an ``height x width`` BTF with ``n_views`` x ``n_lights`` samples."""

@@ -134,6 +134,11 @@ class Neural(Model):
     def param_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         return {"latent": (self.latent,)}
 
+    @property
+    def eval_floats(self) -> int:
+        """The decoder's hidden layers: ``hidden`` floats per sample."""
+        return int(self.hidden)
+
     def shared_shapes(self, n_lights: int) -> dict[str, tuple[int, ...]]:
         shapes = {}
         fan_in = self.latent + 6

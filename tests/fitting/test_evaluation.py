@@ -256,3 +256,27 @@ def test_fields_evaluated_together_equal_one_at_a_time(rng, model_id, opts, shap
             want_y, want_c = evaluation.field_prediction(fit, model, field, view, lights)
         np.testing.assert_allclose(got[i][0], want_y, rtol=2e-6, atol=1e-7)
         np.testing.assert_allclose(got[i][1], want_c, rtol=2e-6, atol=1e-7)
+
+
+def test_rows_per_call_follow_the_model_width_and_leave_the_values_alone(rng, monkeypatch):
+    """A wide decoder is evaluated in fewer rows per call (its intermediates within EVAL_CALL_BYTES), narrow
+    models in EVAL_TEXELS; a neural fit's values are the same with any row count."""
+    from btfbench.fitting import evaluation
+    from btfbench.models import model_of
+    from btfbench.models.testing import random_fit
+
+    wide, narrow = get_model("neural", latent=32, hidden=64), get_model("ptm")
+    assert evaluation.eval_rows(wide, 81) == 512  # 512 x 96 lights x 64 floats x 4 B = 12 MiB
+    assert evaluation.eval_rows(get_model("neural", hidden=32), 81) == 1024
+    assert evaluation.eval_rows(narrow, 81) == evaluation.EVAL_TEXELS
+    assert evaluation.eval_rows(wide, 9) == 2048 and evaluation.eval_rows(get_model("neural", hidden=4096), 81) == 64
+    sampling = ubo2003()
+    fit = random_fit("neural", sampling, 24, 24, rng, latent=8, hidden=64)
+    model = model_of(fit)
+    lights = sampling.vectors[::5]
+    monkeypatch.setattr(evaluation, "eval_rows", lambda m, n: 64)  # 9 calls of 64 rows
+    got = evaluation.field_prediction(fit, model, None, sampling.vectors[7], lights)
+    monkeypatch.setattr(evaluation, "eval_rows", lambda m, n: evaluation.EVAL_TEXELS)  # one call of 576 rows
+    want = evaluation.field_prediction(fit, model, None, sampling.vectors[7], lights)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=2e-6, atol=1e-7)
