@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +115,18 @@ class Fit:
         if not self.per_view:
             return dict(self.params)
         return {k: v[view] for k, v in self.params.items()}
+
+    def window(self, y: slice, x: slice) -> "Fit":
+        """The fit of the texels ``[y, x]`` (two slices) alone: per-texel parameters, colours and statistics
+        cut to them (copies), shared arrays and the record kept.  Evaluating a few texels of a large fit through
+        their window costs those texels, not the texture."""
+        def cut(a, per_view: bool):
+            return np.array(a[((slice(None),) if per_view else ()) + (y, x)])
+
+        params = {k: v if k in self.shared else cut(v, bool(self.per_view)) for k, v in self.params.items()}
+        colour = None if self.colour is None else cut(self.colour, self.colour.ndim == 4)
+        stats = {k: cut(v, bool(self.per_view) and np.ndim(v) == 3) for k, v in self.stats.items()}
+        return replace(self, params=params, colour=colour, stats=stats, record=dict(self.record))
 
     # --- persistence -----------------------------------------------------------------------------------
     def save(self, path, overwrite: bool = False, quantised: dict | None = None) -> Path:

@@ -154,13 +154,14 @@ def figure5(ctx: RunContext) -> None:
         sc = axes[0].scatter(lv[:, 0], lv[:, 1], c=data, vmin=0, vmax=vmax, cmap="viridis", s=30)
         axes[0].set_title(f"measured RF ({btf.n_lights} lights)", fontsize=9)
         for c, (lab, fit) in enumerate(fits):
-            full = field_luminance(fit, vi, grid, btf.views[vi])[:, y, x].reshape(n, n)
+            fit = fit.window(slice(y, y + 1), slice(x, x + 1))  # the one texel, at 3721 + 179 lights
+            full = field_luminance(fit, vi, grid, btf.views[vi])[:, 0, 0].reshape(n, n)
             full = np.where(inside, full, np.nan)
             axes[1 + c].imshow(full, origin="lower", extent=(-1, 1, -1, 1), vmin=0, vmax=vmax, cmap="viridis")
             axes[1 + c].scatter(lv[:, 0], lv[:, 1], c=data, vmin=0, vmax=vmax, cmap="viridis", s=12,
                                 edgecolors="w", linewidths=0.4)
             axes[1 + c].set_title(f"{lab} fit", fontsize=9)
-            curve = field_luminance(fit, vi, slice_dirs, btf.views[vi])[:, y, x]
+            curve = field_luminance(fit, vi, slice_dirs, btf.views[vi])[:, 0, 0]
             axes[-1].plot(theta_s, curve, label=lab)
         on_plane = np.abs(lv[:, 1]) < 1e-6
         signed = np.where(lv[:, 0] < 0, -1, 1) * btf.light_sampling.theta

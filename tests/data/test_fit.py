@@ -60,3 +60,28 @@ def test_damaged_files_name_the_file(saved, damage, problem):
     damage(path)
     with pytest.raises(BTFFormatError, match=problem):
         load_fit(path)
+
+
+@pytest.mark.parametrize("model_id, opts", [("klobe", {"lobes": 2}), ("lafortune", {}), ("pca", {"components": 3}),
+                                            ("neural", {"latent": 4, "hidden": 8})])
+def test_a_window_of_a_fit_evaluates_as_those_texels_of_the_whole(rng, model_id, opts):
+    """``Fit.window`` keeps the shared arrays and cuts everything per texel; its prediction is the whole fit's
+    at those texels (figure 5 evaluates one texel of a 256^2 fit at 3900 lights this way)."""
+    from btfbench.fitting.evaluation import field_prediction
+    from btfbench.models import model_of
+
+    s = ubo2003()
+    fit = random_fit(model_id, s, 6, 7, rng, **opts)
+    model = model_of(fit)
+    win = fit.window(slice(2, 4), slice(5, 6))
+    assert win.texel_shape == (2, 1) and win.shared == fit.shared
+    for k in fit.shared:
+        np.testing.assert_array_equal(win.params[k], fit.params[k])
+    for k, v in win.stats.items():
+        assert v.shape == ((fit.n_fields,) if fit.per_view and fit.stats[k].ndim == 3 else ()) + (2, 1)
+    lights = s.vectors[::9]
+    field = 10 if fit.per_view else None
+    want = field_prediction(fit, model, field, s.vectors[10], lights)
+    got = field_prediction(win, model, field, s.vectors[10], lights)
+    np.testing.assert_allclose(got[0], want[0][:, 2:4, 5:6], rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(got[1], want[1][:, 2:4, 5:6], rtol=2e-6, atol=1e-7)
