@@ -29,7 +29,7 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "read_region", "release_pages"]
+__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "file_backed", "read_region", "release_pages"]
 
 
 def release_pages(array) -> None:
@@ -48,6 +48,12 @@ def release_pages(array) -> None:
         advise(mmap.MADV_DONTNEED)
     except (OSError, ValueError):  # a closed map or a kernel without the advice: the pages just stay
         pass
+
+
+def file_backed(array) -> bool:
+    """True when slices of ``array`` are read from its file by :func:`read_region` (a whole C-contiguous
+    ``numpy.memmap`` opened ``r``, ``r+`` or ``w+``)."""
+    return _file_region(array) is not None
 
 
 def _file_region(array):

@@ -80,6 +80,18 @@ def test_streamed_pca_matches_exact_svd(rng):
     np.testing.assert_allclose(dist(scores), dist(exact), atol=1e-6 * dist(exact).max())
 
 
+def test_the_sample_analysis_of_a_memmapped_store_equals_the_array(rng, tmp_path):
+    """The sample crop of a store is read from its file (every light's image cut to the crop): the same textons."""
+    from btfbench.data.io.native import load_native
+
+    btf = random_btf(rng, size=20)
+    back = load_native(save_native(btf, tmp_path / "r.btfn"))
+    got = ts.analyse_sample(back, origin=(3, 5), size=12, dims=4, textons=6, seed=2)
+    want = ts.analyse_sample(btf, origin=(3, 5), size=12, dims=4, textons=6, seed=2)
+    np.testing.assert_array_equal(got.labels, want.labels)
+    np.testing.assert_allclose(got.features, want.features, rtol=1e-12, atol=1e-12)
+
+
 def test_kmeans_separates_clear_clusters(rng):
     centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
     truth = np.repeat(np.arange(3), 50)
