@@ -88,8 +88,8 @@ def read_region(array, views=None, lights=None, y: slice = slice(None), x: slice
     y0, y1, _ = y.indices(h)
     x0, x1, _ = x.indices(w)
     y1, x1 = max(y0, y1), max(x0, x1)
-    vs = np.arange(n_v) if views is None else views
-    ls = np.arange(n_l) if lights is None else lights
+    vs = np.arange(n_v) if views is None else _in_range(views, n_v, "view")
+    ls = np.arange(n_l) if lights is None else _in_range(lights, n_l, "light")
     out = np.empty((len(vs), len(ls), y1 - y0, x1 - x0, c), dtype=array.dtype)
     if out.size == 0:
         return out
@@ -111,6 +111,14 @@ def read_region(array, views=None, lights=None, y: slice = slice(None), x: slice
     finally:
         os.close(fd)
     return out
+
+
+def _in_range(idx: np.ndarray, n: int, what: str) -> np.ndarray:
+    """Indices into ``n`` entries with numpy's meaning of negative ones; IndexError for one out of range."""
+    bad = (idx < -n) | (idx >= n)
+    if bad.any():
+        raise IndexError(f"{what} {int(idx[bad][0])} is out of bounds for {n} {what}s")
+    return idx % n
 
 
 def _pread_into(fd: int, buffer: np.ndarray, offset: int, path) -> None:
@@ -332,7 +340,6 @@ class BTF:
         xs = slice(None) if x is None else x
         plain = isinstance(ys, slice) and isinstance(xs, slice) and vi.ndim == 1 and li.ndim == 1
         if plain and _file_region(self.data) is not None and ys.step in (None, 1) and xs.step in (None, 1):
-            vi, li = vi % self.n_views, li % self.n_lights  # (numpy's meaning of negative indices)
             data = read_region(self.data, vi, li, ys, xs).astype(np.float32, copy=False)  # no pages kept
         elif plain:
             # one outer index, so a memmap or a lazily decoded source (UBO2014) reads only the selection

@@ -104,6 +104,8 @@ def test_slices_of_a_memmapped_store_equal_the_arrays(tmp_path, rng, dtype):
         back.texel_brdf(12, 0)
     with pytest.raises(IndexError, match="view 81"):
         back.reflectance_field(81)
+    with pytest.raises(IndexError, match="light -82"):
+        back.subset(lights=[0, -82])
 
 
 @pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="needs Linux's /proc RSS")
