@@ -43,7 +43,7 @@ import sys
 import traceback
 
 from btfbench.cli.jaxcache import enable_compilation_cache
-from btfbench.cli.signals import Terminated, announce, install
+from btfbench.cli.signals import Terminated, announce, exit_now, install
 from btfbench.data.errors import BTFFormatError
 
 # btfbench.data.files and btfbench.models.plugins (numpy) are imported inside the functions that need them:
@@ -261,10 +261,5 @@ def entry() -> None:
     (a segmentation fault instead of exit 130/143).  What is half-written has been removed by then."""
     code = main()
     if code in (EXIT_CODES["interrupted"], EXIT_CODES["terminated"]):
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (AttributeError, OSError, ValueError):
-                pass
-        os._exit(code)
+        exit_now(code)
     sys.exit(code)

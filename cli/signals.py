@@ -28,7 +28,7 @@ import time
 
 # btfbench.data.files (numpy) is imported inside _end(), which needs it: `btfbench --help` imports no numpy.
 
-__all__ = ["GRACE_S", "Terminated", "install", "announce"]
+__all__ = ["GRACE_S", "Terminated", "install", "announce", "exit_now"]
 
 
 class Terminated(BaseException):
@@ -55,17 +55,23 @@ def announce(command: str | None) -> None:
         pass
 
 
-def _end(command: str | None, signum: int) -> None:
-    from btfbench.data.files import remove_live_temporaries
-
-    announce(command)
-    remove_live_temporaries()
+def exit_now(code: int) -> None:
+    """Flush stdout and stderr (as far as they can be) and end the process with ``code`` at once, without the
+    interpreter's shutdown."""
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (AttributeError, OSError, ValueError):
             pass
-    os._exit(128 + signum)
+    os._exit(code)
+
+
+def _end(command: str | None, signum: int) -> None:
+    from btfbench.data.files import remove_live_temporaries
+
+    announce(command)
+    remove_live_temporaries()
+    exit_now(128 + signum)
 
 
 def _watch(read_fd: int, command: str | None) -> None:

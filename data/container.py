@@ -29,7 +29,7 @@ import numpy as np
 from btfbench.data.colour import luminance
 from btfbench.data.directions import Sampling
 
-__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "file_backed", "read_region", "release_pages"]
+__all__ = ["BTF", "content_hash", "content_hasher", "NonFiniteScan", "read_region", "release_pages"]
 
 
 def release_pages(array) -> None:
@@ -48,12 +48,6 @@ def release_pages(array) -> None:
         advise(mmap.MADV_DONTNEED)
     except (OSError, ValueError):  # a closed map or a kernel without the advice: the pages just stay
         pass
-
-
-def file_backed(array) -> bool:
-    """True when slices of ``array`` are read from its file by :func:`read_region` (a whole C-contiguous
-    ``numpy.memmap`` opened ``r``, ``r+`` or ``w+``)."""
-    return _file_region(array) is not None
 
 
 def _file_region(array):
@@ -265,46 +259,43 @@ class BTF:
         """``[L, 3]`` unit light vectors."""
         return self.light_sampling.vectors
 
-    def _read(self, index: tuple, shape: tuple, **region) -> np.ndarray:
-        """``data[index]`` (of shape ``shape``) as float32; ``region`` is the same selection in
-        :func:`read_region`'s terms.  A file-backed memmap is read with ``preadv`` (:func:`read_region`: its
-        pages never enter the resident set); any other memmap first hands back the pages of the slices read
-        before (:func:`release_pages`); an in-memory float32 array is sliced without a copy."""
+    def _read(self, views: slice = slice(None), lights: slice = slice(None), y: slice = slice(None),
+              x: slice = slice(None)) -> np.ndarray:
+        """``data[views, lights, y, x]`` (four slices) as float32 ``[V', L', H', W', 3]``.  A file-backed
+        memmap is read with ``preadv`` (:func:`read_region`: its pages never enter the resident set); any other
+        memmap first hands back the pages of the slices read before (:func:`release_pages`); an in-memory
+        float32 array is sliced without a copy."""
         if _file_region(self.data) is not None:
-            return read_region(self.data, **region).astype(np.float32, copy=False).reshape(shape)
+            vi, li = np.arange(self.n_views)[views], np.arange(self.n_lights)[lights]
+            return read_region(self.data, vi, li, y, x).astype(np.float32, copy=False)
         release_pages(self.data)
-        return np.asarray(self.data[index], dtype=np.float32)
+        return np.asarray(self.data[views, lights, y, x], dtype=np.float32)
 
     @staticmethod
-    def _index(i, n: int, what: str) -> int:
+    def _index(i, n: int, what: str) -> slice:
+        """The one-entry slice of index ``i`` into ``n`` entries (negative as numpy reads it); IndexError out of
+        range."""
         i = operator.index(i)
         if not -n <= i < n:
             raise IndexError(f"{what} {i} is out of bounds for {n} {what}s")
-        return i % n
+        return slice(i % n, i % n + 1)
 
     # --- the paper's slices ----------------------------------------------------------------------------
     def reflectance_field(self, view: int) -> np.ndarray:
         """``RF_v(x, l)``: ``[L, H, W, 3]`` float32 for measured view index ``view``."""
-        v = self._index(view, self.n_views, "view")
-        return self._read((v,), self.data.shape[1:], views=[v])
+        return self._read(views=self._index(view, self.n_views, "view"))[0]
 
     def light_field(self, light: int) -> np.ndarray:
         """``LF_l(x, v)``: ``[V, H, W, 3]`` float32 for measured light index ``light``."""
-        li = self._index(light, self.n_lights, "light")
-        return self._read((slice(None), li), self.data.shape[:1] + self.data.shape[2:], lights=[li])
+        return self._read(lights=self._index(light, self.n_lights, "light"))[:, 0]
 
     def texel_brdf(self, y: int, x: int) -> np.ndarray:
         """The texel's apparent 4D BRDF: ``[V, L, 3]`` float32."""
-        y, x = self._index(y, self.height, "row"), self._index(x, self.width, "column")
-        return self._read((slice(None), slice(None), y, x), self.data.shape[:2] + self.data.shape[4:],
-                          y=slice(y, y + 1), x=slice(x, x + 1))
+        return self._read(y=self._index(y, self.height, "row"), x=self._index(x, self.width, "column"))[:, :, 0, 0]
 
     def texels(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of all texels: ``[V, L, y1 - y0, W, 3]`` float32 (the chunk unit for streaming fits)."""
-        rows = slice(y0, y1)
-        n = len(range(*rows.indices(self.height)))
-        return self._read((slice(None), slice(None), rows), self.data.shape[:2] + (n,) + self.data.shape[3:],
-                          y=rows)
+        return self._read(y=slice(y0, y1))
 
     def luminance(self) -> np.ndarray:
         """``[V, L, H, W]`` luminance Y (reads everything: use on small BTFs or per slice)."""

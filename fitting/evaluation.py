@@ -173,7 +173,7 @@ def eval_rows(model, n_lights: int) -> int:
     ``model.eval_floats`` float32) fit in :data:`EVAL_CALL_BYTES`.  Speed only: every row is evaluated on its
     own, so the values do not depend on it."""
     lights = -(-max(1, int(n_lights)) // EVAL_LIGHT_BUCKET) * EVAL_LIGHT_BUCKET
-    floats = max(1, int(getattr(model, "eval_floats", 4)))
+    floats = max(1, int(model.eval_floats))
     rows = EVAL_CALL_BYTES // (lights * floats * 4)
     return int(min(EVAL_TEXELS, max(64, 1 << max(0, int(rows).bit_length() - 1))))
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from btfbench.data.colour import luminance
-from btfbench.data.container import file_backed, read_region
 
 __all__ = ["TextonAnalysis", "analyse_sample", "appearance_blocks", "streamed_pca", "kmeans"]
 
@@ -32,11 +31,8 @@ def appearance_blocks(btf, origin: tuple[int, int], size: int, features: str = "
     y0, x0 = origin
     n = size * size
     for v in range(btf.n_views):
-        rows, cols = slice(y0, y0 + size), slice(x0, x0 + size)
-        if file_backed(btf.data):  # read from the file: a crop of every light's image, no mapped pages kept
-            block = read_region(btf.data, views=[v], y=rows, x=cols)[0].astype(np.float32, copy=False)
-        else:
-            block = np.asarray(btf.data[v, :, rows, cols, :], dtype=np.float32)  # [L, S, S, 3]
+        # [L, S, S, 3]; a store's crop of every light's image is read from its file (no mapped pages kept)
+        block = btf.subset(views=[v], y=slice(y0, y0 + size), x=slice(x0, x0 + size)).data[0]
         if features == "luminance":
             block = luminance(block)[..., None]
         elif features != "rgb":
